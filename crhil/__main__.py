@@ -1,0 +1,3 @@
+from crhil.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``crhil bench``: medians measured side by side in one run."""

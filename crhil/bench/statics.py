@@ -1,0 +1,158 @@
+"""``crhil bench statics``: solve and evaluation times, accuracy against the oracle."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from crhil.config import load_problem, problem_from_dict
+from crhil.model import StaticsModel
+from crhil.model import reference as ref
+
+BUNDLED_PROBLEMS = ("scenario1", "scenario2")
+
+
+def bundled_problem(name: str):  # type: ignore[no-untyped-def]
+    """A problem shipped with crhil (a copy of plans/NAME.toml)."""
+    import tomllib
+
+    text = resources.files("crhil.problems").joinpath(f"{name}.toml").read_text()
+    return problem_from_dict(tomllib.loads(text), f"<bundled {name}.toml>")
+
+
+def _median_us(fn, n: int) -> float:  # type: ignore[no-untyped-def]
+    times = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn(i)
+        times[i] = time.perf_counter() - t0
+    return float(np.median(times) * 1e6)
+
+
+@dataclass
+class StaticsReport:
+    values: dict[str, Any] = field(default_factory=dict)
+
+    def as_json(self) -> dict[str, Any]:
+        return self.values
+
+    def as_text(self) -> str:
+        v = self.values
+        lines = [
+            f"rod model: {v['n_steps']} RK4 steps, {'compiled C' if v['compiled'] else 'CasADi VM'}",
+            f"free-space solve (Lambda(0) = 0, random tau):   median {v['free_solve_us_median']:8.1f} us"
+            f"   ({v['free_iterations_median']:.0f} Newton iterations)",
+            f"scenario 2 solve (warm, neighbour 1 N / 1 mm):  median {v['scenario2_solve_us_median']:8.1f} us"
+            f"   ({v['scenario2_iterations_median']:.0f} iterations)",
+            f"scenario 2 solve (cold, Lambda(0) = 0):         median {v['scenario2_cold_solve_us_median']:8.1f} us"
+            f"   ({v['scenario2_cold_iterations_median']:.0f} iterations)",
+            f"residual + Jacobian evaluation, free space:     median {v['eval_free_us_median']:8.1f} us",
+            f"residual + Jacobian evaluation, scenario 2:     median {v['eval_us_median']:8.1f} us",
+            f"[F_lambda F_tau] evaluation, scenario 2:        median {v['eval_full_us_median']:8.1f} us",
+        ]
+        if v.get("max_tip_error_um") is not None:
+            lines.append(
+                f"tip error vs adaptive DOP853 oracle (rtol 1e-10), {v['oracle_cases']} cases: "
+                f"max {v['max_tip_error_um']:.3f} um"
+            )
+        lines.append(f"paper (Matlab ode45 + fsolve) / scipy adaptive shooting: {v.get('oracle_solve_s_median', float('nan')):.2f} s per solve here")
+        return "\n".join(lines)
+
+
+def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True) -> StaticsReport:
+    rng = np.random.default_rng(seed)
+    s2 = bundled_problem("scenario2")
+    s1 = bundled_problem("scenario1")
+    robot = s2.robot
+    free = StaticsModel(robot, type(s2.world)())
+    model2 = StaticsModel(robot, s2.world, n_steps=s2.n_steps)
+
+    lo, hi = robot.tau_lower, robot.tau_upper
+    taus = lo + (hi - lo) * rng.random((samples, 3))
+    iters: list[int] = []
+
+    def free_solve(i: int) -> None:
+        iters.append(free.solve(taus[i]).iterations)
+
+    free_us = _median_us(free_solve, samples)
+
+    # Warm solves: from an equilibrium 1 N / 1 mm away, as a planner's
+    # continuation step or projection would.
+    base = []
+    for ep in (s2.start, s2.goal):
+        assert ep is not None
+        eq = model2.solve(np.array(ep.tau), ep.lambda_guess)
+        base.append(eq)
+    pairs = []
+    while len(pairs) < samples:
+        eq = base[len(pairs) % 2]
+        step = rng.normal(size=3)
+        step = step / np.linalg.norm(step) * np.array([1.0, 1.0, 1e-3])
+        tau = np.clip(eq.tau + step, lo, hi)
+        pairs.append((eq.lam, tau))
+    warm_iters: list[int] = []
+
+    def warm_solve(i: int) -> None:
+        lam, tau = pairs[i]
+        warm_iters.append(model2.solve(tau, lam).iterations)
+
+    warm_us = _median_us(warm_solve, samples)
+    cold_iters: list[int] = []
+
+    def cold_solve(i: int) -> None:
+        cold_iters.append(model2.solve(base[i % 2].tau).iterations)
+
+    cold_us = _median_us(cold_solve, max(samples // 4, 10))
+
+    backend2 = model2._backend
+    eq0 = base[0]
+    eval_us = _median_us(lambda i: backend2.fj(eq0.lambda0, eq0.tau, model2.params), samples)
+    eval_full_us = _median_us(lambda i: model2.residual_jacobian(eq0.lam, eq0.tau), samples)
+    backend0 = free._backend
+    tau0 = np.array([20.0, -10.0, 0.08])
+    eval_free_us = _median_us(lambda i: backend0.fj(np.zeros(6), tau0, free.params), samples)
+
+    values: dict[str, Any] = {
+        "n_steps": model2.layout.n_steps,
+        "compiled": model2.compiled,
+        "free_solve_us_median": free_us,
+        "free_iterations_median": float(np.median(iters)),
+        "scenario2_solve_us_median": warm_us,
+        "scenario2_iterations_median": float(np.median(warm_iters)),
+        "scenario2_cold_solve_us_median": cold_us,
+        "scenario2_cold_iterations_median": float(np.median(cold_iters)),
+        "eval_us_median": eval_us,
+        "eval_free_us_median": eval_free_us,
+        "eval_full_us_median": eval_full_us,
+        "max_tip_error_um": None,
+    }
+    if oracle:
+        cases = []
+        for tau in ([70.0, 0.0, 0.1], [-35.0, 50.0, 0.06], [10.0, -5.0, 0.025]):
+            cases.append((free, np.array(tau), None))
+        model1 = StaticsModel(robot, s1.world, n_steps=s1.n_steps)
+        for ep in (s1.start, s1.goal):
+            assert ep is not None
+            cases.append((model1, np.array(ep.tau), ep.lambda_guess))
+        for ep in (s2.start, s2.goal):
+            assert ep is not None
+            cases.append((model2, np.array(ep.tau), ep.lambda_guess))
+        errors, oracle_times = [], []
+        for model, tau, guess in cases:
+            eq = model.solve(tau, guess)
+            t0 = time.perf_counter()
+            r = ref.solve(robot, model.world, tau, eq.lam)
+            oracle_times.append(time.perf_counter() - t0)
+            errors.append(float(np.linalg.norm(eq.tip_position_m - r["tip_position_m"])) * 1e6)
+        values["max_tip_error_um"] = max(errors)
+        values["tip_errors_um"] = errors
+        values["oracle_cases"] = len(cases)
+        values["oracle_solve_s_median"] = float(np.median(oracle_times))
+    return StaticsReport(values)
+
+
+__all__ = ["BUNDLED_PROBLEMS", "bundled_problem", "load_problem", "run_statics_bench"]

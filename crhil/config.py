@@ -1,0 +1,247 @@
+"""Read robot and problem TOML files into frozen values, validated once.
+
+Every message names the file and the key. A key the schema does not know
+is an error, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crhil.errors import ConfigError
+from crhil.model.parameters import Obstacle, RobotParameters, World
+from crhil.model.statics import DEFAULT_STEPS
+
+PROBLEM_SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoint:
+    """A start or goal: actuation and an optional branch hint.
+
+    Attributes
+    ----------
+    tau
+        (3,) [N, N, m].
+    lambda_guess
+        (6,) [N m, N] initial guess selecting the branch, or None for Lambda(0) = 0.
+    """
+
+    tau: tuple[float, float, float]
+    lambda_guess: tuple[float, ...] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"tau": list(self.tau)}
+        if self.lambda_guess is not None:
+            d["lambda_guess"] = list(self.lambda_guess)
+        return d
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """A planning problem: robot, world, start, goal and planner settings."""
+
+    name: str
+    robot: RobotParameters
+    world: World
+    start: Endpoint | None
+    goal: Endpoint | None
+    n_steps: int = DEFAULT_STEPS
+    planner: Mapping[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    def as_dict(self) -> dict[str, Any]:
+        """The resolved problem (written into plan and run files)."""
+        d: dict[str, Any] = {
+            "schema_version": PROBLEM_SCHEMA_VERSION,
+            "name": self.name,
+            "robot": self.robot.fingerprint(),
+            "obstacle": [o.as_dict() for o in self.world.obstacles],
+            "world": {"tip_wrench_world": list(self.world.tip_wrench_world)},
+            "model": {"n_steps": self.n_steps},
+            "planner": dict(self.planner),
+        }
+        if self.start is not None:
+            d["start"] = self.start.as_dict()
+        if self.goal is not None:
+            d["goal"] = self.goal.as_dict()
+        return d
+
+
+def _where(source: str, key: str) -> str:
+    return f"{source}: {key}"
+
+
+def _number(value: Any, source: str, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{_where(source, key)} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _vector(value: Any, n: int, source: str, key: str) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise ConfigError(f"{_where(source, key)} must be a list of {n} numbers, got {value!r}")
+    return tuple(_number(v, source, f"{key}[{i}]") for i, v in enumerate(value))
+
+
+def _check_keys(table: Mapping[str, Any], allowed: set[str], source: str, prefix: str) -> None:
+    for key in table:
+        if key not in allowed:
+            known = ", ".join(sorted(allowed))
+            raise ConfigError(f"{_where(source, prefix + key)} is not a known key (known: {known})")
+
+
+def robot_from_table(table: Mapping[str, Any], source: str, prefix: str = "robot.") -> RobotParameters:
+    """RobotParameters from a ``[robot]`` table; missing keys take the paper's values."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{_where(source, prefix.rstrip('.'))} must be a table")
+    allowed = {f.name for f in fields(RobotParameters)}
+    _check_keys(table, allowed, source, prefix)
+    values = {k: _number(v, source, prefix + k) for k, v in table.items()}
+    try:
+        return RobotParameters(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+_OBSTACLE_KEYS = {"shape", "center_m", "start_m", "end_m", "radius_m", "field_radius_m", "stiffness_n_per_m2", "name"}
+
+
+def _obstacle(table: Any, source: str, key: str) -> Obstacle:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{_where(source, key)} must be a table")
+    _check_keys(table, _OBSTACLE_KEYS, source, key + ".")
+    shape = table.get("shape")
+    if shape not in ("sphere", "capsule"):
+        raise ConfigError(f"{_where(source, key + '.shape')} must be 'sphere' or 'capsule', got {shape!r}")
+    for required in ("radius_m", "field_radius_m", "stiffness_n_per_m2"):
+        if required not in table:
+            raise ConfigError(f"{_where(source, key + '.' + required)} is missing")
+    radius = _number(table["radius_m"], source, key + ".radius_m")
+    field_radius = _number(table["field_radius_m"], source, key + ".field_radius_m")
+    stiffness = _number(table["stiffness_n_per_m2"], source, key + ".stiffness_n_per_m2")
+    if radius <= 0:
+        raise ConfigError(f"{_where(source, key + '.radius_m')} must be positive, got {radius}")
+    if field_radius <= radius:
+        raise ConfigError(
+            f"{_where(source, key + '.field_radius_m')} ({field_radius}) must exceed radius_m ({radius})"
+        )
+    if stiffness < 0:
+        raise ConfigError(f"{_where(source, key + '.stiffness_n_per_m2')} must not be negative")
+    if shape == "sphere":
+        for bad in ("start_m", "end_m"):
+            if bad in table:
+                raise ConfigError(f"{_where(source, key + '.' + bad)} is for capsules; a sphere has center_m")
+        if "center_m" not in table:
+            raise ConfigError(f"{_where(source, key + '.center_m')} is missing")
+        center = _vector(table["center_m"], 3, source, key + ".center_m")
+        return Obstacle.sphere(
+            center_m=center,  # type: ignore[arg-type]
+            radius_m=radius,
+            field_radius_m=field_radius,
+            stiffness_n_per_m2=stiffness,
+        )
+    if "center_m" in table:
+        raise ConfigError(f"{_where(source, key + '.center_m')} is for spheres; a capsule has start_m and end_m")
+    for required in ("start_m", "end_m"):
+        if required not in table:
+            raise ConfigError(f"{_where(source, key + '.' + required)} is missing")
+    start = _vector(table["start_m"], 3, source, key + ".start_m")
+    end = _vector(table["end_m"], 3, source, key + ".end_m")
+    if math.dist(start, end) <= 1e-9:
+        raise ConfigError(f"{_where(source, key)}: capsule has zero length (start_m equals end_m)")
+    return Obstacle(
+        shape="capsule",
+        start_m=start,  # type: ignore[arg-type]
+        end_m=end,  # type: ignore[arg-type]
+        radius_m=radius,
+        field_radius_m=field_radius,
+        stiffness_n_per_m2=stiffness,
+    )
+
+
+def _endpoint(table: Any, robot: RobotParameters, source: str, key: str) -> Endpoint:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{_where(source, key)} must be a table")
+    _check_keys(table, {"tau", "lambda_guess"}, source, key + ".")
+    if "tau" not in table:
+        raise ConfigError(f"{_where(source, key + '.tau')} is missing")
+    tau = _vector(table["tau"], 3, source, key + ".tau")
+    problem = robot.tau_violation(np.array(tau))
+    if problem:
+        raise ConfigError(f"{_where(source, key + '.tau')}: {problem}")
+    guess = None
+    if "lambda_guess" in table:
+        guess = _vector(table["lambda_guess"], 6, source, key + ".lambda_guess")
+    return Endpoint(tau=tau, lambda_guess=guess)  # type: ignore[arg-type]
+
+
+_TOP_KEYS = {"name", "description", "robot", "obstacle", "world", "start", "goal", "model", "planner", "schema_version"}
+
+
+def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Problem:
+    """Validate a parsed problem document."""
+    _check_keys(data, _TOP_KEYS, source, "")
+    robot = robot_from_table(data.get("robot", {}), source)
+    raw_obstacles = data.get("obstacle", [])
+    if not isinstance(raw_obstacles, list):
+        raise ConfigError(f"{_where(source, 'obstacle')} must be an array of tables ([[obstacle]])")
+    obstacles = tuple(_obstacle(t, source, f"obstacle[{i}]") for i, t in enumerate(raw_obstacles))
+    world_table = data.get("world", {})
+    if not isinstance(world_table, Mapping):
+        raise ConfigError(f"{_where(source, 'world')} must be a table")
+    _check_keys(world_table, {"tip_wrench_world"}, source, "world.")
+    wrench = (0.0,) * 6
+    if "tip_wrench_world" in world_table:
+        wrench = _vector(world_table["tip_wrench_world"], 6, source, "world.tip_wrench_world")
+    model_table = data.get("model", {})
+    if not isinstance(model_table, Mapping):
+        raise ConfigError(f"{_where(source, 'model')} must be a table")
+    _check_keys(model_table, {"n_steps"}, source, "model.")
+    n_steps = model_table.get("n_steps", DEFAULT_STEPS)
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int) or not 4 <= n_steps <= 1000:
+        raise ConfigError(f"{_where(source, 'model.n_steps')} must be an integer in [4, 1000], got {n_steps!r}")
+    planner = data.get("planner", {})
+    if not isinstance(planner, Mapping):
+        raise ConfigError(f"{_where(source, 'planner')} must be a table")
+    name = data.get("name", Path(source).stem if source != "<memory>" else "problem")
+    if not isinstance(name, str):
+        raise ConfigError(f"{_where(source, 'name')} must be a string")
+    return Problem(
+        name=name,
+        robot=robot,
+        world=World(obstacles=obstacles, tip_wrench_world=wrench),  # type: ignore[arg-type]
+        start=_endpoint(data["start"], robot, source, "start") if "start" in data else None,
+        goal=_endpoint(data["goal"], robot, source, "goal") if "goal" in data else None,
+        n_steps=n_steps,
+        planner=dict(planner),
+        source=source,
+    )
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; any failure is a one-line ConfigError naming the file."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, not a TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: malformed TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read: {exc}") from None
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Read and validate a problem file."""
+    return problem_from_dict(read_toml(path), str(path))

@@ -1,0 +1,52 @@
+"""The exception tree: every fault crhil raises is a ``CrhilError``.
+
+Expected outcomes (a solve that does not converge, a planner that finds no
+path) are values, not exceptions; these are for faults and bad input.
+"""
+
+from __future__ import annotations
+
+
+class CrhilError(Exception):
+    """Root of every crhil fault; the CLI prints it as one line."""
+
+    exit_code = 1
+
+
+class ConfigError(CrhilError):
+    """A configuration or problem file, or a command-line value, is invalid."""
+
+    exit_code = 2
+
+
+class PlanFileError(CrhilError):
+    """A plan file is truncated, corrupted, foreign or inconsistent."""
+
+    exit_code = 2
+
+
+class LimitError(CrhilError):
+    """A value lies outside the robot's limits."""
+
+    exit_code = 2
+
+
+class DriverError(CrhilError):
+    """A motor driver misbehaved."""
+
+    exit_code = 3
+
+
+class DriverTimeoutError(DriverError):
+    """A driver node went silent for longer than its timeout."""
+
+
+class DriverFaultError(DriverError):
+    """A driver reported a fault code."""
+
+    def __init__(self, node: str, code: int, reason: str = "") -> None:
+        self.node = node
+        self.code = code
+        self.reason = reason
+        text = f"driver {node} reported fault {code}"
+        super().__init__(f"{text}: {reason}" if reason else text)

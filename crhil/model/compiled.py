@@ -1,0 +1,376 @@
+"""Compile the CasADi rod model to C, cache it on disk, and call it.
+
+One shared library per model layout (steps, obstacle count) holds the
+CasADi-generated functions and the Newton driver of ``newton.c``. It is
+keyed by a hash of everything that shapes the code, so a changed model
+never reuses a stale library. Without a C compiler (or with
+``CRHIL_NO_COMPILE=1``) the same CasADi functions run on the CasADi VM,
+7-11x slower, with a warning.
+
+This module touches the file system and a compiler, but only to build the
+math; it keeps no clocks, threads or CAN.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from crhil.model import rod
+from crhil.model.rod import Layout
+
+_HERE = Path(__file__).resolve().parent
+# -ffast-math for FMA and reassociation, but NaN/Inf must stay detectable:
+# the Newton driver uses them to reject diverging steps.
+_CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC", "-shared"]
+# The solve library is all `crhil statics` needs; the rest compiles meanwhile.
+_LIBRARIES = {"solve": ("fj", "lambda_ad"), "full": ("fjt", "measure", "shape")}
+
+STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finite")
+
+
+class CompiledModelWarning(UserWarning):
+    """The compiled model is unavailable; crhil runs on the CasADi VM."""
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries live (``CRHIL_CACHE_DIR`` overrides)."""
+    env = os.environ.get("CRHIL_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "crhil"
+
+
+def _compiler() -> str | None:
+    if os.environ.get("CRHIL_NO_COMPILE"):
+        return None
+    for cand in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if cand and shutil.which(cand):
+            return shutil.which(cand)
+    return None
+
+
+def _cpu_flags() -> str:
+    # -march=native code must not be reused on a different CPU.
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _model_key(layout: Layout, compiler: str, kind: str) -> str:
+    h = hashlib.sha256()
+    for path in (_HERE / "rod.py", _HERE / "newton.c", _HERE / "calls.h", Path(__file__)):
+        h.update(path.read_bytes())
+    h.update(ca.__version__.encode())
+    h.update(repr((layout, kind, platform.machine(), compiler, _cpu_flags(), _CFLAGS)).encode())
+    return h.hexdigest()[:20]
+
+
+def _write_source(functions: list[ca.Function], kind: str, path: Path) -> None:
+    """Generated model + call shims (+ the Newton driver for ``solve``) in one file."""
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        gen = ca.CodeGenerator("crhil_model.c", {"with_header": False})
+        for f in functions:
+            gen.add(f)
+        gen.generate(tmp + os.sep)
+        text = (Path(tmp) / "crhil_model.c").read_text()
+    text += "\n" + (_HERE / "calls.h").read_text() + "\n"
+    if kind == "solve":
+        text += (_HERE / "newton.c").read_text()
+    else:
+        text += "".join(f"CRHIL_CALL({f.name()})\n" for f in functions)
+    tmp_path = path.with_suffix(f".{os.getpid()}.c")
+    tmp_path.write_text(text)
+    os.replace(tmp_path, path)
+
+
+def _compile_command(compiler: str, source: Path, target: Path) -> list[str]:
+    # Compile to a private name, then rename: concurrent builders never see
+    # half a library, and a detached build finishes even if we exit.
+    tmp = f"{target}.{os.getpid()}.tmp"
+    script = f'"{compiler}" {" ".join(_CFLAGS)} -o "{tmp}" "{source}" -lm && mv -f "{tmp}" "{target}"'
+    return ["sh", "-c", script]
+
+
+_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+
+
+def _ptr(a: np.ndarray) -> ctypes._Pointer:  # type: ignore[type-arg]
+    return a.ctypes.data_as(_DOUBLE_P)
+
+
+class Backend:
+    """Evaluates the model functions of one layout, compiled or on the VM.
+
+    Every method takes and returns float64 numpy arrays; outputs are fresh
+    copies the caller may keep.
+    """
+
+    def __init__(self, layout: Layout) -> None:
+        self.layout = layout
+        self._functions = rod.build_functions(layout)
+        self._by_name = {f.name(): f for f in self._functions}
+        self.compiled = False
+        self.library_path: Path | None = None
+        self._full_lib: ctypes.CDLL | None = None
+        self._full_build: subprocess.Popen[bytes] | None = None
+        self._compiler = _compiler()
+        if self._compiler is None:
+            self._fallback("no C compiler found (or CRHIL_NO_COMPILE set)")
+            return
+        try:
+            self._lib = self._library("solve", background=False)
+            if not self._target("full").exists():
+                self._library("full", background=True)
+        except (OSError, RuntimeError) as exc:
+            self._fallback(f"compiling the rod model failed: {exc}")
+            return
+        self.compiled = True
+        self.library_path = self._target("solve")
+        self._setup_compiled()
+
+    @staticmethod
+    def _fallback(reason: str) -> None:
+        warnings.warn(
+            f"{reason}: the rod model runs on the CasADi VM, about 10x slower",
+            CompiledModelWarning,
+            stacklevel=4,
+        )
+
+    def _target(self, kind: str) -> Path:
+        assert self._compiler is not None
+        return cache_dir() / f"crhil_{kind}_{_model_key(self.layout, self._compiler, kind)}.so"
+
+    def _library(self, kind: str, *, background: bool) -> ctypes.CDLL | None:
+        """Load the ``kind`` library, building it first if the cache lacks it."""
+        assert self._compiler is not None
+        target = self._target(kind)
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            source = target.with_suffix(".c")
+            funcs = [self._by_name[n] for n in _LIBRARIES[kind]]
+            _write_source(funcs, kind, source)
+            cmd = _compile_command(self._compiler, source, target)
+            if background:
+                self._full_build = subprocess.Popen(
+                    cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+                )
+                return None
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if proc.returncode != 0 or not target.exists():
+                raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
+        return ctypes.CDLL(str(target))
+
+    def _full(self) -> ctypes.CDLL:
+        if self._full_lib is None:
+            if self._full_build is not None:
+                self._full_build.wait()
+                self._full_build = None
+            lib = self._library("full", background=False)
+            assert lib is not None
+            self._full_lib = lib
+            self._setup_calls(lib, ("fjt", "measure", "shape"))
+        return self._full_lib
+
+    # -- compiled plumbing -------------------------------------------------
+    def _setup_compiled(self) -> None:
+        n = self.layout.n_steps
+        self._in_l = np.zeros(6)
+        self._in_tau = np.zeros(3)
+        self._in_p = np.zeros(self.layout.n_params)
+        self._newton = self._lib.crhil_newton
+        self._newton.restype = ctypes.c_int
+        self._newton.argtypes = [
+            _DOUBLE_P,
+            ctypes.c_int,
+            _DOUBLE_P,
+            _DOUBLE_P,
+            ctypes.c_int,
+            ctypes.c_double,
+            ctypes.c_int,
+            *([_DOUBLE_P] * 7),
+        ]
+        out_shapes = {
+            "fj": [(6,), (6, 6), (12,), (1,)],
+            "fjt": [(6,), (6, 6), (6, 3), (12,), (1,)],
+            "measure": [(6,), (6, 9), (4,), (4, 9), (12,)],
+            "shape": [(rod.N_CORE + 5, n + 1)],
+            "lambda_ad": [(6,)],
+        }
+        self._out_shapes = out_shapes
+        self._calls: dict[str, tuple[object, list[np.ndarray], object]] = {}
+        self._setup_calls(self._lib, ("fj", "lambda_ad"))
+        self._n_out = {"L0": np.zeros(6), "lam_ad": np.zeros(6), "F": np.zeros(6), "J": np.zeros((6, 6), order="F"),
+                       "tip": np.zeros(12), "clear": np.zeros(1), "info": np.zeros(5)}
+        self._in_ptrs = (_ptr(self._in_l), _ptr(self._in_tau), _ptr(self._in_p))
+        self._n_ptrs = [_ptr(self._n_out[k]) for k in ("L0", "lam_ad", "F", "J", "tip", "clear", "info")]
+
+    def _setup_calls(self, lib: ctypes.CDLL, names: tuple[str, ...]) -> None:
+        for name in names:
+            shapes = self._out_shapes[name]
+            fn = getattr(lib, f"crhil_call_{name}")
+            fn.restype = ctypes.c_int
+            # CasADi outputs are column-major: allocate Fortran order.
+            outs = [np.zeros(s, order="F") for s in shapes]
+            ins = [self._in_tau, self._in_p] if name == "lambda_ad" else [self._in_l, self._in_tau, self._in_p]
+            arg = (_DOUBLE_P * len(ins))(*[_ptr(a) for a in ins])
+            res = (_DOUBLE_P * len(outs))(*[_ptr(a) for a in outs])
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+            self._calls[name] = (fn, outs, (arg, res))
+
+    def _call(self, name: str, *inputs: np.ndarray) -> list[np.ndarray]:
+        if not self.compiled:
+            out = self._by_name[name](*inputs)
+            if not isinstance(out, (list, tuple)):
+                out = [out]
+            return [np.array(o, dtype=float) for o in out]
+        if name not in self._calls:
+            self._full()
+        fn, outs, (arg, res) = self._calls[name]
+        if name == "lambda_ad":
+            self._in_tau[:] = inputs[0]
+            self._in_p[:] = inputs[1]
+        else:
+            self._in_l[:] = inputs[0]
+            self._in_tau[:] = inputs[1]
+            self._in_p[:] = inputs[2]
+        fn(arg, res)  # type: ignore[operator]
+        return [o.copy() for o in outs]
+
+    # -- public evaluation --------------------------------------------------
+    def fj(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """F (6,), dF/dLambda(0) (6,6), tip (12,), clearance (1,)."""
+        out = self._call("fj", lam0, tau, params)
+        out[0] = out[0].reshape(6)
+        out[1] = out[1].reshape(6, 6, order="F") if out[1].ndim == 1 else out[1]
+        out[2] = out[2].reshape(12)
+        out[3] = out[3].reshape(1)
+        return out
+
+    def fjt(self, lam: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """F (6,), F_lambda (6,6), F_tau (6,3), tip (12,), clearance (1,)."""
+        out = self._call("fjt", lam, tau, params)
+        return [out[0].reshape(6), out[1].reshape(6, 6), out[2].reshape(6, 3),
+                out[3].reshape(12), out[4].reshape(1)]
+
+    def measure(self, lam: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """F (6,), [F_lambda F_tau] (6,9), excursions (4,), their Jacobian (4,9), tip (12,)."""
+        out = self._call("measure", lam, tau, params)
+        return [out[0].reshape(6), out[1].reshape(6, 9), out[2].reshape(4),
+                out[3].reshape(4, 9), out[4].reshape(12)]
+
+    def shape(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """State at every node, (23, N+1)."""
+        return self._call("shape", lam0, tau, params)[0].reshape(rod.N_CORE + 5, -1)
+
+    def lambda_ad(self, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Actuation wrench, (6,) [N m, N]."""
+        return self._call("lambda_ad", tau, params)[0].reshape(6)
+
+    def newton(
+        self,
+        guess: np.ndarray,
+        guess_is_lambda0: bool,
+        tau: np.ndarray,
+        params: np.ndarray,
+        *,
+        max_iterations: int,
+        tolerance_n: float,
+        max_halvings: int,
+    ) -> tuple[int, dict[str, np.ndarray]]:
+        """Damped Newton for Lambda(0) from a guess of lambda (or of Lambda(0)).
+
+        Returns the status code and the outputs L0, lam_ad, F, J, tip, clear, info.
+        """
+        if not self.compiled:
+            return _newton_python(
+                self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings
+            )
+        self._in_l[:] = guess
+        self._in_tau[:] = tau
+        self._in_p[:] = params
+        p_l, p_tau, p_p = self._in_ptrs
+        status = self._newton(p_l, int(guess_is_lambda0), p_tau, p_p, max_iterations,
+                              tolerance_n, max_halvings, *self._n_ptrs)
+        return status, {k: v.copy() for k, v in self._n_out.items()}
+
+
+def _scaled_norm(res: np.ndarray, length: float) -> float:
+    w = np.abs(res) * np.array([1 / length] * 3 + [1.0] * 3)
+    return float(np.max(w)) if np.all(np.isfinite(w)) else float("inf")
+
+
+def _scale(jac: np.ndarray, length: float) -> np.ndarray:
+    w = np.array([1 / length] * 3 + [1.0] * 3)
+    return jac * w[:, None] / w[None, :]
+
+
+def _newton_python(
+    backend: Backend,
+    guess: np.ndarray,
+    guess_is_lambda0: bool,
+    tau: np.ndarray,
+    params: np.ndarray,
+    max_iterations: int,
+    tol: float,
+    max_halvings: int,
+) -> tuple[int, dict[str, np.ndarray]]:
+    """The VM twin of ``crhil_newton`` in newton.c (same steps, same codes)."""
+    length = float(tau[2])
+    lam_ad = backend.lambda_ad(tau, params)
+    lam0 = np.array(guess, dtype=float) + (0.0 if guess_is_lambda0 else lam_ad)
+    res, jac, tip, clear = backend.fj(lam0, tau, params)
+    r = _scaled_norm(res, length)
+    it, evals, status = 0, 1, 4 if not np.isfinite(r) else 1
+    w = np.array([1 / length] * 3 + [1.0] * 3)
+    while np.isfinite(r):
+        if r <= tol:
+            status = 0
+            break
+        if it >= max_iterations:
+            status = 1
+            break
+        a = _scale(jac, length)
+        try:
+            step = np.linalg.solve(a, -res * w) / w
+        except np.linalg.LinAlgError:
+            status = 2
+            break
+        alpha, accepted = 1.0, False
+        for _ in range(max_halvings + 1):
+            trial = lam0 + alpha * step
+            out = backend.fj(trial, tau, params)
+            evals += 1
+            rt = _scaled_norm(out[0], length)
+            if np.isfinite(rt) and (rt <= (1 - 1e-4 * alpha) * r or rt <= tol):
+                lam0, (res, jac, tip, clear), r, accepted = trial, out, rt, True
+                break
+            alpha *= 0.5
+        it += 1
+        if not accepted:
+            status = 3
+            break
+    a = _scale(jac, length)
+    try:
+        inv = np.linalg.inv(a)
+        rcond = 1.0 / (np.linalg.norm(a, 1) * np.linalg.norm(inv, 1))
+        det_sign = float(np.sign(np.linalg.det(a)))
+    except np.linalg.LinAlgError:
+        rcond, det_sign = 0.0, 0.0
+    info = np.array([it, r, rcond, det_sign, evals], dtype=float)
+    return status, {"L0": lam0, "lam_ad": lam_ad, "F": res, "J": jac, "tip": tip, "clear": clear, "info": info}

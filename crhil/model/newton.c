@@ -1,0 +1,183 @@
+/* Damped Newton on Lambda(0) at fixed tau, compiled together with the
+ * CasADi-generated model so a whole solve is one call from Python.
+ * The Python fallback (crhil/model/compiled.py, _newton_python) mirrors it
+ * for machines without a C compiler; keep the two in step. */
+
+#include <math.h>
+#include <string.h>
+
+/* compiled.py prepends the generated model and calls.h */
+
+CRHIL_CALL(fj)
+CRHIL_CALL(lambda_ad)
+
+/* Scaled residual norm: moments over the length, so both parts are in N. */
+static double scaled_norm(const double *F, double length) {
+  double r = 0.0;
+  int i;
+  for (i = 0; i < 6; ++i) {
+    double v = fabs(F[i]) * (i < 3 ? 1.0 / length : 1.0);
+    if (!(v == v)) return INFINITY; /* NaN */
+    if (v > r) r = v;
+  }
+  return r;
+}
+
+/* In-place LU with partial pivoting of a 6x6 row-major matrix. Returns 0 if
+ * singular; sign receives the permutation parity. */
+static int lu6(double A[6][6], int piv[6], double *sign) {
+  int i, j, k;
+  *sign = 1.0;
+  for (k = 0; k < 6; ++k) {
+    int p = k;
+    double best = fabs(A[k][k]);
+    for (i = k + 1; i < 6; ++i)
+      if (fabs(A[i][k]) > best) best = fabs(A[i][k]), p = i;
+    piv[k] = p;
+    if (best == 0.0 || !(best == best)) return 0;
+    if (p != k) {
+      for (j = 0; j < 6; ++j) {
+        double t = A[k][j];
+        A[k][j] = A[p][j];
+        A[p][j] = t;
+      }
+      *sign = -*sign;
+    }
+    for (i = k + 1; i < 6; ++i) {
+      A[i][k] /= A[k][k];
+      for (j = k + 1; j < 6; ++j) A[i][j] -= A[i][k] * A[k][j];
+    }
+  }
+  return 1;
+}
+
+static void lu6_solve(double A[6][6], const int piv[6], double b[6]) {
+  int i, j;
+  for (i = 0; i < 6; ++i) {
+    double t = b[piv[i]];
+    b[piv[i]] = b[i];
+    b[i] = t;
+    for (j = 0; j < i; ++j) b[i] -= A[i][j] * b[j];
+  }
+  for (i = 5; i >= 0; --i) {
+    for (j = i + 1; j < 6; ++j) b[i] -= A[i][j] * b[j];
+    b[i] /= A[i][i];
+  }
+}
+
+/* Load a CasADi column-major 6x6 into row-major, scaled so every entry is
+ * in consistent units (moments / length). */
+static void load_scaled(const double *Jc, double length, double A[6][6]) {
+  int i, j;
+  for (i = 0; i < 6; ++i)
+    for (j = 0; j < 6; ++j) {
+      double wi = i < 3 ? 1.0 / length : 1.0, wj = j < 3 ? 1.0 / length : 1.0;
+      A[i][j] = Jc[j * 6 + i] * wi / wj;
+    }
+}
+
+/* Reciprocal 1-norm condition number and determinant sign of scaled J. */
+static void conditioning(const double *Jc, double length, double *rcond, double *det_sign) {
+  double A[6][6], B[6][6], col[6], sign, norm_a = 0.0, norm_inv = 0.0;
+  int piv[6], i, j;
+  load_scaled(Jc, length, A);
+  for (j = 0; j < 6; ++j) {
+    double s = 0.0;
+    for (i = 0; i < 6; ++i) s += fabs(A[i][j]);
+    if (s > norm_a) norm_a = s;
+  }
+  memcpy(B, A, sizeof A);
+  if (!lu6(B, piv, &sign)) {
+    *rcond = 0.0;
+    *det_sign = 0.0;
+    return;
+  }
+  for (i = 0; i < 6; ++i) sign *= B[i][i] > 0 ? 1.0 : -1.0;
+  *det_sign = sign;
+  for (j = 0; j < 6; ++j) {
+    double s = 0.0;
+    for (i = 0; i < 6; ++i) col[i] = i == j ? 1.0 : 0.0;
+    lu6_solve(B, piv, col);
+    for (i = 0; i < 6; ++i) s += fabs(col[i]);
+    if (s > norm_inv) norm_inv = s;
+  }
+  *rcond = 1.0 / (norm_a * norm_inv);
+}
+
+static int eval_fj(const double *L0, const double *tau, const double *P, double *F, double *J,
+                   double *tip, double *clear) {
+  const double *arg[3] = {L0, tau, P};
+  double *res[4] = {F, J, tip, clear};
+  return crhil_call_fj(arg, res);
+}
+
+/* Status codes shared with compiled.py's SolveStatus. */
+enum { CONVERGED = 0, MAX_ITER = 1, SINGULAR = 2, STALLED = 3, NON_FINITE = 4 };
+
+/* guess is lambda (or Lambda(0) when guess_is_L0); lam_ad receives
+ * Lambda_ad(tau) so lambda = L0 - lam_ad.
+ * info = [iterations, residual, rcond, det_sign, evaluations] */
+int crhil_newton(const double *guess, int guess_is_L0, const double *tau, const double *P,
+                 int max_iter, double tol, int max_halvings, double *L0, double *lam_ad, double *F,
+                 double *J, double *tip, double *clear, double *info) {
+  double length = tau[2], r, A[6][6], step[6], sign, Lt[6], Ft[6], Jt[36], tipt[12], cleart;
+  int piv[6], it = 0, evals = 1, status = MAX_ITER, i;
+  {
+    const double *arg[2] = {tau, P};
+    double *res[1] = {lam_ad};
+    crhil_call_lambda_ad(arg, res);
+  }
+  for (i = 0; i < 6; ++i) L0[i] = guess[i] + (guess_is_L0 ? 0.0 : lam_ad[i]);
+  eval_fj(L0, tau, P, F, J, tip, clear);
+  r = scaled_norm(F, length);
+  if (!isfinite(r)) status = NON_FINITE;
+  while (isfinite(r)) {
+    if (r <= tol) {
+      status = CONVERGED;
+      break;
+    }
+    if (it >= max_iter) {
+      status = MAX_ITER;
+      break;
+    }
+    load_scaled(J, length, A);
+    if (!lu6(A, piv, &sign)) {
+      status = SINGULAR;
+      break;
+    }
+    for (i = 0; i < 6; ++i) step[i] = -F[i] * (i < 3 ? 1.0 / length : 1.0);
+    lu6_solve(A, piv, step);
+    for (i = 0; i < 3; ++i) step[i] *= length; /* back to moments */
+    {
+      double alpha = 1.0;
+      int k, accepted = 0;
+      for (k = 0; k <= max_halvings; ++k, alpha *= 0.5) {
+        double rt;
+        for (i = 0; i < 6; ++i) Lt[i] = L0[i] + alpha * step[i];
+        eval_fj(Lt, tau, P, Ft, Jt, tipt, &cleart);
+        ++evals;
+        rt = scaled_norm(Ft, length);
+        if (isfinite(rt) && (rt <= (1.0 - 1e-4 * alpha) * r || rt <= tol)) {
+          memcpy(L0, Lt, sizeof Lt);
+          memcpy(F, Ft, sizeof Ft);
+          memcpy(J, Jt, sizeof Jt);
+          memcpy(tip, tipt, sizeof tipt);
+          *clear = cleart;
+          r = rt;
+          accepted = 1;
+          break;
+        }
+      }
+      ++it;
+      if (!accepted) {
+        status = STALLED;
+        break;
+      }
+    }
+  }
+  info[0] = it;
+  info[1] = r;
+  conditioning(J, length, &info[2], &info[3]);
+  info[4] = evals;
+  return status;
+}

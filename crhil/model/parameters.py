@@ -1,0 +1,223 @@
+"""Frozen values describing the robot and the elastic world it touches.
+
+SI units throughout. These are plain values: validation of user input
+happens where the TOML is read (``crhil.config``); the checks here guard
+against values no robot can have.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from crhil.errors import ConfigError
+
+TENDON_ANGLES_RAD = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RobotParameters:
+    """A single-segment, four-tendon continuum robot (defaults: the paper's).
+
+    Attributes
+    ----------
+    backbone_radius_m, youngs_modulus_pa, shear_modulus_pa
+        Backbone rod geometry and material.
+    tendon_offset_m
+        Distance of the four parallel tendons from the centreline.
+    max_tension_n
+        Bound on |tau1| and |tau2|.
+    min_length_m, max_length_m
+        Bounds on the backbone length l.
+    max_tension_rate_n_per_s, max_tension_accel_n_per_s2, max_tension_jerk_n_per_s3
+        Kinematic limits of the tension drives (used by the trajectory).
+    max_length_rate_m_per_s, max_length_accel_m_per_s2, max_length_jerk_m_per_s3
+        Kinematic limits of the elongation stage.
+    """
+
+    backbone_radius_m: float = 1.0e-3
+    youngs_modulus_pa: float = 50.0e9
+    shear_modulus_pa: float = 20.0e9
+    tendon_offset_m: float = 15.0e-3
+    max_tension_n: float = 70.0
+    min_length_m: float = 0.025
+    max_length_m: float = 0.100
+    max_tension_rate_n_per_s: float = 20.0
+    max_tension_accel_n_per_s2: float = 100.0
+    max_tension_jerk_n_per_s3: float = 1000.0
+    max_length_rate_m_per_s: float = 0.02
+    max_length_accel_m_per_s2: float = 0.1
+    max_length_jerk_m_per_s3: float = 1.0
+
+    def __post_init__(self) -> None:
+        positive = (
+            "backbone_radius_m",
+            "youngs_modulus_pa",
+            "shear_modulus_pa",
+            "tendon_offset_m",
+            "max_tension_n",
+            "min_length_m",
+            "max_tension_rate_n_per_s",
+            "max_tension_accel_n_per_s2",
+            "max_tension_jerk_n_per_s3",
+            "max_length_rate_m_per_s",
+            "max_length_accel_m_per_s2",
+            "max_length_jerk_m_per_s3",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"robot.{name} must be a positive number, got {value!r}")
+        if not self.max_length_m > self.min_length_m:
+            raise ConfigError("robot.max_length_m must exceed robot.min_length_m")
+
+    @property
+    def stiffness_diag(self) -> np.ndarray:
+        """C = diag(EI, EI, GJ, GA, GA, EA), shape (6,), [N m^2, N m^2, N m^2, N, N, N]."""
+        r = self.backbone_radius_m
+        area = math.pi * r * r
+        inertia = math.pi * r**4 / 4.0
+        e, g = self.youngs_modulus_pa, self.shear_modulus_pa
+        return np.array(
+            [e * inertia, e * inertia, g * 2.0 * inertia, g * area, g * area, e * area]
+        )
+
+    @property
+    def tau_lower(self) -> np.ndarray:
+        """Lower actuation bound, shape (3,), [N, N, m]."""
+        return np.array([-self.max_tension_n, -self.max_tension_n, self.min_length_m])
+
+    @property
+    def tau_upper(self) -> np.ndarray:
+        """Upper actuation bound, shape (3,), [N, N, m]."""
+        return np.array([self.max_tension_n, self.max_tension_n, self.max_length_m])
+
+    def tau_violation(self, tau: np.ndarray, *, slack: float = 1e-12) -> str | None:
+        """Describe why ``tau`` (3,) [N, N, m] is outside the limits, or None."""
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (3,) or not np.all(np.isfinite(tau)):
+            return f"tau must be 3 finite numbers, got {tau.tolist()!r}"
+        names = ("tau1", "tau2", "length")
+        units = ("N", "N", "m")
+        for i in range(3):
+            lo, hi = self.tau_lower[i], self.tau_upper[i]
+            if not (lo - slack <= tau[i] <= hi + slack):
+                return f"{names[i]} = {tau[i]:g} {units[i]} is outside [{lo:g}, {hi:g}] {units[i]}"
+        return None
+
+    def tendon_tensions(self, tau: np.ndarray) -> np.ndarray:
+        """Tensions of tendons at 0, 90, 180, 270 degrees, shape (4,) [N]."""
+        t1, t2 = float(tau[0]), float(tau[1])
+        return np.array([max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0)])
+
+    def fingerprint(self) -> dict[str, float]:
+        """The parameters as a plain dict (written into plan and run files)."""
+        return {name: float(getattr(self, name)) for name in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Obstacle:
+    """An elastic object: a solid core of ``radius_m`` around a point or a
+    segment, inside a potential field reaching ``field_radius_m``.
+
+    A sphere is the degenerate capsule whose ``start_m`` equals ``end_m``.
+
+    Attributes
+    ----------
+    shape
+        ``"sphere"`` or ``"capsule"``.
+    start_m, end_m
+        Segment end points, each (3,) [m] in the base frame.
+    radius_m
+        Solid radius a: the backbone closer than this is a collision.
+    field_radius_m
+        Field radius b > a.
+    stiffness_n_per_m2
+        k: force per unit rod length per metre of penetration into the field.
+    """
+
+    shape: str
+    start_m: tuple[float, float, float]
+    end_m: tuple[float, float, float]
+    radius_m: float
+    field_radius_m: float
+    stiffness_n_per_m2: float
+
+    def __post_init__(self) -> None:
+        if self.shape not in ("sphere", "capsule"):
+            raise ConfigError(f"obstacle shape must be 'sphere' or 'capsule', got {self.shape!r}")
+        if not (self.radius_m > 0.0 and math.isfinite(self.radius_m)):
+            raise ConfigError(f"obstacle radius_m must be positive, got {self.radius_m!r}")
+        if not (self.field_radius_m > self.radius_m and math.isfinite(self.field_radius_m)):
+            raise ConfigError(
+                f"obstacle field_radius_m ({self.field_radius_m!r}) must exceed radius_m "
+                f"({self.radius_m!r})"
+            )
+        if not (self.stiffness_n_per_m2 >= 0.0 and math.isfinite(self.stiffness_n_per_m2)):
+            raise ConfigError("obstacle stiffness_n_per_m2 must be a non-negative number")
+        if self.shape == "capsule" and math.dist(self.start_m, self.end_m) <= 1e-9:
+            raise ConfigError("capsule obstacle has zero length (start_m equals end_m)")
+
+    @classmethod
+    def sphere(
+        cls,
+        *,
+        center_m: tuple[float, float, float],
+        radius_m: float,
+        field_radius_m: float,
+        stiffness_n_per_m2: float,
+    ) -> Obstacle:
+        c = tuple(float(v) for v in center_m)
+        return cls(
+            shape="sphere",
+            start_m=c,  # type: ignore[arg-type]
+            end_m=c,  # type: ignore[arg-type]
+            radius_m=radius_m,
+            field_radius_m=field_radius_m,
+            stiffness_n_per_m2=stiffness_n_per_m2,
+        )
+
+    def packed(self) -> list[float]:
+        """The 9 numbers the compiled model reads for this obstacle."""
+        return [
+            *self.start_m,
+            *self.end_m,
+            self.radius_m,
+            self.field_radius_m,
+            self.stiffness_n_per_m2,
+        ]
+
+    def as_dict(self) -> dict[str, object]:
+        d: dict[str, object] = {"shape": self.shape}
+        if self.shape == "sphere":
+            d["center_m"] = list(self.start_m)
+        else:
+            d["start_m"] = list(self.start_m)
+            d["end_m"] = list(self.end_m)
+        d["radius_m"] = self.radius_m
+        d["field_radius_m"] = self.field_radius_m
+        d["stiffness_n_per_m2"] = self.stiffness_n_per_m2
+        return d
+
+
+OBSTACLE_WIDTH = 9
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class World:
+    """The robot's surroundings: elastic obstacles and an optional tip wrench.
+
+    Attributes
+    ----------
+    obstacles
+        The elastic objects.
+    tip_wrench_world
+        (6,) [N m, N] moment and force applied at the tip, world frame.
+    """
+
+    obstacles: tuple[Obstacle, ...] = ()
+    tip_wrench_world: tuple[float, float, float, float, float, float] = field(
+        default=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    )

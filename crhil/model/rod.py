@@ -1,0 +1,336 @@
+"""The Cosserat rod statics, written once, symbolically (CasADi).
+
+Conventions (DESIGN.md): twist xi = [w; v], wrench Lambda = [m; n] in the
+body frame, xi0 = e6. Along the normalised arc length sigma = s / l in [0, 1]
+
+    p' = l R v,   R' = l R hat(w),   Lambda' = l (ad_xi^T Lambda - W),
+    Lambda = C u + Lambda_ad(tau),   xi = xi0 + u,
+
+integrated with N classic RK4 steps. The Newton variable is Lambda(0); the
+reported unknown is lambda = C u(0) = Lambda(0) - Lambda_ad(tau). Everything
+here builds CasADi functions; compiling and calling them lives in
+``crhil.model.compiled``.
+
+Packed parameter vector ``P`` (length 13 + 9 * n_obstacles):
+``[C diag (6), tendon offset r_t (1), tip wrench world (6), obstacles...]``
+with each obstacle ``[start (3), end (3), a, b, k]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+
+from crhil.model.parameters import OBSTACLE_WIDTH, TENDON_ANGLES_RAD
+
+ROBOT_WIDTH = 13
+# n-hat regulariser near the obstacle centre/segment (DESIGN: eta <= 1e-5 m).
+FIELD_ETA_M = 1e-6
+# State: p (3), R (9, column-major), Lambda (6), clearance (1), tendon lengths (4).
+N_CORE = 18
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """Sizes that select one compiled model."""
+
+    n_steps: int
+    n_obstacles: int
+    tip_wrench: bool = False
+
+    @property
+    def pose_dependent(self) -> bool:
+        """Whether the wrench equations or the residual depend on p and R."""
+        return self.n_obstacles > 0 or self.tip_wrench
+
+    @property
+    def n_params(self) -> int:
+        return ROBOT_WIDTH + OBSTACLE_WIDTH * self.n_obstacles
+
+
+def _hat(w: ca.SX) -> ca.SX:
+    return ca.vertcat(
+        ca.horzcat(0, -w[2], w[1]),
+        ca.horzcat(w[2], 0, -w[0]),
+        ca.horzcat(-w[1], w[0], 0),
+    )
+
+
+def tendon_offsets(r_t: ca.SX) -> list[ca.SX]:
+    """Body-frame tendon positions r_i in the cross-section, each (3,) [m]."""
+    return [
+        ca.vertcat(r_t * math.cos(a), r_t * math.sin(a), 0) for a in TENDON_ANGLES_RAD
+    ]
+
+
+def tendon_tensions(tau: ca.SX) -> list[ca.SX]:
+    """T = (max(tau1,0), max(tau2,0), max(-tau1,0), max(-tau2,0)) [N]."""
+    return [ca.fmax(tau[0], 0), ca.fmax(tau[1], 0), ca.fmax(-tau[0], 0), ca.fmax(-tau[1], 0)]
+
+
+def actuation_wrench(tau: ca.SX, r_t: ca.SX) -> ca.SX:
+    """Lambda_ad = sum_i T_i [r_i x e3; e3], shape (6,) (parallel routing)."""
+    e3 = ca.DM([0, 0, 1])
+    total = ca.SX.zeros(6)
+    for t, r in zip(tendon_tensions(tau), tendon_offsets(r_t), strict=True):
+        total += t * ca.vertcat(ca.cross(r, e3), e3)
+    return total
+
+
+def _field_force(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """World-frame force per unit length (3,) [N/m] and clearance d - a [m]."""
+    a_pt, b_pt = obstacle[0:3], obstacle[3:6]
+    radius, field_radius, k = obstacle[6], obstacle[7], obstacle[8]
+    ab = b_pt - a_pt
+    # A sphere has ab = 0: the tiny denominator term then gives t = 0, q = a.
+    t = ca.dot(p - a_pt, ab) / (ca.dot(ab, ab) + 1e-30)
+    t = ca.fmin(ca.fmax(t, 0), 1)
+    diff = p - (a_pt + t * ab)
+    dist = ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
+    depth = ca.fmax(field_radius - dist, 0)
+    return k * depth * diff / dist, dist - radius
+
+
+def _field(p: ca.SX, params: ca.SX, layout: Layout) -> tuple[ca.SX, ca.SX]:
+    """Total world-frame field force (3,) [N/m] and least clearance [m] at p."""
+    f_world = ca.SX.zeros(3)
+    clearance = ca.SX(1.0)
+    for j in range(layout.n_obstacles):
+        start = ROBOT_WIDTH + OBSTACLE_WIDTH * j
+        f, c = _field_force(p, params[start : start + OBSTACLE_WIDTH])
+        f_world += f
+        clearance = ca.fmin(clearance, c)
+    return f_world, clearance
+
+
+def _rhs(
+    x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool
+) -> tuple[ca.SX, ca.SX]:
+    """d/dsigma of the 23-state vector, and the clearance at this point.
+
+    Without ``with_tendons`` the tendon-length rates are left at zero: the
+    residual never needs them, and they cost four square roots per stage.
+    """
+    p = x[0:3]
+    rot = ca.reshape(x[3:12], 3, 3)
+    lam = x[12:18]
+    c_diag = params[0:6]
+    r_t = params[6]
+    length = tau[2]
+    u = (lam - actuation_wrench(tau, r_t)) / c_diag
+    w = u[0:3]
+    v = ca.DM([0, 0, 1]) + u[3:6]
+    m, n = lam[0:3], lam[3:6]
+
+    f_world, clearance = _field(p, params, layout)
+    f_body = rot.T @ f_world
+
+    dp = rot @ v
+    drot = rot @ _hat(w)
+    dm = -ca.cross(w, m) - ca.cross(v, n)
+    dn = -ca.cross(w, n) - f_body
+    if with_tendons:
+        dell = ca.vertcat(*[ca.norm_2(v + ca.cross(w, r)) for r in tendon_offsets(r_t)])
+    else:
+        dell = ca.SX.zeros(4)
+    dx = length * ca.vertcat(dp, ca.reshape(drot, 9, 1), dm, dn, 0, dell)
+    return dx, clearance
+
+
+def _rk4(x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool) -> ca.SX:
+    """One RK4 step of the state; the clearance state takes a running min."""
+    h = 1.0 / layout.n_steps
+    k1, c0 = _rhs(x, tau, params, layout, with_tendons)
+    k2, _ = _rhs(x + 0.5 * h * k1, tau, params, layout, with_tendons)
+    k3, _ = _rhs(x + 0.5 * h * k2, tau, params, layout, with_tendons)
+    k4, _ = _rhs(x + h * k3, tau, params, layout, with_tendons)
+    x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    if layout.n_obstacles:
+        # The running minimum covers every node; the last step adds the tip.
+        _, c1 = _field(x_next[0:3], params, layout)
+        x_next[N_CORE] = ca.fmin(ca.fmin(x[N_CORE], c0), c1)
+    else:
+        x_next[N_CORE] = x[N_CORE]
+    return x_next
+
+
+def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
+    x = ca.SX.sym("x", N_CORE + 5)
+    tau = ca.SX.sym("tau", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    return ca.Function("rk4", [x, tau, params], [_rk4(x, tau, params, layout, with_tendons)])
+
+
+def sensitive_rows(layout: Layout, with_tendons: bool) -> list[int]:
+    """State rows whose sensitivities must be propagated.
+
+    Later rows never feed earlier ones: the clearance and tendon lengths do
+    not act on the rod, and without obstacles Lambda does not depend on p or
+    R at all. Propagating only these rows is exact, not an approximation.
+    """
+    rows = list(range(N_CORE)) if layout.pose_dependent else list(range(12, 18))
+    if with_tendons:
+        rows += list(range(N_CORE + 1, N_CORE + 5))
+    return rows
+
+
+def _sensitivity_step(
+    layout: Layout, n_dirs: int, with_tau: bool, with_tendons: bool
+) -> tuple[ca.Function, list[int]]:
+    """RK4 step of the state and of the forward sensitivities S (rows x n_dirs)
+    of the rows that matter (``sensitive_rows``).
+
+    With ``with_tau`` the last three directions are d/dtau, to which the step's
+    explicit tau dependence is added.
+    """
+    rows = sensitive_rows(layout, with_tendons)
+    others = [i for i in range(N_CORE + 5) if i not in rows]
+    xs = ca.SX.sym("xs", len(rows))
+    xo = ca.SX.sym("xo", len(others))
+    parts: list[ca.SX] = [None] * (N_CORE + 5)  # type: ignore[list-item]
+    for k, i in enumerate(rows):
+        parts[i] = xs[k]
+    for k, i in enumerate(others):
+        parts[i] = xo[k]
+    x = ca.vertcat(*parts)
+    sens = ca.SX.sym("S", len(rows), n_dirs)
+    tau = ca.SX.sym("tau", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    x_next = _rk4(x, tau, params, layout, with_tendons)
+    xs_next = x_next[rows]
+    s_next = ca.jtimes(xs_next, xs, sens)
+    if with_tau:
+        s_next[:, n_dirs - 3 :] += ca.jacobian(xs_next, tau)
+    aug = ca.vertcat(x, ca.vec(sens))
+    aug_next = ca.vertcat(x_next, ca.vec(s_next))
+    return ca.Function("sens_step", [aug, tau, params], [aug_next]), rows
+
+
+def _initial_state(lam0: ca.MX) -> ca.MX:
+    eye = ca.DM.eye(3)
+    return ca.vertcat(ca.DM.zeros(3), ca.reshape(eye, 9, 1), lam0, 1.0, ca.DM.zeros(4))
+
+
+def _tip_residual(layout: Layout) -> ca.Function:
+    """F = Lambda(l) - W+(g(l)) and dF/dx(l); the tip wrench is world-frame."""
+    x_end = ca.SX.sym("x", N_CORE + 5)
+    params = ca.SX.sym("P", layout.n_params)
+    rot = ca.reshape(x_end[3:12], 3, 3)
+    w_plus = params[7:13]
+    res = x_end[12:18] - ca.vertcat(rot.T @ w_plus[0:3], rot.T @ w_plus[3:6])
+    return ca.Function("tip_residual", [x_end, params], [res, ca.jacobian(res, x_end)])
+
+
+def _integrate(layout: Layout, step: ca.Function, aug0: ca.MX, tau: ca.MX, params: ca.MX) -> ca.MX:
+    """Final augmented state after N steps (a C loop, not unrolled code)."""
+    loop = step.mapaccum("steps", layout.n_steps)
+    traj = loop(aug0, ca.repmat(tau, 1, layout.n_steps), ca.repmat(params, 1, layout.n_steps))
+    return traj[:, -1]
+
+
+def build_functions(layout: Layout) -> list[ca.Function]:
+    """All CasADi functions of one model layout.
+
+    - ``fj(L0[6], tau[3], P) -> F[6], J_L[6x6], tip[12], clear[1]``: residual
+      and its Jacobian in Lambda(0); tip = p(l) (3) and R(l) column-major (9);
+      clear = min over the backbone of (d - a) over all obstacles [m].
+    - ``fjt(lam[6], tau[3], P) -> F[6], F_lam[6x6], F_tau[6x3], tip[12], clear[1]``:
+      the manifold Jacobian in the reported variables (lambda, tau).
+    - ``measure(lam[6], tau[3], P) -> F[6], J_F[6x9], e[4], J_e[4x9], tip[12]``:
+      tendon excursions e_i = (tendon path length - l) [m] with their exact
+      Jacobian in (lambda, tau), for the estimator and the emulator.
+    - ``shape(L0[6], tau[3], P) -> X[23 x (N+1)]``: the state at every node.
+    """
+    n_state = N_CORE + 5
+    lam0 = ca.MX.sym("L0", 6)
+    tau = ca.MX.sym("tau", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    r_t_mx = params[6]
+
+    def lambda_ad_mx(t: ca.MX) -> ca.MX:
+        t_sx = ca.SX.sym("t", 3)
+        r_sx = ca.SX.sym("r")
+        f = ca.Function("lam_ad", [t_sx, r_sx], [actuation_wrench(t_sx, r_sx)])
+        return f(t, r_t_mx)
+
+    def lambda_ad_jac_mx(t: ca.MX) -> ca.MX:
+        t_sx = ca.SX.sym("t", 3)
+        r_sx = ca.SX.sym("r")
+        jac = ca.jacobian(actuation_wrench(t_sx, r_sx), t_sx)
+        return ca.Function("lam_ad_jac", [t_sx, r_sx], [jac])(t, r_t_mx)
+
+    residual = _tip_residual(layout)
+
+    def propagate(
+        x0: ca.MX, seed: ca.DM | ca.MX, with_tau: bool, with_tendons: bool
+    ) -> tuple[ca.MX, ca.MX]:
+        """x(l) and the full (23 x dirs) sensitivity S(l), zero in unpropagated rows."""
+        n_dirs = seed.shape[1]
+        step, rows = _sensitivity_step(layout, n_dirs, with_tau, with_tendons)
+        aug0 = ca.vertcat(x0, ca.vec(seed[rows, :]))
+        end = _integrate(layout, step, aug0, tau, params)
+        s_rows = ca.reshape(end[n_state:], len(rows), n_dirs)
+        full = [ca.MX.zeros(1, n_dirs)] * n_state
+        for k, i in enumerate(rows):
+            full[i] = s_rows[k, :]
+        return end[0:n_state], ca.vertcat(*full)
+
+    seed_l = ca.vertcat(ca.DM.zeros(12, 6), ca.DM.eye(6), ca.DM.zeros(5, 6))
+
+    # fj: sensitivities in Lambda(0) only (Newton).
+    x_end, s_end = propagate(_initial_state(lam0), seed_l, False, False)
+    res, dres = residual(x_end, params)
+    fj = ca.Function(
+        "fj",
+        [lam0, tau, params],
+        [res, dres @ s_end, x_end[0:12], x_end[N_CORE]],
+        ["L0", "tau", "P"],
+        ["F", "J", "tip", "clear"],
+    )
+
+    # fjt / measure: sensitivities in (lambda, tau); Lambda(0) = lambda + Lambda_ad(tau).
+    lam = ca.MX.sym("lam", 6)
+    seed_t = ca.vertcat(ca.MX.zeros(12, 3), lambda_ad_jac_mx(tau), ca.MX.zeros(5, 3))
+    seed_lt = ca.horzcat(seed_l, seed_t)
+    x_lam0 = _initial_state(lam + lambda_ad_mx(tau))
+    x_end, s_end = propagate(x_lam0, seed_lt, True, False)
+    res, dres = residual(x_end, params)
+    jac_res = dres @ s_end
+    fjt = ca.Function(
+        "fjt",
+        [lam, tau, params],
+        [res, jac_res[:, 0:6], jac_res[:, 6:9], x_end[0:12], x_end[N_CORE]],
+        ["lam", "tau", "P"],
+        ["F", "F_lam", "F_tau", "tip", "clear"],
+    )
+    x_end, s_end = propagate(x_lam0, seed_lt, True, True)
+    res, dres = residual(x_end, params)
+    excursion = x_end[N_CORE + 1 : N_CORE + 5] - tau[2]
+    jac_exc = s_end[N_CORE + 1 : N_CORE + 5, :] - ca.horzcat(ca.DM.zeros(4, 8), ca.DM.ones(4, 1))
+    measure = ca.Function(
+        "measure",
+        [lam, tau, params],
+        [res, dres @ s_end, excursion, jac_exc, x_end[0:12]],
+        ["lam", "tau", "P"],
+        ["F", "J_F", "e", "J_e", "tip"],
+    )
+
+    # shape: every node along the backbone.
+    step = _rk4_step(layout)
+    loop = step.mapaccum("shape_steps", layout.n_steps)
+    x0 = _initial_state(lam0)
+    traj = loop(x0, ca.repmat(tau, 1, layout.n_steps), ca.repmat(params, 1, layout.n_steps))
+    shape = ca.Function(
+        "shape", [lam0, tau, params], [ca.horzcat(x0, traj)], ["L0", "tau", "P"], ["X"]
+    )
+    lam_ad = ca.Function("lambda_ad", [tau, params], [lambda_ad_mx(tau)], ["tau", "P"], ["L_ad"])
+    return [_dense(f) for f in (fj, fjt, measure, shape, lam_ad)]
+
+
+def _dense(f: ca.Function) -> ca.Function:
+    """The same function with dense outputs: C callers read plain arrays."""
+    args = f.mx_in()
+    outs = [ca.densify(o) for o in f.call(args)]
+    return ca.Function(f.name(), args, outs, f.name_in(), f.name_out())

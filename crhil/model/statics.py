@@ -1,0 +1,277 @@
+"""The statics model of one robot in one world: solve, Jacobians, shapes.
+
+``StaticsModel`` is a thin wrapper over the compiled CasADi functions: it
+packs the frozen parameters once and turns raw arrays into result values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from crhil.errors import LimitError
+from crhil.model.compiled import STATUS_NAMES, Backend
+from crhil.model.parameters import RobotParameters, World
+from crhil.model.rod import N_CORE, Layout
+
+_ZERO6 = np.zeros(6)
+
+# RK4 steps: the field boundary is a kink in the force, which costs RK4 its
+# order there; 64 steps keep the contact tip error well under 1 um (N = 40
+# reaches 1.5 um on scenario 2's start).
+DEFAULT_STEPS = 64
+# Scaled residual (moments / l, forces) below which a solve has converged [N].
+DEFAULT_TOLERANCE_N = 1e-10
+DEFAULT_MAX_ITERATIONS = 30
+DEFAULT_MAX_HALVINGS = 10
+# Reciprocal condition number of the scaled F_lambda below which the
+# equilibrium counts as rank deficient (marginally stable).
+RCOND_MIN = 1e-9
+
+
+@lru_cache(maxsize=None)
+def backend_for(layout: Layout) -> Backend:
+    """One loaded backend per layout, shared by every model using it."""
+    return Backend(layout)
+
+
+@dataclass(frozen=True, slots=True)
+class Equilibrium:
+    """The result of solving the statics at fixed tau.
+
+    Attributes
+    ----------
+    converged
+        True when the scaled residual fell below the tolerance.
+    status
+        ``converged``, ``max_iterations``, ``singular``, ``stalled`` or ``non_finite``.
+    lam
+        (6,) [N m, N]: lambda = C u(0), the base internal wrench.
+    lambda0
+        (6,) [N m, N]: Lambda(0) = lambda + Lambda_ad(tau).
+    tau
+        (3,) [N, N, m].
+    residual_n
+        Scaled residual norm max(|F_m| / l, |F_n|) [N].
+    iterations, evaluations
+        Newton steps taken and model evaluations spent.
+    tip_position_m
+        (3,) [m], base frame.
+    tip_rotation
+        (3, 3) tip frame orientation.
+    clearance_m
+        Least (d - a) over backbone nodes and obstacles [m]; +1 with no obstacles.
+    rcond
+        Reciprocal 1-norm condition number of the scaled F_lambda.
+    det_sign
+        Sign of det F_lambda (informative: it flips where a branch folds).
+    jacobian_lambda
+        (6, 6) F_lambda at the solution.
+    """
+
+    converged: bool
+    status: str
+    lam: np.ndarray
+    lambda0: np.ndarray
+    tau: np.ndarray
+    residual_n: float
+    iterations: int
+    evaluations: int
+    tip_position_m: np.ndarray
+    tip_rotation: np.ndarray
+    clearance_m: float
+    rcond: float
+    det_sign: float
+    jacobian_lambda: np.ndarray
+
+    @property
+    def collision_free(self) -> bool:
+        return self.clearance_m > 0.0
+
+    @property
+    def stable(self) -> bool:
+        """Converged with F_lambda of full rank (the paper's set A-bar)."""
+        return self.converged and self.rcond > RCOND_MIN
+
+    @property
+    def valid(self) -> bool:
+        """A configuration a planner may use: converged, stable, collision-free."""
+        return self.stable and self.collision_free
+
+    @property
+    def x(self) -> np.ndarray:
+        """The manifold point (lambda, tau), (9,)."""
+        return np.concatenate([self.lam, self.tau])
+
+
+@dataclass(frozen=True, slots=True)
+class Shape:
+    """The backbone of one configuration at the N+1 integration nodes.
+
+    Attributes
+    ----------
+    s_m
+        (N+1,) [m] reference arc length.
+    positions_m
+        (N+1, 3) [m] backbone centreline.
+    rotations
+        (N+1, 3, 3) material frames.
+    wrenches
+        (N+1, 6) [N m, N] internal wrench Lambda(s), body frame.
+    tendon_excursions_m
+        (4,) [m] tendon path length minus l, tendons at 0/90/180/270 degrees.
+    """
+
+    s_m: np.ndarray
+    positions_m: np.ndarray
+    rotations: np.ndarray
+    wrenches: np.ndarray
+    tendon_excursions_m: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """What the rig's encoders see, predicted with exact Jacobians.
+
+    Attributes
+    ----------
+    residual
+        (6,) F(lambda, tau).
+    jacobian
+        (6, 9) [F_lambda F_tau].
+    tendon_excursions_m
+        (4,) [m] tendon path length minus l.
+    excursion_jacobian
+        (4, 9) d excursions / d(lambda, tau).
+    tip_position_m
+        (3,) [m].
+    """
+
+    residual: np.ndarray
+    jacobian: np.ndarray
+    tendon_excursions_m: np.ndarray
+    excursion_jacobian: np.ndarray
+    tip_position_m: np.ndarray
+
+
+class StaticsModel:
+    """The rod statics of ``robot`` in ``world`` (N RK4 steps)."""
+
+    def __init__(self, robot: RobotParameters, world: World, *, n_steps: int = DEFAULT_STEPS) -> None:
+        self.robot = robot
+        self.world = world
+        self.layout = Layout(n_steps, len(world.obstacles))
+        self._backend = backend_for(self.layout)
+        packed = [*robot.stiffness_diag, robot.tendon_offset_m, *world.tip_wrench_world]
+        for obstacle in world.obstacles:
+            packed.extend(obstacle.packed())
+        self.params = np.array(packed, dtype=float)
+        self._t_max = robot.max_tension_n + 1e-12
+
+    @property
+    def compiled(self) -> bool:
+        return self._backend.compiled
+
+    def check_tau(self, tau: np.ndarray) -> np.ndarray:
+        """tau as a (3,) array, or LimitError if outside the robot's limits."""
+        tau = np.asarray(tau, dtype=float).reshape(-1)
+        t1, t2, length = (float(v) for v in tau) if tau.shape == (3,) else (np.nan,) * 3
+        t_max, robot = self._t_max, self.robot
+        # Plain float comparisons: this sits on every solve's hot path.
+        if not (-t_max <= t1 <= t_max and -t_max <= t2 <= t_max
+                and robot.min_length_m - 1e-12 <= length <= robot.max_length_m + 1e-12):
+            raise LimitError(robot.tau_violation(tau) or f"tau {tau.tolist()} is invalid")
+        return tau
+
+    def lambda_ad(self, tau: np.ndarray) -> np.ndarray:
+        """Lambda_ad(tau), (6,) [N m, N]."""
+        return self._backend.lambda_ad(np.asarray(tau, dtype=float), self.params)
+
+    def solve(
+        self,
+        tau: np.ndarray,
+        guess: np.ndarray | None = None,
+        *,
+        guess_is_lambda0: bool = False,
+        tolerance_n: float = DEFAULT_TOLERANCE_N,
+        max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    ) -> Equilibrium:
+        """Solve F(lambda, tau) = 0 for lambda by damped Newton (the paper's psi).
+
+        Parameters
+        ----------
+        tau
+            (3,) [N, N, m], within the robot's limits.
+        guess
+            (6,) initial lambda; None starts from Lambda(0) = 0, the exact
+            free-space solution.
+        guess_is_lambda0
+            Interpret ``guess`` as Lambda(0) instead of lambda.
+        """
+        tau = self.check_tau(tau)
+        if guess is None:
+            start, guess_is_lambda0 = _ZERO6, True
+        else:
+            start = np.asarray(guess, dtype=float).reshape(6)
+        status, out = self._backend.newton(
+            start, guess_is_lambda0, tau, self.params,
+            max_iterations=max_iterations, tolerance_n=tolerance_n,
+            max_halvings=DEFAULT_MAX_HALVINGS,
+        )
+        info = out["info"]
+        tip = out["tip"]
+        return Equilibrium(
+            converged=status == 0,
+            status=STATUS_NAMES[status],
+            lam=out["L0"] - out["lam_ad"],
+            lambda0=out["L0"],
+            tau=tau,
+            residual_n=float(info[1]),
+            iterations=int(info[0]),
+            evaluations=int(info[4]),
+            tip_position_m=tip[0:3],
+            tip_rotation=tip[3:12].reshape(3, 3, order="F"),
+            clearance_m=float(out["clear"][0]),
+            rcond=float(info[2]),
+            det_sign=float(info[3]),
+            jacobian_lambda=out["J"].reshape(6, 6, order="F"),
+        )
+
+    def residual_jacobian(self, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F (6,), F_lambda (6, 6) and F_tau (6, 3) at (lambda, tau), exact (AD)."""
+        res, f_lam, f_tau, _, _ = self._backend.fjt(
+            np.asarray(lam, dtype=float), np.asarray(tau, dtype=float), self.params
+        )
+        return res, f_lam, f_tau
+
+    def residual(self, lam: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """F(lambda, tau), (6,)."""
+        return self.residual_jacobian(lam, tau)[0]
+
+    def tangent_basis(self, lam: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """The paper's chart basis Phi = [-F_lambda^-1 F_tau; I], (9, 3)."""
+        _, f_lam, f_tau = self.residual_jacobian(lam, tau)
+        return np.vstack([-np.linalg.solve(f_lam, f_tau), np.eye(3)])
+
+    def measure(self, lam: np.ndarray, tau: np.ndarray) -> Measurement:
+        """Predicted tendon excursions and residual with their Jacobians."""
+        res, jac, exc, jac_exc, tip = self._backend.measure(
+            np.asarray(lam, dtype=float), np.asarray(tau, dtype=float), self.params
+        )
+        return Measurement(res, jac, exc, jac_exc, tip[0:3])
+
+    def shape(self, lam: np.ndarray, tau: np.ndarray) -> Shape:
+        """Backbone shape, internal wrench and tendon excursions of (lambda, tau)."""
+        tau = np.asarray(tau, dtype=float)
+        lam0 = np.asarray(lam, dtype=float) + self.lambda_ad(tau)
+        states = self._backend.shape(lam0, tau, self.params).T
+        n = self.layout.n_steps
+        return Shape(
+            s_m=np.linspace(0.0, tau[2], n + 1),
+            positions_m=states[:, 0:3].copy(),
+            rotations=states[:, 3:12].reshape(n + 1, 3, 3).transpose(0, 2, 1).copy(),
+            wrenches=states[:, 12:18].copy(),
+            tendon_excursions_m=states[-1, N_CORE + 1 : N_CORE + 5] - tau[2],
+        )

@@ -1,0 +1,68 @@
+"""Shared fixtures. Tests never read the user's CAN configuration."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PLANS = ROOT / "plans"
+
+# python-can reads ~/.canrc and CAN_* variables; a test must not.
+for _name in list(os.environ):
+    if _name.startswith("CAN_"):
+        del os.environ[_name]
+os.environ["CAN_CONFIG"] = os.devnull
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--hardware", action="store_true", help="run tests that need a real rig")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--hardware"):
+        return
+    skip = pytest.mark.skip(reason="needs a real rig: run with --hardware")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def scenario1():
+    from crhil.config import load_problem
+
+    return load_problem(PLANS / "scenario1.toml")
+
+
+@pytest.fixture(scope="session")
+def scenario2():
+    from crhil.config import load_problem
+
+    return load_problem(PLANS / "scenario2.toml")
+
+
+def _crhil_command() -> list[str]:
+    import shutil
+    import sys
+
+    exe = Path(sys.executable).parent / "crhil"
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which("crhil")
+    return [found] if found else [sys.executable, "-m", "crhil"]
+
+
+@pytest.fixture(scope="session")
+def run_crhil():
+    """Run the installed ``crhil`` console script; returns CompletedProcess."""
+    import subprocess
+
+    base = _crhil_command()
+
+    def run(*args: str, timeout: float = 600, **kwargs):
+        return subprocess.run([*base, *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs)
+
+    return run
