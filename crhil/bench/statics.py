@@ -155,4 +155,8 @@ def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True
     return StaticsReport(values)
 
 
+def run_from_args(args) -> StaticsReport:  # type: ignore[no-untyped-def]
+    return run_statics_bench(samples=args.samples, seed=args.seed, oracle=not args.no_oracle)
+
+
 __all__ = ["BUNDLED_PROBLEMS", "bundled_problem", "load_problem", "run_statics_bench"]

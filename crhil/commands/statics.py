@@ -1,0 +1,70 @@
+"""``crhil statics``: solve the rod statics at one actuation."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from crhil.commands import floats, print_json
+from crhil.errors import ConfigError
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("statics", help="solve the rod statics at one actuation")
+    p.add_argument("problem", help="problem TOML (robot and obstacles)")
+    p.add_argument("--tau", nargs=3, type=float, required=True, metavar=("T1", "T2", "L"),
+                   help="actuation: tensions [N] and length [m]")
+    p.add_argument("--guess", nargs=6, type=float, metavar="L", help="initial lambda (default Lambda(0) = 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from crhil.config import load_problem
+    from crhil.model import StaticsModel
+
+    problem = load_problem(args.problem)
+    tau = np.array(args.tau, dtype=float)
+    violation = problem.robot.tau_violation(tau)
+    if violation:
+        raise ConfigError(f"--tau: {violation}")
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    guess = None if args.guess is None else np.array(args.guess, dtype=float)
+    t0 = time.perf_counter()
+    eq = model.solve(tau, guess)
+    elapsed = time.perf_counter() - t0
+    result = {
+        "converged": bool(eq.converged),
+        "status": eq.status,
+        "lambda": floats(eq.lam),
+        "tau": floats(eq.tau),
+        "tip_position_m": floats(eq.tip_position_m),
+        "stable": bool(eq.stable),
+        "collision_free": bool(eq.collision_free),
+        "clearance_m": eq.clearance_m if problem.world.obstacles else None,
+        "rcond": eq.rcond,
+        "residual_n": eq.residual_n,
+        "iterations": eq.iterations,
+        "evaluations": eq.evaluations,
+        "solve_time_s": elapsed,
+        "compiled": model.compiled,
+    }
+    if eq.converged:
+        result["tendon_excursions_m"] = floats(model.shape(eq.lam, eq.tau).tendon_excursions_m)
+    if args.json:
+        print_json(result)
+        return 0
+    if not eq.converged:
+        print(f"not converged ({eq.status}) after {eq.iterations} iterations; "
+              f"residual {eq.residual_n:.3g} N")
+        return 0
+    tip = eq.tip_position_m * 1e3
+    print(f"converged in {eq.iterations} iterations ({elapsed * 1e6:.0f} us, "
+          f"{'compiled' if model.compiled else 'CasADi VM'})")
+    print("lambda   [N m, N]: " + " ".join(f"{v:+.6g}" for v in eq.lam))
+    print(f"tip      [mm]    : {tip[0]:+.4f} {tip[1]:+.4f} {tip[2]:+.4f}")
+    print(f"stable: {'yes' if eq.stable else 'no'} (rcond {eq.rcond:.3g}); "
+          f"collision-free: {'yes' if eq.collision_free else 'NO'}")
+    return 0
