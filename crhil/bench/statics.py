@@ -46,7 +46,7 @@ class StaticsReport:
             f"rod model: {v['n_steps']} RK4 steps, {'compiled C' if v['compiled'] else 'CasADi VM'}",
             f"free-space solve (Lambda(0) = 0, random tau):   median {v['free_solve_us_median']:8.1f} us"
             f"   ({v['free_iterations_median']:.0f} Newton iterations)",
-            f"scenario 2 solve (warm, neighbour 1 N / 1 mm):  median {v['scenario2_solve_us_median']:8.1f} us"
+            f"scenario 2 solve (warm: tangent prediction 1 N / 1 mm away, neighbour's Jacobian):\n                                                  median {v['scenario2_solve_us_median']:8.1f} us"
             f"   ({v['scenario2_iterations_median']:.0f} iterations)",
             f"scenario 2 solve (cold, Lambda(0) = 0):         median {v['scenario2_cold_solve_us_median']:8.1f} us"
             f"   ({v['scenario2_cold_iterations_median']:.0f} iterations)",
@@ -80,36 +80,37 @@ def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True
 
     free_us = _median_us(free_solve, samples)
 
-    # Warm solves: from an equilibrium 1 N / 1 mm away, as a planner's
-    # continuation step or projection would.
+    # Warm solves: from an equilibrium 1 N / 1 mm away, predicted along the
+    # tangent with the neighbour's Jacobian, as a planner's projection or a
+    # continuation step does.
     base = []
     for ep in (s2.start, s2.goal):
         assert ep is not None
         eq = model2.solve(np.array(ep.tau), ep.lambda_guess)
-        base.append(eq)
+        base.append((eq, model2.tangent_basis(eq.lam, eq.tau)))
     pairs = []
     while len(pairs) < samples:
-        eq = base[len(pairs) % 2]
+        eq, phi = base[len(pairs) % 2]
         step = rng.normal(size=3)
         step = step / np.linalg.norm(step) * np.array([1.0, 1.0, 1e-3])
         tau = np.clip(eq.tau + step, lo, hi)
-        pairs.append((eq.lam, tau))
+        pairs.append((eq.lam + phi[:6] @ (tau - eq.tau), tau, eq.jacobian_lambda))
     warm_iters: list[int] = []
 
     def warm_solve(i: int) -> None:
-        lam, tau = pairs[i]
-        warm_iters.append(model2.solve(tau, lam).iterations)
+        lam, tau, jac = pairs[i]
+        warm_iters.append(model2.solve(tau, lam, jacobian_guess=jac).iterations)
 
     warm_us = _median_us(warm_solve, samples)
     cold_iters: list[int] = []
 
     def cold_solve(i: int) -> None:
-        cold_iters.append(model2.solve(base[i % 2].tau).iterations)
+        cold_iters.append(model2.solve(base[i % 2][0].tau).iterations)
 
     cold_us = _median_us(cold_solve, max(samples // 4, 10))
 
     backend2 = model2._backend
-    eq0 = base[0]
+    eq0 = base[0][0]
     eval_us = _median_us(lambda i: backend2.fj(eq0.lambda0, eq0.tau, model2.params), samples)
     eval_full_us = _median_us(lambda i: model2.residual_jacobian(eq0.lam, eq0.tau), samples)
     backend0 = free._backend

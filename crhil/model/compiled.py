@@ -34,7 +34,7 @@ _HERE = Path(__file__).resolve().parent
 # the Newton driver uses them to reject diverging steps.
 _CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC", "-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
-_LIBRARIES = {"solve": ("fj", "lambda_ad"), "full": ("fjt", "measure", "shape")}
+_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad"), "full": ("fjt", "measure", "shape")}
 
 STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finite")
 
@@ -203,10 +203,13 @@ class Backend:
             ctypes.c_int,
             ctypes.c_double,
             ctypes.c_int,
+            ctypes.c_int,
+            ctypes.c_void_p,
             *([_DOUBLE_P] * 7),
         ]
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
+            "fe": [(6,), (12,), (1,)],
             "fjt": [(6,), (6, 6), (6, 3), (12,), (1,)],
             "measure": [(6,), (6, 9), (4,), (4, 9), (12,)],
             "shape": [(rod.N_CORE + 5, n + 1)],
@@ -214,9 +217,11 @@ class Backend:
         }
         self._out_shapes = out_shapes
         self._calls: dict[str, tuple[object, list[np.ndarray], object]] = {}
-        self._setup_calls(self._lib, ("fj", "lambda_ad"))
+        self._setup_calls(self._lib, ("fj", "fe", "lambda_ad"))
+        self._j_guess = np.zeros((6, 6), order="F")
+        self._j_guess_ptr = self._j_guess.ctypes.data
         self._n_out = {"L0": np.zeros(6), "lam_ad": np.zeros(6), "F": np.zeros(6), "J": np.zeros((6, 6), order="F"),
-                       "tip": np.zeros(12), "clear": np.zeros(1), "info": np.zeros(5)}
+                       "tip": np.zeros(12), "clear": np.zeros(1), "info": np.zeros(6)}
         self._in_ptrs = (_ptr(self._in_l), _ptr(self._in_tau), _ptr(self._in_p))
         self._n_ptrs = [_ptr(self._n_out[k]) for k in ("L0", "lam_ad", "F", "J", "tip", "clear", "info")]
 
@@ -262,6 +267,11 @@ class Backend:
         out[3] = out[3].reshape(1)
         return out
 
+    def fe(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """F (6,), tip (12,), clearance (1,): the residual without sensitivities."""
+        out = self._call("fe", lam0, tau, params)
+        return [out[0].reshape(6), out[1].reshape(12), out[2].reshape(1)]
+
     def fjt(self, lam: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """F (6,), F_lambda (6,6), F_tau (6,3), tip (12,), clearance (1,)."""
         out = self._call("fjt", lam, tau, params)
@@ -292,32 +302,36 @@ class Backend:
         max_iterations: int,
         tolerance_n: float,
         max_halvings: int,
+        jacobian_guess: np.ndarray | None = None,
+        quasi: bool = True,
     ) -> tuple[int, dict[str, np.ndarray]]:
-        """Damped Newton for Lambda(0) from a guess of lambda (or of Lambda(0)).
+        """Quasi-Newton for Lambda(0) from a guess of lambda (or of Lambda(0)).
 
-        Returns the status code and the outputs L0, lam_ad, F, J, tip, clear, info.
+        ``jacobian_guess`` (6, 6), e.g. a neighbour's F_lambda, saves the first
+        Jacobian evaluation. Returns the status code and the outputs L0,
+        lam_ad, F, J, tip, clear, info.
         """
         if not self.compiled:
             return _newton_python(
-                self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings
+                self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
+                max_halvings, jacobian_guess, quasi,
             )
         self._in_l[:] = guess
         self._in_tau[:] = tau
         self._in_p[:] = params
+        j_ptr = None
+        if jacobian_guess is not None:
+            self._j_guess[:] = jacobian_guess
+            j_ptr = self._j_guess_ptr
         p_l, p_tau, p_p = self._in_ptrs
         status = self._newton(p_l, int(guess_is_lambda0), p_tau, p_p, max_iterations,
-                              tolerance_n, max_halvings, *self._n_ptrs)
+                              tolerance_n, max_halvings, int(quasi), j_ptr, *self._n_ptrs)
         return status, {k: v.copy() for k, v in self._n_out.items()}
 
 
 def _scaled_norm(res: np.ndarray, length: float) -> float:
     w = np.abs(res) * np.array([1 / length] * 3 + [1.0] * 3)
     return float(np.max(w)) if np.all(np.isfinite(w)) else float("inf")
-
-
-def _scale(jac: np.ndarray, length: float) -> np.ndarray:
-    w = np.array([1 / length] * 3 + [1.0] * 3)
-    return jac * w[:, None] / w[None, :]
 
 
 def _newton_python(
@@ -329,48 +343,92 @@ def _newton_python(
     max_iterations: int,
     tol: float,
     max_halvings: int,
+    jacobian_guess: np.ndarray | None,
+    quasi: bool,
 ) -> tuple[int, dict[str, np.ndarray]]:
     """The VM twin of ``crhil_newton`` in newton.c (same steps, same codes)."""
     length = float(tau[2])
+    d = np.array([1 / length] * 3 + [1.0] * 3)
     lam_ad = backend.lambda_ad(tau, params)
     lam0 = np.array(guess, dtype=float) + (0.0 if guess_is_lambda0 else lam_ad)
-    res, jac, tip, clear = backend.fj(lam0, tau, params)
+    counts = {"jac": 0, "res": 0}
+
+    def exact_at(point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        counts["jac"] += 1
+        res, jac, tip, clear = backend.fj(point, tau, params)
+        return res, jac, tip, clear
+
+    if jacobian_guess is not None:
+        res, tip, clear = backend.fe(lam0, tau, params)
+        counts["res"] += 1
+        jac, exact = np.array(jacobian_guess, dtype=float), False
+    else:
+        res, jac, tip, clear = exact_at(lam0)
+        exact = True
+    a = jac * d[:, None] / d[None, :]
     r = _scaled_norm(res, length)
-    it, evals, status = 0, 1, 4 if not np.isfinite(r) else 1
-    w = np.array([1 / length] * 3 + [1.0] * 3)
+    it, status = 0, 4 if not np.isfinite(r) else 1
     while np.isfinite(r):
         if r <= tol:
-            status = 0
-            break
+            if exact:
+                status = 0
+                break
+            res, jac, tip, clear = exact_at(lam0)
+            a, r, exact = jac * d[:, None] / d[None, :], _scaled_norm(res, length), True
+            continue
         if it >= max_iterations:
             status = 1
             break
-        a = _scale(jac, length)
         try:
-            step = np.linalg.solve(a, -res * w) / w
+            step = np.linalg.solve(a, -res * d)
         except np.linalg.LinAlgError:
+            if not exact:
+                res, jac, tip, clear = exact_at(lam0)
+                a, exact = jac * d[:, None] / d[None, :], True
+                continue
             status = 2
             break
         alpha, accepted = 1.0, False
         for _ in range(max_halvings + 1):
-            trial = lam0 + alpha * step
-            out = backend.fj(trial, tau, params)
-            evals += 1
-            rt = _scaled_norm(out[0], length)
+            trial = lam0 + alpha * step / d
+            if quasi:
+                f_t, tip_t, clear_t = backend.fe(trial, tau, params)
+                counts["res"] += 1
+            else:
+                f_t, jac_t, tip_t, clear_t = exact_at(trial)
+            rt = _scaled_norm(f_t, length)
             if np.isfinite(rt) and (rt <= (1 - 1e-4 * alpha) * r or rt <= tol):
-                lam0, (res, jac, tip, clear), r, accepted = trial, out, rt, True
+                accepted = True
+                break
+            if not exact:
                 break
             alpha *= 0.5
         it += 1
         if not accepted:
+            if not exact:
+                res, jac, tip, clear = exact_at(lam0)
+                a, exact = jac * d[:, None] / d[None, :], True
+                continue
             status = 3
             break
-    a = _scale(jac, length)
+        if quasi:
+            sv, yv = alpha * step, (f_t - res) * d
+            ss = float(sv @ sv)
+            if ss > 0.0:
+                a = a + np.outer(yv - a @ sv, sv) / ss
+        else:
+            jac = jac_t
+            a = jac * d[:, None] / d[None, :]
+        exact = not quasi
+        lam0, res, tip, clear, r = trial, f_t, tip_t, clear_t, rt
+    if not exact:
+        jac = a / d[:, None] * d[None, :]
+    scaled = jac * d[:, None] / d[None, :]
     try:
-        inv = np.linalg.inv(a)
-        rcond = 1.0 / (np.linalg.norm(a, 1) * np.linalg.norm(inv, 1))
-        det_sign = float(np.sign(np.linalg.det(a)))
+        inv = np.linalg.inv(scaled)
+        rcond = 1.0 / (np.linalg.norm(scaled, 1) * np.linalg.norm(inv, 1))
+        det_sign = float(np.sign(np.linalg.det(scaled)))
     except np.linalg.LinAlgError:
         rcond, det_sign = 0.0, 0.0
-    info = np.array([it, r, rcond, det_sign, evals], dtype=float)
+    info = np.array([it, r, rcond, det_sign, counts["jac"], counts["res"]], dtype=float)
     return status, {"L0": lam0, "lam_ad": lam_ad, "F": res, "J": jac, "tip": tip, "clear": clear, "info": info}

@@ -9,6 +9,7 @@
 /* compiled.py prepends the generated model and calls.h */
 
 CRHIL_CALL(fj)
+CRHIL_CALL(fe)
 CRHIL_CALL(lambda_ad)
 
 /* Scaled residual norm: moments over the length, so both parts are in N. */
@@ -111,73 +112,155 @@ static int eval_fj(const double *L0, const double *tau, const double *P, double 
   return crhil_call_fj(arg, res);
 }
 
-/* Status codes shared with compiled.py's SolveStatus. */
+static int eval_fe(const double *L0, const double *tau, const double *P, double *F, double *tip,
+                   double *clear) {
+  const double *arg[3] = {L0, tau, P};
+  double *res[3] = {F, tip, clear};
+  return crhil_call_fe(arg, res);
+}
+
+/* Status codes shared with compiled.py's STATUS_NAMES. */
 enum { CONVERGED = 0, MAX_ITER = 1, SINGULAR = 2, STALLED = 3, NON_FINITE = 4 };
 
-/* guess is lambda (or Lambda(0) when guess_is_L0); lam_ad receives
+/* Quasi-Newton (Broyden) on Lambda(0) at fixed tau.
+ *
+ * A residual-only evaluation costs a fifth of one with the Jacobian, so
+ * the iterations update the Jacobian by Broyden's rank-one formula and only
+ * evaluate residuals; the exact Jacobian is evaluated at the start (unless
+ * the caller passes a neighbour's, J_guess != NULL), whenever a Broyden step
+ * fails to reduce the residual, and always at the solution, where the
+ * stability verdict needs it. With quasi = 0 it is plain damped Newton with
+ * the exact Jacobian at every iterate. Everything happens in unit-scaled variables
+ * (moments / length) so forces and moments weigh alike.
+ *
+ * guess is lambda (or Lambda(0) when guess_is_L0); lam_ad receives
  * Lambda_ad(tau) so lambda = L0 - lam_ad.
- * info = [iterations, residual, rcond, det_sign, evaluations] */
+ * info = [iterations, residual, rcond, det_sign, jacobian_evals, residual_evals] */
 int crhil_newton(const double *guess, int guess_is_L0, const double *tau, const double *P,
-                 int max_iter, double tol, int max_halvings, double *L0, double *lam_ad, double *F,
-                 double *J, double *tip, double *clear, double *info) {
-  double length = tau[2], r, A[6][6], step[6], sign, Lt[6], Ft[6], Jt[36], tipt[12], cleart;
-  int piv[6], it = 0, evals = 1, status = MAX_ITER, i;
+                 int max_iter, double tol, int max_halvings, int quasi, const double *J_guess, double *L0,
+                 double *lam_ad, double *F, double *J, double *tip, double *clear, double *info) {
+  double length = tau[2], r, A[6][6], LU[6][6], step[6], sign, Lt[6], Ft[6], Jt[36], tipt[12], cleart;
+  double d[6];
+  int piv[6], it = 0, jac_evals = 0, res_evals = 0, status = MAX_ITER, i, j;
+  int exact = 0; /* A is the exact Jacobian at L0 */
+  for (i = 0; i < 6; ++i) d[i] = i < 3 ? 1.0 / length : 1.0;
   {
     const double *arg[2] = {tau, P};
     double *res[1] = {lam_ad};
     crhil_call_lambda_ad(arg, res);
   }
   for (i = 0; i < 6; ++i) L0[i] = guess[i] + (guess_is_L0 ? 0.0 : lam_ad[i]);
-  eval_fj(L0, tau, P, F, J, tip, clear);
+  if (J_guess) {
+    memcpy(J, J_guess, 36 * sizeof(double));
+    eval_fe(L0, tau, P, F, tip, clear);
+    ++res_evals;
+  } else {
+    eval_fj(L0, tau, P, F, J, tip, clear);
+    ++jac_evals;
+    exact = 1;
+  }
+  load_scaled(J, length, A);
   r = scaled_norm(F, length);
   if (!isfinite(r)) status = NON_FINITE;
   while (isfinite(r)) {
     if (r <= tol) {
-      status = CONVERGED;
-      break;
+      if (exact) {
+        status = CONVERGED;
+        break;
+      }
+      /* Converged on a Broyden Jacobian: get the exact one here. */
+      eval_fj(L0, tau, P, F, J, tip, clear);
+      ++jac_evals;
+      exact = 1;
+      load_scaled(J, length, A);
+      r = scaled_norm(F, length);
+      continue;
     }
     if (it >= max_iter) {
       status = MAX_ITER;
       break;
     }
-    load_scaled(J, length, A);
-    if (!lu6(A, piv, &sign)) {
+    memcpy(LU, A, sizeof A);
+    if (!lu6(LU, piv, &sign)) {
+      if (!exact) {
+        eval_fj(L0, tau, P, F, J, tip, clear);
+        ++jac_evals;
+        exact = 1;
+        load_scaled(J, length, A);
+        continue;
+      }
       status = SINGULAR;
       break;
     }
-    for (i = 0; i < 6; ++i) step[i] = -F[i] * (i < 3 ? 1.0 / length : 1.0);
-    lu6_solve(A, piv, step);
-    for (i = 0; i < 3; ++i) step[i] *= length; /* back to moments */
+    for (i = 0; i < 6; ++i) step[i] = -F[i] * d[i];
+    lu6_solve(LU, piv, step); /* scaled step */
     {
-      double alpha = 1.0;
+      double alpha = 1.0, rt = INFINITY;
       int k, accepted = 0;
       for (k = 0; k <= max_halvings; ++k, alpha *= 0.5) {
-        double rt;
-        for (i = 0; i < 6; ++i) Lt[i] = L0[i] + alpha * step[i];
-        eval_fj(Lt, tau, P, Ft, Jt, tipt, &cleart);
-        ++evals;
+        for (i = 0; i < 6; ++i) Lt[i] = L0[i] + alpha * step[i] / d[i];
+        if (quasi) {
+          eval_fe(Lt, tau, P, Ft, tipt, &cleart);
+          ++res_evals;
+        } else {
+          eval_fj(Lt, tau, P, Ft, Jt, tipt, &cleart);
+          ++jac_evals;
+        }
         rt = scaled_norm(Ft, length);
         if (isfinite(rt) && (rt <= (1.0 - 1e-4 * alpha) * r || rt <= tol)) {
-          memcpy(L0, Lt, sizeof Lt);
-          memcpy(F, Ft, sizeof Ft);
-          memcpy(J, Jt, sizeof Jt);
-          memcpy(tip, tipt, sizeof tipt);
-          *clear = cleart;
-          r = rt;
           accepted = 1;
           break;
         }
+        if (!exact) break; /* a Broyden direction that fails: refresh, don't halve */
       }
       ++it;
       if (!accepted) {
+        if (!exact) {
+          eval_fj(L0, tau, P, F, J, tip, clear);
+          ++jac_evals;
+          exact = 1;
+          load_scaled(J, length, A);
+          continue;
+        }
         status = STALLED;
         break;
       }
+      if (!quasi) {
+        memcpy(J, Jt, sizeof Jt);
+        load_scaled(J, length, A);
+      } else {
+        /* Broyden's good update in scaled variables: A += (y - A s) s^T / s^T s */
+        double sv[6], yv[6], ss = 0.0;
+        for (i = 0; i < 6; ++i) {
+          sv[i] = alpha * step[i];
+          yv[i] = (Ft[i] - F[i]) * d[i];
+          ss += sv[i] * sv[i];
+        }
+        if (ss > 0.0) {
+          for (i = 0; i < 6; ++i) {
+            double As = 0.0;
+            for (j = 0; j < 6; ++j) As += A[i][j] * sv[j];
+            for (j = 0; j < 6; ++j) A[i][j] += (yv[i] - As) * sv[j] / ss;
+          }
+        }
+      }
+      exact = !quasi;
+      memcpy(L0, Lt, sizeof Lt);
+      memcpy(F, Ft, sizeof Ft);
+      memcpy(tip, tipt, sizeof tipt);
+      *clear = cleart;
+      r = rt;
     }
+  }
+  if (!exact) {
+    /* Not converged: report the current (approximate) Jacobian, unscaled. */
+    for (i = 0; i < 6; ++i)
+      for (j = 0; j < 6; ++j) J[j * 6 + i] = A[i][j] / d[i] * d[j];
   }
   info[0] = it;
   info[1] = r;
   conditioning(J, length, &info[2], &info[3]);
-  info[4] = evals;
+  info[4] = jac_evals;
+  info[5] = res_evals;
   return status;
 }

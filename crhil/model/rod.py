@@ -208,6 +208,144 @@ def _sensitivity_step(
     return ca.Function("sens_step", [aug, tau, params], [aug_next]), rows
 
 
+def _field_and_jacobian(layout: Layout) -> ca.Function:
+    """(p, P) -> field force f (3,) and its exact Jacobian df/dp (3, 3)."""
+    p = ca.SX.sym("p", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    f_world, _ = _field(p, params, layout)
+    return ca.Function("field", [p, params], [f_world, ca.jacobian(f_world, p)])
+
+
+def _variational_rhs(
+    x: ca.SX, sens: ca.SX, tau: ca.SX, dtau: ca.DM | ca.SX, params: ca.SX, layout: Layout,
+    with_tendons: bool,
+) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """State rate, and the rate of the sensitivities in Lie-algebra form.
+
+    Rows of ``sens`` (pose-dependent layouts): the body-frame pose variation
+    delta zeta = g^-1 delta g = [d theta (3); d p_b (3)], then d Lambda (6),
+    then (with tendons) d tendon lengths (4). Without obstacles or tip wrench
+    Lambda never sees the pose, so only d Lambda (and d lengths) are kept.
+    Column j is the direction whose actuation change is ``dtau[:, j]``.
+    The variational equations, in sigma = s / l:
+        d zeta' = l (d xi - ad_xi d zeta) + dl xi
+        d Lambda' = l (ad_xi^T d Lambda + ad_dxi^T Lambda - d W) + dl (ad_xi^T Lambda - W)
+    with d xi = C^-1 (d Lambda - D Lambda_ad d tau) and
+    d W = [0; -d theta x f_b + R^T Df R d p_b]. A 3-row rotation variation
+    replaces the 9 rows of d R: half the work of differentiating the RK4 map.
+    """
+    dx, clearance = _rhs(x, tau, params, layout, with_tendons)
+    rot = ca.reshape(x[3:12], 3, 3)
+    lam = x[12:18]
+    c_diag = params[0:6]
+    r_t = params[6]
+    length = tau[2]
+    u = (lam - actuation_wrench(tau, r_t)) / c_diag
+    w = u[0:3]
+    v = ca.DM([0, 0, 1]) + u[3:6]
+    m, n = lam[0:3], lam[3:6]
+    n_dirs = sens.shape[1]
+    pose = layout.pose_dependent
+    k = 6 if pose else 0
+    d_lam = sens[k : k + 6, :]
+    dl = dtau[2, :]
+    jac_ad = ca.jacobian(actuation_wrench(tau, r_t), tau)
+    d_u = (d_lam - jac_ad @ dtau) / ca.repmat(c_diag, 1, n_dirs)
+    d_w, d_v = d_u[0:3, :], d_u[3:6, :]
+    hat_w, hat_v, hat_m, hat_n = _hat(w), _hat(v), _hat(m), _hat(n)
+    d_m, d_n = d_lam[0:3, :], d_lam[3:6, :]
+    # ad_xi^T dLambda + ad_dxi^T Lambda:  m-part  -w x dm - v x dn - dw x m - dv x n
+    adm = -hat_w @ d_m - hat_v @ d_n + hat_m @ d_w + hat_n @ d_v
+    adn = -hat_w @ d_n + hat_n @ d_w
+    rate_m = -ca.cross(w, m) - ca.cross(v, n)
+    rate_n = -ca.cross(w, n)
+    rows = []
+    if pose:
+        d_th, d_pb = sens[0:3, :], sens[3:6, :]
+        f_world, f_jac = _field_and_jacobian(layout)(x[0:3], params)
+        f_body = rot.T @ f_world
+        stiff = rot.T @ f_jac @ rot
+        d_fb = _hat(f_body) @ d_th + stiff @ d_pb
+        rows.append(length * (d_w - hat_w @ d_th) + w @ dl)
+        rows.append(length * (d_v - hat_v @ d_th - hat_w @ d_pb) + v @ dl)
+        rate_n = rate_n - f_body
+        adn = adn - d_fb
+    rows.append(length * adm + rate_m @ dl)
+    rows.append(length * adn + rate_n @ dl)
+    if with_tendons:
+        for r in tendon_offsets(r_t):
+            t_vec = v + ca.cross(w, r)
+            speed = ca.norm_2(t_vec)
+            d_t = d_v - _hat(r) @ d_w  # d(w x r) = dw x r = -r x dw
+            rows.append(length * (t_vec.T / speed) @ d_t + speed * dl)
+    return dx, ca.vertcat(*rows), clearance
+
+
+def _variational_step(
+    layout: Layout, dtau: ca.DM, with_tendons: bool
+) -> tuple[ca.Function, int]:
+    """One RK4 step of the state and its Lie-algebra sensitivities (see
+    ``_variational_rhs``); returns the step and the number of sensitivity rows."""
+    n_dirs = dtau.shape[1]
+    n_rows = (6 if layout.pose_dependent else 0) + 6 + (4 if with_tendons else 0)
+    x = ca.SX.sym("x", N_CORE + 5)
+    sens = ca.SX.sym("S", n_rows, n_dirs)
+    tau = ca.SX.sym("tau", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    h = 1.0 / layout.n_steps
+
+    def f(xx: ca.SX, ss: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        return _variational_rhs(xx, ss, tau, dtau, params, layout, with_tendons)
+
+    k1, s1, c0 = f(x, sens)
+    k2, s2, _ = f(x + 0.5 * h * k1, sens + 0.5 * h * s1)
+    k3, s3, _ = f(x + 0.5 * h * k2, sens + 0.5 * h * s2)
+    k4, s4, _ = f(x + h * k3, sens + h * s3)
+    x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    s_next = sens + (h / 6.0) * (s1 + 2 * s2 + 2 * s3 + s4)
+    if layout.n_obstacles:
+        _, c1 = _field(x_next[0:3], params, layout)
+        x_next[N_CORE] = ca.fmin(ca.fmin(x[N_CORE], c0), c1)
+    else:
+        x_next[N_CORE] = x[N_CORE]
+    aug = ca.vertcat(x, ca.vec(sens))
+    aug_next = ca.vertcat(x_next, ca.vec(s_next))
+    return ca.Function("var_step", [aug, tau, params], [aug_next]), n_rows
+
+
+def _full_sensitivity(x_end: ca.MX, s_rows: ca.MX, layout: Layout, with_tendons: bool) -> ca.MX:
+    """Lie-algebra sensitivities at the tip -> sensitivities of the 23 stored
+    states (d p = R d p_b, d R = R hat(d theta)), for the residual's chain rule."""
+    n_dirs = s_rows.shape[1]
+    zeros = ca.MX.zeros(1, n_dirs)
+    full = [zeros] * (N_CORE + 5)
+    k = 0
+    if layout.pose_dependent:
+        rot = ca.reshape(x_end[3:12], 3, 3)
+        d_th, d_pb = s_rows[0:3, :], s_rows[3:6, :]
+        d_p = rot @ d_pb
+        for i in range(3):
+            full[i] = d_p[i, :]
+        # column c of d R = R hat(d theta) e_c = R (d theta x e_c) = -R hat(e_c) d theta
+        for c in range(3):
+            e = [0.0, 0.0, 0.0]
+            e[c] = 1.0
+            col = -rot @ _hat_dm(e) @ d_th
+            for i in range(3):
+                full[3 + 3 * c + i] = col[i, :]
+        k = 6
+    for i in range(6):
+        full[12 + i] = s_rows[k + i, :]
+    if with_tendons:
+        for i in range(4):
+            full[N_CORE + 1 + i] = s_rows[k + 6 + i, :]
+    return ca.vertcat(*full)
+
+
+def _hat_dm(e: list[float]) -> ca.DM:
+    return ca.DM([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
+
+
 def _initial_state(lam0: ca.MX) -> ca.MX:
     eye = ca.DM.eye(3)
     return ca.vertcat(ca.DM.zeros(3), ca.reshape(eye, 9, 1), lam0, 1.0, ca.DM.zeros(4))
@@ -236,6 +374,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     - ``fj(L0[6], tau[3], P) -> F[6], J_L[6x6], tip[12], clear[1]``: residual
       and its Jacobian in Lambda(0); tip = p(l) (3) and R(l) column-major (9);
       clear = min over the backbone of (d - a) over all obstacles [m].
+    - ``fe(L0[6], tau[3], P) -> F[6], tip[12], clear[1]``: the residual alone.
     - ``fjt(lam[6], tau[3], P) -> F[6], F_lam[6x6], F_tau[6x3], tip[12], clear[1]``:
       the manifold Jacobian in the reported variables (lambda, tau).
     - ``measure(lam[6], tau[3], P) -> F[6], J_F[6x9], e[4], J_e[4x9], tip[12]``:
@@ -264,23 +403,25 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     residual = _tip_residual(layout)
 
     def propagate(
-        x0: ca.MX, seed: ca.DM | ca.MX, with_tau: bool, with_tendons: bool
+        x0: ca.MX, seed_lam: ca.MX | ca.DM, dtau: ca.DM, with_tendons: bool
     ) -> tuple[ca.MX, ca.MX]:
-        """x(l) and the full (23 x dirs) sensitivity S(l), zero in unpropagated rows."""
-        n_dirs = seed.shape[1]
-        step, rows = _sensitivity_step(layout, n_dirs, with_tau, with_tendons)
-        aug0 = ca.vertcat(x0, ca.vec(seed[rows, :]))
-        end = _integrate(layout, step, aug0, tau, params)
-        s_rows = ca.reshape(end[n_state:], len(rows), n_dirs)
-        full = [ca.MX.zeros(1, n_dirs)] * n_state
-        for k, i in enumerate(rows):
-            full[i] = s_rows[k, :]
-        return end[0:n_state], ca.vertcat(*full)
+        """x(l) and the full (23 x dirs) sensitivity at the tip.
 
-    seed_l = ca.vertcat(ca.DM.zeros(12, 6), ca.DM.eye(6), ca.DM.zeros(5, 6))
+        ``seed_lam`` (6 x dirs) is d Lambda(0) per direction, ``dtau`` (3 x dirs)
+        its actuation change; the base pose never varies.
+        """
+        step, n_rows = _variational_step(layout, dtau, with_tendons)
+        k = 6 if layout.pose_dependent else 0
+        n_dirs = dtau.shape[1]
+        seed = ca.vertcat(ca.MX.zeros(k, n_dirs), seed_lam, ca.MX.zeros(n_rows - k - 6, n_dirs))
+        aug0 = ca.vertcat(x0, ca.vec(seed))
+        end = _integrate(layout, step, aug0, tau, params)
+        x_end = end[0:n_state]
+        s_rows = ca.reshape(end[n_state:], n_rows, n_dirs)
+        return x_end, _full_sensitivity(x_end, s_rows, layout, with_tendons)
 
     # fj: sensitivities in Lambda(0) only (Newton).
-    x_end, s_end = propagate(_initial_state(lam0), seed_l, False, False)
+    x_end, s_end = propagate(_initial_state(lam0), ca.DM.eye(6), ca.DM.zeros(3, 6), False)
     res, dres = residual(x_end, params)
     fj = ca.Function(
         "fj",
@@ -290,12 +431,21 @@ def build_functions(layout: Layout) -> list[ca.Function]:
         ["F", "J", "tip", "clear"],
     )
 
+    # fe: the residual alone (quasi-Newton iterations).
+    step = _rk4_step(layout, with_tendons=False)
+    x_end = _integrate(layout, step, _initial_state(lam0), tau, params)
+    res, _ = residual(x_end, params)
+    fe = ca.Function(
+        "fe", [lam0, tau, params], [res, x_end[0:12], x_end[N_CORE]],
+        ["L0", "tau", "P"], ["F", "tip", "clear"],
+    )
+
     # fjt / measure: sensitivities in (lambda, tau); Lambda(0) = lambda + Lambda_ad(tau).
     lam = ca.MX.sym("lam", 6)
-    seed_t = ca.vertcat(ca.MX.zeros(12, 3), lambda_ad_jac_mx(tau), ca.MX.zeros(5, 3))
-    seed_lt = ca.horzcat(seed_l, seed_t)
+    seed_lt = ca.horzcat(ca.DM.eye(6), lambda_ad_jac_mx(tau))
+    dtau_lt = ca.horzcat(ca.DM.zeros(3, 6), ca.DM.eye(3))
     x_lam0 = _initial_state(lam + lambda_ad_mx(tau))
-    x_end, s_end = propagate(x_lam0, seed_lt, True, False)
+    x_end, s_end = propagate(x_lam0, seed_lt, dtau_lt, False)
     res, dres = residual(x_end, params)
     jac_res = dres @ s_end
     fjt = ca.Function(
@@ -305,7 +455,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
         ["lam", "tau", "P"],
         ["F", "F_lam", "F_tau", "tip", "clear"],
     )
-    x_end, s_end = propagate(x_lam0, seed_lt, True, True)
+    x_end, s_end = propagate(x_lam0, seed_lt, dtau_lt, True)
     res, dres = residual(x_end, params)
     excursion = x_end[N_CORE + 1 : N_CORE + 5] - tau[2]
     jac_exc = s_end[N_CORE + 1 : N_CORE + 5, :] - ca.horzcat(ca.DM.zeros(4, 8), ca.DM.ones(4, 1))
@@ -326,7 +476,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
         "shape", [lam0, tau, params], [ca.horzcat(x0, traj)], ["L0", "tau", "P"], ["X"]
     )
     lam_ad = ca.Function("lambda_ad", [tau, params], [lambda_ad_mx(tau)], ["tau", "P"], ["L_ad"])
-    return [_dense(f) for f in (fj, fjt, measure, shape, lam_ad)]
+    return [_dense(f) for f in (fj, fe, fjt, measure, shape, lam_ad)]
 
 
 def _dense(f: ca.Function) -> ca.Function:

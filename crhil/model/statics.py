@@ -23,7 +23,7 @@ _ZERO6 = np.zeros(6)
 # reaches 1.5 um on scenario 2's start).
 DEFAULT_STEPS = 64
 # Scaled residual (moments / l, forces) below which a solve has converged [N].
-DEFAULT_TOLERANCE_N = 1e-10
+DEFAULT_TOLERANCE_N = 1e-9
 DEFAULT_MAX_ITERATIONS = 30
 DEFAULT_MAX_HALVINGS = 10
 # Reciprocal condition number of the scaled F_lambda below which the
@@ -55,8 +55,9 @@ class Equilibrium:
         (3,) [N, N, m].
     residual_n
         Scaled residual norm max(|F_m| / l, |F_n|) [N].
-    iterations, evaluations
-        Newton steps taken and model evaluations spent.
+    iterations, evaluations, jacobian_evaluations
+        Quasi-Newton steps taken, model evaluations spent, and how many of
+        those computed the Jacobian (about five times dearer).
     tip_position_m
         (3,) [m], base frame.
     tip_rotation
@@ -79,6 +80,7 @@ class Equilibrium:
     residual_n: float
     iterations: int
     evaluations: int
+    jacobian_evaluations: int
     tip_position_m: np.ndarray
     tip_rotation: np.ndarray
     clearance_m: float
@@ -197,6 +199,8 @@ class StaticsModel:
         guess_is_lambda0: bool = False,
         tolerance_n: float = DEFAULT_TOLERANCE_N,
         max_iterations: int = DEFAULT_MAX_ITERATIONS,
+        jacobian_guess: np.ndarray | None = None,
+        quasi_newton: bool = True,
     ) -> Equilibrium:
         """Solve F(lambda, tau) = 0 for lambda by damped Newton (the paper's psi).
 
@@ -209,6 +213,13 @@ class StaticsModel:
             free-space solution.
         guess_is_lambda0
             Interpret ``guess`` as Lambda(0) instead of lambda.
+        jacobian_guess
+            (6, 6) F_lambda near the guess (a neighbour's ``jacobian_lambda``):
+            saves one Jacobian evaluation. The Jacobian of the result is
+            always evaluated exactly at the solution.
+        quasi_newton
+            Broyden updates between exact Jacobians (cheaper per iteration,
+            more iterations) instead of plain damped Newton.
         """
         tau = self.check_tau(tau)
         if guess is None:
@@ -218,7 +229,8 @@ class StaticsModel:
         status, out = self._backend.newton(
             start, guess_is_lambda0, tau, self.params,
             max_iterations=max_iterations, tolerance_n=tolerance_n,
-            max_halvings=DEFAULT_MAX_HALVINGS,
+            max_halvings=DEFAULT_MAX_HALVINGS, jacobian_guess=jacobian_guess,
+            quasi=quasi_newton,
         )
         info = out["info"]
         tip = out["tip"]
@@ -230,7 +242,8 @@ class StaticsModel:
             tau=tau,
             residual_n=float(info[1]),
             iterations=int(info[0]),
-            evaluations=int(info[4]),
+            evaluations=int(info[4]) + int(info[5]),
+            jacobian_evaluations=int(info[4]),
             tip_position_m=tip[0:3],
             tip_rotation=tip[3:12].reshape(3, 3, order="F"),
             clearance_m=float(out["clear"][0]),
