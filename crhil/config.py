@@ -17,7 +17,6 @@ import numpy as np
 
 from crhil.errors import ConfigError
 from crhil.model.parameters import Obstacle, RobotParameters, World
-from crhil.model.statics import DEFAULT_STEPS
 
 PROBLEM_SCHEMA_VERSION = 1
 
@@ -53,7 +52,7 @@ class Problem:
     world: World
     start: Endpoint | None
     goal: Endpoint | None
-    n_steps: int = DEFAULT_STEPS
+    n_steps: int | None = None
     planner: Mapping[str, Any] = field(default_factory=dict)
     source: str = "<memory>"
 
@@ -205,8 +204,8 @@ def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Prob
     if not isinstance(model_table, Mapping):
         raise ConfigError(f"{_where(source, 'model')} must be a table")
     _check_keys(model_table, {"n_steps"}, source, "model.")
-    n_steps = model_table.get("n_steps", DEFAULT_STEPS)
-    if isinstance(n_steps, bool) or not isinstance(n_steps, int) or not 4 <= n_steps <= 1000:
+    n_steps = model_table.get("n_steps")
+    if n_steps is not None and (isinstance(n_steps, bool) or not isinstance(n_steps, int) or not 4 <= n_steps <= 1000):
         raise ConfigError(f"{_where(source, 'model.n_steps')} must be an integer in [4, 1000], got {n_steps!r}")
     planner = data.get("planner", {})
     if not isinstance(planner, Mapping):

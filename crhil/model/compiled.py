@@ -195,18 +195,11 @@ class Backend:
         self._in_p = np.zeros(self.layout.n_params)
         self._newton = self._lib.crhil_newton
         self._newton.restype = ctypes.c_int
-        self._newton.argtypes = [
-            _DOUBLE_P,
-            ctypes.c_int,
-            _DOUBLE_P,
-            _DOUBLE_P,
-            ctypes.c_int,
-            ctypes.c_double,
-            ctypes.c_int,
-            ctypes.c_int,
-            ctypes.c_void_p,
-            *([_DOUBLE_P] * 7),
-        ]
+        self._newton.argtypes = [ctypes.c_void_p] * 4
+        self._n_in = np.zeros(14)
+        self._n_out = np.zeros(NEWTON_OUT_SIZE)
+        self._n_in_ptr = self._n_in.ctypes.data
+        self._n_out_ptr = self._n_out.ctypes.data
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
             "fe": [(6,), (12,), (1,)],
@@ -220,10 +213,6 @@ class Backend:
         self._setup_calls(self._lib, ("fj", "fe", "lambda_ad"))
         self._j_guess = np.zeros((6, 6), order="F")
         self._j_guess_ptr = self._j_guess.ctypes.data
-        self._n_out = {"L0": np.zeros(6), "lam_ad": np.zeros(6), "F": np.zeros(6), "J": np.zeros((6, 6), order="F"),
-                       "tip": np.zeros(12), "clear": np.zeros(1), "info": np.zeros(6)}
-        self._in_ptrs = (_ptr(self._in_l), _ptr(self._in_tau), _ptr(self._in_p))
-        self._n_ptrs = [_ptr(self._n_out[k]) for k in ("L0", "lam_ad", "F", "J", "tip", "clear", "info")]
 
     def _setup_calls(self, lib: ctypes.CDLL, names: tuple[str, ...]) -> None:
         for name in names:
@@ -304,29 +293,34 @@ class Backend:
         max_halvings: int,
         jacobian_guess: np.ndarray | None = None,
         quasi: bool = True,
-    ) -> tuple[int, dict[str, np.ndarray]]:
+    ) -> np.ndarray:
         """Quasi-Newton for Lambda(0) from a guess of lambda (or of Lambda(0)).
 
         ``jacobian_guess`` (6, 6), e.g. a neighbour's F_lambda, saves the first
-        Jacobian evaluation. Returns the status code and the outputs L0,
-        lam_ad, F, J, tip, clear, info.
+        Jacobian evaluation. ``params`` must be a contiguous float64 array.
+        Returns one fresh block laid out as ``NEWTON_OUT`` describes.
         """
         if not self.compiled:
             return _newton_python(
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
-        self._in_l[:] = guess
-        self._in_tau[:] = tau
-        self._in_p[:] = params
+        n_in = self._n_in
+        n_in[0:6] = guess
+        n_in[6:9] = tau
+        n_in[9:14] = (guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
         j_ptr = None
         if jacobian_guess is not None:
             self._j_guess[:] = jacobian_guess
             j_ptr = self._j_guess_ptr
-        p_l, p_tau, p_p = self._in_ptrs
-        status = self._newton(p_l, int(guess_is_lambda0), p_tau, p_p, max_iterations,
-                              tolerance_n, max_halvings, int(quasi), j_ptr, *self._n_ptrs)
-        return status, {k: v.copy() for k, v in self._n_out.items()}
+        self._newton(self._n_in_ptr, params.ctypes.data, j_ptr, self._n_out_ptr)
+        return self._n_out.copy()
+
+
+# Layout of the block crhil_newton writes (newton.c).
+NEWTON_OUT = {"L0": slice(0, 6), "lam_ad": slice(6, 12), "F": slice(12, 18), "J": slice(18, 54),
+              "tip": slice(54, 66), "clear": slice(66, 67), "info": slice(67, 73), "status": 73}
+NEWTON_OUT_SIZE = 74
 
 
 def _scaled_norm(res: np.ndarray, length: float) -> float:
@@ -345,7 +339,7 @@ def _newton_python(
     max_halvings: int,
     jacobian_guess: np.ndarray | None,
     quasi: bool,
-) -> tuple[int, dict[str, np.ndarray]]:
+) -> np.ndarray:
     """The VM twin of ``crhil_newton`` in newton.c (same steps, same codes)."""
     length = float(tau[2])
     d = np.array([1 / length] * 3 + [1.0] * 3)
@@ -430,5 +424,13 @@ def _newton_python(
         det_sign = float(np.sign(np.linalg.det(scaled)))
     except np.linalg.LinAlgError:
         rcond, det_sign = 0.0, 0.0
-    info = np.array([it, r, rcond, det_sign, counts["jac"], counts["res"]], dtype=float)
-    return status, {"L0": lam0, "lam_ad": lam_ad, "F": res, "J": jac, "tip": tip, "clear": clear, "info": info}
+    out = np.zeros(NEWTON_OUT_SIZE)
+    out[NEWTON_OUT["L0"]] = lam0
+    out[NEWTON_OUT["lam_ad"]] = lam_ad
+    out[NEWTON_OUT["F"]] = res
+    out[NEWTON_OUT["J"]] = np.asarray(jac).reshape(-1, order="F")
+    out[NEWTON_OUT["tip"]] = tip
+    out[NEWTON_OUT["clear"]] = clear
+    out[NEWTON_OUT["info"]] = [it, r, rcond, det_sign, counts["jac"], counts["res"]]
+    out[NEWTON_OUT["status"]] = status
+    return out

@@ -136,9 +136,10 @@ enum { CONVERGED = 0, MAX_ITER = 1, SINGULAR = 2, STALLED = 3, NON_FINITE = 4 };
  * guess is lambda (or Lambda(0) when guess_is_L0); lam_ad receives
  * Lambda_ad(tau) so lambda = L0 - lam_ad.
  * info = [iterations, residual, rcond, det_sign, jacobian_evals, residual_evals] */
-int crhil_newton(const double *guess, int guess_is_L0, const double *tau, const double *P,
-                 int max_iter, double tol, int max_halvings, int quasi, const double *J_guess, double *L0,
-                 double *lam_ad, double *F, double *J, double *tip, double *clear, double *info) {
+static int newton(const double *guess, int guess_is_L0, const double *tau, const double *P,
+                  int max_iter, double tol, int max_halvings, int quasi, const double *J_guess,
+                  double *L0, double *lam_ad, double *F, double *J, double *tip, double *clear,
+                  double *info) {
   double length = tau[2], r, A[6][6], LU[6][6], step[6], sign, Lt[6], Ft[6], Jt[36], tipt[12], cleart;
   double d[6];
   int piv[6], it = 0, jac_evals = 0, res_evals = 0, status = MAX_ITER, i, j;
@@ -262,5 +263,16 @@ int crhil_newton(const double *guess, int guess_is_L0, const double *tau, const 
   conditioning(J, length, &info[2], &info[3]);
   info[4] = jac_evals;
   info[5] = res_evals;
+  return status;
+}
+
+/* The ctypes entry point: few arguments, one output block, because every
+ * argument ctypes converts costs about a microsecond.
+ * in  = [guess (6), tau (3), guess_is_L0, max_iter, tol, max_halvings, quasi]
+ * out = [L0 (6), lam_ad (6), F (6), J (36, column-major), tip (12), clear, info (6), status] */
+int crhil_newton(const double *in, const double *P, const double *J_guess, double *out) {
+  int status = newton(in, (int)in[9], in + 6, P, (int)in[10], in[11], (int)in[12], (int)in[13],
+                      J_guess, out, out + 6, out + 12, out + 18, out + 54, out + 66, out + 67);
+  out[73] = status;
   return status;
 }

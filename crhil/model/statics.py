@@ -18,10 +18,19 @@ from crhil.model.rod import N_CORE, Layout
 
 _ZERO6 = np.zeros(6)
 
-# RK4 steps: the field boundary is a kink in the force, which costs RK4 its
-# order there; 64 steps keep the contact tip error well under 1 um (N = 40
-# reaches 1.5 um on scenario 2's start).
+# RK4 steps. In contact the field boundary is a kink in the force, which
+# costs RK4 its order there; 64 steps keep the tip error well under 1 um
+# (N = 40 reaches 1.5 um on scenario 2's start). Free space is smooth and
+# 4th order holds: 28 steps give <= 0.3 um over the whole actuation range.
 DEFAULT_STEPS = 64
+DEFAULT_STEPS_FREE = 28
+
+
+def default_steps(world: World) -> int:
+    """The RK4 step count that meets 1 um at the tip in ``world``."""
+    if world.obstacles or any(world.tip_wrench_world):
+        return DEFAULT_STEPS
+    return DEFAULT_STEPS_FREE
 # Scaled residual (moments / l, forces) below which a solve has converged [N].
 DEFAULT_TOLERANCE_N = 1e-9
 DEFAULT_MAX_ITERATIONS = 30
@@ -72,30 +81,76 @@ class Equilibrium:
         (6, 6) F_lambda at the solution.
     """
 
-    converged: bool
-    status: str
-    lam: np.ndarray
-    lambda0: np.ndarray
+    # The solver's output block (see compiled.NEWTON_OUT) and the actuation;
+    # the attributes above are read from the block on access, which keeps a
+    # solve's Python overhead to a few microseconds.
+    block: np.ndarray
     tau: np.ndarray
-    residual_n: float
-    iterations: int
-    evaluations: int
-    jacobian_evaluations: int
-    tip_position_m: np.ndarray
-    tip_rotation: np.ndarray
-    clearance_m: float
-    rcond: float
-    det_sign: float
-    jacobian_lambda: np.ndarray
+
+    @property
+    def converged(self) -> bool:
+        return self.block[73] == 0.0
+
+    @property
+    def status(self) -> str:
+        return STATUS_NAMES[int(self.block[73])]
+
+    @property
+    def lambda0(self) -> np.ndarray:
+        return self.block[0:6]
+
+    @property
+    def lam(self) -> np.ndarray:
+        return self.block[0:6] - self.block[6:12]
+
+    @property
+    def residual_n(self) -> float:
+        return float(self.block[68])
+
+    @property
+    def iterations(self) -> int:
+        return int(self.block[67])
+
+    @property
+    def evaluations(self) -> int:
+        return int(self.block[71] + self.block[72])
+
+    @property
+    def jacobian_evaluations(self) -> int:
+        return int(self.block[71])
+
+    @property
+    def tip_position_m(self) -> np.ndarray:
+        return self.block[54:57]
+
+    @property
+    def tip_rotation(self) -> np.ndarray:
+        return self.block[57:66].reshape(3, 3, order="F")
+
+    @property
+    def clearance_m(self) -> float:
+        return float(self.block[66])
+
+    @property
+    def rcond(self) -> float:
+        return float(self.block[69])
+
+    @property
+    def det_sign(self) -> float:
+        return float(self.block[70])
+
+    @property
+    def jacobian_lambda(self) -> np.ndarray:
+        return self.block[18:54].reshape(6, 6, order="F")
 
     @property
     def collision_free(self) -> bool:
-        return self.clearance_m > 0.0
+        return self.block[66] > 0.0
 
     @property
     def stable(self) -> bool:
         """Converged with F_lambda of full rank (the paper's set A-bar)."""
-        return self.converged and self.rcond > RCOND_MIN
+        return self.block[73] == 0.0 and self.block[69] > RCOND_MIN
 
     @property
     def valid(self) -> bool:
@@ -159,12 +214,13 @@ class Measurement:
 
 
 class StaticsModel:
-    """The rod statics of ``robot`` in ``world`` (N RK4 steps)."""
+    """The rod statics of ``robot`` in ``world`` (N RK4 steps; default by ``default_steps``)."""
 
-    def __init__(self, robot: RobotParameters, world: World, *, n_steps: int = DEFAULT_STEPS) -> None:
+    def __init__(self, robot: RobotParameters, world: World, *, n_steps: int | None = None) -> None:
         self.robot = robot
         self.world = world
-        self.layout = Layout(n_steps, len(world.obstacles))
+        n_steps = default_steps(world) if n_steps is None else n_steps
+        self.layout = Layout(n_steps, len(world.obstacles), tip_wrench=any(world.tip_wrench_world))
         self._backend = backend_for(self.layout)
         packed = [*robot.stiffness_diag, robot.tendon_offset_m, *world.tip_wrench_world]
         for obstacle in world.obstacles:
@@ -178,8 +234,8 @@ class StaticsModel:
 
     def check_tau(self, tau: np.ndarray) -> np.ndarray:
         """tau as a (3,) array, or LimitError if outside the robot's limits."""
-        tau = np.asarray(tau, dtype=float).reshape(-1)
-        t1, t2, length = (float(v) for v in tau) if tau.shape == (3,) else (np.nan,) * 3
+        tau = np.array(tau, dtype=float).reshape(-1)  # a copy: results keep it
+        t1, t2, length = tau.tolist() if tau.shape == (3,) else (np.nan,) * 3
         t_max, robot = self._t_max, self.robot
         # Plain float comparisons: this sits on every solve's hot path.
         if not (-t_max <= t1 <= t_max and -t_max <= t2 <= t_max
@@ -226,31 +282,13 @@ class StaticsModel:
             start, guess_is_lambda0 = _ZERO6, True
         else:
             start = np.asarray(guess, dtype=float).reshape(6)
-        status, out = self._backend.newton(
+        out = self._backend.newton(
             start, guess_is_lambda0, tau, self.params,
             max_iterations=max_iterations, tolerance_n=tolerance_n,
             max_halvings=DEFAULT_MAX_HALVINGS, jacobian_guess=jacobian_guess,
             quasi=quasi_newton,
         )
-        info = out["info"]
-        tip = out["tip"]
-        return Equilibrium(
-            converged=status == 0,
-            status=STATUS_NAMES[status],
-            lam=out["L0"] - out["lam_ad"],
-            lambda0=out["L0"],
-            tau=tau,
-            residual_n=float(info[1]),
-            iterations=int(info[0]),
-            evaluations=int(info[4]) + int(info[5]),
-            jacobian_evaluations=int(info[4]),
-            tip_position_m=tip[0:3],
-            tip_rotation=tip[3:12].reshape(3, 3, order="F"),
-            clearance_m=float(out["clear"][0]),
-            rcond=float(info[2]),
-            det_sign=float(info[3]),
-            jacobian_lambda=out["J"].reshape(6, 6, order="F"),
-        )
+        return Equilibrium(out, tau)
 
     def residual_jacobian(self, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """F (6,), F_lambda (6, 6) and F_tau (6, 3) at (lambda, tau), exact (AD)."""
