@@ -50,3 +50,9 @@ class DriverFaultError(DriverError):
         self.reason = reason
         text = f"driver {node} reported fault {code}"
         super().__init__(f"{text}: {reason}" if reason else text)
+
+
+class RecordFileError(CrhilError):
+    """A run log or other record file cannot be written or read."""
+
+    exit_code = 2

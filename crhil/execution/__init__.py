@@ -1,0 +1,1 @@
+"""Execution: the fixed-rate control loop and what it wires together."""

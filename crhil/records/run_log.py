@@ -1,0 +1,229 @@
+"""The run log of ``crhil execute``: an MCAP file written as the run goes.
+
+Records are written unchunked and the file is flushed every cycle, so a
+process that is killed still leaves every record up to its last flush;
+``read_run_log`` reads such a file with the streaming reader (the indexed
+reader sees a file without footer as empty). ``close`` writes the summary.
+
+Topics (JSON messages, each with a JSON schema):
+``/can/frames``, ``/setpoints``, ``/feedback``, ``/estimate``, ``/events``,
+``/loop/timing``, ``/backbone`` (``foxglove.SceneUpdate``). Metadata records
+``crhil`` (version, schema version) and ``config`` (the resolved robot,
+problem, plan and run configuration as JSON strings).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import McapError
+from mcap.records import Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from crhil.errors import RecordFileError
+from crhil.records import foxglove
+
+RUN_LOG_SCHEMA_VERSION = 1
+PROFILE = "crhil-run"
+
+TOPICS: dict[str, dict[str, Any]] = {
+    "/can/frames": {
+        "title": "crhil.CanFrame",
+        "type": "object",
+        "properties": {
+            "direction": {"enum": ["tx", "rx"]},
+            "arbitration_id": {"type": "integer"},
+            "is_extended_id": {"type": "boolean"},
+            "dlc": {"type": "integer"},
+            "data": {"type": "string", "description": "payload, hex"},
+            "message": {"type": "string", "description": "DBC message name, if known"},
+        },
+        "required": ["direction", "arbitration_id", "data"],
+    },
+    "/setpoints": {
+        "title": "crhil.Setpoint",
+        "type": "object",
+        "properties": {
+            "t_s": {"type": "number"},
+            "tau": {"type": "array", "items": {"type": "number"}},
+            "tensions_n": {"type": "array", "items": {"type": "number"}},
+            "elongation_m": {"type": "number"},
+        },
+    },
+    "/feedback": {
+        "title": "crhil.Feedback",
+        "type": "object",
+        "properties": {
+            "tensions_n": {"type": "array", "items": {"type": "number"}},
+            "excursions_m": {"type": "array", "items": {"type": "number"}},
+            "elongation_m": {"type": "number"},
+        },
+    },
+    "/estimate": {
+        "title": "crhil.Estimate",
+        "type": "object",
+        "properties": {
+            "lambda": {"type": "array", "items": {"type": "number"}},
+            "tau": {"type": "array", "items": {"type": "number"}},
+            "nis": {"type": "object"},
+            "chart": {"type": ["integer", "null"]},
+        },
+    },
+    "/events": {
+        "title": "crhil.Event",
+        "type": "object",
+        "properties": {"kind": {"type": "string"}, "message": {"type": "string"}},
+        "required": ["kind", "message"],
+    },
+    "/loop/timing": {
+        "title": "crhil.LoopTiming",
+        "type": "object",
+        "properties": {
+            "cycle": {"type": "integer"},
+            "compute_us": {"type": "number"},
+            "lateness_us": {"type": "number"},
+            "overrun": {"type": "boolean"},
+        },
+    },
+}
+BACKBONE_TOPIC = "/backbone"
+
+
+class RunLogWriter:
+    """Writes one run log; use as a context manager.
+
+    Parameters
+    ----------
+    path
+        Output file (parent directories are created).
+    metadata
+        JSON-serialisable configuration, stored as the ``config`` metadata record.
+    version
+        crhil version string.
+    """
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, Any], version: str) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._file: IO[bytes] = self.path.open("wb")
+        except OSError as exc:
+            raise RecordFileError(f"{self.path}: cannot write run log: {exc}") from None
+        self._writer = Writer(
+            self._file, use_chunking=False, compression=CompressionType.NONE,
+        )
+        self._writer.start(profile=PROFILE, library=f"crhil {version}")
+        self._channels: dict[str, int] = {}
+        self.counts: dict[str, int] = defaultdict(int)
+        for topic, schema in TOPICS.items():
+            sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+        sid = self._writer.register_schema(
+            foxglove.SCENE_UPDATE_SCHEMA_NAME, "jsonschema", foxglove.schema_bytes()
+        )
+        self._channels[BACKBONE_TOPIC] = self._writer.register_channel(BACKBONE_TOPIC, "json", sid)
+        self._writer.add_metadata(
+            "crhil", {"version": version, "run_log_schema_version": str(RUN_LOG_SCHEMA_VERSION)}
+        )
+        self._writer.add_metadata("config", {k: json.dumps(v) for k, v in metadata.items()})
+        self._sequence = 0
+        self._closed = False
+        self._file.flush()
+
+    def write(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
+        """Append one JSON message on ``topic`` at log time ``t_ns``."""
+        self._raw(topic, t_ns, json.dumps(payload).encode())
+
+    def _raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        if self._closed:
+            return
+        self._sequence += 1
+        self._writer.add_message(self._channels[topic], int(t_ns), data, int(t_ns), self._sequence)
+        self.counts[topic] += 1
+
+    def frame(self, t_ns: int, direction: str, msg: Any, name: str = "") -> None:
+        """Record one CAN frame (a ``can.Message``) sent (``tx``) or received (``rx``)."""
+        self.write("/can/frames", t_ns, {
+            "direction": direction,
+            "arbitration_id": int(msg.arbitration_id),
+            "is_extended_id": bool(msg.is_extended_id),
+            "dlc": int(msg.dlc),
+            "data": bytes(msg.data).hex(),
+            "message": name,
+        })
+
+    def event(self, t_ns: int, kind: str, message: str, **extra: Any) -> None:
+        self.write("/events", t_ns, {"kind": kind, "message": message, **extra})
+
+    def backbone(self, t_ns: int, entities: list[dict[str, Any]]) -> None:
+        self._raw(BACKBONE_TOPIC, t_ns, foxglove.scene_update(entities))
+
+    def flush(self) -> None:
+        if not self._closed:
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> RunLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class RunLog:
+    """What a run log holds: metadata and JSON messages by topic, in order."""
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages: dict[str, list[tuple[int, Any]]] = field(default_factory=lambda: defaultdict(list))
+    complete: bool = False
+
+    def config(self) -> dict[str, Any]:
+        return {k: json.loads(v) for k, v in self.metadata.get("config", {}).items()}
+
+    def payloads(self, topic: str) -> list[Any]:
+        return [p for _, p in self.messages.get(topic, [])]
+
+
+def read_run_log(path: str | Path) -> RunLog:
+    """Read a run log, complete or cut short; a foreign file is a RecordFileError."""
+    p = Path(path)
+    log = RunLog()
+    topics: dict[int, str] = {}
+    try:
+        with p.open("rb") as fh:
+            for record in StreamReader(fh, skip_magic=False).records:
+                if isinstance(record, Metadata):
+                    log.metadata[record.name] = dict(record.metadata)
+                elif type(record).__name__ == "Channel":
+                    topics[record.id] = record.topic  # type: ignore[attr-defined]
+                elif isinstance(record, Message):
+                    topic = topics.get(record.channel_id, "?")
+                    log.messages[topic].append((record.log_time, json.loads(record.data)))
+                elif type(record).__name__ == "Footer":
+                    log.complete = True
+    except FileNotFoundError:
+        raise RecordFileError(f"{p}: no such file") from None
+    except (McapError, ValueError, EOFError, OSError) as exc:
+        # A cut-off tail is expected after a crash: keep what was read.
+        if not log.metadata:
+            raise RecordFileError(f"{p}: not a crhil run log ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 — the mcap reader raises assorted errors on junk
+        if not log.metadata:
+            raise RecordFileError(f"{p}: not a crhil run log ({type(exc).__name__})") from None
+    if "crhil" not in log.metadata:
+        raise RecordFileError(f"{p}: not a crhil run log (no crhil metadata)")
+    return log
