@@ -34,7 +34,7 @@ _HERE = Path(__file__).resolve().parent
 # the Newton driver uses them to reject diverging steps.
 _CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC", "-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
-_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad"), "full": ("fjt", "measure", "shape")}
+_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure")}
 
 STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finite")
 
@@ -184,7 +184,7 @@ class Backend:
             lib = self._library("full", background=False)
             assert lib is not None
             self._full_lib = lib
-            self._setup_calls(lib, ("fjt", "measure", "shape"))
+            self._setup_calls(lib, _LIBRARIES["full"])
         return self._full_lib
 
     # -- compiled plumbing -------------------------------------------------
@@ -210,7 +210,7 @@ class Backend:
         }
         self._out_shapes = out_shapes
         self._calls: dict[str, tuple[object, list[np.ndarray], object]] = {}
-        self._setup_calls(self._lib, ("fj", "fe", "lambda_ad"))
+        self._setup_calls(self._lib, _LIBRARIES["solve"])
         self._j_guess = np.zeros((6, 6), order="F")
         self._j_guess_ptr = self._j_guess.ctypes.data
 

@@ -11,6 +11,7 @@
 CRHIL_CALL(fj)
 CRHIL_CALL(fe)
 CRHIL_CALL(lambda_ad)
+CRHIL_CALL(shape)
 
 /* Scaled residual norm: moments over the length, so both parts are in N. */
 static double scaled_norm(const double *F, double length) {
