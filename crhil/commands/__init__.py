@@ -13,6 +13,7 @@ from typing import Any
 COMMANDS = (
     "crhil.commands.statics",
     "crhil.commands.bench",
+    "crhil.commands.sim",
 )
 
 

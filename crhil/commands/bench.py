@@ -14,6 +14,7 @@ from crhil.commands import print_json
 
 BENCHES: dict[str, tuple[str, str, str]] = {
     "statics": ("crhil.bench.statics", "run_from_args", "solve and evaluation times, tip error vs the oracle"),
+    "bus": ("crhil.bench.bus", "run_from_args", "worst-case CAN bus load of the control cycle"),
 }
 
 
@@ -24,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seeds", type=int, default=10, help="seeds per planner and scenario (planners)")
     p.add_argument("--no-oracle", action="store_true", help="statics: skip the slow adaptive reference")
+    p.add_argument("--rate", type=float, default=None, help="bus: control rate [Hz] (default 500)")
+    p.add_argument("--bitrate", type=int, default=None, help="bus: bit rate [bit/s] (default 1000000)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 

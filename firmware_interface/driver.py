@@ -1,0 +1,508 @@
+"""The host side of the drive protocol over any python-can bus.
+
+``HostDriver`` commands the four tendon drives and the elongation stage,
+drains their feedback without blocking, tracks each node's liveness and
+faults, and refuses any setpoint outside the robot's limits before a single
+frame leaves. It never sleeps except in the explicit ``wait_for_state``
+(and the commands built on it), and then only on the injected clock, so a
+control loop on a ``SimulatedClock`` stays deterministic.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from crhil.clock import Clock
+from crhil.errors import ConfigError, DriverError, DriverFaultError, DriverTimeoutError, LimitError
+from crhil.model import RobotParameters
+from firmware_interface.protocol import (
+    ALL_NODES_MASK,
+    ELONGATION_NODE,
+    NODE_NAMES,
+    TENDON_COUNT,
+    Codec,
+    Command,
+    DriveState,
+    FaultCode,
+    FrameStatus,
+    HostState,
+    fault_reason,
+)
+
+log = logging.getLogger(__name__)
+
+TX = "tx"
+RX = "rx"
+FrameHook = Callable[[int, str, can.Message], None]
+"""``hook(time_ns, direction, frame)``: direction is ``"tx"`` or ``"rx"``."""
+
+# Silence longer than this is a dead node. It must outlast the tens-of-ms
+# stalls a Python process sees (DESIGN.md) and several lost frames.
+DEFAULT_NODE_TIMEOUT_S = 0.1
+# A command frame may be lost; state-changing commands are repeated this
+# often until the drives report the state.
+COMMAND_RETRY_S = 0.05
+DEFAULT_WAIT_TIMEOUT_S = 1.0
+DEFAULT_POLL_PERIOD_S = 0.002
+ESTOP_REPEATS = 3
+# Frames drained by one poll() at most, so a flooded bus cannot starve the loop.
+MAX_FRAMES_PER_POLL = 10_000
+_HOST_MESSAGES = {"HostCommand", "TensionSetpoint", "ElongationSetpoint", "HostHeartbeat"}
+
+
+@dataclass(frozen=True, slots=True)
+class NodeStatus:
+    """What the host knows about one drive.
+
+    Attributes
+    ----------
+    name
+        ``tendon0`` .. ``tendon3`` or ``elongation``.
+    state
+        Last reported state (None until heard).
+    fault_code
+        Last reported fault code (``FaultCode.NONE`` while healthy).
+    boot_count
+        Last reported boot counter (None until a DriverStatus arrives).
+    last_seen_ns
+        Host clock time of the last frame from this node (None: never heard).
+    frames_received
+        Frames decoded from this node.
+    frames_missed
+        Feedback frames missing from the node's rolling counter.
+    """
+
+    name: str
+    state: DriveState | None
+    fault_code: int
+    boot_count: int | None
+    last_seen_ns: int | None
+    frames_received: int
+    frames_missed: int
+
+
+@dataclass(frozen=True, slots=True)
+class Feedback:
+    """A snapshot of every drive's latest feedback; values are NaN until heard.
+
+    Attributes
+    ----------
+    time_ns
+        Host clock time of the snapshot.
+    tensions_n
+        (4,) [N] measured tendon tensions (load cells, drive-side calibration only).
+    tendon_payouts_m
+        (4,) [m] tendon paid out by each spool since its encoder zero.
+    tendon_excursions_m
+        (4,) [m] encoder estimate of the model's tendon excursion: payout
+        minus the backbone length change since the encoders were zeroed
+        (includes any tendon slack taken up since then).
+    elongation_m
+        Stage position = backbone length [m].
+    nodes
+        (5,) per-node status, order of ``NODE_NAMES``.
+    """
+
+    time_ns: int
+    tensions_n: np.ndarray
+    tendon_payouts_m: np.ndarray
+    tendon_excursions_m: np.ndarray
+    elongation_m: float
+    nodes: tuple[NodeStatus, ...]
+
+    def node(self, name: str) -> NodeStatus:
+        return self.nodes[NODE_NAMES.index(name)]
+
+    @property
+    def all_heard(self) -> bool:
+        return all(n.last_seen_ns is not None for n in self.nodes)
+
+
+@dataclass(frozen=True, slots=True)
+class DriverCounters:
+    """Frame counts of the host driver.
+
+    ``frames_received`` counts every frame drained from the bus, including
+    the unknown and malformed ones (which are otherwise ignored).
+    """
+
+    frames_sent: int
+    frames_received: int
+    unknown_frames: int
+    malformed_frames: int
+    foreign_frames: int
+
+
+class _Node:
+    __slots__ = ("state", "fault", "reported_fault", "boot_count", "last_seen_ns", "frames", "missed", "counter")
+
+    def __init__(self) -> None:
+        self.state: DriveState | None = None
+        self.fault = int(FaultCode.NONE)
+        self.reported_fault = int(FaultCode.NONE)
+        self.boot_count: int | None = None
+        self.last_seen_ns: int | None = None
+        self.frames = 0
+        self.missed = 0
+        self.counter: int | None = None
+
+
+class HostDriver:
+    """Client of the rig's drives.
+
+    Parameters
+    ----------
+    bus
+        Any python-can bus; the caller owns it (``close`` leaves it open).
+    robot
+        Limits every setpoint is checked against.
+    clock
+        Timestamps, timeouts and the waits of ``wait_for_state``.
+    node_timeout_s
+        A node silent for longer than this fails ``check_liveness``.
+    frame_hook
+        Called with ``(time_ns, "tx" | "rx", frame)`` for every frame sent and received.
+    """
+
+    def __init__(self, bus: can.BusABC, robot: RobotParameters, clock: Clock, *,
+                 node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, frame_hook: FrameHook | None = None,
+                 codec: Codec | None = None) -> None:
+        if not (math.isfinite(node_timeout_s) and node_timeout_s > 0):
+            raise ConfigError(f"node_timeout_s must be positive, got {node_timeout_s}")
+        self.bus = bus
+        self.robot = robot
+        self.clock = clock
+        self.codec = codec or Codec()
+        self.node_timeout_ns = round(node_timeout_s * 1e9)
+        self.frame_hook = frame_hook
+        self._nodes = [_Node() for _ in NODE_NAMES]
+        self._tensions = np.full(TENDON_COUNT, np.nan)
+        self._payouts = np.full(TENDON_COUNT, np.nan)
+        self._elongation = math.nan
+        self._zero_length_m: float | None = None
+        self._started_ns = clock.now_ns()
+        self._setpoint_counter = 0
+        self._heartbeat_counter = 0
+        self._estop_sent = False
+        self._enabled_sent = False
+        self._counts = dict(frames_sent=0, frames_received=0, unknown_frames=0, malformed_frames=0,
+                            foreign_frames=0)
+        self.faults: list[DriverFaultError] = []
+        """Every fault reported so far, in order (``poll`` raises each once)."""
+
+    # -- lifecycle -----------------------------------------------------------
+
+    def close(self) -> None:
+        """Disable the drives if this driver enabled them (best effort); the bus stays open."""
+        if self._enabled_sent:
+            try:
+                self._command(Command.DISABLE, ALL_NODES_MASK)
+            except DriverError as exc:
+                log.warning("could not disable the drives on close: %s", exc)
+            self._enabled_sent = False
+
+    def __enter__(self) -> HostDriver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- commands ------------------------------------------------------------
+
+    def enable(self, nodes: Iterable[str] | None = None, *,
+               timeout_s: float | None = DEFAULT_WAIT_TIMEOUT_S) -> None:
+        """Enable drives (default all) and, unless ``timeout_s`` is None, wait until they report ENABLED.
+
+        Raises
+        ------
+        DriverFaultError
+            A target drive is latched in FAULT or ESTOP (``clear_faults`` first).
+        DriverTimeoutError
+            They did not all report ENABLED within ``timeout_s``.
+        """
+        mask = self._mask(nodes)
+        for i in self._indices(mask):
+            n = self._nodes[i]
+            if n.state in (DriveState.FAULT, DriveState.ESTOP):
+                raise DriverFaultError(NODE_NAMES[i], n.fault,
+                                       f"cannot enable: {fault_reason(n.fault)}; clear the fault first")
+        self._estop_sent = False
+        self._enabled_sent = True
+        self._command(Command.ENABLE, mask)
+        if timeout_s is not None:
+            self.wait_for_state(DriveState.ENABLED, mask, timeout_s=timeout_s, resend=Command.ENABLE)
+
+    def disable(self, nodes: Iterable[str] | None = None, *, timeout_s: float | None = None) -> None:
+        """Disable drives (tensions ramp to zero, the stage stops); optionally wait for DISABLED."""
+        mask = self._mask(nodes)
+        self._command(Command.DISABLE, mask)
+        if mask == ALL_NODES_MASK:
+            self._enabled_sent = False
+        if timeout_s is not None:
+            self.wait_for_state(DriveState.DISABLED, mask, timeout_s=timeout_s, resend=Command.DISABLE)
+
+    def estop(self) -> None:
+        """Emergency stop of every drive, repeated in case a frame is lost. Never waits."""
+        self._estop_sent = True
+        self._enabled_sent = False
+        for _ in range(ESTOP_REPEATS):
+            self._command(Command.ESTOP, ALL_NODES_MASK)
+
+    def clear_faults(self, nodes: Iterable[str] | None = None, *,
+                     timeout_s: float | None = DEFAULT_WAIT_TIMEOUT_S) -> None:
+        """Clear latched faults (the drives return to DISABLED) and optionally wait for it."""
+        mask = self._mask(nodes)
+        self._command(Command.CLEAR_FAULT, mask)
+        if timeout_s is not None:
+            self.wait_for_state(DriveState.DISABLED, mask, timeout_s=timeout_s, resend=Command.CLEAR_FAULT)
+        for i in self._indices(mask):
+            self._nodes[i].reported_fault = int(FaultCode.NONE)
+
+    def zero_encoders(self) -> None:
+        """Make every tendon payout read zero now; excursions are then relative to this length.
+
+        Call it with the robot straight and the tendons just taut (the
+        homing pose). Raises ``DriverError`` if no stage position has been heard.
+        """
+        if math.isnan(self._elongation):
+            raise DriverError("cannot zero the encoders before the elongation stage has reported its position")
+        self._command(Command.ZERO_ENCODER, (1 << TENDON_COUNT) - 1)
+        self._zero_length_m = self._elongation
+        self._payouts[:] = 0.0
+
+    def send_setpoints(self, tensions_n: np.ndarray, elongation_m: float) -> None:
+        """Send the four tendon tensions (4,) [N] and the backbone length [m].
+
+        Raises
+        ------
+        LimitError
+            A value is not finite or lies outside the robot's limits
+            (tension in [0, max_tension_n], length in [min_length_m,
+            max_length_m]) or the DBC's range. Nothing is sent then.
+        """
+        tensions = np.asarray(tensions_n, dtype=float)
+        if tensions.shape != (TENDON_COUNT,):
+            raise LimitError(f"tension setpoints must have shape (4,), got {tensions.shape}")
+        robot = self.robot
+        for i, value in enumerate(tensions):
+            if not (math.isfinite(value) and 0.0 <= value <= robot.max_tension_n):
+                raise LimitError(f"tendon {i} tension setpoint {value:g} N is outside [0, {robot.max_tension_n:g}] N")
+        length = float(elongation_m)
+        if not (math.isfinite(length) and robot.min_length_m <= length <= robot.max_length_m):
+            raise LimitError(
+                f"elongation setpoint {length:g} m is outside [{robot.min_length_m:g}, {robot.max_length_m:g}] m")
+        counter = self._setpoint_counter
+        tension_frame = self.codec.encode("TensionSetpoint", {
+            **{f"Tension{i}": float(v) for i, v in enumerate(tensions)}, "Counter": counter})
+        length_frame = self.codec.encode("ElongationSetpoint", {"Length": length, "Counter": counter})
+        self._setpoint_counter = (counter + 1) % 256
+        self._send(tension_frame)
+        self._send(length_frame)
+
+    def heartbeat(self, state: HostState = HostState.RUNNING) -> None:
+        """Tell the drives the host is alive (feeds their watchdogs)."""
+        frame = self.codec.encode("HostHeartbeat", {"Counter": self._heartbeat_counter, "HostState": int(state)})
+        self._heartbeat_counter = (self._heartbeat_counter + 1) % 256
+        self._send(frame)
+
+    # -- receiving -----------------------------------------------------------
+
+    def poll(self) -> int:
+        """Drain every received frame without blocking and update the per-node state.
+
+        Returns the number of frames drained.
+
+        Raises
+        ------
+        DriverFaultError
+            A drive reported a new fault, or rebooted (code ``RESET``); raised
+            once per occurrence, after all pending frames were processed.
+        """
+        pending: list[DriverFaultError] = []
+        n = 0
+        while n < MAX_FRAMES_PER_POLL:
+            try:
+                frame = self.bus.recv(timeout=0.0)
+            except can.CanError as exc:
+                raise DriverError(f"CAN receive failed: {exc}") from None
+            if frame is None:
+                break
+            n += 1
+            self._counts["frames_received"] += 1
+            now = self.clock.now_ns()
+            if self.frame_hook is not None:
+                self.frame_hook(now, RX, frame)
+            self._handle(frame, now, pending)
+        if pending:
+            self.faults.extend(pending)
+            first = pending[0]
+            if len(pending) > 1:
+                others = "; ".join(str(p) for p in pending[1:])
+                raise DriverFaultError(first.node, first.code, f"{first.reason}; also {others}")
+            raise first
+        return n
+
+    def _handle(self, frame: can.Message, now: int, pending: list[DriverFaultError]) -> None:
+        decoded = self.codec.decode(frame)
+        if decoded.status is FrameStatus.UNKNOWN_ID:
+            self._counts["unknown_frames"] += 1
+            return
+        if decoded.status is FrameStatus.MALFORMED:
+            self._counts["malformed_frames"] += 1
+            return
+        name, s = decoded.name, decoded.signals
+        if name in _HOST_MESSAGES:
+            self._counts["foreign_frames"] += 1  # another host on the bus
+            return
+        if name.startswith("TendonFeedback"):
+            i = int(name[-1])
+            self._tensions[i] = s["Tension"]
+            self._payouts[i] = s["Payout"]
+            self._seen(i, now, int(s["State"]), int(s["Counter"]))
+        elif name == "ElongationFeedback":
+            self._elongation = float(s["Position"])
+            if self._zero_length_m is None:
+                # Power-up convention: drives zero their encoders at boot, with the stage where it is now.
+                self._zero_length_m = self._elongation
+            self._seen(ELONGATION_NODE, now, int(s["State"]), int(s["Counter"]))
+        elif name.startswith("DriverStatus"):
+            i = int(name[-1])
+            node = self._nodes[i]
+            self._seen(i, now, int(s["State"]), None)
+            boot = int(s["BootCount"])
+            if node.boot_count is not None and boot != node.boot_count:
+                pending.append(DriverFaultError(
+                    NODE_NAMES[i], int(FaultCode.RESET),
+                    f"{fault_reason(FaultCode.RESET)} (boot count {node.boot_count} -> {boot})"))
+            node.boot_count = boot
+            fault = int(s["FaultCode"])
+            node.fault = fault
+            if fault == FaultCode.NONE:
+                node.reported_fault = fault
+            elif fault != node.reported_fault:
+                node.reported_fault = fault
+                if not (fault == FaultCode.ESTOP and self._estop_sent):
+                    pending.append(DriverFaultError(NODE_NAMES[i], fault, fault_reason(fault)))
+
+    def _seen(self, i: int, now: int, state: int, counter: int | None) -> None:
+        node = self._nodes[i]
+        node.last_seen_ns = now
+        node.frames += 1
+        try:
+            node.state = DriveState(state)
+        except ValueError:
+            node.state = None
+        if counter is not None:
+            if node.counter is not None:
+                node.missed += (counter - node.counter - 1) % 16
+            node.counter = counter
+
+    def check_liveness(self, nodes: Iterable[str] | None = None) -> None:
+        """Raise ``DriverTimeoutError`` naming every node silent for longer than the timeout."""
+        now = self.clock.now_ns()
+        silent = []
+        for i in self._indices(self._mask(nodes)):
+            last = self._nodes[i].last_seen_ns
+            quiet_ns = now - (self._started_ns if last is None else last)
+            if quiet_ns > self.node_timeout_ns:
+                what = "never heard" if last is None else "silent"
+                silent.append(f"{NODE_NAMES[i]} {what} for {quiet_ns / 1e6:.0f} ms")
+        if silent:
+            raise DriverTimeoutError(
+                f"driver {', '.join(silent)} (timeout {self.node_timeout_ns / 1e6:.0f} ms)")
+
+    def feedback(self) -> Feedback:
+        """The latest feedback of every node, as a frozen snapshot."""
+        tensions = self._tensions.copy()
+        payouts = self._payouts.copy()
+        if self._zero_length_m is None or math.isnan(self._elongation):
+            excursions = np.full(TENDON_COUNT, np.nan)
+        else:
+            excursions = payouts - (self._elongation - self._zero_length_m)
+        for a in (tensions, payouts, excursions):
+            a.flags.writeable = False
+        return Feedback(
+            time_ns=self.clock.now_ns(),
+            tensions_n=tensions,
+            tendon_payouts_m=payouts,
+            tendon_excursions_m=excursions,
+            elongation_m=self._elongation,
+            nodes=tuple(
+                NodeStatus(NODE_NAMES[i], n.state, n.fault, n.boot_count, n.last_seen_ns, n.frames, n.missed)
+                for i, n in enumerate(self._nodes)
+            ),
+        )
+
+    @property
+    def counters(self) -> DriverCounters:
+        return DriverCounters(**self._counts)
+
+    def wait_for_state(self, state: DriveState, mask: int = ALL_NODES_MASK, *,
+                       timeout_s: float = DEFAULT_WAIT_TIMEOUT_S, period_s: float = DEFAULT_POLL_PERIOD_S,
+                       resend: Command | None = None) -> None:
+        """Heartbeat and poll on the clock until the masked nodes report ``state``.
+
+        ``resend`` repeats that command every ``COMMAND_RETRY_S`` in case a
+        frame was lost. Raises ``DriverTimeoutError`` after ``timeout_s``
+        and ``DriverFaultError`` if a node faults meanwhile.
+        """
+        start = self.clock.now_ns()
+        deadline = start + round(timeout_s * 1e9)
+        period_ns = max(round(period_s * 1e9), 1)
+        retry_ns = round(COMMAND_RETRY_S * 1e9)
+        last_command = start
+        targets = self._indices(mask)
+        while True:
+            self.poll()
+            if all(self._nodes[i].state == state for i in targets):
+                return
+            now = self.clock.now_ns()
+            if now >= deadline:
+                lagging = [f"{NODE_NAMES[i]} is {self._state_name(i)}" for i in targets
+                           if self._nodes[i].state != state]
+                raise DriverTimeoutError(
+                    f"drives did not reach {state.name} within {timeout_s:g} s: {', '.join(lagging)}")
+            if resend is not None and now - last_command >= retry_ns:
+                self._command(resend, mask)
+                last_command = now
+            self.heartbeat(HostState.IDLE)
+            self.clock.sleep_until(min(now + period_ns, deadline))
+
+    # -- helpers -------------------------------------------------------------
+
+    def _state_name(self, i: int) -> str:
+        state = self._nodes[i].state
+        return "never heard" if state is None else state.name
+
+    def _command(self, command: Command, mask: int) -> None:
+        self._send(self.codec.encode("HostCommand", {"Command": int(command), "NodeMask": mask}))
+
+    def _send(self, frame: can.Message) -> None:
+        try:
+            self.bus.send(frame)
+        except can.CanError as exc:
+            raise DriverError(f"CAN send failed: {exc}") from None
+        self._counts["frames_sent"] += 1
+        if self.frame_hook is not None:
+            self.frame_hook(self.clock.now_ns(), TX, frame)
+
+    @staticmethod
+    def _mask(nodes: Iterable[str] | None) -> int:
+        if nodes is None:
+            return ALL_NODES_MASK
+        mask = 0
+        for name in nodes:
+            if name not in NODE_NAMES:
+                raise ConfigError(f"unknown node {name!r} (nodes: {', '.join(NODE_NAMES)})")
+            mask |= 1 << NODE_NAMES.index(name)
+        return mask
+
+    @staticmethod
+    def _indices(mask: int) -> list[int]:
+        return [i for i in range(len(NODE_NAMES)) if mask >> i & 1]

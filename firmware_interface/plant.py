@@ -1,0 +1,196 @@
+"""The emulated robot's physics: quasi-static continuation on the true model.
+
+A real rod follows the equilibrium branch it is on as the actuation moves,
+and snaps through to another branch where its branch ends. ``Plant`` does
+the same with ``crhil.model.StaticsModel`` of the true robot and world:
+each update warm-starts Newton from the previous lambda; a failed step is
+subdivided; if even that fails, the state goes wherever Newton converges
+from the old lambda (the snap-through), and the event is logged.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from crhil.model import RobotParameters, StaticsModel, World
+from crhil.model.statics import DEFAULT_STEPS, Equilibrium
+
+log = logging.getLogger(__name__)
+
+# Subdivisions tried, in order, when one warm-started Newton step fails or
+# moves suspiciously far.
+SUBDIVISIONS = (4, 16)
+# Newton iterations allowed when letting the rod snap to another branch.
+SNAP_ITERATIONS = 200
+# Updates smaller than these leave the equilibrium unchanged (saves a ~1 ms
+# contact solve per firmware tick when nothing moves).
+TENSION_DEADBAND_N = 1e-4
+LENGTH_DEADBAND_M = 1e-8
+# A converged step whose Lambda(0) moved more than this is checked against
+# subdivided continuation before it counts as staying on the branch.
+# Lambda(0) rather than lambda: it is identically zero in free space and
+# only contact moves it, while a snap-through moves it by newtons.
+JUMP_LAMBDA0 = 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class PlantState:
+    """The true configuration of the emulated robot.
+
+    Attributes
+    ----------
+    lam
+        (6,) [N m, N] base internal wrench lambda.
+    tau
+        (3,) [N, N, m] actuation the rod feels (net tensions, length).
+    tendon_tensions_n
+        (4,) [N] tensions applied by the tendons.
+    tip_position_m
+        (3,) [m].
+    tendon_excursions_m
+        (4,) [m] tendon path length along the rod minus the length.
+    converged
+        False when the last update found no equilibrium and kept the old shape.
+    """
+
+    lam: np.ndarray
+    tau: np.ndarray
+    tendon_tensions_n: np.ndarray
+    tip_position_m: np.ndarray
+    tendon_excursions_m: np.ndarray
+    converged: bool
+
+
+@dataclass(frozen=True, slots=True)
+class PlantEvent:
+    """Something the continuation could not do smoothly.
+
+    ``kind`` is ``snap`` (jumped to another equilibrium) or ``lost`` (no
+    equilibrium found; the old shape was kept).
+    """
+
+    kind: str
+    tau_from: tuple[float, float, float]
+    tau_to: tuple[float, float, float]
+    lambda_from: tuple[float, ...]
+    lambda_to: tuple[float, ...]
+
+
+def net_actuation(tensions_n: np.ndarray, length_m: float, robot: RobotParameters) -> np.ndarray:
+    """tau (3,) [N, N, m] from four tendon tensions (4,) [N], clipped to the robot's limits.
+
+    The model's parallel routing takes antagonistic pairs as one signed
+    tension, so co-contraction's extra axial load (sum T / EA, micrometres)
+    is not represented.
+    """
+    t = np.asarray(tensions_n, dtype=float)
+    tau = np.array([t[0] - t[2], t[1] - t[3], length_m])
+    return np.clip(tau, robot.tau_lower, robot.tau_upper)
+
+
+class Plant:
+    """The true robot in the true world, moved quasi-statically.
+
+    Parameters
+    ----------
+    robot, world
+        True parameters (may differ from what the host plans with).
+    tensions_n
+        (4,) [N] initial tendon tensions.
+    length_m
+        Initial backbone length [m].
+    lambda_guess
+        (6,) branch hint for the initial equilibrium; None starts from Lambda(0) = 0.
+    n_steps
+        RK4 steps of the model.
+    """
+
+    def __init__(self, robot: RobotParameters, world: World, *, tensions_n: np.ndarray, length_m: float,
+                 lambda_guess: np.ndarray | None = None, n_steps: int = DEFAULT_STEPS) -> None:
+        self.robot = robot
+        self.model = StaticsModel(robot, world, n_steps=n_steps)
+        self.events: list[PlantEvent] = []
+        tensions = np.asarray(tensions_n, dtype=float).copy()
+        tau = net_actuation(tensions, length_m, robot)
+        eq = self.model.solve(tau, lambda_guess)
+        if not eq.converged:
+            eq = self.model.solve(tau, None)
+        self._lam = eq.lam
+        self._lambda0 = eq.lambda0
+        self._tau = tau
+        self._state = self._make_state(eq.lam, tau, tensions, eq.converged)
+
+    @property
+    def state(self) -> PlantState:
+        return self._state
+
+    def update(self, tensions_n: np.ndarray, length_m: float) -> PlantState:
+        """Move to the equilibrium reached from the present one at the new actuation."""
+        tensions = np.asarray(tensions_n, dtype=float).copy()
+        tau = net_actuation(tensions, length_m, self.robot)
+        d = np.abs(tau - self._tau)
+        if d[0] < TENSION_DEADBAND_N and d[1] < TENSION_DEADBAND_N and d[2] < LENGTH_DEADBAND_M:
+            if not np.array_equal(tensions, self._state.tendon_tensions_n):
+                self._state = PlantState(self._state.lam, self._state.tau, tensions,
+                                         self._state.tip_position_m, self._state.tendon_excursions_m,
+                                         self._state.converged)
+            return self._state
+        eq, kind = self._continue(self._lam, self._tau, tau)
+        if kind:
+            event = PlantEvent(kind, tuple(self._tau.tolist()), tuple(tau.tolist()),  # type: ignore[arg-type]
+                               tuple(self._lam.tolist()), tuple((eq.lam if eq else self._lam).tolist()))
+            self.events.append(event)
+            log.warning("plant %s: tau %s -> %s", kind, event.tau_from, event.tau_to)
+        if eq is None:
+            # No equilibrium anywhere near: keep the shape, record the actuation.
+            self._tau = tau
+            self._state = self._make_state(self._lam, tau, tensions, False)
+            return self._state
+        self._lam, self._lambda0, self._tau = eq.lam, eq.lambda0, tau
+        self._state = self._make_state(eq.lam, tau, tensions, True)
+        return self._state
+
+    def _continue(self, lam: np.ndarray, tau_from: np.ndarray,
+                  tau_to: np.ndarray) -> tuple[Equilibrium | None, str]:
+        eq = self.model.solve(tau_to, lam)
+        if eq.converged and float(np.linalg.norm(eq.lambda0 - self._lambda0)) <= JUMP_LAMBDA0:
+            return eq, ""
+        for n in SUBDIVISIONS:
+            sub = self._subdivided(lam, tau_from, tau_to, n)
+            if sub is not None:
+                # Continuation in small steps defines the branch; a direct
+                # step that landed elsewhere had jumped branches numerically.
+                return sub, ""
+        # The branch ended between tau_from and tau_to: the rod snaps to
+        # wherever it goes from its last shape.
+        if eq.converged:
+            return eq, "snap"
+        eq = self.model.solve(tau_to, lam, max_iterations=SNAP_ITERATIONS)
+        if eq.converged:
+            return eq, "snap"
+        eq = self.model.solve(tau_to, None, max_iterations=SNAP_ITERATIONS)
+        if eq.converged:
+            return eq, "snap"
+        return None, "lost"
+
+    def _subdivided(self, lam: np.ndarray, tau_from: np.ndarray, tau_to: np.ndarray,
+                    n: int) -> Equilibrium | None:
+        eq = None
+        lambda0 = self._lambda0
+        limit = JUMP_LAMBDA0 * max(4.0 / n, 1.0)
+        for k in range(1, n + 1):
+            tau_k = tau_from + (tau_to - tau_from) * (k / n)
+            eq = self.model.solve(tau_k, lam)
+            if not eq.converged or float(np.linalg.norm(eq.lambda0 - lambda0)) > limit:
+                return None
+            lam, lambda0 = eq.lam, eq.lambda0
+        return eq
+
+    def _make_state(self, lam: np.ndarray, tau: np.ndarray, tensions: np.ndarray, converged: bool) -> PlantState:
+        meas = self.model.measure(lam, tau)
+        return PlantState(lam=lam.copy(), tau=tau.copy(), tendon_tensions_n=tensions,
+                          tip_position_m=meas.tip_position_m.copy(),
+                          tendon_excursions_m=meas.tendon_excursions_m.copy(), converged=converged)

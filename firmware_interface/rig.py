@@ -1,0 +1,212 @@
+"""The simulated rig's true parameters, read once from a RIG.toml.
+
+Everything in which the emulated rig differs from the nominal robot the
+host plans with: sensor errors, spool radii, slack, drive dynamics, and the
+*true* robot and world its physics uses. Calibration (issue 7) estimates
+some of these back from the rig's frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from crhil.config import problem_from_dict, read_toml, robot_from_table
+from crhil.errors import ConfigError
+from crhil.model import RobotParameters, World
+from crhil.model.statics import DEFAULT_STEPS
+
+Four = tuple[float, float, float, float]
+STANDARD_GRAVITY_M_PER_S2 = 9.80665
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RigParameters:
+    """True properties of the (simulated) rig; defaults are a nominal, error-free rig.
+
+    Attributes
+    ----------
+    robot, world
+        The true robot and surroundings the plant solves (may differ from the plan's).
+    n_steps
+        RK4 steps of the plant's statics model.
+    load_cell_offset_n, load_cell_gain
+        (4,) per tendon: reported tension = gain * true + offset + noise [N].
+    load_cell_noise_n
+        Standard deviation of the load-cell noise [N].
+    spool_radius_m
+        (4,) true spool radii; the drives convert counts with ``nominal_spool_radius_m``.
+    nominal_spool_radius_m
+        The spool radius configured in the drives' firmware [m].
+    encoder_counts_per_rev
+        Spool encoder resolution (after quadrature) [counts/rev].
+    tendon_slack_m
+        (4,) tendon the spool must wind in before the tendon carries load [m].
+    slack_taut_tension_n
+        Tension at which the slack is fully taken up (linear in between) [N].
+    tension_time_constant_s, tension_rate_limit_n_per_s
+        The drives' tension loop: first-order lag behind a rate-limited setpoint.
+    overload_tension_n
+        True tension above which a drive faults OVERLOAD [N].
+    stage_time_constant_s, stage_rate_limit_m_per_s
+        The elongation stage's position loop.
+    initial_length_m
+        Stage position at power-up [m].
+    watchdog_timeout_s
+        A drive that hears no host frame for this long goes to its safe state.
+    tick_rate_hz
+        Firmware loop rate (drive dynamics).
+    plant_rate_hz
+        Rate at which the plant re-solves the statics (a contact solve costs about 1 ms).
+    feedback_rate_hz
+        Rate of the feedback frames (the control rate).
+    seed
+        Seed of the noise and fault-injection random streams.
+    """
+
+    robot: RobotParameters = field(default_factory=RobotParameters)
+    world: World = field(default_factory=World)
+    n_steps: int = DEFAULT_STEPS
+    load_cell_offset_n: Four = (0.0, 0.0, 0.0, 0.0)
+    load_cell_gain: Four = (1.0, 1.0, 1.0, 1.0)
+    load_cell_noise_n: float = 0.005
+    spool_radius_m: Four = (0.005, 0.005, 0.005, 0.005)
+    nominal_spool_radius_m: float = 0.005
+    encoder_counts_per_rev: int = 65536
+    tendon_slack_m: Four = (0.0, 0.0, 0.0, 0.0)
+    slack_taut_tension_n: float = 0.5
+    tension_time_constant_s: float = 0.005
+    tension_rate_limit_n_per_s: float = 2000.0
+    overload_tension_n: float = 90.0
+    stage_time_constant_s: float = 0.005
+    stage_rate_limit_m_per_s: float = 0.05
+    initial_length_m: float = 0.080
+    watchdog_timeout_s: float = 0.25
+    tick_rate_hz: float = 1000.0
+    plant_rate_hz: float = 250.0
+    feedback_rate_hz: float = 500.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("load_cell_offset_n", "load_cell_gain", "spool_radius_m", "tendon_slack_m"):
+            value = getattr(self, name)
+            if len(value) != 4 or not all(math.isfinite(v) for v in value):
+                raise ConfigError(f"rig.{name} must be 4 finite numbers, got {value!r}")
+        if not all(g > 0 for g in self.load_cell_gain):
+            raise ConfigError("rig.load_cell_gain must be positive")
+        if not all(r > 0 for r in self.spool_radius_m):
+            raise ConfigError("rig.spool_radius_m must be positive")
+        if not all(s >= 0 for s in self.tendon_slack_m):
+            raise ConfigError("rig.tendon_slack_m must not be negative")
+        for name in ("nominal_spool_radius_m", "slack_taut_tension_n", "tension_time_constant_s",
+                     "tension_rate_limit_n_per_s", "stage_time_constant_s", "stage_rate_limit_m_per_s",
+                     "watchdog_timeout_s", "tick_rate_hz", "plant_rate_hz", "feedback_rate_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"rig.{name} must be a positive number, got {value!r}")
+        if not (math.isfinite(self.load_cell_noise_n) and self.load_cell_noise_n >= 0):
+            raise ConfigError("rig.load_cell_noise_n must not be negative")
+        if self.encoder_counts_per_rev < 4:
+            raise ConfigError("rig.encoder_counts_per_rev must be at least 4")
+        if not self.overload_tension_n > self.robot.max_tension_n:
+            raise ConfigError(
+                f"rig.overload_tension_n ({self.overload_tension_n}) must exceed the true robot's "
+                f"max_tension_n ({self.robot.max_tension_n})"
+            )
+        if not self.robot.min_length_m <= self.initial_length_m <= self.robot.max_length_m:
+            raise ConfigError(
+                f"rig.initial_length_m ({self.initial_length_m}) is outside the true robot's "
+                f"[{self.robot.min_length_m}, {self.robot.max_length_m}] m"
+            )
+        for name in ("feedback_rate_hz", "plant_rate_hz"):
+            if getattr(self, name) > self.tick_rate_hz:
+                raise ConfigError(f"rig.{name} must not exceed rig.tick_rate_hz")
+
+    @property
+    def tick_ns(self) -> int:
+        return round(1e9 / self.tick_rate_hz)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The resolved rig (for run records)."""
+        d: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "robot":
+                d["robot"] = value.fingerprint()
+            elif f.name == "world":
+                d["obstacle"] = [o.as_dict() for o in value.obstacles]
+                d["world"] = {"tip_wrench_world": list(value.tip_wrench_world)}
+            else:
+                d[f.name] = list(value) if isinstance(value, tuple) else value
+        return d
+
+
+_VECTOR_KEYS = {"load_cell_offset_n", "load_cell_gain", "spool_radius_m", "tendon_slack_m"}
+_INT_KEYS = {"encoder_counts_per_rev", "seed", "n_steps"}
+_NESTED = {"robot", "obstacle", "world"}
+
+
+def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
+                  robot: RobotParameters | None = None, world: World | None = None) -> RigParameters:
+    """Validate a parsed RIG document (its ``[rig]`` table).
+
+    ``robot`` and ``world`` are the base (usually the problem's nominal
+    values); ``[rig.robot]`` keys override single robot fields and
+    ``[[rig.obstacle]]`` / ``[rig.world]`` replace the world.
+    """
+    unknown = [k for k in data if k != "rig"]
+    if unknown:
+        raise ConfigError(f"{source}: {unknown[0]} is not a known top-level key (a rig file has one [rig] table)")
+    table = data.get("rig", {})
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{source}: rig must be a table")
+    allowed = {f.name for f in fields(RigParameters)} - {"robot", "world"} | _NESTED
+    for key in table:
+        if key not in allowed:
+            raise ConfigError(f"{source}: rig.{key} is not a known key (known: {', '.join(sorted(allowed))})")
+    base_robot = robot or RobotParameters()
+    true_robot = base_robot
+    if "robot" in table:
+        if not isinstance(table["robot"], Mapping):
+            raise ConfigError(f"{source}: rig.robot must be a table")
+        true_robot = robot_from_table({**base_robot.fingerprint(), **table["robot"]}, source, "rig.robot.")
+    true_world = world or World()
+    if "obstacle" in table or "world" in table:
+        sub = {k: table[k] for k in ("obstacle", "world") if k in table}
+        try:
+            true_world = problem_from_dict(sub, source).world
+        except ConfigError as exc:
+            raise ConfigError(str(exc).replace(f"{source}: ", f"{source}: rig.", 1)) from None
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in _NESTED:
+            continue
+        where = f"{source}: rig.{key}"
+        if key in _VECTOR_KEYS:
+            if not isinstance(value, list) or len(value) != 4 or not all(_is_number(v) for v in value):
+                raise ConfigError(f"{where} must be a list of 4 numbers, got {value!r}")
+            values[key] = tuple(float(v) for v in value)
+        elif key in _INT_KEYS:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{where} must be an integer, got {value!r}")
+            values[key] = value
+        else:
+            if not _is_number(value):
+                raise ConfigError(f"{where} must be a finite number, got {value!r}")
+            values[key] = float(value)
+    try:
+        return RigParameters(robot=true_robot, world=true_world, **values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def _is_number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def load_rig(path: str | Path, *, robot: RobotParameters | None = None, world: World | None = None) -> RigParameters:
+    """Read and validate a RIG.toml (see ``firmware_interface/README.md`` for its keys)."""
+    return rig_from_dict(read_toml(path), str(path), robot=robot, world=world)
