@@ -4,6 +4,7 @@
 - ``Codec``: cantools encode (strict) / decode (never raises) of its frames.
 - ``HostDriver``: the host client over any python-can bus.
 - ``Emulator``: the five drives and the true robot, a second node on the bus.
+- ``SimulatedRig``: driver + emulator on a private virtual bus and one simulated clock.
 - ``open_bus`` / ``add_bus_arguments``: bus choice as configuration.
 - ``bus_budget``: worst-case bus load of the control cycle.
 """
@@ -34,6 +35,7 @@ from firmware_interface.protocol import (
     load_database,
 )
 from firmware_interface.rig import RigParameters, load_rig, rig_from_dict
+from firmware_interface.simrig import SimulatedRig
 
 __all__ = [
     "DEFAULT_BITRATE", "DEFAULT_CHANNEL", "DEFAULT_CONTROL_RATE_HZ", "DEFAULT_INTERFACE", "NODE_NAMES",
@@ -41,7 +43,7 @@ __all__ = [
     "BusBudget", "Codec", "Command", "DriveState", "DriverCounters", "Emulator", "EmulatorCounters",
     "FaultCode", "Feedback", "FrameHook", "GroundTruth", "HostDriver", "HostState", "NodeStatus", "Operator",
     "Plant", "PlantEvent", "PlantState", "PromptOperator", "ReferenceLoad", "RigParameters",
-    "SimulatedOperator",
+    "SimulatedOperator", "SimulatedRig",
     "add_bus_arguments", "bus_budget", "bus_from_args", "dbc_path", "frame_bits_worst_case",
     "load_database", "load_rig", "open_bus", "rig_from_dict",
 ]

@@ -9,6 +9,7 @@ or the caller said.
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 import can
 
@@ -38,7 +39,7 @@ def open_bus(interface: str = DEFAULT_INTERFACE, channel: str = DEFAULT_CHANNEL,
         raise ConfigError(f"--interface {interface!r} is not a python-can interface (known: {known})")
     if bitrate <= 0:
         raise ConfigError(f"--bitrate must be positive, got {bitrate}")
-    kwargs: dict[str, object] = {"receive_own_messages": False}
+    kwargs: dict[str, Any] = {"receive_own_messages": False}
     if interface != "socketcan":
         # SocketCAN takes its bitrate from `ip link`, not from the opener.
         kwargs["bitrate"] = bitrate

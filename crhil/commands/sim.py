@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
     from crhil.clock import WallClock
     from crhil.config import load_problem
-    from firmware_interface import Emulator, RigParameters, bus_from_args, load_rig
+    from firmware_interface import Emulator, bus_from_args, load_rig, rig_from_dict
 
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rig:
         rig = load_rig(args.rig, robot=robot, world=world)
     else:
-        rig = RigParameters(**({"robot": robot} if robot else {}), **({"world": world} if world else {}))
+        rig = rig_from_dict({}, "<nominal rig>", robot=robot, world=world)
 
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -1,0 +1,172 @@
+"""The emulator's physics and sensors: branch following, snap-through, rig errors, calibration aid."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from crhil.clock import WallClock
+from crhil.model import RobotParameters
+from firmware_interface import (
+    DriveState,
+    Emulator,
+    HostDriver,
+    Plant,
+    ReferenceLoad,
+    RigParameters,
+    SimulatedOperator,
+    SimulatedRig,
+    open_bus,
+)
+from firmware_interface.rig import STANDARD_GRAVITY_M_PER_S2
+
+
+def test_plant_follows_its_branch_and_snaps_through(scenario1):
+    start = scenario1.start
+    plant = Plant(scenario1.robot, scenario1.world, tensions_n=np.array([start.tau[0], 0, 0, 0]),
+                  length_m=start.tau[2], lambda_guess=np.array(start.lambda_guess))
+    assert plant.state.tip_position_m[0] == pytest.approx(-0.01386, abs=1e-4)  # the left branch
+    tips = []
+    for tension in np.arange(3.0, 12.0, 0.1):
+        tips.append(plant.update(np.array([tension, 0, 0, 0]), 0.08).tip_position_m[0])
+    snaps = [e for e in plant.events if e.kind == "snap"]
+    assert len(snaps) == 1
+    jump = np.abs(np.diff(tips))
+    assert jump.max() > 0.02 and np.sort(jump)[-2] < 0.001  # one jump of centimetres, else smooth
+    assert tips[-1] > 0.02
+    # Hysteresis: coming back to the start actuation it stays on the branch it snapped to.
+    for tension in np.arange(12.0, 2.95, -0.1):
+        state = plant.update(np.array([tension, 0, 0, 0]), 0.08)
+    assert len(plant.events) == 1
+    assert state.tip_position_m[0] == pytest.approx(0.0185, abs=5e-4)  # the goal's branch
+    assert state.converged
+
+
+def test_emulator_true_world_differs_from_the_hosts(scenario1):
+    # The host plans in free space; the rig has the ball: the tip is where the true world puts it.
+    rig = RigParameters(world=scenario1.world, initial_length_m=0.08, load_cell_noise_n=0.0)
+    with SimulatedRig(rig, lambda_guess=np.array(scenario1.start.lambda_guess)) as sim:
+        sim.driver.enable()
+        sim.run(0.4, lambda t: (np.array([3.0, 0, 0, 0]), 0.08))
+        truth = sim.emulator.truth()
+        assert truth.tip_position_m[0] == pytest.approx(-0.01386, abs=2e-4)
+        assert truth.plant_converged and sim.emulator.plant_events == ()
+
+
+def test_load_cell_offset_gain_and_spool_radius_and_slack_show_in_feedback():
+    rig = RigParameters(load_cell_offset_n=(0.3, -0.2, 0.0, 0.0), load_cell_gain=(1.05, 0.9, 1.0, 1.0),
+                        spool_radius_m=(0.0055, 0.005, 0.005, 0.005), tendon_slack_m=(0.0, 0.0, 0.002, 0.0),
+                        load_cell_noise_n=0.0)
+    with SimulatedRig(rig) as sim:
+        sim.driver.enable()
+        sim.run(1.0, lambda t: (np.array([10.0, 10.0, 10.0, 0.0]), 0.08))
+        fb, truth = sim.driver.feedback(), sim.emulator.truth()
+        np.testing.assert_allclose(truth.tensions_n[:3], 10.0, atol=1e-3)
+        assert fb.tensions_n[0] == pytest.approx(1.05 * 10.0 + 0.3, abs=0.006)
+        assert fb.tensions_n[1] == pytest.approx(0.9 * 10.0 - 0.2, abs=0.006)
+        # The firmware converts counts with the nominal radius: payout reads r_nom / r_true of the truth.
+        assert fb.tendon_payouts_m[0] == pytest.approx(truth.spool_payout_m[0] * 0.005 / 0.0055, abs=2e-6)
+        # The slack tendon wound in its 2 mm of slack before carrying load.
+        assert truth.spool_payout_m[2] == pytest.approx(truth.tendon_excursions_m[2] - 0.002, abs=2e-6)
+        assert fb.tendon_excursions_m[2] == pytest.approx(truth.tendon_excursions_m[2] - 0.002, abs=3e-6)
+        # The untensioned tendon 3 still has its (zero) slack, tendon 1 none: payouts follow the geometry.
+        assert fb.tendon_excursions_m[1] == pytest.approx(truth.tendon_excursions_m[1], abs=3e-6)
+
+
+def test_reference_mass_for_load_cell_calibration_through_an_operator():
+    rig = RigParameters(load_cell_offset_n=(0.0, 0.0, 0.4, 0.0), load_cell_gain=(1.0, 1.0, 1.1, 1.0),
+                        load_cell_noise_n=0.0)
+    with SimulatedRig(rig) as sim:
+        operator = SimulatedOperator(sim.emulator)
+        request = ReferenceLoad(tendon=2, mass_kg=2.0)
+        assert "2.000 kg" in request.prompt() and request.force_n == pytest.approx(2.0 * STANDARD_GRAVITY_M_PER_S2)
+        sim.run(0.1)
+        assert sim.driver.feedback().tensions_n[2] == pytest.approx(0.4, abs=0.006)  # offset only
+        operator.reference_load(request)
+        sim.run(0.05)
+        assert sim.driver.feedback().tensions_n[2] == pytest.approx(1.1 * request.force_n + 0.4, abs=0.006)
+        operator.reference_load(ReferenceLoad(tendon=2, mass_kg=None))
+        sim.run(0.05)
+        assert sim.driver.feedback().tensions_n[2] == pytest.approx(0.4, abs=0.006)
+        assert len(operator.requests) == 2
+
+
+def test_zero_encoders_rereferences_payout_and_excursion():
+    with SimulatedRig(RigParameters(load_cell_noise_n=0.0)) as sim:
+        sim.driver.enable()
+        sim.run(0.8, lambda t: (np.zeros(4), 0.09))
+        assert sim.driver.feedback().tendon_payouts_m[0] == pytest.approx(0.01, abs=3e-6)
+        assert sim.driver.feedback().tendon_excursions_m[0] == pytest.approx(0.0, abs=3e-6)
+        sim.driver.zero_encoders()
+        sim.run(0.8, lambda t: (np.zeros(4), 0.08))
+        fb = sim.driver.feedback()
+        assert fb.tendon_payouts_m[0] == pytest.approx(-0.01, abs=3e-6)
+        assert fb.tendon_excursions_m[0] == pytest.approx(0.0, abs=3e-6)
+
+
+def test_deterministic_on_the_simulated_clock():
+    def run_once():
+        with SimulatedRig(RigParameters(seed=11)) as sim:
+            sim.emulator.set_drop_rate(0.05)
+            sim.driver.enable()
+            sim.run(0.3, lambda t: (np.array([2.0 + 1e-8 * t / 1e3, 0, 0, 1.0]), 0.08))
+            return sim.driver.feedback().tensions_n.copy(), sim.emulator.counters
+
+    (a, ca), (b, cb) = run_once(), run_once()
+    np.testing.assert_array_equal(a, b)
+    assert ca == cb
+
+
+def test_real_time_thread_mode_on_the_wall_clock():
+    clock = WallClock()
+    host_bus, rig_bus = open_bus("virtual", "crhil-rt-test"), open_bus("virtual", "crhil-rt-test")
+    try:
+        with Emulator(rig_bus, clock, RigParameters(plant_rate_hz=100.0)) as emulator:
+            driver = HostDriver(host_bus, RobotParameters(), clock, node_timeout_s=0.5)
+            driver.enable(timeout_s=2.0)
+            end = time.monotonic() + 0.4
+            while time.monotonic() < end:
+                driver.poll()
+                driver.send_setpoints(np.array([4.0, 0, 0, 0]), 0.08)
+                driver.heartbeat()
+                clock.sleep_until(clock.now_ns() + 5_000_000)
+            driver.poll()
+            driver.check_liveness()
+            assert emulator.truth().tensions_n[0] == pytest.approx(4.0, abs=0.05)
+            assert all(n.state is DriveState.ENABLED for n in driver.feedback().nodes)
+            driver.close()
+    finally:
+        host_bus.shutdown()
+        rig_bus.shutdown()
+
+
+def test_feedback_is_nan_until_heard_and_frozen():
+    with SimulatedRig() as sim:
+        fb = sim.driver.feedback()
+        assert np.isnan(fb.tensions_n).all() and math.isnan(fb.elongation_m) and not fb.all_heard
+        with pytest.raises(ValueError):
+            fb.tensions_n[0] = 1.0
+        sim.run(0.1, check=False)
+        assert sim.driver.feedback().all_heard
+
+
+def test_emulated_rig_snaps_through_when_the_host_pulls_past_the_fold(scenario1):
+    rig = RigParameters(world=scenario1.world, load_cell_noise_n=0.0)
+    with SimulatedRig(rig, lambda_guess=np.array(scenario1.start.lambda_guess)) as sim:
+        sim.driver.enable()
+        start_ns = sim.clock.now_ns()
+
+        def ramp(t_ns):  # 3 N -> 11 N at 20 N/s, the robot's rate limit
+            tension = min(3.0 + 20.0 * (t_ns - start_ns) * 1e-9, 11.0)
+            return np.array([tension, 0.0, 0.0, 0.0]), 0.08
+
+        sim.run(0.2, ramp)
+        assert sim.emulator.truth().tip_position_m[0] < 0
+        sim.run(0.4, ramp)
+        events = sim.emulator.plant_events
+        assert [e.kind for e in events] == ["snap"]
+        assert 9.5 < events[0].tau_to[0] < 10.5
+        assert sim.emulator.truth().tip_position_m[0] > 0.02
