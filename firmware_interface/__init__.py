@@ -7,43 +7,83 @@
 - ``SimulatedRig``: driver + emulator on a private virtual bus and one simulated clock.
 - ``open_bus`` / ``add_bus_arguments``: bus choice as configuration.
 - ``bus_budget``: worst-case bus load of the control cycle.
+
+Names are imported on first use, so ``crhil`` commands that only register
+``--interface`` options do not pay for python-can, cantools and the model.
 """
 
-from firmware_interface.budget import BusBudget, bus_budget, frame_bits_worst_case
-from firmware_interface.bus import (
-    DEFAULT_BITRATE,
-    DEFAULT_CHANNEL,
-    DEFAULT_INTERFACE,
-    add_bus_arguments,
-    bus_from_args,
-    open_bus,
-)
-from firmware_interface.driver import RX, TX, DriverCounters, Feedback, FrameHook, HostDriver, NodeStatus
-from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth
-from firmware_interface.operator import Operator, PromptOperator, ReferenceLoad, SimulatedOperator
-from firmware_interface.plant import Plant, PlantEvent, PlantState
-from firmware_interface.protocol import (
-    DEFAULT_CONTROL_RATE_HZ,
-    NODE_NAMES,
-    TENDON_COUNT,
-    Codec,
-    Command,
-    DriveState,
-    FaultCode,
-    HostState,
-    dbc_path,
-    load_database,
-)
-from firmware_interface.rig import RigParameters, load_rig, rig_from_dict
-from firmware_interface.simrig import SimulatedRig
+from __future__ import annotations
 
-__all__ = [
-    "DEFAULT_BITRATE", "DEFAULT_CHANNEL", "DEFAULT_CONTROL_RATE_HZ", "DEFAULT_INTERFACE", "NODE_NAMES",
-    "RX", "TENDON_COUNT", "TX",
-    "BusBudget", "Codec", "Command", "DriveState", "DriverCounters", "Emulator", "EmulatorCounters",
-    "FaultCode", "Feedback", "FrameHook", "GroundTruth", "HostDriver", "HostState", "NodeStatus", "Operator",
-    "Plant", "PlantEvent", "PlantState", "PromptOperator", "ReferenceLoad", "RigParameters",
-    "SimulatedOperator", "SimulatedRig",
-    "add_bus_arguments", "bus_budget", "bus_from_args", "dbc_path", "frame_bits_worst_case",
-    "load_database", "load_rig", "open_bus", "rig_from_dict",
-]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
+    from firmware_interface.budget import BusBudget, bus_budget, frame_bits_worst_case  # noqa: F401
+    from firmware_interface.bus import (  # noqa: F401
+        DEFAULT_BITRATE,
+        DEFAULT_CHANNEL,
+        DEFAULT_INTERFACE,
+        add_bus_arguments,
+        bus_from_args,
+        open_bus,
+    )
+    from firmware_interface.driver import (  # noqa: F401
+        RX,
+        TX,
+        DriverCounters,
+        Feedback,
+        FrameHook,
+        HostDriver,
+        NodeStatus,
+    )
+    from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth  # noqa: F401
+    from firmware_interface.operator import (  # noqa: F401
+        Operator,
+        PromptOperator,
+        ReferenceLoad,
+        SimulatedOperator,
+    )
+    from firmware_interface.plant import Plant, PlantEvent, PlantState  # noqa: F401
+    from firmware_interface.protocol import (  # noqa: F401
+        DEFAULT_CONTROL_RATE_HZ,
+        NODE_NAMES,
+        TENDON_COUNT,
+        Codec,
+        Command,
+        DriveState,
+        FaultCode,
+        HostState,
+        dbc_path,
+        load_database,
+    )
+    from firmware_interface.rig import RigParameters, load_rig, rig_from_dict  # noqa: F401
+    from firmware_interface.simrig import SimulatedRig  # noqa: F401
+
+_EXPORTS = {
+    "budget": ("BusBudget", "bus_budget", "frame_bits_worst_case"),
+    "bus": ("DEFAULT_BITRATE", "DEFAULT_CHANNEL", "DEFAULT_INTERFACE", "add_bus_arguments", "bus_from_args",
+            "open_bus"),
+    "driver": ("RX", "TX", "DriverCounters", "Feedback", "FrameHook", "HostDriver", "NodeStatus"),
+    "emulator": ("Emulator", "EmulatorCounters", "GroundTruth"),
+    "operator": ("Operator", "PromptOperator", "ReferenceLoad", "SimulatedOperator"),
+    "plant": ("Plant", "PlantEvent", "PlantState"),
+    "protocol": ("DEFAULT_CONTROL_RATE_HZ", "NODE_NAMES", "TENDON_COUNT", "Codec", "Command", "DriveState",
+                 "FaultCode", "HostState", "dbc_path", "load_database"),
+    "rig": ("RigParameters", "load_rig", "rig_from_dict"),
+    "simrig": ("SimulatedRig",),
+}
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'firmware_interface' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"firmware_interface.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

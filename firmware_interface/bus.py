@@ -9,11 +9,12 @@ or the caller said.
 from __future__ import annotations
 
 import argparse
-from typing import Any
-
-import can
+from typing import TYPE_CHECKING, Any
 
 from crhil.errors import ConfigError, DriverError
+
+if TYPE_CHECKING:
+    import can
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "crhil"
@@ -34,6 +35,8 @@ def open_bus(interface: str = DEFAULT_INTERFACE, channel: str = DEFAULT_CHANNEL,
     DriverError
         The interface exists but the bus cannot be opened (no such device, ...).
     """
+    import can  # here, so registering the bus options costs no python-can import
+
     if interface not in can.VALID_INTERFACES:
         known = ", ".join(sorted(can.VALID_INTERFACES))
         raise ConfigError(f"--interface {interface!r} is not a python-can interface (known: {known})")

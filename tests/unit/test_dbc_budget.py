@@ -47,3 +47,13 @@ def test_crhil_bench_bus_text_and_bad_rate(run_crhil):
     assert out.returncode == 0 and "worst-case bus load" in out.stdout
     bad = run_crhil("bench", "bus", "--rate", "-5", timeout=60)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--rate" in bad.stderr
+
+
+def test_registering_bus_options_does_not_import_python_can():
+    import subprocess
+    import sys
+
+    code = ("import sys; from crhil.cli import build_parser; build_parser()\n"
+            "print(','.join(m for m in ('can', 'cantools') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert out.stdout.strip() == ""
