@@ -1,0 +1,27 @@
+"""State estimation: an EKF of (lambda, tau) on the manifold F(lambda, tau) = 0.
+
+Pure math: no CAN, files, clocks or threads. filterpy works inside
+``ManifoldEstimator``; callers see only crhil's values.
+"""
+
+from crhil.estimation.config import EstimatorConfig
+from crhil.estimation.ekf import ManifoldEstimator
+from crhil.estimation.result import STATUSES, EstimatorUpdate, GroupResult
+from crhil.estimation.sensors import CHANNELS, GROUPS, EstimationError, SensorReading, tension_model
+from crhil.estimation.simulation import SimulatedStep, line_path, simulate_motion
+
+__all__ = [
+    "CHANNELS",
+    "GROUPS",
+    "STATUSES",
+    "EstimationError",
+    "EstimatorConfig",
+    "EstimatorUpdate",
+    "GroupResult",
+    "ManifoldEstimator",
+    "SensorReading",
+    "SimulatedStep",
+    "line_path",
+    "simulate_motion",
+    "tension_model",
+]

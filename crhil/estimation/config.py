@@ -1,0 +1,104 @@
+"""Noise parameters, gates and thresholds of the manifold EKF, as one frozen value.
+
+Every standard deviation is one sigma of a zero-mean Gaussian in SI units.
+Process noise is *per update*: the estimator has no clock, so if it runs at a
+different rate than the one these defaults assume (100 Hz), scale the
+``drive_*`` and ``model_*`` terms by sqrt(rate ratio).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from crhil.errors import ConfigError
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EstimatorConfig:
+    """Noise model and gating of :class:`~crhil.estimation.ManifoldEstimator`.
+
+    Attributes
+    ----------
+    tension_std_n
+        Load-cell noise, each of the four tendons [N]. 0.05 N is a typical
+        strain-gauge cell of a 100 N range after the amplifier's filter.
+    excursion_std_m
+        Tendon excursion from the motor encoder [m]: 1 um, the order of one
+        encoder count at the capstan (the quantisation alone is
+        resolution / sqrt(12); the rest covers backlash).
+    length_std_m
+        Elongation (l) encoder [m], 1 um likewise.
+    residual_moment_std_nm, residual_force_std_n
+        The constraint F(lambda, tau) = 0 as a pseudo-measurement: how far
+        from the model's manifold the estimate may sit [N m, N]. This is the
+        model-error budget; the defaults are about ten times below what one
+        tension sigma changes in F, so on a good model the estimate stays on
+        the manifold, and a wrong model shows up as constraint NIS.
+    drive_tension_std_n, drive_length_std_m
+        Per-update disagreement between the commanded and the actual change
+        of tau1, tau2 [N] and l [m] (drive tracking error), the part that
+        does not scale with the motion.
+    drive_rate_fraction
+        Further per-update tau noise, as a fraction of the commanded change.
+    model_moment_std_nm, model_force_std_n
+        Per-update random walk of lambda off the tangent (unmodelled drift
+        such as creep or a slowly moving contact) [N m, N].
+    prior_moment_std_nm, prior_force_std_n
+        Spread of lambda when the estimator is started without a covariance
+        [N m, N]. The first updates pull lambda onto the manifold; a prior on
+        the wrong branch is not pulled across (see ``relocalize_after``).
+    prior_tension_std_n, prior_length_std_m
+        Spread of tau at start [N, m].
+    gate_probability
+        A measurement group is rejected when its NIS exceeds the chi-square
+        quantile of this probability for the group's dimension.
+    relocalize_after
+        Consecutive rejections of the excursion group (the one that tells
+        branches apart) after which the estimator decides its lambda is on
+        the wrong branch and relocalises (a few statics solves, once).
+    stuck_motion_sigmas
+        A channel is tested for being stuck once the model predicts it has
+        moved by this many of its sigmas since the last test.
+    stuck_ratio
+        ... and it is flagged stuck when it moved by less than this fraction
+        of the predicted change. Flagged channels are never used again by
+        this estimator (see ``ManifoldEstimator.clear_flags``).
+    """
+
+    tension_std_n: float = 0.05
+    excursion_std_m: float = 1.0e-6
+    length_std_m: float = 1.0e-6
+    residual_moment_std_nm: float = 5.0e-5
+    residual_force_std_n: float = 5.0e-3
+    drive_tension_std_n: float = 0.01
+    drive_length_std_m: float = 1.0e-6
+    drive_rate_fraction: float = 0.05
+    model_moment_std_nm: float = 1.0e-4
+    model_force_std_n: float = 1.0e-2
+    prior_moment_std_nm: float = 0.5
+    prior_force_std_n: float = 10.0
+    prior_tension_std_n: float = 0.1
+    prior_length_std_m: float = 1.0e-4
+    gate_probability: float = 0.9999
+    relocalize_after: int = 3
+    stuck_motion_sigmas: float = 20.0
+    stuck_ratio: float = 0.1
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "relocalize_after":
+                if not (isinstance(value, int) and value >= 1):
+                    raise ConfigError(f"estimator.{f.name} must be a positive integer, got {value!r}")
+                continue
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"estimator.{f.name} must be a positive number, got {value!r}")
+        if not self.gate_probability < 1.0:
+            raise ConfigError(f"estimator.gate_probability must be below 1, got {self.gate_probability!r}")
+        if not self.stuck_ratio < 1.0:
+            raise ConfigError(f"estimator.stuck_ratio must be below 1, got {self.stuck_ratio!r}")
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The parameters as a plain dict (for run logs)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
