@@ -61,9 +61,13 @@ class EstimatorConfig:
         A channel is tested for being stuck once the model predicts it has
         moved by this many of its sigmas since the last test.
     stuck_ratio
-        ... and it is flagged stuck when it moved by less than this fraction
-        of the predicted change. Flagged channels are never used again by
-        this estimator (see ``ManifoldEstimator.clear_flags``).
+        ... and it fails the test when it moved by less than this fraction
+        of the predicted change.
+    stuck_tests
+        Consecutive failed tests that flag a channel stuck (one failure can
+        be a spike that happened to cancel a cycle's motion). Flagged
+        channels are never used again by this estimator (see
+        ``ManifoldEstimator.clear_flags``).
     """
 
     tension_std_n: float = 0.05
@@ -84,11 +88,12 @@ class EstimatorConfig:
     relocalize_after: int = 3
     stuck_motion_sigmas: float = 20.0
     stuck_ratio: float = 0.1
+    stuck_tests: int = 3
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "relocalize_after":
+            if f.name in ("relocalize_after", "stuck_tests"):
                 if not (isinstance(value, int) and value >= 1):
                     raise ConfigError(f"estimator.{f.name} must be a positive integer, got {value!r}")
                 continue

@@ -88,6 +88,8 @@ from crhil.estimation.sensors import (
 from crhil.model import StaticsModel
 
 _TAU = slice(6, 9)
+_EYE3 = np.eye(3)
+_GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
 
 
 class _ManifoldFilter(ExtendedKalmanFilter):  # type: ignore[misc]
@@ -110,7 +112,7 @@ def _vector(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.shape != shape:
         raise EstimationError(f"{name} must have shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array.sum()):
         raise EstimationError(f"{name} must be finite, got {array.tolist()}")
     return array
 
@@ -167,6 +169,13 @@ class ManifoldEstimator:
         )
         # Whitening of H: H_s = H * d[None, :] / sigma[:, None].
         self._h_scale = self._scale[None, :] / self._sigma[:, None]
+        self._outer_scale = np.outer(self._scale, self._scale)
+        self._tangent_scale = self._scale[6:][None, :] / self._scale[:, None]
+        self._drive_std = np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
+        # Entries of the 15 x 15 innovation covariance inside one group's block.
+        self._block_mask = np.zeros((N_ROWS, N_ROWS), dtype=bool)
+        for sl in GROUP_ROWS.values():
+            self._block_mask[sl, sl] = True
         self._prior_std = np.array(
             [cfg.prior_moment_std_nm] * 3 + [cfg.prior_force_std_n] * 3
             + [cfg.prior_tension_std_n] * 2 + [cfg.prior_length_std_m]
@@ -175,6 +184,7 @@ class ManifoldEstimator:
             (np.array([cfg.model_moment_std_nm] * 3 + [cfg.model_force_std_n] * 3) / self._scale[:6]) ** 2,
             np.zeros(3),
         ])
+        self._model_q_s = np.diag(self._model_var_s)
         self._gates = {k: float(chi2.ppf(cfg.gate_probability, k)) for k in range(1, 7)}
         self._filter = _ManifoldFilter()
         self._h = np.zeros((N_ROWS, 9))
@@ -205,6 +215,7 @@ class ManifoldEstimator:
         self._excursion_rejections = 0
         self._ref_z = np.full(N_SENSOR_ROWS, np.nan)
         self._ref_h = np.full(N_SENSOR_ROWS, np.nan)
+        self._still_tests = np.zeros(N_SENSOR_ROWS, dtype=int)
         if not hasattr(self, "_flagged"):
             self._flagged = np.zeros(N_SENSOR_ROWS, dtype=bool)
         self._last: EstimatorUpdate | None = None
@@ -213,10 +224,12 @@ class ManifoldEstimator:
         """Trust every channel again (after the operator fixed a sensor)."""
         self._flagged[:] = False
         self._ref_z[:] = np.nan
+        self._still_tests[:] = 0
 
     @property
     def flagged(self) -> tuple[str, ...]:
-        return tuple(CHANNELS[i] for i in np.flatnonzero(self._flagged))
+        """Channels flagged stuck, in ``CHANNELS`` order."""
+        return tuple(CHANNELS[i] for i in np.flatnonzero(self._flagged)) if self._flagged.any() else ()
 
     @property
     def x(self) -> np.ndarray:
@@ -226,7 +239,7 @@ class ManifoldEstimator:
     @property
     def covariance(self) -> np.ndarray:
         """(9, 9) current covariance, raw units squared."""
-        return self._filter.P * np.outer(self._scale, self._scale)
+        return self._filter.P * self._outer_scale
 
     @property
     def last(self) -> EstimatorUpdate | None:
@@ -234,10 +247,14 @@ class ManifoldEstimator:
 
     def _scaled_tangent(self, f_jacobians: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         f_lam, f_tau = f_jacobians
+        return self._tangent_from(np.linalg.solve(f_lam, f_tau))
+
+    def _tangent_from(self, f_lam_inv_f_tau: np.ndarray) -> np.ndarray:
+        """Phi = [-F_lambda^-1 F_tau; I] in scaled units, from F_lambda^-1 F_tau (6, 3)."""
         phi = np.empty((9, 3))
-        phi[:6] = -np.linalg.solve(f_lam, f_tau)
-        phi[6:] = np.eye(3)
-        return phi * (self._scale[6:][None, :] / self._scale[:, None])
+        phi[:6] = -f_lam_inv_f_tau
+        phi[6:] = _EYE3
+        return phi * self._tangent_scale
 
     # -- one cycle -----------------------------------------------------------
 
@@ -265,10 +282,9 @@ class ManifoldEstimator:
         self._cycle += 1
 
         # Predict along the tangent.
-        tau_std = np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
-        tau_var_s = ((tau_std + cfg.drive_rate_fraction * np.abs(dtau)) / scale[_TAU]) ** 2
+        tau_var_s = ((self._drive_std + cfg.drive_rate_fraction * np.abs(dtau)) / scale[_TAU]) ** 2
         phi_s = f.tangent
-        f.Q = (phi_s * tau_var_s) @ phi_s.T + np.diag(self._model_var_s)
+        f.Q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
         tau_before = f.x[6:8, 0] * scale[6:8]
         f.predict(u=(dtau / scale[_TAU]).reshape(3, 1))
         x_pred = f.x[:, 0] * scale
@@ -284,11 +300,14 @@ class ManifoldEstimator:
         big_h[0:4, 6:8] = tension_jac
         big_h[4:8] = meas.excursion_jacobian
         big_h[9:15] = meas.jacobian
-        if not (np.all(np.isfinite(h)) and np.all(np.isfinite(big_h))):
+        # A sum is NaN or inf if any term is: one reduction instead of a mask.
+        if not np.isfinite(h.sum() + big_h.sum()):
             return self._finish(x_pred, meas.residual, self._unavailable_groups(), ())
 
-        tangent_s = self._scaled_tangent((meas.jacobian[:, :6], meas.jacobian[:, 6:]))
+        jac = meas.jacobian
+        f_lam = jac[:, :6]
         if crossed:
+            tangent_s = self._scaled_tangent((f_lam, jac[:, 6:]))
             self._cross_kink(crossed, tangent_s, tau)
             x_pred = f.x[:, 0] * scale
             h[4:8] = meas.tendon_excursions_m + meas.excursion_jacobian @ (x_pred - np.concatenate([lam, tau]))
@@ -297,6 +316,7 @@ class ManifoldEstimator:
             meas_residual = h[9:15].copy()
         else:
             meas_residual = meas.residual
+            tangent_s = None
 
         # Corrector: the tangent step is first order, and its residual (the
         # manifold's curvature, or a tension crossing zero, where Phi jumps)
@@ -306,10 +326,18 @@ class ManifoldEstimator:
         # estimate that sits off the model's manifold on purpose stays there.
         drift = meas_residual - self._expected_residual
         try:
-            dlam = -np.linalg.solve(meas.jacobian[:, :6], drift)
+            if tangent_s is None:
+                # One factorisation of F_lambda for next cycle's Phi and this corrector.
+                sol = np.linalg.solve(f_lam, np.column_stack([jac[:, 6:], drift]))
+                tangent_s = self._tangent_from(sol[:, :3])
+                dlam = -sol[:, 3]
+            else:
+                dlam = -np.linalg.solve(f_lam, drift)
         except np.linalg.LinAlgError:
+            # F_lambda singular: a fold. Keep last cycle's Phi and skip the corrector.
+            tangent_s = f.tangent if tangent_s is None else tangent_s
             dlam = np.zeros(6)
-        if np.all(np.isfinite(dlam)):
+        if np.isfinite(dlam.sum()):
             f.x[:6, 0] += dlam / scale[:6]
             x_pred = f.x[:, 0] * scale
             h[4:8] += meas.excursion_jacobian[:, :6] @ dlam
@@ -321,7 +349,8 @@ class ManifoldEstimator:
         h_s = big_h * self._h_scale
 
         newly = self._check_stuck(z_sensor, h[:N_SENSOR_ROWS])
-        usable = np.concatenate([np.isfinite(z_sensor) & ~self._flagged, np.ones(6, dtype=bool)])
+        usable = np.ones(N_ROWS, dtype=bool)
+        usable[:N_SENSOR_ROWS] = np.isfinite(z_sensor) & ~self._flagged
 
         y_c, s_c = self._innovations(h_s, y_s)
         results, rows = self._gate(y, y_c, s_c, usable)
@@ -386,14 +415,30 @@ class ManifoldEstimator:
         """Test each sensor group; the constraint is always fused."""
         results: dict[str, GroupResult] = {}
         rows = np.zeros(N_ROWS, dtype=bool)
+        all_usable = bool(usable.all())
+        # Every group's NIS from one solve: the group blocks of S, block-diagonal,
+        # unusable rows replaced by identity rows with zero innovation.
+        blocks = np.where(self._block_mask, s_full, 0.0)
+        y_b = y_s.copy()
+        if not all_usable:
+            bad = ~usable
+            blocks[bad, :] = 0.0
+            blocks[:, bad] = 0.0
+            blocks[bad, bad] = 1.0
+            y_b[bad] = 0.0
+        terms = y_b * np.linalg.solve(blocks, y_b)
         for name in GROUPS:
             sl = GROUP_ROWS[name]
-            idx = np.arange(sl.start, sl.stop)[usable[sl]]
-            excluded = tuple(CHANNELS[i] for i in range(sl.start, sl.stop) if i < N_SENSOR_ROWS and not usable[i])
+            if all_usable:
+                idx = _GROUP_INDEX[name]
+                excluded: tuple[str, ...] = ()
+            else:
+                idx = _GROUP_INDEX[name][usable[sl]]
+                excluded = tuple(CHANNELS[i] for i in range(sl.start, sl.stop) if i < N_SENSOR_ROWS and not usable[i])
             if len(idx) == 0:
                 results[name] = GroupResult(name, UNAVAILABLE, np.nan, 0, np.nan, y[sl].copy(), excluded)
                 continue
-            nis = _nis(y_s, s_full, idx)
+            nis = float(terms[sl].sum())
             if name == "constraint":
                 rows[idx] = True
                 results[name] = GroupResult(name, ACCEPTED, nis, len(idx), np.inf, y[sl].copy(), excluded)
@@ -479,6 +524,7 @@ class ManifoldEstimator:
         self._expected_residual = meas.residual  # type: ignore[attr-defined]
         # The jump is no evidence that a sensor stood still.
         self._ref_z[:] = np.nan
+        self._still_tests[:] = 0
         return True
 
     def _check_stuck(self, z: np.ndarray, h: np.ndarray) -> tuple[str, ...]:
@@ -489,9 +535,15 @@ class ManifoldEstimator:
         self._ref_h[fresh] = h[fresh]
         moved_h = np.abs(h - self._ref_h)
         due = np.isfinite(z) & ~self._flagged & (moved_h > cfg.stuck_motion_sigmas * self._sigma[:N_SENSOR_ROWS])
-        stuck = due & (np.abs(z - self._ref_z) < cfg.stuck_ratio * moved_h)
+        still = due & (np.abs(z - self._ref_z) < cfg.stuck_ratio * moved_h)
+        # One still sample can be a spike that cancelled a cycle's motion; a
+        # stuck channel stays still test after test (its reference stays put).
+        self._still_tests[still] += 1
+        stuck = still & (self._still_tests >= cfg.stuck_tests)
+        self._due = due & ~still
+        if not stuck.any():
+            return ()
         self._flagged |= stuck
-        self._due = due & ~stuck
         return tuple(CHANNELS[i] for i in np.flatnonzero(stuck))
 
     def _accept_references(self, z: np.ndarray, h: np.ndarray, results: dict[str, GroupResult]) -> None:
@@ -503,6 +555,7 @@ class ManifoldEstimator:
                 due[GROUP_ROWS[name]] = False
         self._ref_z[due] = z[due]
         self._ref_h[due] = h[due]
+        self._still_tests[due] = 0
 
     def _unavailable_groups(self) -> tuple[GroupResult, ...]:
         return tuple(
