@@ -84,7 +84,8 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0) -> EstimatorBenchR
         "estimator_update_us_median": update_us,
         "estimator_update_us_p99": float(np.percentile(times, 99) * 1e6),
         "measure_us_median": measure_us,
-        "overhead_us_median": float(np.median(times - measure_times) * 1e6),
+        # Difference of medians: pairing single samples would mix the noise of both.
+        "overhead_us_median": update_us - measure_us,
         "nis_mean": nis_mean,
         "nis_dof": nis_dof,
         "max_moment_error_nm": float(np.abs(errors[:, 0:3]).max()),

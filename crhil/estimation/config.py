@@ -42,8 +42,12 @@ class EstimatorConfig:
     drive_rate_fraction
         Further per-update tau noise, as a fraction of the commanded change.
     model_moment_std_nm, model_force_std_n
-        Per-update random walk of lambda off the tangent (unmodelled drift
-        such as creep or a slowly moving contact) [N m, N].
+        Per-update random walk of lambda off the tangent [N m, N]: unmodelled
+        drift (creep, a slowly moving contact) and what is left of the
+        tangent predictor's second-order error after the corrector. Ten
+        times smaller values make the covariance overconfident where the
+        manifold bends (NEES up to 50 on scenario 2); the sensor gates do
+        not widen with it (they are tested given the constraint).
     prior_moment_std_nm, prior_force_std_n
         Spread of lambda when the estimator is started without a covariance
         [N m, N]. The first updates pull lambda onto the manifold; a prior on

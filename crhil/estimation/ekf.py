@@ -52,9 +52,18 @@ Gating
     estimator re-solves the statics at its tau from a few seeds and moves to
     the equilibrium the excursions fit best (relocalisation).
 
-Cost
-    One ``StaticsModel.measure`` per update, at the predicted state; the
-    rest is 15 x 9 linear algebra. See ``crhil.bench.estimation``.
+Cost and rate
+    One ``StaticsModel.measure`` per update, at the predicted state, gives
+    the excursions, F, [F_lambda F_tau] (the constraint row, the corrector
+    and next cycle's Phi) in one call; the rest is 15 x 9 linear algebra.
+    A tension crossing zero costs nothing extra; a relocalisation costs a
+    few solves, once. Measured on this (shared, 2-core) machine by
+    ``crhil.bench.estimation.run_estimator_bench``: ~1.1 ms median per
+    update, of which ~0.4-0.5 ms is ``measure`` and ~0.25-0.35 ms the filter
+    itself. Run it at 100 Hz (every 10th cycle of a 1 kHz loop, with the
+    commanded tau change summed over the skipped cycles) and off the
+    setpoint path of its cycle; every cycle only once one update fits the
+    loop's budget.
 """
 
 from __future__ import annotations
@@ -85,7 +94,7 @@ from crhil.estimation.sensors import (
     SensorReading,
     tension_model,
 )
-from crhil.model import StaticsModel
+from crhil.model import Measurement, StaticsModel
 
 _TAU = slice(6, 9)
 _EYE3 = np.eye(3)
@@ -105,7 +114,7 @@ class _ManifoldFilter(ExtendedKalmanFilter):  # type: ignore[misc]
         self.tangent = np.zeros((9, 3))
 
     def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[assignment]
-        self.x = self.x + self.tangent @ u
+        self.x = self.x + self.tangent @ u  # type: ignore[has-type]
 
 
 def _vector(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -450,7 +459,7 @@ class ManifoldEstimator:
                 if len(idx) > 1:
                     # One bad channel (a spike) should not cost the group: drop the
                     # channel whose removal lowers the NIS most, if that passes.
-                    best = min(((_nis(y_s, s_full, np.delete(idx, k)), k) for k in range(len(idx))))
+                    best = min((_nis(y_s, s_full, np.delete(idx, k)), k) for k in range(len(idx)))
                     if best[0] <= self._gates[len(idx) - 1]:
                         status, used = PARTIAL, np.delete(idx, best[1])
                         excluded = (*excluded, CHANNELS[idx[best[1]]])
@@ -495,7 +504,7 @@ class ManifoldEstimator:
         x = self.x
         tau = np.clip(x[6:], robot.tau_lower, robot.tau_upper)
         sigma = self.config.excursion_std_m
-        best: tuple[float, np.ndarray, object] | None = None
+        best: tuple[float, np.ndarray, Measurement] | None = None
         current_misfit = np.inf
         seen: list[np.ndarray] = []
         for k, seed in enumerate([x[:6], None, *self._branch_hints]):
@@ -515,13 +524,13 @@ class ManifoldEstimator:
         f = self._filter
         scale = self._scale
         p_tau = f.P[6:, 6:].copy()
-        tangent_s = self._scaled_tangent((meas.jacobian[:, :6], meas.jacobian[:, 6:]))  # type: ignore[attr-defined]
+        tangent_s = self._scaled_tangent((meas.jacobian[:, :6], meas.jacobian[:, 6:]))
         # On the new branch lambda is what tau makes it: its covariance is tau's
         # mapped through the tangent, plus the drift allowance.
         f.x = (np.concatenate([lam, tau]) / scale).reshape(9, 1)
         f.P = tangent_s @ p_tau @ tangent_s.T + np.diag(self._model_var_s)
         f.tangent = tangent_s
-        self._expected_residual = meas.residual  # type: ignore[attr-defined]
+        self._expected_residual = meas.residual
         # The jump is no evidence that a sensor stood still.
         self._ref_z[:] = np.nan
         self._still_tests[:] = 0

@@ -16,7 +16,6 @@ rows). Channel i of a group is the tendon at 90 i degrees.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,7 +115,3 @@ def tension_model(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         jac[axis, axis] = pos
         jac[axis + 2, axis] = -(1.0 - pos)
     return tensions, jac
-
-
-def is_finite_number(value: float) -> bool:
-    return isinstance(value, int | float) and math.isfinite(value)
