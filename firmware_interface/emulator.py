@@ -206,7 +206,10 @@ class Emulator:
                            length_m=self.rig.initial_length_m, lambda_guess=lambda_guess,
                            n_steps=self.rig.n_steps)
         for i in range(TENDON_COUNT):
-            self._tendons[i].zero_counts = self._spool_counts(i)
+            # Homed spools: the counters read zero at the straight, slack
+            # pose at the initial length, as after a homing on a real rig,
+            # so host excursions are absolute even if the rod starts bent.
+            self._tendons[i].zero_counts = self._homed_zero_counts(i)
         self._handle: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -549,6 +552,10 @@ class Emulator:
         tension = self._tendons[i].tension_n
         slack = self.rig.tendon_slack_m[i] * max(0.0, 1.0 - tension / self.rig.slack_taut_tension_n)
         return float(self._stage.position_m + s.tendon_excursions_m[i] + slack)
+
+    def _homed_zero_counts(self, i: int) -> int:
+        path = self._stage.position_m + self.rig.tendon_slack_m[i]
+        return math.floor(path / (2.0 * math.pi * self.rig.spool_radius_m[i]) * self.rig.encoder_counts_per_rev)
 
     def _counts_length(self, counts: int, i: int) -> float:
         return counts * 2.0 * math.pi * self.rig.spool_radius_m[i] / self.rig.encoder_counts_per_rev
