@@ -31,6 +31,10 @@ class LimitError(CrhilError):
     exit_code = 2
 
 
+class TrajectoryError(CrhilError):
+    """A trajectory could not be computed within the robot's limits."""
+
+
 class DriverError(CrhilError):
     """A motor driver misbehaved."""
 

@@ -1,0 +1,305 @@
+"""A time-parameterized τ trajectory: ruckig segments chained end to end.
+
+Each segment is one ruckig calculation from a start state to one target
+state; the next segment starts exactly at the previous target, so position,
+velocity and acceleration are continuous across segments by construction.
+``Trajectory`` gives random access by time (``at_time``) and the setpoint
+stream at a control rate (``sample``, ``setpoints``).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import ruckig
+
+from crhil.errors import TrajectoryError
+from crhil.trajectory.setpoints import Setpoint, SetpointArrays, tendon_setpoints
+from crhil.trajectory.state import ROUNDING_MARGIN, MotionLimits, MotionState
+
+_OK_RESULTS = (ruckig.Result.Working, ruckig.Result.Finished)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Segment:
+    """One ruckig motion from ``start`` to ``target``.
+
+    Attributes
+    ----------
+    start_time_s, duration_s
+        Where the segment sits on the trajectory's time axis [s].
+    start, target
+        End states; ``target`` is reached exactly at the segment's end.
+    deviation
+        Largest distance of the checked samples from the straight line
+        ``start.position`` → ``target.position``, in units of the path
+        tolerance (≤ 1 means within tolerance in every DoF).
+    deviation_tau : (3,) [N, N, m]
+        Per-DoF largest component of that deviation.
+    motion
+        The ruckig trajectory (read it, do not recalculate into it).
+    """
+
+    start_time_s: float
+    duration_s: float
+    start: MotionState
+    target: MotionState
+    deviation: float
+    deviation_tau: np.ndarray
+    motion: ruckig.Trajectory
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Trajectory:
+    """A jerk-limited τ trajectory and its setpoint mapping.
+
+    Times outside [0, ``duration_s``] hold the start or final state.
+
+    Attributes
+    ----------
+    segments
+        The chained ruckig motions, in time order (empty for a pure hold).
+    start_state
+        State at t = 0.
+    limits
+        The velocity, acceleration and jerk limits every segment obeys.
+    lower, upper : (3,) [N, N, m]
+        Box every sampled τ lies in (verified from ruckig's exact position
+        extrema when the trajectory was made).
+    pretension_n
+        Added to both tendons of each pair in the tension setpoints [N].
+    path_tolerance : (3,) [N, N, m]
+        Unit of ``Segment.deviation``.
+    kind
+        ``"path"`` (from ``plan_trajectory``) or ``"ramp_down"``.
+    """
+
+    segments: tuple[Segment, ...]
+    start_state: MotionState
+    limits: MotionLimits
+    lower: np.ndarray
+    upper: np.ndarray
+    pretension_n: float
+    path_tolerance: np.ndarray
+    kind: str
+    _starts: tuple[float, ...] = ()
+    _lo: tuple[float, ...] = ()
+    _hi: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_starts", tuple(s.start_time_s for s in self.segments))
+        object.__setattr__(self, "_lo", tuple(float(x) for x in self.lower))
+        object.__setattr__(self, "_hi", tuple(float(x) for x in self.upper))
+
+    @property
+    def duration_s(self) -> float:
+        """Total duration [s]."""
+        if not self.segments:
+            return 0.0
+        last = self.segments[-1]
+        return last.start_time_s + last.duration_s
+
+    @property
+    def final_state(self) -> MotionState:
+        return self.segments[-1].target if self.segments else self.start_state
+
+    @property
+    def path(self) -> np.ndarray:
+        """The polyline the trajectory follows: start and every target, (M+1, 3) [N, N, m]."""
+        points = [self.start_state.position] + [s.target.position for s in self.segments]
+        return np.array(points)
+
+    @property
+    def segment_times_s(self) -> np.ndarray:
+        """Start time of each segment and the end time, (M+1,) [s]."""
+        return np.array([*self._starts, self.duration_s])
+
+    @property
+    def max_deviation(self) -> float:
+        """Largest segment deviation, in units of ``path_tolerance``."""
+        return max((s.deviation for s in self.segments), default=0.0)
+
+    @property
+    def max_deviation_tau(self) -> np.ndarray:
+        """Per-DoF largest deviation from the path, (3,) [N, N, m]."""
+        if not self.segments:
+            return np.zeros(3)
+        return np.max([s.deviation_tau for s in self.segments], axis=0)
+
+    @property
+    def stops(self) -> int:
+        """How many intermediate targets are passed at rest."""
+        return sum(1 for s in self.segments[:-1] if s.target.is_at_rest)
+
+    def _evaluate(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
+        """Position, velocity, acceleration at ``t_s`` as plain lists (the hot path)."""
+        if not math.isfinite(t_s):
+            raise TrajectoryError(f"trajectory time must be finite, got {t_s!r}")
+        if not self.segments or t_s <= 0.0:
+            s = self.start_state
+            return s.position.tolist(), s.velocity.tolist(), s.acceleration.tolist()
+        k = bisect.bisect_right(self._starts, t_s) - 1
+        seg = self.segments[k]
+        local = min(t_s - seg.start_time_s, seg.duration_s)
+        p, v, a = seg.motion.at_time(local)
+        # ruckig's positions lie within its exact extrema, which were checked
+        # against [lower, upper] when the trajectory was made; only rounding
+        # (≤ ROUNDING_MARGIN of the range) can remain, and that is removed here.
+        lo, hi = self._lo, self._hi
+        p = [min(max(p[0], lo[0]), hi[0]), min(max(p[1], lo[1]), hi[1]), min(max(p[2], lo[2]), hi[2])]
+        return p, v, a
+
+    def at_time(self, t_s: float) -> Setpoint:
+        """The setpoint at ``t_s`` [s] since the trajectory's start (held outside [0, duration])."""
+        p, v, a = self._evaluate(t_s)
+        t1, t2 = p[0], p[1]
+        pre = self.pretension_n
+        # One read-only buffer with views into it: a quarter of the cost of four arrays.
+        buf = np.array(
+            [*p, *v, *a, max(t1, 0.0) + pre, max(t2, 0.0) + pre, max(-t1, 0.0) + pre, max(-t2, 0.0) + pre]
+        )
+        buf.flags.writeable = False
+        return Setpoint(t_s, buf[0:3], buf[3:6], buf[6:9], buf[9:13], p[2])
+
+    def state_at(self, t_s: float) -> MotionState:
+        """Position, velocity and acceleration at ``t_s`` [s] (to start a new trajectory from)."""
+        p, v, a = self._evaluate(t_s)
+        return MotionState(position=np.array(p), velocity=np.array(v), acceleration=np.array(a))
+
+    def sample_count(self, dt_s: float) -> int:
+        """Number of setpoints ``sample(dt_s)`` yields: t = 0, dt, ..., ≥ duration."""
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise TrajectoryError(f"control period dt_s must be a positive number, got {dt_s!r}")
+        # The small allowance keeps a duration that is a whole number of periods
+        # from gaining an extra sample through rounding.
+        return int(math.ceil(self.duration_s / dt_s - 1e-9)) + 1
+
+    def setpoints(self, dt_s: float) -> Iterator[Setpoint]:
+        """Setpoints at t = k dt_s, k = 0 .. until the final state is reached."""
+        n = self.sample_count(dt_s)
+        for k in range(n):
+            yield self.at_time(k * dt_s)
+
+    def sample(self, dt_s: float) -> SetpointArrays:
+        """All setpoints at the control period ``dt_s`` [s], as read-only arrays."""
+        n = self.sample_count(dt_s)
+        time_s = np.arange(n) * dt_s
+        tau = np.empty((n, 3))
+        vel = np.empty((n, 3))
+        acc = np.empty((n, 3))
+        for k in range(n):
+            tau[k], vel[k], acc[k] = self._evaluate(float(time_s[k]))
+        tensions = tendon_setpoints(tau, self.pretension_n)
+        arrays = (time_s, tau, vel, acc, tensions, tau[:, 2].copy())
+        for arr in arrays:
+            arr.setflags(write=False)
+        return SetpointArrays(*arrays)
+
+
+def ruckig_input(limits: MotionLimits, start: MotionState, target: MotionState) -> ruckig.InputParameter:
+    """A ruckig input from ``start`` to ``target`` under ``limits`` (position control)."""
+    return ruckig_input_raw(
+        limits,
+        (start.position, start.velocity, start.acceleration),
+        (target.position, target.velocity, target.acceleration),
+    )
+
+
+def ruckig_input_raw(
+    limits: MotionLimits,
+    start: tuple[np.ndarray, np.ndarray, np.ndarray],
+    target: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> ruckig.InputParameter:
+    """``ruckig_input`` from (position, velocity, acceleration) triples of (3,) arrays."""
+    inp = ruckig.InputParameter(3)
+    inp.current_position = start[0].tolist()
+    inp.current_velocity = start[1].tolist()
+    inp.current_acceleration = start[2].tolist()
+    inp.target_position = target[0].tolist()
+    inp.target_velocity = target[1].tolist()
+    inp.target_acceleration = target[2].tolist()
+    inp.max_velocity = limits.max_velocity.tolist()
+    inp.max_acceleration = limits.max_acceleration.tolist()
+    inp.max_jerk = limits.max_jerk.tolist()
+    return inp
+
+
+def brake(limits: MotionLimits, state: MotionState) -> ruckig.Trajectory:
+    """Each DoF's time-optimal stop from ``state`` (velocity control, unsynchronized).
+
+    Braking as hard as the limits allow is also the stop that travels least
+    far, so a state taken from any trajectory that stays in bounds stops in
+    bounds here too.
+    """
+    inp = ruckig_input(limits, state, MotionState.at_rest(state.position))
+    inp.control_interface = ruckig.ControlInterface.Velocity
+    inp.synchronization = ruckig.Synchronization.No
+    return calculate(ruckig.Ruckig(3), inp, "braking to rest")
+
+
+def calculate(otg: ruckig.Ruckig, inp: ruckig.InputParameter, what: str) -> ruckig.Trajectory:
+    """Run ruckig's offline calculation; any failure is a ``TrajectoryError`` naming ``what``."""
+    motion = ruckig.Trajectory(otg.degrees_of_freedom)
+    try:
+        result = otg.calculate(inp, motion)
+    except ruckig.RuckigError as exc:
+        reason = " ".join(str(exc).replace("[ruckig]", "").split())
+        raise TrajectoryError(f"ruckig rejected {what}: {reason}") from None
+    if result not in _OK_RESULTS:
+        raise TrajectoryError(f"ruckig failed on {what}: {result.name}")
+    return motion
+
+
+def extrema_violation(motion: ruckig.Trajectory, lower: np.ndarray, upper: np.ndarray) -> str | None:
+    """Why ruckig's exact position extrema leave [lower, upper], or None."""
+    margin = ROUNDING_MARGIN * (upper - lower)
+    for i, ext in enumerate(motion.position_extrema):
+        if ext.min < lower[i] - margin[i]:
+            return f"DoF {i} reaches {ext.min:g} below its bound {lower[i]:g}"
+        if ext.max > upper[i] + margin[i]:
+            return f"DoF {i} reaches {ext.max:g} above its bound {upper[i]:g}"
+    return None
+
+
+def line_deviation(
+    positions: np.ndarray, a: np.ndarray, b: np.ndarray, tolerance: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Distance of ``positions`` from the segment a→b, in units of ``tolerance``.
+
+    Parameters
+    ----------
+    positions : (N, 3) [N, N, m]
+    a, b : (3,) [N, N, m]
+        Segment ends.
+    tolerance : (3,) [N, N, m]
+        Per-DoF scale: distances are measured after dividing each DoF by it.
+
+    Returns
+    -------
+    deviation
+        Largest scaled Euclidean distance to the closest point of the segment.
+    deviation_tau : (3,) [N, N, m]
+        Largest absolute per-DoF component of the offset, unscaled.
+    """
+    p = (np.asarray(positions) - a) / tolerance
+    d = (b - a) / tolerance
+    dd = float(d @ d)
+    s = np.clip(p @ d / dd, 0.0, 1.0) if dd > 0.0 else np.zeros(len(p))
+    offset = p - s[:, None] * d
+    return float(np.max(np.linalg.norm(offset, axis=1), initial=0.0)), np.max(
+        np.abs(offset) * tolerance, axis=0, initial=0.0
+    )
+
+
+def check_positions(motion: ruckig.Trajectory, check_dt_s: float) -> np.ndarray:
+    """Positions at uniform times at most ``check_dt_s`` apart and at every DoF's extrema, (N, 3)."""
+    duration = motion.duration
+    n = max(8, int(math.ceil(duration / check_dt_s))) + 1
+    times = list(np.linspace(0.0, duration, n))
+    for ext in motion.position_extrema:
+        times.extend((ext.t_min, ext.t_max))
+    return np.array([motion.at_time(t)[0] for t in times])
