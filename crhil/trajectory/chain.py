@@ -48,6 +48,7 @@ from crhil.trajectory.trajectory import (
     brake,
     calculate,
     check_positions,
+    end_state,
     extrema_violation,
     line_deviation,
     ruckig_input_raw,
@@ -190,7 +191,7 @@ def plan_trajectory(
             raise TrajectoryError(
                 f"the start state cannot be brought to rest within the robot's bounds: {problem}"
             ) from None
-        rest = MotionState.at_rest(np.array(stop.at_time(stop.duration)[0]))
+        rest = end_state(stop, lim)
         dev, dev_tau = line_deviation(
             check_positions(stop, opts.check_dt_s), start.position, rest.position, tol
         )
@@ -301,7 +302,9 @@ def _chain(
 
     # Slow down the ends of every segment that fails, until none does.
     pending = set(range(n_seg))
-    for _ in range(opts.max_halvings + 3):
+    # Each round halves at least one speed, and a speed halved more than
+    # max_halvings times is zero, so this many rounds always suffice.
+    for _ in range((opts.max_halvings + 1) * len(q) + 2):
         slow_down: set[int] = set()
         for i in sorted(pending):
             solved[i], problem = check(i, motion_of(i))
@@ -349,17 +352,38 @@ def _chain(
                 break
         sigma[k] = chosen
 
+    # ruckig meets a target only to its own precision (up to about 1e-8 in
+    # DoF units, which is a lot for l in metres). Start each segment from
+    # where the previous one really ends, so that position, velocity and
+    # acceleration are continuous exactly, not just to that precision.
     segments = []
     t0 = 0.0
+    seg_start = start
     for i, entry in enumerate(solved):
         assert entry is not None  # every segment is solved in the first round
         motion, dev, dev_tau = entry
+        intended = raw_state(i)
+        actual = (seg_start.position, seg_start.velocity, seg_start.acceleration)
+        if not all(np.array_equal(x, y) for x, y in zip(intended, actual, strict=True)):
+            inp = ruckig_input_raw(lim, actual, raw_state(i + 1))
+            inp.synchronization = ruckig.Synchronization.Phase
+            redone = calculate(otg, inp, describe(i))
+            if abs(redone.duration - motion.duration) <= 1e-9 * max(motion.duration, 1.0):
+                # The same motion to ruckig's precision; its bounds are rechecked
+                # exactly, its deviation moves by no more than that precision.
+                problem = extrema_violation(redone, lower, upper)
+            else:
+                # A tiny change of start picked another profile: check it afresh.
+                (redone, dev, dev_tau), problem = check(i, redone)
+            if problem is not None:
+                raise TrajectoryError(f"{describe(i)} {problem} once chained exactly")
+            motion = redone
         dev_tau.setflags(write=False)
         segments.append(
             Segment(
                 start_time_s=t0,
                 duration_s=motion.duration,
-                start=state(i),
+                start=seg_start,
                 target=state(i + 1),
                 deviation=dev,
                 deviation_tau=dev_tau,
@@ -367,6 +391,8 @@ def _chain(
             )
         )
         t0 += motion.duration
+        _, want_v, want_a = raw_state(i + 1)
+        seg_start = end_state(motion, lim, want_v, want_a)
     return segments
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 import numpy as np
 import ruckig
 
-from crhil.errors import TrajectoryError
 from crhil.model import RobotParameters
 from crhil.trajectory.state import MotionLimits, MotionState, tau_bounds
 from crhil.trajectory.trajectory import (
@@ -28,6 +27,7 @@ from crhil.trajectory.trajectory import (
     brake,
     calculate,
     check_positions,
+    end_state,
     extrema_violation,
     line_deviation,
     ruckig_input,
@@ -48,8 +48,10 @@ def ramp_down(
     ----------
     state
         The current setpoint state. It may lie outside the robot's bounds (a
-        limit breach is one reason to ramp down); the ramp then goes no
-        further out than it already is.
+        limit breach is one reason to ramp down). The ramp stays within the
+        robot's bounds widened to include ``state`` and, if even braking
+        as hard as the limits allow overshoots them, that stop; the
+        returned ``lower`` and ``upper`` are that box.
     robot
         Bounds and (unless ``limits`` is given) the kinematic limits.
     limits
@@ -67,8 +69,7 @@ def ramp_down(
     Raises
     ------
     TrajectoryError
-        No motion from ``state`` within the limits stays in bounds (the
-        caller should hold the last setpoint).
+        Only if ruckig itself fails (it does not for finite states).
     """
     lim = limits or MotionLimits.from_robot(robot)
     lower, upper = tau_bounds(robot, pretension_n)
@@ -101,10 +102,13 @@ def ramp_down(
         # Heading for the safe state at once would overshoot a bound: brake
         # to rest first (the stop that goes least far), then go straight there.
         stop = brake(lim, state)
-        problem = extrema_violation(stop, lower, upper)
-        if problem is not None:
-            raise TrajectoryError(f"the ramp-down cannot stay within the robot's bounds: {problem}")
-        rest = MotionState.at_rest(np.array(stop.at_time(stop.duration)[0]))
+        if extrema_violation(stop, lower, upper) is not None:
+            # Even the hardest stop overshoots: no motion within the limits can
+            # do better, and holding still would be a step. Widen the box to
+            # where the stop goes (``lower``/``upper`` report it).
+            lower = np.minimum(lower, [e.min for e in stop.position_extrema])
+            upper = np.maximum(upper, [e.max for e in stop.position_extrema])
+        rest = end_state(stop, lim)
         inp = ruckig_input(lim, rest, target)
         inp.synchronization = ruckig.Synchronization.Phase
         motions = [(state, rest, stop), (rest, target, calculate(otg, inp, "the ramp-down"))]

@@ -89,8 +89,17 @@ class Trajectory:
     _starts: tuple[float, ...] = ()
     _lo: tuple[float, ...] = ()
     _hi: tuple[float, ...] = ()
+    _final: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.segments:
+            last = self.segments[-1].motion
+            final = last.at_time(last.duration)[0]
+            object.__setattr__(
+                self,
+                "_final",
+                tuple(min(max(x, lo), hi) for x, lo, hi in zip(final, self.lower, self.upper, strict=True)),
+            )
         object.__setattr__(self, "_starts", tuple(s.start_time_s for s in self.segments))
         object.__setattr__(self, "_lo", tuple(float(x) for x in self.lower))
         object.__setattr__(self, "_hi", tuple(float(x) for x in self.upper))
@@ -105,7 +114,10 @@ class Trajectory:
 
     @property
     def final_state(self) -> MotionState:
-        return self.segments[-1].target if self.segments else self.start_state
+        """The state held after the end: where ruckig ends, at rest."""
+        if not self.segments:
+            return self.start_state
+        return MotionState.at_rest(np.array(self._final))
 
     @property
     def path(self) -> np.ndarray:
@@ -142,6 +154,10 @@ class Trajectory:
         if not self.segments or t_s <= 0.0:
             s = self.start_state
             return s.position.tolist(), s.velocity.tolist(), s.acceleration.tolist()
+        if t_s >= self.duration_s:
+            # Where ruckig ends (so the position is continuous), at rest: the
+            # target velocity and acceleration are zero, ruckig's are ~1e-15.
+            return list(self._final), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         k = bisect.bisect_right(self._starts, t_s) - 1
         seg = self.segments[k]
         local = min(t_s - seg.start_time_s, seg.duration_s)
@@ -228,6 +244,34 @@ def ruckig_input_raw(
     return inp
 
 
+def end_state(
+    motion: ruckig.Trajectory,
+    limits: MotionLimits,
+    velocity: np.ndarray | None = None,
+    acceleration: np.ndarray | None = None,
+) -> MotionState:
+    """Where a ruckig trajectory really ends: its target only to ruckig's precision.
+
+    The position is ruckig's own (up to ~1e-8 from the target, in DoF units).
+    Velocity and acceleration within ``ROUNDING_MARGIN`` of their limits from
+    the intended ``velocity`` and ``acceleration`` (3,) (default: zero) are
+    taken as exactly those: ruckig leaves them
+    off by ~1e-15, and an exact zero is what makes the next segment from
+    rest a straight line (phase synchronization needs exact collinearity).
+    """
+    p, v, a = motion.at_time(motion.duration)
+    want_v = np.zeros(3) if velocity is None else velocity
+    want_a = np.zeros(3) if acceleration is None else acceleration
+    got_v, got_a = np.array(v), np.array(a)
+    close_v = np.abs(got_v - want_v) <= ROUNDING_MARGIN * limits.max_velocity
+    close_a = np.abs(got_a - want_a) <= ROUNDING_MARGIN * limits.max_acceleration
+    return MotionState(
+        position=np.array(p),
+        velocity=np.where(close_v, want_v, got_v),
+        acceleration=np.where(close_a, want_a, got_a),
+    )
+
+
 def brake(limits: MotionLimits, state: MotionState) -> ruckig.Trajectory:
     """Each DoF's time-optimal stop from ``state`` (velocity control, unsynchronized).
 
@@ -295,10 +339,18 @@ def line_deviation(
     )
 
 
+# Bounds the cost of checking a long, slow segment (whose deviation also
+# changes slowly).
+MAX_CHECK_SAMPLES = 1000
+
+
 def check_positions(motion: ruckig.Trajectory, check_dt_s: float) -> np.ndarray:
-    """Positions at uniform times at most ``check_dt_s`` apart and at every DoF's extrema, (N, 3)."""
+    """Positions at uniform times about ``check_dt_s`` apart and at every DoF's extrema, (N, 3).
+
+    At least 8 and at most ``MAX_CHECK_SAMPLES`` uniform samples.
+    """
     duration = motion.duration
-    n = max(8, int(math.ceil(duration / check_dt_s))) + 1
+    n = min(max(8, int(math.ceil(duration / check_dt_s))), MAX_CHECK_SAMPLES) + 1
     times = list(np.linspace(0.0, duration, n))
     for ext in motion.position_extrema:
         times.extend((ext.t_min, ext.t_max))
