@@ -141,6 +141,9 @@ class _Tendon:
     stuck: bool = False
     reading_n: float = 0.0
     reference_mass_kg: float | None = None
+    # Power-up brake: a drive that has never been enabled holds the tension
+    # the robot was left with; once enabled, disabling releases the tendon.
+    holding: bool = False
 
 
 @dataclass(slots=True)
@@ -202,13 +205,17 @@ class Emulator:
         self._nodes = [_Node(boot_ns=now, booted_ns=now + round(BOOT_TIME_S * 1e9)) for _ in NODE_NAMES]
         self._tendons = [_Tendon() for _ in range(TENDON_COUNT)]
         self._stage = _Stage(self.rig.initial_length_m, self.rig.initial_length_m, self.rig.initial_length_m)
-        self.plant = Plant(self.rig.robot, self.rig.world, tensions_n=np.zeros(4),
+        initial = np.asarray(self.rig.initial_tensions_n, dtype=float)
+        for i, tendon in enumerate(self._tendons):
+            tendon.setpoint_n = tendon.reference_n = tendon.tension_n = float(initial[i])
+            tendon.holding = bool(initial[i] > 0.0)
+        self.plant = Plant(self.rig.robot, self.rig.world, tensions_n=initial.copy(),
                            length_m=self.rig.initial_length_m, lambda_guess=lambda_guess,
                            n_steps=self.rig.n_steps)
         for i in range(TENDON_COUNT):
-            # Homed spools: the counters read zero at the straight, slack
-            # pose at the initial length, as after a homing on a real rig,
-            # so host excursions are absolute even if the rod starts bent.
+            # Absolute encoders read zero at the straight, slack pose at the
+            # initial length (their homing), so host excursions are absolute
+            # even when the rod starts bent; incremental ones zero at boot.
             self._tendons[i].zero_counts = self._homed_zero_counts(i)
         self._handle: int | None = None
         self._thread: threading.Thread | None = None
@@ -460,6 +467,7 @@ class Emulator:
                 if i < TENDON_COUNT:
                     t = self._tendons[i]
                     t.setpoint_n = t.reference_n = t.tension_n
+                    t.holding = False
                 else:
                     self._stage.setpoint_m = self._stage.reference_m = self._stage.position_m
                 node.last_host_ns = self._now_ns
@@ -496,7 +504,7 @@ class Emulator:
     def _supervise(self, i: int, node: _Node, t_ns: int) -> None:
         if node.state == DriveState.BOOT:
             if t_ns >= node.booted_ns:
-                if i < TENDON_COUNT:
+                if i < TENDON_COUNT and not self.rig.absolute_encoders:
                     # An incremental encoder powers up at zero wherever the spool is.
                     self._tendons[i].zero_counts = self._spool_counts(i)
                 node.last_host_ns = t_ns
@@ -515,7 +523,13 @@ class Emulator:
     def _tension_loop(self, i: int, dt_s: float) -> None:
         t = self._tendons[i]
         state = self._nodes[i].state
-        target = t.setpoint_n if state == DriveState.ENABLED else 0.0
+        if state == DriveState.ENABLED:
+            target = t.setpoint_n
+        elif t.holding and state in (DriveState.BOOT, DriveState.DISABLED):
+            target = t.reference_n
+        else:
+            t.holding = False
+            target = 0.0
         rate = self.rig.tension_rate_limit_n_per_s * (ESTOP_RATE_FACTOR if state == DriveState.ESTOP else 1.0)
         step = rate * dt_s
         t.reference_n += min(max(target - t.reference_n, -step), step)

@@ -55,6 +55,13 @@ class RigParameters:
         The elongation stage's position loop.
     initial_length_m
         Stage position at power-up [m].
+    initial_tensions_n
+        (4,) [N] tendon tensions at power-up: the pose the robot was left in,
+        held by the drives' brakes until they are first enabled.
+    absolute_encoders
+        True: multi-turn absolute spool encoders homed at the straight, slack
+        pose at ``initial_length_m`` (they keep that zero through reboots).
+        False: incremental encoders that read zero wherever they boot.
     watchdog_timeout_s
         A drive that hears no host frame for this long goes to its safe state.
     tick_rate_hz
@@ -84,6 +91,8 @@ class RigParameters:
     stage_time_constant_s: float = 0.005
     stage_rate_limit_m_per_s: float = 0.05
     initial_length_m: float = 0.080
+    initial_tensions_n: Four = (0.0, 0.0, 0.0, 0.0)
+    absolute_encoders: bool = True
     watchdog_timeout_s: float = 0.25
     tick_rate_hz: float = 1000.0
     plant_rate_hz: float = 250.0
@@ -91,6 +100,9 @@ class RigParameters:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not all(0.0 <= t <= self.robot.max_tension_n for t in self.initial_tensions_n) or len(
+                self.initial_tensions_n) != 4:
+            raise ConfigError(f"rig.initial_tensions_n must be 4 tensions in [0, {self.robot.max_tension_n:g}] N")
         for name in ("load_cell_offset_n", "load_cell_gain", "spool_radius_m", "tendon_slack_m"):
             value = getattr(self, name)
             if len(value) != 4 or not all(math.isfinite(v) for v in value):
@@ -144,7 +156,7 @@ class RigParameters:
         return d
 
 
-_VECTOR_KEYS = {"load_cell_offset_n", "load_cell_gain", "spool_radius_m", "tendon_slack_m"}
+_VECTOR_KEYS = {"load_cell_offset_n", "load_cell_gain", "spool_radius_m", "tendon_slack_m", "initial_tensions_n"}
 _INT_KEYS = {"encoder_counts_per_rev", "seed", "n_steps"}
 _NESTED = {"robot", "obstacle", "world"}
 
@@ -189,6 +201,10 @@ def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
             if not isinstance(value, list) or len(value) != 4 or not all(_is_number(v) for v in value):
                 raise ConfigError(f"{where} must be a list of 4 numbers, got {value!r}")
             values[key] = tuple(float(v) for v in value)
+        elif key == "absolute_encoders":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{where} must be true or false, got {value!r}")
+            values[key] = value
         elif key in _INT_KEYS:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"{where} must be an integer, got {value!r}")

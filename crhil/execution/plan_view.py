@@ -1,0 +1,45 @@
+"""What the executor needs of a plan, independent of how the plan was stored."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from crhil.model import RobotParameters, World
+
+
+@dataclass(frozen=True, slots=True)
+class ExecutionPlan:
+    """A path on the manifold, ready to execute.
+
+    Attributes
+    ----------
+    source
+        Where it came from (a file name), for messages.
+    robot, world, n_steps
+        The model the plan was made with.
+    lams, taus, tips
+        (K, 6), (K, 3), (K, 3): the path's equilibria and tip positions [m].
+    chart_ids
+        (K,) chart of each waypoint (-1 if unknown).
+    charts
+        The charts the path passes through (``crhil.planning.atlas.Chart``), by id.
+    metric
+        The planner's metric (``crhil.planning.atlas.Metric``) or None.
+    config
+        The resolved robot/problem/planner configuration, for the run log.
+    """
+
+    source: str
+    robot: RobotParameters
+    world: World
+    n_steps: int | None
+    lams: np.ndarray
+    taus: np.ndarray
+    tips: np.ndarray
+    chart_ids: np.ndarray
+    charts: dict[int, Any] = field(default_factory=dict)
+    metric: Any = None
+    config: dict[str, Any] = field(default_factory=dict)

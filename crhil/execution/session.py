@@ -1,0 +1,207 @@
+"""One ``crhil execute`` run: bus, drives (real or emulated), log, executor.
+
+This is the only place that wires CAN, clocks, files and the math
+together; ``run_session`` is what the CLI calls and what tests drive.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import itertools
+import os
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crhil import __version__
+from crhil.clock import SimulatedClock, WallClock
+from crhil.errors import ConfigError
+from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor
+from crhil.execution.plan_view import ExecutionPlan
+from crhil.model import RobotParameters, World
+from crhil.records.run_log import RunLogWriter
+
+_channels = itertools.count()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SessionOptions:
+    """How to run: against the emulator (``sim``) or a bus, and with what.
+
+    Attributes
+    ----------
+    sim
+        Run against the emulator on a private virtual bus.
+    fast
+        With ``sim``: a simulated clock, as fast as the machine allows.
+    world
+        With ``sim``: the true world (default: the plan's).
+    rig
+        With ``sim``: the true rig (``firmware_interface.RigParameters``); its
+        world and initial length are replaced by the run's.
+    interface, channel, bitrate
+        The bus for a real rig.
+    log_path
+        Run log (default next to the plan).
+    calibration
+        A loaded calibration (``calibration.Calibration``) or None.
+    estimator
+        Run the EKF (and, with a monitor factory, the chart monitor).
+    settings
+        Executor tuning.
+    """
+
+    sim: bool = False
+    fast: bool = False
+    world: World | None = None
+    rig: Any = None
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 1_000_000
+    log_path: Path | None = None
+    calibration: Any = None
+    estimator: bool = True
+    settings: ExecutionSettings = ExecutionSettings()
+
+
+def default_log_path(plan_path: Path) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return plan_path.with_name(f"{plan_path.stem}-run-{stamp}.mcap")
+
+
+def check_robot(plan: ExecutionPlan, robot: RobotParameters) -> None:
+    """Refuse a plan made for another robot configuration (one line naming the keys)."""
+    ours, theirs = robot.fingerprint(), plan.robot.fingerprint()
+    differing = [k for k in ours if abs(ours[k] - theirs.get(k, float("nan"))) > 1e-12 * max(1.0, abs(ours[k]))
+                 or k not in theirs]
+    if differing:
+        detail = ", ".join(f"{k} {theirs.get(k)!r} (plan) vs {ours[k]!r} (configured)" for k in differing[:3])
+        raise ConfigError(f"{plan.source}: plan was made for a different robot configuration: {detail}")
+
+
+@contextmanager
+def _sigint_sets(event: threading.Event) -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, lambda *_: event.set())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
+    from crhil.estimation import ManifoldEstimator
+
+    hints = tuple(np.asarray(plan.lams[i]) for i in sorted({0, len(plan.lams) // 2, len(plan.lams) - 1}))
+
+    def make(model, lam, tau):  # type: ignore[no-untyped-def]
+        return ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints)
+
+    return make
+
+
+def run_session(
+    plan: ExecutionPlan,
+    robot: RobotParameters,
+    options: SessionOptions,
+    *,
+    plan_path: Path,
+    progress: Callable[[str, float, str], None] | None = None,
+    monitor_factory: Callable[..., Any] | None = None,
+    on_emulator: Callable[[Any], None] | None = None,
+    stop_event: threading.Event | None = None,
+) -> tuple[ExecutionSummary, dict[str, Any]]:
+    """Execute ``plan``; returns the summary and sim details (emulator counters).
+
+    ``on_emulator`` (tests) receives the emulator before the run starts, to
+    inject faults; ``stop_event`` lets a caller request the SIGINT path.
+    """
+    from firmware_interface.bus import open_bus
+    from firmware_interface.driver import HostDriver
+
+    check_robot(plan, robot)
+    log_path = options.log_path or default_log_path(plan_path)
+    stop = stop_event or threading.Event()
+    metadata = {
+        "plan": {"source": plan.source, **plan.config},
+        "robot": robot.fingerprint(),
+        "settings": {k: getattr(options.settings, k) for k in options.settings.__dataclass_fields__},
+        "run": {"sim": options.sim, "fast": options.fast, "interface": "virtual" if options.sim else options.interface,
+                "channel": options.channel, "bitrate": options.bitrate,
+                "calibration": getattr(options.calibration, "source", None)},
+    }
+    details: dict[str, Any] = {}
+    emulator = None
+    with RunLogWriter(log_path, metadata=metadata, version=__version__) as log:
+        if options.sim:
+            from firmware_interface.emulator import Emulator
+            from firmware_interface.rig import RigParameters
+
+            clock: Any = SimulatedClock() if options.fast else WallClock()
+            world = options.world if options.world is not None else plan.world
+            rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
+            # The emulated robot starts where the plan starts, as an operator
+            # would leave a real one: at the start's tensions and length, on
+            # the start's branch (the drives' brakes hold it until enabled).
+            start_tau = np.asarray(plan.taus[0], dtype=float)
+            rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
+                          initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
+            channel = f"crhil-exec-{os.getpid()}-{next(_channels)}"
+            host_bus = open_bus("virtual", channel)
+            rig_bus = open_bus("virtual", channel)
+            emulator = Emulator(rig_bus, clock, rig, lambda_guess=np.asarray(plan.lams[0]))
+            if on_emulator is not None:
+                on_emulator(emulator)
+            emulator.start()
+            truth: Callable[[], np.ndarray] | None = lambda: np.asarray(emulator.truth().tip_position_m)  # noqa: E731
+            log.event(clock.now_ns(), "sim", f"emulated rig on virtual channel {channel}"
+                      + (" (simulated clock)" if options.fast else " (real time)"))
+        else:
+            clock = WallClock()
+            host_bus = open_bus(options.interface, options.channel, options.bitrate)
+            rig_bus = None
+            truth = None
+        driver = HostDriver(host_bus, robot, clock, frame_hook=log.frame)
+        executor = Executor(
+            plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
+            stop_event=stop, calibration=options.calibration,
+            estimator_factory=_estimator_factory(plan) if options.estimator else None,
+            monitor=monitor_factory(plan, log) if monitor_factory is not None else None,
+            truth=truth, progress=progress,
+        )
+        try:
+            with _sigint_sets(stop):
+                summary = executor.run()
+        finally:
+            if emulator is not None:
+                # Let the drives read the last frames, stop them, then drain
+                # what they sent, so both sides' frame counts are final.
+                clock.sleep_until(clock.now_ns() + 20_000_000)
+                emulator.close()
+                try:
+                    driver.poll()
+                except Exception:  # noqa: BLE001 — faults at shutdown change nothing now
+                    pass
+                c = emulator.counters
+                details["emulator_frames_received"] = int(c.frames_received)
+                details["emulator_frames_sent"] = int(c.frames_sent)
+                details["plant_events"] = len(emulator.plant_events)
+            host_bus.shutdown()
+            if rig_bus is not None:
+                rig_bus.shutdown()
+        counters = driver.counters
+        summary = replace(summary, frames_sent=int(counters.frames_sent),
+                          frames_received=int(counters.frames_received),
+                          frames_logged=int(log.counts.get("/can/frames", 0)),
+                          extra={**summary.extra, **details})
+        log.event(clock.now_ns(), "summary", summary.message, summary=summary.as_json())
+    return summary, details
