@@ -230,8 +230,11 @@ class Executor:
         self._t0_ns = clock.now_ns()
 
     # -- helpers ---------------------------------------------------------------
-    def _event(self, kind: str, message: str, **extra: Any) -> None:
+    def event(self, kind: str, message: str, **extra: Any) -> None:
+        """Record an event in the run log at the loop clock's time."""
         self.log.event(self.clock.now_ns(), kind, message, **extra)
+
+    _event = event
 
     def _on_timing(self, tick: Tick, compute_us: float, overrun: bool) -> None:
         self.log.write("/loop/timing", tick.now_ns, {
@@ -354,10 +357,14 @@ class Executor:
         for name in getattr(update, "newly_flagged", ()):
             self._event("sensor_flagged", f"sensor {name} flagged and no longer trusted")
         if self.monitor is not None:
+            from crhil.execution.replan import ReplanFailed
+
             t_s = (tick.now_ns - self._t0_ns) / 1e9
-            replacement = self.monitor.on_estimate(t_s, update, self._state)
-            if replacement is not None:
-                self._replans += 1
+            try:
+                replacement = self.monitor.on_estimate(t_s, update, self._state)
+            except ReplanFailed as exc:
+                raise _Stop(StopReason.REPLAN_FAILED, str(exc)) from None
+            self._replans = self.monitor.replans
             return replacement
         return None
 

@@ -175,9 +175,11 @@ def run_session(
             plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
             stop_event=stop, calibration=options.calibration,
             estimator_factory=_estimator_factory(plan) if options.estimator else None,
-            monitor=monitor_factory(plan, log) if monitor_factory is not None else None,
+            monitor=None,
             truth=truth, progress=progress,
         )
+        if monitor_factory is not None:
+            executor.monitor = monitor_factory(plan, executor.event)
         try:
             with _sigint_sets(stop):
                 summary = executor.run()

@@ -1,0 +1,125 @@
+"""``crhil execute PLAN.mcap``: run a plan on the rig (or the emulated rig with ``--sim``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from crhil.commands import print_json
+from crhil.errors import ConfigError
+
+EXIT_CODES_HELP = (
+    "exit codes: 0 completed; 2 bad input (plan, config, calibration); 3 driver fault or silent node; "
+    "4 limit breach; 5 measured state does not match the plan's start; 6 replanning failed; 130 SIGINT"
+)
+
+
+def add_execute_arguments(p: argparse.ArgumentParser) -> None:
+    from firmware_interface.bus import add_bus_arguments
+
+    p.add_argument("--sim", action="store_true", help="run against the drive emulator on a virtual CAN bus")
+    p.add_argument("--world", metavar="PROBLEM.toml", help="--sim: the true world (default: the plan's)")
+    p.add_argument("--rig", metavar="RIG.toml", help="--sim: true rig parameters (see firmware_interface/README.md)")
+    p.add_argument("--fast", action="store_true", help="--sim: simulated clock, as fast as the machine allows")
+    add_bus_arguments(p)
+    p.add_argument("--robot", metavar="ROBOT.toml", help="the configured robot ([robot] table; default: the paper's)")
+    p.add_argument("--calibration", metavar="FILE", help="apply a calibration file (crhil calibrate)")
+    p.add_argument("--log", metavar="RUN.mcap", help="run log (default: next to the plan)")
+    p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 250)")
+    p.add_argument("--no-estimator", action="store_true", help="run without the EKF and chart monitor")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("execute", help="execute a plan on the rig or the simulated rig",
+                       description="Execute PLAN.mcap. " + EXIT_CODES_HELP)
+    p.add_argument("plan", help="plan file written by crhil plan")
+    add_execute_arguments(p)
+    p.set_defaults(handler=run)
+
+
+def _progress(phase: str, fraction: float, text: str) -> None:
+    bar = "#" * int(fraction * 20)
+    line = f"{phase:>9} [{bar:<20}] {fraction * 100:5.1f}%  {text}"
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line + ("\n" if fraction >= 1.0 else ""))
+    else:
+        sys.stderr.write(line + "\n")
+    sys.stderr.flush()
+
+
+def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
+    """(robot, SessionOptions) from the parsed arguments."""
+    from dataclasses import replace
+
+    from crhil.config import load_problem, read_toml, robot_from_table
+    from crhil.execution.executor import ExecutionSettings
+    from crhil.execution.session import SessionOptions
+
+    if (args.world or args.rig or args.fast) and not args.sim:
+        raise ConfigError("--world, --rig and --fast need --sim")
+    if args.robot:
+        data = read_toml(args.robot)
+        unknown = [k for k in data if k != "robot"]
+        if unknown:
+            raise ConfigError(f"{args.robot}: {unknown[0]} is not a known key (a robot file has one [robot] table)")
+        robot = robot_from_table(data.get("robot", {}), args.robot)
+    else:
+        from crhil.model import RobotParameters
+
+        robot = RobotParameters()
+    world = load_problem(args.world).world if args.world else None
+    rig = None
+    if args.rig:
+        from firmware_interface.rig import load_rig
+
+        rig = load_rig(args.rig, robot=plan.robot, world=plan.world)
+    calibration = None
+    if args.calibration:
+        from calibration import load_calibration
+
+        calibration = load_calibration(args.calibration, robot)
+    settings = ExecutionSettings()
+    if args.rate is not None:
+        if not 10.0 <= args.rate <= 1000.0:
+            raise ConfigError(f"--rate must lie in [10, 1000] Hz, got {args.rate:g}")
+        settings = replace(settings, rate_hz=args.rate)
+    options = SessionOptions(
+        sim=args.sim, fast=args.fast, world=world, rig=rig, interface=args.interface,
+        channel=args.channel, bitrate=args.bitrate, log_path=Path(args.log) if args.log else None,
+        calibration=calibration, estimator=not args.no_estimator, settings=settings,
+    )
+    return robot, options
+
+
+def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
+    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.replan import monitor_factory
+    from crhil.execution.session import run_session
+
+    plan = load_execution_plan(plan_path)
+    robot, options = options_from_args(args, plan)
+    summary, _ = run_session(plan, robot, options, plan_path=plan_path,
+                             progress=None if args.json else _progress,
+                             monitor_factory=monitor_factory if options.estimator else None)
+    if args.json:
+        print_json(summary.as_json())
+    else:
+        s = summary
+        tip = "unknown" if s.final_tip_error_mm is None else f"{s.final_tip_error_mm:.3f} mm ({s.final_tip_error_source})"
+        print(f"{'completed' if s.completed else 'STOPPED'}: {s.message}")  # noqa: T201
+        print(f"  final tip error {tip}; {s.duration_s:.2f} s, {s.cycles} cycles, "  # noqa: T201
+              f"{s.overruns} overruns, cycle p99 {s.loop.get('cycle_us_p99', 0):.0f} us")
+        print(f"  max tension {s.max_tension_n:.2f} N, limit violations {s.limit_violations}, "  # noqa: T201
+              f"replans {s.replans}")
+        print(f"  frames sent {s.frames_sent}, received {s.frames_received}, logged {s.frames_logged}; "  # noqa: T201
+              f"log {s.log_path}")
+    if not summary.completed:
+        sys.stderr.write(f"crhil: {summary.reason.value}: {summary.message}\n")
+    return summary.exit_code
+
+
+def run(args: argparse.Namespace) -> int:
+    return execute_plan_file(Path(args.plan), args)

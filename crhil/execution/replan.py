@@ -1,0 +1,210 @@
+"""Chart monitor and local replanning during execution (issue 6).
+
+Every estimator update, the monitor asks which of the plan's charts holds
+the estimate x = (lambda, tau), with the paper's criteria (||Phi_c y||_M <= R,
+||phi_c(y) - x||_M <= epsilon and the neighbour half-spaces; see
+``crhil.planning.atlas.contains``). It first tries the current chart, then
+the charts of the path ahead (in path order). When the estimate is in none
+of them, it has left the configurations the plan assumed: the monitor plans
+locally with AtlasRRT* from the estimated equilibrium to the remaining path
+(any later path node, or the goal) under a time budget, and hands the
+executor a new trajectory, re-timed by ruckig from the current setpoint
+state so the motion stays smooth. A replan that fails holds the robot
+(a trajectory to rest at the current setpoint), waits, and retries; after
+``max_attempts`` failures in a row execution stops with a clear reason.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from crhil.errors import CrhilError
+from crhil.execution.plan_view import ExecutionPlan
+from crhil.model import StaticsModel
+from crhil.trajectory import MotionState, Trajectory, plan_trajectory
+
+
+class ReplanFailed(CrhilError):
+    """Local replanning failed ``max_attempts`` times in a row."""
+
+    exit_code = 6
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReplanSettings:
+    """Tuning of the monitor and the local planner.
+
+    Attributes
+    ----------
+    time_budget_s
+        Wall-time budget of one local plan.
+    max_nodes
+        Node budget of one local plan.
+    max_attempts
+        Failed replans in a row before execution stops.
+    retry_after_s
+        Hold time between failed attempts.
+    cooldown_s
+        After a replan, the estimate gets this long to settle into the new charts.
+    max_replans
+        Replans per run; beyond it the monitor only logs departures.
+    goals_ahead
+        How many later path nodes (plus the goal) a local plan may rejoin.
+    """
+
+    time_budget_s: float = 0.1
+    max_nodes: int = 60
+    max_attempts: int = 3
+    retry_after_s: float = 0.2
+    cooldown_s: float = 0.5
+    max_replans: int = 5
+    goals_ahead: int = 6
+
+
+class _Target:
+    """A goal for the planner (tau and the lambda that picks its branch)."""
+
+    def __init__(self, lam: np.ndarray, tau: np.ndarray) -> None:
+        self.lam = np.asarray(lam, dtype=float)
+        self.tau = np.asarray(tau, dtype=float)
+
+
+class ChartMonitor:
+    """Tracks the estimate's chart; replans when it leaves them all.
+
+    ``on_estimate(t_s, update, state)`` returns a new trajectory (replan or
+    hold) or None; it raises ``ReplanFailed`` after too many failures.
+    """
+
+    def __init__(self, plan: ExecutionPlan, model: StaticsModel, event: Any = None,
+                 settings: ReplanSettings | None = None) -> None:
+        from crhil.planning import default_config
+
+        self.settings = settings or ReplanSettings()
+        self.model = model
+        self._sink = event
+        self.robot = plan.robot
+        self.metric = plan.metric
+        self._set_path(plan.lams, plan.taus, plan.chart_ids, plan.charts)
+        self.current: int | None = int(plan.chart_ids[0]) if len(plan.chart_ids) else None
+        self.replans = 0
+        self.failures = 0
+        self.plan_ms: list[float] = []
+        self._quiet_until_s = -1.0
+        self._rng = np.random.default_rng(0)
+        self._config = default_config(
+            "atlas-rrt-star", max_nodes=self.settings.max_nodes, time_limit_s=self.settings.time_budget_s,
+            stop_at_first_path=True,
+        )
+
+    def _set_path(self, lams: np.ndarray, taus: np.ndarray, chart_ids: np.ndarray, charts: dict[int, Any]) -> None:
+        self.lams = np.asarray(lams, dtype=float)
+        self.taus = np.asarray(taus, dtype=float)
+        self.chart_ids = [int(c) for c in chart_ids]
+        self.charts = dict(charts)
+
+    def _event(self, kind: str, message: str, **extra: Any) -> None:
+        if self._sink is not None:
+            self._sink(kind, message, **extra)
+
+    def _progress_index(self, tau: np.ndarray) -> int:
+        """The path waypoint nearest the estimate in tau (normalised)."""
+        scale = np.array([1.0, 1.0, 1e3])
+        return int(np.argmin(np.linalg.norm((self.taus - tau) * scale, axis=1)))
+
+    def locate(self, x: np.ndarray, progress: int) -> int | None:
+        """The chart holding ``x``: the current one, else one ahead on the path."""
+        from crhil.planning.atlas import contains
+
+        if self.metric is None or not self.charts:
+            return None
+        order: list[int] = []
+        if self.current is not None:
+            order.append(self.current)
+        order.extend(self.chart_ids[progress:])
+        seen: set[int] = set()
+        for cid in order:
+            if cid in seen or cid not in self.charts:
+                continue
+            seen.add(cid)
+            if contains(self.charts[cid], x, self.metric):
+                return cid
+        return None
+
+    def on_estimate(self, t_s: float, update: Any, state: MotionState) -> Trajectory | None:
+        x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
+        progress = self._progress_index(x[6:])
+        cid = self.locate(x, progress)
+        if cid is not None:
+            if cid != self.current:
+                self._event("chart", f"estimate entered chart {cid}", chart=cid)
+            self.current = cid
+            self.failures = 0
+            return None
+        if t_s < self._quiet_until_s or not self.charts:
+            return None
+        if self.replans >= self.settings.max_replans:
+            self._event("left_chart", "estimate left the plan's charts; replan limit reached, continuing")
+            self._quiet_until_s = t_s + self.settings.cooldown_s
+            return None
+        self._event("left_chart", f"estimate left chart {self.current} and is in none ahead",
+                    lam=x[:6].tolist(), tau=x[6:].tolist())
+        return self._replan(t_s, x, progress, state)
+
+    def _replan(self, t_s: float, x: np.ndarray, progress: int, state: MotionState) -> Trajectory:
+        from crhil.planning import plan
+
+        s = self.settings
+        last = len(self.taus) - 1
+        ahead = sorted({*range(min(progress + 1, last), last, max(1, (last - progress) // s.goals_ahead)), last})
+        goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
+        start = _Target(x[:6], x[6:])
+        t0 = time.perf_counter()
+        result = plan(self.model, start, goals, self._config, rng=self._rng, clock=time.perf_counter)
+        elapsed_ms = (time.perf_counter() - t0) * 1e3
+        self.plan_ms.append(elapsed_ms)
+        if not result.success:
+            self.failures += 1
+            self._event("replan_failed", f"local replan {result.status.value} after {elapsed_ms:.0f} ms"
+                        + (f": {result.message}" if result.message else ""), attempt=self.failures)
+            if self.failures >= s.max_attempts:
+                raise ReplanFailed(f"local replanning failed {self.failures} times in a row "
+                                   f"(last: {result.status.value})")
+            self._quiet_until_s = t_s + s.retry_after_s
+            return plan_trajectory(np.vstack([state.position, state.position]), self.robot, start=state)
+        self.failures = 0
+        self.replans += 1
+        joined = ahead[result.goal_index]
+        new_lams = np.vstack([[w.lam for w in result.path], self.lams[joined + 1:]])
+        new_taus = np.vstack([[w.tau for w in result.path], self.taus[joined + 1:]])
+        new_ids = [w.chart_id + 100_000 * self.replans for w in result.path] + self.chart_ids[joined + 1:]
+        charts = dict(self.charts)
+        for chart in result.charts:
+            charts[chart.chart_id + 100_000 * self.replans] = _renumbered(chart, 100_000 * self.replans)
+        self._set_path(new_lams, new_taus, np.array(new_ids), charts)
+        self.current = new_ids[0]
+        self._quiet_until_s = t_s + s.cooldown_s
+        self._event("replan", f"local replan in {elapsed_ms:.0f} ms rejoins path node {joined}",
+                    elapsed_ms=elapsed_ms, nodes=len(result.tree), rejoin=joined)
+        return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
+
+
+def _renumbered(chart: Any, offset: int) -> Any:
+    from dataclasses import replace
+
+    return replace(chart, chart_id=chart.chart_id + offset,
+                   neighbour_ids=tuple(n + offset for n in chart.neighbour_ids))
+
+
+def monitor_factory(plan: ExecutionPlan, event: Any) -> ChartMonitor | None:
+    """The executor's monitor for ``plan`` (None when the plan carries no charts).
+
+    ``event(kind, message, **extra)`` records the monitor's events.
+    """
+    if not plan.charts or plan.metric is None:
+        return None
+    return ChartMonitor(plan, StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps), event)
