@@ -154,6 +154,7 @@ def run_session(
             # the start's branch (the drives' brakes hold it until enabled).
             start_tau = np.asarray(plan.taus[0], dtype=float)
             rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
+                          feedback_rate_hz=options.settings.rate_hz,
                           initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
             channel = f"crhil-exec-{os.getpid()}-{next(_channels)}"
             host_bus = open_bus("virtual", channel)

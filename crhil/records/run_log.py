@@ -33,17 +33,27 @@ PROFILE = "crhil-run"
 
 TOPICS: dict[str, dict[str, Any]] = {
     "/can/frames": {
-        "title": "crhil.CanFrame",
+        "title": "crhil.CanFrames",
+        "description": "the CAN frames of one control cycle, in bus order",
         "type": "object",
         "properties": {
-            "direction": {"enum": ["tx", "rx"]},
-            "arbitration_id": {"type": "integer"},
-            "is_extended_id": {"type": "boolean"},
-            "dlc": {"type": "integer"},
-            "data": {"type": "string", "description": "payload, hex"},
-            "message": {"type": "string", "description": "DBC message name, if known"},
+            "frames": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {
+                        "t_ns": {"type": "integer"},
+                        "direction": {"enum": ["tx", "rx"]},
+                        "arbitration_id": {"type": "integer"},
+                        "is_extended_id": {"type": "boolean"},
+                        "dlc": {"type": "integer"},
+                        "data": {"type": "string", "description": "payload, hex"},
+                    },
+                    "required": ["t_ns", "direction", "arbitration_id", "data"],
+                },
+            },
         },
-        "required": ["direction", "arbitration_id", "data"],
+        "required": ["frames"],
     },
     "/setpoints": {
         "title": "crhil.Setpoint",
@@ -133,6 +143,8 @@ class RunLogWriter:
         self._writer.add_metadata("config", {k: json.dumps(v) for k, v in metadata.items()})
         self._sequence = 0
         self._closed = False
+        self._frames: list[str] = []
+        self._frames_t_ns = 0
         self._file.flush()
 
     def write(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
@@ -146,16 +158,30 @@ class RunLogWriter:
         self._writer.add_message(self._channels[topic], int(t_ns), data, int(t_ns), self._sequence)
         self.counts[topic] += 1
 
-    def frame(self, t_ns: int, direction: str, msg: Any, name: str = "") -> None:
-        """Record one CAN frame (a ``can.Message``) sent (``tx``) or received (``rx``)."""
-        self.write("/can/frames", t_ns, {
-            "direction": direction,
-            "arbitration_id": int(msg.arbitration_id),
-            "is_extended_id": bool(msg.is_extended_id),
-            "dlc": int(msg.dlc),
-            "data": bytes(msg.data).hex(),
-            "message": name,
-        })
+    def frame(self, t_ns: int, direction: str, msg: Any) -> None:
+        """Record one CAN frame (a ``can.Message``) sent (``tx``) or received (``rx``).
+
+        Frames are buffered and written as one record per ``flush`` (per
+        control cycle): one MCAP record per frame costs more than the cycle
+        budget allows. ``frames_logged`` counts frames, not records.
+        """
+        self._frames.append(
+            f'{{"t_ns":{int(t_ns)},"direction":"{direction}","arbitration_id":{int(msg.arbitration_id)},'
+            f'"is_extended_id":{"true" if msg.is_extended_id else "false"},"dlc":{int(msg.dlc)},'
+            f'"data":"{bytes(msg.data).hex()}"}}'
+        )
+        if not self._frames_t_ns:
+            self._frames_t_ns = int(t_ns)
+
+    def _write_frames(self) -> None:
+        if self._frames and not self._closed:
+            data = ('{"frames":[' + ",".join(self._frames) + "]}").encode()
+            self._sequence += 1
+            self._writer.add_message(self._channels["/can/frames"], self._frames_t_ns, data,
+                                     self._frames_t_ns, self._sequence)
+            self.counts["/can/frames"] += len(self._frames)
+        self._frames.clear()
+        self._frames_t_ns = 0
 
     def event(self, t_ns: int, kind: str, message: str, **extra: Any) -> None:
         self.write("/events", t_ns, {"kind": kind, "message": message, **extra})
@@ -164,12 +190,15 @@ class RunLogWriter:
         self._raw(BACKBONE_TOPIC, t_ns, foxglove.scene_update(entities))
 
     def flush(self) -> None:
+        """Write buffered frames and push everything to the file (call once per cycle)."""
         if not self._closed:
+            self._write_frames()
             self._file.flush()
 
     def close(self) -> None:
         if self._closed:
             return
+        self._write_frames()
         self._closed = True
         try:
             self._writer.finish()
@@ -196,6 +225,10 @@ class RunLog:
 
     def payloads(self, topic: str) -> list[Any]:
         return [p for _, p in self.messages.get(topic, [])]
+
+    def frames(self) -> list[dict[str, Any]]:
+        """Every logged CAN frame, in order."""
+        return [f for batch in self.payloads("/can/frames") for f in batch["frames"]]
 
 
 def read_run_log(path: str | Path) -> RunLog:

@@ -15,14 +15,17 @@ from crhil.records.run_log import RunLogWriter, read_run_log
 def test_round_trip(tmp_path) -> None:
     path = tmp_path / "run.mcap"
     with RunLogWriter(path, metadata={"robot": {"a": 1}}, version="test") as log:
-        log.frame(10, "tx", can.Message(arbitration_id=0x101, data=b"\x01\x02", is_extended_id=False), "Cmd")
+        log.frame(10, "tx", can.Message(arbitration_id=0x101, data=b"\x01\x02", is_extended_id=False))
+        log.frame(11, "rx", can.Message(arbitration_id=0x180, data=b"\xff", is_extended_id=False))
         log.event(20, "start", "go")
         log.write("/setpoints", 30, {"t_s": 0.0, "tau": [1, 2, 3]})
     run = read_run_log(path)
     assert run.complete
     assert run.config() == {"robot": {"a": 1}}
-    frames = run.payloads("/can/frames")
+    frames = run.frames()
+    assert len(frames) == 2 and log.counts["/can/frames"] == 2
     assert frames[0]["data"] == "0102" and frames[0]["arbitration_id"] == 0x101
+    assert frames[1]["direction"] == "rx" and frames[1]["t_ns"] == 11
     assert run.payloads("/events")[0]["kind"] == "start"
 
 
