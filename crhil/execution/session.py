@@ -201,6 +201,7 @@ def run_session(
             host_bus.shutdown()
             if rig_bus is not None:
                 rig_bus.shutdown()
+        log.flush()
         counters = driver.counters
         summary = replace(summary, frames_sent=int(counters.frames_sent),
                           frames_received=int(counters.frames_received),
