@@ -15,6 +15,7 @@ from crhil.commands import print_json
 BENCHES: dict[str, tuple[str, str, str]] = {
     "statics": ("crhil.bench.statics", "run_from_args", "solve and evaluation times, tip error vs the oracle"),
     "bus": ("crhil.bench.bus", "run_from_args", "worst-case CAN bus load of the control cycle"),
+    "loop": ("crhil.bench.loop", "run_from_args", "control-cycle cost, wall-clock overruns, estimator and replan cost"),
 }
 
 
@@ -27,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--no-oracle", action="store_true", help="statics: skip the slow adaptive reference")
     p.add_argument("--rate", type=float, default=None, help="bus: control rate [Hz] (default 500)")
     p.add_argument("--bitrate", type=int, default=None, help="bus: bit rate [bit/s] (default 1000000)")
+    p.add_argument("--duration", type=float, default=60.0, help="loop: wall-clock run length [s]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 

@@ -43,3 +43,27 @@ class ExecutionPlan:
     charts: dict[int, Any] = field(default_factory=dict)
     metric: Any = None
     config: dict[str, Any] = field(default_factory=dict)
+
+
+def continuation_plan(robot: RobotParameters, world: World, taus: np.ndarray, *, lambda_guess: np.ndarray | None = None,
+                      source: str = "continuation", n_steps: int | None = None) -> ExecutionPlan:
+    """An ExecutionPlan through ``taus`` (K, 3), each equilibrium continued from the last.
+
+    For benchmarks and tests that need a known-valid path without a planner;
+    raises ValueError if a configuration on the way is not valid.
+    """
+    from crhil.model import StaticsModel
+
+    model = StaticsModel(robot, world, n_steps=n_steps)
+    lams, tips = [], []
+    lam = lambda_guess
+    for tau in np.asarray(taus, dtype=float):
+        eq = model.solve(tau, lam)
+        if not eq.valid:
+            raise ValueError(f"configuration at tau {tau.tolist()} is not valid ({eq.status})")
+        lam = eq.lam
+        lams.append(eq.lam)
+        tips.append(eq.tip_position_m)
+    k = len(lams)
+    return ExecutionPlan(source=source, robot=robot, world=world, n_steps=n_steps, lams=np.array(lams),
+                         taus=np.asarray(taus, dtype=float), tips=np.array(tips), chart_ids=-np.ones(k, int))
