@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -67,3 +68,40 @@ def continuation_plan(robot: RobotParameters, world: World, taus: np.ndarray, *,
     k = len(lams)
     return ExecutionPlan(source=source, robot=robot, world=world, n_steps=n_steps, lams=np.array(lams),
                          taus=np.asarray(taus, dtype=float), tips=np.array(tips), chart_ids=-np.ones(k, int))
+
+
+def load_execution_plan(path: str | Path) -> ExecutionPlan:
+    """Read and validate a plan file (``crhil plan``) for execution.
+
+    A file that does not hold a path is a PlanFileError: there is nothing to run.
+    """
+    from crhil.config import problem_from_dict, robot_from_table
+    from crhil.errors import ConfigError, PlanFileError
+    from crhil.planning.atlas import Metric
+    from crhil.records.plan_file import read_plan
+
+    p = Path(path)
+    plan = read_plan(p)
+    if not plan.success or not plan.waypoints:
+        raise PlanFileError(f"{p}: the plan holds no path ({plan.status}); nothing to execute")
+    try:
+        robot = robot_from_table(plan.robot, str(p), "plan robot.")
+        problem = problem_from_dict(plan.problem, f"{p} (plan problem)")
+    except ConfigError as exc:
+        raise PlanFileError(f"{p}: inconsistent plan: {exc}") from None
+    w = plan.waypoints
+    return ExecutionPlan(
+        source=str(p),
+        robot=robot,
+        world=problem.world,
+        n_steps=problem.n_steps,
+        lams=np.array([x.lam for x in w]),
+        taus=np.array([x.tau for x in w]),
+        tips=np.array([x.tip_position_m for x in w]),
+        chart_ids=np.array([x.chart_id for x in w]),
+        charts={c.chart_id: c for c in plan.charts},
+        metric=Metric.of(plan.metric),
+        config={"robot": plan.robot, "problem": plan.problem, "planner": plan.planner,
+                "planner_name": plan.planner_name, "seed": plan.seed, "cost_mm": plan.cost_mm,
+                "crhil_version": plan.metadata.crhil_version},
+    )
