@@ -1,0 +1,315 @@
+"""Tangent-space charts of the stable manifold and the tests for chart membership.
+
+A chart c has an origin x_c = (lambda_c, tau_c) on the manifold F = 0, the
+paper's non-orthogonal basis Phi_c = [-F_lambda^-1 F_tau; I] (9, 3), a radius
+R and a tolerance epsilon. Chart coordinates y (3,) map to the ambient space
+by phi_c(y) = x_c + Phi_c y; psi_c(y) is the equilibrium at tau = tau_c + y
+(the bottom block of Phi_c is I, so y is a tau offset), found by Newton from
+phi_c(y) -- that solve lives with the planner, not here.
+
+Coordinates of an ambient point x are its M-orthogonal projection
+
+    y = (Phi_c^T M Phi_c)^-1 Phi_c^T M (x - x_c),
+
+the paper's (Phi^T Phi)^-1 Phi^T (x - x_c) written in the metric the paper
+measures every distance with. In the plain form the length coordinate (m)
+is worth nothing next to tensions (N); in M it weighs what M says it does.
+For the same reason the half-space inequality between neighbours,
+2 y^T y_j <= y_j^T y_j in the paper, is evaluated with the Gram matrix
+G = Phi_c^T M Phi_c: 2 y^T G y_j <= y_j^T G y_j, the bisector between the
+two origins as seen in the chart's own tangent plane.
+
+Everything here is plain numpy on single points, so the executor's chart
+monitor can run the same tests on one state estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DIMENSION = 9
+CHART_DIMENSION = 3
+
+
+@dataclass(frozen=True, slots=True)
+class Metric:
+    """The paper's diagonal metric ||x|| = sqrt(x^T M x) on x = (lambda, tau).
+
+    Attributes
+    ----------
+    diagonal
+        (9,) weights in SI: [N^-2 m^-2 x3, N^-2 x3, N^-2 x2, m^-2].
+    """
+
+    diagonal: np.ndarray
+
+    @classmethod
+    def of(cls, diagonal: np.ndarray | list[float] | tuple[float, ...]) -> Metric:
+        d = np.asarray(diagonal, dtype=float).reshape(-1)
+        if d.shape != (DIMENSION,) or not np.all(np.isfinite(d)) or np.any(d <= 0.0):
+            raise ValueError(f"metric diagonal must be 9 positive numbers, got {d.tolist()}")
+        return cls(d)
+
+    @property
+    def sqrt(self) -> np.ndarray:
+        """(9,) square roots of the weights: scaled coordinates are sqrt(M) x."""
+        return np.sqrt(self.diagonal)
+
+    def norm(self, x: np.ndarray) -> float:
+        """||x||_M of one (9,) vector."""
+        x = np.asarray(x, dtype=float)
+        return float(np.sqrt(np.dot(x * self.diagonal, x)))
+
+    def norms(self, xs: np.ndarray) -> np.ndarray:
+        """||x||_M of each row of (n, 9) ``xs``, (n,)."""
+        xs = np.asarray(xs, dtype=float)
+        return np.sqrt(np.einsum("ij,j,ij->i", xs, self.diagonal, xs))
+
+    def tau_norm(self, dtau: np.ndarray) -> float:
+        """||(0, dtau)||_M of a (3,) actuation difference."""
+        dtau = np.asarray(dtau, dtype=float)
+        return float(np.sqrt(np.dot(dtau * self.diagonal[6:], dtau)))
+
+
+# The paper's M for (lambda, tau) in SI: moments weigh 10 per N m, forces
+# 0.89 per N, tensions 1 per N, length 1 per cm.
+PAPER_METRIC_DIAGONAL = (1e2, 1e2, 1e2, 0.8, 0.8, 0.8, 1.0, 1.0, 1e4)
+
+
+@dataclass(frozen=True, slots=True)
+class Chart:
+    """One tangent-space chart of the atlas.
+
+    Attributes
+    ----------
+    chart_id
+        Index of the chart in its atlas.
+    origin
+        (9,) x_c = (lambda [N m, N], tau [N, N, m]), an equilibrium.
+    basis
+        (9, 3) Phi_c = [-F_lambda^-1 F_tau; I] at the origin.
+    radius
+        R: chart validity radius in the metric M.
+    epsilon
+        Largest M-distance allowed between phi_c(y) and the manifold point.
+    neighbour_ids
+        Ids of the neighbouring charts (origins within 2R).
+    neighbour_y
+        (k, 3) y_j: neighbour j's origin in this chart's coordinates, one row
+        per entry of ``neighbour_ids``.
+    """
+
+    chart_id: int
+    origin: np.ndarray
+    basis: np.ndarray
+    radius: float
+    epsilon: float
+    neighbour_ids: tuple[int, ...]
+    neighbour_y: np.ndarray
+
+
+def projector(basis: np.ndarray, metric: Metric) -> tuple[np.ndarray, np.ndarray]:
+    """The M-orthogonal projector onto span(basis) and its Gram matrix.
+
+    Returns
+    -------
+    projector
+        (3, 9) P = (Phi^T M Phi)^-1 Phi^T M, so y = P (x - x_c).
+    gram
+        (3, 3) G = Phi^T M Phi: ||Phi y||_M^2 = y^T G y.
+    """
+    weighted = basis.T * metric.diagonal  # Phi^T M, (3, 9)
+    gram = weighted @ basis
+    return np.linalg.solve(gram, weighted), gram
+
+
+def coordinates(chart: Chart, x: np.ndarray, metric: Metric) -> np.ndarray:
+    """y (3,): the M-orthogonal projection of ambient ``x`` (9,) onto the chart."""
+    p, _ = projector(chart.basis, metric)
+    return p @ (np.asarray(x, dtype=float) - chart.origin)
+
+
+def ambient(chart: Chart, y: np.ndarray) -> np.ndarray:
+    """phi_c(y) = x_c + Phi_c y, (9,)."""
+    return chart.origin + chart.basis @ np.asarray(y, dtype=float)
+
+
+def within_radius(chart: Chart, y: np.ndarray, metric: Metric) -> bool:
+    """Criterion 1: ||Phi_c y||_M <= R."""
+    return metric.norm(chart.basis @ y) <= chart.radius
+
+
+def within_epsilon(chart: Chart, y: np.ndarray, x: np.ndarray, metric: Metric) -> bool:
+    """Criterion 2: ||phi_c(y) - x||_M <= epsilon (the tangent plane still fits)."""
+    return metric.norm(ambient(chart, y) - np.asarray(x, dtype=float)) <= chart.epsilon
+
+
+def violated_neighbours(chart: Chart, y: np.ndarray, metric: Metric) -> tuple[int, ...]:
+    """Ids of neighbours j whose half-space 2 y^T G y_j <= y_j^T G y_j excludes ``y``."""
+    if not chart.neighbour_ids:
+        return ()
+    _, gram = projector(chart.basis, metric)
+    gy = chart.neighbour_y @ gram  # rows y_j^T G, (k, 3)
+    lhs = 2.0 * (gy @ y)
+    rhs = np.einsum("ij,ij->i", gy, chart.neighbour_y)
+    return tuple(cid for cid, bad in zip(chart.neighbour_ids, lhs > rhs, strict=True) if bad)
+
+
+def contains(chart: Chart, x: np.ndarray, metric: Metric) -> bool:
+    """True when ``x`` (9,) lies in the chart: both criteria and every half-space."""
+    y = coordinates(chart, x, metric)
+    return (
+        within_radius(chart, y, metric)
+        and within_epsilon(chart, y, x, metric)
+        and not violated_neighbours(chart, y, metric)
+    )
+
+
+def locate(charts: list[Chart] | tuple[Chart, ...], x: np.ndarray, metric: Metric,
+           hint: int | None = None) -> int | None:
+    """The id of a chart containing ``x``, trying ``hint`` and its neighbours first.
+
+    Returns None when no chart covers ``x``. ``charts[i].chart_id`` must be ``i``.
+    """
+    order: list[int] = []
+    if hint is not None:
+        order.append(hint)
+        order.extend(charts[hint].neighbour_ids)
+    seen = set()
+    for cid in [*order, *range(len(charts))]:
+        if cid in seen:
+            continue
+        seen.add(cid)
+        if contains(charts[cid], x, metric):
+            return cid
+    return None
+
+
+class Atlas:
+    """A growing collection of charts with their neighbour inequalities.
+
+    The planner adds charts; ``chart(i)`` returns frozen ``Chart`` values for
+    callers that keep them. Projectors are cached because every membership
+    test needs one.
+    """
+
+    def __init__(self, metric: Metric, *, radius: float, epsilon: float) -> None:
+        self.metric = metric
+        self.radius = float(radius)
+        self.epsilon = float(epsilon)
+        self._origins: list[np.ndarray] = []
+        self._bases: list[np.ndarray] = []
+        self._projectors: list[np.ndarray] = []
+        self._grams: list[np.ndarray] = []
+        self._whiteners: list[np.ndarray] = []
+        self._neighbours: list[dict[int, np.ndarray]] = []
+        self.samples: list[int] = []  # N_i: times chart i was chosen for sampling
+
+    def __len__(self) -> int:
+        return len(self._origins)
+
+    def add(self, origin: np.ndarray, basis: np.ndarray) -> int:
+        """Add a chart at ``origin`` (9,) with ``basis`` (9, 3); link neighbours within 2R."""
+        origin = np.asarray(origin, dtype=float).copy()
+        basis = np.asarray(basis, dtype=float).copy()
+        proj, gram = projector(basis, self.metric)
+        cid = len(self._origins)
+        links: dict[int, np.ndarray] = {}
+        if cid:
+            others = np.array(self._origins)
+            near = np.flatnonzero(self.metric.norms(others - origin) <= 2.0 * self.radius)
+            for j in near.tolist():
+                links[j] = proj @ (self._origins[j] - origin)
+                self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
+        self._origins.append(origin)
+        self._bases.append(basis)
+        self._projectors.append(proj)
+        self._grams.append(gram)
+        self._whiteners.append(np.linalg.inv(np.linalg.cholesky(gram)).T)
+        self._neighbours.append(links)
+        self.samples.append(0)
+        return cid
+
+    def origin(self, cid: int) -> np.ndarray:
+        return self._origins[cid]
+
+    def basis(self, cid: int) -> np.ndarray:
+        return self._bases[cid]
+
+    def whiten(self, cid: int, z: np.ndarray) -> np.ndarray:
+        """Chart coordinates y (3,) with ||Phi y||_M = |z| for ``z`` (3,): y = L^-T z, G = L L^T."""
+        return self._whiteners[cid] @ z
+
+    def coordinates(self, cid: int, x: np.ndarray) -> np.ndarray:
+        """y (3,) of ambient ``x`` (9,) in chart ``cid``."""
+        return self._projectors[cid] @ (x - self._origins[cid])
+
+    def neighbour_ids(self, cid: int) -> tuple[int, ...]:
+        return tuple(self._neighbours[cid])
+
+    def _violated(self, cid: int, y: np.ndarray) -> list[int]:
+        links = self._neighbours[cid]
+        if not links:
+            return []
+        ids = list(links)
+        ys = np.array([links[j] for j in ids])
+        gy = ys @ self._grams[cid]
+        bad = 2.0 * (gy @ y) > np.einsum("ij,ij->i", gy, ys)
+        return [j for j, b in zip(ids, bad, strict=True) if b]
+
+    def _fits(self, cid: int, x: np.ndarray, y: np.ndarray) -> bool:
+        m = self.metric
+        step = self._bases[cid] @ y
+        return (m.norm(step) <= self.radius
+                and m.norm(self._origins[cid] + step - x) <= self.epsilon)
+
+    def contains(self, cid: int, x: np.ndarray) -> bool:
+        """Both criteria and all half-spaces of chart ``cid`` hold at ``x``."""
+        y = self.coordinates(cid, x)
+        return self._fits(cid, x, y) and not self._violated(cid, y)
+
+    def assign(self, cid: int, x: np.ndarray) -> int | None:
+        """Algorithm 1's chart bookkeeping for a new manifold point ``x`` reached from chart ``cid``.
+
+        Returns the chart covering ``x``: ``cid`` when it lies inside its
+        half-spaces and criteria, else a violated neighbour that covers it.
+        None means no chart covers ``x`` and the caller should open one there.
+        """
+        y = self.coordinates(cid, x)
+        violated = self._violated(cid, y)
+        if not violated:
+            return cid if self._fits(cid, x, y) else None
+        for j in violated:
+            if self.contains(j, x):
+                return j
+        return None
+
+    def chart(self, cid: int) -> Chart:
+        links = self._neighbours[cid]
+        ids = tuple(sorted(links))
+        ys = np.array([links[j] for j in ids]).reshape(len(ids), CHART_DIMENSION)
+        return Chart(
+            chart_id=cid,
+            origin=self._origins[cid].copy(),
+            basis=self._bases[cid].copy(),
+            radius=self.radius,
+            epsilon=self.epsilon,
+            neighbour_ids=ids,
+            neighbour_y=ys,
+        )
+
+    def charts(self) -> tuple[Chart, ...]:
+        return tuple(self.chart(i) for i in range(len(self)))
+
+    def choose(self, rng: np.random.Generator) -> int:
+        """Pick a chart with the paper's p_i proportional to (max N - N_i)^2 and count it."""
+        counts = np.asarray(self.samples, dtype=float)
+        weights = (counts.max() - counts) ** 2
+        total = weights.sum()
+        # All counts equal gives all-zero weights: the paper's rule is then
+        # undefined, and uniform is its limit.
+        cid = int(rng.integers(len(counts))) if total <= 0.0 else int(rng.choice(len(counts), p=weights / total))
+        self.samples[cid] += 1
+        return cid

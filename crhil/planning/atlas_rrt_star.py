@@ -1,0 +1,86 @@
+"""AtlasRRT* (the paper's section IV): sample the charts, steer in the nearest node's chart.
+
+SAMPLE picks chart c with p_c proportional to (max N - N_c)^2 and draws a
+random direction y with ||Phi_c y||_M = delta beta R, delta in [0.5, 1],
+uniformly distributed in the metric M.
+STEER (Algorithm 1) moves to the chart c' of the nearest node: the sample
+is projected onto c' (M-orthogonally, see ``crhil.planning.atlas``) and the
+step from the nearest node is cut to ``extension`` (the paper: delta beta R
+when c' differs from c, the sample itself otherwise -- ``extension = 0``).
+Because Phi's bottom block is the identity, a chart step dy is a tau step
+dy with the lambda prediction A dy (A the top block): psi fixes tau and
+Newton solves lambda from that prediction, the paper's parameterization.
+The new node is then filed into an existing chart or opens a new one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crhil.model import StaticsModel
+from crhil.planning.atlas import Atlas, Metric
+from crhil.planning.continuation import State
+from crhil.planning.rrt_star import Counters, Proposal, Tree
+from crhil.planning.settings import PlannerConfig
+
+
+class AtlasExtender:
+    """AtlasRRT*'s SAMPLE and STEER over a growing atlas."""
+
+    def __init__(self, model: StaticsModel, root: State, config: PlannerConfig, counters: Counters) -> None:
+        self.model = model
+        self.config = config
+        self.counters = counters
+        self.metric = Metric.of(config.metric)
+        self.atlas = Atlas(self.metric, radius=config.chart_radius, epsilon=config.chart_epsilon)
+        self.lo = model.robot.tau_lower
+        self.hi = model.robot.tau_upper
+        self._last_delta = 1.0
+
+    def _open_chart(self, state: State) -> int:
+        self.counters.tangents += 1
+        return self.atlas.add(state.x, self.model.tangent_basis(state.lam, state.tau))
+
+    def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
+        x = tree.states[node].x
+        cid = self.atlas.assign(proposal_chart, x) if proposal_chart >= 0 else None
+        return self._open_chart(tree.states[node]) if cid is None else cid
+
+    def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None) -> Proposal | None:
+        atlas, metric = self.atlas, self.metric
+        c = -1
+        delta = rng.uniform(0.5, 1.0)
+        if goal is None:
+            c = atlas.choose(rng)
+            # Uniform direction in the metric: y = L^-T z with G = L L^T, so
+            # ||Phi y||_M = |z|. A plain normal y would point almost only
+            # along the length, which M weighs 100 per metre-unit.
+            z = rng.normal(size=3)
+            z *= delta * self.config.exploration * self.config.chart_radius / np.linalg.norm(z)
+            y = atlas.whiten(c, z)
+            x_rand = atlas.origin(c) + atlas.basis(c) @ y
+        else:
+            x_rand = goal.x
+        near = tree.nearest(x_rand)
+        near_state = tree.states[near]
+        c_near = tree.charts[near]
+        dy = atlas.coordinates(c_near, x_rand) - atlas.coordinates(c_near, near_state.x)
+        basis = atlas.basis(c_near)
+        span = metric.norm(basis @ dy)
+        if span < 1e-9:
+            return None
+        if self.config.extension > 0.0:
+            reach = min(self.config.extension, span)
+        else:
+            # The paper: solve at the sample when it came from the nearest
+            # node's chart, else step delta beta R towards its projection.
+            reach = span if c == c_near else min(span, delta * self.config.exploration * self.config.chart_radius)
+        tau = np.clip(near_state.tau + dy * (reach / span), self.lo, self.hi)
+        dtau = tau - near_state.tau
+        if metric.tau_norm(dtau) < 1e-9:
+            return None
+        return Proposal(near, tau, basis[:6] @ dtau, None, c_near)
+
+
+def make_atlas_extender(model: StaticsModel, root: State, config: PlannerConfig, counters: Counters) -> AtlasExtender:
+    return AtlasExtender(model, root, config, counters)

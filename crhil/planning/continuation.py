@@ -1,0 +1,269 @@
+"""Edges as predictor-corrector continuation on F(lambda, tau) = 0.
+
+An edge from a parent equilibrium to a target actuation is valid when every
+configuration along it is a converged, stable, collision-free equilibrium
+reached from the previous one by a small step: tau moves on the segment,
+lambda is predicted (chord or secant) and corrected by Newton at fixed tau.
+The checks between consecutive configurations k-1 and k:
+
+- Newton converged, F_lambda has full rank, clearance > 0;
+- optionally (``keep_det_sign``), sign(det F_lambda) is unchanged. The
+  paper's stable set only asks rank F_lambda = 6 at each configuration,
+  and a branch that passes a symmetry-breaking bifurcation (det F_lambda
+  crosses zero while the branch stays smooth) satisfies that at every
+  sample. Scenario 1's start has det F_lambda < 0 and its goal det > 0,
+  so the strict reading (no singular point anywhere between samples)
+  admits no path there; the default follows the paper. A fold, where the
+  branch turns back in tau, is caught by the corrector check below
+  whatever this flag says;
+- the corrector moved lambda by at most ``max_correction`` times the
+  predicted step (in M): a larger correction means Newton left the branch
+  it was following;
+- the backbone swept between the two samples stays clear of every solid.
+  Points are paired by arc length from the base (a longer rod's extra
+  piece pairs with the shorter rod's tip) and each pair moves on a
+  straight line: a point moving delta between two points at clearances
+  c1, c2 stays at least (c1 + c2 - delta) / 2 outside a convex solid, so
+  delta < c1 + c2 at every pair proves the swept backbone collision-free.
+  Pairing by arc length rather than by node index matters: a length change
+  slides nodes along the backbone by up to the change, while the curve
+  near a contact barely moves. The tip alone bounds nothing: in scenario 1
+  it swings 5 mm while the node next to the ball moves 1 mm.
+
+A step that fails a check other than collision or a fold is halved, up to
+``max_halvings`` times, before the edge is declared invalid. The step size
+is set in the metric M: ``step`` bounds ||Delta x||_M of each predicted
+step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from crhil.model import Equilibrium, StaticsModel
+from crhil.planning.atlas import Metric
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """An equilibrium as the planner keeps it.
+
+    Attributes
+    ----------
+    lam
+        (6,) [N m, N].
+    tau
+        (3,) [N, N, m].
+    tip_position_m
+        (3,) [m].
+    clearance_m
+        Least distance from the backbone to a solid [m].
+    det_sign
+        Sign of det F_lambda (constant on a branch).
+    positions_m
+        (N+1, 3) [m] backbone nodes, evenly spaced in arc length.
+    """
+
+    lam: np.ndarray
+    tau: np.ndarray
+    tip_position_m: np.ndarray
+    clearance_m: float
+    det_sign: float
+    positions_m: np.ndarray
+
+    @property
+    def x(self) -> np.ndarray:
+        """(9,) (lambda, tau)."""
+        return np.concatenate([self.lam, self.tau])
+
+    @classmethod
+    def of(cls, eq: Equilibrium, model: StaticsModel) -> State:
+        positions = model.shape(eq.lam, eq.tau).positions_m
+        return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, positions)
+
+
+def point_clearances(model: StaticsModel, positions_m: np.ndarray) -> np.ndarray:
+    """Distance of each point (n, 3) [m] to the nearest solid core, (n,) [m] (+inf: no obstacles)."""
+    out = np.full(positions_m.shape[0], np.inf)
+    for ob in model.world.obstacles:
+        a = np.asarray(ob.start_m)
+        seg = np.asarray(ob.end_m) - a
+        rel = positions_m - a
+        denom = float(seg @ seg)
+        t = np.clip(rel @ seg / denom, 0.0, 1.0) if denom > 0.0 else np.zeros(len(rel))
+        d = np.linalg.norm(rel - t[:, None] * seg, axis=1) - ob.radius_m
+        np.minimum(out, d, out=out)
+    return out
+
+
+def _resample(positions_m: np.ndarray, length_m: float, s_m: np.ndarray) -> np.ndarray:
+    """Backbone points at arc lengths ``s_m`` (clamped to the tip), by linear interpolation."""
+    n = positions_m.shape[0] - 1
+    u = np.clip(s_m / length_m, 0.0, 1.0) * n
+    i = np.minimum(u.astype(int), n - 1)
+    w = (u - i)[:, None]
+    return positions_m[i] * (1.0 - w) + positions_m[i + 1] * w
+
+
+def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
+    """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid."""
+    if not model.world.obstacles:
+        return True
+    la, lb = float(a.tau[2]), float(b.tau[2])
+    n = a.positions_m.shape[0] - 1
+    s = np.union1d(np.linspace(0.0, la, n + 1), np.linspace(0.0, lb, n + 1))
+    pa = _resample(a.positions_m, la, s)
+    pb = _resample(b.positions_m, lb, s)
+    moved = np.linalg.norm(pb - pa, axis=1)
+    return bool(np.all(moved < point_clearances(model, pa) + point_clearances(model, pb)))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ContinuationSettings:
+    """How finely edges are checked.
+
+    Attributes
+    ----------
+    step
+        Largest predicted ||Delta x||_M of one continuation step.
+    max_correction
+        Largest corrector move, as a fraction of the predicted step, before
+        the step counts as a branch jump and is halved. The predictor's
+        error is second order in the step except where a tension crosses
+        zero (tendons switch, so the tangent has a kink and the error is
+        first order, measured up to 0.65 of the step); a jump to another
+        branch moves lambda by O(1) whatever the step.
+    max_halvings
+        Times a failing step may be halved.
+    max_iterations
+        Newton iterations per solve.
+    match_tolerance
+        Largest ||lambda_end - lambda_target||_M when the edge must arrive
+        at a known equilibrium.
+    keep_det_sign
+        Reject an edge on which sign(det F_lambda) changes.
+    """
+
+    step: float = 4.0
+    max_correction: float = 1.0
+    max_halvings: int = 3
+    max_iterations: int = 12
+    match_tolerance: float = 1e-4
+    keep_det_sign: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Edge:
+    """The outcome of one continuation.
+
+    Attributes
+    ----------
+    valid
+        True when the whole edge passed.
+    states
+        The configurations after the parent, the last at the target (empty if invalid).
+    cost_mm
+        Tip path length [mm].
+    solves
+        Newton solves spent.
+    reason
+        Why it failed ("" when valid).
+    """
+
+    valid: bool
+    states: tuple[State, ...]
+    cost_mm: float
+    solves: int
+    reason: str = ""
+
+    @property
+    def end(self) -> State:
+        return self.states[-1]
+
+
+def _lam_norm(metric: Metric, dlam: np.ndarray) -> float:
+    return float(np.sqrt(np.dot(dlam * metric.diagonal[:6], dlam)))
+
+
+def continue_edge(
+    model: StaticsModel,
+    parent: State,
+    tau_target: np.ndarray,
+    slope: np.ndarray,
+    metric: Metric,
+    settings: ContinuationSettings,
+    *,
+    lam_target: np.ndarray | None = None,
+) -> Edge:
+    """Follow the branch through ``parent`` to ``tau_target``.
+
+    Parameters
+    ----------
+    parent
+        Start equilibrium.
+    tau_target
+        (3,) [N, N, m] end actuation, within limits.
+    slope
+        (6,) predicted lambda change over the whole edge (e.g. A (tau_t - tau_p)
+        with A the top block of a chart basis, or lambda_t - lambda_p).
+    lam_target
+        (6,) when given, the edge must end at this lambda (a known node).
+    """
+    tau_target = np.asarray(tau_target, dtype=float)
+    dtau = tau_target - parent.tau
+    dlam = np.asarray(slope, dtype=float)
+    total = math.sqrt(_lam_norm(metric, dlam) ** 2 + metric.tau_norm(dtau) ** 2)
+    n = max(1, math.ceil(total / settings.step))
+    base_h = 1.0 / n
+    states: list[State] = []
+    prev = parent
+    prev_s = 0.0
+    secant: np.ndarray | None = None  # d lambda / d s from the last two states
+    cost_m = 0.0
+    solves = 0
+    h = base_h
+    halvings = 0
+    while prev_s < 1.0 - 1e-12:
+        s = min(1.0, prev_s + h)
+        rate = dlam if secant is None else secant
+        guess = prev.lam + (s - prev_s) * rate
+        tau = parent.tau + s * dtau
+        eq = model.solve(tau, guess, max_iterations=settings.max_iterations)
+        solves += 1
+        reason = ""
+        if not eq.converged:
+            reason = f"no convergence ({eq.status})"
+        elif eq.clearance_m <= 0.0:
+            return Edge(False, (), 0.0, solves, "collision")
+        elif not eq.stable:
+            return Edge(False, (), 0.0, solves, "rank-deficient F_lambda")
+        elif settings.keep_det_sign and eq.det_sign != parent.det_sign:
+            return Edge(False, (), 0.0, solves, "crossed a fold (det F_lambda changed sign)")
+        else:
+            predicted = math.sqrt(_lam_norm(metric, guess - prev.lam) ** 2
+                                  + metric.tau_norm(tau - prev.tau) ** 2)
+            correction = _lam_norm(metric, eq.lam - guess)
+            state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
+                          model.shape(eq.lam, eq.tau).positions_m)
+            if correction > settings.max_correction * max(predicted, 1e-9):
+                reason = "branch jump"
+            elif not swept_clear(model, prev, state):
+                reason = "backbone moved farther than its clearance allows"
+        if reason:
+            if halvings >= settings.max_halvings:
+                return Edge(False, (), 0.0, solves, reason)
+            halvings += 1
+            h *= 0.5
+            continue
+        cost_m += float(np.linalg.norm(eq.tip_position_m - prev.tip_position_m))
+        if s > prev_s:
+            secant = (eq.lam - prev.lam) / (s - prev_s)
+        states.append(state)
+        prev, prev_s = state, s
+        h = base_h
+    if lam_target is not None and _lam_norm(metric, prev.lam - lam_target) > settings.match_tolerance:
+        return Edge(False, (), 0.0, solves, "arrived on another branch")
+    return Edge(True, tuple(states), cost_m * 1e3, solves)

@@ -1,0 +1,55 @@
+"""Resolve and check a planning problem's start and goals before any sampling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crhil.errors import LimitError
+from crhil.model import Equilibrium, StaticsModel
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoint:
+    """An actuation and an optional branch hint.
+
+    Attributes
+    ----------
+    tau
+        (3,) [N, N, m].
+    lambda_guess
+        (6,) [N m, N] Newton start that picks the branch, or None for Lambda(0) = 0.
+    """
+
+    tau: np.ndarray
+    lambda_guess: np.ndarray | None = None
+
+
+def as_endpoint(obj: object) -> Endpoint:
+    """An Endpoint from anything with ``tau`` and ``lambda_guess`` (or ``lam``) attributes."""
+    if isinstance(obj, Endpoint):
+        return obj
+    tau = np.asarray(getattr(obj, "tau"), dtype=float)
+    guess = getattr(obj, "lambda_guess", None)
+    if guess is None:
+        guess = getattr(obj, "lam", None)
+    return Endpoint(tau, None if guess is None else np.asarray(guess, dtype=float))
+
+
+def resolve(model: StaticsModel, endpoint: Endpoint, role: str) -> tuple[Equilibrium | None, str]:
+    """Solve an endpoint; return the equilibrium and "" or None and a one-line reason."""
+    tau = np.asarray(endpoint.tau, dtype=float)
+    where = f"{role} tau = {np.round(tau, 6).tolist()}"
+    try:
+        eq = model.solve(tau, endpoint.lambda_guess)
+    except LimitError as exc:
+        return None, f"{where}: {exc}"
+    if not eq.converged:
+        return None, (f"{where}: the statics do not converge ({eq.status}, residual "
+                      f"{eq.residual_n:.3g} N after {eq.iterations} iterations); try another lambda_guess")
+    if not eq.collision_free:
+        return None, f"{where}: the backbone is in collision (clearance {eq.clearance_m * 1e3:.3f} mm)"
+    if not eq.stable:
+        return None, f"{where}: the equilibrium is marginally stable (rcond {eq.rcond:.3g})"
+    return eq, ""

@@ -1,0 +1,393 @@
+"""RRT* (Karaman & Frazzoli) on the equilibrium manifold, with pluggable sampling.
+
+The three planners share this loop and differ only in how a sample becomes
+an extension target (``Extender``): AtlasRRT* samples its charts, RRT*-tau
+samples tau, RRT*-(lambda,tau) samples the ambient box. Every edge is a
+continuation (``crhil.planning.continuation``), so every configuration a
+path passes is a checked equilibrium.
+
+Edges cost solves, so RRT*'s extra edges are checked lazily: choose-parent
+tries candidates in order of a lower bound on their cost (straight-line tip
+distance) and stops at the first valid one; rewiring tries only neighbours
+whose bound promises a gain, cheapest bound first, at most
+``max_rewire_checks`` per node.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from crhil.model import StaticsModel
+from crhil.planning.atlas import Atlas, Metric
+from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
+from crhil.planning.endpoints import as_endpoint, resolve
+from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
+from crhil.planning.settings import PlannerConfig
+
+Clock = Callable[[], float]
+
+
+@dataclass(frozen=True, slots=True)
+class Proposal:
+    """Where to extend the tree.
+
+    Attributes
+    ----------
+    near
+        Node to extend from.
+    tau
+        (3,) [N, N, m] target actuation.
+    slope
+        (6,) predicted lambda change over the extension.
+    lam_target
+        (6,) when the target equilibrium is already solved (baselines), else None.
+    chart
+        Chart the extension was planned in (AtlasRRT*), else -1.
+    """
+
+    near: int
+    tau: np.ndarray
+    slope: np.ndarray
+    lam_target: np.ndarray | None = None
+    chart: int = -1
+
+
+class Extender(Protocol):
+    """A planner's sampling and steering."""
+
+    def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None) -> Proposal | None: ...
+
+    def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
+        """Chart bookkeeping for a new node; returns its chart id (-1 without an atlas)."""
+        ...
+
+
+class Tree:
+    """Nodes, parents, costs and the metric-scaled coordinates for nearest queries."""
+
+    def __init__(self, metric: Metric, capacity: int) -> None:
+        self.metric = metric
+        self._scale = metric.sqrt
+        self.scaled = np.empty((capacity, 9))
+        self.tau_scaled = self.scaled[:, 6:]
+        self.tips = np.empty((capacity, 3))
+        self.states: list[State] = []
+        self.parents: list[int] = []
+        self.costs: list[float] = []
+        self.edges: list[tuple[State, ...]] = []  # continuation points from the parent, end excluded
+        self.children: list[set[int]] = []
+        self.charts: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def add(self, state: State, parent: int, cost_mm: float, edge: tuple[State, ...]) -> int:
+        i = len(self.states)
+        if i == self.scaled.shape[0]:
+            grow = self.scaled.shape[0]
+            self.scaled = np.vstack([self.scaled, np.empty((grow, 9))])
+            self.tau_scaled = self.scaled[:, 6:]
+            self.tips = np.vstack([self.tips, np.empty((grow, 3))])
+        self.scaled[i] = state.x * self._scale
+        self.tips[i] = state.tip_position_m
+        self.states.append(state)
+        self.parents.append(parent)
+        self.costs.append(cost_mm)
+        self.edges.append(edge)
+        self.children.append(set())
+        self.charts.append(-1)
+        if parent >= 0:
+            self.children[parent].add(i)
+        return i
+
+    def nearest(self, x: np.ndarray) -> int:
+        d = self.scaled[: len(self)] - x * self._scale
+        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+
+    def nearest_tau(self, tau: np.ndarray) -> int:
+        d = self.tau_scaled[: len(self)] - tau * self._scale[6:]
+        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+
+    def within(self, x: np.ndarray, radius: float) -> np.ndarray:
+        """Indices of nodes within ``radius`` (M) of ``x``, nearest first."""
+        d = self.scaled[: len(self)] - x * self._scale
+        d2 = np.einsum("ij,ij->i", d, d)
+        idx = np.flatnonzero(d2 <= radius * radius)
+        return idx[np.argsort(d2[idx])]
+
+    def tip_distance_mm(self, i: int, tip: np.ndarray) -> np.ndarray | float:
+        return float(np.linalg.norm(self.tips[i] - tip)) * 1e3
+
+    def reparent(self, node: int, parent: int, cost_mm: float, edge: tuple[State, ...]) -> None:
+        old = self.parents[node]
+        self.children[old].discard(node)
+        self.children[parent].add(node)
+        self.parents[node] = parent
+        self.edges[node] = edge
+        delta = cost_mm - self.costs[node]
+        stack = [node]
+        while stack:
+            k = stack.pop()
+            self.costs[k] += delta
+            stack.extend(self.children[k])
+
+    def path_to(self, node: int) -> list[int]:
+        out = [node]
+        while self.parents[out[-1]] >= 0:
+            out.append(self.parents[out[-1]])
+        return out[::-1]
+
+
+class _Budget:
+    def __init__(self, clock: Clock | None, time_limit_s: float | None) -> None:
+        self.clock = clock
+        self.t0 = clock() if clock is not None else 0.0
+        self.limit = time_limit_s
+
+    def elapsed(self) -> float:
+        return self.clock() - self.t0 if self.clock is not None else 0.0
+
+    def expired(self) -> bool:
+        return self.limit is not None and self.clock is not None and self.elapsed() >= self.limit
+
+
+@dataclass
+class Counters:
+    samples: int = 0
+    projections: int = 0
+    tangents: int = 0
+    edge_checks: int = 0
+    rewires: int = 0
+    failed: int = 0
+
+
+def run_rrt_star(
+    model: StaticsModel,
+    start: object,
+    goals: Sequence[object],
+    config: PlannerConfig,
+    make_extender: Callable[[StaticsModel, State, PlannerConfig, Counters], Extender],
+    *,
+    rng: np.random.Generator,
+    seed: int | None = None,
+    clock: Clock | None = None,
+) -> PlanResult:
+    """Plan from ``start`` to any of ``goals`` (each with ``tau`` and ``lambda_guess`` or ``lam``).
+
+    Never raises for an expected outcome: invalid endpoints, no path and
+    timeouts are statuses of the returned ``PlanResult``.
+    """
+    budget = _Budget(clock, config.time_limit_s)
+    metric = Metric.of(config.metric)
+    counters = Counters()
+    settings = ContinuationSettings(step=config.continuation_step, keep_det_sign=config.keep_det_sign)
+
+    def empty(status: PlanStatus, message: str) -> PlanResult:
+        stats = PlanStats(0, 0, 0, counters.projections, 0, None, budget.elapsed(), None, 0, 0, 0)
+        return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
+                          config=config.as_dict())
+
+    start_eq, why = resolve(model, as_endpoint(start), "start")
+    counters.projections += 1
+    if start_eq is None:
+        return empty(PlanStatus.INVALID_START, why)
+    if not goals:
+        return empty(PlanStatus.INVALID_GOAL, "no goal given")
+    goal_states: list[State] = []
+    for k, g in enumerate(goals):
+        eq, why = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}")
+        counters.projections += 1
+        if eq is None:
+            return empty(PlanStatus.INVALID_GOAL, why)
+        goal_states.append(State.of(eq, model))
+
+    tree = Tree(metric, config.max_nodes + len(goal_states) + 1)
+    root = State.of(start_eq, model)
+    tree.add(root, -1, 0.0, ())
+    extender = make_extender(model, root, config, counters)
+    tree.charts[0] = extender.added(tree, 0, -1)
+    goal_nodes: dict[int, int] = {}  # goal index -> node
+    first_path_nodes: int | None = None
+    first_path_time: float | None = None
+
+    def edge(a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None) -> Edge:
+        counters.edge_checks += 1
+        e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target)
+        counters.projections += e.solves
+        return e
+
+    def connect(a: int, b_state: State) -> Edge:
+        sa = tree.states[a]
+        return edge(sa, b_state.tau, b_state.lam - sa.lam, b_state.lam)
+
+    # A goal may be reachable from the start directly (a replan's short hop).
+    def try_goals(node: int) -> None:
+        nonlocal first_path_nodes, first_path_time
+        x = tree.states[node].x
+        for k, g in enumerate(goal_states):
+            if k in goal_nodes or metric.norm(x - g.x) > config.goal_radius:
+                continue
+            e = connect(node, g)
+            if not e.valid:
+                continue
+            gid = tree.add(e.end, node, tree.costs[node] + e.cost_mm, e.states[:-1])
+            tree.charts[gid] = extender.added(tree, gid, tree.charts[node])
+            goal_nodes[k] = gid
+            if first_path_nodes is None:
+                first_path_nodes = len(tree)
+                first_path_time = budget.elapsed()
+
+    try_goals(0)
+    status = PlanStatus.NO_PATH
+    while len(tree) < config.max_nodes:
+        if goal_nodes and config.stop_at_first_path:
+            break
+        if budget.expired():
+            status = PlanStatus.TIMEOUT
+            break
+        if counters.samples >= config.sample_budget:
+            break
+        counters.samples += 1
+        goal = None
+        if config.goal_bias > 0.0 and rng.random() < config.goal_bias:
+            goal = goal_states[int(rng.integers(len(goal_states)))]
+        proposal = extender.propose(tree, rng, goal)
+        if proposal is None:
+            counters.failed += 1
+            continue
+        near = proposal.near
+        ext = edge(tree.states[near], proposal.tau, proposal.slope, proposal.lam_target)
+        if not ext.valid:
+            counters.failed += 1
+            continue
+        new_state = ext.end
+        best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
+        neighbours = tree.within(new_state.x, config.neighbour_radius)
+        tip = new_state.tip_position_m
+        # Choose parent: cheapest lower bound first, stop at the first valid edge.
+        bounds = [(tree.costs[j] + tree.tip_distance_mm(j, tip), j) for j in neighbours.tolist() if j != near]
+        bounds.sort()
+        for bound, j in bounds[: config.max_rewire_checks]:
+            if bound >= best_cost:
+                break
+            e = connect(j, new_state)
+            if e.valid and tree.costs[j] + e.cost_mm < best_cost:
+                best_parent, best_cost, best_edge = j, tree.costs[j] + e.cost_mm, e.states[:-1]
+                break
+        new = tree.add(new_state, best_parent, best_cost, best_edge)
+        tree.charts[new] = extender.added(tree, new, proposal.chart)
+        # Rewire: neighbours the new node might shorten, most promising first.
+        gains = []
+        for j in neighbours.tolist():
+            if j == best_parent:
+                continue
+            bound = best_cost + tree.tip_distance_mm(j, tip)
+            if bound < tree.costs[j]:
+                gains.append((bound - tree.costs[j], j))
+        gains.sort()
+        for _, j in gains[: config.max_rewire_checks]:
+            target = tree.states[j]
+            e = edge(new_state, target.tau, target.lam - new_state.lam, target.lam)
+            if e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
+                tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
+                counters.rewires += 1
+        try_goals(new)
+
+    if goal_nodes:
+        status = PlanStatus.EXACT
+    best_goal = min(goal_nodes, key=lambda k: tree.costs[goal_nodes[k]]) if goal_nodes else -1
+    charts = extender_charts(extender)
+    path: tuple[Waypoint, ...] = ()
+    cost = math.nan
+    if best_goal >= 0:
+        node = goal_nodes[best_goal]
+        cost = tree.costs[node]
+        path, charts = _waypoints(model, tree, tree.path_to(node), extender, config, counters)
+    nodes = tuple(
+        TreeNode(i, tree.parents[i], s.lam, s.tau, s.tip_position_m, tree.costs[i], tree.charts[i])
+        for i, s in enumerate(tree.states)
+    )
+    stats = PlanStats(
+        samples=counters.samples,
+        nodes=len(tree),
+        charts=len(charts),
+        projections=counters.projections,
+        tangent_evaluations=counters.tangents,
+        samples_to_first_path=first_path_nodes,
+        time_s=budget.elapsed(),
+        time_to_first_path_s=first_path_time,
+        edge_checks=counters.edge_checks,
+        rewires=counters.rewires,
+        failed_extensions=counters.failed,
+    )
+    return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
+                      goal_index=best_goal, config=config.as_dict())
+
+
+def _is_ancestor(tree: Tree, a: int, b: int) -> bool:
+    """True when ``a`` is ``b`` or on ``b``'s path to the root."""
+    k = b
+    while k >= 0:
+        if k == a:
+            return True
+        k = tree.parents[k]
+    return False
+
+
+def extender_charts(extender: Extender) -> tuple:  # type: ignore[type-arg]
+    atlas: Atlas | None = getattr(extender, "atlas", None)
+    return atlas.charts() if atlas is not None else ()
+
+
+def _waypoints(model: StaticsModel, tree: Tree, nodes: list[int], extender: Extender,
+               config: PlannerConfig, counters: Counters) -> tuple[tuple[Waypoint, ...], tuple]:  # type: ignore[type-arg]
+    """The path's configurations with the chart covering each.
+
+    Planners without an atlas get one built along the path, so the executor
+    can monitor chart membership whatever planned the path.
+    """
+    atlas: Atlas | None = getattr(extender, "atlas", None)
+    if atlas is None:
+        atlas = Atlas(Metric.of(config.metric), radius=config.chart_radius, epsilon=config.chart_epsilon)
+    states: list[tuple[State, int]] = []
+    for n in nodes:
+        states.extend((s, -1) for s in tree.edges[n])
+        states.append((tree.states[n], n))
+    points: list[Waypoint] = []
+    current: int | None = tree.charts[nodes[0]] if tree.charts[nodes[0]] >= 0 else None
+    for s, n in states:
+        x = s.x
+        cid = None
+        if current is not None and atlas.contains(current, x):
+            cid = current
+        elif n >= 0 and tree.charts[n] >= 0 and atlas.contains(tree.charts[n], x):
+            cid = tree.charts[n]
+        else:
+            for j in ([] if current is None else atlas.neighbour_ids(current)):
+                if atlas.contains(j, x):
+                    cid = j
+                    break
+        if cid is None:
+            cid = _nearest_covering(atlas, x)
+        if cid is None:
+            counters.tangents += 1
+            cid = atlas.add(x, model.tangent_basis(s.lam, s.tau))
+        current = cid
+        points.append(Waypoint(s.lam, s.tau, cid, s.tip_position_m, n))
+    return tuple(points), atlas.charts()
+
+
+def _nearest_covering(atlas: Atlas, x: np.ndarray) -> int | None:
+    if not len(atlas):
+        return None
+    origins = np.array([atlas.origin(i) for i in range(len(atlas))])
+    order = np.argsort(atlas.metric.norms(origins - x))
+    for i in order[:8].tolist():
+        if atlas.contains(i, x):
+            return i
+    return None

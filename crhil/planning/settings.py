@@ -1,0 +1,191 @@
+"""Planner settings: one frozen value, validated once, with the paper's and our defaults.
+
+The paper (Wang & Chen, section V) used R = 10, epsilon = 5, beta = 5,
+M = diag(1e2, 1e2, 1e2, 0.8, 0.8, 0.8, 1, 1, 1e4) and tree extension
+distances 20 (RRT*-(lambda,tau)) and 7 (RRT*-tau, no lambda component);
+AtlasRRT* solved psi straight from the random sample at delta*beta*R.
+``PAPER`` holds those. ``DEFAULTS`` are ours, tuned on scenarios 1 and 2
+(see plans/README.md for the measurements behind each change).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from crhil.errors import ConfigError
+from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
+
+PLANNERS = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlannerConfig:
+    """Settings of one planner run. Distances are in the metric M.
+
+    Attributes
+    ----------
+    planner
+        ``atlas-rrt-star``, ``rrt-star-tau`` or ``rrt-star-lambda-tau``.
+    max_nodes
+        Stop when the tree holds this many nodes (the paper: 300).
+    time_limit_s
+        Stop after this much wall time [s]; None for no limit.
+    max_samples
+        Stop after this many samples (guards against a region where every
+        extension fails); 0 means 20 * max_nodes.
+    stop_at_first_path
+        Return as soon as a goal is reached (local replanning).
+    metric
+        (9,) diagonal of M.
+    chart_radius
+        R: validity radius of a chart.
+    chart_epsilon
+        epsilon: largest distance between a chart and the manifold.
+    exploration
+        beta: AtlasRRT* samples at delta*beta*R from a chart origin, delta in [0.5, 1].
+    extension
+        Longest extension of the tree towards a sample (0: the paper's
+        AtlasRRT*, which solves psi at the sample itself).
+    continuation_step
+        Longest predicted step between two checked configurations on an edge.
+    neighbour_radius
+        RRT* choose-parent and rewiring radius.
+    max_rewire_checks
+        Most rewiring continuations tried per new node (cheapest first).
+    goal_bias
+        Probability of sampling a goal instead of a random point.
+    goal_radius
+        A node this close to a goal tries to connect to it.
+    keep_det_sign
+        Reject edges on which sign(det F_lambda) changes (stricter than the
+        paper; see ``crhil.planning.continuation``).
+    lambda_margin
+        RRT*-(lambda,tau): half-widths (6,) [N m, N] added around the free-space
+        lambda range to make the sampling box.
+    """
+
+    planner: str = "atlas-rrt-star"
+    max_nodes: int = 300
+    time_limit_s: float | None = None
+    max_samples: int = 0
+    stop_at_first_path: bool = False
+    metric: tuple[float, ...] = PAPER_METRIC_DIAGONAL
+    chart_radius: float = 10.0
+    chart_epsilon: float = 5.0
+    exploration: float = 5.0
+    extension: float = 8.0
+    continuation_step: float = 4.0
+    neighbour_radius: float = 12.0
+    max_rewire_checks: int = 4
+    goal_bias: float = 0.05
+    goal_radius: float = 8.0
+    keep_det_sign: bool = False
+    lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ConfigError(f"planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}")
+        if self.max_nodes < 2:
+            raise ConfigError(f"planner.max_nodes must be at least 2, got {self.max_nodes}")
+        if self.time_limit_s is not None and not (self.time_limit_s > 0 and math.isfinite(self.time_limit_s)):
+            raise ConfigError(f"planner.time_limit_s must be positive, got {self.time_limit_s}")
+        if self.max_samples < 0:
+            raise ConfigError("planner.max_samples must not be negative")
+        if len(self.metric) != 9 or any(not (m > 0 and math.isfinite(m)) for m in self.metric):
+            raise ConfigError(f"planner.metric must be 9 positive numbers, got {list(self.metric)}")
+        for name in ("chart_radius", "chart_epsilon", "exploration", "continuation_step",
+                     "neighbour_radius", "goal_radius"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(f"planner.{name} must be a positive number, got {value!r}")
+        if not (self.extension >= 0 and math.isfinite(self.extension)):
+            raise ConfigError(f"planner.extension must be a non-negative number, got {self.extension!r}")
+        if not 0.0 <= self.goal_bias < 1.0:
+            raise ConfigError(f"planner.goal_bias must be in [0, 1), got {self.goal_bias}")
+        if self.max_rewire_checks < 0:
+            raise ConfigError("planner.max_rewire_checks must not be negative")
+        if len(self.lambda_margin) != 6 or any(not (m >= 0 and math.isfinite(m)) for m in self.lambda_margin):
+            raise ConfigError("planner.lambda_margin must be 6 non-negative numbers")
+
+    @property
+    def sample_budget(self) -> int:
+        return self.max_samples or 20 * self.max_nodes
+
+    def as_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = list(v) if isinstance(v, tuple) else v
+        return d
+
+
+# Per-planner defaults where the planners differ.
+_PLANNER_DEFAULTS: dict[str, dict[str, Any]] = {
+    "atlas-rrt-star": {},
+    "rrt-star-tau": {"extension": 7.0},
+    "rrt-star-lambda-tau": {"extension": 20.0},
+}
+
+# The paper's values, for reference and for `--paper-settings` style comparisons.
+PAPER: dict[str, dict[str, Any]] = {
+    "atlas-rrt-star": {"chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0},
+    "rrt-star-tau": {"extension": 7.0},
+    "rrt-star-lambda-tau": {"extension": 20.0},
+}
+
+
+def default_config(planner: str = "atlas-rrt-star", **overrides: Any) -> PlannerConfig:
+    """Our defaults for ``planner``, with ``overrides`` applied."""
+    if planner not in PLANNERS:
+        raise ConfigError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
+    values = {**_PLANNER_DEFAULTS[planner], **overrides}
+    return PlannerConfig(planner=planner, **values)
+
+
+def config_from_mapping(table: Mapping[str, Any], source: str = "<memory>", **overrides: Any) -> PlannerConfig:
+    """A PlannerConfig from a problem's ``[planner]`` table; unknown keys are errors.
+
+    ``overrides`` (e.g. from the command line) win over the table; None values are ignored.
+    """
+    known = {f.name: f for f in fields(PlannerConfig)}
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        if key not in known:
+            raise ConfigError(f"{source}: planner.{key} is not a known key (known: {', '.join(sorted(known))})")
+        values[key] = _coerce(key, value, known[key].type, source)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    planner = values.pop("planner", "atlas-rrt-star")
+    try:
+        return default_config(planner, **values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def _coerce(key: str, value: Any, type_name: Any, source: str) -> Any:
+    where = f"{source}: planner.{key}"
+    text = str(type_name)
+    if "tuple" in text:
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+            raise ConfigError(f"{where} must be a list of numbers")
+        return tuple(float(v) for v in value)
+    if text == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false")
+        return value
+    if text == "str":
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string")
+        return value
+    if text == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where} must be a number")
+    return float(value)
+
+
+__all__ = ["PAPER", "PLANNERS", "PlannerConfig", "config_from_mapping", "default_config", "replace"]
