@@ -37,14 +37,10 @@ class AtlasExtender:
         self.hi = model.robot.tau_upper
         self._last_delta = 1.0
 
-    def _open_chart(self, state: State) -> int:
-        self.counters.tangents += 1
-        return self.atlas.add(state.x, self.model.tangent_basis(state.lam, state.tau))
-
     def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
         x = tree.states[node].x
         cid = self.atlas.assign(proposal_chart, x) if proposal_chart >= 0 else None
-        return self._open_chart(tree.states[node]) if cid is None else cid
+        return self.atlas.add(x, tree.basis(node)) if cid is None else cid
 
     def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None) -> Proposal | None:
         atlas, metric = self.atlas, self.metric
@@ -79,7 +75,7 @@ class AtlasExtender:
         dtau = tau - near_state.tau
         if metric.tau_norm(dtau) < 1e-9:
             return None
-        return Proposal(near, tau, basis[:6] @ dtau, None, c_near)
+        return Proposal(near, tau, None, c_near)
 
 
 def make_atlas_extender(model: StaticsModel, root: State, config: PlannerConfig, counters: Counters) -> AtlasExtender:

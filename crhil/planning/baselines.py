@@ -72,7 +72,7 @@ class TauExtender(_Solving):
         new = self._solve(tau, self.guess)
         if new is None:
             return None
-        return Proposal(near, new.tau, new.lam - near_state.lam, new.lam)
+        return Proposal(near, new.tau, new.lam)
 
 
 class LambdaTauExtender(_Solving):
@@ -97,4 +97,4 @@ class LambdaTauExtender(_Solving):
         new = self._solve(tau, x[:6])
         if new is None:
             return None
-        return Proposal(near, new.tau, new.lam - near_state.lam, new.lam)
+        return Proposal(near, new.tau, new.lam)

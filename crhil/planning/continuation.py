@@ -139,7 +139,9 @@ class ContinuationSettings:
     max_halvings
         Times a failing step may be halved.
     max_iterations
-        Newton iterations per solve.
+        Newton iterations per solve. A warm start from the predictor
+        converges in 2-4; a solve that needs more is better retried at half
+        the step (a failing solve at 12 iterations costs 10 ms).
     match_tolerance
         Largest ||lambda_end - lambda_target||_M when the edge must arrive
         at a known equilibrium.
@@ -150,7 +152,7 @@ class ContinuationSettings:
     step: float = 4.0
     max_correction: float = 1.0
     max_halvings: int = 3
-    max_iterations: int = 12
+    max_iterations: int = 6
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
 
@@ -170,7 +172,9 @@ class Edge:
     solves
         Newton solves spent.
     reason
-        Why it failed ("" when valid).
+        Why it failed or was cut short ("" when complete).
+    truncated
+        True when a partial edge stopped short of the target.
     """
 
     valid: bool
@@ -178,6 +182,7 @@ class Edge:
     cost_mm: float
     solves: int
     reason: str = ""
+    truncated: bool = False
 
     @property
     def end(self) -> State:
@@ -197,6 +202,9 @@ def continue_edge(
     settings: ContinuationSettings,
     *,
     lam_target: np.ndarray | None = None,
+    max_halvings: int | None = None,
+    max_iterations: int | None = None,
+    partial: bool = False,
 ) -> Edge:
     """Follow the branch through ``parent`` to ``tau_target``.
 
@@ -211,6 +219,12 @@ def continue_edge(
         with A the top block of a chart basis, or lambda_t - lambda_p).
     lam_target
         (6,) when given, the edge must end at this lambda (a known node).
+    max_halvings, max_iterations
+        Override ``settings`` (optional edges give up sooner).
+    partial
+        On a failure past the first step, return the valid part as a valid,
+        shorter edge (``truncated``) instead of nothing: RRT's extend, which
+        keeps the progress the solves already paid for.
     """
     tau_target = np.asarray(tau_target, dtype=float)
     dtau = tau_target - parent.tau
@@ -226,22 +240,29 @@ def continue_edge(
     solves = 0
     h = base_h
     halvings = 0
+    halvings_allowed = settings.max_halvings if max_halvings is None else max_halvings
+    iterations = settings.max_iterations if max_iterations is None else max_iterations
+
+    def fail(reason: str) -> Edge:
+        if partial and states:
+            return Edge(True, tuple(states), cost_m * 1e3, solves, reason, truncated=True)
+        return Edge(False, (), 0.0, solves, reason)
     while prev_s < 1.0 - 1e-12:
         s = min(1.0, prev_s + h)
         rate = dlam if secant is None else secant
         guess = prev.lam + (s - prev_s) * rate
         tau = parent.tau + s * dtau
-        eq = model.solve(tau, guess, max_iterations=settings.max_iterations)
+        eq = model.solve(tau, guess, max_iterations=iterations)
         solves += 1
         reason = ""
         if not eq.converged:
             reason = f"no convergence ({eq.status})"
         elif eq.clearance_m <= 0.0:
-            return Edge(False, (), 0.0, solves, "collision")
+            return fail("collision")
         elif not eq.stable:
-            return Edge(False, (), 0.0, solves, "rank-deficient F_lambda")
+            return fail("rank-deficient F_lambda")
         elif settings.keep_det_sign and eq.det_sign != parent.det_sign:
-            return Edge(False, (), 0.0, solves, "crossed a fold (det F_lambda changed sign)")
+            return fail("det F_lambda changed sign")
         else:
             predicted = math.sqrt(_lam_norm(metric, guess - prev.lam) ** 2
                                   + metric.tau_norm(tau - prev.tau) ** 2)
@@ -253,8 +274,8 @@ def continue_edge(
             elif not swept_clear(model, prev, state):
                 reason = "backbone moved farther than its clearance allows"
         if reason:
-            if halvings >= settings.max_halvings:
-                return Edge(False, (), 0.0, solves, reason)
+            if halvings >= halvings_allowed:
+                return fail(reason)
             halvings += 1
             h *= 0.5
             continue

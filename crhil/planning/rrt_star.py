@@ -30,6 +30,7 @@ from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, W
 from crhil.planning.settings import PlannerConfig
 
 Clock = Callable[[], float]
+_ZERO3 = np.zeros(3)
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,8 +43,6 @@ class Proposal:
         Node to extend from.
     tau
         (3,) [N, N, m] target actuation.
-    slope
-        (6,) predicted lambda change over the extension.
     lam_target
         (6,) when the target equilibrium is already solved (baselines), else None.
     chart
@@ -52,7 +51,6 @@ class Proposal:
 
     near: int
     tau: np.ndarray
-    slope: np.ndarray
     lam_target: np.ndarray | None = None
     chart: int = -1
 
@@ -68,10 +66,17 @@ class Extender(Protocol):
 
 
 class Tree:
-    """Nodes, parents, costs and the metric-scaled coordinates for nearest queries."""
+    """Nodes, parents, costs, lazily computed tangents and metric-scaled coordinates.
 
-    def __init__(self, metric: Metric, capacity: int) -> None:
+    ``tangent(i)`` is d lambda / d tau (6, 3) at node i, the top block of
+    Phi = [-F_lambda^-1 F_tau; I]: every edge leaving a node predicts from
+    it, and a chart opened at the node takes it as its basis.
+    """
+
+    def __init__(self, metric: Metric, capacity: int, tangent_at: Callable[[State], np.ndarray]) -> None:
         self.metric = metric
+        self._tangent_at = tangent_at
+        self._tangents: dict[int, np.ndarray] = {}
         self._scale = metric.sqrt
         self.scaled = np.empty((capacity, 9))
         self.tau_scaled = self.scaled[:, 6:]
@@ -104,6 +109,16 @@ class Tree:
         if parent >= 0:
             self.children[parent].add(i)
         return i
+
+    def tangent(self, i: int) -> np.ndarray:
+        top = self._tangents.get(i)
+        if top is None:
+            top = self._tangents[i] = self._tangent_at(self.states[i])
+        return top
+
+    def basis(self, i: int) -> np.ndarray:
+        """Phi (9, 3) at node i."""
+        return np.vstack([self.tangent(i), np.eye(3)])
 
     def nearest(self, x: np.ndarray) -> int:
         d = self.scaled[: len(self)] - x * self._scale
@@ -185,7 +200,12 @@ def run_rrt_star(
     budget = _Budget(clock, config.time_limit_s)
     metric = Metric.of(config.metric)
     counters = Counters()
-    settings = ContinuationSettings(step=config.continuation_step, keep_det_sign=config.keep_det_sign)
+    settings = ContinuationSettings(
+        step=config.continuation_step,
+        max_halvings=config.max_halvings,
+        max_iterations=config.max_iterations,
+        keep_det_sign=config.keep_det_sign,
+    )
 
     def empty(status: PlanStatus, message: str) -> PlanResult:
         stats = PlanStats(0, 0, 0, counters.projections, 0, None, budget.elapsed(), None, 0, 0, 0)
@@ -206,7 +226,12 @@ def run_rrt_star(
             return empty(PlanStatus.INVALID_GOAL, why)
         goal_states.append(State.of(eq, model))
 
-    tree = Tree(metric, config.max_nodes + len(goal_states) + 1)
+    def tangent_at(state: State) -> np.ndarray:
+        counters.tangents += 1
+        _, f_lam, f_tau = model.residual_jacobian(state.lam, state.tau)
+        return -np.linalg.solve(f_lam, f_tau)
+
+    tree = Tree(metric, config.max_nodes + len(goal_states) + 1, tangent_at)
     root = State.of(start_eq, model)
     tree.add(root, -1, 0.0, ())
     extender = make_extender(model, root, config, counters)
@@ -215,15 +240,39 @@ def run_rrt_star(
     first_path_nodes: int | None = None
     first_path_time: float | None = None
 
-    def edge(a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None) -> Edge:
+    def edge(a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None,
+             optional: bool = False) -> Edge:
         counters.edge_checks += 1
-        e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target)
+        if optional:
+            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
+                              max_halvings=config.connect_halvings, max_iterations=config.connect_iterations)
+        else:
+            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
+                              partial=lam_target is None)
         counters.projections += e.solves
         return e
 
-    def connect(a: int, b_state: State) -> Edge:
+    # Every edge predicts from the tangent at its first node, never from
+    # the far end's lambda: a chord predictor would make a one-step edge
+    # between two known equilibria pass by construction, whatever branch
+    # each end is on.
+    # They are optional (a better parent, a rewire), so they get
+    # ``connect_halvings`` step halvings where an extension gets more.
+    #
+    # Before any solve, the tangent at ``a`` must predict lambda at ``b``
+    # to within ``connect_mismatch`` of their distance: on one branch the
+    # prediction error is second order, across branches it is O(1). On
+    # scenario 1 a ratio of 0.4 dropped 98% of the joins that continuation
+    # would have rejected (at ~11 evaluations each) and kept 88% of the
+    # ones it would have accepted.
+    # Goal links are not optional: they get the extension's step budget.
+    def connect(a: int, b_state: State, optional: bool = True) -> Edge | None:
         sa = tree.states[a]
-        return edge(sa, b_state.tau, b_state.lam - sa.lam, b_state.lam)
+        slope = tree.tangent(a) @ (b_state.tau - sa.tau)
+        mismatch = metric.norm(np.concatenate([b_state.lam - sa.lam - slope, _ZERO3]))
+        if mismatch > config.connect_mismatch * metric.norm(b_state.x - sa.x):
+            return None
+        return edge(sa, b_state.tau, slope, b_state.lam, optional)
 
     # A goal may be reachable from the start directly (a replan's short hop).
     def try_goals(node: int) -> None:
@@ -232,8 +281,8 @@ def run_rrt_star(
         for k, g in enumerate(goal_states):
             if k in goal_nodes or metric.norm(x - g.x) > config.goal_radius:
                 continue
-            e = connect(node, g)
-            if not e.valid:
+            e = connect(node, g, optional=False)
+            if e is None or not e.valid:
                 continue
             gid = tree.add(e.end, node, tree.costs[node] + e.cost_mm, e.states[:-1])
             tree.charts[gid] = extender.added(tree, gid, tree.charts[node])
@@ -261,7 +310,9 @@ def run_rrt_star(
             counters.failed += 1
             continue
         near = proposal.near
-        ext = edge(tree.states[near], proposal.tau, proposal.slope, proposal.lam_target)
+        near_state = tree.states[near]
+        ext = edge(near_state, proposal.tau, tree.tangent(near) @ (proposal.tau - near_state.tau),
+                   proposal.lam_target)
         if not ext.valid:
             counters.failed += 1
             continue
@@ -276,7 +327,7 @@ def run_rrt_star(
             if bound >= best_cost:
                 break
             e = connect(j, new_state)
-            if e.valid and tree.costs[j] + e.cost_mm < best_cost:
+            if e is not None and e.valid and tree.costs[j] + e.cost_mm < best_cost:
                 best_parent, best_cost, best_edge = j, tree.costs[j] + e.cost_mm, e.states[:-1]
                 break
         new = tree.add(new_state, best_parent, best_cost, best_edge)
@@ -291,9 +342,8 @@ def run_rrt_star(
                 gains.append((bound - tree.costs[j], j))
         gains.sort()
         for _, j in gains[: config.max_rewire_checks]:
-            target = tree.states[j]
-            e = edge(new_state, target.tau, target.lam - new_state.lam, target.lam)
-            if e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
+            e = connect(new, tree.states[j])
+            if e is not None and e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
                 tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
                 counters.rewires += 1
         try_goals(new)
@@ -307,7 +357,7 @@ def run_rrt_star(
     if best_goal >= 0:
         node = goal_nodes[best_goal]
         cost = tree.costs[node]
-        path, charts = _waypoints(model, tree, tree.path_to(node), extender, config, counters)
+        path, charts = _waypoints(tree, tree.path_to(node), extender, config)
     nodes = tuple(
         TreeNode(i, tree.parents[i], s.lam, s.tau, s.tip_position_m, tree.costs[i], tree.charts[i])
         for i, s in enumerate(tree.states)
@@ -344,8 +394,8 @@ def extender_charts(extender: Extender) -> tuple:  # type: ignore[type-arg]
     return atlas.charts() if atlas is not None else ()
 
 
-def _waypoints(model: StaticsModel, tree: Tree, nodes: list[int], extender: Extender,
-               config: PlannerConfig, counters: Counters) -> tuple[tuple[Waypoint, ...], tuple]:  # type: ignore[type-arg]
+def _waypoints(tree: Tree, nodes: list[int], extender: Extender,
+               config: PlannerConfig) -> tuple[tuple[Waypoint, ...], tuple]:  # type: ignore[type-arg]
     """The path's configurations with the chart covering each.
 
     Planners without an atlas get one built along the path, so the executor
@@ -375,11 +425,23 @@ def _waypoints(model: StaticsModel, tree: Tree, nodes: list[int], extender: Exte
         if cid is None:
             cid = _nearest_covering(atlas, x)
         if cid is None:
-            counters.tangents += 1
-            cid = atlas.add(x, model.tangent_basis(s.lam, s.tau))
+            # A continuation point outside every chart: open one at the
+            # nearest path node, whose tangent the tree already knows.
+            k = n if n >= 0 else nodes[min(len(nodes) - 1, _node_index(nodes, tree, s))]
+            cid = atlas.add(tree.states[k].x, tree.basis(k))
+            if not atlas.contains(cid, x):
+                cid = atlas.add(x, np.vstack([tree.tangent(k), np.eye(3)]))
         current = cid
         points.append(Waypoint(s.lam, s.tau, cid, s.tip_position_m, n))
     return tuple(points), atlas.charts()
+
+
+def _node_index(nodes: list[int], tree: Tree, s: State) -> int:
+    """Index in ``nodes`` of the node whose incoming edge holds continuation point ``s``."""
+    for i, n in enumerate(nodes):
+        if any(p is s for p in tree.edges[n]):
+            return i
+    return len(nodes) - 1
 
 
 def _nearest_covering(atlas: Atlas, x: np.ndarray) -> int | None:

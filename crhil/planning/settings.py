@@ -55,6 +55,17 @@ class PlannerConfig:
         RRT* choose-parent and rewiring radius.
     max_rewire_checks
         Most rewiring continuations tried per new node (cheapest first).
+    max_halvings
+        Times a failing extension step may be halved.
+    connect_halvings
+        The same for optional edges (choose-parent, rewire, goal links).
+    max_iterations
+        Newton iterations per continuation step.
+    connect_iterations
+        The same for optional edges.
+    connect_mismatch
+        An optional edge is tried only if the tangent at its first node
+        predicts the far node's lambda to within this fraction of their distance.
     goal_bias
         Probability of sampling a goal instead of a random point.
     goal_radius
@@ -73,15 +84,20 @@ class PlannerConfig:
     max_samples: int = 0
     stop_at_first_path: bool = False
     metric: tuple[float, ...] = PAPER_METRIC_DIAGONAL
-    chart_radius: float = 10.0
+    chart_radius: float = 6.0
     chart_epsilon: float = 5.0
-    exploration: float = 5.0
+    exploration: float = 2.0
     extension: float = 8.0
-    continuation_step: float = 4.0
+    continuation_step: float = 8.0
     neighbour_radius: float = 12.0
-    max_rewire_checks: int = 4
+    max_rewire_checks: int = 2
+    max_halvings: int = 1
+    connect_halvings: int = 0
+    max_iterations: int = 6
+    connect_iterations: int = 4
+    connect_mismatch: float = 0.4
     goal_bias: float = 0.05
-    goal_radius: float = 8.0
+    goal_radius: float = 14.0
     keep_det_sign: bool = False
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 
@@ -96,7 +112,7 @@ class PlannerConfig:
             raise ConfigError("planner.max_samples must not be negative")
         if len(self.metric) != 9 or any(not (m > 0 and math.isfinite(m)) for m in self.metric):
             raise ConfigError(f"planner.metric must be 9 positive numbers, got {list(self.metric)}")
-        for name in ("chart_radius", "chart_epsilon", "exploration", "continuation_step",
+        for name in ("connect_mismatch", "chart_radius", "chart_epsilon", "exploration", "continuation_step",
                      "neighbour_radius", "goal_radius"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
@@ -105,8 +121,11 @@ class PlannerConfig:
             raise ConfigError(f"planner.extension must be a non-negative number, got {self.extension!r}")
         if not 0.0 <= self.goal_bias < 1.0:
             raise ConfigError(f"planner.goal_bias must be in [0, 1), got {self.goal_bias}")
-        if self.max_rewire_checks < 0:
-            raise ConfigError("planner.max_rewire_checks must not be negative")
+        for name in ("max_rewire_checks", "max_halvings", "connect_halvings"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"planner.{name} must not be negative")
+        if self.max_iterations < 1 or self.connect_iterations < 1:
+            raise ConfigError("planner.max_iterations and connect_iterations must be at least 1")
         if len(self.lambda_margin) != 6 or any(not (m >= 0 and math.isfinite(m)) for m in self.lambda_margin):
             raise ConfigError("planner.lambda_margin must be 6 non-negative numbers")
 
