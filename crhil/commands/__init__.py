@@ -12,6 +12,8 @@ from typing import Any
 
 COMMANDS = (
     "crhil.commands.statics",
+    "crhil.commands.plan",
+    "crhil.commands.plot",
     "crhil.commands.bench",
 )
 

@@ -317,6 +317,12 @@ def run_rrt_star(
             counters.failed += 1
             continue
         new_state = ext.end
+        # A goal-biased sample steers the same nearest node the same way
+        # every time; without this the tree fills with copies of one node.
+        closest = tree.nearest(new_state.x)
+        if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
+            counters.failed += 1
+            continue
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
         neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m

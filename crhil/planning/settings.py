@@ -73,6 +73,8 @@ class PlannerConfig:
     keep_det_sign
         Reject edges on which sign(det F_lambda) changes (stricter than the
         paper; see ``crhil.planning.continuation``).
+    min_node_distance
+        A new node closer than this to an existing one is dropped.
     lambda_margin
         RRT*-(lambda,tau): half-widths (6,) [N m, N] added around the free-space
         lambda range to make the sampling box.
@@ -98,6 +100,7 @@ class PlannerConfig:
     connect_mismatch: float = 0.4
     goal_bias: float = 0.05
     goal_radius: float = 14.0
+    min_node_distance: float = 0.5
     keep_det_sign: bool = False
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 
@@ -112,7 +115,7 @@ class PlannerConfig:
             raise ConfigError("planner.max_samples must not be negative")
         if len(self.metric) != 9 or any(not (m > 0 and math.isfinite(m)) for m in self.metric):
             raise ConfigError(f"planner.metric must be 9 positive numbers, got {list(self.metric)}")
-        for name in ("connect_mismatch", "chart_radius", "chart_epsilon", "exploration", "continuation_step",
+        for name in ("min_node_distance", "connect_mismatch", "chart_radius", "chart_epsilon", "exploration", "continuation_step",
                      "neighbour_radius", "goal_radius"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):

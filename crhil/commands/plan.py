@@ -1,0 +1,83 @@
+"""``crhil plan``: plan a path through contact and write it to a plan file.
+
+Exit codes: 0 a path was found; 1 planning ended without one (the file is
+still written, with the tree); 2 bad input, including a start or goal that
+does not converge, is unstable or collides (nothing is written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from crhil.commands import print_json
+
+PLANNER_CHOICES = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("plan", help="plan a path on the stable-equilibrium manifold (AtlasRRT* or a baseline)")
+    p.add_argument("problem", help="problem TOML (robot, obstacles, start, goal, [planner])")
+    p.add_argument("-o", "--output", required=True, help="plan file to write (MCAP)")
+    p.add_argument("--planner", choices=PLANNER_CHOICES, help="default: the problem's, else atlas-rrt-star")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--max-nodes", type=int, help="tree size at which to stop (default 300)")
+    p.add_argument("--time-limit", type=float, metavar="S", help="wall-time limit [s]")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from crhil.config import load_problem
+    from crhil.errors import ConfigError
+    from crhil.model import StaticsModel
+    from crhil.planning import PlanStatus, config_from_mapping, plan
+    from crhil.records.plan_file import write_plan
+
+    problem = load_problem(args.problem)
+    if problem.start is None or problem.goal is None:
+        raise ConfigError(f"{problem.source}: a plan needs both [start] and [goal]")
+    out = Path(args.output)
+    if not out.parent.is_dir():
+        raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
+    config = config_from_mapping(problem.planner, problem.source, planner=args.planner,
+                                 max_nodes=args.max_nodes, time_limit_s=args.time_limit)
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
+                  seed=args.seed, clock=time.perf_counter)
+    if result.status in (PlanStatus.INVALID_START, PlanStatus.INVALID_GOAL):
+        raise ConfigError(f"{problem.source}: {result.message}")
+    backbones = [model.shape(w.lam, w.tau).positions_m for w in result.path]
+    write_plan(out, result, robot=problem.robot.fingerprint(), problem=problem.as_dict(), backbones_m=backbones)
+    s = result.stats
+    summary = {
+        "success": result.success,
+        "status": result.status.value,
+        "planner": result.planner,
+        "seed": args.seed,
+        "samples_to_first_path": s.samples_to_first_path,
+        "cost_mm": None if not result.success else result.cost_mm,
+        "time_s": s.time_s,
+        "time_to_first_path_s": s.time_to_first_path_s,
+        "nodes": s.nodes,
+        "charts": s.charts,
+        "path_charts": len(result.path_chart_ids()),
+        "waypoints": len(result.path),
+        "projections": s.projections,
+        "tangent_evaluations": s.tangent_evaluations,
+        "samples": s.samples,
+        "output": str(out),
+    }
+    if args.json:
+        print_json(summary)
+    elif result.success:
+        print(f"{result.planner}: path of {len(result.path)} configurations, {result.cost_mm:.1f} mm of tip travel, "  # noqa: T201
+              f"first found after {s.samples_to_first_path} nodes; {s.nodes} nodes, {s.charts} charts, "
+              f"{s.projections} solves in {s.time_s:.2f} s -> {out}")
+    else:
+        print(f"{result.planner}: no path ({result.status.value}) after {s.nodes} nodes and {s.samples} samples "  # noqa: T201
+              f"in {s.time_s:.2f} s; tree written to {out}")
+    return 0 if result.success else 1
