@@ -14,6 +14,7 @@ COMMANDS = (
     "crhil.commands.statics",
     "crhil.commands.plan",
     "crhil.commands.plot",
+    "crhil.commands.execute",
     "crhil.commands.bench",
     "crhil.commands.sim",
 )

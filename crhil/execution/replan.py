@@ -116,10 +116,29 @@ class ChartMonitor:
         scale = np.array([1.0, 1.0, 1e3])
         return int(np.argmin(np.linalg.norm((self.taus - tau) * scale, axis=1)))
 
-    def locate(self, x: np.ndarray, progress: int) -> int | None:
-        """The chart holding ``x``: the current one, else one ahead on the path."""
-        from crhil.planning.atlas import contains
+    def _tests(self, cid: int, x: np.ndarray) -> tuple[bool, bool, float]:
+        """(valid: R and epsilon hold, inside: also every carried half-space, ||Phi y||_M)."""
+        from crhil.planning.atlas import coordinates, violated_neighbours, within_epsilon
 
+        chart = self.charts[cid]
+        y = coordinates(chart, x, self.metric)
+        reach = self.metric.norm(chart.basis @ y)
+        valid = reach <= chart.radius and within_epsilon(chart, y, x, self.metric)
+        inside = valid and not any(n in self.charts for n in violated_neighbours(chart, y, self.metric))
+        return valid, inside, reach
+
+    def locate(self, x: np.ndarray, progress: int) -> int | None:
+        """The chart holding ``x``: the current one, else one ahead on the path.
+
+        Membership is the paper's: ||Phi_c y||_M <= R, ||phi_c(y) - x||_M <= epsilon
+        and the half-spaces 2 y^T y_j <= y_j^T y_j of the neighbours the plan
+        carries. The half-spaces only share overlaps out between charts, and,
+        each drawn in its own chart's tangent plane, two neighbours' bisectors
+        can leave a sliver that neither claims; a point in such a sliver, or
+        past the bisector of a chart off the path, is still where a chart on
+        the path is valid (R and epsilon), so it goes to the nearest such
+        chart. Only a point no chart ahead is valid for has left the plan.
+        """
         if self.metric is None or not self.charts:
             return None
         order: list[int] = []
@@ -127,13 +146,17 @@ class ChartMonitor:
             order.append(self.current)
         order.extend(self.chart_ids[progress:])
         seen: set[int] = set()
+        fallback: tuple[float, int] | None = None
         for cid in order:
             if cid in seen or cid not in self.charts:
                 continue
             seen.add(cid)
-            if contains(self.charts[cid], x, self.metric):
+            valid, inside, reach = self._tests(cid, x)
+            if inside:
                 return cid
-        return None
+            if valid and (fallback is None or reach < fallback[0]):
+                fallback = (reach, cid)
+        return None if fallback is None else fallback[1]
 
     def on_estimate(self, t_s: float, update: Any, state: MotionState) -> Trajectory | None:
         x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
