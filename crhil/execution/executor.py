@@ -71,7 +71,11 @@ class ExecutionSettings:
     connect_timeout_s
         How long every drive has to answer before anything moves.
     start_tension_tolerance_n, start_length_tolerance_m, start_excursion_tolerance_m
-        How close the measured state must be to the plan's start.
+        How close the measured state must be to the plan's start. The
+        excursion tolerance allows for a world that differs from the plan's
+        by millimetres (the estimator and replanner deal with that); the
+        branch itself is checked against the other equilibria at the start's
+        tau, which differ by several millimetres (8 mm in scenario 1).
     settle_s
         Hold time at the start (before verifying) and at the goal.
     goal_tip_tolerance_mm
@@ -88,7 +92,7 @@ class ExecutionSettings:
     connect_timeout_s: float = 1.0
     start_tension_tolerance_n: float = 0.3
     start_length_tolerance_m: float = 0.3e-3
-    start_excursion_tolerance_m: float = 0.3e-3
+    start_excursion_tolerance_m: float = 1.5e-3
     settle_s: float = 0.3
     goal_tip_tolerance_mm: float = 1.0
     scene_period_s: float = 0.1
@@ -439,11 +443,30 @@ class Executor:
         if not np.all(np.isfinite(de)) or np.max(de) > s.start_excursion_tolerance_m:
             problems.append(f"tendon excursions {np.round(excursions * 1e3, 3).tolist()} mm, plan "
                             f"{np.round(expected_e * 1e3, 3).tolist()} mm (another branch?)")
+        else:
+            other = self._better_branch(start_tau, excursions, float(np.linalg.norm(excursions - expected_e)))
+            if other is not None:
+                problems.append(f"tendon excursions {np.round(excursions * 1e3, 3).tolist()} mm fit another "
+                                f"equilibrium at the start's tau (tip x {other * 1e3:+.1f} mm) better than the "
+                                "plan's: the robot is on another branch")
         if problems:
             raise _Stop(StopReason.START_MISMATCH, "measured state does not match the plan's start: "
                         + "; ".join(problems))
         self._event("start_verified", "measured state matches the plan's start",
                     excursion_error_um=float(np.max(de) * 1e6))
+
+    def _better_branch(self, tau: np.ndarray, excursions: np.ndarray, fit_m: float) -> float | None:
+        """Tip x [m] of an equilibrium at ``tau`` other than the plan's start that
+        explains the measured excursions better, or None."""
+        start_lam = np.asarray(self.plan.lams[0], dtype=float)
+        for guess in (None, *np.asarray(self.plan.lams[1:], dtype=float)):
+            eq = self.model.solve(tau, guess)
+            if not eq.valid or np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
+                continue
+            e = self.model.measure(eq.lam, tau).tendon_excursions_m
+            if np.linalg.norm(excursions - e) < fit_m:
+                return float(eq.tip_position_m[0])
+        return None
 
     def _ramp_down(self) -> None:
         """Bring the robot to zero tension from the current setpoint state; never raises."""
