@@ -15,6 +15,7 @@ COMMANDS = (
     "crhil.commands.plan",
     "crhil.commands.plot",
     "crhil.commands.execute",
+    "crhil.commands.demo",
     "crhil.commands.bench",
     "crhil.commands.sim",
 )

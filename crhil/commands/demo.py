@@ -1,0 +1,60 @@
+"""``crhil demo``: the embedded default. Plan scenario 1 with AtlasRRT*, then
+execute the plan on the simulated rig (emulated drives on a virtual CAN bus)
+and print the summary."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from crhil.errors import CrhilError
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from crhil.commands.execute import add_execute_arguments
+
+    p = sub.add_parser("demo", help="plan scenario 1 and execute it on the simulated rig (the embedded default)")
+    p.add_argument("--problem", default="scenario1", help="bundled problem (scenario1, scenario2) or a TOML path")
+    p.add_argument("--out", default="crhil-demo", help="folder for the plan and the run log")
+    p.add_argument("--seed", type=int, default=0)
+    add_execute_arguments(p)
+    p.set_defaults(handler=run, sim=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from crhil import __version__
+    from crhil.bench.statics import BUNDLED_PROBLEMS, bundled_problem
+    from crhil.config import load_problem
+    from crhil.model import StaticsModel
+    from crhil.planning import config_from_mapping, plan
+    from crhil.records.plan_file import write_plan
+
+    problem = bundled_problem(args.problem) if args.problem in BUNDLED_PROBLEMS else load_problem(args.problem)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan_path = out / f"{problem.name}.mcap"
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    config = config_from_mapping(problem.planner, problem.source)
+    sys.stderr.write(f"planning {problem.name} with {config.planner} (seed {args.seed}) ...\n")
+    t0 = time.perf_counter()
+    result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
+                  seed=args.seed, clock=time.perf_counter)
+    elapsed = time.perf_counter() - t0
+    if not result.success:
+        raise CrhilError(f"planning {problem.name} ended {result.status.value} after {elapsed:.2f} s"
+                         + (f": {result.message}" if result.message else ""))
+    backbones = [model.shape(w.lam, w.tau).positions_m for w in result.path]
+    write_plan(plan_path, result, robot=problem.robot.fingerprint(), problem=problem.as_dict(),
+               backbones_m=backbones, crhil_version=__version__)
+    sys.stderr.write(f"plan: {len(result.path)} waypoints, tip path {result.cost_mm:.1f} mm, "
+                     f"{len(result.tree)} nodes, {elapsed:.2f} s -> {plan_path}\n")
+    args.sim = True
+    if args.log is None:
+        args.log = str(out / f"{problem.name}-run.mcap")
+    from crhil.commands.execute import execute_plan_file
+
+    return execute_plan_file(plan_path, args)
