@@ -37,21 +37,25 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import ruckig
 
 from crhil.errors import LimitError, TrajectoryError
 from crhil.model import RobotParameters
-from crhil.trajectory.state import DOF_NAMES, DOF_UNITS, MotionLimits, MotionState, tau_bounds
+from crhil.trajectory.motion import Motion, MotionSolver
+from crhil.trajectory.state import (
+    DOF_NAMES,
+    DOF_UNITS,
+    RUCKIG_PRECISION,
+    MotionLimits,
+    MotionState,
+    tau_bounds,
+)
 from crhil.trajectory.trajectory import (
     Segment,
     Trajectory,
-    brake,
-    calculate,
     check_positions,
     end_state,
     extrema_violation,
     line_deviation,
-    ruckig_input_raw,
 )
 
 # Consecutive waypoints closer than this (in path tolerances) are one waypoint.
@@ -179,13 +183,14 @@ def plan_trajectory(
     if problem is not None:
         raise LimitError(f"start state: {problem}")
 
+    solver = MotionSolver(lim, upper - lower)
     try:
-        segments = _chain(w, start, lim, lower, upper, tol, opts)
+        segments = _chain(w, start, solver, lower, upper, tol, opts)
     except _StartLeavesBounds as exc:
         # Heading on from the moving start would overshoot a bound: brake to
         # rest first (each DoF's time-optimal stop goes least far), then go on
         # from there.
-        stop = brake(lim, start)
+        stop = solver.brake(start)
         problem = extrema_violation(stop, lower, upper)
         if problem is not None:
             raise TrajectoryError(
@@ -206,7 +211,7 @@ def plan_trajectory(
             motion=stop,
         )
         later = _chain(
-            w[exc.first_waypoint :], rest, lim, lower, upper, tol, opts, first_index=exc.first_waypoint
+            w[exc.first_waypoint :], rest, solver, lower, upper, tol, opts, first_index=exc.first_waypoint
         )
         segments = [first] + [
             dataclasses.replace(seg, start_time_s=seg.start_time_s + stop.duration) for seg in later
@@ -234,7 +239,7 @@ class _StartLeavesBounds(Exception):
 def _chain(
     w: np.ndarray,
     start: MotionState,
-    lim: MotionLimits,
+    solver: MotionSolver,
     lower: np.ndarray,
     upper: np.ndarray,
     tol: np.ndarray,
@@ -246,7 +251,10 @@ def _chain(
 
     ``w[0]`` is waypoint ``first_index`` of the caller's path (for messages).
     """
+    lim = solver.limits
     moving = not start.is_at_rest
+    inset = RUCKIG_PRECISION * (upper - lower)
+    w = np.clip(w, lower + inset, upper - inset)
     points = [start.position]
     sources = [-1]  # waypoint index of each point (-1: the start state)
     for k, row in enumerate(w):
@@ -267,8 +275,7 @@ def _chain(
 
     direction, sigma = _pass_velocities(q, lim, opts.pass_velocity_fraction)
     halvings = np.zeros(len(q), dtype=int)
-    otg = ruckig.Ruckig(3)
-    solved: list[tuple[ruckig.Trajectory, float, np.ndarray] | None] = [None] * n_seg
+    solved: list[tuple[Motion, float, np.ndarray] | None] = [None] * n_seg
 
     zero = np.zeros(3)
 
@@ -285,14 +292,10 @@ def _chain(
         a = "the start state" if sources[i] < 0 else f"waypoint {sources[i]}"
         return f"the segment from {a} to waypoint {sources[i + 1]}"
 
-    def motion_of(i: int) -> ruckig.Trajectory:
-        inp = ruckig_input_raw(lim, raw_state(i), raw_state(i + 1))
-        inp.synchronization = ruckig.Synchronization.Phase
-        return calculate(otg, inp, describe(i))
+    def motion_of(i: int) -> Motion:
+        return solver.segment(raw_state(i), raw_state(i + 1), describe(i))
 
-    def check(
-        i: int, motion: ruckig.Trajectory
-    ) -> tuple[tuple[ruckig.Trajectory, float, np.ndarray], str | None]:
+    def check(i: int, motion: Motion) -> tuple[tuple[Motion, float, np.ndarray], str | None]:
         """The solved segment and why it is unacceptable (None if it is fine)."""
         dev, dev_tau = line_deviation(check_positions(motion, opts.check_dt_s), q[i], q[i + 1], tol)
         problem = extrema_violation(motion, lower, upper)
@@ -365,9 +368,7 @@ def _chain(
         intended = raw_state(i)
         actual = (seg_start.position, seg_start.velocity, seg_start.acceleration)
         if not all(np.array_equal(x, y) for x, y in zip(intended, actual, strict=True)):
-            inp = ruckig_input_raw(lim, actual, raw_state(i + 1))
-            inp.synchronization = ruckig.Synchronization.Phase
-            redone = calculate(otg, inp, describe(i))
+            redone = solver.segment(actual, raw_state(i + 1), describe(i))
             if abs(redone.duration - motion.duration) <= 1e-9 * max(motion.duration, 1.0):
                 # The same motion to ruckig's precision; its bounds are rechecked
                 # exactly, its deviation moves by no more than that precision.

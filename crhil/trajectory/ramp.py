@@ -17,20 +17,17 @@ the ramp then goes straight to the safe state.
 from __future__ import annotations
 
 import numpy as np
-import ruckig
 
 from crhil.model import RobotParameters
+from crhil.trajectory.motion import MotionSolver, State3
 from crhil.trajectory.state import MotionLimits, MotionState, tau_bounds
 from crhil.trajectory.trajectory import (
     Segment,
     Trajectory,
-    brake,
-    calculate,
     check_positions,
     end_state,
     extrema_violation,
     line_deviation,
-    ruckig_input,
 )
 
 
@@ -73,12 +70,13 @@ def ramp_down(
     """
     lim = limits or MotionLimits.from_robot(robot)
     lower, upper = tau_bounds(robot, pretension_n)
+    solver = MotionSolver(lim, upper - lower)
     # Never refuse to ramp down from a state that is already out of bounds.
     lower = np.minimum(lower, state.position)
     upper = np.maximum(upper, state.position)
     tol = np.array(path_tolerance, dtype=float)
 
-    l_stop = _length_at_rest(state, lim)
+    l_stop = _length_at_rest(state, solver)
     target = MotionState.at_rest(np.array([0.0, 0.0, l_stop]))
     if state.is_at_rest and np.array_equal(state.position, target.position):
         return Trajectory(
@@ -92,16 +90,13 @@ def ramp_down(
             kind="ramp_down",
         )
 
-    otg = ruckig.Ruckig(3)
-    inp = ruckig_input(lim, state, target)
-    inp.synchronization = ruckig.Synchronization.Phase
-    direct = calculate(otg, inp, "the ramp-down")
+    direct = solver.segment(triple(state), triple(target), "the ramp-down")
     if extrema_violation(direct, lower, upper) is None:
         motions = [(state, target, direct)]
     else:
         # Heading for the safe state at once would overshoot a bound: brake
         # to rest first (the stop that goes least far), then go straight there.
-        stop = brake(lim, state)
+        stop = solver.brake(state)
         if extrema_violation(stop, lower, upper) is not None:
             # Even the hardest stop overshoots: no motion within the limits can
             # do better, and holding still would be a step. Widen the box to
@@ -109,9 +104,10 @@ def ramp_down(
             lower = np.minimum(lower, [e.min for e in stop.position_extrema])
             upper = np.maximum(upper, [e.max for e in stop.position_extrema])
         rest = end_state(stop, lim)
-        inp = ruckig_input(lim, rest, target)
-        inp.synchronization = ruckig.Synchronization.Phase
-        motions = [(state, rest, stop), (rest, target, calculate(otg, inp, "the ramp-down"))]
+        motions = [
+            (state, rest, stop),
+            (rest, target, solver.segment(triple(rest), triple(target), "the ramp-down")),
+        ]
 
     segments = []
     t0 = 0.0
@@ -144,9 +140,13 @@ def ramp_down(
     )
 
 
-def _length_at_rest(state: MotionState, lim: MotionLimits) -> float:
+def triple(state: MotionState) -> State3:
+    return state.position, state.velocity, state.acceleration
+
+
+def _length_at_rest(state: MotionState, solver: MotionSolver) -> float:
     """Where the elongation stage comes to rest braking at its limits [m]."""
     if state.velocity[2] == 0.0 and state.acceleration[2] == 0.0:
         return float(state.position[2])
-    stop = brake(lim, state)
+    stop = solver.brake(state)
     return float(stop.at_time(stop.duration)[0][2])

@@ -21,6 +21,14 @@ DOF_UNITS = ("N", "N", "m")
 # this relative margin is a real violation.
 ROUNDING_MARGIN = 1e-9
 
+# How far (as a fraction of a DoF's range) ruckig's end may miss its target
+# or its extrema overshoot a bound on which the motion starts or ends.
+# In the scaled units of crhil.trajectory.motion ruckig is ~1e-16 off; its
+# own convergence tolerance (~1e-8 of a unit = 1e-10 of the range) is the
+# worst case. Targets on a bound are moved this far inside so ruckig's end
+# stays inside too.
+RUCKIG_PRECISION = 1e-9
+
 
 def _frozen_vector(value: object, name: str) -> np.ndarray:
     v = np.array(value, dtype=float)

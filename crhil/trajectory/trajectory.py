@@ -15,13 +15,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-import ruckig
 
 from crhil.errors import TrajectoryError
+from crhil.trajectory.motion import Motion
 from crhil.trajectory.setpoints import Setpoint, SetpointArrays, tendon_setpoints
-from crhil.trajectory.state import ROUNDING_MARGIN, MotionLimits, MotionState
-
-_OK_RESULTS = (ruckig.Result.Working, ruckig.Result.Finished)
+from crhil.trajectory.state import ROUNDING_MARGIN, RUCKIG_PRECISION, MotionLimits, MotionState
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -41,7 +39,7 @@ class Segment:
     deviation_tau : (3,) [N, N, m]
         Per-DoF largest component of that deviation.
     motion
-        The ruckig trajectory (read it, do not recalculate into it).
+        The ruckig trajectory, read in SI.
     """
 
     start_time_s: float
@@ -50,7 +48,7 @@ class Segment:
     target: MotionState
     deviation: float
     deviation_tau: np.ndarray
-    motion: ruckig.Trajectory
+    motion: Motion
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -163,8 +161,8 @@ class Trajectory:
         local = min(t_s - seg.start_time_s, seg.duration_s)
         p, v, a = seg.motion.at_time(local)
         # ruckig's positions lie within its exact extrema, which were checked
-        # against [lower, upper] when the trajectory was made; only rounding
-        # (≤ ROUNDING_MARGIN of the range) can remain, and that is removed here.
+        # against [lower, upper] when the trajectory was made; only its
+        # precision (≤ RUCKIG_PRECISION of the range) can remain, removed here.
         lo, hi = self._lo, self._hi
         p = [min(max(p[0], lo[0]), hi[0]), min(max(p[1], lo[1]), hi[1]), min(max(p[2], lo[2]), hi[2])]
         return p, v, a
@@ -216,43 +214,15 @@ class Trajectory:
         return SetpointArrays(*arrays)
 
 
-def ruckig_input(limits: MotionLimits, start: MotionState, target: MotionState) -> ruckig.InputParameter:
-    """A ruckig input from ``start`` to ``target`` under ``limits`` (position control)."""
-    return ruckig_input_raw(
-        limits,
-        (start.position, start.velocity, start.acceleration),
-        (target.position, target.velocity, target.acceleration),
-    )
-
-
-def ruckig_input_raw(
-    limits: MotionLimits,
-    start: tuple[np.ndarray, np.ndarray, np.ndarray],
-    target: tuple[np.ndarray, np.ndarray, np.ndarray],
-) -> ruckig.InputParameter:
-    """``ruckig_input`` from (position, velocity, acceleration) triples of (3,) arrays."""
-    inp = ruckig.InputParameter(3)
-    inp.current_position = start[0].tolist()
-    inp.current_velocity = start[1].tolist()
-    inp.current_acceleration = start[2].tolist()
-    inp.target_position = target[0].tolist()
-    inp.target_velocity = target[1].tolist()
-    inp.target_acceleration = target[2].tolist()
-    inp.max_velocity = limits.max_velocity.tolist()
-    inp.max_acceleration = limits.max_acceleration.tolist()
-    inp.max_jerk = limits.max_jerk.tolist()
-    return inp
-
-
 def end_state(
-    motion: ruckig.Trajectory,
+    motion: Motion,
     limits: MotionLimits,
     velocity: np.ndarray | None = None,
     acceleration: np.ndarray | None = None,
 ) -> MotionState:
     """Where a ruckig trajectory really ends: its target only to ruckig's precision.
 
-    The position is ruckig's own (up to ~1e-8 from the target, in DoF units).
+    The position is ruckig's own (within ~1e-16 of the range from the target).
     Velocity and acceleration within ``ROUNDING_MARGIN`` of their limits from
     the intended ``velocity`` and ``acceleration`` (3,) (default: zero) are
     taken as exactly those: ruckig leaves them
@@ -272,35 +242,9 @@ def end_state(
     )
 
 
-def brake(limits: MotionLimits, state: MotionState) -> ruckig.Trajectory:
-    """Each DoF's time-optimal stop from ``state`` (velocity control, unsynchronized).
-
-    Braking as hard as the limits allow is also the stop that travels least
-    far, so a state taken from any trajectory that stays in bounds stops in
-    bounds here too.
-    """
-    inp = ruckig_input(limits, state, MotionState.at_rest(state.position))
-    inp.control_interface = ruckig.ControlInterface.Velocity
-    inp.synchronization = ruckig.Synchronization.No
-    return calculate(ruckig.Ruckig(3), inp, "braking to rest")
-
-
-def calculate(otg: ruckig.Ruckig, inp: ruckig.InputParameter, what: str) -> ruckig.Trajectory:
-    """Run ruckig's offline calculation; any failure is a ``TrajectoryError`` naming ``what``."""
-    motion = ruckig.Trajectory(otg.degrees_of_freedom)
-    try:
-        result = otg.calculate(inp, motion)
-    except ruckig.RuckigError as exc:
-        reason = " ".join(str(exc).replace("[ruckig]", "").split())
-        raise TrajectoryError(f"ruckig rejected {what}: {reason}") from None
-    if result not in _OK_RESULTS:
-        raise TrajectoryError(f"ruckig failed on {what}: {result.name}")
-    return motion
-
-
-def extrema_violation(motion: ruckig.Trajectory, lower: np.ndarray, upper: np.ndarray) -> str | None:
+def extrema_violation(motion: Motion, lower: np.ndarray, upper: np.ndarray) -> str | None:
     """Why ruckig's exact position extrema leave [lower, upper], or None."""
-    margin = ROUNDING_MARGIN * (upper - lower)
+    margin = RUCKIG_PRECISION * (upper - lower)
     for i, ext in enumerate(motion.position_extrema):
         if ext.min < lower[i] - margin[i]:
             return f"DoF {i} reaches {ext.min:g} below its bound {lower[i]:g}"
@@ -344,7 +288,7 @@ def line_deviation(
 MAX_CHECK_SAMPLES = 1000
 
 
-def check_positions(motion: ruckig.Trajectory, check_dt_s: float) -> np.ndarray:
+def check_positions(motion: Motion, check_dt_s: float) -> np.ndarray:
     """Positions at uniform times about ``check_dt_s`` apart and at every DoF's extrema, (N, 3).
 
     At least 8 and at most ``MAX_CHECK_SAMPLES`` uniform samples.

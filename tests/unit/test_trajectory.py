@@ -26,7 +26,7 @@ from crhil.trajectory import (
     ramp_down,
     tendon_setpoints,
 )
-from crhil.trajectory.trajectory import calculate
+from crhil.trajectory.motion import calculate
 
 ROBOT = RobotParameters()
 DT_S = 0.002
@@ -54,10 +54,7 @@ def profile_jerks_hold(trajectory: Trajectory) -> None:
     """ruckig's own jerk values of every phase of every segment."""
     jmax = trajectory.limits.max_jerk * (1.0 + 1e-9)
     for seg in trajectory.segments:
-        for section in seg.motion.profiles:
-            for dof, profile in enumerate(section):
-                jerks = list(profile.j) + list(profile.brake.j) + list(profile.accel.j)
-                assert max(abs(j) for j in jerks) <= jmax[dof]
+        assert np.all(seg.motion.max_abs_jerk() <= jmax)
 
 
 def stream_deviation(trajectory: Trajectory, arrays: SetpointArrays) -> np.ndarray:
@@ -121,7 +118,10 @@ def check_stream(
     np.testing.assert_allclose(arrays.tau[0], trajectory.start_state.position, rtol=0, atol=1e-12)
     assert np.all(arrays.velocity[-1] == 0.0) or np.allclose(arrays.velocity[-1], 0.0, atol=1e-9)
     if waypoints is not None:
-        np.testing.assert_allclose(arrays.tau[-1], waypoints[-1], rtol=1e-12, atol=1e-12)
+        # ruckig meets its target to its own precision, and targets on a bound
+        # are moved inside by that much: 1e-9 of the DoF's range.
+        span = trajectory.upper - trajectory.lower
+        assert np.all(np.abs(arrays.tau[-1] - waypoints[-1]) <= 2e-9 * span)
 
     # Close to the straight segments between waypoints.
     dev, index = stream_deviation(trajectory, arrays)
@@ -204,9 +204,11 @@ def test_waypoints_on_the_bounds_give_setpoints_on_the_bounds_not_beyond() -> No
     path = np.array([lo, [hi[0], lo[1], hi[2]], hi, [lo[0], hi[1], lo[2]], lo])
     traj = plan_trajectory(path, ROBOT)
     arrays = check_stream(traj, ROBOT, waypoints=path)
-    assert np.max(arrays.tensions_n) == ROBOT.max_tension_n
-    assert np.min(arrays.elongation_m) == ROBOT.min_length_m
-    assert np.max(arrays.elongation_m) == ROBOT.max_length_m
+    # On the bounds to 1e-9 of the range (targets on a bound are moved that far
+    # inside, so that ruckig's precision cannot carry them out).
+    assert np.max(arrays.tensions_n) == pytest.approx(ROBOT.max_tension_n, abs=2e-9 * 140)
+    assert np.min(arrays.elongation_m) == pytest.approx(ROBOT.min_length_m, abs=2e-9 * 0.075)
+    assert np.max(arrays.elongation_m) == pytest.approx(ROBOT.max_length_m, abs=2e-9 * 0.075)
 
 
 def test_segments_join_with_continuous_position_velocity_acceleration() -> None:
