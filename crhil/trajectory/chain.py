@@ -58,8 +58,9 @@ from crhil.trajectory.trajectory import (
     line_deviation,
 )
 
-# Consecutive waypoints closer than this (in path tolerances) are one waypoint.
-DUPLICATE_DISTANCE = 1e-9
+# Consecutive waypoints closer than this fraction of every DoF's range are
+# one waypoint: a shorter segment is below ruckig's precision.
+MERGE_FRACTION = 1e-8
 
 # Speeds (as fractions of the chosen one) also tried at each waypoint.
 PASS_SPEED_TRIALS = (0.5, 0.25, 0.0)
@@ -253,6 +254,7 @@ def _chain(
     """
     lim = solver.limits
     moving = not start.is_at_rest
+    merge = MERGE_FRACTION * (upper - lower)
     inset = RUCKIG_PRECISION * (upper - lower)
     w = np.clip(w, lower + inset, upper - inset)
     points = [start.position]
@@ -264,7 +266,11 @@ def _chain(
             # A moving start must still be brought to rest at the final waypoint.
             if gap <= 1.0 and not last:
                 continue
-        elif gap <= DUPLICATE_DISTANCE:
+        elif np.all(np.abs(row - points[-1]) <= merge):
+            # Keep the later of the two (so the path ends on its last
+            # waypoint), unless the earlier is the start state.
+            if len(points) > 1:
+                points[-1], sources[-1] = row, first_index + k
             continue
         points.append(row)
         sources.append(first_index + k)
@@ -292,11 +298,25 @@ def _chain(
         a = "the start state" if sources[i] < 0 else f"waypoint {sources[i]}"
         return f"the segment from {a} to waypoint {sources[i + 1]}"
 
-    def motion_of(i: int) -> Motion:
-        return solver.segment(raw_state(i), raw_state(i + 1), describe(i))
+    def at_rest(k: int) -> bool:
+        return start.is_at_rest if k == 0 else sigma[k] == 0.0
 
-    def check(i: int, motion: Motion) -> tuple[tuple[Motion, float, np.ndarray], str | None]:
+    def motion_of(i: int) -> Motion | None:
+        """The segment's motion, or None if ruckig finds none for these end speeds."""
+        try:
+            return solver.segment(raw_state(i), raw_state(i + 1), describe(i))
+        except TrajectoryError:
+            # Moving ends of a very short segment can defeat ruckig's root
+            # finding; slowing them down is the remedy. From rest to rest it
+            # must succeed.
+            if at_rest(i) and at_rest(i + 1):
+                raise
+            return None
+
+    def check(i: int, motion: Motion | None) -> tuple[tuple[Motion, float, np.ndarray] | None, str | None]:
         """The solved segment and why it is unacceptable (None if it is fine)."""
+        if motion is None:
+            return None, "has no ruckig profile for these end speeds"
         dev, dev_tau = line_deviation(check_positions(motion, opts.check_dt_s), q[i], q[i + 1], tol)
         problem = extrema_violation(motion, lower, upper)
         if problem is None and dev > 1.0 and not (i == 0 and moving):
@@ -341,8 +361,9 @@ def _chain(
         trials = []
         for factor in PASS_SPEED_TRIALS:
             sigma[k] = best_sigma * factor
-            pair = motion_of(k - 1), motion_of(k)
-            trials.append((pair[0].duration + pair[1].duration, sigma[k], pair))
+            before, after = motion_of(k - 1), motion_of(k)
+            if before is not None and after is not None:
+                trials.append((before.duration + after.duration, sigma[k], (before, after)))
         chosen = best_sigma
         for total, trial_sigma, pair in sorted(trials, key=lambda t: t[0]):
             if total >= best_time:
@@ -375,7 +396,9 @@ def _chain(
                 problem = extrema_violation(redone, lower, upper)
             else:
                 # A tiny change of start picked another profile: check it afresh.
-                (redone, dev, dev_tau), problem = check(i, redone)
+                fresh, problem = check(i, redone)
+                if fresh is not None:
+                    redone, dev, dev_tau = fresh
             if problem is not None:
                 raise TrajectoryError(f"{describe(i)} {problem} once chained exactly")
             motion = redone

@@ -120,8 +120,10 @@ def check_stream(
     if waypoints is not None:
         # ruckig meets its target to its own precision, and targets on a bound
         # are moved inside by that much: 1e-9 of the DoF's range.
+        # A hold (every waypoint merged into the start) is within the merge distance.
         span = trajectory.upper - trajectory.lower
-        assert np.all(np.abs(arrays.tau[-1] - waypoints[-1]) <= 2e-9 * span)
+        allowed = (2e-9 if trajectory.segments else 1.1e-8) * span
+        assert np.all(np.abs(arrays.tau[-1] - waypoints[-1]) <= allowed)
 
     # Close to the straight segments between waypoints.
     dev, index = stream_deviation(trajectory, arrays)
@@ -273,11 +275,12 @@ def test_scenario1_like_path_with_equal_start_and_goal_still_moves() -> None:
 
 def test_duplicate_and_nearly_equal_waypoints() -> None:
     a, b = np.array([1.0, 2.0, 0.05]), np.array([8.0, -2.0, 0.06])
-    path = np.array([a, a, a + [1e-7, 0.0, 0.0], b, b, b + [0.0, 0.0, 1e-9], b])
+    # Repeats and points within 1e-8 of the range (1.4e-6 N, 7.5e-10 m) merge;
+    # anything farther apart is kept as a (tiny) segment.
+    path = np.array([a, a, a + [1e-7, 0.0, 0.0], a + [2e-5, 0.0, 0.0], b, b, b + [0.0, 0.0, 1e-8], b])
     traj = plan_trajectory(path, ROBOT)
     check_stream(traj, ROBOT, waypoints=path)
-    # Exact duplicates merge; the nearly equal ones are kept as (tiny) segments:
-    # a -> a', a' -> b, b -> b', b' -> b.
+    # a -> a'', a'' -> b, b -> b', b' -> b.
     assert len(traj.segments) == 4
     single = plan_trajectory(np.array([a]), ROBOT)
     assert single.duration_s == 0.0 and single.segments == ()
