@@ -62,6 +62,10 @@ from crhil.trajectory.trajectory import (
 # one waypoint: a shorter segment is below ruckig's precision.
 MERGE_FRACTION = 1e-8
 
+# Segments join exactly unless ruckig's end misses the next segment's
+# start by more than this (fraction of the range or limit); see _chain.
+JOIN_TOLERANCE = 1e-13
+
 # Speeds (as fractions of the chosen one) also tried at each waypoint.
 PASS_SPEED_TRIALS = (0.5, 0.25, 0.0)
 
@@ -376,38 +380,37 @@ def _chain(
                 break
         sigma[k] = chosen
 
-    # ruckig meets a target only to its own precision (up to about 1e-8 in
-    # DoF units, which is a lot for l in metres). Start each segment from
-    # where the previous one really ends, so that position, velocity and
-    # acceleration are continuous exactly, not just to that precision.
+    # ruckig meets a target only to its own precision: in its scaled units
+    # (crhil.trajectory.motion) typically ~1e-16 of the range, at worst its
+    # convergence tolerance, ~1e-10. A segment whose start misses where the
+    # previous one really ends by more than JOIN_TOLERANCE is re-solved from
+    # there and checked afresh (a tiny change of start can switch ruckig
+    # from a straight phase-synchronized profile to a curved one). Only if
+    # that fails the checks is the original kept, with the mismatch.
+    span = upper - lower
     segments = []
     t0 = 0.0
     seg_start = start
     for i, entry in enumerate(solved):
         assert entry is not None  # every segment is solved in the first round
         motion, dev, dev_tau = entry
-        intended = raw_state(i)
-        actual = (seg_start.position, seg_start.velocity, seg_start.acceleration)
-        if not all(np.array_equal(x, y) for x, y in zip(intended, actual, strict=True)):
-            redone = solver.segment(actual, raw_state(i + 1), describe(i))
-            if abs(redone.duration - motion.duration) <= 1e-9 * max(motion.duration, 1.0):
-                # The same motion to ruckig's precision; its bounds are rechecked
-                # exactly, its deviation moves by no more than that precision.
-                problem = extrema_violation(redone, lower, upper)
-            else:
-                # A tiny change of start picked another profile: check it afresh.
-                fresh, problem = check(i, redone)
-                if fresh is not None:
-                    redone, dev, dev_tau = fresh
-            if problem is not None:
-                raise TrajectoryError(f"{describe(i)} {problem} once chained exactly")
-            motion = redone
+        motion_start = state(i)
+        gap = max(
+            float(np.max(np.abs(seg_start.position - motion_start.position) / span)),
+            float(np.max(np.abs(seg_start.velocity - motion_start.velocity) / lim.max_velocity)),
+            float(np.max(np.abs(seg_start.acceleration - motion_start.acceleration) / lim.max_acceleration)),
+        )
+        if gap > JOIN_TOLERANCE:
+            actual = (seg_start.position, seg_start.velocity, seg_start.acceleration)
+            fresh, problem = check(i, solver.segment(actual, raw_state(i + 1), describe(i)))
+            if fresh is not None and problem is None:
+                (motion, dev, dev_tau), motion_start = fresh, seg_start
         dev_tau.setflags(write=False)
         segments.append(
             Segment(
                 start_time_s=t0,
                 duration_s=motion.duration,
-                start=seg_start,
+                start=motion_start,
                 target=state(i + 1),
                 deviation=dev,
                 deviation_tau=dev_tau,

@@ -188,9 +188,12 @@ class Trajectory:
         """Number of setpoints ``sample(dt_s)`` yields: t = 0, dt, ..., ≥ duration."""
         if not (math.isfinite(dt_s) and dt_s > 0.0):
             raise TrajectoryError(f"control period dt_s must be a positive number, got {dt_s!r}")
-        # The small allowance keeps a duration that is a whole number of periods
-        # from gaining an extra sample through rounding.
-        return int(math.ceil(self.duration_s / dt_s - 1e-9)) + 1
+        # The smallest k with k * dt_s >= duration, computed as the sample
+        # times are (so a whole number of periods gains no extra sample).
+        k = int(math.ceil(self.duration_s / dt_s))
+        if k > 0 and (k - 1) * dt_s >= self.duration_s:
+            k -= 1
+        return k + 1
 
     def setpoints(self, dt_s: float) -> Iterator[Setpoint]:
         """Setpoints at t = k dt_s, k = 0 .. until the final state is reached."""
