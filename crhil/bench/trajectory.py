@@ -58,6 +58,7 @@ class TrajectoryBenchReport:
                 f"{v['trajectory_max_deviation']:.2f} path tolerances "
                 f"({v['trajectory_max_deviation_tau'][0]:.3f} N, {v['trajectory_max_deviation_tau'][1]:.3f} N, "
                 f"{v['trajectory_max_deviation_tau'][2] * 1e3:.3f} mm)",
+                f"replan from a moving setpoint onto 10 waypoints: median {v['trajectory_replan_ms_median']:.2f} ms",
                 f"ramp-down from a moving state: median {v['ramp_down_us_median']:.1f} us",
                 f"one setpoint (random time): median {v['setpoint_us_median']:.2f} us,"
                 f" p99 {v['setpoint_us_p99']:.2f} us",
@@ -107,6 +108,14 @@ def run_trajectory_bench(
         at_time(float(query[i]))
         per_sample[i] = time.perf_counter() - t0
 
+    # A replan: from a moving setpoint onto the last 10 waypoints.
+    replan_times = np.empty(repeats)
+    for i in range(repeats):
+        state = trajectory.state_at(float(rng.random() * 0.5 * trajectory.duration_s))
+        t0 = time.perf_counter()
+        plan_trajectory(path[-10:], robot, start=state)
+        replan_times[i] = time.perf_counter() - t0
+
     moving = [trajectory.state_at(float(t)) for t in rng.random(50) * trajectory.duration_s]
     ramp_times = np.empty(len(moving))
     for i, state in enumerate(moving):
@@ -124,6 +133,7 @@ def run_trajectory_bench(
             "trajectory_stops": trajectory.stops,
             "trajectory_max_deviation": trajectory.max_deviation,
             "trajectory_max_deviation_tau": trajectory.max_deviation_tau.tolist(),
+            "trajectory_replan_ms_median": float(np.median(replan_times) * 1e3),
             "ramp_down_us_median": float(np.median(ramp_times) * 1e6),
             "setpoint_us_median": float(np.median(per_sample) * 1e6),
             "setpoint_us_p99": float(np.percentile(per_sample, 99) * 1e6),

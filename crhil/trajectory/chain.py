@@ -3,31 +3,45 @@
 How segments chain
 ------------------
 Every waypoint is one ruckig target (never ruckig's intermediate-waypoint
-feature: in the PyPI build it sends the problem to a remote service). A
-waypoint is passed with zero acceleration and a velocity chosen here:
+feature: in the PyPI build it sends the problem to a remote service).
+Consecutive waypoints within 1e-8 of every DoF's range are merged. A
+waypoint is passed with zero acceleration and a velocity chosen per DoF:
 
-* direction: the bisector of the incoming and outgoing unit directions,
-  measured with each DoF scaled by its velocity limit;
-* speed: ``pass_velocity_fraction`` × the cosine of the turn angle, as a
-  fraction of each DoF's velocity limit (so zero where the path turns by 90°
-  or more, e.g. where it reverses), and no faster than the shorter adjacent
-  segment leaves room to reach;
-* zero at the last waypoint.
+* zero where the path turns by 90° or more (measured with each DoF scaled by
+  its velocity limit), at the last waypoint, and for every DoF that reverses
+  there (so no DoF is asked to overshoot a waypoint);
+* otherwise, as in monotone (Fritsch-Carlson) interpolation, the smaller of
+  that DoF's average rates on the two neighbouring segments, the segments
+  being timed as if cruising at ``pass_velocity_fraction`` of the slowest
+  DoF's limit; so at most that fraction of each limit, and all DoFs agree on
+  the segment times;
+* capped so that reaching the speed from rest fits in the shorter
+  neighbouring segment.
 
-Segments run with ruckig's phase synchronization, so a segment whose end
-velocities are parallel to it (in particular every rest-to-rest segment)
-moves exactly along the straight line between its waypoints.
+Segments run with ruckig's phase synchronization. Between two states at rest
+every moving DoF gets the line's own limits (see ``MotionSolver.segment``),
+so every rest-to-rest segment is an exact straight line.
 
-Each segment is then checked against the two things the planner relies on:
-its exact position extrema (from ruckig) must lie inside the robot's bounds,
-and its sampled positions must stay within ``path_tolerance`` of the straight
-line between its waypoints (the planner validated configurations along that
-line in (λ, τ)). A segment that fails has the speeds at both its ends halved,
-up to ``max_halvings`` times, then set to zero. Rest-to-rest segments are
-straight lines, so the loop always ends within tolerance; the bound holds for
-every segment except the first when the trajectory starts from a moving state
-(that segment's braking is fixed by the start; its deviation is reported, its
-bounds are still enforced).
+Each segment is checked against the two things the planner relies on: its
+exact position extrema (from ruckig) must lie inside the robot's bounds, and
+its positions, sampled every ``check_dt_s`` and at each DoF's extrema, must
+stay within ``path_tolerance`` of the straight line between its waypoints
+(the planner validated configurations along that line in (λ, τ)). A segment
+that fails (or for which ruckig finds no profile) has the speeds at both its
+ends halved, up to ``max_halvings`` times, then set to zero. Rest-to-rest
+segments are straight lines, so this always ends within tolerance. Then, per
+waypoint, slower speeds (½, ¼, 0) are tried and kept if they make the two
+neighbouring segments quicker and still pass (with fixed end velocities a
+DoF can have durations it cannot meet, and time synchronization then
+stretches the segment).
+
+The bound: every segment stays within ``path_tolerance`` of its straight
+line (deviation ≤ 1 at the check samples; between them at most about
+|d²dev/dt²| check_dt_s² / 8 more), except the first when the trajectory
+starts from a moving state: that segment's braking is fixed by the start,
+so its deviation is reported, not bounded (its bounds are still enforced;
+if it would leave them, the start brakes to rest first and the path goes on
+from there).
 """
 
 from __future__ import annotations
@@ -152,7 +166,10 @@ def plan_trajectory(
     Parameters
     ----------
     waypoints : (K, 3) [N, N, m]
-        The path's τ values in order. Consecutive duplicates are merged.
+        The path's τ values in order, each within the robot's bounds.
+        Consecutive waypoints within 1e-8 of every DoF's range are merged;
+        a waypoint on a bound is targeted 1e-9 of the range inside it, so
+        that ruckig's precision cannot carry the motion out.
     robot
         Bounds on τ (and, unless ``limits`` is given, the kinematic limits).
     start
@@ -167,7 +184,7 @@ def plan_trajectory(
     Returns
     -------
     Trajectory
-        Ends at rest at ``waypoints[-1]``.
+        Ends at rest at ``waypoints[-1]``; ``kind == "path"``.
 
     Raises
     ------

@@ -62,6 +62,11 @@ class Motion:
             [a[0] * s0, a[1] * s1, a[2] * s2],
         )
 
+    def positions_at(self, times_s: list[float]) -> np.ndarray:
+        """Positions at each of ``times_s`` [s], (N, 3) SI (the checks' bulk read)."""
+        at_time = self._trajectory.at_time
+        return np.array([at_time(t)[0] for t in times_s]).reshape(-1, 3) * self._scale
+
     @property
     def position_extrema(self) -> list[Extremum]:
         """ruckig's exact position extrema per DoF, in SI."""

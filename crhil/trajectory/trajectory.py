@@ -1,8 +1,9 @@
 """A time-parameterized τ trajectory: ruckig segments chained end to end.
 
 Each segment is one ruckig calculation from a start state to one target
-state; the next segment starts exactly at the previous target, so position,
-velocity and acceleration are continuous across segments by construction.
+state; the next segment starts where the previous one really ends (ruckig
+meets its target to ~1e-16 of the range, see ``crhil.trajectory.chain``),
+so position, velocity and acceleration are continuous across segments.
 ``Trajectory`` gives random access by time (``at_time``) and the setpoint
 stream at a control rate (``sample``, ``setpoints``).
 """
@@ -31,7 +32,8 @@ class Segment:
     start_time_s, duration_s
         Where the segment sits on the trajectory's time axis [s].
     start, target
-        End states; ``target`` is reached exactly at the segment's end.
+        The state the motion starts from and the target it was asked for
+        (reached at the segment's end to ruckig's precision).
     deviation
         Largest distance of the checked samples from the straight line
         ``start.position`` → ``target.position``, in units of the path
@@ -301,4 +303,4 @@ def check_positions(motion: Motion, check_dt_s: float) -> np.ndarray:
     times = list(np.linspace(0.0, duration, n))
     for ext in motion.position_extrema:
         times.extend((ext.t_min, ext.t_max))
-    return np.array([motion.at_time(t)[0] for t in times])
+    return motion.positions_at(times)

@@ -315,11 +315,15 @@ def test_start_states_outside_the_limits_are_refused() -> None:
     for state, text in (
         (MotionState.at_rest(np.array([0.0, 0.0, 0.2])), "start state: length"),
         (
-            MotionState(position=path[0], velocity=[1.5 * lim.max_velocity[0], 0, 0], acceleration=np.zeros(3)),
+            MotionState(
+                position=path[0], velocity=[1.5 * lim.max_velocity[0], 0, 0], acceleration=np.zeros(3)
+            ),
             "start state: tau1 velocity",
         ),
         (
-            MotionState(position=path[0], velocity=np.zeros(3), acceleration=[0, 0, -2 * lim.max_acceleration[2]]),
+            MotionState(
+                position=path[0], velocity=np.zeros(3), acceleration=[0, 0, -2 * lim.max_acceleration[2]]
+            ),
             "start state: length acceleration",
         ),
     ):
@@ -345,7 +349,9 @@ def test_a_ruckig_error_becomes_a_trajectory_error() -> None:
     inp.current_position, inp.target_position = [0.0, 0.0, 0.05], [1.0, 0.0, 0.05]
     inp.target_velocity = [100.0, 0.0, 0.0]  # above the limit below
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = [20.0] * 3, [100.0] * 3, [1000.0] * 3
-    with pytest.raises(TrajectoryError, match=r"ruckig rejected the test segment: target velocity 100") as info:
+    with pytest.raises(
+        TrajectoryError, match=r"ruckig rejected the test segment: target velocity 100"
+    ) as info:
         calculate(ruckig.Ruckig(3), inp, "the test segment")
     assert "\n" not in str(info.value)
 
@@ -424,7 +430,9 @@ def test_ramp_down_from_a_moving_state_reaches_zero_tension_within_limits() -> N
             assert abs(l_end - state.position[2]) <= abs(state.velocity[2]) * ramp.duration_s + 1e-12
             assert np.sign(l_end - state.position[2]) in (0.0, np.sign(state.velocity[2]))
         assert np.all((arrays.tensions_n >= 0.0) & (arrays.tensions_n <= ROBOT.max_tension_n))
-        assert np.all((arrays.elongation_m >= ROBOT.min_length_m) & (arrays.elongation_m <= ROBOT.max_length_m))
+        assert np.all(
+            (arrays.elongation_m >= ROBOT.min_length_m) & (arrays.elongation_m <= ROBOT.max_length_m)
+        )
         assert np.all(np.abs(arrays.velocity) <= ramp.limits.max_velocity * (1 + 1e-9))
         assert np.all(np.abs(arrays.acceleration) <= ramp.limits.max_acceleration * (1 + 1e-9))
         profile_jerks_hold(ramp)

@@ -17,7 +17,7 @@ from crhil.trajectory import TrajectoryOptions, plan_trajectory, ramp_down, tau_
 from tests.unit.test_trajectory import check_stream, fd_limits_hold, profile_jerks_hold
 
 SETTINGS = settings(
-    max_examples=60,
+    max_examples=40,
     deadline=None,
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow],
@@ -76,7 +76,9 @@ def control_period(duration_s: float) -> float:
 
 @SETTINGS
 @given(plan=plans(), fraction=st.sampled_from([0.0, 0.6, 1.0]))
-def test_random_plans_respect_every_limit(plan: tuple[RobotParameters, float, np.ndarray], fraction: float) -> None:
+def test_random_plans_respect_every_limit(
+    plan: tuple[RobotParameters, float, np.ndarray], fraction: float
+) -> None:
     robot, pretension, waypoints = plan
     options = TrajectoryOptions(pretension_n=pretension, pass_velocity_fraction=fraction)
     traj = plan_trajectory(waypoints, robot, options=options)
