@@ -50,9 +50,9 @@ def fd_limits_hold(tau: np.ndarray, dt_s: float, limits: MotionLimits) -> None:
         assert np.all(worst <= 1.0), f"finite-difference order {order} exceeds its limit: {worst}"
 
 
-def profile_jerks_hold(trajectory: Trajectory) -> None:
+def profile_jerks_hold(trajectory: Trajectory, limits: MotionLimits | None = None) -> None:
     """ruckig's own jerk values of every phase of every segment."""
-    jmax = trajectory.limits.max_jerk * (1.0 + 1e-9)
+    jmax = (limits or trajectory.limits).max_jerk * (1.0 + 1e-9)
     for seg in trajectory.segments:
         assert np.all(seg.motion.max_abs_jerk() <= jmax)
 
@@ -81,6 +81,10 @@ def check_stream(
     moving_start: bool = False,
 ) -> SetpointArrays:
     """Every property a path trajectory's setpoint stream must have; returns the stream."""
+    # The checks below use the robot's own limits, not what the trajectory claims.
+    lim = MotionLimits.from_robot(robot)
+    for name in ("max_velocity", "max_acceleration", "max_jerk"):
+        np.testing.assert_array_equal(getattr(trajectory.limits, name), getattr(lim, name))
     arrays = trajectory.sample(dt_s)
     n = len(arrays)
     assert n == trajectory.sample_count(dt_s) >= 1
@@ -102,10 +106,9 @@ def check_stream(
     np.testing.assert_array_equal(arrays.elongation_m, arrays.tau[:, 2])
 
     # ruckig's own state within the limits.
-    lim = trajectory.limits
     assert np.all(np.abs(arrays.velocity) <= lim.max_velocity * (1.0 + 1e-9))
     assert np.all(np.abs(arrays.acceleration) <= lim.max_acceleration * (1.0 + 1e-9))
-    profile_jerks_hold(trajectory)
+    profile_jerks_hold(trajectory, lim)
     # ... and the same from finite differences of the positions alone.
     fd_limits_hold(arrays.tau, dt_s, lim)
     # ruckig's velocities integrate to its positions.
