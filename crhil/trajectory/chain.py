@@ -3,31 +3,45 @@
 How segments chain
 ------------------
 Every waypoint is one ruckig target (never ruckig's intermediate-waypoint
-feature: in the PyPI build it sends the problem to a remote service). A
-waypoint is passed with zero acceleration and a velocity chosen here:
+feature: in the PyPI build it sends the problem to a remote service).
+Consecutive waypoints within 1e-8 of every DoF's range are merged. A
+waypoint is passed with zero acceleration and a velocity chosen per DoF:
 
-* direction: the bisector of the incoming and outgoing unit directions,
-  measured with each DoF scaled by its velocity limit;
-* speed: ``pass_velocity_fraction`` × the cosine of the turn angle, as a
-  fraction of each DoF's velocity limit (so zero where the path turns by 90°
-  or more, e.g. where it reverses), and no faster than the shorter adjacent
-  segment leaves room to reach;
-* zero at the last waypoint.
+* zero where the path turns by 90° or more (measured with each DoF scaled by
+  its velocity limit), at the last waypoint, and for every DoF that reverses
+  there (so no DoF is asked to overshoot a waypoint);
+* otherwise, as in monotone (Fritsch-Carlson) interpolation, the smaller of
+  that DoF's average rates on the two neighbouring segments, the segments
+  being timed as if cruising at ``pass_velocity_fraction`` of the slowest
+  DoF's limit; so at most that fraction of each limit, and all DoFs agree on
+  the segment times;
+* capped so that reaching the speed from rest fits in the shorter
+  neighbouring segment.
 
-Segments run with ruckig's phase synchronization, so a segment whose end
-velocities are parallel to it (in particular every rest-to-rest segment)
-moves exactly along the straight line between its waypoints.
+Segments run with ruckig's phase synchronization. Between two states at rest
+every moving DoF gets the line's own limits (see ``MotionSolver.segment``),
+so every rest-to-rest segment is an exact straight line.
 
-Each segment is then checked against the two things the planner relies on:
-its exact position extrema (from ruckig) must lie inside the robot's bounds,
-and its sampled positions must stay within ``path_tolerance`` of the straight
-line between its waypoints (the planner validated configurations along that
-line in (λ, τ)). A segment that fails has the speeds at both its ends halved,
-up to ``max_halvings`` times, then set to zero. Rest-to-rest segments are
-straight lines, so the loop always ends within tolerance; the bound holds for
-every segment except the first when the trajectory starts from a moving state
-(that segment's braking is fixed by the start; its deviation is reported, its
-bounds are still enforced).
+Each segment is checked against the two things the planner relies on: its
+exact position extrema (from ruckig) must lie inside the robot's bounds, and
+its positions, sampled every ``check_dt_s`` and at each DoF's extrema, must
+stay within ``path_tolerance`` of the straight line between its waypoints
+(the planner validated configurations along that line in (λ, τ)). A segment
+that fails (or for which ruckig finds no profile) has the speeds at both its
+ends halved, up to ``max_halvings`` times, then set to zero. Rest-to-rest
+segments are straight lines, so this always ends within tolerance. Then, per
+waypoint, slower speeds (½, ¼, 0) are tried and kept if they make the two
+neighbouring segments quicker and still pass (with fixed end velocities a
+DoF can have durations it cannot meet, and time synchronization then
+stretches the segment).
+
+The bound: every segment stays within ``path_tolerance`` of its straight
+line (deviation ≤ 1 at the check samples; between them at most about
+|d²dev/dt²| check_dt_s² / 8 more), except the first when the trajectory
+starts from a moving state: that segment's braking is fixed by the start,
+so its deviation is reported, not bounded (its bounds are still enforced;
+if it would leave them, the start brakes to rest first and the path goes on
+from there).
 """
 
 from __future__ import annotations
@@ -37,25 +51,34 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import ruckig
 
 from crhil.errors import LimitError, TrajectoryError
 from crhil.model import RobotParameters
-from crhil.trajectory.state import DOF_NAMES, DOF_UNITS, MotionLimits, MotionState, tau_bounds
+from crhil.trajectory.motion import Motion, MotionSolver
+from crhil.trajectory.state import (
+    DOF_NAMES,
+    DOF_UNITS,
+    RUCKIG_PRECISION,
+    MotionLimits,
+    MotionState,
+    tau_bounds,
+)
 from crhil.trajectory.trajectory import (
     Segment,
     Trajectory,
-    brake,
-    calculate,
     check_positions,
     end_state,
     extrema_violation,
     line_deviation,
-    ruckig_input_raw,
 )
 
-# Consecutive waypoints closer than this (in path tolerances) are one waypoint.
-DUPLICATE_DISTANCE = 1e-9
+# Consecutive waypoints closer than this fraction of every DoF's range are
+# one waypoint: a shorter segment is below ruckig's precision.
+MERGE_FRACTION = 1e-8
+
+# Segments join exactly unless ruckig's end misses the next segment's
+# start by more than this (fraction of the range or limit); see _chain.
+JOIN_TOLERANCE = 1e-13
 
 # Speeds (as fractions of the chosen one) also tried at each waypoint.
 PASS_SPEED_TRIALS = (0.5, 0.25, 0.0)
@@ -143,7 +166,10 @@ def plan_trajectory(
     Parameters
     ----------
     waypoints : (K, 3) [N, N, m]
-        The path's τ values in order. Consecutive duplicates are merged.
+        The path's τ values in order, each within the robot's bounds.
+        Consecutive waypoints within 1e-8 of every DoF's range are merged;
+        a waypoint on a bound is targeted 1e-9 of the range inside it, so
+        that ruckig's precision cannot carry the motion out.
     robot
         Bounds on τ (and, unless ``limits`` is given, the kinematic limits).
     start
@@ -158,7 +184,7 @@ def plan_trajectory(
     Returns
     -------
     Trajectory
-        Ends at rest at ``waypoints[-1]``.
+        Ends at rest at ``waypoints[-1]``; ``kind == "path"``.
 
     Raises
     ------
@@ -179,13 +205,14 @@ def plan_trajectory(
     if problem is not None:
         raise LimitError(f"start state: {problem}")
 
+    solver = MotionSolver(lim, upper - lower)
     try:
-        segments = _chain(w, start, lim, lower, upper, tol, opts)
+        segments = _chain(w, start, solver, lower, upper, tol, opts)
     except _StartLeavesBounds as exc:
         # Heading on from the moving start would overshoot a bound: brake to
         # rest first (each DoF's time-optimal stop goes least far), then go on
         # from there.
-        stop = brake(lim, start)
+        stop = solver.brake(start)
         problem = extrema_violation(stop, lower, upper)
         if problem is not None:
             raise TrajectoryError(
@@ -206,7 +233,7 @@ def plan_trajectory(
             motion=stop,
         )
         later = _chain(
-            w[exc.first_waypoint :], rest, lim, lower, upper, tol, opts, first_index=exc.first_waypoint
+            w[exc.first_waypoint :], rest, solver, lower, upper, tol, opts, first_index=exc.first_waypoint
         )
         segments = [first] + [
             dataclasses.replace(seg, start_time_s=seg.start_time_s + stop.duration) for seg in later
@@ -234,7 +261,7 @@ class _StartLeavesBounds(Exception):
 def _chain(
     w: np.ndarray,
     start: MotionState,
-    lim: MotionLimits,
+    solver: MotionSolver,
     lower: np.ndarray,
     upper: np.ndarray,
     tol: np.ndarray,
@@ -246,7 +273,11 @@ def _chain(
 
     ``w[0]`` is waypoint ``first_index`` of the caller's path (for messages).
     """
+    lim = solver.limits
     moving = not start.is_at_rest
+    merge = MERGE_FRACTION * (upper - lower)
+    inset = RUCKIG_PRECISION * (upper - lower)
+    w = np.clip(w, lower + inset, upper - inset)
     points = [start.position]
     sources = [-1]  # waypoint index of each point (-1: the start state)
     for k, row in enumerate(w):
@@ -256,7 +287,11 @@ def _chain(
             # A moving start must still be brought to rest at the final waypoint.
             if gap <= 1.0 and not last:
                 continue
-        elif gap <= DUPLICATE_DISTANCE:
+        elif np.all(np.abs(row - points[-1]) <= merge):
+            # Keep the later of the two (so the path ends on its last
+            # waypoint), unless the earlier is the start state.
+            if len(points) > 1:
+                points[-1], sources[-1] = row, first_index + k
             continue
         points.append(row)
         sources.append(first_index + k)
@@ -267,8 +302,7 @@ def _chain(
 
     direction, sigma = _pass_velocities(q, lim, opts.pass_velocity_fraction)
     halvings = np.zeros(len(q), dtype=int)
-    otg = ruckig.Ruckig(3)
-    solved: list[tuple[ruckig.Trajectory, float, np.ndarray] | None] = [None] * n_seg
+    solved: list[tuple[Motion, float, np.ndarray] | None] = [None] * n_seg
 
     zero = np.zeros(3)
 
@@ -285,15 +319,25 @@ def _chain(
         a = "the start state" if sources[i] < 0 else f"waypoint {sources[i]}"
         return f"the segment from {a} to waypoint {sources[i + 1]}"
 
-    def motion_of(i: int) -> ruckig.Trajectory:
-        inp = ruckig_input_raw(lim, raw_state(i), raw_state(i + 1))
-        inp.synchronization = ruckig.Synchronization.Phase
-        return calculate(otg, inp, describe(i))
+    def at_rest(k: int) -> bool:
+        return start.is_at_rest if k == 0 else sigma[k] == 0.0
 
-    def check(
-        i: int, motion: ruckig.Trajectory
-    ) -> tuple[tuple[ruckig.Trajectory, float, np.ndarray], str | None]:
+    def motion_of(i: int) -> Motion | None:
+        """The segment's motion, or None if ruckig finds none for these end speeds."""
+        try:
+            return solver.segment(raw_state(i), raw_state(i + 1), describe(i))
+        except TrajectoryError:
+            # Moving ends of a very short segment can defeat ruckig's root
+            # finding; slowing them down is the remedy. From rest to rest it
+            # must succeed.
+            if at_rest(i) and at_rest(i + 1):
+                raise
+            return None
+
+    def check(i: int, motion: Motion | None) -> tuple[tuple[Motion, float, np.ndarray] | None, str | None]:
         """The solved segment and why it is unacceptable (None if it is fine)."""
+        if motion is None:
+            return None, "has no ruckig profile for these end speeds"
         dev, dev_tau = line_deviation(check_positions(motion, opts.check_dt_s), q[i], q[i + 1], tol)
         problem = extrema_violation(motion, lower, upper)
         if problem is None and dev > 1.0 and not (i == 0 and moving):
@@ -338,8 +382,9 @@ def _chain(
         trials = []
         for factor in PASS_SPEED_TRIALS:
             sigma[k] = best_sigma * factor
-            pair = motion_of(k - 1), motion_of(k)
-            trials.append((pair[0].duration + pair[1].duration, sigma[k], pair))
+            before, after = motion_of(k - 1), motion_of(k)
+            if before is not None and after is not None:
+                trials.append((before.duration + after.duration, sigma[k], (before, after)))
         chosen = best_sigma
         for total, trial_sigma, pair in sorted(trials, key=lambda t: t[0]):
             if total >= best_time:
@@ -352,38 +397,37 @@ def _chain(
                 break
         sigma[k] = chosen
 
-    # ruckig meets a target only to its own precision (up to about 1e-8 in
-    # DoF units, which is a lot for l in metres). Start each segment from
-    # where the previous one really ends, so that position, velocity and
-    # acceleration are continuous exactly, not just to that precision.
+    # ruckig meets a target only to its own precision: in its scaled units
+    # (crhil.trajectory.motion) typically ~1e-16 of the range, at worst its
+    # convergence tolerance, ~1e-10. A segment whose start misses where the
+    # previous one really ends by more than JOIN_TOLERANCE is re-solved from
+    # there and checked afresh (a tiny change of start can switch ruckig
+    # from a straight phase-synchronized profile to a curved one). Only if
+    # that fails the checks is the original kept, with the mismatch.
+    span = upper - lower
     segments = []
     t0 = 0.0
     seg_start = start
     for i, entry in enumerate(solved):
         assert entry is not None  # every segment is solved in the first round
         motion, dev, dev_tau = entry
-        intended = raw_state(i)
-        actual = (seg_start.position, seg_start.velocity, seg_start.acceleration)
-        if not all(np.array_equal(x, y) for x, y in zip(intended, actual, strict=True)):
-            inp = ruckig_input_raw(lim, actual, raw_state(i + 1))
-            inp.synchronization = ruckig.Synchronization.Phase
-            redone = calculate(otg, inp, describe(i))
-            if abs(redone.duration - motion.duration) <= 1e-9 * max(motion.duration, 1.0):
-                # The same motion to ruckig's precision; its bounds are rechecked
-                # exactly, its deviation moves by no more than that precision.
-                problem = extrema_violation(redone, lower, upper)
-            else:
-                # A tiny change of start picked another profile: check it afresh.
-                (redone, dev, dev_tau), problem = check(i, redone)
-            if problem is not None:
-                raise TrajectoryError(f"{describe(i)} {problem} once chained exactly")
-            motion = redone
+        motion_start = state(i)
+        gap = max(
+            float(np.max(np.abs(seg_start.position - motion_start.position) / span)),
+            float(np.max(np.abs(seg_start.velocity - motion_start.velocity) / lim.max_velocity)),
+            float(np.max(np.abs(seg_start.acceleration - motion_start.acceleration) / lim.max_acceleration)),
+        )
+        if gap > JOIN_TOLERANCE:
+            actual = (seg_start.position, seg_start.velocity, seg_start.acceleration)
+            fresh, problem = check(i, solver.segment(actual, raw_state(i + 1), describe(i)))
+            if fresh is not None and problem is None:
+                (motion, dev, dev_tau), motion_start = fresh, seg_start
         dev_tau.setflags(write=False)
         segments.append(
             Segment(
                 start_time_s=t0,
                 duration_s=motion.duration,
-                start=seg_start,
+                start=motion_start,
                 target=state(i + 1),
                 deviation=dev,
                 deviation_tau=dev_tau,

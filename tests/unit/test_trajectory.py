@@ -26,7 +26,7 @@ from crhil.trajectory import (
     ramp_down,
     tendon_setpoints,
 )
-from crhil.trajectory.trajectory import calculate
+from crhil.trajectory.motion import calculate
 
 ROBOT = RobotParameters()
 DT_S = 0.002
@@ -50,14 +50,11 @@ def fd_limits_hold(tau: np.ndarray, dt_s: float, limits: MotionLimits) -> None:
         assert np.all(worst <= 1.0), f"finite-difference order {order} exceeds its limit: {worst}"
 
 
-def profile_jerks_hold(trajectory: Trajectory) -> None:
+def profile_jerks_hold(trajectory: Trajectory, limits: MotionLimits | None = None) -> None:
     """ruckig's own jerk values of every phase of every segment."""
-    jmax = trajectory.limits.max_jerk * (1.0 + 1e-9)
+    jmax = (limits or trajectory.limits).max_jerk * (1.0 + 1e-9)
     for seg in trajectory.segments:
-        for section in seg.motion.profiles:
-            for dof, profile in enumerate(section):
-                jerks = list(profile.j) + list(profile.brake.j) + list(profile.accel.j)
-                assert max(abs(j) for j in jerks) <= jmax[dof]
+        assert np.all(seg.motion.max_abs_jerk() <= jmax)
 
 
 def stream_deviation(trajectory: Trajectory, arrays: SetpointArrays) -> np.ndarray:
@@ -84,6 +81,10 @@ def check_stream(
     moving_start: bool = False,
 ) -> SetpointArrays:
     """Every property a path trajectory's setpoint stream must have; returns the stream."""
+    # The checks below use the robot's own limits, not what the trajectory claims.
+    lim = MotionLimits.from_robot(robot)
+    for name in ("max_velocity", "max_acceleration", "max_jerk"):
+        np.testing.assert_array_equal(getattr(trajectory.limits, name), getattr(lim, name))
     arrays = trajectory.sample(dt_s)
     n = len(arrays)
     assert n == trajectory.sample_count(dt_s) >= 1
@@ -105,10 +106,9 @@ def check_stream(
     np.testing.assert_array_equal(arrays.elongation_m, arrays.tau[:, 2])
 
     # ruckig's own state within the limits.
-    lim = trajectory.limits
     assert np.all(np.abs(arrays.velocity) <= lim.max_velocity * (1.0 + 1e-9))
     assert np.all(np.abs(arrays.acceleration) <= lim.max_acceleration * (1.0 + 1e-9))
-    profile_jerks_hold(trajectory)
+    profile_jerks_hold(trajectory, lim)
     # ... and the same from finite differences of the positions alone.
     fd_limits_hold(arrays.tau, dt_s, lim)
     # ruckig's velocities integrate to its positions.
@@ -121,7 +121,12 @@ def check_stream(
     np.testing.assert_allclose(arrays.tau[0], trajectory.start_state.position, rtol=0, atol=1e-12)
     assert np.all(arrays.velocity[-1] == 0.0) or np.allclose(arrays.velocity[-1], 0.0, atol=1e-9)
     if waypoints is not None:
-        np.testing.assert_allclose(arrays.tau[-1], waypoints[-1], rtol=1e-12, atol=1e-12)
+        # ruckig meets its target to its own precision, and targets on a bound
+        # are moved inside by that much: 1e-9 of the DoF's range.
+        # A hold (every waypoint merged into the start) is within the merge distance.
+        span = trajectory.upper - trajectory.lower
+        allowed = (2e-9 if trajectory.segments else 1.1e-8) * span
+        assert np.all(np.abs(arrays.tau[-1] - waypoints[-1]) <= allowed)
 
     # Close to the straight segments between waypoints.
     dev, index = stream_deviation(trajectory, arrays)
@@ -204,9 +209,11 @@ def test_waypoints_on_the_bounds_give_setpoints_on_the_bounds_not_beyond() -> No
     path = np.array([lo, [hi[0], lo[1], hi[2]], hi, [lo[0], hi[1], lo[2]], lo])
     traj = plan_trajectory(path, ROBOT)
     arrays = check_stream(traj, ROBOT, waypoints=path)
-    assert np.max(arrays.tensions_n) == ROBOT.max_tension_n
-    assert np.min(arrays.elongation_m) == ROBOT.min_length_m
-    assert np.max(arrays.elongation_m) == ROBOT.max_length_m
+    # On the bounds to 1e-9 of the range (targets on a bound are moved that far
+    # inside, so that ruckig's precision cannot carry them out).
+    assert np.max(arrays.tensions_n) == pytest.approx(ROBOT.max_tension_n, abs=2e-9 * 140)
+    assert np.min(arrays.elongation_m) == pytest.approx(ROBOT.min_length_m, abs=2e-9 * 0.075)
+    assert np.max(arrays.elongation_m) == pytest.approx(ROBOT.max_length_m, abs=2e-9 * 0.075)
 
 
 def test_segments_join_with_continuous_position_velocity_acceleration() -> None:
@@ -271,11 +278,12 @@ def test_scenario1_like_path_with_equal_start_and_goal_still_moves() -> None:
 
 def test_duplicate_and_nearly_equal_waypoints() -> None:
     a, b = np.array([1.0, 2.0, 0.05]), np.array([8.0, -2.0, 0.06])
-    path = np.array([a, a, a + [1e-7, 0.0, 0.0], b, b, b + [0.0, 0.0, 1e-9], b])
+    # Repeats and points within 1e-8 of the range (1.4e-6 N, 7.5e-10 m) merge;
+    # anything farther apart is kept as a (tiny) segment.
+    path = np.array([a, a, a + [1e-7, 0.0, 0.0], a + [2e-5, 0.0, 0.0], b, b, b + [0.0, 0.0, 1e-8], b])
     traj = plan_trajectory(path, ROBOT)
     check_stream(traj, ROBOT, waypoints=path)
-    # Exact duplicates merge; the nearly equal ones are kept as (tiny) segments:
-    # a -> a', a' -> b, b -> b', b' -> b.
+    # a -> a'', a'' -> b, b -> b', b' -> b.
     assert len(traj.segments) == 4
     single = plan_trajectory(np.array([a]), ROBOT)
     assert single.duration_s == 0.0 and single.segments == ()
@@ -310,11 +318,15 @@ def test_start_states_outside_the_limits_are_refused() -> None:
     for state, text in (
         (MotionState.at_rest(np.array([0.0, 0.0, 0.2])), "start state: length"),
         (
-            MotionState(position=path[0], velocity=[1.5 * lim.max_velocity[0], 0, 0], acceleration=np.zeros(3)),
+            MotionState(
+                position=path[0], velocity=[1.5 * lim.max_velocity[0], 0, 0], acceleration=np.zeros(3)
+            ),
             "start state: tau1 velocity",
         ),
         (
-            MotionState(position=path[0], velocity=np.zeros(3), acceleration=[0, 0, -2 * lim.max_acceleration[2]]),
+            MotionState(
+                position=path[0], velocity=np.zeros(3), acceleration=[0, 0, -2 * lim.max_acceleration[2]]
+            ),
             "start state: length acceleration",
         ),
     ):
@@ -340,7 +352,9 @@ def test_a_ruckig_error_becomes_a_trajectory_error() -> None:
     inp.current_position, inp.target_position = [0.0, 0.0, 0.05], [1.0, 0.0, 0.05]
     inp.target_velocity = [100.0, 0.0, 0.0]  # above the limit below
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = [20.0] * 3, [100.0] * 3, [1000.0] * 3
-    with pytest.raises(TrajectoryError, match=r"ruckig rejected the test segment: target velocity 100") as info:
+    with pytest.raises(
+        TrajectoryError, match=r"ruckig rejected the test segment: target velocity 100"
+    ) as info:
         calculate(ruckig.Ruckig(3), inp, "the test segment")
     assert "\n" not in str(info.value)
 
@@ -419,7 +433,9 @@ def test_ramp_down_from_a_moving_state_reaches_zero_tension_within_limits() -> N
             assert abs(l_end - state.position[2]) <= abs(state.velocity[2]) * ramp.duration_s + 1e-12
             assert np.sign(l_end - state.position[2]) in (0.0, np.sign(state.velocity[2]))
         assert np.all((arrays.tensions_n >= 0.0) & (arrays.tensions_n <= ROBOT.max_tension_n))
-        assert np.all((arrays.elongation_m >= ROBOT.min_length_m) & (arrays.elongation_m <= ROBOT.max_length_m))
+        assert np.all(
+            (arrays.elongation_m >= ROBOT.min_length_m) & (arrays.elongation_m <= ROBOT.max_length_m)
+        )
         assert np.all(np.abs(arrays.velocity) <= ramp.limits.max_velocity * (1 + 1e-9))
         assert np.all(np.abs(arrays.acceleration) <= ramp.limits.max_acceleration * (1 + 1e-9))
         profile_jerks_hold(ramp)
