@@ -43,6 +43,9 @@ class LoopReport:
             f"cycle p99 {v['wall_cycle_us_p99']:.0f} us",
             f"estimator update (scenario 2): median {v['estimator_update_us_median']:.0f} us (target <= 200 us)",
         ]
+        lines.append(f"trajectory: 30-waypoint plan {v['trajectory_plan_ms_median']:.1f} ms, re-time from a moving "
+                     f"state {v['trajectory_replan_ms_median']:.1f} ms, ramp-down {v['ramp_down_us_median']:.0f} us, "
+                     f"one setpoint {v['setpoint_us_median']:.1f} us (p99 {v['setpoint_us_p99']:.1f})")
         if v.get("replan_ms_median") is not None:
             lines.append(f"local replan (scenario 2, perturbed estimates, {v['replans']} runs): "
                          f"median {v['replan_ms_median']:.1f} ms (target <= 100 ms), "
@@ -78,25 +81,21 @@ def run_loop_bench(*, duration_s: float = 60.0, replans: int = 10, seed: int = 0
                       wall_cycle_us_p99=summary.loop["cycle_us_p99"], wall_completed=summary.completed,
                       wall_message=summary.message)
     from crhil.bench.estimation import estimator_update_us_median
+    from crhil.bench.trajectory import run_trajectory_bench
 
     values["estimator_update_us_median"] = estimator_update_us_median()
+    traj = run_trajectory_bench(repeats=10).as_json()
+    for key in ("trajectory_plan_ms_median", "trajectory_replan_ms_median", "ramp_down_us_median",
+                "setpoint_us_median", "setpoint_us_p99"):
+        values[key] = traj.get(key)
     values.update(_replan_bench(replans, seed))
     return LoopReport(values)
 
 
 def _replan_bench(count: int, seed: int) -> dict[str, Any]:
-    try:
-        from crhil.execution.replan import ChartMonitor
-        from crhil.planning import plan as run_planner  # noqa: F401
-    except ImportError:
-        return {"replan_ms_median": None, "replans": 0, "replan_success": 0}
-    try:
-        from crhil.bench.replan import replan_times_ms
-    except ImportError:
-        return {"replan_ms_median": None, "replans": 0, "replan_success": 0}
+    from crhil.bench.replan import replan_times_ms
 
     times, landed = replan_times_ms(count, seed)
-    _ = ChartMonitor
     return {"replan_ms_median": float(np.median(times)) if times else None, "replans": len(times),
             "replan_success": landed}
 

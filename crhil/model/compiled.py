@@ -31,8 +31,11 @@ from crhil.model.rod import Layout
 
 _HERE = Path(__file__).resolve().parent
 # -ffast-math for FMA and reassociation, but NaN/Inf must stay detectable:
-# the Newton driver uses them to reject diverging steps.
-_CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC", "-shared"]
+# the Newton driver uses them to reject diverging steps. It is a compile
+# flag only: linking with it pulls in crtfastmath.o, which switches the
+# whole process to flush-to-zero when the library loads (numpy included).
+_CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC"]
+_LDFLAGS = ["-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
 _LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure")}
 
@@ -77,7 +80,7 @@ def _model_key(layout: Layout, compiler: str, kind: str) -> str:
     for path in (_HERE / "rod.py", _HERE / "newton.c", _HERE / "calls.h", Path(__file__)):
         h.update(path.read_bytes())
     h.update(ca.__version__.encode())
-    h.update(repr((layout, kind, platform.machine(), compiler, _cpu_flags(), _CFLAGS)).encode())
+    h.update(repr((layout, kind, platform.machine(), compiler, _cpu_flags(), _CFLAGS, _LDFLAGS)).encode())
     return h.hexdigest()[:20]
 
 
@@ -103,7 +106,11 @@ def _compile_command(compiler: str, source: Path, target: Path) -> list[str]:
     # Compile to a private name, then rename: concurrent builders never see
     # half a library, and a detached build finishes even if we exit.
     tmp = f"{target}.{os.getpid()}.tmp"
-    script = f'"{compiler}" {" ".join(_CFLAGS)} -o "{tmp}" "{source}" -lm && mv -f "{tmp}" "{target}"'
+    obj = f"{target}.{os.getpid()}.o"
+    script = (
+        f'"{compiler}" {" ".join(_CFLAGS)} -c -o "{obj}" "{source}" && '
+        f'"{compiler}" {" ".join(_LDFLAGS)} -o "{tmp}" "{obj}" -lm && rm -f "{obj}" && mv -f "{tmp}" "{target}"'
+    )
     return ["sh", "-c", script]
 
 
