@@ -14,6 +14,7 @@ from crhil.commands import print_json
 
 BENCHES: dict[str, tuple[str, str, str]] = {
     "statics": ("crhil.bench.statics", "run_from_args", "solve and evaluation times, tip error vs the oracle"),
+    "planners": ("crhil.bench.planners", "run_from_args", "Table I: the three planners and OMPL on scenarios 1-2"),
 }
 
 
@@ -24,6 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seeds", type=int, default=10, help="seeds per planner and scenario (planners)")
     p.add_argument("--no-oracle", action="store_true", help="statics: skip the slow adaptive reference")
+    p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
+    p.add_argument("--ompl-time-limit", type=float, default=60.0, metavar="S",
+                   help="planners: OMPL's time limit per seed [s]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 
