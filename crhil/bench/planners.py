@@ -56,7 +56,7 @@ class _Progress:
         sys.stderr.flush()
 
 
-def _median(values: list[float]) -> float | None:
+def _median(values: list[Any]) -> float | None:
     return float(np.median(values)) if values else None
 
 

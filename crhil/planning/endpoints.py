@@ -30,7 +30,7 @@ def as_endpoint(obj: object) -> Endpoint:
     """An Endpoint from anything with ``tau`` and ``lambda_guess`` (or ``lam``) attributes."""
     if isinstance(obj, Endpoint):
         return obj
-    tau = np.asarray(getattr(obj, "tau"), dtype=float)
+    tau = np.asarray(obj.tau, dtype=float)  # type: ignore[attr-defined,type-var]
     guess = getattr(obj, "lambda_guess", None)
     if guess is None:
         guess = getattr(obj, "lam", None)

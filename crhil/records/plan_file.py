@@ -485,7 +485,7 @@ def _read(path: Path) -> Plan:
         raise _Reject(f"plan schema version {version}, this crhil reads {PLAN_SCHEMA_VERSION}")
     expected = {TOPIC_CONFIG: "crhil.plan.Config", TOPIC_RESULT: "crhil.plan.Result",
                 TOPIC_TREE: "crhil.plan.Tree", TOPIC_OBSTACLES: "foxglove.SceneUpdate"}
-    for topic, name in expected.items():
+    for topic in expected:
         if len(messages.get(topic, [])) != 1:
             raise _Reject(f"expected one message on {topic}, found {len(messages.get(topic, []))}")
     for topic, name in {**expected, TOPIC_WAYPOINTS: "crhil.plan.Waypoint", TOPIC_CHARTS: "crhil.plan.Chart",

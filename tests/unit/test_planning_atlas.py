@@ -1,0 +1,125 @@
+"""Chart math: Phi spans ker [F_lambda F_tau], psi lands on F = 0, the membership tests behave."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crhil.model import StaticsModel
+from crhil.planning import Atlas, Metric
+from crhil.planning import atlas as at
+from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
+
+
+@pytest.fixture(scope="module")
+def model1(scenario1):
+    return StaticsModel(scenario1.robot, scenario1.world, n_steps=scenario1.n_steps)
+
+
+@pytest.fixture(scope="module")
+def start1(model1, scenario1):
+    eq = model1.solve(np.array(scenario1.start.tau), np.array(scenario1.start.lambda_guess))
+    assert eq.valid
+    return eq
+
+
+METRIC = Metric.of(PAPER_METRIC_DIAGONAL)
+
+
+def test_basis_spans_the_kernel_of_the_jacobian(model1, start1):
+    _, f_lam, f_tau = model1.residual_jacobian(start1.lam, start1.tau)
+    phi = model1.tangent_basis(start1.lam, start1.tau)
+    jac = np.hstack([f_lam, f_tau])
+    assert phi.shape == (9, 3)
+    assert np.linalg.norm(jac @ phi) < 1e-9 * np.linalg.norm(jac)
+    assert np.linalg.matrix_rank(phi) == 3
+    np.testing.assert_array_equal(phi[6:], np.eye(3))
+
+
+def test_psi_projects_chart_points_onto_the_manifold(model1, start1):
+    phi = model1.tangent_basis(start1.lam, start1.tau)
+    rng = np.random.default_rng(3)
+    for _ in range(8):
+        y = rng.normal(size=3) * np.array([0.5, 0.5, 5e-4])
+        guess = start1.x + phi @ y
+        eq = model1.solve(guess[6:], guess[:6])  # psi_c: tau fixed, lambda solved
+        assert eq.converged
+        assert np.max(np.abs(model1.residual(eq.lam, eq.tau))) < 1e-8
+        np.testing.assert_allclose(eq.tau, start1.tau + y)
+        # Within the chart radius the tangent plane stays within epsilon
+        # (scenario 1's start is close to a bifurcation in tau2, so the
+        # manifold bends hard there: up to 1.4 for a 3.4 step).
+        assert METRIC.norm(phi @ y) <= 6.0
+        assert METRIC.norm(eq.x - guess) < 5.0
+
+
+def _chart(origin, basis, radius=6.0, epsilon=5.0, neighbours=()):  # type: ignore[no-untyped-def]
+    ids = tuple(j for j, _ in neighbours)
+    ys = np.array([y for _, y in neighbours]).reshape(len(ids), 3)
+    return at.Chart(0, origin, basis, radius, epsilon, ids, ys)
+
+
+def test_coordinates_invert_the_chart_map():
+    rng = np.random.default_rng(0)
+    basis = np.vstack([rng.normal(size=(6, 3)), np.eye(3)])
+    c = _chart(rng.normal(size=9), basis)
+    y = rng.normal(size=3)
+    np.testing.assert_allclose(at.coordinates(c, at.ambient(c, y), METRIC), y, atol=1e-12)
+    # Adding an M-normal offset leaves the coordinates unchanged.
+    p, gram = at.projector(basis, METRIC)
+    normal = rng.normal(size=9)
+    normal -= basis @ (p @ normal)
+    np.testing.assert_allclose(at.coordinates(c, at.ambient(c, y) + normal, METRIC), y, atol=1e-10)
+    np.testing.assert_allclose(gram, basis.T @ np.diag(METRIC.diagonal) @ basis)
+
+
+def test_radius_and_epsilon_criteria():
+    basis = np.vstack([np.zeros((6, 3)), np.eye(3)])
+    c = _chart(np.zeros(9), basis, radius=6.0, epsilon=2.0)
+    inside = np.zeros(9)
+    inside[6] = 5.0  # 5 N of tau1: ||Phi y||_M = 5
+    assert at.within_radius(c, at.coordinates(c, inside, METRIC), METRIC)
+    assert at.contains(c, inside, METRIC)
+    far = inside.copy()
+    far[6] = 7.0
+    assert not at.within_radius(c, at.coordinates(c, far, METRIC), METRIC)
+    assert not at.contains(c, far, METRIC)
+    off = inside.copy()
+    off[3] = 3.0  # 3 N of n_x off the tangent plane: 0.89 * 3 = 2.7 > epsilon
+    y = at.coordinates(c, off, METRIC)
+    assert at.within_radius(c, y, METRIC)
+    assert not at.within_epsilon(c, y, off, METRIC)
+    assert not at.contains(c, off, METRIC)
+
+
+def test_half_space_inequalities_split_two_neighbours_at_the_bisector():
+    basis = np.vstack([np.zeros((6, 3)), np.eye(3)])
+    yj = np.array([4.0, 0.0, 0.0])
+    c = _chart(np.zeros(9), basis, radius=10.0, neighbours=[(7, yj)])
+    assert at.violated_neighbours(c, np.array([1.9, 3.0, 0.0]), METRIC) == ()
+    assert at.violated_neighbours(c, np.array([2.1, -3.0, 0.0]), METRIC) == (7,)
+
+
+def test_atlas_links_neighbours_within_2r_and_assigns_points(model1, start1):
+    atlas = Atlas(METRIC, radius=6.0, epsilon=5.0)
+    phi = model1.tangent_basis(start1.lam, start1.tau)
+    c0 = atlas.add(start1.x, phi)
+    step = np.array([5.0, 0.0, 0.0])
+    eq = model1.solve(start1.tau - step, start1.lam - phi[:6] @ step)
+    assert eq.valid
+    c1 = atlas.add(eq.x, model1.tangent_basis(eq.lam, eq.tau))
+    assert atlas.neighbour_ids(c0) == (c1,) and atlas.neighbour_ids(c1) == (c0,)
+    chart0 = atlas.chart(c0)
+    assert chart0.neighbour_y.shape == (1, 3)
+    # The midpoint sits on the bisector; points near each origin go to that chart.
+    assert atlas.assign(c0, start1.x) == c0
+    assert atlas.assign(c0, eq.x) == c1
+    far = start1.x + phi @ np.array([0.0, 8.0, 0.0])  # 8 N of tau2: beyond R = 6 of both
+    assert atlas.assign(c0, far) is None
+    rng = np.random.default_rng(0)
+    counts_before = list(atlas.samples)
+    picks = [atlas.choose(rng) for _ in range(20)]
+    assert sum(atlas.samples) - sum(counts_before) == 20
+    assert set(picks) <= {c0, c1}
+    z = np.array([1.0, 2.0, 2.0])
+    assert np.isclose(METRIC.norm(atlas.basis(c0) @ atlas.whiten(c0, z)), 3.0)

@@ -1,0 +1,163 @@
+"""AtlasRRT* and the baselines: paths found, every configuration checked, statuses not exceptions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crhil.config import problem_from_dict
+from crhil.model import StaticsModel
+from crhil.planning import (
+    ContinuationSettings,
+    Metric,
+    PlanStatus,
+    State,
+    continue_edge,
+    default_config,
+    plan,
+)
+
+
+def _model(problem):  # type: ignore[no-untyped-def]
+    return StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+
+
+def _plan(problem, seed=0, **overrides):  # type: ignore[no-untyped-def]
+    config = default_config(overrides.pop("planner", "atlas-rrt-star"), **overrides)
+    return plan(_model(problem), problem.start, [problem.goal], config, rng=np.random.default_rng(seed), seed=seed)
+
+
+@pytest.fixture(scope="module")
+def plan1(scenario1):
+    return _plan(scenario1, seed=0)
+
+
+@pytest.fixture(scope="module")
+def plan2(scenario2):
+    return _plan(scenario2, seed=0)
+
+
+def _check_path(problem, result):  # type: ignore[no-untyped-def]
+    model = _model(problem)
+    assert result.status is PlanStatus.EXACT and result.success
+    assert len(result.path) >= 2
+    for w in result.path:
+        eq = model.solve(w.tau, w.lam)
+        assert eq.converged and eq.stable and eq.collision_free, w
+        assert eq.iterations <= 1  # the stored lambda already solves F = 0
+        np.testing.assert_allclose(eq.lam, w.lam, atol=1e-9)
+        assert problem.robot.tau_violation(w.tau) is None
+    start = model.solve(np.array(problem.start.tau), problem.start.lambda_guess)
+    goal = model.solve(np.array(problem.goal.tau), problem.goal.lambda_guess)
+    np.testing.assert_allclose(result.path[0].x, start.x, atol=1e-9)
+    np.testing.assert_allclose(result.path[-1].x, goal.x, atol=1e-6)
+    # Every waypoint is covered by the chart it names.
+    charts = {c.chart_id: c for c in result.charts}
+    metric = Metric.of(result.config["metric"])
+    from crhil.planning import atlas as at
+
+    for w in result.path:
+        assert at.contains(charts[w.chart_id], w.x, metric)
+    # The tip path cost adds up along the waypoints.
+    tips = np.array([w.tip_position_m for w in result.path])
+    assert result.cost_mm == pytest.approx(np.sum(np.linalg.norm(np.diff(tips, axis=0), axis=1)) * 1e3, rel=1e-9)
+
+
+def test_atlas_rrt_star_finds_a_path_on_scenario1(scenario1, plan1):
+    _check_path(scenario1, plan1)
+    # Start and goal share tau and differ in lambda: the path must leave and come back.
+    np.testing.assert_allclose(plan1.path[0].tau, plan1.path[-1].tau)
+    assert np.linalg.norm(plan1.path[0].lam - plan1.path[-1].lam) > 1.0
+    assert plan1.stats.nodes == 300
+    assert plan1.stats.samples_to_first_path is not None and plan1.stats.samples_to_first_path <= 300
+
+
+def test_atlas_rrt_star_finds_a_path_on_scenario2(scenario2, plan2):
+    _check_path(scenario2, plan2)
+    assert len(plan2.charts) > 1
+
+
+def test_tree_is_a_tree_with_consistent_costs(plan2):
+    tree = plan2.tree
+    assert tree[0].parent_id == -1 and tree[0].cost_mm == 0.0
+    for node in tree[1:]:
+        assert 0 <= node.parent_id < len(tree)
+        assert node.cost_mm >= tree[node.parent_id].cost_mm
+        assert node.chart_id >= 0
+
+
+def test_same_seed_same_plan_different_seed_different_tree(scenario2):
+    a = _plan(scenario2, seed=5, max_nodes=40)
+    b = _plan(scenario2, seed=5, max_nodes=40)
+    c = _plan(scenario2, seed=6, max_nodes=40)
+    assert [n.tau.tolist() for n in a.tree] == [n.tau.tolist() for n in b.tree]
+    assert [n.tau.tolist() for n in a.tree] != [n.tau.tolist() for n in c.tree]
+
+
+def test_time_budget_is_a_status_with_an_injected_clock(scenario1):
+    ticks = iter(np.arange(0.0, 1e6, 0.01))
+    result = plan(_model(scenario1), scenario1.start, [scenario1.goal],
+                  default_config(time_limit_s=0.05), rng=np.random.default_rng(0), clock=lambda: next(ticks))
+    assert result.status is PlanStatus.TIMEOUT
+    assert result.stats.nodes < 300 and result.path == ()
+
+
+def test_stop_at_first_path_and_any_of_several_goals(scenario2, plan2):
+    goals = [plan2.path[len(plan2.path) // 2], scenario2.goal]
+    result = plan(_model(scenario2), scenario2.start, goals, default_config(stop_at_first_path=True),
+                  rng=np.random.default_rng(1))
+    assert result.success and result.goal_index in (0, 1)
+    target = goals[result.goal_index]
+    np.testing.assert_allclose(result.path[-1].tau, target.tau, atol=1e-12)
+    assert result.stats.nodes < 300
+
+
+def _with(problem, **changes):  # type: ignore[no-untyped-def]
+    d = problem.as_dict()
+    d.pop("schema_version")
+    d.update(changes)
+    return problem_from_dict(d, "<test>")
+
+
+def test_start_in_collision_is_rejected_before_planning(scenario1):
+    # Straight up through the ball's solid core.
+    bad = _with(scenario1, start={"tau": [0.0, 0.0, 0.09]})
+    result = _plan(bad)
+    assert result.status is PlanStatus.INVALID_START
+    assert "collision" in result.message and result.stats.samples == 0
+
+
+def test_goal_that_does_not_converge_is_rejected(scenario2):
+    bad = _with(scenario2, goal={"tau": [14.0, 4.0, 0.07], "lambda_guess": [50.0, -50.0, 50.0, 500.0, 500.0, -500.0]})
+    result = _plan(bad)
+    assert result.status is PlanStatus.INVALID_GOAL
+    assert "converge" in result.message or "collision" in result.message
+
+
+def test_continuation_will_not_join_two_branches_at_one_tau(scenario1):
+    model = _model(scenario1)
+    start = model.solve(np.array(scenario1.start.tau), np.array(scenario1.start.lambda_guess))
+    goal = model.solve(np.array(scenario1.goal.tau), np.array(scenario1.goal.lambda_guess))
+    metric = Metric.of(default_config().metric)
+    edge = continue_edge(model, State.of(start, model), goal.tau, goal.lam - start.lam, metric,
+                         ContinuationSettings(), lam_target=goal.lam)
+    assert not edge.valid
+    # A short step along the branch is fine, and its cost is the tip travel.
+    step = np.array([-2.0, 0.0, 0.0])
+    slope = model.tangent_basis(start.lam, start.tau)[:6] @ step
+    edge = continue_edge(model, State.of(start, model), start.tau + step, slope, metric, ContinuationSettings())
+    assert edge.valid and edge.cost_mm > 0.0
+    assert all(model.solve(s.tau, s.lam).valid for s in edge.states)
+
+
+@pytest.mark.parametrize("planner", ["rrt-star-tau", "rrt-star-lambda-tau"])
+def test_baselines_run_and_keep_the_edge_rule(scenario2, planner):
+    result = _plan(scenario2, seed=0, planner=planner, max_nodes=40)
+    assert result.status in (PlanStatus.EXACT, PlanStatus.NO_PATH)
+    assert result.planner == planner
+    model = _model(scenario2)
+    for node in result.tree:
+        assert model.solve(node.tau, node.lam).valid
+    if result.success:
+        assert result.charts, "baseline paths get charts built along them"
+        assert {w.chart_id for w in result.path} <= {c.chart_id for c in result.charts}
