@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         ax.set_ylim(-lim / 2 - 10, lim / 2 + 10)
         ax.set_zlim(0, 110)
         ax.view_init(elev=18, azim=-60)
+    ax2.set_title("x-z projection")
     ax2.set_aspect("equal")
     ax2.set_xlabel("x [mm]")
     ax2.set_ylabel("z [mm]")

@@ -377,6 +377,9 @@ def write_plan(
                 if backbones_m:
                     put(TOPIC_BACKBONE, backbone_scene(backbones_m[i], t, color=(0.85, 0.1, 0.1, 1.0)), t, i)
             writer.finish()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a plan is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
