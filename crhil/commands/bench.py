@@ -16,6 +16,7 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "statics": ("crhil.bench.statics", "run_from_args", "solve and evaluation times, tip error vs the oracle"),
     "bus": ("crhil.bench.bus", "run_from_args", "worst-case CAN bus load of the control cycle"),
     "loop": ("crhil.bench.loop", "run_from_args", "control-cycle cost, wall-clock overruns, estimator and replan cost"),
+    "planners": ("crhil.bench.planners", "run_from_args", "Table I: the three planners and OMPL on scenarios 1-2"),
 }
 
 
@@ -29,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--rate", type=float, default=None, help="bus: control rate [Hz] (default 500)")
     p.add_argument("--bitrate", type=int, default=None, help="bus: bit rate [bit/s] (default 1000000)")
     p.add_argument("--duration", type=float, default=60.0, help="loop: wall-clock run length [s]")
+    p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
+    p.add_argument("--ompl-time-limit", type=float, default=60.0, metavar="S",
+                   help="planners: OMPL's time limit per seed [s]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 

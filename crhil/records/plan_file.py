@@ -377,6 +377,9 @@ def write_plan(
                 if backbones_m:
                     put(TOPIC_BACKBONE, backbone_scene(backbones_m[i], t, color=(0.85, 0.1, 0.1, 1.0)), t, i)
             writer.finish()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a plan is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -485,7 +488,7 @@ def _read(path: Path) -> Plan:
         raise _Reject(f"plan schema version {version}, this crhil reads {PLAN_SCHEMA_VERSION}")
     expected = {TOPIC_CONFIG: "crhil.plan.Config", TOPIC_RESULT: "crhil.plan.Result",
                 TOPIC_TREE: "crhil.plan.Tree", TOPIC_OBSTACLES: "foxglove.SceneUpdate"}
-    for topic, name in expected.items():
+    for topic in expected:
         if len(messages.get(topic, [])) != 1:
             raise _Reject(f"expected one message on {topic}, found {len(messages.get(topic, []))}")
     for topic, name in {**expected, TOPIC_WAYPOINTS: "crhil.plan.Waypoint", TOPIC_CHARTS: "crhil.plan.Chart",
