@@ -387,6 +387,16 @@ class Executor:
                                                            rgba=(0.1, 0.4, 1.0, 1.0))])
 
     # -- phases -------------------------------------------------------------------
+    def _prepare(self) -> Trajectory:
+        """Load and compile what the run needs, and time the plan (from rest at its start)."""
+        start_tau = np.asarray(self.plan.taus[0], dtype=float)
+        self.model.measure(np.asarray(self.plan.lams[0]), start_tau)  # compiled library loaded
+        if self.estimator_factory is not None:
+            self.estimator_factory(self.model, np.asarray(self.plan.lams[0]), start_tau)  # imports, warm-up
+        traj = plan_trajectory(np.asarray(self.plan.taus), self.robot)
+        self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
+        return traj
+
     def _connect(self) -> None:
         deadline = self.clock.now_ns() + int(self.settings.connect_timeout_s * 1e9)
         period = int(1e9 / self.settings.rate_hz)
@@ -459,7 +469,10 @@ class Executor:
         """Tip x [m] of an equilibrium at ``tau`` other than the plan's start that
         explains the measured excursions better, or None."""
         start_lam = np.asarray(self.plan.lams[0], dtype=float)
-        for guess in (None, *np.asarray(self.plan.lams[1:], dtype=float)):
+        lams = np.asarray(self.plan.lams, dtype=float)
+        # A few seeds, not every waypoint: this runs while the drives hold.
+        picks = sorted({len(lams) // 3, (2 * len(lams)) // 3, len(lams) - 1} - {0})
+        for guess in (None, *lams[picks]):
             eq = self.model.solve(tau, guess)
             if not eq.valid or np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
                 continue
@@ -517,6 +530,9 @@ class Executor:
         source = ""
         self._event("start", f"executing {self.plan.source}")
         try:
+            # Everything slow happens before the drives are enabled: once they
+            # are, a pause longer than their watchdog (250 ms) is a fault.
+            traj = self._prepare()
             self._connect()
             self._enable()
             moved = True
@@ -526,7 +542,6 @@ class Executor:
                 self._estimator = self.estimator_factory(self.model, np.asarray(self.plan.lams[0]),
                                                          np.asarray(self.plan.taus[0]))
                 self._estimator_tau_cmd = np.asarray(self.plan.taus[0], dtype=float)
-            traj = plan_trajectory(np.asarray(self.plan.taus), self.robot, start=self._state)
             self._event("execute", f"plan: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
             self._follow(traj, "execute", hold_s=self.settings.settle_s, track=True)
             tip_error, source = self._final_tip_error_mm()

@@ -146,7 +146,9 @@ def run_session(
             from firmware_interface.emulator import Emulator
             from firmware_interface.rig import RigParameters
 
-            clock: Any = SimulatedClock() if options.fast else WallClock()
+            # No busy-wait: the emulator thread shares the GIL with the loop,
+            # and a spinning sleeper would hold it.
+            clock: Any = SimulatedClock() if options.fast else WallClock(spin_ns=0)
             world = options.world if options.world is not None else plan.world
             rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
             # The emulated robot starts where the plan starts, as an operator
