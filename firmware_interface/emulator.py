@@ -456,7 +456,9 @@ class Emulator:
                 # Start from the present tension/position, never from a stale setpoint.
                 if i < TENDON_COUNT:
                     t = self._tendons[i]
-                    t.setpoint_n = t.reference_n = t.tension_n
+                    # The setpoint is in load-cell units (see _tension_loop).
+                    t.reference_n = t.tension_n
+                    t.setpoint_n = self.rig.load_cell_gain[i] * t.tension_n + self.rig.load_cell_offset_n[i]
                 else:
                     self._stage.setpoint_m = self._stage.reference_m = self._stage.position_m
                 node.last_host_ns = self._now_ns
@@ -510,9 +512,17 @@ class Emulator:
                 self._set_state(i, DriveState.FAULT, FaultCode.TRAVEL_LIMIT)
 
     def _tension_loop(self, i: int, dt_s: float) -> None:
+        # The drive closes its loop on its own load cell (filtered: noise-free
+        # here), so it drives the reading, gain * true + offset, to the
+        # setpoint: the true tension settles at (setpoint - offset) / gain.
+        # Only calibrated setpoints give the tension the host wants. Disabled,
+        # the motor lets go: the true tension ramps to zero.
         t = self._tendons[i]
         state = self._nodes[i].state
-        target = t.setpoint_n if state == DriveState.ENABLED else 0.0
+        if state == DriveState.ENABLED:
+            target = (t.setpoint_n - self.rig.load_cell_offset_n[i]) / self.rig.load_cell_gain[i]
+        else:
+            target = 0.0
         rate = self.rig.tension_rate_limit_n_per_s * (ESTOP_RATE_FACTOR if state == DriveState.ESTOP else 1.0)
         step = rate * dt_s
         t.reference_n += min(max(target - t.reference_n, -step), step)

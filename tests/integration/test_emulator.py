@@ -64,9 +64,10 @@ def test_load_cell_offset_gain_and_spool_radius_and_slack_show_in_feedback():
         sim.driver.enable()
         sim.run(1.0, lambda t: (np.array([10.0, 10.0, 10.0, 0.0]), 0.08))
         fb, truth = sim.driver.feedback(), sim.emulator.truth()
-        np.testing.assert_allclose(truth.tensions_n[:3], 10.0, atol=1e-3)
-        assert fb.tensions_n[0] == pytest.approx(1.05 * 10.0 + 0.3, abs=0.006)
-        assert fb.tensions_n[1] == pytest.approx(0.9 * 10.0 - 0.2, abs=0.006)
+        # The drives close their loops on their load cells: the readings reach
+        # the setpoints, the true tensions are (setpoint - offset) / gain.
+        np.testing.assert_allclose(fb.tensions_n[:3], 10.0, atol=0.006)
+        np.testing.assert_allclose(truth.tensions_n[:3], [(10.0 - 0.3) / 1.05, (10.0 + 0.2) / 0.9, 10.0], atol=1e-3)
         # The firmware converts counts with the nominal radius: payout reads r_nom / r_true of the truth.
         assert fb.tendon_payouts_m[0] == pytest.approx(truth.spool_payout_m[0] * 0.005 / 0.0055, abs=2e-6)
         # The slack tendon wound in its 2 mm of slack before carrying load.
