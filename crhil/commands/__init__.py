@@ -14,6 +14,7 @@ COMMANDS = (
     "crhil.commands.statics",
     "crhil.commands.bench",
     "crhil.commands.sim",
+    "crhil.commands.calibrate",
 )
 
 
