@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from calibration.routines import ROUTINES, CalibrationSettings  # noqa: F401
     from calibration.runner import CalibrationError, CalibrationRun, resolve_routines, run_calibration  # noqa: F401
     from calibration.session import RigSession, Sample  # noqa: F401
-    from calibration.simulated import SimulatedCalibrationRig  # noqa: F401
+    from calibration.simulated import SimulatedCalibrationRig, exact_calibration  # noqa: F401
 
 _EXPORTS = {
     "file": ("ROUTINE_ORDER", "ROUTINE_VERSIONS", "SCHEMA_VERSION", "Calibration", "RoutineRecord",
@@ -42,7 +42,7 @@ _EXPORTS = {
     "routines": ("ROUTINES", "CalibrationSettings"),
     "runner": ("CalibrationError", "CalibrationRun", "resolve_routines", "run_calibration"),
     "session": ("RigSession", "Sample"),
-    "simulated": ("SimulatedCalibrationRig",),
+    "simulated": ("SimulatedCalibrationRig", "exact_calibration"),
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)

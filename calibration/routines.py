@@ -35,6 +35,10 @@ from firmware_interface.rig import STANDARD_GRAVITY_M_PER_S2
 # Plausible range of a load-cell gain: outside it the reference mass is
 # probably not hanging (or hangs on another cell).
 GAIN_PLAUSIBLE = (0.5, 2.0)
+# Slack below this many standard uncertainties, or below a few encoder
+# counts [m], is reported as none.
+SLACK_SIGNIFICANCE = 3.0
+SLACK_RESOLUTION_M = 3 * EXCURSION_RESOLUTION_M
 # Largest baseline drift of the stiffness sweep tolerated [m].
 MAX_BASELINE_DRIFT_M = 20e-6
 
@@ -51,6 +55,8 @@ class CalibrationSettings:
         Averaging window at each sweep point.
     tare_s
         Averaging window of the tare.
+    gain_average_s
+        Averaging window of each gain reading (empty and loaded).
     reference_mass_kg
         Mass hung on each load cell for the gain.
     slack_levels_n
@@ -72,6 +78,7 @@ class CalibrationSettings:
     settle_s: float = 0.05
     average_s: float = 0.1
     tare_s: float = 0.5
+    gain_average_s: float = 0.3
     reference_mass_kg: float = 2.0
     slack_levels_n: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0, 1.3, 1.7, 2.2, 3.0)
     pretension_n: float = 2.0
@@ -79,9 +86,11 @@ class CalibrationSettings:
     homing_lengths_m: tuple[float, ...] = (0.035, 0.055, 0.075, 0.095)
     homing_bend_n: float = 10.0
     stiffness_length_m: float = 0.06
+    # Diagonal points bend in both planes and move two tendons at once (half
+    # the ramp time of single-axis points); two single-axis points at
+    # another amplitude check the model's linearity.
     stiffness_tau_n: tuple[tuple[float, float], ...] = (
-        (15.0, 0.0), (30.0, 0.0), (0.0, 30.0), (0.0, 15.0),
-        (-15.0, 0.0), (-30.0, 0.0), (0.0, -30.0), (0.0, -15.0))
+        (15.0, 0.0), (20.0, 20.0), (-20.0, 20.0), (-20.0, -20.0), (20.0, -20.0), (0.0, -15.0))
     fit_tendon_offset: bool = False
 
     def __post_init__(self) -> None:
@@ -92,7 +101,7 @@ class CalibrationSettings:
             flat = np.asarray(value, dtype=float).reshape(-1)
             if flat.size == 0 or not np.all(np.isfinite(flat)):
                 raise ConfigError(f"calibration setting {f.name} must be finite numbers, got {value!r}")
-        positive = ("settle_s", "average_s", "tare_s", "reference_mass_kg", "pretension_n", "homing_bend_n",
+        positive = ("settle_s", "average_s", "tare_s", "gain_average_s", "reference_mass_kg", "pretension_n", "homing_bend_n",
                     "stiffness_length_m")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -160,11 +169,11 @@ def gain(session: RigSession, operator: Operator, settings: CalibrationSettings)
     gains, stds, empty, loaded = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4)
     count = 0
     for i in range(4):
-        before = _measure(session, settings, settings.tare_s)
+        before = _measure(session, settings, settings.gain_average_s)
         session.detached.add(i)
         operator.reference_load(ReferenceLoad(tendon=i, mass_kg=mass))
         session.drain()
-        after = _measure(session, settings, settings.tare_s)
+        after = _measure(session, settings, settings.gain_average_s)
         operator.reference_load(ReferenceLoad(tendon=i, mass_kg=None))
         session.drain()
         session.detached.discard(i)
@@ -221,13 +230,28 @@ def slack(session: RigSession, operator: Operator, settings: CalibrationSettings
     session.move_to(np.zeros(4), length)
     t, p = np.array(tensions), np.array(payouts)
     fits = [fit_hinge(t[:, i], p[:, i]) for i in range(4)]
+    slack_m, take_up = [], []
+    for f in fits:
+        if abs(f.slack_m) < max(SLACK_SIGNIFICANCE * f.slack_std_m, SLACK_RESOLUTION_M):
+            # No measurable slack: the knee of a flat line means nothing.
+            slack_m.append(0.0)
+            take_up.append(float(levels[0]))
+        else:
+            slack_m.append(f.slack_m)
+            take_up.append(f.take_up_tension_n)
     return _record("slack", {
-        "slack_encoder_m": [f.slack_m for f in fits],
+        "slack_encoder_m": slack_m,
         "slack_encoder_std_m": [f.slack_std_m for f in fits],
-        "take_up_tension_n": [f.take_up_tension_n for f in fits],
+        "take_up_tension_n": take_up,
         "residual_rms_m": [f.residual_rms_m for f in fits],
         "levels_n": [float(v) for v in levels],
     })
+
+
+def _nearest_first(lengths: list[float], current_m: float) -> list[float]:
+    """The sweep's lengths, ordered to start at the end nearest the stage (saves a traverse)."""
+    ordered = sorted(lengths)
+    return ordered if abs(ordered[0] - current_m) <= abs(ordered[-1] - current_m) else ordered[::-1]
 
 
 def _check_taut(session: RigSession, pretension_n: float) -> None:
@@ -250,7 +274,7 @@ def spool(session: RigSession, operator: Operator, settings: CalibrationSettings
     """
     p = settings.pretension_n
     _check_taut(session, p)
-    lengths = sorted(settings.spool_lengths_m)
+    lengths = _nearest_first(list(settings.spool_lengths_m), session.length_m)
     session.check_poses([(_straight(p), length) for length in lengths])
     session.enable()
     cal = session.calibration
@@ -280,7 +304,7 @@ def spool(session: RigSession, operator: Operator, settings: CalibrationSettings
         "spool_radius_m": _floats(radius),
         "spool_radius_std_m": _floats(radius * scale_std / scale),
         "residual_rms_m": [f.residual_rms for f in fits],
-        "lengths_m": [float(v) for v in lengths],
+        "lengths_m": sorted(float(v) for v in lengths),
         "pretension_n": p,
     })
 
@@ -298,7 +322,7 @@ def homing(session: RigSession, operator: Operator, settings: CalibrationSetting
     """
     p = settings.pretension_n
     _check_taut(session, p)
-    lengths = sorted(settings.homing_lengths_m)
+    lengths = _nearest_first(list(settings.homing_lengths_m), session.length_m)
     bend = _bent(p, settings.homing_bend_n, settings.homing_bend_n, session.robot)
     session.check_poses([(_straight(p), length) for length in lengths] + [(bend, length) for length in lengths])
     session.enable()
@@ -323,7 +347,7 @@ def homing(session: RigSession, operator: Operator, settings: CalibrationSetting
         "offset_m": fit.offset_m,
         "offset_std_m": fit.offset_std_m,
         "residual_rms_m": fit.residual_rms_m,
-        "lengths_m": [float(v) for v in lengths],
+        "lengths_m": sorted(float(v) for v in lengths),
         "bend_tension_n": settings.homing_bend_n,
     })
 
