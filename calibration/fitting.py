@@ -138,16 +138,15 @@ def fit_hinge(tensions_n: np.ndarray, payouts_m: np.ndarray) -> HingeFit:
     if t.size < 5 or positive.size < 3:
         raise FitError("the slack fit needs at least five tension levels, three of them above zero")
     lo, hi = max(positive[0] * 0.5, 1e-3), positive[-2]
-    best: tuple[float, float, np.ndarray, np.ndarray] | None = None
-    for take_up in np.geomspace(lo, hi, HINGE_GRID):
+    def solve(take_up: float) -> tuple[float, np.ndarray, np.ndarray]:
         jac = np.column_stack([np.ones_like(t), -np.minimum(1.0, t / take_up), -np.maximum(0.0, t - take_up)])
         coef, *_ = np.linalg.lstsq(jac, p, rcond=None)
         r = p - jac @ coef
-        ssr = float(r @ r)
-        if best is None or ssr < best[0]:
-            best = (ssr, float(take_up), coef, jac)
-    assert best is not None  # the grid is never empty
-    _, take_up, coef, jac = best
+        return float(r @ r), coef, jac
+
+    grid = np.geomspace(lo, hi, HINGE_GRID)
+    take_up = float(grid[int(np.argmin([solve(float(k))[0] for k in grid]))])
+    _, coef, jac = solve(take_up)
     r = p - jac @ coef
     cov, rms = _covariance(jac, r, EXCURSION_RESOLUTION_M)
     return HingeFit(slack_m=float(coef[1]), slack_std_m=math.sqrt(cov[1, 1]), take_up_tension_n=take_up,

@@ -26,7 +26,7 @@ from calibration.fitting import (
     fit_line,
     fit_stiffness,
 )
-from calibration.session import RigSession
+from calibration.session import RigSession, Sample
 from crhil.errors import ConfigError, CrhilError
 from crhil.model import RobotParameters, StaticsModel, World
 from firmware_interface.operator import Operator, ReferenceLoad
@@ -122,11 +122,9 @@ def _record(name: str, values: dict[str, object]) -> RoutineRecord:
     return RoutineRecord(name=name, version=ROUTINE_VERSIONS[name], date_utc=utc_now(), values=values)
 
 
-def _measure(session: RigSession, settings: CalibrationSettings, duration_s: float | None = None):
+def _measure(session: RigSession, settings: CalibrationSettings, duration_s: float | None = None) -> Sample:
     session.hold(settings.settle_s)
-    sample = session.hold(settings.average_s if duration_s is None else duration_s, record=True)
-    assert sample is not None  # record=True always returns one
-    return sample
+    return session.sample(settings.average_s if duration_s is None else duration_s)
 
 
 def _floats(a: np.ndarray) -> list[float]:

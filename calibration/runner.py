@@ -116,9 +116,10 @@ def run_calibration(driver: HostDriver, clock: Clock, routines: Sequence[str], *
             log.info("calibration %s done in %.2f s", name, times[name])
         current = "finish"
         session.disable()
-    except (CrhilError, KeyboardInterrupt) as exc:
+    except BaseException as exc:
+        # Whatever went wrong (a bug included), the rig comes to rest first.
         what = session.safe_stop(exc)
-        if isinstance(exc, KeyboardInterrupt):
+        if not isinstance(exc, CrhilError):
             raise
         where = "before the routines started" if current == "start" else (
             "while coming to rest" if current == "finish" else f"routine {current}")

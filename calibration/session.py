@@ -161,7 +161,7 @@ class RigSession:
             try:
                 self.move_to(np.zeros(4), self.length_m, check_tensions=False)
                 ramped = True
-            except (CrhilError, KeyboardInterrupt) as exc:
+            except BaseException as exc:  # a safe stop must not stop halfway
                 log.warning("ramp to zero tension failed during the safe stop: %s", exc)
         self.enabled = False
         try:
@@ -183,10 +183,10 @@ class RigSession:
             if still:
                 self.driver.estop()
                 return f"e-stopped the drives ({', '.join(still)} did not confirm DISABLED)"
-        except (CrhilError, KeyboardInterrupt) as exc:
+        except BaseException as exc:
             try:
                 self.driver.estop()
-            except CrhilError:
+            except BaseException:
                 return f"could not reach the drives to disable them ({exc}): check the rig"
             return f"e-stopped the drives (disable failed: {exc})"
         return "tensions ramped to zero, drives disabled" if ramped else "drives disabled (they ramp to zero tension)"
@@ -254,21 +254,26 @@ class RigSession:
         self.tensions_n = target.copy()
         self.length_m = float(length_m)
 
-    def hold(self, duration_s: float, *, record: bool = False) -> Sample | None:
-        """Keep the present pose for ``duration_s``; with ``record``, average the feedback meanwhile."""
+    def hold(self, duration_s: float) -> None:
+        """Keep the present pose (or, disabled, keep listening) for ``duration_s``."""
+        end = self.clock.now_ns() + round(duration_s * 1e9)
+        while True:
+            self.cycle()
+            if self.clock.now_ns() >= end:
+                return
+
+    def sample(self, duration_s: float) -> Sample:
+        """Keep the present pose for ``duration_s`` and average the feedback of every cycle."""
         end = self.clock.now_ns() + round(duration_s * 1e9)
         readings, payouts, lengths = [], [], []
         while True:
             self.cycle()
-            if record:
-                fb = self.driver.feedback()
-                readings.append(fb.tensions_n)
-                payouts.append(fb.tendon_payouts_m)
-                lengths.append(fb.elongation_m)
+            fb = self.driver.feedback()
+            readings.append(fb.tensions_n)
+            payouts.append(fb.tendon_payouts_m)
+            lengths.append(fb.elongation_m)
             if self.clock.now_ns() >= end:
                 break
-        if not record:
-            return None
         r = np.array(readings)
         return Sample(readings_n=r.mean(axis=0), readings_std_n=r.std(axis=0, ddof=1) if len(r) > 1 else np.zeros(4),
                       payouts_m=np.array(payouts).mean(axis=0), elongation_m=float(np.mean(lengths)), count=len(r))
