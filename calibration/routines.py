@@ -21,6 +21,7 @@ from calibration.file import ROUTINE_VERSIONS, RoutineRecord, utc_now
 from calibration.fitting import (
     EXCURSION_RESOLUTION_M,
     FitError,
+    LineFit,
     fit_hinge,
     fit_home_offset,
     fit_line,
@@ -227,7 +228,7 @@ def slack(session: RigSession, operator: Operator, settings: CalibrationSettings
         payouts.append(s.payouts_m)
     session.move_to(np.zeros(4), length)
     t, p = np.array(tensions), np.array(payouts)
-    fits = [fit_hinge(t[:, i], p[:, i]) for i in range(4)]
+    fits = session.compute(lambda: [fit_hinge(t[:, i], p[:, i]) for i in range(4)])
     slack_m, take_up = [], []
     for f in fits:
         if abs(f.slack_m) < max(SLACK_SIGNIFICANCE * f.slack_std_m, SLACK_RESOLUTION_M):
@@ -276,21 +277,24 @@ def spool(session: RigSession, operator: Operator, settings: CalibrationSettings
     session.check_poses([(_straight(p), length) for length in lengths])
     session.enable()
     cal = session.calibration
-    model = StaticsModel(session.robot, World())
-    path, payouts, tension_rows = [], [], []
+    samples = []
     for length in lengths:
         session.move_to(_straight(p), length)
-        s = _measure(session, settings)
-        true_t = cal.true_tensions(s.readings_n)
-        true_length = s.elongation_m - cal.elongation_offset_m
-        tau = np.array([true_t[0] - true_t[2], true_t[1] - true_t[3], true_length])
-        eq = model.solve(tau)
-        excursion = model.measure(eq.lam, tau).tendon_excursions_m
-        path.append(true_length + excursion)
-        payouts.append(s.payouts_m)
-        tension_rows.append(true_t)
-    path_arr, pay = np.array(path), np.array(payouts)
-    fits = [fit_line(path_arr[:, i], pay[:, i], resolution=EXCURSION_RESOLUTION_M) for i in range(4)]
+        samples.append(_measure(session, settings))
+
+    def fit() -> list[LineFit]:
+        model = StaticsModel(session.robot, World())
+        path = []
+        for s in samples:
+            true_t = cal.true_tensions(s.readings_n)
+            true_length = s.elongation_m - cal.elongation_offset_m
+            tau = np.array([true_t[0] - true_t[2], true_t[1] - true_t[3], true_length])
+            eq = model.solve(tau)
+            path.append(true_length + model.measure(eq.lam, tau).tendon_excursions_m)
+        path_arr, pay = np.array(path), np.array([s.payouts_m for s in samples])
+        return [fit_line(path_arr[:, i], pay[:, i], resolution=EXCURSION_RESOLUTION_M) for i in range(4)]
+
+    fits = session.compute(fit)
     scale = np.array([f.slope for f in fits])
     scale_std = np.array([f.slope_std for f in fits])
     if not np.all((scale > 0.5) & (scale < 2.0)):
@@ -340,7 +344,7 @@ def homing(session: RigSession, operator: Operator, settings: CalibrationSetting
         rows.append(s.payouts_m - straight[length] - travel)
         reported.append(0.5 * (s.elongation_m + straight_l[length]))
     session.move_to(_straight(p), lengths[0])
-    fit = fit_home_offset(np.array(reported), np.array(rows) / cal.encoder_scale)
+    fit = session.compute(fit_home_offset, np.array(reported), np.array(rows) / cal.encoder_scale)
     return _record("homing", {
         "offset_m": fit.offset_m,
         "offset_std_m": fit.offset_std_m,
@@ -387,8 +391,8 @@ def stiffness(session: RigSession, operator: Operator, settings: CalibrationSett
         taus.append([true_t[0] - true_t[2], true_t[1] - true_t[3]])
         lengths.append(s.elongation_m - cal.elongation_offset_m)
         excursions.append((s.payouts_m - base) / cal.encoder_scale - (s.elongation_m - base_l))
-    fit = fit_stiffness(robot, np.array(taus), np.array(lengths), np.array(excursions),
-                        fit_tendon_offset=settings.fit_tendon_offset)
+    fit = session.compute(lambda: fit_stiffness(robot, np.array(taus), np.array(lengths), np.array(excursions),
+                                                fit_tendon_offset=settings.fit_tendon_offset))
     inertia = math.pi * robot.backbone_radius_m**4 / 4.0
     values: dict[str, object] = {
         "bending_stiffness_n_m2": fit.bending_stiffness_n_m2,

@@ -106,7 +106,7 @@ def run_calibration(driver: HostDriver, clock: Clock, routines: Sequence[str], *
     current = "start"
     try:
         session.start()
-        check_workspace(driver.robot, world or World(), settings, routines, session.length_m)
+        session.compute(check_workspace, driver.robot, world or World(), settings, routines, session.length_m)
         for name in routines:
             current = name
             t0 = clock.now_ns()

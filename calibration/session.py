@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Trajectory
@@ -28,6 +30,7 @@ from firmware_interface.driver import HostDriver
 from firmware_interface.protocol import NODE_NAMES, DriveState, HostState
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 DEFAULT_RATE_HZ = 100.0
 # Measured tension this far above the robot's limit stops the routine.
@@ -277,6 +280,22 @@ class RigSession:
         r = np.array(readings)
         return Sample(readings_n=r.mean(axis=0), readings_std_n=r.std(axis=0, ddof=1) if len(r) > 1 else np.zeros(4),
                       payouts_m=np.array(payouts).mean(axis=0), elongation_m=float(np.mean(lengths)), count=len(r))
+
+    def compute(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` while the rig keeps being commanded: a fit must not starve the drives' watchdogs.
+
+        On a simulated clock no time passes while the host computes, so
+        ``fn`` simply runs (deterministic). On any other clock it runs in a
+        worker thread while this thread keeps cycling; the compiled model
+        and numpy release the GIL, so the cycles keep their rate.
+        """
+        if getattr(self.clock, "every", None) is not None:
+            return fn(*args)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="crhil-calibration-fit") as pool:
+            future = pool.submit(fn, *args)
+            while not future.done():
+                self.cycle()
+            return future.result()
 
     def cycle(self, *, check_tensions: bool = True) -> None:
         """One control cycle: poll, liveness, tension alarm, setpoints (when enabled), heartbeat, sleep."""

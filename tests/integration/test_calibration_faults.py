@@ -140,11 +140,13 @@ def test_cli_bad_arguments_are_one_line(run_crhil, tmp_path, args, message):
 
 
 def test_cli_real_time_simulation_and_building_on_a_calibration(run_crhil, tmp_path):
-    first = tmp_path / "tare.toml"
-    proc = run_crhil("calibrate", "tare", "--sim", "-o", first, "--json", timeout=120)
+    # In real time the drives' 250 ms watchdogs keep running while the host
+    # builds the model and fits: the fit must not starve them.
+    first = tmp_path / "spool.toml"
+    proc = run_crhil("calibrate", "spool", "--sim", "-o", first, "--json", timeout=120)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
-    assert summary["clock"] == "wall" and summary["routines"] == ["tare"] and 0.5 < summary["clock_s"] < 10
+    assert summary["clock"] == "wall" and summary["routines"] == ["spool"] and 3 < summary["clock_s"] < 30
     both = tmp_path / "both.toml"
     proc = run_crhil("calibrate", "gain", "--sim", "--fast", "--calibration", first, "-o", both, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -152,5 +154,6 @@ def test_cli_real_time_simulation_and_building_on_a_calibration(run_crhil, tmp_p
     from calibration import load_calibration
 
     cal = load_calibration(both, NOMINAL)
-    assert cal.routines == ("tare", "gain")
+    assert cal.routines == ("gain", "spool")
     np.testing.assert_allclose(cal.load_cell_gain, 1.0, atol=0.002)
+    np.testing.assert_allclose(cal.spool_radius_m, 0.005, rtol=1e-3)
