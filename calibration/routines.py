@@ -214,7 +214,7 @@ def slack(session: RigSession, operator: Operator, settings: CalibrationSettings
     """
     length = session.length_m
     levels = sorted(settings.slack_levels_n)
-    session.check_poses([(_straight(t), length) for t in levels])
+    session.check_poses(planned_poses("slack", settings, session.robot, length))
     session.disable()
     cal = session.calibration
     zero = _measure(session, settings)
@@ -274,7 +274,7 @@ def spool(session: RigSession, operator: Operator, settings: CalibrationSettings
     p = settings.pretension_n
     _check_taut(session, p)
     lengths = _nearest_first(list(settings.spool_lengths_m), session.length_m)
-    session.check_poses([(_straight(p), length) for length in lengths])
+    session.check_poses(planned_poses("spool", settings, session.robot, session.length_m))
     session.enable()
     cal = session.calibration
     samples = []
@@ -326,7 +326,7 @@ def homing(session: RigSession, operator: Operator, settings: CalibrationSetting
     _check_taut(session, p)
     lengths = _nearest_first(list(settings.homing_lengths_m), session.length_m)
     bend = _bent(p, settings.homing_bend_n, settings.homing_bend_n, session.robot)
-    session.check_poses([(_straight(p), length) for length in lengths] + [(bend, length) for length in lengths])
+    session.check_poses(planned_poses("homing", settings, session.robot, session.length_m))
     session.enable()
     cal = session.calibration
     straight, straight_l = {}, {}
@@ -368,7 +368,7 @@ def stiffness(session: RigSession, operator: Operator, settings: CalibrationSett
     robot = session.robot
     length = settings.stiffness_length_m
     poses = [(_bent(p, t1, t2, robot), length) for t1, t2 in settings.stiffness_tau_n]
-    session.check_poses([(_straight(p), length), *poses])
+    session.check_poses(planned_poses("stiffness", settings, robot, length))
     session.enable()
     cal = session.calibration
     session.move_to(_straight(p), length)
@@ -412,6 +412,26 @@ def stiffness(session: RigSession, operator: Operator, settings: CalibrationSett
         values["tendon_offset_std_m"] = fit.tendon_offset_std_m
         values["correlation"] = fit.correlation
     return _record("stiffness", values)
+
+
+def planned_poses(name: str, settings: CalibrationSettings, robot: RobotParameters,
+                  current_length_m: float) -> list[tuple[np.ndarray, float]]:
+    """Every (true tensions (4,) [N], length [m]) pose routine ``name`` will command."""
+    p = settings.pretension_n
+    if name in ("tare", "gain"):
+        return []
+    if name == "slack":
+        return [(_straight(t), current_length_m) for t in settings.slack_levels_n]
+    if name == "spool":
+        return [(_straight(p), length) for length in settings.spool_lengths_m]
+    if name == "homing":
+        bend = _bent(p, settings.homing_bend_n, settings.homing_bend_n, robot)
+        return [(_straight(p), length) for length in settings.homing_lengths_m] + [
+            (bend, length) for length in settings.homing_lengths_m]
+    if name == "stiffness":
+        length = settings.stiffness_length_m
+        return [(_straight(p), length)] + [(_bent(p, t1, t2, robot), length) for t1, t2 in settings.stiffness_tau_n]
+    raise ConfigError(f"unknown calibration routine {name!r}")
 
 
 ROUTINES: dict[str, Routine] = {

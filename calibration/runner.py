@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from calibration.file import ROUTINE_ORDER, Calibration
-from calibration.routines import ROUTINES, CalibrationSettings
+from calibration.routines import ROUTINES, CalibrationSettings, planned_poses
 from calibration.session import DEFAULT_RATE_HZ, RigSession
 from crhil.clock import Clock
 from crhil.errors import ConfigError, CrhilError
@@ -106,7 +106,12 @@ def run_calibration(driver: HostDriver, clock: Clock, routines: Sequence[str], *
     current = "start"
     try:
         session.start()
+        # Refuse a sweep beyond the limits or into a known obstacle before
+        # anything moves (each routine checks again with what came before it).
+        for name in routines:
+            session.check_poses(planned_poses(name, settings, driver.robot, session.length_m))
         session.compute(check_workspace, driver.robot, world or World(), settings, routines, session.length_m)
+        session.release()
         for name in routines:
             current = name
             t0 = clock.now_ns()
@@ -121,7 +126,7 @@ def run_calibration(driver: HostDriver, clock: Clock, routines: Sequence[str], *
         what = session.safe_stop(exc)
         if not isinstance(exc, CrhilError):
             raise
-        where = "before the routines started" if current == "start" else (
+        where = "before anything moved" if current == "start" else (
             "while coming to rest" if current == "finish" else f"routine {current}")
         raise CalibrationError(f"calibration failed in {where}: {exc}; {what}; no calibration written",
                                getattr(exc, "exit_code", 1)) from exc

@@ -131,14 +131,29 @@ class RigSession:
                 raise DriverError(f"drive {node.name} is already ENABLED by another host: calibrate from rest")
         self.length_m = fb.elongation_m - self.calibration.elongation_offset_m
 
+    def release(self) -> None:
+        """Enable, ramp every tendon to zero from wherever it is, disable: the known rest state.
+
+        A rig left bent may hold its tensions on the drives' brakes until
+        first enabled; the routines start from slack tendons.
+        """
+        self.enable()
+        self.disable()
+
     def enable(self) -> None:
-        """Enable every drive, holding the present (zero) tension and the present length."""
+        """Enable every drive; the first setpoints hold the present tensions and length.
+
+        A drive enables at its present tension; starting the ramps from the
+        measured tensions (read through the calibration so far, so the first
+        command equals the present reading) avoids any step.
+        """
         if self.enabled:
             return
         self.driver.enable()
+        self.hold(0.0)  # fresh feedback
         fb = self.driver.feedback()
         self.length_m = fb.elongation_m - self.calibration.elongation_offset_m
-        self.tensions_n = np.zeros(4)
+        self.tensions_n = np.clip(self.calibration.true_tensions(fb.tensions_n), 0.0, self.robot.max_tension_n)
         self.enabled = True
         self.hold(0.0)
 

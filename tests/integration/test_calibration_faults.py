@@ -80,7 +80,7 @@ def test_an_operator_failure_during_the_gain_stops_safely():
 def test_a_sweep_beyond_the_limits_is_refused_before_anything_moves():
     # 50 N of pretension + 25 N of bend would exceed 70 N; the check is on the whole sweep.
     with SimulatedRig(RigParameters(load_cell_noise_n=0.02), robot=NOMINAL) as sim:
-        with pytest.raises(CalibrationError, match=r"routine stiffness: calibration pose: tendon \d tension 75 N is "
+        with pytest.raises(CalibrationError, match=r"before anything moved: calibration pose: tendon \d tension 75 N is "
                                                    r"outside \[0, 70\] N") as err:
             run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.emulator),
                             base=Calibration.nominal(NOMINAL), settings=CalibrationSettings(
