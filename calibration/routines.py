@@ -58,6 +58,8 @@ class CalibrationSettings:
         Averaging window of the tare.
     gain_average_s
         Averaging window of each gain reading (empty and loaded).
+    slack_average_s
+        Averaging window at each slack level (the ramp is steep, ~4 mm/N: tension noise matters).
     reference_mass_kg
         Mass hung on each load cell for the gain.
     slack_levels_n
@@ -80,6 +82,7 @@ class CalibrationSettings:
     average_s: float = 0.1
     tare_s: float = 0.5
     gain_average_s: float = 0.3
+    slack_average_s: float = 0.15
     reference_mass_kg: float = 2.0
     slack_levels_n: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 1.0, 1.3, 1.7, 2.2, 3.0)
     pretension_n: float = 2.0
@@ -102,7 +105,7 @@ class CalibrationSettings:
             flat = np.asarray(value, dtype=float).reshape(-1)
             if flat.size == 0 or not np.all(np.isfinite(flat)):
                 raise ConfigError(f"calibration setting {f.name} must be finite numbers, got {value!r}")
-        positive = ("settle_s", "average_s", "tare_s", "gain_average_s", "reference_mass_kg", "pretension_n", "homing_bend_n",
+        positive = ("settle_s", "average_s", "tare_s", "gain_average_s", "slack_average_s", "reference_mass_kg", "pretension_n", "homing_bend_n",
                     "stiffness_length_m")
         for name in positive:
             if not getattr(self, name) > 0:
@@ -217,13 +220,15 @@ def slack(session: RigSession, operator: Operator, settings: CalibrationSettings
     session.check_poses(planned_poses("slack", settings, session.robot, length))
     session.disable()
     cal = session.calibration
-    zero = _measure(session, settings)
-    tensions = [cal.true_tensions(zero.readings_n)]
+    zero = _measure(session, settings, settings.slack_average_s)
+    # Disabled, the tendons carry exactly nothing; their readings would only
+    # add the tare's error where the ramp is steepest.
+    tensions = [np.zeros(4)]
     payouts = [zero.payouts_m]
     session.enable()
     for level in levels:
         session.move_to(_straight(level), length)
-        s = _measure(session, settings)
+        s = _measure(session, settings, settings.slack_average_s)
         tensions.append(cal.true_tensions(s.readings_n))
         payouts.append(s.payouts_m)
     session.move_to(np.zeros(4), length)

@@ -99,7 +99,7 @@ def test_spool_recovers_the_spool_radii(calibrated):
 
 def test_slack_recovers_each_tendons_slack_and_take_up(calibrated):
     cal = calibrated[1]
-    np.testing.assert_allclose(cal.tendon_slack_m, SLACK, atol=30e-6)
+    np.testing.assert_allclose(cal.tendon_slack_m, SLACK, atol=20e-6)  # 1 % of 2 mm
     slack_tendons = SLACK > 0
     np.testing.assert_allclose(cal.slack_take_up_tension_n[slack_tendons], 0.5, atol=0.1)
 
