@@ -18,6 +18,7 @@ COMMANDS = (
     "crhil.commands.demo",
     "crhil.commands.bench",
     "crhil.commands.sim",
+    "crhil.commands.calibrate",
 )
 
 

@@ -261,7 +261,8 @@ class Executor:
         excursions = np.asarray(fb.tendon_excursions_m, dtype=float)
         length = float(fb.elongation_m)
         if self.calibration is not None:
-            tensions, excursions, length = self.calibration.correct_feedback(tensions, excursions, length)
+            tensions, excursions, length = self.calibration.correct_feedback(
+                tensions, excursions, length, payouts_m=np.asarray(fb.tendon_payouts_m, dtype=float))
         return tensions, excursions, length
 
     def _send(self, setpoint: Any) -> None:
