@@ -66,3 +66,29 @@ def run_crhil():
         return subprocess.run([*base, *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs)
 
     return run
+
+
+def write_plan_file(problem, path, seed=0):
+    """Plan ``problem`` with its planner settings and write the plan file (tests' fixture helper)."""
+    import time
+
+    import numpy as np
+
+    from crhil import __version__
+    from crhil.model import StaticsModel
+    from crhil.planning import config_from_mapping, plan
+    from crhil.records.plan_file import write_plan
+
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    result = plan(model, problem.start, [problem.goal], config_from_mapping(problem.planner),
+                  rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
+    assert result.success, result.status
+    backbones = [model.shape(w.lam, w.tau).positions_m for w in result.path]
+    write_plan(path, result, robot=problem.robot.fingerprint(), problem=problem.as_dict(),
+               backbones_m=backbones, crhil_version=__version__)
+    return path
+
+
+@pytest.fixture(scope="session")
+def scenario2_plan(scenario2, tmp_path_factory):
+    return write_plan_file(scenario2, tmp_path_factory.mktemp("plans") / "scenario2.mcap")

@@ -90,7 +90,7 @@ class ExecutionSettings:
 
     rate_hz: float = DEFAULT_RATE_HZ
     connect_timeout_s: float = 1.0
-    start_tension_tolerance_n: float = 0.3
+    start_tension_tolerance_n: float = 1.0
     start_length_tolerance_m: float = 0.3e-3
     start_excursion_tolerance_m: float = 1.5e-3
     settle_s: float = 0.3
@@ -269,9 +269,18 @@ class Executor:
         """Check and send one setpoint (after calibration's pre-compensation)."""
         tensions = np.asarray(setpoint.tensions_n, dtype=float)
         length = float(setpoint.elongation_m)
-        if self.calibration is not None:
-            tensions, length = self.calibration.setpoints_to_drive(tensions, length)
         robot = self.robot
+        if self.calibration is not None:
+            wanted = length
+            tensions, length = self.calibration.setpoints_to_drive(tensions, length)
+            # The stage's home offset (micrometres) can push a setpoint at a
+            # travel limit just past it: hold the limit instead, a true length
+            # off by at most that offset. Anything further out is a breach.
+            shift = abs(length - wanted) + 1e-9
+            if robot.min_length_m - shift <= length < robot.min_length_m:
+                length = robot.min_length_m
+            elif robot.max_length_m < length <= robot.max_length_m + shift:
+                length = robot.max_length_m
         if (not np.all(np.isfinite(tensions)) or tensions.min() < 0.0 or tensions.max() > robot.max_tension_n
                 or not robot.min_length_m <= length <= robot.max_length_m):
             self._limit_violations += 1

@@ -3,31 +3,8 @@
 from __future__ import annotations
 
 import json
-import time
 
-import numpy as np
-import pytest
-
-from crhil import __version__
-from crhil.model import StaticsModel
 from crhil.records.run_log import read_run_log
-
-
-def _plan_file(problem, path, seed=0):
-    from crhil.planning import config_from_mapping, plan
-    from crhil.records.plan_file import write_plan
-
-    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-    result = plan(model, problem.start, [problem.goal], config_from_mapping(problem.planner),
-                  rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
-    assert result.success, result.status
-    write_plan(path, result, robot=problem.robot.fingerprint(), problem=problem.as_dict(), crhil_version=__version__)
-    return path
-
-
-@pytest.fixture(scope="module")
-def scenario2_plan(scenario2, tmp_path_factory):
-    return _plan_file(scenario2, tmp_path_factory.mktemp("plans") / "scenario2.mcap")
 
 
 def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) -> None:
