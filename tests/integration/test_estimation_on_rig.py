@@ -1,0 +1,100 @@
+"""The EKF inside `crhil execute` on the emulated rig: tracking, NIS, branches, no spurious replans."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crhil.execution.plan_view import ExecutionPlan, load_execution_plan
+from crhil.execution.replan import monitor_factory
+from crhil.execution.session import SessionOptions, run_session
+from crhil.records.run_log import read_run_log
+
+
+def _run_with_truth(plan, tmp_path, **kwargs):
+    from firmware_interface.rig import RigParameters
+
+    from crhil.estimation import EstimatorConfig
+
+    truth: list[tuple[int, np.ndarray]] = []
+
+    def record(emulator):
+        emulator.clock.every(20_000_000, lambda t: truth.append((t, np.asarray(emulator.truth().lam).copy())))
+
+    # The rig's load cells as noisy as the estimator assumes, so NIS can be judged.
+    rig = RigParameters(robot=plan.robot, load_cell_noise_n=EstimatorConfig().tension_std_n, seed=3)
+    options = SessionOptions(sim=True, fast=True, rig=rig, log_path=tmp_path / "run.mcap")
+    summary, _ = run_session(plan, plan.robot, options, plan_path=tmp_path / "plan.mcap", on_emulator=record,
+                             monitor_factory=monitor_factory, **kwargs)
+    return summary, read_run_log(tmp_path / "run.mcap"), truth
+
+
+def test_unperturbed_scenario2_estimate_tracks_the_true_lambda(scenario2_plan, tmp_path) -> None:
+    plan = load_execution_plan(scenario2_plan)
+    summary, log, truth = _run_with_truth(plan, tmp_path)
+    assert summary.completed and summary.replans == 0
+    times = np.array([t for t, _ in truth])
+    lams = np.array([lam for _, lam in truth])
+    errors_m, errors_n = [], []
+    for t_ns, est in log.messages["/estimate"]:
+        i = int(np.argmin(np.abs(times - t_ns)))
+        err = np.asarray(est["lam"]) - lams[i]
+        errors_m.append(np.max(np.abs(err[:3])))
+        errors_n.append(np.max(np.abs(err[3:])))
+    # Stated bound (the truth is sampled every 20 ms while the rig moves, so
+    # part of this is the sampling offset): moments <= 5e-3 N m, forces <= 0.1 N.
+    assert np.percentile(errors_m, 95) < 5e-3 and np.percentile(errors_n, 95) < 0.1
+    nis = {g["name"]: [] for g in log.payloads("/estimate")[0]["groups"]}
+    for est in log.payloads("/estimate"):
+        for g in est["groups"]:
+            if g["status"] == "accepted":
+                nis[g["name"]].append(g["nis"] / g["dof"])
+    means = {name: float(np.mean(v)) for name, v in nis.items()}
+    print("mean NIS per degree of freedom:", means)  # noqa: T201
+    # Consistency: the load cells (noise matched) near 1; the encoders and the
+    # stage are finer than the 1 um the estimator assumes, so their NIS is
+    # lower (a cautious filter), never above the chi-square expectation.
+    assert 0.5 < means["tension"] < 2.0
+    for name in ("excursion", "length"):
+        assert means[name] < 2.0
+
+
+def test_a_prior_on_the_wrong_branch_is_corrected_from_tensions_and_excursions(scenario1, tmp_path) -> None:
+    from crhil.model import StaticsModel
+
+    model = StaticsModel(scenario1.robot, scenario1.world)
+    start = model.solve(np.array(scenario1.start.tau), scenario1.start.lambda_guess)
+    goal = model.solve(np.array(scenario1.goal.tau), scenario1.goal.lambda_guess)
+    # Hold scenario 1's start for a second; the estimator's prior is the other branch.
+    taus = np.array([start.tau, start.tau])
+    plan = ExecutionPlan(source="hold", robot=scenario1.robot, world=scenario1.world, n_steps=None,
+                         lams=np.array([start.lam, start.lam]), taus=taus,
+                         tips=np.array([start.tip_position_m] * 2), chart_ids=-np.ones(2, int))
+    import crhil.execution.session as session
+
+    original = session._estimator_factory
+
+    def wrong_prior(plan_):
+        make = original(plan_)
+        return lambda m, lam, tau: make(m, goal.lam, tau)
+
+    session._estimator_factory = wrong_prior
+    try:
+        from dataclasses import replace
+
+        from crhil.execution.executor import ExecutionSettings
+
+        options = SessionOptions(sim=True, fast=True, log_path=tmp_path / "run.mcap",
+                                 settings=replace(ExecutionSettings(), settle_s=1.0))
+        summary, _ = run_session(plan, plan.robot, options, plan_path=tmp_path / "p.mcap")
+    finally:
+        session._estimator_factory = original
+    assert summary.completed
+    log = read_run_log(tmp_path / "run.mcap")
+    estimates = log.messages["/estimate"]
+    t0 = estimates[0][0]
+    on_start = [t for t, e in estimates if np.linalg.norm(np.asarray(e["lam"]) - start.lam) < 0.05 * np.linalg.norm(start.lam - goal.lam)]
+    assert on_start, "the estimator never found the true branch"
+    # Stated: within 0.1 s (5 updates at 50 Hz) of the first update.
+    assert (on_start[0] - t0) / 1e9 <= 0.1
+    assert any(e["kind"] == "relocalized" for e in log.payloads("/events"))
