@@ -153,37 +153,80 @@ class Plant:
         self._state = self._make_state(eq.lam, tau, tensions, True)
         return self._state
 
+    def _tangent(self) -> np.ndarray | None:
+        """d lambda / d tau (6, 3) at the present state, from its last Jacobian."""
+        jac = getattr(self, "_jac", None)
+        if jac is None:
+            return None
+        try:
+            tangent = -np.linalg.solve(jac[:, :6], jac[:, 6:])
+        except np.linalg.LinAlgError:
+            return None
+        return tangent if np.all(np.isfinite(tangent)) else None
+
+    def _predict(self, lam: np.ndarray, tangent: np.ndarray | None, dtau: np.ndarray) -> np.ndarray:
+        # Follow the branch's tangent: a shape that is not its neighbour's is
+        # reached by Newton only if it is really the nearest; near a singular
+        # F_lambda the tangent is unreliable, so a long prediction is dropped.
+        if tangent is None:
+            return lam
+        step = tangent @ dtau
+        return lam + step if float(np.linalg.norm(step)) <= JUMP_LAMBDA0 else lam
+
     def _continue(self, lam: np.ndarray, tau_from: np.ndarray,
                   tau_to: np.ndarray) -> tuple[Equilibrium | None, str]:
-        eq = self.model.solve(tau_to, lam)
+        tangent = self._tangent()
+        eq = self.model.solve(tau_to, self._predict(lam, tangent, tau_to - tau_from))
         if eq.converged and float(np.linalg.norm(eq.lambda0 - self._lambda0)) <= JUMP_LAMBDA0:
             return eq, ""
         for n in SUBDIVISIONS:
-            sub = self._subdivided(lam, tau_from, tau_to, n)
+            sub = self._subdivided(lam, tau_from, tau_to, n, tangent)
             if sub is not None:
                 # Continuation in small steps defines the branch; a direct
                 # step that landed elsewhere had jumped branches numerically.
                 return sub, ""
-        # The branch ended between tau_from and tau_to: the rod snaps to
-        # wherever it goes from its last shape.
-        if eq.converged:
-            return eq, "snap"
-        eq = self.model.solve(tau_to, lam, max_iterations=SNAP_ITERATIONS)
-        if eq.converged:
-            return eq, "snap"
-        eq = self.model.solve(tau_to, None, max_iterations=SNAP_ITERATIONS)
-        if eq.converged:
-            return eq, "snap"
+        # The branch ended between tau_from and tau_to: the rod snaps. It
+        # lands on a stable, collision-free equilibrium (a shape through a
+        # solid is no place a rod can be), the one whose tip moved least;
+        # seeds: the last shape, and that shape turned about the axis (near
+        # zero tension an axisymmetric field leaves the azimuth free).
+        tip = self._state.tip_position_m
+        best: tuple[float, Equilibrium] | None = None
+        fallback = eq if eq.converged else None
+        for seed in self._snap_seeds(lam):
+            cand = self.model.solve(tau_to, seed, max_iterations=SNAP_ITERATIONS)
+            if not cand.converged:
+                continue
+            fallback = fallback or cand
+            if cand.valid:
+                moved = float(np.linalg.norm(cand.tip_position_m - tip))
+                if best is None or moved < best[0]:
+                    best = (moved, cand)
+        if best is not None:
+            return best[1], "snap"
+        if fallback is not None:
+            return fallback, "snap"
         return None, "lost"
 
+    @staticmethod
+    def _snap_seeds(lam: np.ndarray) -> list[np.ndarray | None]:
+        seeds: list[np.ndarray | None] = [lam]
+        for angle in np.linspace(np.pi / 6.0, 2.0 * np.pi, 12, endpoint=False):
+            c, s = np.cos(angle), np.sin(angle)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            seeds.append(np.concatenate([rot @ lam[:3], rot @ lam[3:]]))
+        seeds.append(None)
+        return seeds
+
     def _subdivided(self, lam: np.ndarray, tau_from: np.ndarray, tau_to: np.ndarray,
-                    n: int) -> Equilibrium | None:
+                    n: int, tangent: np.ndarray | None = None) -> Equilibrium | None:
         eq = None
         lambda0 = self._lambda0
         limit = JUMP_LAMBDA0 * max(4.0 / n, 1.0)
+        step = (tau_to - tau_from) / n
         for k in range(1, n + 1):
             tau_k = tau_from + (tau_to - tau_from) * (k / n)
-            eq = self.model.solve(tau_k, lam)
+            eq = self.model.solve(tau_k, self._predict(lam, tangent, step))
             if not eq.converged or float(np.linalg.norm(eq.lambda0 - lambda0)) > limit:
                 return None
             lam, lambda0 = eq.lam, eq.lambda0
@@ -191,6 +234,7 @@ class Plant:
 
     def _make_state(self, lam: np.ndarray, tau: np.ndarray, tensions: np.ndarray, converged: bool) -> PlantState:
         meas = self.model.measure(lam, tau)
+        self._jac = meas.jacobian
         return PlantState(lam=lam.copy(), tau=tau.copy(), tendon_tensions_n=tensions,
                           tip_position_m=meas.tip_position_m.copy(),
                           tendon_excursions_m=meas.tendon_excursions_m.copy(), converged=converged)

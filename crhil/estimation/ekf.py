@@ -494,8 +494,8 @@ class ManifoldEstimator:
         apart and separated by a fold or the obstacle), so this solves the
         statics at the estimated tau from each seed - the current lambda, the
         free-space start Lambda(0) = 0 and the caller's ``branch_hints`` -
-        and keeps the stable equilibrium whose predicted excursions fit the
-        readings best. A few solves, once; not a per-cycle cost.
+        and keeps the stable, collision-free equilibrium whose predicted
+        excursions fit the readings best. A few solves, once; not a per-cycle cost.
         """
         if not np.any(usable):
             return False
@@ -509,7 +509,8 @@ class ManifoldEstimator:
         seen: list[np.ndarray] = []
         for k, seed in enumerate([x[:6], None, *self._branch_hints]):
             eq = model.solve(tau, seed)
-            if not eq.stable or any(np.allclose(eq.lam, other, rtol=0.0, atol=1e-6) for other in seen):
+            # A shape through an obstacle's solid is no place the rod can be.
+            if not eq.valid or any(np.allclose(eq.lam, other, rtol=0.0, atol=1e-6) for other in seen):
                 continue
             seen.append(eq.lam)
             meas = model.measure(eq.lam, tau)

@@ -185,7 +185,7 @@ class ChartMonitor:
         last = len(self.taus) - 1
         ahead = sorted({*range(min(progress + 1, last), last, max(1, (last - progress) // s.goals_ahead)), last})
         goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
-        start = _Target(x[:6], x[6:])
+        start = _Target(self._valid_lambda(x), x[6:])
         t0 = time.perf_counter()
         result = plan(self.model, start, goals, self._config, rng=self._rng, clock=time.perf_counter)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
@@ -214,6 +214,34 @@ class ChartMonitor:
         self._event("replan", f"local replan in {elapsed_ms:.0f} ms rejoins path node {joined}",
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
+
+
+    def _valid_lambda(self, x: np.ndarray) -> np.ndarray:
+        """A lambda seed from which the estimate's tau solves to a usable equilibrium.
+
+        Newton from the estimate itself can fall onto a shape through an
+        obstacle (near zero tension, with the field nearly axisymmetric, the
+        deflection's azimuth is barely determined); the estimate turned about
+        the axis is tried too, and the valid equilibrium nearest the estimate wins.
+        """
+        lam, tau = x[:6], np.clip(x[6:], self.robot.tau_lower, self.robot.tau_upper)
+        eq = self.model.solve(tau, lam)
+        if eq.valid:
+            return eq.lam
+        seeds = []
+        for angle in np.linspace(np.pi / 6.0, 2.0 * np.pi, 11, endpoint=False):
+            c, s = np.cos(angle), np.sin(angle)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            seeds.append(np.concatenate([rot @ lam[:3], rot @ lam[3:]]))
+        seeds.extend(self.lams)  # the path's own shapes
+        best: tuple[float, np.ndarray] | None = None
+        for seed in seeds:
+            eq = self.model.solve(tau, seed)
+            if eq.valid:
+                d = float(np.linalg.norm(eq.lam - lam))
+                if best is None or d < best[0]:
+                    best = (d, eq.lam)
+        return lam if best is None else best[1]
 
 
 def _renumbered(chart: Any, offset: int) -> Any:
