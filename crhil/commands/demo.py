@@ -39,10 +39,16 @@ def run(args: argparse.Namespace) -> int:
     plan_path = out / f"{problem.name}.mcap"
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     config = config_from_mapping(problem.planner, problem.source)
-    sys.stderr.write(f"planning {problem.name} with {config.planner} (seed {args.seed}) ...\n")
+    # A sampling planner misses on some seeds (scenario 1: about one in ten
+    # to three in ten); the demo tries the next seed, as an operator would.
     t0 = time.perf_counter()
-    result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
-                  seed=args.seed, clock=time.perf_counter)
+    for seed in range(args.seed, args.seed + 5):
+        sys.stderr.write(f"planning {problem.name} with {config.planner} (seed {seed}) ...\n")
+        result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(seed),
+                      seed=seed, clock=time.perf_counter)
+        if result.success:
+            break
+        sys.stderr.write(f"  {result.status.value} after {len(result.tree)} nodes\n")
     elapsed = time.perf_counter() - t0
     if not result.success:
         raise CrhilError(f"planning {problem.name} ended {result.status.value} after {elapsed:.2f} s"

@@ -60,7 +60,8 @@ def test_replanning_gives_up_after_bounded_failures(plan_and_model) -> None:
     plan, model = plan_and_model
     monitor = ChartMonitor(plan, model, settings=ReplanSettings(max_attempts=2, time_budget_s=0.001,
                                                                 max_nodes=2, retry_after_s=0.0))
-    # An estimate in collision: the local planner cannot start from it.
+    # Goals the local planner cannot resolve (no equilibrium near their hints).
+    monitor.lams = monitor.lams + np.array([5.0, -5.0, 5.0, 500.0, -500.0, 500.0])
     tau = np.array([-12.0, 0.0, 0.085])
     bad = _Update(np.array([0.0, 2.0, 0.0, 40.0, 0.0, 0.0]), tau)
     state = MotionState.at_rest(tau)
