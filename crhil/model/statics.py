@@ -256,7 +256,7 @@ class StaticsModel:
         tolerance_n: float = DEFAULT_TOLERANCE_N,
         max_iterations: int = DEFAULT_MAX_ITERATIONS,
         jacobian_guess: np.ndarray | None = None,
-        quasi_newton: bool = False,
+        quasi_newton: bool = True,
     ) -> Equilibrium:
         """Solve F(lambda, tau) = 0 for lambda by damped Newton (the paper's psi).
 

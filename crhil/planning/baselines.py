@@ -46,7 +46,7 @@ class _Solving:
 
     def _solve(self, tau: np.ndarray, guess: np.ndarray) -> State | None:
         self.counters.projections += 1
-        eq = self.model.solve(tau, guess)
+        eq = self.model.solve(tau, guess, quasi_newton=False)
         return State.of(eq, self.model) if eq.valid else None
 
     def added(self, tree: Tree, node: int, proposal_chart: int) -> int:

@@ -252,7 +252,9 @@ def continue_edge(
         rate = dlam if secant is None else secant
         guess = prev.lam + (s - prev_s) * rate
         tau = parent.tau + s * dtau
-        eq = model.solve(tau, guess, max_iterations=iterations)
+        # Plain Newton: the step budget (max_iterations) and the branch-jump
+        # test are tuned for its quadratic convergence.
+        eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False)
         solves += 1
         reason = ""
         if not eq.converged:

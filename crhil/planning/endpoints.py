@@ -42,7 +42,7 @@ def resolve(model: StaticsModel, endpoint: Endpoint, role: str) -> tuple[Equilib
     tau = np.asarray(endpoint.tau, dtype=float)
     where = f"{role} tau = {np.round(tau, 6).tolist()}"
     try:
-        eq = model.solve(tau, endpoint.lambda_guess)
+        eq = model.solve(tau, endpoint.lambda_guess, quasi_newton=False)
     except LimitError as exc:
         return None, f"{where}: {exc}"
     if not eq.converged:

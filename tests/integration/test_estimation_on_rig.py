@@ -19,7 +19,7 @@ def _run_with_truth(plan, tmp_path, **kwargs):
     truth: list[tuple[int, np.ndarray]] = []
 
     def record(emulator):
-        emulator.clock.every(20_000_000, lambda t: truth.append((t, np.asarray(emulator.truth().lam).copy())))
+        emulator.clock.every(4_000_000, lambda t: truth.append((t, np.asarray(emulator.truth().lam).copy())))
 
     # The rig's load cells as noisy as the estimator assumes, so NIS can be judged.
     rig = RigParameters(robot=plan.robot, load_cell_noise_n=EstimatorConfig().tension_std_n, seed=3)
@@ -41,7 +41,7 @@ def test_unperturbed_scenario2_estimate_tracks_the_true_lambda(scenario2_plan, t
         err = np.asarray(est["lam"]) - lams[i]
         errors_m.append(np.max(np.abs(err[:3])))
         errors_n.append(np.max(np.abs(err[3:])))
-    # Stated bound (the truth is sampled every 20 ms while the rig moves, so
+    # Stated bound (the truth is sampled every 4 ms while the rig moves, so
     # part of this is the sampling offset): moments <= 5e-3 N m, forces <= 0.1 N.
     assert np.percentile(errors_m, 95) < 5e-3 and np.percentile(errors_n, 95) < 0.1
     nis = {g["name"]: [] for g in log.payloads("/estimate")[0]["groups"]}
