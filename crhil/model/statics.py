@@ -7,7 +7,7 @@ packs the frozen parameters once and turns raw arrays into result values.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -40,7 +40,7 @@ DEFAULT_MAX_HALVINGS = 10
 RCOND_MIN = 1e-9
 
 
-@lru_cache(maxsize=None)
+@cache
 def backend_for(layout: Layout) -> Backend:
     """One loaded backend per layout, shared by every model using it."""
     return Backend(layout)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from crhil.execution.plan_view import ExecutionPlan, load_execution_plan
 from crhil.execution.replan import monitor_factory
@@ -12,9 +11,8 @@ from crhil.records.run_log import read_run_log
 
 
 def _run_with_truth(plan, tmp_path, **kwargs):
-    from firmware_interface.rig import RigParameters
-
     from crhil.estimation import EstimatorConfig
+    from firmware_interface.rig import RigParameters
 
     truth: list[tuple[int, np.ndarray]] = []
 

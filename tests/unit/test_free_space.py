@@ -48,12 +48,12 @@ def test_excursions_of_a_circular_arc() -> None:
     c = robot.stiffness_diag
     kappa = 20.0 * robot.tendon_offset_m / c[0]
     strain = 1.0 - 20.0 / c[5]
-    l = tau[2]
+    length = tau[2]
     expected = np.array([
-        (strain - kappa * robot.tendon_offset_m) * l - l,
-        strain * l - l,
-        (strain + kappa * robot.tendon_offset_m) * l - l,
-        strain * l - l,
+        (strain - kappa * robot.tendon_offset_m) * length - length,
+        strain * length - length,
+        (strain + kappa * robot.tendon_offset_m) * length - length,
+        strain * length - length,
     ])
     # At 90/270 degrees the tendon also rides the arc at zero offset in the bending plane.
     np.testing.assert_allclose(shape.tendon_excursions_m, expected, atol=1e-9)
