@@ -17,7 +17,10 @@ seed = 7
 """
 
 
-def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, scenario2_plan, tmp_path) -> None:
+def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> None:
+    from tests.conftest import PLANS
+
+    plan = PLANS / "scenario1.mcap"
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_TOML)
     cal = tmp_path / "calibration.toml"
@@ -25,14 +28,15 @@ def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, scenario2_plan
     assert out.returncode == 0, out.stderr
     runs = {}
     for name, extra in (("plain", []), ("calibrated", ["--calibration", cal])):
-        out = run_crhil("execute", scenario2_plan, "--sim", "--fast", "--rig", rig, *extra,
+        out = run_crhil("execute", plan, "--sim", "--fast", "--rig", rig, *extra,
                         "--log", tmp_path / f"{name}.mcap", "--json")
         assert out.returncode == 0, out.stderr
         runs[name] = json.loads(out.stdout)
         assert runs[name]["completed"] and runs[name]["limit_violations"] == 0
     plain, calibrated = runs["plain"]["final_tip_error_mm"], runs["calibrated"]["final_tip_error_mm"]
     print(f"final tip error: {plain:.3f} mm without calibration, {calibrated:.3f} mm with it")  # noqa: T201
-    # Measured: 0.513 mm without, 0.009 mm with (load-cell offsets/gains drive the tensions).
+    # Measured on scenario 1: 1.165 mm without, 0.024 mm with (the drives close
+    # their tension loops on miscalibrated load cells; calibration pre-compensates).
     assert calibrated < 0.5 * plain
     assert calibrated < 0.1
 
