@@ -20,7 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("demo", help="plan scenario 1 and execute it on the simulated rig (the embedded default)")
     p.add_argument("--problem", default="scenario1", help="bundled problem (scenario1, scenario2) or a TOML path")
     p.add_argument("--out", default="crhil-demo", help="folder for the plan and the run log")
-    p.add_argument("--seed", type=int, default=0)
+    # Scenario 1's paths all cross the singular zero-tension point; how the
+    # rig snaps there decides whether local replanning can rejoin the path.
+    # Seeds 2 and 5 run through, 1 and 3 end in the bounded replan abort
+    # (exit 6); the demo's fixed default is one that runs through.
+    p.add_argument("--seed", type=int, default=2, help="planner seed (default 2)")
     add_execute_arguments(p)
     p.set_defaults(handler=run, sim=True)
 

@@ -340,7 +340,8 @@ class Executor:
                     t_s = 0.0
             self._send(setpoint)
             self._scene(tick.now_ns)
-            done = t_s >= current["traj"].duration_s + hold_s
+            holding = track and self.monitor is not None and getattr(self.monitor, "holding", False)
+            done = t_s >= current["traj"].duration_s + hold_s and not holding
             self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
                          f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
                          f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")

@@ -93,6 +93,9 @@ class ChartMonitor:
         self.current: int | None = int(plan.chart_ids[0]) if len(plan.chart_ids) else None
         self.replans = 0
         self.failures = 0
+        # After a failed replan the robot holds; it resumes the path when the
+        # estimate is back in the plan's charts, or a retry lands.
+        self.holding = False
         self.plan_ms: list[float] = []
         self._quiet_until_s = -1.0
         self._rng = np.random.default_rng(0)
@@ -167,6 +170,10 @@ class ChartMonitor:
                 self._event("chart", f"estimate entered chart {cid}", chart=cid)
             self.current = cid
             self.failures = 0
+            if self.holding:
+                self.holding = False
+                self._event("resume", f"estimate back in chart {cid}: resuming the path at node {progress}")
+                return plan_trajectory(np.vstack([state.position, self.taus[progress:]]), self.robot, start=state)
             return None
         if t_s < self._quiet_until_s or not self.charts:
             return None
@@ -198,8 +205,10 @@ class ChartMonitor:
                 raise ReplanFailed(f"local replanning failed {self.failures} times in a row "
                                    f"(last: {result.status.value})")
             self._quiet_until_s = t_s + s.retry_after_s
+            self.holding = True
             return plan_trajectory(np.vstack([state.position, state.position]), self.robot, start=state)
         self.failures = 0
+        self.holding = False
         self.replans += 1
         joined = ahead[result.goal_index]
         new_lams = np.vstack([[w.lam for w in result.path], self.lams[joined + 1:]])

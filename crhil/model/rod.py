@@ -105,6 +105,23 @@ def _field(p: ca.SX, params: ca.SX, layout: Layout) -> tuple[ca.SX, ca.SX]:
     return f_world, clearance
 
 
+def _strains(x: ca.SX, tau: ca.SX, params: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """R (3, 3), Lambda (6,), w, v (3,) each, m, n (3,) each at state ``x``."""
+    rot = ca.reshape(x[3:12], 3, 3)
+    lam = x[12:18]
+    u = (lam - actuation_wrench(tau, params[6])) / params[0:6]
+    return rot, lam, u[0:3], ca.DM([0, 0, 1]) + u[3:6], lam[0:3], lam[3:6]
+
+
+def _close_clearance(x: ca.SX, x_next: ca.SX, c0: ca.SX, params: ca.SX, layout: Layout) -> None:
+    """Running minimum of the clearance over every node; the last step adds the tip."""
+    if layout.n_obstacles:
+        _, c1 = _field(x_next[0:3], params, layout)
+        x_next[N_CORE] = ca.fmin(ca.fmin(x[N_CORE], c0), c1)
+    else:
+        x_next[N_CORE] = x[N_CORE]
+
+
 def _rhs(
     x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool
 ) -> tuple[ca.SX, ca.SX]:
@@ -113,18 +130,10 @@ def _rhs(
     Without ``with_tendons`` the tendon-length rates are left at zero: the
     residual never needs them, and they cost four square roots per stage.
     """
-    p = x[0:3]
-    rot = ca.reshape(x[3:12], 3, 3)
-    lam = x[12:18]
-    c_diag = params[0:6]
+    rot, _, w, v, m, n = _strains(x, tau, params)
     r_t = params[6]
     length = tau[2]
-    u = (lam - actuation_wrench(tau, r_t)) / c_diag
-    w = u[0:3]
-    v = ca.DM([0, 0, 1]) + u[3:6]
-    m, n = lam[0:3], lam[3:6]
-
-    f_world, clearance = _field(p, params, layout)
+    f_world, clearance = _field(x[0:3], params, layout)
     f_body = rot.T @ f_world
 
     dp = rot @ v
@@ -147,12 +156,7 @@ def _rk4(x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool
     k3, _ = _rhs(x + 0.5 * h * k2, tau, params, layout, with_tendons)
     k4, _ = _rhs(x + h * k3, tau, params, layout, with_tendons)
     x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    if layout.n_obstacles:
-        # The running minimum covers every node; the last step adds the tip.
-        _, c1 = _field(x_next[0:3], params, layout)
-        x_next[N_CORE] = ca.fmin(ca.fmin(x[N_CORE], c0), c1)
-    else:
-        x_next[N_CORE] = x[N_CORE]
+    _close_clearance(x, x_next, c0, params, layout)
     return x_next
 
 
@@ -161,51 +165,6 @@ def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
     tau = ca.SX.sym("tau", 3)
     params = ca.SX.sym("P", layout.n_params)
     return ca.Function("rk4", [x, tau, params], [_rk4(x, tau, params, layout, with_tendons)])
-
-
-def sensitive_rows(layout: Layout, with_tendons: bool) -> list[int]:
-    """State rows whose sensitivities must be propagated.
-
-    Later rows never feed earlier ones: the clearance and tendon lengths do
-    not act on the rod, and without obstacles Lambda does not depend on p or
-    R at all. Propagating only these rows is exact, not an approximation.
-    """
-    rows = list(range(N_CORE)) if layout.pose_dependent else list(range(12, 18))
-    if with_tendons:
-        rows += list(range(N_CORE + 1, N_CORE + 5))
-    return rows
-
-
-def _sensitivity_step(
-    layout: Layout, n_dirs: int, with_tau: bool, with_tendons: bool
-) -> tuple[ca.Function, list[int]]:
-    """RK4 step of the state and of the forward sensitivities S (rows x n_dirs)
-    of the rows that matter (``sensitive_rows``).
-
-    With ``with_tau`` the last three directions are d/dtau, to which the step's
-    explicit tau dependence is added.
-    """
-    rows = sensitive_rows(layout, with_tendons)
-    others = [i for i in range(N_CORE + 5) if i not in rows]
-    xs = ca.SX.sym("xs", len(rows))
-    xo = ca.SX.sym("xo", len(others))
-    parts: list[ca.SX] = [None] * (N_CORE + 5)  # type: ignore[list-item]
-    for k, i in enumerate(rows):
-        parts[i] = xs[k]
-    for k, i in enumerate(others):
-        parts[i] = xo[k]
-    x = ca.vertcat(*parts)
-    sens = ca.SX.sym("S", len(rows), n_dirs)
-    tau = ca.SX.sym("tau", 3)
-    params = ca.SX.sym("P", layout.n_params)
-    x_next = _rk4(x, tau, params, layout, with_tendons)
-    xs_next = x_next[rows]
-    s_next = ca.jtimes(xs_next, xs, sens)
-    if with_tau:
-        s_next[:, n_dirs - 3 :] += ca.jacobian(xs_next, tau)
-    aug = ca.vertcat(x, ca.vec(sens))
-    aug_next = ca.vertcat(x_next, ca.vec(s_next))
-    return ca.Function("sens_step", [aug, tau, params], [aug_next]), rows
 
 
 def _field_and_jacobian(layout: Layout) -> ca.Function:
@@ -235,15 +194,10 @@ def _variational_rhs(
     replaces the 9 rows of d R: half the work of differentiating the RK4 map.
     """
     dx, clearance = _rhs(x, tau, params, layout, with_tendons)
-    rot = ca.reshape(x[3:12], 3, 3)
-    lam = x[12:18]
+    rot, lam, w, v, m, n = _strains(x, tau, params)
     c_diag = params[0:6]
     r_t = params[6]
     length = tau[2]
-    u = (lam - actuation_wrench(tau, r_t)) / c_diag
-    w = u[0:3]
-    v = ca.DM([0, 0, 1]) + u[3:6]
-    m, n = lam[0:3], lam[3:6]
     n_dirs = sens.shape[1]
     pose = layout.pose_dependent
     k = 6 if pose else 0
@@ -309,11 +263,7 @@ def _variational_step(
     k4, s4, _ = f(x + h * k3, sens + h * s3)
     x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
     s_next = sens + (h / 6.0) * (s1 + 2 * s2 + 2 * s3 + s4)
-    if layout.n_obstacles:
-        _, c1 = _field(x_next[0:3], params, layout)
-        x_next[N_CORE] = ca.fmin(ca.fmin(x[N_CORE], c0), c1)
-    else:
-        x_next[N_CORE] = x[N_CORE]
+    _close_clearance(x, x_next, c0, params, layout)
     aug = ca.vertcat(x, ca.vec(sens))
     aug_next = ca.vertcat(x_next, ca.vec(s_next))
     return ca.Function("var_step", [aug, tau, params], [aug_next]), n_rows
