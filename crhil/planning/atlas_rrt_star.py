@@ -36,6 +36,18 @@ class AtlasExtender:
         self.lo = model.robot.tau_lower
         self.hi = model.robot.tau_upper
         self._last_delta = 1.0
+        self.bound([root])
+
+    def bound(self, ends: list[State]) -> None:
+        """Limit tensions to the box spanned by ``ends`` plus the configured margin."""
+        robot = self.model.robot
+        self.lo, self.hi = robot.tau_lower.copy(), robot.tau_upper.copy()
+        margin = self.config.tension_margin_n
+        if margin is None:
+            return
+        taus = np.array([e.tau for e in ends])
+        self.lo[:2] = np.maximum(self.lo[:2], taus[:, :2].min(axis=0) - margin)
+        self.hi[:2] = np.minimum(self.hi[:2], taus[:, :2].max(axis=0) + margin)
 
     def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
         x = tree.states[node].x

@@ -235,6 +235,8 @@ def run_rrt_star(
     root = State.of(start_eq, model)
     tree.add(root, -1, 0.0, ())
     extender = make_extender(model, root, config, counters)
+    if hasattr(extender, "bound"):
+        extender.bound([root, *goal_states])
     tree.charts[0] = extender.added(tree, 0, -1)
     goal_nodes: dict[int, int] = {}  # goal index -> node
     first_path_nodes: int | None = None

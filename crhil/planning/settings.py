@@ -75,6 +75,14 @@ class PlannerConfig:
         paper; see ``crhil.planning.continuation``).
     min_node_distance
         A new node closer than this to an existing one is dropped.
+    tension_margin_n
+        AtlasRRT* samples and steps only inside the box of tensions spanned
+        by the start and the goals, widened by this margin on each side [N]
+        and cut to the robot's limits; the length keeps its whole range.
+        None: the robot's whole tension range (the paper). Paths between
+        contact branches live within a few newtons of their ends, while the
+        robot's range is +-70 N: sampling all of it spreads the tree where no
+        path goes (the bar problem plans in 0 of 5 seeds without the box).
     lambda_margin
         RRT*-(lambda,tau): half-widths (6,) [N m, N] added around the free-space
         lambda range to make the sampling box.
@@ -102,6 +110,7 @@ class PlannerConfig:
     goal_radius: float = 14.0
     min_node_distance: float = 0.5
     keep_det_sign: bool = False
+    tension_margin_n: float | None = 8.0
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 
     def __post_init__(self) -> None:
@@ -129,6 +138,9 @@ class PlannerConfig:
                 raise ConfigError(f"planner.{name} must not be negative")
         if self.max_iterations < 1 or self.connect_iterations < 1:
             raise ConfigError("planner.max_iterations and connect_iterations must be at least 1")
+        if self.tension_margin_n is not None and not (
+                self.tension_margin_n > 0 and math.isfinite(self.tension_margin_n)):
+            raise ConfigError(f"planner.tension_margin_n must be a positive number, got {self.tension_margin_n!r}")
         if len(self.lambda_margin) != 6 or any(not (m >= 0 and math.isfinite(m)) for m in self.lambda_margin):
             raise ConfigError("planner.lambda_margin must be 6 non-negative numbers")
 
@@ -153,7 +165,8 @@ _PLANNER_DEFAULTS: dict[str, dict[str, Any]] = {
 
 # The paper's values, for reference and for `--paper-settings` style comparisons.
 PAPER: dict[str, dict[str, Any]] = {
-    "atlas-rrt-star": {"chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0},
+    "atlas-rrt-star": {"chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0,
+                       "tension_margin_n": None},
     "rrt-star-tau": {"extension": 7.0},
     "rrt-star-lambda-tau": {"extension": 20.0},
 }

@@ -65,3 +65,23 @@ def test_without_retracting_the_swing_stays_on_the_start_branch(bar) -> None:  #
     states = _follow(model, np.asarray(problem.start.lambda_guess), swing)
     start = model.solve(problem.start.tau, problem.start.lambda_guess)
     np.testing.assert_allclose(states[-1].lam, start.lam, atol=1e-6)
+
+
+def test_the_default_planner_finds_the_detour(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "bar.mcap"
+    run = subprocess.run([sys.executable, "-m", "crhil", "plan", "plans/bar.toml", "-o", str(out),
+                          "--seed", "0", "--json"], capture_output=True, text=True, timeout=600,
+                         cwd=__file__.rsplit("/tests/", 1)[0])
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout)
+    assert result["success"] and result["status"] == "exact"
+    from crhil.records.plan_file import read_plan
+
+    plan = read_plan(out)
+    taus = np.array([w.tau for w in plan.waypoints])
+    # The path retracts beneath the bar's field (its lowest edge is at z = 44 mm).
+    assert taus[:, 2].min() < 0.050
