@@ -26,7 +26,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from crhil.model import rod
+from crhil.model import energy, rod
 from crhil.model.rod import Layout
 
 _HERE = Path(__file__).resolve().parent
@@ -37,7 +37,8 @@ _HERE = Path(__file__).resolve().parent
 _CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC"]
 _LDFLAGS = ["-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
-_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure")}
+_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure"),
+              "stability": ("stability",)}
 
 STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finite")
 
@@ -77,7 +78,10 @@ def _cpu_flags() -> str:
 
 def _model_key(layout: Layout, compiler: str, kind: str) -> str:
     h = hashlib.sha256()
-    for path in (_HERE / "rod.py", _HERE / "newton.c", _HERE / "calls.h", Path(__file__)):
+    sources = [_HERE / "rod.py", _HERE / "newton.c", _HERE / "calls.h", Path(__file__)]
+    if kind == "stability":
+        sources.append(_HERE / "energy.py")
+    for path in sources:
         h.update(path.read_bytes())
     h.update(ca.__version__.encode())
     h.update(repr((layout, kind, platform.machine(), compiler, _cpu_flags(), _CFLAGS, _LDFLAGS)).encode())
@@ -136,6 +140,7 @@ class Backend:
         self.library_path: Path | None = None
         self._full_lib: ctypes.CDLL | None = None
         self._full_build: subprocess.Popen[bytes] | None = None
+        self._stability_lib: ctypes.CDLL | None = None
         self._compiler = _compiler()
         if self._compiler is None:
             self._fallback("no C compiler found (or CRHIL_NO_COMPILE set)")
@@ -170,7 +175,7 @@ class Backend:
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             source = target.with_suffix(".c")
-            funcs = [self._by_name[n] for n in _LIBRARIES[kind]]
+            funcs = [self._function(n) for n in _LIBRARIES[kind]]
             _write_source(funcs, kind, source)
             cmd = _compile_command(self._compiler, source, target)
             if background:
@@ -182,6 +187,20 @@ class Backend:
             if proc.returncode != 0 or not target.exists():
                 raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
         return ctypes.CDLL(str(target))
+
+    def _function(self, name: str) -> ca.Function:
+        """A model function by name; the energy Hessian is built on first use
+        (it is not needed by most commands, and building it costs a second)."""
+        if name == "stability" and name not in self._by_name:
+            self._by_name[name] = energy.build_stability(self.layout)
+        return self._by_name[name]
+
+    def _stability(self) -> None:
+        if self._stability_lib is None:
+            lib = self._library("stability", background=False)
+            assert lib is not None
+            self._stability_lib = lib
+            self._setup_calls(lib, _LIBRARIES["stability"])
 
     def _full(self) -> ctypes.CDLL:
         if self._full_lib is None:
@@ -214,6 +233,7 @@ class Backend:
             "measure": [(6,), (6, 9), (4,), (4, 9), (12,)],
             "shape": [(rod.N_CORE + 5, n + 1)],
             "lambda_ad": [(6,)],
+            "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,)],
         }
         self._out_shapes = out_shapes
         self._calls: dict[str, tuple[object, list[np.ndarray], object]] = {}
@@ -236,12 +256,15 @@ class Backend:
 
     def _call(self, name: str, *inputs: np.ndarray) -> list[np.ndarray]:
         if not self.compiled:
-            out = self._by_name[name](*inputs)
+            out = self._function(name)(*inputs)
             if not isinstance(out, (list, tuple)):
                 out = [out]
             return [np.array(o, dtype=float) for o in out]
         if name not in self._calls:
-            self._full()
+            if name == "stability":
+                self._stability()
+            else:
+                self._full()
         fn, outs, (arg, res) = self._calls[name]
         if name == "lambda_ad":
             self._in_tau[:] = inputs[0]
@@ -283,6 +306,14 @@ class Backend:
     def shape(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
         """State at every node, (23, N+1)."""
         return self._call("shape", lam0, tau, params)[0].reshape(rod.N_CORE + 5, -1)
+
+    def stability(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """Riccati pivots (6, 6N), Hessian diagonal (6, 6N) and off-diagonal
+        (6, 6(N-1)) blocks (scaled), energy (1,) [J], least |d - b| (1,) [m]."""
+        n = self.layout.n_steps
+        out = self._call("stability", lam0, tau, params)
+        return [out[0].reshape(6, 6 * n, order="F"), out[1].reshape(6, 6 * n, order="F"),
+                out[2].reshape(6, 6 * max(n - 1, 0), order="F"), out[3].reshape(1), out[4].reshape(1)]
 
     def lambda_ad(self, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Actuation wrench, (6,) [N m, N]."""

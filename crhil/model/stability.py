@@ -1,0 +1,212 @@
+"""Energy stability of an equilibrium: its Morse index, lowest mode and the one validity check.
+
+An equilibrium at fixed tau is a stable configuration of the robot when it
+is a minimum of the total potential energy, i.e. when the second variation
+has no negative eigenvalue (Morse index 0). The paper's test, full rank of
+F_lambda, is kept as ``StabilityMode.RANK``: it only says the branch does
+not fold there, and misses every saddle whose index does not change sign
+of det F_lambda (and, for odd index, every saddle the planner starts on).
+
+The Hessian and its Riccati pivots come from one compiled call
+(``crhil.model.energy``, which also documents the discretisation, the
+field-boundary rule and the dead tip moment); here they are read out.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import eig_banded
+
+from crhil.model.statics import Equilibrium, StaticsModel
+
+# A node closer than this to a field boundary d = b is reported as on it [m].
+FIELD_BOUNDARY_TOL_M = 1e-9
+
+# Mode names by the dominant component of the lowest eigenvector.
+MODE_OUT_OF_PLANE = "out-of-plane bending"
+MODE_IN_PLANE = "in-plane bending"
+MODE_TORSION = "torsion"
+MODE_AXIAL = "extension/shear"
+
+
+@dataclass(frozen=True, slots=True)
+class Stability:
+    """The second variation of the energy at one equilibrium.
+
+    Attributes
+    ----------
+    morse_index
+        Number of negative eigenvalues of the second variation (0: a minimum).
+    lowest_eigenvalue
+        Lowest eigenvalue of the scaled Hessian (rotations in rad,
+        translations in units of l) [J]; NaN when not computed.
+    mode
+        The lowest mode's name ("out-of-plane bending", "in-plane bending",
+        "torsion", "extension/shear"); "" when not computed.
+    mode_shape
+        (N+1, 6) [rad, m] body-frame pose variation [d theta, d p] of the
+        lowest mode at every node (row 0, the clamp, is zero), unit scaled
+        norm, sign fixed so its largest entry is positive; None when not computed.
+    at_field_boundary
+        Some node lies within 1e-9 m of a field boundary d = b, where the
+        field's curvature jumps (the outside curvature is used there).
+    """
+
+    morse_index: int
+    lowest_eigenvalue: float
+    mode: str
+    mode_shape: np.ndarray | None
+    at_field_boundary: bool
+
+
+def _ad(xi: np.ndarray) -> np.ndarray:
+    """ad_xi (6, 6) of a twist [w; v]."""
+    hw = np.array([[0, -xi[2], xi[1]], [xi[2], 0, -xi[0]], [-xi[1], xi[0], 0]])
+    hv = np.array([[0, -xi[5], xi[4]], [xi[5], 0, -xi[3]], [-xi[4], xi[3], 0]])
+    return np.block([[hw, np.zeros((3, 3))], [hv, hw]])
+
+
+def _name_mode(model: StaticsModel, eq: Equilibrium, mode_shape: np.ndarray) -> str:
+    """Name a mode (N+1, 6) [rad, m] by where its elastic energy goes.
+
+    The strain variation of segment k is (dz_{k+1} - dz_k) / h + ad_xi dz_k;
+    its energy splits into bending (about the cross-section axes), torsion
+    and extension/shear. Bending is in-plane when the world-frame bending
+    axis is mostly normal to the plane that best holds the backbone.
+    """
+    shape = model.shape(eq.lam, eq.tau)
+    c_diag = model.robot.stiffness_diag
+    n = len(mode_shape) - 1
+    h = float(eq.tau[2]) / n
+    xi = (shape.wrenches - model.lambda_ad(eq.tau)) / c_diag + np.array([0, 0, 0, 0, 0, 1.0])
+    ad = np.array([_ad(x) for x in xi[:-1]])
+    du = np.diff(mode_shape, axis=0) / h + np.einsum("kij,kj->ki", ad, mode_shape[:-1])
+    parts = h * c_diag * du**2
+    bending = float(parts[:, 0:2].sum())
+    torsion = float(parts[:, 2].sum())
+    axial = float(parts[:, 3:6].sum())
+    if axial > max(bending, torsion):
+        return MODE_AXIAL
+    if torsion > bending:
+        return MODE_TORSION
+    pts = shape.positions_m - shape.positions_m.mean(axis=0)
+    _, sing, vt = np.linalg.svd(pts, full_matrices=False)
+    if sing[1] < 1e-6 * max(sing[0], 1e-12):
+        return "bending"  # straight: no bending plane to refer to
+    normal = vt[2]
+    axes = np.einsum("kij,kj->ki", shape.rotations[:-1, :, 0:2], du[:, 0:2])
+    weights = c_diag[0]
+    about_normal = float(np.sum((axes @ normal) ** 2)) * weights
+    total = float(np.sum(axes**2)) * weights
+    return MODE_IN_PLANE if about_normal > 0.5 * total else MODE_OUT_OF_PLANE
+
+
+def _banded(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """The scaled Hessian in LAPACK upper banded storage, (12, 6N)."""
+    n = diag.shape[1] // 6
+    size = 6 * n
+    dense_band = np.zeros((12, size))
+    blocks_d = diag.reshape(6, n, 6).transpose(1, 0, 2)  # (N, 6, 6)
+    for k in range(n):
+        blk = blocks_d[k]
+        for i in range(6):
+            for j in range(i, 6):
+                dense_band[11 + i - j, 6 * k + j] = blk[i, j]
+    if n > 1:
+        blocks_o = off.reshape(6, n - 1, 6).transpose(1, 0, 2)
+        for k in range(n - 1):
+            blk = blocks_o[k]  # rows: node k, columns: node k + 1
+            for i in range(6):
+                for j in range(6):
+                    dense_band[11 + i - (6 + j), 6 * (k + 1) + j] = blk[i, j]
+    return dense_band
+
+
+def stability(model: StaticsModel, eq: Equilibrium, *, with_mode: bool = False) -> Stability:
+    """Morse index (and, if asked or if unstable, the lowest mode) of ``eq``.
+
+    Parameters
+    ----------
+    model
+        The statics model ``eq`` was solved with.
+    eq
+        A (converged) equilibrium; its backbone nodes define the discrete energy.
+    with_mode
+        Also compute the lowest eigenpair of the scaled Hessian (it always
+        is when the index is positive).
+
+    Returns
+    -------
+    Stability
+        The index counts multiplicities: a double mode (the Euler column at
+        twice its critical load) gives index 2.
+    """
+    backend = model._backend
+    pivots, diag, off, _, boundary = backend.stability(eq.lambda0, eq.tau, model.params)
+    n = model.layout.n_steps
+    eig = np.linalg.eigvalsh(pivots.reshape(6, n, 6).transpose(1, 0, 2))
+    index = int(np.count_nonzero(eig < 0.0))
+    at_boundary = bool(model.world.obstacles) and float(boundary[0]) < FIELD_BOUNDARY_TOL_M
+    if not (with_mode or index > 0):
+        return Stability(index, float("nan"), "", None, at_boundary)
+    values, vectors = eig_banded(_banded(diag, off), lower=False, select="i", select_range=(0, 0))
+    vec = vectors[:, 0].reshape(n, 6)
+    vec = vec * np.sign(vec.flat[np.argmax(np.abs(vec))])
+    shape = np.vstack([np.zeros((1, 6)), vec])
+    shape[:, 3:6] *= float(eq.tau[2])
+    return Stability(index, float(values[0]), _name_mode(model, eq, shape), shape, at_boundary)
+
+
+def energy_j(model: StaticsModel, eq: Equilibrium) -> float:
+    """Total potential energy E of ``eq`` at its tau [J] (the discrete energy of ``stability``)."""
+    return float(model._backend.stability(eq.lambda0, eq.tau, model.params)[3][0])
+
+
+class StabilityMode(enum.Enum):
+    """Which equilibria count as stable: energy minima, or the paper's full rank of F_lambda."""
+
+    ENERGY = "energy"
+    RANK = "rank"
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """Whether an equilibrium is usable; ``reason`` is "" when ok, else one line."""
+
+    ok: bool
+    reason: str
+
+
+_OK = Verdict(True, "")
+
+
+def describe_instability(st: Stability) -> str:
+    """``unstable: Morse index 1 (out-of-plane bending)``."""
+    return f"unstable: Morse index {st.morse_index}" + (f" ({st.mode})" if st.mode else "")
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    """The one validity check every caller is handed (OMPL's validity checker).
+
+    ``check(model, eq)`` is ok for a converged, full-rank, collision-free
+    equilibrium that, in ``ENERGY`` mode, is also a minimum (index 0).
+    """
+
+    mode: StabilityMode = StabilityMode.ENERGY
+
+    def __call__(self, model: StaticsModel, eq: Equilibrium) -> Verdict:
+        if not eq.converged:
+            return Verdict(False, "not converged")
+        if not eq.stable:
+            return Verdict(False, "rank deficient")
+        if not eq.collision_free:
+            return Verdict(False, "collision")
+        if self.mode is StabilityMode.ENERGY:
+            st = stability(model, eq)
+            if st.morse_index > 0:
+                return Verdict(False, describe_instability(st))
+        return _OK
