@@ -4,8 +4,14 @@ A real rod follows the equilibrium branch it is on as the actuation moves,
 and snaps through to another branch where its branch ends. ``Plant`` does
 the same with ``crhil.model.StaticsModel`` of the true robot and world:
 each update warm-starts Newton from the previous lambda; a failed step is
-subdivided; if even that fails, the state goes wherever Newton converges
-from the old lambda (the snap-through), and the event is logged.
+subdivided; if even that fails, the rod snaps to a nearby minimum of the
+energy, and the event is logged.
+
+A rod only rests where its energy is a minimum. An equilibrium whose Morse
+index is above zero (a saddle, reached by continuation or set up as the
+start) is not a place it can stay: the plant falls off it, along its
+lowest (negative) mode, to a minimum at the same actuation, and logs a
+snap whose cause names the index and the mode.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crhil.model import RobotParameters, StaticsModel, World
+from crhil.model.stability import Check, describe_instability, energy_j, stability
 from crhil.model.statics import DEFAULT_STEPS, Equilibrium
 
 log = logging.getLogger(__name__)
@@ -34,6 +41,18 @@ LENGTH_DEADBAND_M = 1e-8
 # Lambda(0) rather than lambda: it is identically zero in free space and
 # only contact moves it, while a snap-through moves it by newtons.
 JUMP_LAMBDA0 = 0.5
+# Falling off a saddle: the rod is pushed along its negative mode by these
+# fractions of the push that changes the base moment by the mode's full
+# scale, in this order and each way (the mode's own sign first); the first
+# push from which Newton lands on a minimum of lower energy is the fall.
+FALL_PUSHES = (0.05, 0.1, 0.2, 0.4, 0.8)
+# Base moment change [N m] of a unit push (the size of the bending moments
+# a contact branch carries: scenario 1's branches differ by 0.7 N m).
+FALL_MOMENT_SCALE_NM = 0.1
+# An energy at least this much below the saddle's counts as having fallen [J].
+FALL_ENERGY_DROP_J = 1e-9
+# Where a rod can rest: converged, full rank, collision-free, index 0.
+RESTING = Check()
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,7 +88,9 @@ class PlantEvent:
     """Something the continuation could not do smoothly.
 
     ``kind`` is ``snap`` (jumped to another equilibrium) or ``lost`` (no
-    equilibrium found; the old shape was kept).
+    equilibrium found; the old shape was kept). ``cause`` says why: ``fold``
+    (the branch ended), or ``unstable: Morse index 1 (out-of-plane
+    bending)`` (the rod fell off a saddle).
     """
 
     kind: str
@@ -77,6 +98,7 @@ class PlantEvent:
     tau_to: tuple[float, float, float]
     lambda_from: tuple[float, ...]
     lambda_to: tuple[float, ...]
+    cause: str = "fold"
 
 
 def net_actuation(tensions_n: np.ndarray, length_m: float, robot: RobotParameters) -> np.ndarray:
@@ -118,6 +140,8 @@ class Plant:
         eq = self.model.solve(tau, lambda_guess)
         if not eq.converged:
             eq = self.model.solve(tau, None)
+        if eq.converged:
+            eq = self._rest(eq, eq.lam, tau, tau)
         self._lam = eq.lam
         self._lambda0 = eq.lambda0
         self._tau = tau
@@ -140,10 +164,9 @@ class Plant:
             return self._state
         eq, kind = self._continue(self._lam, self._tau, tau)
         if kind:
-            event = PlantEvent(kind, tuple(self._tau.tolist()), tuple(tau.tolist()),  # type: ignore[arg-type]
-                               tuple(self._lam.tolist()), tuple((eq.lam if eq else self._lam).tolist()))
-            self.events.append(event)
-            log.warning("plant %s: tau %s -> %s", kind, event.tau_from, event.tau_to)
+            self._log_event(kind, self._tau, tau, self._lam, eq.lam if eq else self._lam, "fold")
+        if eq is not None:
+            eq = self._rest(eq, self._lam, self._tau, tau)
         if eq is None:
             # No equilibrium anywhere near: keep the shape, record the actuation.
             self._tau = tau
@@ -152,6 +175,56 @@ class Plant:
         self._lam, self._lambda0, self._tau = eq.lam, eq.lambda0, tau
         self._state = self._make_state(eq.lam, tau, tensions, True)
         return self._state
+
+    def _log_event(self, kind: str, tau_from: np.ndarray, tau_to: np.ndarray, lam_from: np.ndarray,
+                   lam_to: np.ndarray, cause: str) -> None:
+        event = PlantEvent(kind, tuple(tau_from.tolist()), tuple(tau_to.tolist()),  # type: ignore[arg-type]
+                           tuple(lam_from.tolist()), tuple(lam_to.tolist()), cause)
+        self.events.append(event)
+        log.warning("plant %s (%s): tau %s -> %s", kind, cause, event.tau_from, event.tau_to)
+
+    def _rest(self, eq: Equilibrium, lam_from: np.ndarray, tau_from: np.ndarray,
+              tau_to: np.ndarray) -> Equilibrium:
+        """``eq`` if the rod can rest there; else the minimum it falls to (logged as a snap)."""
+        if not (eq.converged and eq.stable):
+            return eq
+        st = stability(self.model, eq)  # the mode is computed only when index > 0
+        if st.morse_index == 0 or st.mode_shape is None:
+            return eq
+        fallen = self._fall(eq, st.mode_shape)
+        if fallen is None:
+            log.warning("plant: no minimum found below the saddle at tau %s", tau_to.tolist())
+            return eq
+        self._log_event("snap", tau_from, tau_to, lam_from, fallen.lam, describe_instability(st))
+        return fallen
+
+    def _fall(self, saddle: Equilibrium, mode_shape: np.ndarray) -> Equilibrium | None:
+        """The minimum reached by pushing the rod off ``saddle`` along its negative mode.
+
+        The mode (N+1, 6) [rad, m] is a pose variation that vanishes at the
+        clamp; the base strain it implies, (dz_1 - dz_0) / h, times C, is the
+        change of lambda that starts the rod along it. Newton from the
+        pushed lambda, at the same tau, lands on an equilibrium; the first
+        push (smallest first, the mode's own sign first) that lands on a
+        minimum of lower energy than the saddle is where the rod falls.
+        """
+        n = len(mode_shape) - 1
+        h = float(saddle.tau[2]) / n
+        d_lam = self.robot.stiffness_diag * (mode_shape[1] - mode_shape[0]) / h
+        scale = float(np.linalg.norm(d_lam[:3]))
+        if not scale > 0.0:
+            return None
+        d_lam *= FALL_MOMENT_SCALE_NM / scale
+        e_saddle = energy_j(self.model, saddle)
+        for push in FALL_PUSHES:
+            for sign in (1.0, -1.0):
+                cand = self.model.solve(saddle.tau, saddle.lam + sign * push * d_lam,
+                                        max_iterations=SNAP_ITERATIONS)
+                if not RESTING(self.model, cand).ok:
+                    continue
+                if energy_j(self.model, cand) < e_saddle - FALL_ENERGY_DROP_J:
+                    return cand
+        return None
 
     def _tangent(self) -> np.ndarray | None:
         """d lambda / d tau (6, 3) at the present state, from its last Jacobian."""
@@ -198,7 +271,7 @@ class Plant:
             if not cand.converged:
                 continue
             fallback = fallback or cand
-            if cand.valid:
+            if RESTING(self.model, cand).ok:
                 moved = float(np.linalg.norm(cand.tip_position_m - tip))
                 if best is None or moved < best[0]:
                     best = (moved, cand)

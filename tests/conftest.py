@@ -44,6 +44,13 @@ def scenario2():
     return load_problem(PLANS / "scenario2.toml")
 
 
+@pytest.fixture(scope="session")
+def bar():
+    from crhil.config import load_problem
+
+    return load_problem(PLANS / "bar.toml")
+
+
 def _crhil_command() -> list[str]:
     import shutil
     import sys

@@ -24,35 +24,68 @@ from firmware_interface import (
 from firmware_interface.rig import STANDARD_GRAVITY_M_PER_S2
 
 
-def test_plant_follows_its_branch_and_snaps_through(scenario1):
-    start = scenario1.start
-    plant = Plant(scenario1.robot, scenario1.world, tensions_n=np.array([start.tau[0], 0, 0, 0]),
+def test_plant_follows_its_branch_and_snaps_through(bar):
+    # The bar's -x branch is a minimum; pulling the tendon harder folds it.
+    start = bar.start
+    plant = Plant(bar.robot, bar.world, tensions_n=np.array([start.tau[0], 0, 0, 0]),
                   length_m=start.tau[2], lambda_guess=np.array(start.lambda_guess))
-    assert plant.state.tip_position_m[0] == pytest.approx(-0.01386, abs=1e-4)  # the left branch
+    assert plant.state.tip_position_m[0] == pytest.approx(-0.00705, abs=1e-4)  # the -x branch
+    assert plant.events == []
     tips = []
     for tension in np.arange(3.0, 12.0, 0.1):
-        tips.append(plant.update(np.array([tension, 0, 0, 0]), 0.08).tip_position_m[0])
+        tips.append(plant.update(np.array([tension, 0, 0, 0]), start.tau[2]).tip_position_m[0])
     snaps = [e for e in plant.events if e.kind == "snap"]
-    assert len(snaps) == 1
+    assert len(snaps) == 1 and snaps[0].cause == "fold"
     jump = np.abs(np.diff(tips))
-    assert jump.max() > 0.02 and np.sort(jump)[-2] < 0.001  # one jump of centimetres, else smooth
+    assert jump.max() > 0.015 and np.sort(jump)[-2] < 0.001  # one jump of centimetres, else smooth
     assert tips[-1] > 0.02
     # Hysteresis: coming back to the start actuation it stays on the branch it snapped to.
     for tension in np.arange(12.0, 2.95, -0.1):
-        state = plant.update(np.array([tension, 0, 0, 0]), 0.08)
+        state = plant.update(np.array([tension, 0, 0, 0]), start.tau[2])
     assert len(plant.events) == 1
-    assert state.tip_position_m[0] == pytest.approx(0.0185, abs=5e-4)  # the goal's branch
+    assert state.tip_position_m[0] == pytest.approx(0.01361, abs=5e-4)  # the goal's branch
     assert state.converged
 
 
-def test_emulator_true_world_differs_from_the_hosts(scenario1):
-    # The host plans in free space; the rig has the ball: the tip is where the true world puts it.
-    rig = RigParameters(world=scenario1.world, initial_length_m=0.08, load_cell_noise_n=0.0)
+def test_a_rod_set_up_on_a_saddle_falls_to_a_minimum(scenario1):
+    # Scenario 1's start is a saddle of the energy (Morse index 1): the rod
+    # rolls round the ball onto the goal's branch, at the same actuation.
+    from crhil.model import StaticsModel
+    from crhil.model.stability import energy_j, stability
+
+    start = scenario1.start
+    plant = Plant(scenario1.robot, scenario1.world, tensions_n=np.array([start.tau[0], 0, 0, 0]),
+                  length_m=start.tau[2], lambda_guess=np.array(start.lambda_guess))
+    (snap,) = plant.events
+    assert snap.kind == "snap" and snap.cause == "unstable: Morse index 1 (out-of-plane bending)"
+    assert snap.tau_from == snap.tau_to == tuple(np.asarray(start.tau, dtype=float).tolist())
+    assert plant.state.tip_position_m[0] == pytest.approx(0.0185, abs=5e-4)  # the goal's branch
+    model = StaticsModel(scenario1.robot, scenario1.world)
+    fallen = model.solve(plant.state.tau, plant.state.lam)
+    saddle = model.solve(start.tau, start.lambda_guess)
+    assert stability(model, fallen).morse_index == 0
+    assert energy_j(model, fallen) < energy_j(model, saddle) - 0.01  # 0.086 J -> 0.061 J
+
+
+def test_an_emulator_started_on_a_saddle_ends_on_the_minimum_within_a_few_cycles(scenario1):
+    rig = RigParameters(world=scenario1.world, initial_length_m=0.08, load_cell_noise_n=0.0,
+                        initial_tensions_n=(3.0, 0.0, 0.0, 0.0))
     with SimulatedRig(rig, lambda_guess=np.array(scenario1.start.lambda_guess)) as sim:
         sim.driver.enable()
-        sim.run(0.4, lambda t: (np.array([3.0, 0, 0, 0]), 0.08))
+        sim.run(0.02, lambda t: (np.array([3.0, 0, 0, 0]), 0.08))
         truth = sim.emulator.truth()
-        assert truth.tip_position_m[0] == pytest.approx(-0.01386, abs=2e-4)
+        assert truth.tip_position_m[0] == pytest.approx(0.0185, abs=5e-4)
+        assert [e.cause for e in sim.emulator.plant_events] == ["unstable: Morse index 1 (out-of-plane bending)"]
+
+
+def test_emulator_true_world_differs_from_the_hosts(bar):
+    # The host plans in free space; the rig has the bar: the tip is where the true world puts it.
+    rig = RigParameters(world=bar.world, initial_length_m=0.085, load_cell_noise_n=0.0)
+    with SimulatedRig(rig, lambda_guess=np.array(bar.start.lambda_guess)) as sim:
+        sim.driver.enable()
+        sim.run(0.4, lambda t: (np.array([3.0, 0, 0, 0]), 0.085))
+        truth = sim.emulator.truth()
+        assert truth.tip_position_m[0] == pytest.approx(-0.00705, abs=2e-4)
         assert truth.plant_converged and sim.emulator.plant_events == ()
 
 
@@ -154,20 +187,21 @@ def test_feedback_is_nan_until_heard_and_frozen():
         assert sim.driver.feedback().all_heard
 
 
-def test_emulated_rig_snaps_through_when_the_host_pulls_past_the_fold(scenario1):
-    rig = RigParameters(world=scenario1.world, load_cell_noise_n=0.0)
-    with SimulatedRig(rig, lambda_guess=np.array(scenario1.start.lambda_guess)) as sim:
+def test_emulated_rig_snaps_through_when_the_host_pulls_past_the_fold(bar):
+    rig = RigParameters(world=bar.world, load_cell_noise_n=0.0, initial_length_m=0.085,
+                        initial_tensions_n=(3.0, 0.0, 0.0, 0.0))
+    with SimulatedRig(rig, lambda_guess=np.array(bar.start.lambda_guess)) as sim:
         sim.driver.enable()
         start_ns = sim.clock.now_ns()
 
-        def ramp(t_ns):  # 3 N -> 11 N at 20 N/s, the robot's rate limit
-            tension = min(3.0 + 20.0 * (t_ns - start_ns) * 1e-9, 11.0)
-            return np.array([tension, 0.0, 0.0, 0.0]), 0.08
+        def ramp(t_ns):  # 3 N -> 7 N at 10 N/s, within the robot's rate limit
+            tension = min(3.0 + 10.0 * (t_ns - start_ns) * 1e-9, 7.0)
+            return np.array([tension, 0.0, 0.0, 0.0]), 0.085
 
-        sim.run(0.2, ramp)
+        sim.run(0.1, ramp)
         assert sim.emulator.truth().tip_position_m[0] < 0
         sim.run(0.4, ramp)
         events = sim.emulator.plant_events
-        assert [e.kind for e in events] == ["snap"]
-        assert 9.5 < events[0].tau_to[0] < 10.5
-        assert sim.emulator.truth().tip_position_m[0] > 0.02
+        assert [(e.kind, e.cause) for e in events] == [("snap", "fold")]
+        assert 4.5 < events[0].tau_to[0] < 5.2
+        assert sim.emulator.truth().tip_position_m[0] > 0.013
