@@ -193,7 +193,7 @@ class Plant:
             return eq
         fallen = self._fall(eq, st.mode_shape)
         if fallen is None:
-            log.warning("plant: no minimum found below the saddle at tau %s", tau_to.tolist())
+            log.info("plant: no minimum found below the saddle at tau %s", tau_to.tolist())
             return eq
         self._log_event("snap", tau_from, tau_to, lam_from, fallen.lam, describe_instability(st))
         return fallen

@@ -57,15 +57,15 @@ def test_unperturbed_scenario2_estimate_tracks_the_true_lambda(scenario2_plan, t
         assert means[name] < 2.0
 
 
-def test_a_prior_on_the_wrong_branch_is_corrected_from_tensions_and_excursions(scenario1, tmp_path) -> None:
+def test_a_prior_on_the_wrong_branch_is_corrected_from_tensions_and_excursions(bar, tmp_path) -> None:
     from crhil.model import StaticsModel
 
-    model = StaticsModel(scenario1.robot, scenario1.world)
-    start = model.solve(np.array(scenario1.start.tau), scenario1.start.lambda_guess)
-    goal = model.solve(np.array(scenario1.goal.tau), scenario1.goal.lambda_guess)
-    # Hold scenario 1's start for a second; the estimator's prior is the other branch.
+    model = StaticsModel(bar.robot, bar.world)
+    start = model.solve(np.array(bar.start.tau), bar.start.lambda_guess)
+    goal = model.solve(np.array(bar.goal.tau), bar.goal.lambda_guess)
+    # Hold the bar problem's start for a second; the estimator's prior is the other branch.
     taus = np.array([start.tau, start.tau])
-    plan = ExecutionPlan(source="hold", robot=scenario1.robot, world=scenario1.world, n_steps=None,
+    plan = ExecutionPlan(source="hold", robot=bar.robot, world=bar.world, n_steps=None,
                          lams=np.array([start.lam, start.lam]), taus=taus,
                          tips=np.array([start.tip_position_m] * 2), chart_ids=-np.ones(2, int))
     import crhil.execution.session as session

@@ -20,7 +20,7 @@ seed = 7
 def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> None:
     from tests.conftest import PLANS
 
-    plan = PLANS / "scenario1.mcap"
+    plan = PLANS / "bar.mcap"
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_TOML)
     cal = tmp_path / "calibration.toml"
@@ -35,7 +35,7 @@ def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> N
         assert runs[name]["completed"] and runs[name]["limit_violations"] == 0
     plain, calibrated = runs["plain"]["final_tip_error_mm"], runs["calibrated"]["final_tip_error_mm"]
     print(f"final tip error: {plain:.3f} mm without calibration, {calibrated:.3f} mm with it")  # noqa: T201
-    # Measured on scenario 1: 1.165 mm without, 0.024 mm with (the drives close
+    # Measured on scenario 1 (before it was found to start on a saddle): 1.165 mm without, 0.024 mm with (the drives close
     # their tension loops on miscalibrated load cells; calibration pre-compensates).
     assert calibrated < 0.5 * plain
     assert calibrated < 0.1

@@ -93,18 +93,18 @@ def test_sigint_ramps_down_with_exit_code_130(line_plan, tmp_path) -> None:
     assert np.allclose(log.payloads("/setpoints")[-1]["tensions_n"], 0.0, atol=1e-9)
 
 
-def test_the_wrong_branch_is_refused_before_moving(scenario1, tmp_path) -> None:
+def test_the_wrong_branch_is_refused_before_moving(bar, tmp_path) -> None:
     # A plan that starts on scenario 1's goal branch, run on a rig left on the start branch.
-    model = StaticsModel(scenario1.robot, scenario1.world)
-    start = model.solve(np.array(scenario1.start.tau), scenario1.start.lambda_guess)
-    goal = model.solve(np.array(scenario1.goal.tau), scenario1.goal.lambda_guess)
-    plan = ExecutionPlan(source="wrong-branch", robot=scenario1.robot, world=scenario1.world, n_steps=None,
+    model = StaticsModel(bar.robot, bar.world)
+    start = model.solve(np.array(bar.start.tau), bar.start.lambda_guess)
+    goal = model.solve(np.array(bar.goal.tau), bar.goal.lambda_guess)
+    plan = ExecutionPlan(source="wrong-branch", robot=bar.robot, world=bar.world, n_steps=None,
                          lams=np.array([goal.lam, goal.lam]), taus=np.array([goal.tau, goal.tau]),
                          tips=np.array([goal.tip_position_m] * 2), chart_ids=-np.ones(2, int))
     options = SessionOptions(sim=True, fast=True, log_path=tmp_path / "run.mcap", estimator=False)
 
     def start_on_the_other_branch(emulator):
-        emulator.plant.__init__(scenario1.robot, scenario1.world, tensions_n=scenario1.robot.tendon_tensions(start.tau),
+        emulator.plant.__init__(bar.robot, bar.world, tensions_n=bar.robot.tendon_tensions(start.tau),
                                 length_m=float(start.tau[2]), lambda_guess=start.lam)
 
     summary, _ = run_session(plan, plan.robot, options, plan_path=tmp_path / "p.mcap",
