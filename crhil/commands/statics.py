@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def run(args: argparse.Namespace) -> int:
     from crhil.config import load_problem
-    from crhil.model import StaticsModel
+    from crhil.model import StaticsModel, stability
 
     problem = load_problem(args.problem)
     tau = np.array(args.tau, dtype=float)
@@ -35,13 +35,19 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     eq = model.solve(tau, guess)
     elapsed = time.perf_counter() - t0
+    st = stability(model, eq, with_mode=True) if eq.converged else None
     result = {
         "converged": bool(eq.converged),
         "status": eq.status,
         "lambda": floats(eq.lam),
         "tau": floats(eq.tau),
         "tip_position_m": floats(eq.tip_position_m),
-        "stable": bool(eq.stable),
+        "stable": bool(eq.stable and st is not None and st.morse_index == 0),
+        "rank_stable": bool(eq.stable),
+        "morse_index": None if st is None else st.morse_index,
+        "mode": "" if st is None else st.mode,
+        "lowest_eigenvalue": None if st is None else st.lowest_eigenvalue,
+        "at_field_boundary": None if st is None else st.at_field_boundary,
         "collision_free": bool(eq.collision_free),
         "clearance_m": eq.clearance_m if problem.world.obstacles else None,
         "rcond": eq.rcond,
@@ -65,6 +71,14 @@ def run(args: argparse.Namespace) -> int:
           f"{'compiled' if model.compiled else 'CasADi VM'})")
     print("lambda   [N m, N]: " + " ".join(f"{v:+.6g}" for v in eq.lam))
     print(f"tip      [mm]    : {tip[0]:+.4f} {tip[1]:+.4f} {tip[2]:+.4f}")
-    print(f"stable: {'yes' if eq.stable else 'no'} (rcond {eq.rcond:.3g}); "
+    assert st is not None
+    if st.morse_index == 0:
+        verdict = f"yes: an energy minimum (lowest mode {st.mode})"
+    else:
+        verdict = f"NO: a saddle, Morse index {st.morse_index} ({st.mode})"
+    print(f"stable: {verdict}")
+    print(f"rank test (paper): {'full rank' if eq.stable else 'rank deficient'} (rcond {eq.rcond:.3g}); "
           f"collision-free: {'yes' if eq.collision_free else 'NO'}")
+    if st.at_field_boundary:
+        print("note: a node lies on a field boundary d = b; its field curvature is taken as zero")
     return 0

@@ -18,7 +18,7 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import eig_banded
+from scipy.linalg import eig_banded, solve_banded
 
 from crhil.model.statics import Equilibrium, StaticsModel
 
@@ -62,13 +62,6 @@ class Stability:
     at_field_boundary: bool
 
 
-def _ad(xi: np.ndarray) -> np.ndarray:
-    """ad_xi (6, 6) of a twist [w; v]."""
-    hw = np.array([[0, -xi[2], xi[1]], [xi[2], 0, -xi[0]], [-xi[1], xi[0], 0]])
-    hv = np.array([[0, -xi[5], xi[4]], [xi[5], 0, -xi[3]], [-xi[4], xi[3], 0]])
-    return np.block([[hw, np.zeros((3, 3))], [hv, hw]])
-
-
 def _name_mode(model: StaticsModel, eq: Equilibrium, mode_shape: np.ndarray) -> str:
     """Name a mode (N+1, 6) [rad, m] by where its elastic energy goes.
 
@@ -82,8 +75,10 @@ def _name_mode(model: StaticsModel, eq: Equilibrium, mode_shape: np.ndarray) -> 
     n = len(mode_shape) - 1
     h = float(eq.tau[2]) / n
     xi = (shape.wrenches - model.lambda_ad(eq.tau)) / c_diag + np.array([0, 0, 0, 0, 0, 1.0])
-    ad = np.array([_ad(x) for x in xi[:-1]])
-    du = np.diff(mode_shape, axis=0) / h + np.einsum("kij,kj->ki", ad, mode_shape[:-1])
+    w, v = xi[:-1, 0:3], xi[:-1, 3:6]
+    d_th, d_p = mode_shape[:-1, 0:3], mode_shape[:-1, 3:6]
+    ad = np.hstack([np.cross(w, d_th), np.cross(v, d_th) + np.cross(w, d_p)])  # ad_xi dz
+    du = np.diff(mode_shape, axis=0) / h + ad
     parts = h * c_diag * du**2
     bending = float(parts[:, 0:2].sum())
     torsion = float(parts[:, 2].sum())
@@ -105,24 +100,56 @@ def _name_mode(model: StaticsModel, eq: Equilibrium, mode_shape: np.ndarray) -> 
 
 
 def _banded(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
-    """The scaled Hessian in LAPACK upper banded storage, (12, 6N)."""
+    """The scaled Hessian in LAPACK upper banded storage, (12, 6N).
+
+    Row 11 + i - j of column j holds H[i, j] for i <= j <= i + 11.
+    """
     n = diag.shape[1] // 6
-    size = 6 * n
-    dense_band = np.zeros((12, size))
-    blocks_d = diag.reshape(6, n, 6).transpose(1, 0, 2)  # (N, 6, 6)
-    for k in range(n):
-        blk = blocks_d[k]
-        for i in range(6):
-            for j in range(i, 6):
-                dense_band[11 + i - j, 6 * k + j] = blk[i, j]
+    band = np.zeros((12, 6 * n))
+    rows, cols = np.triu_indices(6)
+    blocks_d = diag.reshape(6, n, 6)  # [i, k, j] = H_kk[i, j]
+    for i, j in zip(rows, cols, strict=True):
+        band[11 + i - j, j::6] = blocks_d[i, :, j]
     if n > 1:
-        blocks_o = off.reshape(6, n - 1, 6).transpose(1, 0, 2)
-        for k in range(n - 1):
-            blk = blocks_o[k]  # rows: node k, columns: node k + 1
-            for i in range(6):
-                for j in range(6):
-                    dense_band[11 + i - (6 + j), 6 * (k + 1) + j] = blk[i, j]
-    return dense_band
+        blocks_o = off.reshape(6, n - 1, 6)  # [i, k, j] = H_{k,k+1}[i, j]
+        for i in range(6):
+            for j in range(6):
+                band[5 + i - j, 6 + j :: 6] = blocks_o[i, :, j]
+    return band
+
+
+def _inverse_iteration(band: np.ndarray, eigenvalue: float) -> np.ndarray:
+    """Unit eigenvector of the banded matrix for its (known) lowest eigenvalue.
+
+    Shifted just below the eigenvalue, two banded LU solves converge: the
+    full eigendecomposition would cost a dense O(n^3) back-transformation.
+    """
+    size = band.shape[1]
+    full = np.zeros((23, size))
+    full[0:12] = band
+    for d in range(1, 12):
+        full[11 + d, : size - d] = band[11 - d, d:]
+    scale = max(float(np.max(np.abs(band[11]))), 1e-300)
+    full[11] -= eigenvalue - 1e-9 * scale
+    vec = np.ones(size) / np.sqrt(size)
+    for _ in range(3):
+        vec = solve_banded((11, 11), full, vec)
+        vec /= np.linalg.norm(vec)
+    return vec
+
+
+def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray, np.ndarray]:
+    """Morse index, field-boundary flag, and the Hessian's diagonal and off-diagonal blocks."""
+    pivots, diag, off, _, boundary = model._backend.stability(eq.lambda0, eq.tau, model.params)
+    n = model.layout.n_steps
+    eig = np.linalg.eigvalsh(pivots.reshape(6, n, 6).transpose(1, 0, 2))
+    at_boundary = bool(model.world.obstacles) and float(boundary[0]) < FIELD_BOUNDARY_TOL_M
+    return int(np.count_nonzero(eig < 0.0)), at_boundary, diag, off
+
+
+def morse_index(model: StaticsModel, eq: Equilibrium) -> int:
+    """The Morse index of ``eq`` alone (no mode): the cheap test a planner runs per point."""
+    return _index(model, eq)[0]
 
 
 def stability(model: StaticsModel, eq: Equilibrium, *, with_mode: bool = False) -> Stability:
@@ -144,20 +171,17 @@ def stability(model: StaticsModel, eq: Equilibrium, *, with_mode: bool = False) 
         The index counts multiplicities: a double mode (the Euler column at
         twice its critical load) gives index 2.
     """
-    backend = model._backend
-    pivots, diag, off, _, boundary = backend.stability(eq.lambda0, eq.tau, model.params)
-    n = model.layout.n_steps
-    eig = np.linalg.eigvalsh(pivots.reshape(6, n, 6).transpose(1, 0, 2))
-    index = int(np.count_nonzero(eig < 0.0))
-    at_boundary = bool(model.world.obstacles) and float(boundary[0]) < FIELD_BOUNDARY_TOL_M
+    index, at_boundary, diag, off = _index(model, eq)
     if not (with_mode or index > 0):
         return Stability(index, float("nan"), "", None, at_boundary)
-    values, vectors = eig_banded(_banded(diag, off), lower=False, select="i", select_range=(0, 0))
-    vec = vectors[:, 0].reshape(n, 6)
+    n = model.layout.n_steps
+    band = _banded(diag, off)
+    lowest = float(eig_banded(band, lower=False, eigvals_only=True, select="i", select_range=(0, 0))[0])
+    vec = _inverse_iteration(band, lowest).reshape(n, 6)
     vec = vec * np.sign(vec.flat[np.argmax(np.abs(vec))])
     shape = np.vstack([np.zeros((1, 6)), vec])
     shape[:, 3:6] *= float(eq.tau[2])
-    return Stability(index, float(values[0]), _name_mode(model, eq, shape), shape, at_boundary)
+    return Stability(index, lowest, _name_mode(model, eq, shape), shape, at_boundary)
 
 
 def energy_j(model: StaticsModel, eq: Equilibrium) -> float:
@@ -194,9 +218,12 @@ class Check:
 
     ``check(model, eq)`` is ok for a converged, full-rank, collision-free
     equilibrium that, in ``ENERGY`` mode, is also a minimum (index 0).
+    ``explain`` names the lowest mode in the reason of an unstable verdict
+    (a few milliseconds); the planner's inner loops turn it off.
     """
 
     mode: StabilityMode = StabilityMode.ENERGY
+    explain: bool = True
 
     def __call__(self, model: StaticsModel, eq: Equilibrium) -> Verdict:
         if not eq.converged:
@@ -206,6 +233,9 @@ class Check:
         if not eq.collision_free:
             return Verdict(False, "collision")
         if self.mode is StabilityMode.ENERGY:
+            if not self.explain:
+                index = morse_index(model, eq)
+                return _OK if index == 0 else Verdict(False, f"unstable: Morse index {index}")
             st = stability(model, eq)
             if st.morse_index > 0:
                 return Verdict(False, describe_instability(st))
