@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from crhil.config import load_problem, problem_from_dict
-from crhil.model import StaticsModel
+from crhil.model import StaticsModel, stability
 from crhil.model import reference as ref
 
 BUNDLED_PROBLEMS = ("scenario1", "scenario2")
@@ -53,6 +53,8 @@ class StaticsReport:
             f"residual + Jacobian evaluation, free space:     median {v['eval_free_us_median']:8.1f} us",
             f"residual + Jacobian evaluation, scenario 2:     median {v['eval_us_median']:8.1f} us",
             f"[F_lambda F_tau] evaluation, scenario 2:        median {v['eval_full_us_median']:8.1f} us",
+            f"Morse index (energy Hessian + Riccati), scen. 2: median {v['stability_us_median']:8.1f} us",
+            f"  ... with the lowest mode named:               median {v['stability_with_mode_us_median']:8.1f} us",
         ]
         if v.get("max_tip_error_um") is not None:
             lines.append(
@@ -109,6 +111,13 @@ def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True
 
     cold_us = _median_us(cold_solve, max(samples // 4, 10))
 
+    # The Morse index (Riccati on the compiled Hessian) at both ends, as the
+    # planner's energy check runs it per point; the lowest mode only on request.
+    stability(model2, base[0][0])  # builds (and compiles) the energy Hessian once
+    stability_us = _median_us(lambda i: stability(model2, base[i % 2][0]), samples)
+    stability_mode_us = _median_us(lambda i: stability(model2, base[i % 2][0], with_mode=True),
+                                   max(samples // 20, 10))
+
     backend2 = model2._backend
     eq0 = base[0][0]
     eval_us = _median_us(lambda i: backend2.fj(eq0.lambda0, eq0.tau, model2.params), samples)
@@ -129,6 +138,8 @@ def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True
         "eval_us_median": eval_us,
         "eval_free_us_median": eval_free_us,
         "eval_full_us_median": eval_full_us,
+        "stability_us_median": stability_us,
+        "stability_with_mode_us_median": stability_mode_us,
         "max_tip_error_um": None,
     }
     if oracle:
