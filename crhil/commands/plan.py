@@ -2,7 +2,9 @@
 
 Exit codes: 0 a path was found; 1 planning ended without one (the file is
 still written, with the tree); 2 bad input, including a start or goal that
-does not converge, is unstable or collides (nothing is written).
+does not converge, is unstable or collides (nothing is written). In the
+default energy mode a start or goal that is a saddle of the energy is
+unstable: one line names it, its Morse index and its lowest mode.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("problem", help="problem TOML (robot, obstacles, start, goal, [planner])")
     p.add_argument("-o", "--output", required=True, help="plan file to write (MCAP)")
     p.add_argument("--planner", choices=PLANNER_CHOICES, help="default: the problem's, else atlas-rrt-star")
+    p.add_argument("--stability", choices=("energy", "rank"),
+                   help="energy: every configuration a minimum of the energy (default); "
+                        "rank: the paper's full-rank test (Table I)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--max-nodes", type=int, help="tree size at which to stop (default 300)")
     p.add_argument("--time-limit", type=float, metavar="S", help="wall-time limit [s]")
@@ -44,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():
         raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
     config = config_from_mapping(problem.planner, problem.source, planner=args.planner,
-                                 max_nodes=args.max_nodes, time_limit_s=args.time_limit)
+                                 max_nodes=args.max_nodes, time_limit_s=args.time_limit,
+                                 stability=args.stability)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
                   seed=args.seed, clock=time.perf_counter)
@@ -57,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         "success": result.success,
         "status": result.status.value,
         "planner": result.planner,
+        "stability": config.stability,
         "seed": args.seed,
         "samples_to_first_path": s.samples_to_first_path,
         "cost_mm": None if not result.success else result.cost_mm,

@@ -41,13 +41,14 @@ class _Solving:
         self.config = config
         self.counters = counters
         self.metric = Metric.of(config.metric)
+        self.check = config.check
         self.lo = model.robot.tau_lower
         self.hi = model.robot.tau_upper
 
     def _solve(self, tau: np.ndarray, guess: np.ndarray) -> State | None:
         self.counters.projections += 1
         eq = self.model.solve(tau, guess, quasi_newton=False)
-        return State.of(eq, self.model) if eq.valid else None
+        return State.of(eq, self.model) if self.check(self.model, eq).ok else None
 
     def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
         return -1

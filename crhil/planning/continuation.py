@@ -6,14 +6,24 @@ reached from the previous one by a small step: tau moves on the segment,
 lambda is predicted (chord or secant) and corrected by Newton at fixed tau.
 The checks between consecutive configurations k-1 and k:
 
-- Newton converged, F_lambda has full rank, clearance > 0;
-- optionally (``keep_det_sign``), sign(det F_lambda) is unchanged. The
+- Newton converged, F_lambda has full rank, clearance > 0, and the
+  settings' ``check`` passes: in energy mode the configuration is a
+  minimum of the energy (Morse index 0);
+- in energy mode, and optionally (``keep_det_sign``) in rank mode,
+  sign(det F_lambda) is unchanged. Between two minima the index can only
+  have changed in between if an eigenvalue of the energy's Hessian
+  crossed zero, which makes F_lambda singular there; an odd change flips
+  det F_lambda (scenario 1's saddle start has det < 0, its minimum goal
+  det > 0), so this rejects the edges whose index changes between checked
+  points by one. An even change in one step (two eigenvalues dipping below
+  zero and back between samples) is not seen; the step bounds how far a
+  point can move between checks. In rank mode the
   paper's stable set only asks rank F_lambda = 6 at each configuration,
   and a branch that passes a symmetry-breaking bifurcation (det F_lambda
   crosses zero while the branch stays smooth) satisfies that at every
   sample. Scenario 1's start has det F_lambda < 0 and its goal det > 0,
   so the strict reading (no singular point anywhere between samples)
-  admits no path there; the default follows the paper. A fold, where the
+  admits no path there; rank mode follows the paper unless asked. A fold, where the
   branch turns back in tau, is caught by the corrector check below
   whatever this flag says;
 - the corrector moved lambda by at most ``max_correction`` times the
@@ -43,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crhil.model import Equilibrium, StaticsModel
+from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
 from crhil.planning.atlas import Metric
 
 
@@ -146,7 +156,10 @@ class ContinuationSettings:
         Largest ||lambda_end - lambda_target||_M when the edge must arrive
         at a known equilibrium.
     keep_det_sign
-        Reject an edge on which sign(det F_lambda) changes.
+        Reject an edge on which sign(det F_lambda) changes (energy mode
+        always does).
+    check
+        The validity check of every configuration (energy or rank stability).
     """
 
     step: float = 4.0
@@ -155,6 +168,12 @@ class ContinuationSettings:
     max_iterations: int = 6
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
+    check: Check = Check(StabilityMode.ENERGY, explain=False)
+
+    @property
+    def det_sign_fixed(self) -> bool:
+        """Whether an edge must keep sign(det F_lambda)."""
+        return self.keep_det_sign or self.check.mode is StabilityMode.ENERGY
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,7 +282,7 @@ def continue_edge(
             return fail("collision")
         elif not eq.stable:
             return fail("rank-deficient F_lambda")
-        elif settings.keep_det_sign and eq.det_sign != parent.det_sign:
+        elif settings.det_sign_fixed and eq.det_sign != parent.det_sign:
             return fail("det F_lambda changed sign")
         else:
             predicted = math.sqrt(_lam_norm(metric, guess - prev.lam) ** 2
@@ -275,6 +294,11 @@ def continue_edge(
                 reason = "branch jump"
             elif not swept_clear(model, prev, state):
                 reason = "backbone moved farther than its clearance allows"
+            else:
+                # Last: the dearest test, run only on a point that passed the rest.
+                verdict = settings.check(model, eq)
+                if not verdict.ok:
+                    return fail(verdict.reason)
         if reason:
             if halvings >= halvings_allowed:
                 return fail(reason)

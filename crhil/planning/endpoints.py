@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crhil.errors import LimitError
-from crhil.model import Equilibrium, StaticsModel
+from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, stability
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,8 +37,15 @@ def as_endpoint(obj: object) -> Endpoint:
     return Endpoint(tau, None if guess is None else np.asarray(guess, dtype=float))
 
 
-def resolve(model: StaticsModel, endpoint: Endpoint, role: str) -> tuple[Equilibrium | None, str]:
-    """Solve an endpoint; return the equilibrium and "" or None and a one-line reason."""
+def resolve(model: StaticsModel, endpoint: Endpoint, role: str,
+            check: Check | None = None) -> tuple[Equilibrium | None, str]:
+    """Solve an endpoint; return the equilibrium and "" or None and a one-line reason.
+
+    ``check`` (default: energy stability) decides stability; an energy
+    saddle is reported as ``start is unstable: Morse index 1 (out-of-plane
+    bending) at tau = [...]``.
+    """
+    check = Check() if check is None else check
     tau = np.asarray(endpoint.tau, dtype=float)
     where = f"{role} tau = {np.round(tau, 6).tolist()}"
     try:
@@ -52,4 +59,11 @@ def resolve(model: StaticsModel, endpoint: Endpoint, role: str) -> tuple[Equilib
         return None, f"{where}: the backbone is in collision (clearance {eq.clearance_m * 1e3:.3f} mm)"
     if not eq.stable:
         return None, f"{where}: the equilibrium is marginally stable (rcond {eq.rcond:.3g})"
+    if check.mode is StabilityMode.ENERGY:
+        st = stability(model, eq)
+        if st.morse_index > 0:
+            return None, (f"{role} is unstable: Morse index {st.morse_index} ({st.mode}) at tau = "
+                          f"{np.round(tau, 6).tolist()}; it is a saddle of the energy, not a minimum")
+    elif not check(model, eq).ok:
+        return None, f"{where}: {check(model, eq).reason}"
     return eq, ""

@@ -22,7 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
-from crhil.model import StaticsModel
+from crhil.model import Check, StabilityMode, StaticsModel
 from crhil.planning.atlas import Atlas, Metric
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
 from crhil.planning.endpoints import as_endpoint, resolve
@@ -205,6 +205,7 @@ def run_rrt_star(
         max_halvings=config.max_halvings,
         max_iterations=config.max_iterations,
         keep_det_sign=config.keep_det_sign,
+        check=config.check,
     )
 
     def empty(status: PlanStatus, message: str) -> PlanResult:
@@ -212,7 +213,8 @@ def run_rrt_star(
         return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
                           config=config.as_dict())
 
-    start_eq, why = resolve(model, as_endpoint(start), "start")
+    endpoint_check = Check(StabilityMode(config.stability))
+    start_eq, why = resolve(model, as_endpoint(start), "start", endpoint_check)
     counters.projections += 1
     if start_eq is None:
         return empty(PlanStatus.INVALID_START, why)
@@ -220,7 +222,7 @@ def run_rrt_star(
         return empty(PlanStatus.INVALID_GOAL, "no goal given")
     goal_states: list[State] = []
     for k, g in enumerate(goals):
-        eq, why = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}")
+        eq, why = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", endpoint_check)
         counters.projections += 1
         if eq is None:
             return empty(PlanStatus.INVALID_GOAL, why)

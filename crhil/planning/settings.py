@@ -16,9 +16,11 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from crhil.errors import ConfigError
+from crhil.model.stability import Check, StabilityMode
 from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
 
 PLANNERS = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
+STABILITY_MODES = ("energy", "rank")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -70,9 +72,13 @@ class PlannerConfig:
         Probability of sampling a goal instead of a random point.
     goal_radius
         A node this close to a goal tries to connect to it.
+    stability
+        ``"energy"``: every node and continuation point is a minimum of the
+        energy (Morse index 0) and an edge must not change the index;
+        ``"rank"``: the paper's set A-bar, rank F_lambda = 6 (for Table I).
     keep_det_sign
         Reject edges on which sign(det F_lambda) changes (stricter than the
-        paper; see ``crhil.planning.continuation``).
+        paper; see ``crhil.planning.continuation``). Energy mode always does.
     min_node_distance
         A new node closer than this to an existing one is dropped.
     lambda_margin
@@ -101,12 +107,16 @@ class PlannerConfig:
     goal_bias: float = 0.05
     goal_radius: float = 14.0
     min_node_distance: float = 0.5
+    stability: str = "energy"
     keep_det_sign: bool = False
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ConfigError(f"planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}")
+        if self.stability not in STABILITY_MODES:
+            raise ConfigError(f"planner.stability must be one of {', '.join(STABILITY_MODES)}, "
+                              f"got {self.stability!r}")
         if self.max_nodes < 2:
             raise ConfigError(f"planner.max_nodes must be at least 2, got {self.max_nodes}")
         if self.time_limit_s is not None and not (self.time_limit_s > 0 and math.isfinite(self.time_limit_s)):
@@ -131,6 +141,11 @@ class PlannerConfig:
             raise ConfigError("planner.max_iterations and connect_iterations must be at least 1")
         if len(self.lambda_margin) != 6 or any(not (m >= 0 and math.isfinite(m)) for m in self.lambda_margin):
             raise ConfigError("planner.lambda_margin must be 6 non-negative numbers")
+
+    @property
+    def check(self) -> Check:
+        """The validity check of this run's stability mode (modes not named: the inner loops' form)."""
+        return Check(StabilityMode(self.stability), explain=False)
 
     @property
     def sample_budget(self) -> int:
@@ -210,4 +225,4 @@ def _coerce(key: str, value: Any, type_name: Any, source: str) -> Any:
     return float(value)
 
 
-__all__ = ["PAPER", "PLANNERS", "PlannerConfig", "config_from_mapping", "default_config", "replace"]
+__all__ = ["PAPER", "PLANNERS", "STABILITY_MODES", "PlannerConfig", "config_from_mapping", "default_config", "replace"]

@@ -139,7 +139,7 @@ class Plan:
     problem
         ``Problem.as_dict()`` of the problem that was planned.
     planner
-        ``PlannerConfig.as_dict()``.
+        ``PlannerConfig.as_dict()``; its ``stability`` is also ``Plan.stability``.
     metric
         (9,) diagonal of M.
     status
@@ -173,6 +173,15 @@ class Plan:
     @property
     def success(self) -> bool:
         return self.status == "exact"
+
+    @property
+    def stability(self) -> str:
+        """The stability the planner used: ``"energy"`` or ``"rank"``.
+
+        Files written before the planner had energy stability lack the
+        setting; they were planned with the paper's rank test.
+        """
+        return str(self.planner.get("stability", "rank"))
 
     def chart(self, chart_id: int) -> Chart:
         for c in self.charts:
@@ -411,6 +420,8 @@ def _read(path: Path) -> Plan:
     planner = _field(cfg, "planner", "config")
     if not isinstance(robot, dict) or not isinstance(problem, dict) or not isinstance(planner, dict):
         raise _Reject("config robot, problem and planner must be objects")
+    if planner.get("stability", "rank") not in ("energy", "rank"):
+        raise _Reject(f"config planner.stability must be 'energy' or 'rank', got {planner['stability']!r}")
     from crhil.model import RobotParameters
 
     known = {f.name for f in fields(RobotParameters)}
