@@ -1,7 +1,10 @@
 """``crhil bench planners``: the paper's Table I, side by side with our planners and OMPL.
 
 Runs AtlasRRT*, RRT*-tau and RRT*-(lambda,tau) on scenarios 1 and 2 with
-the same seeds (300 nodes each, our defaults), and OMPL's AtlasStateSpace +
+the same seeds (300 nodes each, our defaults), in the paper's rank
+stability (Table I as the paper defines it: the set A-bar) and, beside it,
+in energy stability (every configuration a minimum of the energy; scenario
+1's start is a saddle, so none plans there), and OMPL's AtlasStateSpace +
 RRTstar on the same compiled residual and validity check (one subprocess
 per seed, see ``crhil.bench.ompl_peer``; stopped at its first path or the
 time limit). Medians over successful runs; a progress bar on stderr.
@@ -76,15 +79,25 @@ class PlannerBenchReport:
             return f"{'-':>{width}}" if v is None else format(v, fmt)
 
         head = (f"{'scenario':<10} {'planner':<22} {'success':>8} {'samples':>8} {'cost mm':>8} {'time s':>8} "
-                f"{'first s':>8} {'solves':>7} | {'paper samples':>13} {'cost':>6} {'time s':>7}")
-        lines = [f"Table I side by side: {self.seeds} seeds, medians over successful runs", head, "-" * len(head)]
+                f"{'first s':>8} {'solves':>7} | {'paper samples':>13} {'cost':>6} {'time s':>7} "
+                f"| {'energy':>8} {'cost mm':>8} {'time s':>7}")
+        lines = [f"Table I side by side: {self.seeds} seeds, medians over successful runs; rank stability "
+                 "(the paper's), then energy stability (minima only)", head, "-" * len(head)]
         for r in self.rows:
             p = r.get("paper") or {}
+            e = r.get("energy")
+            energy = (f"| {e['successes']:>3}/{e['runs']:<4} {f(e['cost_mm_median'], '8.1f')} "
+                      f"{f(e['time_s_median'], '7.2f')}" if e else f"| {'-':>8}")
             lines.append(
                 f"{r['scenario']:<10} {r['planner']:<22} {r['successes']:>3}/{r['runs']:<4} "
                 f"{f(r['samples_median'], '8.0f')} {f(r['cost_mm_median'], '8.1f')} {f(r['time_s_median'], '8.2f')} "
                 f"{f(r.get('time_to_first_path_s_median'), '8.2f')} {f(r.get('projections_median'), '7.0f')} | "
-                f"{f(p.get('samples'), '13.1f')} {f(p.get('cost_mm'), '6.1f')} {f(p.get('time_s'), '7.1f')}")
+                f"{f(p.get('samples'), '13.1f')} {f(p.get('cost_mm'), '6.1f')} {f(p.get('time_s'), '7.1f')} "
+                + energy)
+        for r in self.rows:
+            e = r.get("energy")
+            if e and e.get("invalid_start"):
+                lines.append(f"energy, {r['scenario']} {r['planner']}: {e['invalid_start']}")
         lines.extend(self.notes)
         return "\n".join(lines)
 
@@ -107,26 +120,35 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                       progress: bool = True, max_nodes: int = 300) -> PlannerBenchReport:
     from crhil.bench.ompl_peer import available
     from crhil.model import StaticsModel
-    from crhil.planning import default_config, plan
+    from crhil.planning import PlanStatus, default_config, plan
+    from crhil.planning.settings import STABILITY_MODES
 
     report = PlannerBenchReport(seeds=seeds, ompl_available=available())
     scenarios = ("scenario1", "scenario2")
     use_ompl = ompl and report.ompl_available
-    bar = _Progress(len(scenarios) * seeds * (len(PLANNERS) + (1 if use_ompl else 0)), progress)
+    bar = _Progress(len(scenarios) * seeds * (2 * len(PLANNERS) + (1 if use_ompl else 0)), progress)
     for scenario in scenarios:
         problem = bundled_problem(scenario)
         model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
         for name in PLANNERS:
-            runs = []
-            for seed in range(seeds):
-                r = plan(model, problem.start, [problem.goal], default_config(name, max_nodes=max_nodes),
-                         rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
-                runs.append(r)
-                bar.step(f"{scenario} {name} seed {seed}")
+            by_mode: dict[str, list[Any]] = {}
+            for mode in STABILITY_MODES:
+                by_mode[mode] = []
+                for seed in range(seeds):
+                    r = plan(model, problem.start, [problem.goal],
+                             default_config(name, max_nodes=max_nodes, stability=mode),
+                             rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
+                    by_mode[mode].append(r)
+                    bar.step(f"{scenario} {name} {mode} seed {seed}")
+            runs = by_mode["rank"]
             ok = [r for r in runs if r.success]
+            runs_e = by_mode["energy"]
+            ok_e = [r for r in runs_e if r.success]
+            invalid = sorted({r.message for r in runs_e if r.status is PlanStatus.INVALID_START})
             paper = PAPER_TABLE.get((scenario, name))
             report.rows.append({
-                "scenario": scenario, "planner": name, "runs": len(runs), "successes": len(ok),
+                "scenario": scenario, "planner": name, "stability": "rank",
+                "runs": len(runs), "successes": len(ok),
                 "success_rate": len(ok) / len(runs),
                 "samples_median": _median([r.stats.samples_to_first_path for r in ok]),
                 "cost_mm_median": _median([r.cost_mm for r in ok]),
@@ -135,6 +157,14 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                 "projections_median": _median([r.stats.projections for r in runs]),
                 "nodes_median": _median([r.stats.nodes for r in runs]),
                 "paper": None if paper is None else {"samples": paper[0], "cost_mm": paper[1], "time_s": paper[2]},
+                "energy": {
+                    "runs": len(runs_e), "successes": len(ok_e), "success_rate": len(ok_e) / len(runs_e),
+                    "samples_median": _median([r.stats.samples_to_first_path for r in ok_e]),
+                    "cost_mm_median": _median([r.cost_mm for r in ok_e]),
+                    "time_s_median": _median([r.stats.time_s for r in runs_e]),
+                    "projections_median": _median([r.stats.projections for r in runs_e]),
+                    "invalid_start": invalid[0] if invalid else "",
+                },
             })
         if use_ompl:
             runs_o = []
@@ -143,7 +173,8 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                 bar.step(f"{scenario} {OMPL_NAME} seed {seed}")
             ok_o = [r for r in runs_o if r.get("success")]
             report.rows.append({
-                "scenario": scenario, "planner": OMPL_NAME, "runs": len(runs_o), "successes": len(ok_o),
+                "scenario": scenario, "planner": OMPL_NAME, "stability": "rank",
+                "runs": len(runs_o), "successes": len(ok_o),
                 "success_rate": len(ok_o) / len(runs_o),
                 "samples_median": _median([r["nodes"] for r in ok_o if r.get("nodes") is not None]),
                 "cost_mm_median": _median([r["cost_mm"] for r in ok_o]),
@@ -160,6 +191,8 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         report.notes.append(f"OMPL: stops at its first path or after {ompl_time_limit_s:g} s; its samples are "
                             "tree vertices at that moment, its time is the time to that first path.")
     report.notes.append("ours: time is the whole 300-node run; 'first s' is the time to the first path.")
+    report.notes.append("energy: the same planners and seeds with [planner] stability = \"energy\" (the default); "
+                        "OMPL's peer checks rank stability only.")
     return report
 
 

@@ -220,13 +220,22 @@ def run_rrt_star(
         return empty(PlanStatus.INVALID_START, why)
     if not goals:
         return empty(PlanStatus.INVALID_GOAL, "no goal given")
+    # With several goals (a replan rejoining a path), a goal that fails the
+    # check (e.g. a saddle waypoint of a rank-mode plan) is dropped; the
+    # run is invalid only when none is left. ``goal_ids`` maps back.
     goal_states: list[State] = []
+    goal_ids: list[int] = []
+    why = ""
     for k, g in enumerate(goals):
-        eq, why = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", endpoint_check)
+        eq, why_k = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", endpoint_check)
         counters.projections += 1
         if eq is None:
-            return empty(PlanStatus.INVALID_GOAL, why)
+            why = why or why_k
+            continue
         goal_states.append(State.of(eq, model))
+        goal_ids.append(k)
+    if not goal_states:
+        return empty(PlanStatus.INVALID_GOAL, why)
 
     def tangent_at(state: State) -> np.ndarray:
         counters.tangents += 1
@@ -384,7 +393,7 @@ def run_rrt_star(
         failed_extensions=counters.failed,
     )
     return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
-                      goal_index=best_goal, config=config.as_dict())
+                      goal_index=goal_ids[best_goal] if best_goal >= 0 else -1, config=config.as_dict())
 
 
 def _is_ancestor(tree: Tree, a: int, b: int) -> bool:

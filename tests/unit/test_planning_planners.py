@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from crhil.config import problem_from_dict
-from crhil.model import StaticsModel
+from crhil.model import Check, StabilityMode, StaticsModel
 from crhil.planning import (
     ContinuationSettings,
     Metric,
@@ -30,8 +30,9 @@ def _plan(problem, seed=0, **overrides):  # type: ignore[no-untyped-def]
 @pytest.fixture(scope="module")
 def plan1(scenario1):
     # Seed 1: scenario 1 succeeds on most seeds, not all (crhil bench planners
-    # reports the rate); a fixed seed keeps the test reproducible.
-    return _plan(scenario1, seed=1)
+    # reports the rate); a fixed seed keeps the test reproducible. Its start
+    # is an energy saddle, so only the paper's rank stability plans it.
+    return _plan(scenario1, seed=1, stability="rank")
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +100,8 @@ def test_same_seed_same_plan_different_seed_different_tree(scenario2):
 def test_time_budget_is_a_status_with_an_injected_clock(scenario1):
     ticks = iter(np.arange(0.0, 1e6, 0.01))
     result = plan(_model(scenario1), scenario1.start, [scenario1.goal],
-                  default_config(time_limit_s=0.05), rng=np.random.default_rng(0), clock=lambda: next(ticks))
+                  default_config(time_limit_s=0.05, stability="rank"), rng=np.random.default_rng(0),
+                  clock=lambda: next(ticks))
     assert result.status is PlanStatus.TIMEOUT
     assert result.stats.nodes < 300 and result.path == ()
 
@@ -141,13 +143,14 @@ def test_continuation_will_not_join_two_branches_at_one_tau(scenario1):
     start = model.solve(np.array(scenario1.start.tau), np.array(scenario1.start.lambda_guess))
     goal = model.solve(np.array(scenario1.goal.tau), np.array(scenario1.goal.lambda_guess))
     metric = Metric.of(default_config().metric)
+    rank = ContinuationSettings(check=Check(StabilityMode.RANK))  # the start is an energy saddle
     edge = continue_edge(model, State.of(start, model), goal.tau, goal.lam - start.lam, metric,
-                         ContinuationSettings(), lam_target=goal.lam)
+                         rank, lam_target=goal.lam)
     assert not edge.valid
     # A short step along the branch is fine, and its cost is the tip travel.
     step = np.array([-2.0, 0.0, 0.0])
     slope = model.tangent_basis(start.lam, start.tau)[:6] @ step
-    edge = continue_edge(model, State.of(start, model), start.tau + step, slope, metric, ContinuationSettings())
+    edge = continue_edge(model, State.of(start, model), start.tau + step, slope, metric, rank)
     assert edge.valid and edge.cost_mm > 0.0
     assert all(model.solve(s.tau, s.lam).valid for s in edge.states)
 
