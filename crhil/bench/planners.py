@@ -94,10 +94,9 @@ class PlannerBenchReport:
                 f"{f(r.get('time_to_first_path_s_median'), '8.2f')} {f(r.get('projections_median'), '7.0f')} | "
                 f"{f(p.get('samples'), '13.1f')} {f(p.get('cost_mm'), '6.1f')} {f(p.get('time_s'), '7.1f')} "
                 + energy)
-        for r in self.rows:
-            e = r.get("energy")
-            if e and e.get("invalid_start"):
-                lines.append(f"energy, {r['scenario']} {r['planner']}: {e['invalid_start']}")
+        refused = {(r["scenario"], r["energy"]["invalid_start"]) for r in self.rows
+                   if r.get("energy") and r["energy"].get("invalid_start")}
+        lines.extend(f"energy, {scenario}: {why}" for scenario, why in sorted(refused))
         lines.extend(self.notes)
         return "\n".join(lines)
 
