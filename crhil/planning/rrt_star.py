@@ -22,7 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
-from crhil.model import StaticsModel
+from crhil.model import Check, StabilityMode, StaticsModel
 from crhil.planning.atlas import Atlas, Metric
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
 from crhil.planning.endpoints import as_endpoint, resolve
@@ -205,6 +205,7 @@ def run_rrt_star(
         max_halvings=config.max_halvings,
         max_iterations=config.max_iterations,
         keep_det_sign=config.keep_det_sign,
+        check=config.check,
     )
 
     def empty(status: PlanStatus, message: str) -> PlanResult:
@@ -212,19 +213,29 @@ def run_rrt_star(
         return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
                           config=config.as_dict())
 
-    start_eq, why = resolve(model, as_endpoint(start), "start")
+    endpoint_check = Check(StabilityMode(config.stability))
+    start_eq, why = resolve(model, as_endpoint(start), "start", endpoint_check)
     counters.projections += 1
     if start_eq is None:
         return empty(PlanStatus.INVALID_START, why)
     if not goals:
         return empty(PlanStatus.INVALID_GOAL, "no goal given")
+    # With several goals (a replan rejoining a path), a goal that fails the
+    # check (e.g. a saddle waypoint of a rank-mode plan) is dropped; the
+    # run is invalid only when none is left. ``goal_ids`` maps back.
     goal_states: list[State] = []
+    goal_ids: list[int] = []
+    why = ""
     for k, g in enumerate(goals):
-        eq, why = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}")
+        eq, why_k = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", endpoint_check)
         counters.projections += 1
         if eq is None:
-            return empty(PlanStatus.INVALID_GOAL, why)
+            why = why or why_k
+            continue
         goal_states.append(State.of(eq, model))
+        goal_ids.append(k)
+    if not goal_states:
+        return empty(PlanStatus.INVALID_GOAL, why)
 
     def tangent_at(state: State) -> np.ndarray:
         counters.tangents += 1
@@ -384,7 +395,7 @@ def run_rrt_star(
         failed_extensions=counters.failed,
     )
     return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
-                      goal_index=best_goal, config=config.as_dict())
+                      goal_index=goal_ids[best_goal] if best_goal >= 0 else -1, config=config.as_dict())
 
 
 def _is_ancestor(tree: Tree, a: int, b: int) -> bool:
