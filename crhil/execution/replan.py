@@ -1,4 +1,4 @@
-"""Chart monitor and local replanning during execution (issue 6).
+"""Chart monitor and local replanning during execution.
 
 Every estimator update, the monitor asks which of the plan's charts holds
 the estimate x = (lambda, tau), with the paper's criteria (||Phi_c y||_M <= R,
@@ -7,11 +7,18 @@ the estimate x = (lambda, tau), with the paper's criteria (||Phi_c y||_M <= R,
 the charts of the path ahead (in path order). When the estimate is in none
 of them, it has left the configurations the plan assumed: the monitor plans
 locally with AtlasRRT* from the estimated equilibrium to the remaining path
-(any later path node, or the goal) under a time budget, and hands the
-executor a new trajectory, re-timed by ruckig from the current setpoint
+(any later path node, or the goal) under a work budget (tree nodes and
+samples), and hands the executor a new trajectory, re-timed by ruckig from the current setpoint
 state so the motion stays smooth. A replan that fails holds the robot
 (a trajectory to rest at the current setpoint), waits, and retries; after
 ``max_attempts`` failures in a row execution stops with a clear reason.
+
+The budget that decides a replan's outcome is work, never wall time, so a
+run on the simulated clock does the same thing on any machine, however
+busy. On a real clock a local plan stalls the control loop while it runs,
+so there a wall-time cap (``wall_time_cap_s``) bounds it as well; when the
+cap ends a replan the event says so (``deadline_hit``), and the monitor
+counts it (``deadline_hits``).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import numpy as np
 from crhil.errors import CrhilError
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
+from crhil.planning.result import PlanStatus
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory
 
 
@@ -40,10 +48,14 @@ class ReplanSettings:
 
     Attributes
     ----------
-    time_budget_s
-        Wall-time budget of one local plan.
     max_nodes
-        Node budget of one local plan.
+        Node budget of one local plan (the budget that decides).
+    max_samples
+        Sample budget of one local plan (guards against a region where every
+        extension fails).
+    wall_time_cap_s
+        Real clock only: a safety cap on one local plan's wall time [s]
+        (None: no cap). Never applied on a simulated clock.
     max_attempts
         Failed replans in a row before execution stops.
     retry_after_s
@@ -56,8 +68,9 @@ class ReplanSettings:
         How many later path nodes (plus the goal) a local plan may rejoin.
     """
 
-    time_budget_s: float = 0.1
     max_nodes: int = 60
+    max_samples: int = 240
+    wall_time_cap_s: float | None = 0.1
     max_attempts: int = 3
     retry_after_s: float = 0.2
     cooldown_s: float = 0.5
@@ -78,10 +91,17 @@ class ChartMonitor:
 
     ``on_estimate(t_s, update, state)`` returns a new trajectory (replan or
     hold) or None; it raises ``ReplanFailed`` after too many failures.
+
+    Parameters
+    ----------
+    realtime
+        The loop runs on a real clock: apply ``settings.wall_time_cap_s``.
+        Otherwise (simulated clock, benchmarks, tests) only the work budget
+        bounds a replan, and its outcome depends on nothing but its inputs.
     """
 
     def __init__(self, plan: ExecutionPlan, model: StaticsModel, event: Any = None,
-                 settings: ReplanSettings | None = None) -> None:
+                 settings: ReplanSettings | None = None, *, realtime: bool = False) -> None:
         from crhil.planning import default_config
 
         self.settings = settings or ReplanSettings()
@@ -97,11 +117,13 @@ class ChartMonitor:
         # estimate is back in the plan's charts, or a retry lands.
         self.holding = False
         self.plan_ms: list[float] = []
+        self.realtime = realtime
+        self.deadline_hits = 0
         self._quiet_until_s = -1.0
         self._rng = np.random.default_rng(0)
         self._config = default_config(
-            "atlas-rrt-star", max_nodes=self.settings.max_nodes, time_limit_s=self.settings.time_budget_s,
-            stop_at_first_path=True,
+            "atlas-rrt-star", max_nodes=self.settings.max_nodes, max_samples=self.settings.max_samples,
+            time_limit_s=self.settings.wall_time_cap_s if realtime else None, stop_at_first_path=True,
         )
 
     def _set_path(self, lams: np.ndarray, taus: np.ndarray, chart_ids: np.ndarray, charts: dict[int, Any]) -> None:
@@ -192,15 +214,25 @@ class ChartMonitor:
         last = len(self.taus) - 1
         ahead = sorted({*range(min(progress + 1, last), last, max(1, (last - progress) // s.goals_ahead)), last})
         goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
-        start = _Target(self._valid_lambda(x), x[6:])
+        start = self._valid_start(x)
+        # The wall clock is read here only to report the cost (plan_ms, the
+        # events); it reaches the planner only as the real-clock cap.
         t0 = time.perf_counter()
-        result = plan(self.model, start, goals, self._config, rng=self._rng, clock=time.perf_counter)
+        result = plan(self.model, start, goals, self._config, rng=self._rng,
+                      clock=time.perf_counter if self.realtime else None)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
         self.plan_ms.append(elapsed_ms)
+        deadline_hit = result.status is PlanStatus.TIMEOUT
+        if deadline_hit:
+            self.deadline_hits += 1
         if not result.success:
             self.failures += 1
-            self._event("replan_failed", f"local replan {result.status.value} after {elapsed_ms:.0f} ms"
-                        + (f": {result.message}" if result.message else ""), attempt=self.failures)
+            why = (f"hit the real-clock cap of {self._config.time_limit_s * 1e3:.0f} ms" if deadline_hit
+                   else f"{result.status.value} after {len(result.tree)} nodes, {result.stats.samples} samples")
+            self._event("replan_failed", f"local replan {why} ({elapsed_ms:.0f} ms)"
+                        + (f": {result.message}" if result.message else ""), attempt=self.failures,
+                        status=result.status.value, deadline_hit=deadline_hit,
+                        nodes=len(result.tree), samples=result.stats.samples)
             if self.failures >= s.max_attempts:
                 raise ReplanFailed(f"local replanning failed {self.failures} times in a row "
                                    f"(last: {result.status.value})")
@@ -221,19 +253,30 @@ class ChartMonitor:
         self.current = new_ids[0]
         self._quiet_until_s = t_s + s.cooldown_s
         self._event("replan", f"local replan in {elapsed_ms:.0f} ms rejoins path node {joined}",
-                    elapsed_ms=elapsed_ms, nodes=len(result.tree), rejoin=joined)
+                    elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
 
 
-    def _valid_lambda(self, x: np.ndarray) -> np.ndarray:
-        """A lambda seed from which the estimate's tau solves to a usable equilibrium.
+    def _valid_start(self, x: np.ndarray) -> _Target:
+        """The local plan's start: the estimate with its tau clamped into the robot's limits.
+
+        The setpoints never leave the limits, so an estimate outside them
+        (a length estimated a hair past ``max_length_m`` while the robot sits
+        on that limit) is estimation noise; the nearest tau within the limits
+        is where the robot is. Planning from the raw estimate would refuse
+        the start outright.
+        """
+        tau = np.clip(x[6:], self.robot.tau_lower, self.robot.tau_upper)
+        return _Target(self._valid_lambda(x[:6], tau), tau)
+
+    def _valid_lambda(self, lam: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """A lambda seed from which ``tau`` solves to a usable equilibrium.
 
         Newton from the estimate itself can fall onto a shape through an
         obstacle (near zero tension, with the field nearly axisymmetric, the
         deflection's azimuth is barely determined); the estimate turned about
         the axis is tried too, and the valid equilibrium nearest the estimate wins.
         """
-        lam, tau = x[:6], np.clip(x[6:], self.robot.tau_lower, self.robot.tau_upper)
         eq = self.model.solve(tau, lam)
         if eq.valid:
             return eq.lam
@@ -260,11 +303,16 @@ def _renumbered(chart: Any, offset: int) -> Any:
                    neighbour_ids=tuple(n + offset for n in chart.neighbour_ids))
 
 
-def monitor_factory(plan: ExecutionPlan, event: Any) -> ChartMonitor | None:
+def monitor_factory(plan: ExecutionPlan, event: Any, *, clock: Any = None) -> ChartMonitor | None:
     """The executor's monitor for ``plan`` (None when the plan carries no charts).
 
-    ``event(kind, message, **extra)`` records the monitor's events.
+    ``event(kind, message, **extra)`` records the monitor's events. ``clock``
+    is the loop's: only a ``WallClock`` (the rig, or a real-time sim) puts
+    the wall-time cap on local replans.
     """
+    from crhil.clock import WallClock
+
     if not plan.charts or plan.metric is None:
         return None
-    return ChartMonitor(plan, StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps), event)
+    return ChartMonitor(plan, StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps), event,
+                        realtime=isinstance(clock, WallClock))

@@ -182,7 +182,7 @@ def run_session(
             truth=truth, progress=progress,
         )
         if monitor_factory is not None:
-            executor.monitor = monitor_factory(plan, executor.event)
+            executor.monitor = monitor_factory(plan, executor.event, clock=clock)
         try:
             with _sigint_sets(stop):
                 summary = executor.run()

@@ -58,7 +58,7 @@ def test_an_estimate_off_the_charts_triggers_a_smooth_replan(plan_and_model) -> 
 
 def test_replanning_gives_up_after_bounded_failures(plan_and_model) -> None:
     plan, model = plan_and_model
-    monitor = ChartMonitor(plan, model, settings=ReplanSettings(max_attempts=2, time_budget_s=0.001,
+    monitor = ChartMonitor(plan, model, settings=ReplanSettings(max_attempts=2,
                                                                 max_nodes=2, retry_after_s=0.0))
     # Goals the local planner cannot resolve (no equilibrium near their hints).
     monitor.lams = monitor.lams + np.array([5.0, -5.0, 5.0, 500.0, -500.0, 500.0])
