@@ -3,6 +3,13 @@
 Exit codes: 0 a path was found; 1 planning ended without one (the file is
 still written, with the tree); 2 bad input, including a start or goal that
 does not converge, is unstable or collides (nothing is written).
+
+The node budget (``--max-nodes``) decides the outcome: the same problem and
+seed give the same plan file on any machine, however fast. ``--time-limit``
+is an optional wall-time cap on top; when it ends the run, the outcome
+depends on the machine and says so (status ``timeout`` without a path,
+``deadline_hit`` in the statistics and the summary either way). The plan
+file records no wall-clock time.
 """
 
 from __future__ import annotations
@@ -23,7 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--planner", choices=PLANNER_CHOICES, help="default: the problem's, else atlas-rrt-star")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--max-nodes", type=int, help="tree size at which to stop (default 300)")
-    p.add_argument("--time-limit", type=float, metavar="S", help="wall-time limit [s]")
+    p.add_argument("--time-limit", type=float, metavar="S",
+                   help="wall-time cap [s] (default none: the node budget decides, the same on any machine; "
+                        "a cap that ends the run is reported as deadline_hit)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 
@@ -69,15 +78,18 @@ def run(args: argparse.Namespace) -> int:
         "projections": s.projections,
         "tangent_evaluations": s.tangent_evaluations,
         "samples": s.samples,
+        "deadline_hit": s.deadline_hit,
         "output": str(out),
     }
+    capped = (f" (stopped by the {config.time_limit_s:g} s wall-time cap: another machine may plan differently)"
+              if s.deadline_hit else "")
     if args.json:
         print_json(summary)
     elif result.success:
         print(f"{result.planner}: path of {len(result.path)} configurations, {result.cost_mm:.1f} mm of tip travel, "  # noqa: T201
               f"first found after {s.samples_to_first_path} nodes; {s.nodes} nodes, {s.charts} charts, "
-              f"{s.projections} solves in {s.time_s:.2f} s -> {out}")
+              f"{s.projections} solves in {s.time_s:.2f} s{capped} -> {out}")
     else:
         print(f"{result.planner}: no path ({result.status.value}) after {s.nodes} nodes and {s.samples} samples "  # noqa: T201
-              f"in {s.time_s:.2f} s; tree written to {out}")
+              f"in {s.time_s:.2f} s{capped}; tree written to {out}")
     return 0 if result.success else 1

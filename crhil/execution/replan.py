@@ -32,7 +32,6 @@ import numpy as np
 from crhil.errors import CrhilError
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
-from crhil.planning.result import PlanStatus
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory
 
 
@@ -222,7 +221,7 @@ class ChartMonitor:
                       clock=time.perf_counter if self.realtime else None)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
         self.plan_ms.append(elapsed_ms)
-        deadline_hit = result.status is PlanStatus.TIMEOUT
+        deadline_hit = result.stats.deadline_hit
         if deadline_hit:
             self.deadline_hits += 1
         if not result.success:

@@ -97,7 +97,8 @@ class PlanStats:
         Nodes in the tree when the first path appeared (the paper's
         "samples before a path"), None without a path.
     time_s
-        Wall time of the run [s].
+        Wall time of the run [s] (a measurement; it decides nothing unless
+        ``deadline_hit``).
     time_to_first_path_s
         Wall time until the first path [s], None without a path.
     edge_checks
@@ -106,6 +107,10 @@ class PlanStats:
         Nodes that changed parent.
     failed_extensions
         Samples whose extension failed.
+    deadline_hit
+        The wall-time cap (``PlannerConfig.time_limit_s``) ended the run
+        before its work budget did: the outcome then depends on the
+        machine's speed. Without a path the status is also ``TIMEOUT``.
     """
 
     samples: int
@@ -119,9 +124,14 @@ class PlanStats:
     edge_checks: int
     rewires: int
     failed_extensions: int
+    deadline_hit: bool = False
 
-    def as_dict(self) -> dict[str, Any]:
-        return {name: getattr(self, name) for name in self.__slots__}  # type: ignore[attr-defined]
+    WALL_TIMES = ("time_s", "time_to_first_path_s")
+
+    def as_dict(self, *, wall_times: bool = True) -> dict[str, Any]:
+        """The counters by name; ``wall_times=False`` leaves out the wall-clock measurements."""
+        return {name: getattr(self, name) for name in self.__slots__  # type: ignore[attr-defined]
+                if wall_times or name not in self.WALL_TIMES}
 
 
 @dataclass(frozen=True, slots=True)

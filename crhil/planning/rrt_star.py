@@ -159,6 +159,12 @@ class Tree:
 
 
 class _Budget:
+    """The wall-time cap: only a safety cap, off unless ``time_limit_s`` is set.
+
+    Work (``max_nodes``, ``sample_budget``) is the budget that decides; a
+    clock without a limit only measures.
+    """
+
     def __init__(self, clock: Clock | None, time_limit_s: float | None) -> None:
         self.clock = clock
         self.t0 = clock() if clock is not None else 0.0
@@ -293,11 +299,13 @@ def run_rrt_star(
 
     try_goals(0)
     status = PlanStatus.NO_PATH
+    deadline_hit = False
     while len(tree) < config.max_nodes:
         if goal_nodes and config.stop_at_first_path:
             break
         if budget.expired():
             status = PlanStatus.TIMEOUT
+            deadline_hit = True
             break
         if counters.samples >= config.sample_budget:
             break
@@ -380,6 +388,7 @@ def run_rrt_star(
         edge_checks=counters.edge_checks,
         rewires=counters.rewires,
         failed_extensions=counters.failed,
+        deadline_hit=deadline_hit,
     )
     return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
                       goal_index=best_goal, config=config.as_dict())

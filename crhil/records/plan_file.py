@@ -256,7 +256,7 @@ def write_plan(
                 "status": result.status.value, "planner": result.planner, "seed": result.seed,
                 "cost_mm": None if math.isnan(result.cost_mm) else float(result.cost_mm),
                 "message": result.message, "goal_index": result.goal_index,
-                "stats": result.stats.as_dict(), "counts": counts,
+                "stats": result.stats.as_dict(wall_times=False), "counts": counts,
             })
             for c in path_charts:
                 put(TOPIC_CHARTS, {
