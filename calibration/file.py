@@ -16,8 +16,6 @@ true units) and ``corrected_robot`` (the identified stiffness).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
@@ -411,25 +409,15 @@ def _fingerprint_mismatch(stored: Mapping[str, Any], actual: Mapping[str, float]
     return None
 
 
-def write_calibration(calibration: Calibration, path: str | Path) -> Path:
-    """Write atomically: the file appears complete or not at all (an old one stays until replaced)."""
-    path = Path(path)
-    text = calibration.to_toml()
-    directory = path.parent if str(path.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot write the calibration file: {exc.strerror or exc}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise ConfigError(f"{path}: cannot write the calibration file: {exc.strerror or exc}") from None
-    return path
+def write_calibration(calibration: Calibration, path: str | Path, *, flag: str = "") -> Path:
+    """Write atomically: the file appears complete or not at all (an old one stays until replaced).
+
+    ``flag`` (e.g. ``"-o"``) names the option the path came from in the
+    one-line ``ConfigError`` a failed write raises.
+    """
+    from crhil.io_paths import atomic_write_text
+
+    return atomic_write_text(Path(path), calibration.to_toml(), flag)
 
 
 def load_calibration(path: str | Path, robot: RobotParameters) -> Calibration:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Callable, Sequence
 
@@ -18,8 +19,19 @@ from crhil.errors import CrhilError
 Handler = Callable[[argparse.Namespace], int]
 
 
+# argparse's own pattern knows ``-3`` and ``-3.2`` but not ``-3.2e-22``, so a
+# negative number in exponent notation (what ``--json`` prints) was taken
+# for an option. This one knows every float spelling, ``-inf`` and ``-nan``
+# included, so those reach the number check and get its message.
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, but usage errors are one line with exit code 2."""
+    """argparse, but usage errors are one line with exit code 2, and ``-1e-9`` is a number."""
+
+    def __init__(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = _NEGATIVE_NUMBER
 
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"crhil: error: {message}\n")

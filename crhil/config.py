@@ -1,7 +1,10 @@
 """Read robot and problem TOML files into frozen values, validated once.
 
 Every message names the file and the key. A key the schema does not know
-is an error, so a typo never passes silently.
+is an error, so a typo never passes silently, and every number must lie in
+a documented, physically sane range (``ROBOT_RANGES``, ``OBSTACLE_RANGES``,
+``MAX_OBSTACLES``, ``PLANNER_INT_RANGES`` in ``crhil.input_limits``): a value outside it is a one-line
+error, never an overflow or an allocation deep inside the solver.
 """
 
 from __future__ import annotations
@@ -16,9 +19,20 @@ from typing import Any
 import numpy as np
 
 from crhil.errors import ConfigError
+from crhil.input_limits import (
+    LAMBDA_GUESS_MAX,
+    MAX_OBSTACLES,
+    OBSTACLE_RANGES,
+    PLANNER_INT_RANGES,
+    PLANNER_NUMBER_MAX,
+    ROBOT_RANGES,
+    TIP_WRENCH_MAX,
+)
 from crhil.model.parameters import Obstacle, RobotParameters, World
 
 PROBLEM_SCHEMA_VERSION = 1
+"""The problem-file schema this version reads and writes (``schema_version``; optional)."""
+
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,15 +93,32 @@ def _where(source: str, key: str) -> str:
 
 
 def _number(value: Any, source: str, key: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{_where(source, key)} must be a finite number, got {value!r}")
-    return float(value)
+    try:
+        number = float(value)  # a TOML integer may be too large for a float
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise ConfigError(f"{_where(source, key)} must be a finite number, got {value!r}")
+    return number
 
 
-def _vector(value: Any, n: int, source: str, key: str) -> tuple[float, ...]:
+def _in_range(value: float, low: float, high: float, source: str, key: str, *, low_open: bool = False) -> float:
+    if value > high or value < low or (low_open and value == low):
+        bracket = "(" if low_open else "["
+        raise ConfigError(f"{_where(source, key)} must lie in {bracket}{low:g}, {high:g}], got {value!r}")
+    return value
+
+
+def _vector(value: Any, n: int, source: str, key: str, bound: float | None = None) -> tuple[float, ...]:
     if not isinstance(value, list) or len(value) != n:
         raise ConfigError(f"{_where(source, key)} must be a list of {n} numbers, got {value!r}")
-    return tuple(_number(v, source, f"{key}[{i}]") for i, v in enumerate(value))
+    out = tuple(_number(v, source, f"{key}[{i}]") for i, v in enumerate(value))
+    if bound is not None:
+        for i, v in enumerate(out):
+            _in_range(v, -bound, bound, source, f"{key}[{i}]")
+    return out
 
 
 def _check_keys(table: Mapping[str, Any], allowed: set[str], source: str, prefix: str) -> None:
@@ -104,6 +135,8 @@ def robot_from_table(table: Mapping[str, Any], source: str, prefix: str = "robot
     allowed = {f.name for f in fields(RobotParameters)}
     _check_keys(table, allowed, source, prefix)
     values = {k: _number(v, source, prefix + k) for k, v in table.items()}
+    for k, v in values.items():
+        _in_range(v, *ROBOT_RANGES[k], source, prefix + k)
     try:
         return RobotParameters(**values)
     except ConfigError as exc:
@@ -128,19 +161,23 @@ def _obstacle(table: Any, source: str, key: str) -> Obstacle:
     stiffness = _number(table["stiffness_n_per_m2"], source, key + ".stiffness_n_per_m2")
     if radius <= 0:
         raise ConfigError(f"{_where(source, key + '.radius_m')} must be positive, got {radius}")
+    _in_range(radius, *OBSTACLE_RANGES["radius_m"], source, key + ".radius_m", low_open=True)
+    _in_range(field_radius, *OBSTACLE_RANGES["field_radius_m"], source, key + ".field_radius_m", low_open=True)
     if field_radius <= radius:
         raise ConfigError(
             f"{_where(source, key + '.field_radius_m')} ({field_radius}) must exceed radius_m ({radius})"
         )
     if stiffness < 0:
         raise ConfigError(f"{_where(source, key + '.stiffness_n_per_m2')} must not be negative")
+    _in_range(stiffness, *OBSTACLE_RANGES["stiffness_n_per_m2"], source, key + ".stiffness_n_per_m2")
+    coordinate_max = OBSTACLE_RANGES["coordinate_m"][1]
     if shape == "sphere":
         for bad in ("start_m", "end_m"):
             if bad in table:
                 raise ConfigError(f"{_where(source, key + '.' + bad)} is for capsules; a sphere has center_m")
         if "center_m" not in table:
             raise ConfigError(f"{_where(source, key + '.center_m')} is missing")
-        center = _vector(table["center_m"], 3, source, key + ".center_m")
+        center = _vector(table["center_m"], 3, source, key + ".center_m", coordinate_max)
         return Obstacle.sphere(
             center_m=center,  # type: ignore[arg-type]
             radius_m=radius,
@@ -152,8 +189,8 @@ def _obstacle(table: Any, source: str, key: str) -> Obstacle:
     for required in ("start_m", "end_m"):
         if required not in table:
             raise ConfigError(f"{_where(source, key + '.' + required)} is missing")
-    start = _vector(table["start_m"], 3, source, key + ".start_m")
-    end = _vector(table["end_m"], 3, source, key + ".end_m")
+    start = _vector(table["start_m"], 3, source, key + ".start_m", coordinate_max)
+    end = _vector(table["end_m"], 3, source, key + ".end_m", coordinate_max)
     if math.dist(start, end) <= 1e-9:
         raise ConfigError(f"{_where(source, key)}: capsule has zero length (start_m equals end_m)")
     return Obstacle(
@@ -178,20 +215,46 @@ def _endpoint(table: Any, robot: RobotParameters, source: str, key: str) -> Endp
         raise ConfigError(f"{_where(source, key + '.tau')}: {problem}")
     guess = None
     if "lambda_guess" in table:
-        guess = _vector(table["lambda_guess"], 6, source, key + ".lambda_guess")
+        guess = _vector(table["lambda_guess"], 6, source, key + ".lambda_guess", LAMBDA_GUESS_MAX)
     return Endpoint(tau=tau, lambda_guess=guess)  # type: ignore[arg-type]
 
 
 _TOP_KEYS = {"name", "description", "robot", "obstacle", "world", "start", "goal", "model", "planner", "schema_version"}
 
 
+def _check_planner_table(planner: Mapping[str, Any], source: str) -> None:
+    """Bound the planner's numbers here; their names and types are checked by ``config_from_mapping``."""
+    for key, value in planner.items():
+        where = f"planner.{key}"
+        if key in PLANNER_INT_RANGES and isinstance(value, int) and not isinstance(value, bool):
+            low, high = PLANNER_INT_RANGES[key]
+            if not low <= value <= high:
+                raise ConfigError(f"{_where(source, where)} must be an integer in [{low}, {high}], got {value!r}")
+        values = value if isinstance(value, list) else [value]
+        for i, v in enumerate(values):
+            if isinstance(v, float) and not (math.isfinite(v) and abs(v) <= PLANNER_NUMBER_MAX):
+                at = f"{where}[{i}]" if isinstance(value, list) else where
+                raise ConfigError(f"{_where(source, at)} must be a finite number with |x| <= {PLANNER_NUMBER_MAX:g}, "
+                                  f"got {v!r}")
+
+
 def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Problem:
     """Validate a parsed problem document."""
     _check_keys(data, _TOP_KEYS, source, "")
+    if "schema_version" in data:
+        version = data["schema_version"]
+        if isinstance(version, bool) or version != PROBLEM_SCHEMA_VERSION or not isinstance(version, int):
+            raise ConfigError(f"{_where(source, 'schema_version')} must be {PROBLEM_SCHEMA_VERSION} "
+                              f"(the problem schema this crhil reads), got {version!r}")
+    if "description" in data and not isinstance(data["description"], str):
+        raise ConfigError(f"{_where(source, 'description')} must be a string, got {data['description']!r}")
     robot = robot_from_table(data.get("robot", {}), source)
     raw_obstacles = data.get("obstacle", [])
     if not isinstance(raw_obstacles, list):
         raise ConfigError(f"{_where(source, 'obstacle')} must be an array of tables ([[obstacle]])")
+    if len(raw_obstacles) > MAX_OBSTACLES:
+        raise ConfigError(f"{_where(source, 'obstacle')}: {len(raw_obstacles)} obstacles; at most {MAX_OBSTACLES} "
+                          "are supported")
     obstacles = tuple(_obstacle(t, source, f"obstacle[{i}]") for i, t in enumerate(raw_obstacles))
     world_table = data.get("world", {})
     if not isinstance(world_table, Mapping):
@@ -199,7 +262,7 @@ def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Prob
     _check_keys(world_table, {"tip_wrench_world"}, source, "world.")
     wrench = (0.0,) * 6
     if "tip_wrench_world" in world_table:
-        wrench = _vector(world_table["tip_wrench_world"], 6, source, "world.tip_wrench_world")
+        wrench = _vector(world_table["tip_wrench_world"], 6, source, "world.tip_wrench_world", TIP_WRENCH_MAX)
     model_table = data.get("model", {})
     if not isinstance(model_table, Mapping):
         raise ConfigError(f"{_where(source, 'model')} must be a table")
@@ -210,6 +273,7 @@ def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Prob
     planner = data.get("planner", {})
     if not isinstance(planner, Mapping):
         raise ConfigError(f"{_where(source, 'planner')} must be a table")
+    _check_planner_table(planner, source)
     name = data.get("name", Path(source).stem if source != "<memory>" else "problem")
     if not isinstance(name, str):
         raise ConfigError(f"{_where(source, 'name')} must be a string")
@@ -226,8 +290,14 @@ def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Prob
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; any failure is a one-line ConfigError naming the file."""
-    p = Path(path)
+    """Parse a TOML file; any failure is a one-line ConfigError naming the file.
+
+    A FIFO, device or socket is refused before it is opened (reading one
+    would block or never end).
+    """
+    from crhil.io_paths import check_input_file
+
+    p = check_input_file(path, "TOML file")
     try:
         with p.open("rb") as fh:
             return tomllib.load(fh)

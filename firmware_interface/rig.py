@@ -16,6 +16,7 @@ from typing import Any
 
 from crhil.config import problem_from_dict, read_toml, robot_from_table
 from crhil.errors import ConfigError
+from crhil.input_limits import SEED_MAX
 from crhil.model import RobotParameters, World
 from crhil.model.statics import DEFAULT_STEPS
 
@@ -208,6 +209,8 @@ def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
         elif key in _INT_KEYS:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"{where} must be an integer, got {value!r}")
+            if key == "seed" and not 0 <= value <= SEED_MAX:
+                raise ConfigError(f"{where} must be an integer in [0, {SEED_MAX}], got {value!r}")
             values[key] = value
         else:
             if not _is_number(value):

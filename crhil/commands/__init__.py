@@ -1,14 +1,20 @@
 """One module per ``crhil`` subcommand, each with ``register(subparsers)``.
 
 ``COMMANDS`` lists them in help order; a new subcommand is a new module here
-plus one line in that tuple.
+plus one line in that tuple. The argument types every command shares
+(finite numbers, bounded integers, seeds) and the one JSON printer live here
+too, so every command rejects the same bad values the same way.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from typing import Any
+
+from crhil.input_limits import SEED_MAX
 
 COMMANDS = (
     "crhil.commands.statics",
@@ -22,10 +28,111 @@ COMMANDS = (
 )
 
 
+
+def _json_clean(obj: Any, path: str, bad: dict[str, str]) -> Any:
+    if isinstance(obj, bool) or obj is None or isinstance(obj, (str, int)):
+        return obj
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        bad[path or "$"] = "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_clean(v, f"{path}.{k}" if path else str(k), bad) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_clean(v, f"{path}[{i}]", bad) for i, v in enumerate(obj)]
+    if hasattr(obj, "tolist"):  # numpy scalars and arrays
+        return _json_clean(obj.tolist(), path, bad)
+    return obj
+
+
+def strict_json(obj: Any) -> str:
+    """``obj`` as strict JSON (RFC 8259): no ``NaN`` or ``Infinity`` tokens.
+
+    Every non-finite number becomes ``null``. If any did and ``obj`` is an
+    object, it gains ``"non_finite"``: a map from each such value's path
+    (``"lambda[0]"``, ``"loop.cycle_us_p99"``) to ``"nan"``, ``"inf"`` or
+    ``"-inf"``, saying why the value is null; and a ``"status"`` of
+    ``"non_finite"`` unless it already has a status.
+    """
+    bad: dict[str, str] = {}
+    clean = _json_clean(obj, "", bad)
+    if bad and isinstance(clean, dict):
+        clean["non_finite"] = bad
+        clean.setdefault("status", "non_finite")
+    return json.dumps(clean, allow_nan=False)
+
+
 def print_json(obj: Any) -> None:
-    """One JSON object on stdout."""
-    print(json.dumps(obj))  # noqa: T201
+    """One strict JSON object on stdout (see :func:`strict_json`)."""
+    print(strict_json(obj))  # noqa: T201
 
 
 def floats(values: Sequence[float]) -> list[float]:
     return [float(v) for v in values]
+
+
+# ------------------------------------------------------------- argument types
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float (``nan`` and ``inf`` are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def float_in(low: float, high: float, *, low_open: bool = False, unit: str = "") -> Callable[[str], float]:
+    """argparse type: a finite float in ``[low, high]`` (``(low, high]`` with ``low_open``)."""
+    bracket = "(" if low_open else "["
+    units = f" {unit}" if unit else ""
+
+    def parse(text: str) -> float:
+        value = finite_float(text)
+        if value > high or value < low or (low_open and value == low):
+            raise argparse.ArgumentTypeError(f"must lie in {bracket}{low:g}, {high:g}]{units}, got {text}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def int_in(low: int, high: int) -> Callable[[str], int]:
+    """argparse type: an integer in ``[low, high]``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid integer: {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+seed_int = int_in(0, SEED_MAX)
+"""argparse type of every ``--seed``: an integer in [0, 2**32 - 1]."""
+
+
+def refuse_bus_options_with_sim(args: argparse.Namespace) -> None:
+    """``--sim`` runs on a private virtual bus: a bus option given with it is an error, not ignored."""
+    from crhil.errors import ConfigError
+    from firmware_interface.bus import DEFAULT_BITRATE, DEFAULT_CHANNEL, DEFAULT_INTERFACE
+
+    if not getattr(args, "sim", False):
+        return
+    given = [flag for flag, value, default in (
+        ("--interface", getattr(args, "interface", DEFAULT_INTERFACE), DEFAULT_INTERFACE),
+        ("--channel", getattr(args, "channel", DEFAULT_CHANNEL), DEFAULT_CHANNEL),
+        ("--bitrate", getattr(args, "bitrate", DEFAULT_BITRATE), DEFAULT_BITRATE),
+    ) if value != default]
+    if given:
+        raise ConfigError(f"{given[0]} selects a CAN bus, but --sim runs on its own in-process virtual bus; "
+                          f"drop {', '.join(given)} or --sim")

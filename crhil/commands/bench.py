@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from crhil.commands import print_json
+from crhil.commands import float_in, int_in, print_json, seed_int
 
 BENCHES: dict[str, tuple[str, str, str]] = {
     "statics": ("crhil.bench.statics", "run_from_args", "solve and evaluation times, tip error vs the oracle"),
@@ -23,16 +23,21 @@ BENCHES: dict[str, tuple[str, str, str]] = {
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("bench", help="benchmarks (medians, side by side in one run)")
     p.add_argument("what", choices=sorted(BENCHES), help="; ".join(f"{k}: {v[2]}" for k, v in BENCHES.items()))
-    p.add_argument("--samples", type=int, default=2000, help="timed repetitions per case (statics)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", type=int, default=10, help="seeds per planner and scenario (planners)")
+    p.add_argument("--samples", type=int_in(1, 1_000_000), default=2000,
+                   help="timed repetitions per case, in [1, 1e6] (statics)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed in [0, 2**32 - 1] (default 0)")
+    p.add_argument("--seeds", type=int_in(1, 1000), default=10,
+                   help="seeds per planner and scenario, in [1, 1000] (planners)")
     p.add_argument("--no-oracle", action="store_true", help="statics: skip the slow adaptive reference")
-    p.add_argument("--rate", type=float, default=None, help="bus: control rate [Hz] (default 500)")
-    p.add_argument("--bitrate", type=int, default=None, help="bus: bit rate [bit/s] (default 1000000)")
-    p.add_argument("--duration", type=float, default=60.0, help="loop: wall-clock run length [s]")
+    p.add_argument("--rate", type=float_in(1.0, 100_000.0, unit="Hz"), default=None,
+                   help="bus: control rate [Hz], in [1, 1e5] (default 500)")
+    p.add_argument("--bitrate", type=int_in(10_000, 8_000_000), default=None,
+                   help="bus: bit rate [bit/s], in [1e4, 8e6] (default 1000000)")
+    p.add_argument("--duration", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
+                   help="loop: wall-clock run length [s], in (0, 86400]")
     p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
-    p.add_argument("--ompl-time-limit", type=float, default=60.0, metavar="S",
-                   help="planners: OMPL's time limit per seed [s]")
+    p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
+                   metavar="S", help="planners: OMPL's time limit per seed [s], in (0, 86400]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 

@@ -14,6 +14,7 @@ import sys
 import time
 from typing import Any
 
+from crhil.commands import float_in, refuse_bus_options_with_sim
 from crhil.errors import ConfigError, CrhilError
 
 ROUTINE_NAMES = ("tare", "gain", "slack", "spool", "homing", "stiffness")  # calibration.file.ROUTINE_ORDER
@@ -45,11 +46,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="start from this calibration (the routines run replace their entries)")
     p.add_argument("-o", "--output", default="calibration.toml", metavar="FILE",
                    help="calibration file to write (default calibration.toml)")
-    p.add_argument("--spool-radius", type=float, default=None, metavar="M",
-                   help="spool radius the drives' firmware is configured with [m] (default 0.005; with --sim "
-                        "the rig's nominal_spool_radius_m)")
-    p.add_argument("--reference-mass", type=float, default=None, metavar="KG",
-                   help="reference mass for the gain routine [kg] (default 2)")
+    p.add_argument("--spool-radius", type=float_in(0.0, 0.1, low_open=True, unit="m"), default=None, metavar="M",
+                   help="spool radius the drives' firmware is configured with [m], in (0, 0.1] (default 0.005; "
+                        "with --sim the rig's nominal_spool_radius_m)")
+    p.add_argument("--reference-mass", type=float_in(0.0, 100.0, low_open=True, unit="kg"), default=None,
+                   metavar="KG", help="reference mass for the gain routine [kg], in (0, 100] (default 2)")
     p.add_argument("--fit-tendon-offset", action="store_true",
                    help="stiffness: also fit the tendon offset (poorly conditioned in free space)")
     p.add_argument("--json", action="store_true", help="print the results as one JSON object")
@@ -74,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from calibration.runner import resolve_routines, run_calibration
     from crhil.commands import print_json
     from crhil.config import load_problem
+    from crhil.io_paths import check_output
     from crhil.model import RobotParameters, World
     from firmware_interface import rig_from_dict
     from firmware_interface.rig import load_rig
@@ -81,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
     routines = resolve_routines(args.routine)
     if not args.sim and (args.rig or args.fast):
         raise ConfigError("--rig and --fast need --sim")
+    refuse_bus_options_with_sim(args)
+    check_output(args.output, "-o", [args.calibration, args.rig, args.world])
     for name in ("spool_radius", "reference_mass"):
         value = getattr(args, name)
         if value is not None and not (np.isfinite(value) and value > 0):
@@ -122,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         finally:
             bus.shutdown()
     wall_s = time.perf_counter() - wall_start
-    path = write_calibration(outcome.calibration, args.output)
+    path = write_calibration(outcome.calibration, args.output, flag="-o")
 
     cal = outcome.calibration
     if args.json:

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from crhil.errors import CrhilError
+from crhil.commands import refuse_bus_options_with_sim, seed_int
+from crhil.errors import ConfigError, CrhilError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -24,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     # rig snaps there decides whether local replanning can rejoin the path.
     # Seeds 2 and 5 run through, 1 and 3 end in the bounded replan abort
     # (exit 6); the demo's fixed default is one that runs through.
-    p.add_argument("--seed", type=int, default=2, help="planner seed (default 2)")
+    p.add_argument("--seed", type=seed_int, default=2, help="planner seed in [0, 2**32 - 1] (default 2)")
     add_execute_arguments(p)
     p.set_defaults(handler=run, sim=True)
 
@@ -37,10 +38,19 @@ def run(args: argparse.Namespace) -> int:
     from crhil.planning import config_from_mapping, plan
     from crhil.records.plan_file import write_plan
 
+    refuse_bus_options_with_sim(args)
     problem = bundled_problem(args.problem) if args.problem in BUNDLED_PROBLEMS else load_problem(args.problem)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot make the output folder: {exc.strerror or exc}") from None
     plan_path = out / f"{problem.name}.mcap"
+    if args.log is not None:
+        from crhil.io_paths import check_output
+
+        check_output(args.log, "--log", [plan_path, None if args.problem in BUNDLED_PROBLEMS else args.problem],
+                     make_parents=True)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     config = config_from_mapping(problem.planner, problem.source)
     # A sampling planner misses on some seeds (scenario 1: about one in ten

@@ -94,11 +94,24 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
     return robot, options
 
 
+def check_execute_paths(plan_path: Path, args: argparse.Namespace) -> None:
+    """Refuse bad paths and bus options before anything runs (the run log may not overwrite an input)."""
+    from crhil.commands import refuse_bus_options_with_sim
+    from crhil.io_paths import check_input_file, check_output
+
+    refuse_bus_options_with_sim(args)
+    check_input_file(plan_path, "plan file")
+    if args.log:
+        check_output(args.log, "--log", [plan_path, args.world, args.rig, args.robot, args.calibration],
+                     make_parents=True)
+
+
 def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
     from crhil.execution.plan_view import load_execution_plan
     from crhil.execution.replan import monitor_factory
     from crhil.execution.session import run_session
 
+    check_execute_paths(plan_path, args)
     plan = load_execution_plan(plan_path)
     robot, options = options_from_args(args, plan)
     summary, _ = run_session(plan, robot, options, plan_path=plan_path,

@@ -11,7 +11,8 @@ import argparse
 import time
 from pathlib import Path
 
-from crhil.commands import print_json
+from crhil.commands import float_in, int_in, print_json, seed_int
+from crhil.input_limits import PLANNER_MAX_NODES
 
 PLANNER_CHOICES = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
 
@@ -21,9 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("problem", help="problem TOML (robot, obstacles, start, goal, [planner])")
     p.add_argument("-o", "--output", required=True, help="plan file to write (MCAP)")
     p.add_argument("--planner", choices=PLANNER_CHOICES, help="default: the problem's, else atlas-rrt-star")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--max-nodes", type=int, help="tree size at which to stop (default 300)")
-    p.add_argument("--time-limit", type=float, metavar="S", help="wall-time limit [s]")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed in [0, 2**32 - 1] (default 0)")
+    p.add_argument("--max-nodes", type=int_in(2, PLANNER_MAX_NODES),
+                   help=f"tree size at which to stop, in [2, {PLANNER_MAX_NODES}] (default 300)")
+    p.add_argument("--time-limit", type=float_in(0.0, 1e6, low_open=True), metavar="S",
+                   help="wall-time limit [s], in (0, 1e6]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 
@@ -33,16 +36,15 @@ def run(args: argparse.Namespace) -> int:
 
     from crhil.config import load_problem
     from crhil.errors import ConfigError
+    from crhil.io_paths import check_output
     from crhil.model import StaticsModel
     from crhil.planning import PlanStatus, config_from_mapping, plan
     from crhil.records.plan_file import write_plan
 
+    out = check_output(Path(args.output), "-o", [args.problem])
     problem = load_problem(args.problem)
     if problem.start is None or problem.goal is None:
         raise ConfigError(f"{problem.source}: a plan needs both [start] and [goal]")
-    out = Path(args.output)
-    if not out.parent.is_dir():
-        raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
     config = config_from_mapping(problem.planner, problem.source, planner=args.planner,
                                  max_nodes=args.max_nodes, time_limit_s=args.time_limit)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)

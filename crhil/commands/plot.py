@@ -10,12 +10,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from crhil.commands import int_in
+from crhil.input_limits import PLANNER_MAX_NODES
+
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("plot", help="draw a plan file (obstacles, sampled configurations, path) to a PNG")
     p.add_argument("plan", help="plan file (MCAP) written by crhil plan")
     p.add_argument("-o", "--output", required=True, help="image to write (.png)")
-    p.add_argument("--max-samples", type=int, default=300, help="tree nodes to draw (default 300)")
+    p.add_argument("--max-samples", type=int_in(0, PLANNER_MAX_NODES), default=300,
+                   help=f"tree nodes to draw, in [0, {PLANNER_MAX_NODES}] (default 300)")
     p.set_defaults(handler=run)
 
 
@@ -54,12 +58,12 @@ def run(args: argparse.Namespace) -> int:
 
     from crhil.config import problem_from_dict
     from crhil.errors import ConfigError, PlanFileError
+    from crhil.io_paths import atomic_write, check_input_file, check_output
     from crhil.model import StaticsModel
     from crhil.records.plan_file import read_plan
 
-    out = Path(args.output)
-    if out.suffix.lower() != ".png":
-        raise ConfigError(f"-o {out}: the figure is written as PNG; name it *.png")
+    out = check_output(Path(args.output), "-o", [args.plan], suffix=".png")
+    check_input_file(args.plan, "plan file")
     plan = read_plan(args.plan)
     try:
         problem = problem_from_dict(plan.problem, f"{args.plan} (problem)")
@@ -129,9 +133,8 @@ def run(args: argparse.Namespace) -> int:
                  "(blue: sampled, red: path, magenta: start, cyan: goal)")
     fig.tight_layout()
     try:
-        fig.savefig(out, dpi=110)
-    except OSError as exc:
-        raise ConfigError(f"-o {out}: cannot write: {exc.strerror}") from None
+        with atomic_write(out, "-o") as fh:
+            fig.savefig(fh, dpi=110, format="png")
     finally:
         plt.close(fig)
     return 0

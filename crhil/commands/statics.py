@@ -7,17 +7,20 @@ import time
 
 import numpy as np
 
-from crhil.commands import floats, print_json
+from crhil.commands import finite_float, float_in, floats, print_json
 from crhil.errors import ConfigError
+from crhil.input_limits import LAMBDA_GUESS_MAX
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("statics", help="solve the rod statics at one actuation")
     p.add_argument("problem", help="problem TOML (robot and obstacles)")
-    p.add_argument("--tau", nargs=3, type=float, required=True, metavar=("T1", "T2", "L"),
-                   help="actuation: tensions [N] and length [m]")
-    p.add_argument("--guess", nargs=6, type=float, metavar="L", help="initial lambda (default Lambda(0) = 0)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--tau", nargs=3, type=finite_float, required=True, metavar=("T1", "T2", "L"),
+                   help="actuation: tensions [N] and length [m] (within the robot's limits)")
+    p.add_argument("--guess", nargs=6, type=float_in(-LAMBDA_GUESS_MAX, LAMBDA_GUESS_MAX), metavar="L",
+                   help=f"initial lambda [N m, N], each within +-{LAMBDA_GUESS_MAX:g} (default Lambda(0) = 0)")
+    p.add_argument("--json", action="store_true",
+                   help="print one strict JSON object (a non-finite number is null, named in 'non_finite')")
     p.set_defaults(handler=run)
 
 
