@@ -20,7 +20,8 @@ import argparse
 import time
 from pathlib import Path
 
-from crhil.commands import print_json
+from crhil.commands import float_in, int_in, print_json, seed_int
+from crhil.input_limits import PLANNER_MAX_NODES
 
 PLANNER_CHOICES = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
 
@@ -33,11 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--stability", choices=("energy", "rank"),
                    help="energy: every configuration a minimum of the energy (default); "
                         "rank: the paper's full-rank test (Table I)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--max-nodes", type=int, help="tree size at which to stop (default 300)")
-    p.add_argument("--time-limit", type=float, metavar="S",
-                   help="wall-time cap [s] (default none: the node budget decides, the same on any machine; "
-                        "a cap that ends the run is reported as deadline_hit)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed in [0, 2**32 - 1] (default 0)")
+    p.add_argument("--max-nodes", type=int_in(2, PLANNER_MAX_NODES),
+                   help=f"tree size at which to stop, in [2, {PLANNER_MAX_NODES}] (default 300)")
+    p.add_argument("--time-limit", type=float_in(0.0, 1e6, low_open=True), metavar="S",
+                   help="wall-time cap [s], in (0, 1e6] (default none: the node budget decides, the same on "
+                        "any machine; a cap that ends the run is reported as deadline_hit)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 
@@ -47,16 +49,15 @@ def run(args: argparse.Namespace) -> int:
 
     from crhil.config import load_problem
     from crhil.errors import ConfigError
+    from crhil.io_paths import check_output
     from crhil.model import StaticsModel
     from crhil.planning import PlanStatus, config_from_mapping, plan
     from crhil.records.plan_file import write_plan
 
+    out = check_output(Path(args.output), "-o", [args.problem])
     problem = load_problem(args.problem)
     if problem.start is None or problem.goal is None:
         raise ConfigError(f"{problem.source}: a plan needs both [start] and [goal]")
-    out = Path(args.output)
-    if not out.parent.is_dir():
-        raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
     config = config_from_mapping(problem.planner, problem.source, planner=args.planner,
                                  max_nodes=args.max_nodes, time_limit_s=args.time_limit,
                                  stability=args.stability)
