@@ -76,6 +76,9 @@ class NodeStatus:
         Frames decoded from this node.
     frames_missed
         Feedback frames missing from the node's rolling counter.
+    last_feedback_ns
+        Host clock time of the last feedback frame (tension or position) from
+        this node (None: none yet); a status frame alone does not count.
     """
 
     name: str
@@ -85,6 +88,7 @@ class NodeStatus:
     last_seen_ns: int | None
     frames_received: int
     frames_missed: int
+    last_feedback_ns: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,7 +144,8 @@ class DriverCounters:
 
 
 class _Node:
-    __slots__ = ("state", "fault", "reported_fault", "boot_count", "last_seen_ns", "frames", "missed", "counter")
+    __slots__ = ("state", "fault", "reported_fault", "boot_count", "last_seen_ns", "last_feedback_ns", "frames",
+                 "missed", "counter")
 
     def __init__(self) -> None:
         self.state: DriveState | None = None
@@ -148,6 +153,7 @@ class _Node:
         self.reported_fault = int(FaultCode.NONE)
         self.boot_count: int | None = None
         self.last_seen_ns: int | None = None
+        self.last_feedback_ns: int | None = None
         self.frames = 0
         self.missed = 0
         self.counter: int | None = None
@@ -398,7 +404,8 @@ class HostDriver:
             node.state = DriveState(state)
         except ValueError:
             node.state = None
-        if counter is not None:
+        if counter is not None:  # a feedback frame (status frames carry no counter)
+            node.last_feedback_ns = now
             if node.counter is not None:
                 node.missed += (counter - node.counter - 1) % 16
             node.counter = counter
@@ -434,7 +441,8 @@ class HostDriver:
             tendon_excursions_m=excursions,
             elongation_m=self._elongation,
             nodes=tuple(
-                NodeStatus(NODE_NAMES[i], n.state, n.fault, n.boot_count, n.last_seen_ns, n.frames, n.missed)
+                NodeStatus(NODE_NAMES[i], n.state, n.fault, n.boot_count, n.last_seen_ns, n.frames, n.missed,
+                           n.last_feedback_ns)
                 for i, n in enumerate(self._nodes)
             ),
         )

@@ -11,8 +11,11 @@ from crhil.commands import print_json
 from crhil.errors import ConfigError
 
 EXIT_CODES_HELP = (
-    "exit codes: 0 completed; 2 bad input (plan, config, calibration); 3 driver fault or silent node; "
-    "4 limit breach; 5 measured state does not match the plan's start; 6 replanning failed; 130 SIGINT"
+    "exit codes: 0 completed (final tip within the goal tolerance); 1 internal error; 2 bad input (plan, "
+    "config, calibration); 3 driver fault, silent node or non-finite feedback; 4 limit breach; 5 measured "
+    "state does not match the plan's start; 6 replanning failed; 7 plan executed but the goal missed; "
+    "129 SIGHUP, 130 SIGINT, 143 SIGTERM. Every end after enabling ramps to zero tension, disables the "
+    "drives and closes the log"
 )
 
 

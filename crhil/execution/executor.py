@@ -10,17 +10,24 @@ Phases
     execute   the plan's tau path, timed by ruckig, at the control rate;
               the estimator and chart monitor run alongside (issue 6)
     settle    hold the goal, then measure the final tip
-Any fault, silent node, limit breach or SIGINT switches to a ramp-down from
-the current setpoint state (zero tensions, length held) within limits, then
-the drives are disabled and the log is closed.
+Every run ends the same way, whatever ended it (the goal reached or missed,
+a fault, a silent node, a limit breach, a non-finite reading, SIGINT,
+SIGTERM or SIGHUP, any exception): once the drives were enabled, a ramp-down
+from the current setpoint state to zero tension (length held) within the
+robot's rate limits, with heartbeat STOPPING and feedback logged; then
+DISABLE, the log's ``end`` event with its reason, and its footer. A stop
+requested before the drives are enabled ends the run without enabling them.
+Feedback is trusted only once every node has reported since ENABLE.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+import signal
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -28,7 +35,16 @@ from typing import Any
 import numpy as np
 
 from crhil.clock import Clock
-from crhil.errors import CrhilError, DriverError, DriverFaultError, DriverTimeoutError, LimitError
+from crhil.errors import (
+    ConfigError,
+    CrhilError,
+    DriverError,
+    DriverFaultError,
+    DriverTimeoutError,
+    LimitError,
+    PlanFileError,
+    RecordFileError,
+)
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import RobotParameters, StaticsModel
@@ -40,24 +56,75 @@ DEFAULT_RATE_HZ = 250.0
 
 
 class StopReason(enum.Enum):
+    """How a run ended; the log's ``end`` event and the exit code say the same."""
+
     COMPLETED = "completed"
+    GOAL_MISSED = "goal_missed"
     INTERRUPTED = "interrupted"
+    TERMINATED = "terminated"
+    HANGUP = "hangup"
     DRIVER_FAULT = "driver_fault"
     NODE_SILENT = "node_silent"
+    BAD_FEEDBACK = "bad_feedback"
     LIMIT = "limit_breach"
     START_MISMATCH = "start_mismatch"
     REPLAN_FAILED = "replan_failed"
+    BAD_INPUT = "bad_input"
+    ERROR = "error"
 
 
 EXIT_CODES = {
     StopReason.COMPLETED: 0,
-    StopReason.INTERRUPTED: 130,
+    StopReason.ERROR: 1,
+    StopReason.BAD_INPUT: 2,
     StopReason.DRIVER_FAULT: 3,
     StopReason.NODE_SILENT: 3,
+    StopReason.BAD_FEEDBACK: 3,
     StopReason.LIMIT: 4,
     StopReason.START_MISMATCH: 5,
     StopReason.REPLAN_FAILED: 6,
+    StopReason.GOAL_MISSED: 7,
+    # The shell's 128 + signal number.
+    StopReason.HANGUP: 128 + int(signal.SIGHUP),
+    StopReason.INTERRUPTED: 128 + int(signal.SIGINT),
+    StopReason.TERMINATED: 128 + int(signal.SIGTERM),
 }
+
+_SIGNAL_STOPS = {
+    int(signal.SIGINT): (StopReason.INTERRUPTED, "interrupted (SIGINT)"),
+    int(signal.SIGTERM): (StopReason.TERMINATED, "terminated (SIGTERM)"),
+    int(signal.SIGHUP): (StopReason.HANGUP, "hung up (SIGHUP)"),
+}
+
+
+def _json_number(value: float) -> float | None:
+    """A float for a JSON record; a non-finite one becomes null (strict JSON)."""
+    v = float(value)
+    return v if math.isfinite(v) else None
+
+
+class StopRequest(threading.Event):
+    """A request to end the run safely, remembering the first signal that asked.
+
+    ``request(signum)`` is safe to call from a signal handler; a plain
+    ``set()`` (or a ``threading.Event`` given instead) counts as SIGINT.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.signum: int | None = None
+
+    def request(self, signum: int | None = None) -> None:
+        if not self.is_set():
+            self.signum = signum
+        self.set()
+
+
+def _requested_stop(event: threading.Event) -> tuple[StopReason, str]:
+    signum = getattr(event, "signum", None)
+    if signum is None:
+        return StopReason.INTERRUPTED, "interrupted (stop requested)"
+    return _SIGNAL_STOPS.get(int(signum), (StopReason.INTERRUPTED, f"stopped by signal {signum}"))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -176,7 +243,8 @@ class Executor:
     log
         The run log (the driver's frame hook should already feed it).
     stop_event
-        Set it (SIGINT) to ramp down and stop.
+        Set it to end the run safely (a ``StopRequest`` also says which
+        signal asked; a plain event counts as SIGINT).
     calibration
         Optional object with ``setpoints_to_drive`` and ``correct_feedback``.
     estimator_factory
@@ -232,6 +300,9 @@ class Executor:
         self._last_scene_ns = -(10**18)
         self._last_progress = -1e9
         self._t0_ns = clock.now_ns()
+        self._enabled = False
+        self._enable_ns: int | None = None
+        self._trusted = False
 
     # -- helpers ---------------------------------------------------------------
     def event(self, kind: str, message: str, **extra: Any) -> None:
@@ -265,8 +336,11 @@ class Executor:
                 tensions, excursions, length, payouts_m=np.asarray(fb.tendon_payouts_m, dtype=float))
         return tensions, excursions, length
 
-    def _send(self, setpoint: Any) -> None:
-        """Check and send one setpoint (after calibration's pre-compensation)."""
+    def _send(self, setpoint: Any, host_state: Any = None) -> None:
+        """Check and send one setpoint (after calibration's pre-compensation), then the heartbeat.
+
+        ``host_state`` is the heartbeat's ``HostState`` (default RUNNING).
+        """
         tensions = np.asarray(setpoint.tensions_n, dtype=float)
         length = float(setpoint.elongation_m)
         robot = self.robot
@@ -287,7 +361,10 @@ class Executor:
             raise _Stop(StopReason.LIMIT, f"setpoint outside the robot's limits: tensions "
                         f"{np.round(tensions, 3).tolist()} N, length {length * 1e3:.3f} mm")
         self.driver.send_setpoints(tensions, length)
-        self.driver.heartbeat()
+        if host_state is None:
+            self.driver.heartbeat()
+        else:
+            self.driver.heartbeat(host_state)
         self._last_setpoint = setpoint
         self._state = MotionState(position=np.asarray(setpoint.tau, dtype=float),
                                   velocity=np.asarray(setpoint.velocity, dtype=float),
@@ -298,7 +375,7 @@ class Executor:
         })
 
     def _poll(self) -> None:
-        """Read the bus; faults and silence become stops."""
+        """Read the bus; faults, silence and non-finite readings become stops."""
         try:
             self.driver.poll()
             self.driver.check_liveness()
@@ -306,17 +383,25 @@ class Executor:
             raise _Stop(StopReason.DRIVER_FAULT, str(exc)) from None
         except DriverTimeoutError as exc:
             raise _Stop(StopReason.NODE_SILENT, str(exc)) from None
+        tensions, excursions, length = self._log_feedback()
+        if not (np.all(np.isfinite(tensions)) and np.all(np.isfinite(excursions)) and math.isfinite(length)):
+            raise _Stop(StopReason.BAD_FEEDBACK, f"non-finite feedback: tensions {tensions.tolist()} N, "
+                        f"excursions {excursions.tolist()} m, length {length} m")
+        self._max_tension = max(self._max_tension, float(np.max(tensions)))
+        if float(np.max(tensions)) > self.robot.max_tension_n + 1.0:
+            self._limit_violations += 1
+            raise _Stop(StopReason.LIMIT, f"measured tension {np.max(tensions):.2f} N exceeds "
+                        f"the robot's {self.robot.max_tension_n:g} N")
+
+    def _log_feedback(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Record the latest (corrected) feedback and return it."""
         tensions, excursions, length = self._measured()
-        if np.all(np.isfinite(tensions)):
-            self._max_tension = max(self._max_tension, float(np.max(tensions)))
-            if float(np.max(tensions)) > self.robot.max_tension_n + 1.0:
-                self._limit_violations += 1
-                raise _Stop(StopReason.LIMIT, f"measured tension {np.max(tensions):.2f} N exceeds "
-                            f"the robot's {self.robot.max_tension_n:g} N")
         self.log.write("/feedback", self.clock.now_ns(), {
-            "tensions_n": [float(v) for v in tensions], "excursions_m": [float(v) for v in excursions],
-            "elongation_m": length,
+            "tensions_n": [_json_number(v) for v in tensions],
+            "excursions_m": [_json_number(v) for v in excursions],
+            "elongation_m": _json_number(length),
         })
+        return tensions, excursions, length
 
     def _follow(self, trajectory: Trajectory, phase: str, *, hold_s: float = 0.0,
                 track: bool = False) -> None:
@@ -326,8 +411,7 @@ class Executor:
         current = {"traj": trajectory, "start_ns": start_ns}
 
         def step(tick: Tick) -> bool:
-            if self.stop_event.is_set():
-                raise _Stop(StopReason.INTERRUPTED, "interrupted (SIGINT)")
+            self._check_stop()
             self._poll()
             t_s = (tick.now_ns - current["start_ns"]) / 1e9
             traj = current["traj"]
@@ -408,43 +492,92 @@ class Executor:
         self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
         return traj
 
+    def _check_stop(self) -> None:
+        if self.stop_event.is_set():
+            raise _Stop(*_requested_stop(self.stop_event))
+
     def _connect(self) -> None:
+        """Wait until every drive has sent feedback and its status (so its fault code is known)."""
         deadline = self.clock.now_ns() + int(self.settings.connect_timeout_s * 1e9)
         period = int(1e9 / self.settings.rate_hz)
         while True:
+            self._check_stop()
             try:
                 self.driver.poll()
             except DriverFaultError as exc:
                 raise _Stop(StopReason.DRIVER_FAULT, f"before moving: {exc}") from None
             fb = self.driver.feedback()
-            if fb.all_heard:
+            missing = [n.name for n in fb.nodes if n.last_feedback_ns is None
+                       or n.boot_count is None]
+            if not missing and self._finite_feedback():
                 break
             if self.clock.now_ns() >= deadline:
-                silent = [n.name for n in fb.nodes if n.last_seen_ns is None]
                 raise _Stop(StopReason.NODE_SILENT,
-                            f"before moving: no answer from {', '.join(silent)} within "
-                            f"{self.settings.connect_timeout_s:g} s")
+                            f"before moving: no feedback and status from {', '.join(missing) or 'every node'} "
+                            f"within {self.settings.connect_timeout_s:g} s")
             self.clock.sleep_until(self.clock.now_ns() + period)
         for node in self.driver.feedback().nodes:
             if node.fault_code:
                 raise _Stop(StopReason.DRIVER_FAULT, f"before moving: {node.name} reports fault {node.fault_code}")
         self._event("connected", "every drive answered, fault-free")
 
+    def _finite_feedback(self) -> bool:
+        tensions, excursions, length = self._measured()
+        return bool(np.all(np.isfinite(tensions)) and np.all(np.isfinite(excursions)) and math.isfinite(length))
+
+    def _hold_measured(self) -> None:
+        """Make the measured state (at rest) the setpoint state a ramp-down starts from."""
+        self._state = MotionState.at_rest(np.clip(self._measured_tau(), self.robot.tau_lower, self.robot.tau_upper))
+
     def _enable(self) -> None:
+        # The drives hold what they measure once enabled: a stop from here on
+        # ramps down from that state (measured before ENABLE, all finite).
+        self._hold_measured()
+        self._enable_ns = self.clock.now_ns()
+        self._enabled = True
         try:
             self.driver.enable()
+        except DriverTimeoutError as exc:
+            raise _Stop(StopReason.NODE_SILENT, f"enabling the drives failed: {exc}") from None
         except DriverError as exc:
             raise _Stop(StopReason.DRIVER_FAULT, f"enabling the drives failed: {exc}") from None
         self._event("enabled", "drives enabled")
+
+    def _await_feedback(self) -> None:
+        """Hold (heartbeat only) until every node has sent feedback since ENABLE; only then trust it."""
+        from firmware_interface.protocol import DriveState
+
+        enable_ns = self._enable_ns if self._enable_ns is not None else self.clock.now_ns()
+        deadline = self.clock.now_ns() + int(self.settings.connect_timeout_s * 1e9)
+        period = int(1e9 / self.settings.rate_hz)
+        while True:
+            self._check_stop()
+            try:
+                self.driver.poll()
+            except DriverFaultError as exc:
+                raise _Stop(StopReason.DRIVER_FAULT, f"after enabling: {exc}") from None
+            self.driver.heartbeat()
+            stale = [n.name for n in self.driver.feedback().nodes
+                     if n.last_feedback_ns is None or n.last_feedback_ns <= enable_ns
+                     or n.state is not DriveState.ENABLED]
+            if not stale and self._finite_feedback():
+                break
+            if self.clock.now_ns() >= deadline:
+                raise _Stop(StopReason.NODE_SILENT, f"after enabling: no feedback from {', '.join(stale)} "
+                            f"within {self.settings.connect_timeout_s:g} s")
+            self.clock.sleep_until(self.clock.now_ns() + period)
+        self._trusted = True
+        self._log_feedback()
+        self._hold_measured()
+        self._event("feedback_trusted", "every node has reported since ENABLE")
 
     def _measured_tau(self) -> np.ndarray:
         tensions, _, length = self._measured()
         return np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length])
 
     def _approach(self) -> None:
-        here = np.clip(self._measured_tau(), self.robot.tau_lower, self.robot.tau_upper)
+        here = self._state.position
         target = np.asarray(self.plan.taus[0], dtype=float)
-        self._state = MotionState.at_rest(here)
         traj = plan_trajectory(np.vstack([here, target]), self.robot)
         self._event("approach", f"moving to the plan's start, {traj.duration_s:.2f} s")
         self._follow(traj, "approach", hold_s=self.settings.settle_s)
@@ -493,7 +626,13 @@ class Executor:
         return None
 
     def _ramp_down(self) -> None:
-        """Bring the robot to zero tension from the current setpoint state; never raises."""
+        """Bring the robot to zero tension from the current setpoint state; never raises.
+
+        Heartbeat STOPPING on every cycle, feedback logged; faults and silent
+        nodes do not stop it (the drives that still listen are ramped).
+        """
+        from firmware_interface.protocol import HostState
+
         try:
             traj = ramp_down(self._state, self.robot)
         except CrhilError as exc:
@@ -507,16 +646,20 @@ class Executor:
                 self.driver.poll()
             except DriverError:
                 pass  # keep ramping the drives that still listen
+            self._log_feedback()
             t_s = (tick.now_ns - start_ns) / 1e9
             setpoint = traj.at_time(min(t_s, traj.duration_s))
             try:
-                self._send(setpoint)
+                self._send(setpoint, HostState.STOPPING)
             except (_Stop, DriverError, LimitError) as exc:
                 self._event("ramp_setpoint_refused", str(exc))
                 return False
             return t_s < traj.duration_s + 0.05
 
-        self._loop.run(step)
+        try:
+            self._loop.run(step)
+        except Exception as exc:  # noqa: BLE001 — the drives must still be disabled
+            self._event("ramp_failed", f"ramp-down aborted: {type(exc).__name__}: {exc}; disabling the drives")
 
     def _final_tip_error_mm(self) -> tuple[float | None, str]:
         goal_tip = np.asarray(self.plan.tips[-1], dtype=float)
@@ -531,12 +674,49 @@ class Executor:
             return None, "model (did not converge)"
         return float(np.linalg.norm(eq.tip_position_m - goal_tip) * 1e3), "model at the measured tau"
 
+    def _judge_goal(self, tip_error: float | None, source: str) -> tuple[StopReason, str]:
+        tolerance = self.settings.goal_tip_tolerance_mm
+        if tip_error is None:
+            return StopReason.GOAL_MISSED, f"plan executed but the final tip is unknown ({source})"
+        if tip_error > tolerance:
+            return StopReason.GOAL_MISSED, (
+                f"plan executed but the tip ended {tip_error:.2f} mm from the goal, {tip_error - tolerance:.2f} mm "
+                f"beyond the {tolerance:g} mm tolerance ({source})")
+        return StopReason.COMPLETED, f"plan executed; the tip ended {tip_error:.3f} mm from the goal ({source})"
+
+    def _classify(self, exc: BaseException) -> tuple[StopReason, str]:
+        """What an exception inside the run is, as a reason and a one-line message."""
+        where = "" if self._enabled else "before moving: "
+        if isinstance(exc, KeyboardInterrupt):
+            return StopReason.INTERRUPTED, "interrupted (SIGINT)"
+        if isinstance(exc, DriverTimeoutError):
+            return StopReason.NODE_SILENT, f"{where}{exc}"
+        if isinstance(exc, DriverError):
+            return StopReason.DRIVER_FAULT, f"{where}{exc}"
+        if isinstance(exc, LimitError):
+            return StopReason.LIMIT, f"{where}{exc}"
+        if isinstance(exc, (ConfigError, PlanFileError, RecordFileError)):
+            return StopReason.BAD_INPUT, f"{where}{exc}"
+        if isinstance(exc, CrhilError):
+            return StopReason.ERROR, f"{where}{exc}"
+        return StopReason.ERROR, f"{where}internal error: {type(exc).__name__}: {exc} (traceback in the run log)"
+
+    def _safe_end(self, reason: StopReason, message: str) -> None:
+        """The one way a run ends: ramp down (if enabled), DISABLE, the end event; never raises."""
+        if self._enabled:
+            self._ramp_down()
+        try:
+            self.driver.disable()
+        except DriverError as exc:
+            self._event("disable_failed", str(exc))
+        self._event("end", message, reason=reason.value, exit_code=EXIT_CODES[reason])
+        self.log.flush()
+
     # -- entry point ----------------------------------------------------------------
     def run(self) -> ExecutionSummary:
-        """Execute the plan; always ends with the drives at rest and the log flushed."""
+        """Execute the plan; every end is the safe end (see the module docstring)."""
         self._t0_ns = self.clock.now_ns()
-        reason, message = StopReason.COMPLETED, "plan executed"
-        moved = False
+        reason, message = StopReason.ERROR, "the run did not finish"
         tip_error: float | None = None
         source = ""
         self._event("start", f"executing {self.plan.source}")
@@ -544,9 +724,11 @@ class Executor:
             # Everything slow happens before the drives are enabled: once they
             # are, a pause longer than their watchdog (250 ms) is a fault.
             traj = self._prepare()
+            self._check_stop()
             self._connect()
+            self._check_stop()
             self._enable()
-            moved = True
+            self._await_feedback()
             self._approach()
             self._verify_start()
             if self.estimator_factory is not None:
@@ -558,24 +740,16 @@ class Executor:
             tip_error, source = self._final_tip_error_mm()
             self._event("goal", f"final tip error {tip_error:.3f} mm ({source})" if tip_error is not None
                         else "final tip unknown")
+            reason, message = self._judge_goal(tip_error, source)
         except _Stop as stop:
             reason, message = stop.reason, stop.message
             self._event("stop", message, reason=reason.value)
-        except KeyboardInterrupt:
-            reason, message = StopReason.INTERRUPTED, "interrupted (SIGINT)"
-            self._event("stop", message, reason=reason.value)
+        except (Exception, KeyboardInterrupt) as exc:  # noqa: BLE001 — every end is the safe end
+            reason, message = self._classify(exc)
+            self._event("stop", message, reason=reason.value,
+                        traceback="".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
         finally:
-            if reason is not StopReason.COMPLETED and moved:
-                self._ramp_down()
-            try:
-                self.driver.disable()
-            except DriverError as exc:
-                self._event("disable_failed", str(exc))
-            self._event("end", message, reason=reason.value)
-            self.log.flush()
-        if reason is StopReason.COMPLETED and tip_error is not None and tip_error > self.settings.goal_tip_tolerance_mm:
-            message = (f"plan executed but the tip ended {tip_error:.2f} mm from the goal "
-                       f"(tolerance {self.settings.goal_tip_tolerance_mm:g} mm)")
+            self._safe_end(reason, message)
         stats = self._loop.stats()
         counters = self.driver.counters
         return ExecutionSummary(

@@ -22,7 +22,7 @@ import numpy as np
 from crhil import __version__
 from crhil.clock import SimulatedClock, WallClock
 from crhil.errors import ConfigError
-from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor
+from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
@@ -85,17 +85,38 @@ def check_robot(plan: ExecutionPlan, robot: RobotParameters) -> None:
         raise ConfigError(f"{plan.source}: plan was made for a different robot configuration: {detail}")
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Signals that end a run the safe way (exit code 128 + n)."""
+
+
 @contextmanager
-def _sigint_sets(event: threading.Event) -> Iterator[None]:
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """While inside, SIGINT, SIGTERM and SIGHUP request the safe end instead of killing the process.
+
+    The handler only records the request (``StopRequest.request(signum)``,
+    or ``set()`` for a plain event); later signals change nothing, so a
+    second Ctrl-C cannot cut the ramp-down short. Outside the main thread
+    (where Python cannot install handlers) this does nothing.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, lambda *_: event.set())
+
+    def handler(signum: int, _frame: Any) -> None:
+        request = getattr(stop, "request", None)
+        if request is not None:
+            request(signum)
+        else:
+            stop.set()
+
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
@@ -123,14 +144,32 @@ def run_session(
     """Execute ``plan``; returns the summary and sim details (emulator counters).
 
     ``on_emulator`` (tests) receives the emulator before the run starts, to
-    inject faults; ``stop_event`` lets a caller request the SIGINT path.
+    inject faults; ``stop_event`` lets a caller request the safe end. From
+    the main thread, SIGINT, SIGTERM and SIGHUP request it too, for the
+    whole session (see ``stop_on_signals``).
     """
+    stop = stop_event if stop_event is not None else StopRequest()
+    with stop_on_signals(stop):
+        return _run_session(plan, robot, options, plan_path=plan_path, progress=progress,
+                            monitor_factory=monitor_factory, on_emulator=on_emulator, stop=stop)
+
+
+def _run_session(
+    plan: ExecutionPlan,
+    robot: RobotParameters,
+    options: SessionOptions,
+    *,
+    plan_path: Path,
+    progress: Callable[[str, float, str], None] | None,
+    monitor_factory: Callable[..., Any] | None,
+    on_emulator: Callable[[Any], None] | None,
+    stop: threading.Event,
+) -> tuple[ExecutionSummary, dict[str, Any]]:
     from firmware_interface.bus import open_bus
     from firmware_interface.driver import HostDriver
 
     check_robot(plan, robot)
     log_path = options.log_path or default_log_path(plan_path)
-    stop = stop_event or threading.Event()
     metadata = {
         "plan": {"source": plan.source, **plan.config},
         "robot": robot.fingerprint(),
@@ -184,8 +223,7 @@ def run_session(
         if monitor_factory is not None:
             executor.monitor = monitor_factory(plan, executor.event)
         try:
-            with _sigint_sets(stop):
-                summary = executor.run()
+            summary = executor.run()
         finally:
             if emulator is not None:
                 # Let the drives read the last frames, stop them, then drain

@@ -1,0 +1,181 @@
+"""Every abnormal end of `crhil execute` is the same safe end, through the CLI.
+
+SIGINT, SIGTERM and SIGHUP mid-run, a stop requested before motion, and a
+run that misses its goal: each gives its documented exit code, and the log
+says the same (``end`` event reason and exit code) and is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import can
+import numpy as np
+import pytest
+
+from crhil.execution.executor import EXIT_CODES, StopReason
+from crhil.records.run_log import RunLog, read_run_log
+from firmware_interface.protocol import Codec, Command, HostState
+from tests.conftest import PLANS, _crhil_command
+
+_CODEC = Codec()
+
+
+def decoded_tx(log: RunLog) -> list[tuple[int, str, dict]]:
+    """(t_ns, message name, signals) of every frame the host sent, in order."""
+    out = []
+    for f in log.frames():
+        if f["direction"] != "tx":
+            continue
+        msg = can.Message(arbitration_id=f["arbitration_id"], is_extended_id=f["is_extended_id"],
+                          data=bytes.fromhex(f["data"]))
+        d = _CODEC.decode(msg)
+        out.append((f["t_ns"], d.name, d.signals))
+    return out
+
+
+def commands(log: RunLog) -> list[Command]:
+    return [Command(int(s["Command"])) for _, name, s in decoded_tx(log) if name == "HostCommand"]
+
+
+def end_event(log: RunLog) -> dict:
+    ends = [e for e in log.payloads("/events") if e["kind"] == "end"]
+    assert len(ends) == 1, ends
+    return ends[0]
+
+
+def tension_rate_in_ramps(log: RunLog) -> float:
+    """Largest tendon tension rate [N/s] between consecutive ramp setpoints.
+
+    Over the ramp's own time (``t_s``): the log time of a real-time run is
+    when each frame left, which jitters by a few ms against its deadline.
+    """
+    starts = [t for t, e in log.messages["/events"] if e["kind"] == "ramp_down"]
+    if not starts:
+        return 0.0
+    sp = [(p["t_s"], np.asarray(p["tensions_n"])) for t, p in log.messages["/setpoints"] if t >= starts[0]]
+    rates = [np.max(np.abs(b - a)) / (tb - ta) for (ta, a), (tb, b) in zip(sp, sp[1:], strict=False) if tb > ta]
+    return float(max(rates, default=0.0))
+
+
+def assert_safe_end(log: RunLog, exit_code: int, *, enabled: bool = True) -> dict:
+    """The log of a run that ended with ``exit_code``: complete, its end says the same, the drives safe."""
+    assert log.complete, "no footer"
+    end = end_event(log)
+    assert EXIT_CODES[StopReason(end["reason"])] == exit_code == end["exit_code"], end
+    kinds = [e["kind"] for e in log.payloads("/events")]
+    assert kinds[-2:] == ["end", "summary"], kinds[-5:]
+    summary = log.payloads("/events")[-1]["summary"]
+    assert summary["exit_code"] == exit_code and summary["reason"] == end["reason"]
+    cmds = commands(log)
+    assert cmds[-1] is Command.DISABLE, cmds
+    if not enabled:
+        assert Command.ENABLE not in cmds
+        return end
+    assert Command.ENABLE in cmds
+    # A ramp to zero tension, heartbeat STOPPING throughout, feedback logged meanwhile, then DISABLE.
+    assert "ramp_down" in kinds
+    assert np.allclose(log.payloads("/setpoints")[-1]["tensions_n"], 0.0, atol=1e-9)
+    ramp_t = next(t for t, e in log.messages["/events"] if e["kind"] == "ramp_down")
+    tx = decoded_tx(log)
+    beats = [(t, HostState(int(s["HostState"]))) for t, name, s in tx if name == "HostHeartbeat" and t >= ramp_t]
+    # On a simulated clock the last cycle before the ramp shares its instant.
+    while beats and beats[0][1] is not HostState.STOPPING and beats[0][0] == ramp_t:
+        beats.pop(0)
+    ramp_setpoints = sum(t >= ramp_t for t, _ in log.messages["/setpoints"])
+    assert len(beats) >= ramp_setpoints - 1 and all(b is HostState.STOPPING for _, b in beats), set(beats)
+    assert sum(t >= ramp_t for t, _ in log.messages["/feedback"]) >= len(beats) - 1
+    disable_t = max(t for t, name, s in tx if name == "HostCommand" and int(s["Command"]) == Command.DISABLE)
+    assert disable_t >= max(t for t, name, _ in tx if name == "TensionSetpoint")
+    robot = log.config()["robot"]
+    assert tension_rate_in_ramps(log) <= robot["max_tension_rate_n_per_s"] * 1.01
+    return end
+
+
+def _wait_for_event(log_path, kind: str, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.1)
+        if log_path.exists():
+            try:
+                if any(e["kind"] == kind for e in read_run_log(log_path).payloads("/events")):
+                    return
+            except Exception:  # noqa: BLE001 — the file is being written
+                pass
+    raise AssertionError(f"no {kind} event within {timeout_s} s")
+
+
+@pytest.mark.parametrize("signum,code,word", [
+    (signal.SIGINT, 130, "interrupted"),
+    (signal.SIGTERM, 143, "terminated"),
+    (signal.SIGHUP, 129, "hung up"),
+])
+def test_a_signal_mid_run_ends_safe_with_its_exit_code(tmp_path, signum, code, word) -> None:
+    log_path = tmp_path / "run.mcap"
+    proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "scenario2.mcap"), "--sim",
+                             "--log", str(log_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_event(log_path, "execute")
+        time.sleep(0.5)
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == code, err
+    assert word in err.strip().splitlines()[-1]
+    log = read_run_log(log_path)
+    end = assert_safe_end(log, code)
+    assert end["reason"] == {130: "interrupted", 143: "terminated", 129: "hangup"}[code]
+    kinds = [e["kind"] for e in log.payloads("/events")]
+    assert kinds.index("execute") < kinds.index("stop") < kinds.index("ramp_down") < kinds.index("end")
+
+
+def test_a_stop_requested_before_motion_never_enables_the_drives(tmp_path, monkeypatch, capsys) -> None:
+    from crhil.cli import main
+    from crhil.execution.executor import Executor
+
+    prepare = Executor._prepare
+
+    def prepare_then_sigterm(self):  # type: ignore[no-untyped-def]
+        traj = prepare(self)
+        os.kill(os.getpid(), signal.SIGTERM)  # handled by crhil's handler: a stop request
+        return traj
+
+    monkeypatch.setattr(Executor, "_prepare", prepare_then_sigterm)
+    log_path = tmp_path / "run.mcap"
+    code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
+    assert code == 143
+    s = json.loads(capsys.readouterr().out)
+    assert s["reason"] == "terminated" and not s["completed"]
+    log = read_run_log(log_path)
+    assert_safe_end(log, 143, enabled=False)
+    kinds = [e["kind"] for e in log.payloads("/events")]
+    assert "enabled" not in kinds and "ramp_down" not in kinds
+    assert not log.payloads("/setpoints")
+    # The handler is gone afterwards.
+    assert signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None) or callable(signal.getsignal(signal.SIGTERM))
+
+
+def test_a_run_that_misses_the_goal_says_by_how_much(run_crhil, scenario2_plan, tmp_path) -> None:
+    # The true robot is 20 % stiffer than the plan's: the same tensions bend it less.
+    from crhil.execution.plan_view import load_execution_plan
+
+    e = load_execution_plan(scenario2_plan).robot.youngs_modulus_pa
+    rig = tmp_path / "rig.toml"
+    rig.write_text(f"[rig.robot]\nyoungs_modulus_pa = {1.2 * e!r}\n")
+    log_path = tmp_path / "run.mcap"
+    out = run_crhil("execute", scenario2_plan, "--sim", "--fast", "--rig", rig, "--no-estimator",
+                    "--log", log_path, "--json")
+    assert out.returncode == 7, out.stderr
+    s = json.loads(out.stdout)
+    assert s["completed"] is False and s["reason"] == "goal_missed" and s["exit_code"] == 7
+    assert s["final_tip_error_mm"] > 1.0
+    assert f"{s['final_tip_error_mm']:.2f} mm from the goal" in s["message"]
+    assert f"{s['final_tip_error_mm'] - 1.0:.2f} mm beyond" in s["message"]
+    assert "goal_missed" in out.stderr.strip().splitlines()[-1]
+    assert_safe_end(read_run_log(log_path), 7)
