@@ -7,7 +7,9 @@ gain and noise, and a spool encoder; an elongation stage with a
 rate-limited position loop; per node a state machine, a watchdog and limit
 checks; and the true robot's physics (``Plant``). Faults can be injected for
 tests: frame drops, transport delay, a stuck load cell, a silent node, a
-driver reset, and a hanging reference mass for load-cell calibration.
+driver reset, and a hanging reference mass for load-cell calibration. The
+rig's ``FaultSchedule`` (a RIG.toml's ``[faults]`` table) sets the loss and
+delay from power-up and fires the timed faults on the emulator's clock.
 
 Time comes from the injected clock. On a ``SimulatedClock`` ``start()``
 registers the firmware tick with ``clock.every`` and nothing runs between
@@ -220,6 +222,12 @@ class Emulator:
         self._handle: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        faults = self.rig.faults
+        self._link.drop_rate = faults.frame_loss
+        self._link.delay_ns = round(faults.delay_s * 1e9)
+        self._scheduled = [(now + round(at_s * 1e9), kind, node) for at_s, kind, node in faults.scheduled]
+        self.injected: list[tuple[int, str, str]] = []
+        """``(t_ns, kind, node)`` of every scheduled fault fired so far."""
 
     # -- lifecycle ---------------------------------------------------------
 
@@ -368,6 +376,8 @@ class Emulator:
         with self._lock:
             dt_s = max(t_ns - self._now_ns, 0) * 1e-9
             self._now_ns = t_ns
+            while self._scheduled and self._scheduled[0][0] <= t_ns:
+                self._fire(*self._scheduled.pop(0)[1:], t_ns)
             self._receive(t_ns)
             for i, node in enumerate(self._nodes):
                 self._supervise(i, node, t_ns)
@@ -390,6 +400,16 @@ class Emulator:
                     self._send_status(i)
                     node.status_due = False
             self._flush(t_ns)
+
+    def _fire(self, kind: str, node: str, t_ns: int) -> None:
+        log.info("injecting %s on %s", kind, node)
+        self.injected.append((t_ns, kind, node))
+        if kind == "reset":
+            self.reset(node)
+        elif kind == "silence":
+            self.silence(node)
+        else:
+            self.stick_sensor(NODE_NAMES.index(node))
 
     def _receive(self, t_ns: int) -> None:
         link = self._link

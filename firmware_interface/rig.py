@@ -2,7 +2,7 @@
 
 Everything in which the emulated rig differs from the nominal robot the
 host plans with: sensor errors, spool radii, slack, drive dynamics, and the
-*true* robot and world its physics uses. Calibration (issue 7) estimates
+*true* robot and world its physics uses. Calibration (``crhil calibrate``) estimates
 some of these back from the rig's frames.
 """
 
@@ -21,6 +21,70 @@ from crhil.model.statics import DEFAULT_STEPS
 
 Four = tuple[float, float, float, float]
 STANDARD_GRAVITY_M_PER_S2 = 9.80665
+# The drives' names (firmware_interface.protocol.NODE_NAMES, restated so that
+# reading a RIG.toml needs no CAN library).
+_NODE_NAMES = ("tendon0", "tendon1", "tendon2", "tendon3", "elongation")
+_TENDON_NAMES = _NODE_NAMES[:4]
+# A longer transport delay only rehearses the drives' watchdog fault.
+MAX_FAULT_DELAY_S = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class ScheduledFault:
+    """One fault that happens to one drive ``at_s`` seconds after the emulated rig powers up."""
+
+    node: str
+    at_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FaultSchedule:
+    """Faults the emulator injects (a RIG.toml's ``[faults]`` table); defaults: none.
+
+    Attributes
+    ----------
+    frame_loss
+        Probability that any one frame, in either direction, is lost.
+    delay_s
+        Transport delay added to every frame, both directions [s].
+    reset
+        Drives that reboot (mute for the boot time, then DISABLED, boot count + 1).
+    silence
+        Drives that stop transmitting (they keep running).
+    stuck_load_cell
+        Tendon drives whose load-cell reading freezes.
+    """
+
+    frame_loss: float = 0.0
+    delay_s: float = 0.0
+    reset: tuple[ScheduledFault, ...] = ()
+    silence: tuple[ScheduledFault, ...] = ()
+    stuck_load_cell: tuple[ScheduledFault, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.frame_loss) and 0.0 <= self.frame_loss <= 1.0):
+            raise ConfigError(f"faults.frame_loss must be a probability in [0, 1], got {self.frame_loss!r}")
+        if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= MAX_FAULT_DELAY_S):
+            raise ConfigError(f"faults.delay_s must lie in [0, {MAX_FAULT_DELAY_S:g}] s, got {self.delay_s!r}")
+        for kind in ("reset", "silence", "stuck_load_cell"):
+            names = _TENDON_NAMES if kind == "stuck_load_cell" else _NODE_NAMES
+            for fault in getattr(self, kind):
+                if fault.node not in names:
+                    raise ConfigError(f"faults.{kind}.node must be one of {', '.join(names)}, got {fault.node!r}")
+                if not (math.isfinite(fault.at_s) and fault.at_s >= 0.0):
+                    raise ConfigError(f"faults.{kind}.at_s must be a non-negative number of seconds, "
+                                      f"got {fault.at_s!r}")
+
+    @property
+    def scheduled(self) -> list[tuple[float, str, str]]:
+        """``(at_s, kind, node)`` of every timed fault, in time order."""
+        return sorted((f.at_s, kind, f.node) for kind in ("reset", "silence", "stuck_load_cell")
+                      for f in getattr(self, kind))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"frame_loss": self.frame_loss, "delay_s": self.delay_s,
+                **{kind: [{"node": f.node, "at_s": f.at_s} for f in getattr(self, kind)]
+                   for kind in ("reset", "silence", "stuck_load_cell")}}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -72,6 +136,8 @@ class RigParameters:
         Rate of the feedback frames (the control rate).
     seed
         Seed of the noise and fault-injection random streams.
+    faults
+        Injected faults (frame loss, delay, timed resets, silences, stuck load cells).
     """
 
     robot: RobotParameters = field(default_factory=RobotParameters)
@@ -98,6 +164,7 @@ class RigParameters:
     plant_rate_hz: float = 250.0
     feedback_rate_hz: float = 500.0
     seed: int = 0
+    faults: FaultSchedule = field(default_factory=FaultSchedule)
 
     def __post_init__(self) -> None:
         if not all(0.0 <= t <= self.robot.max_tension_n for t in self.initial_tensions_n) or len(
@@ -148,6 +215,8 @@ class RigParameters:
             value = getattr(self, f.name)
             if f.name == "robot":
                 d["robot"] = value.fingerprint()
+            elif f.name == "faults":
+                d["faults"] = value.as_dict()
             elif f.name == "world":
                 d["obstacle"] = [o.as_dict() for o in value.obstacles]
                 d["world"] = {"tip_wrench_world": list(value.tip_wrench_world)}
@@ -163,19 +232,21 @@ _NESTED = {"robot", "obstacle", "world"}
 
 def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
                   robot: RobotParameters | None = None, world: World | None = None) -> RigParameters:
-    """Validate a parsed RIG document (its ``[rig]`` table).
+    """Validate a parsed RIG document (its ``[rig]`` and ``[faults]`` tables).
 
     ``robot`` and ``world`` are the base (usually the problem's nominal
     values); ``[rig.robot]`` keys override single robot fields and
     ``[[rig.obstacle]]`` / ``[rig.world]`` replace the world.
     """
-    unknown = [k for k in data if k != "rig"]
+    unknown = [k for k in data if k not in ("rig", "faults")]
     if unknown:
-        raise ConfigError(f"{source}: {unknown[0]} is not a known top-level key (a rig file has one [rig] table)")
+        raise ConfigError(f"{source}: {unknown[0]} is not a known top-level key "
+                          "(a rig file has a [rig] and a [faults] table)")
     table = data.get("rig", {})
     if not isinstance(table, Mapping):
         raise ConfigError(f"{source}: rig must be a table")
-    allowed = {f.name for f in fields(RigParameters)} - {"robot", "world"} | _NESTED
+    faults = faults_from_table(data.get("faults", {}), source)
+    allowed = {f.name for f in fields(RigParameters)} - {"robot", "world", "faults"} | _NESTED
     for key in table:
         if key not in allowed:
             raise ConfigError(f"{source}: rig.{key} is not a known key (known: {', '.join(sorted(allowed))})")
@@ -214,7 +285,48 @@ def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
                 raise ConfigError(f"{where} must be a finite number, got {value!r}")
             values[key] = float(value)
     try:
-        return RigParameters(robot=true_robot, world=true_world, **values)
+        return RigParameters(robot=true_robot, world=true_world, faults=faults, **values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+_FAULT_KEYS = ("frame_loss", "delay_s", "reset", "silence", "stuck_load_cell")
+
+
+def faults_from_table(table: Any, source: str = "<memory>") -> FaultSchedule:
+    """Validate a ``[faults]`` table; every message names the file and the key."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{source}: faults must be a table")
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        where = f"{source}: faults.{key}"
+        if key not in _FAULT_KEYS:
+            raise ConfigError(f"{where} is not a known key (known: {', '.join(_FAULT_KEYS)})")
+        if key in ("frame_loss", "delay_s"):
+            if not _is_number(value):
+                raise ConfigError(f"{where} must be a finite number, got {value!r}")
+            values[key] = float(value)
+            continue
+        entries = value if isinstance(value, list) else [value]
+        scheduled = []
+        for entry in entries:
+            if not isinstance(entry, Mapping):
+                raise ConfigError(f"{where} must be a table {{ node = \"...\", at_s = ... }} or a list of them, "
+                                  f"got {entry!r}")
+            extra = [k for k in entry if k not in ("node", "at_s")]
+            if extra:
+                raise ConfigError(f"{where}.{extra[0]} is not a known key (known: node, at_s)")
+            for k in ("node", "at_s"):
+                if k not in entry:
+                    raise ConfigError(f"{where}.{k} is missing")
+            if not isinstance(entry["node"], str):
+                raise ConfigError(f"{where}.node must be a node name, got {entry['node']!r}")
+            if not _is_number(entry["at_s"]):
+                raise ConfigError(f"{where}.at_s must be a finite number, got {entry['at_s']!r}")
+            scheduled.append(ScheduledFault(entry["node"], float(entry["at_s"])))
+        values[key] = tuple(scheduled)
+    try:
+        return FaultSchedule(**values)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
 

@@ -1,7 +1,7 @@
 """A whole simulated rig in one process: host driver + emulator on a private virtual bus.
 
 For tests, and for commands that run against the emulator in-process
-(``crhil execute --simulate``, calibration dry runs): one ``SimulatedClock``
+(calibration dry runs; ``crhil execute --sim`` wires its own): one ``SimulatedClock``
 drives both ends, so runs are deterministic and faster than real time.
 """
 

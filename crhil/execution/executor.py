@@ -1,15 +1,19 @@
 """Run a plan on the drives: go to the plan's start, verify it, execute, stop safely.
 
 Phases
-    connect   every drive answers and is fault-free (else one line, nothing moves)
-    enable    drives enabled, holding what they measure
+    connect   every drive has sent feedback and a fault-free status (else one
+              line, nothing moves)
+    enable    drives enabled, holding what they measure; feedback is trusted
+              only once every drive has reported again since ENABLE
     approach  a jerk-limited move from the measured state to the plan's start tau
     verify    the measured tensions, length and encoder excursions match the
               plan's start equilibrium (the excursions tell scenario 1's
               branches apart); otherwise ramp down and refuse
     execute   the plan's tau path, timed by ruckig, at the control rate;
-              the estimator and chart monitor run alongside (issue 6)
-    settle    hold the goal, then measure the final tip
+              the estimator and chart monitor run alongside
+    settle    hold the goal, then measure the final tip: completed only
+              within ``goal_tip_tolerance_mm``, else the goal was missed
+    ramp      the safe end, below
 Every run ends the same way, whatever ended it (the goal reached or missed,
 a fault, a silent node, a limit breach, a non-finite reading, SIGINT,
 SIGTERM or SIGHUP, any exception): once the drives were enabled, a ramp-down
@@ -53,6 +57,8 @@ from crhil.records.run_log import RunLogWriter
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory, ramp_down
 
 DEFAULT_RATE_HZ = 250.0
+# How long the safe end resends DISABLE until every drive reports DISABLED.
+DISABLE_TIMEOUT_S = 0.5
 
 
 class StopReason(enum.Enum):
@@ -706,9 +712,13 @@ class Executor:
         if self._enabled:
             self._ramp_down()
         try:
-            self.driver.disable()
+            # Repeated until the drives report DISABLED: a lost frame must not
+            # leave them enabled until their watchdog fires.
+            self.driver.disable(timeout_s=DISABLE_TIMEOUT_S if self._enabled else None)
         except DriverError as exc:
-            self._event("disable_failed", str(exc))
+            self._event("disable_failed", f"{exc}; the drives' watchdog disables the rest")
+        except Exception as exc:  # noqa: BLE001 — the end event must still be written
+            self._event("disable_failed", f"{type(exc).__name__}: {exc}")
         self._event("end", message, reason=reason.value, exit_code=EXIT_CODES[reason])
         self.log.flush()
 

@@ -170,33 +170,37 @@ def _run_session(
 
     check_robot(plan, robot)
     log_path = options.log_path or default_log_path(plan_path)
+    rig: Any = None
+    if options.sim:
+        from firmware_interface.rig import RigParameters
+
+        world = options.world if options.world is not None else plan.world
+        rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
+        # The emulated robot starts where the plan starts, as an operator
+        # would leave a real one: at the start's tensions and length, on
+        # the start's branch (the drives' brakes hold it until enabled).
+        start_tau = np.asarray(plan.taus[0], dtype=float)
+        rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
+                      feedback_rate_hz=options.settings.rate_hz,
+                      initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
     metadata = {
         "plan": {"source": plan.source, **plan.config},
         "robot": robot.fingerprint(),
         "settings": {k: getattr(options.settings, k) for k in options.settings.__dataclass_fields__},
         "run": {"sim": options.sim, "fast": options.fast, "interface": "virtual" if options.sim else options.interface,
                 "channel": options.channel, "bitrate": options.bitrate,
-                "calibration": getattr(options.calibration, "source", None)},
+                "calibration": getattr(options.calibration, "source", None),
+                "rig": rig.as_dict() if rig is not None else None},
     }
     details: dict[str, Any] = {}
     emulator = None
     with RunLogWriter(log_path, metadata=metadata, version=__version__) as log:
         if options.sim:
             from firmware_interface.emulator import Emulator
-            from firmware_interface.rig import RigParameters
 
             # No busy-wait: the emulator thread shares the GIL with the loop,
             # and a spinning sleeper would hold it.
             clock: Any = SimulatedClock() if options.fast else WallClock(spin_ns=0)
-            world = options.world if options.world is not None else plan.world
-            rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
-            # The emulated robot starts where the plan starts, as an operator
-            # would leave a real one: at the start's tensions and length, on
-            # the start's branch (the drives' brakes hold it until enabled).
-            start_tau = np.asarray(plan.taus[0], dtype=float)
-            rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
-                          feedback_rate_hz=options.settings.rate_hz,
-                          initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
             channel = f"crhil-exec-{os.getpid()}-{next(_channels)}"
             host_bus = open_bus("virtual", channel)
             rig_bus = open_bus("virtual", channel)
@@ -237,6 +241,8 @@ def _run_session(
                 c = emulator.counters
                 details["emulator_frames_received"] = int(c.frames_received)
                 details["emulator_frames_sent"] = int(c.frames_sent)
+                details["emulator_frames_dropped"] = int(c.dropped_received + c.dropped_sent)
+                details["faults_injected"] = [{"t_s": t / 1e9, "kind": k, "node": n} for t, k, n in emulator.injected]
                 details["plant_events"] = len(emulator.plant_events)
             host_bus.shutdown()
             if rig_bus is not None:

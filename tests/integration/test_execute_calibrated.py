@@ -30,15 +30,18 @@ def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> N
     for name, extra in (("plain", []), ("calibrated", ["--calibration", cal])):
         out = run_crhil("execute", plan, "--sim", "--fast", "--rig", rig, *extra,
                         "--log", tmp_path / f"{name}.mcap", "--json")
-        assert out.returncode == 0, out.stderr
-        runs[name] = json.loads(out.stdout)
-        assert runs[name]["completed"] and runs[name]["limit_violations"] == 0
+        runs[name] = s = json.loads(out.stdout)
+        # Completed means within the goal tolerance (1 mm); a miss exits 7.
+        assert out.returncode == (0 if s["final_tip_error_mm"] <= 1.0 else 7), out.stderr
+        assert s["completed"] == (out.returncode == 0) and s["limit_violations"] == 0
     plain, calibrated = runs["plain"]["final_tip_error_mm"], runs["calibrated"]["final_tip_error_mm"]
     print(f"final tip error: {plain:.3f} mm without calibration, {calibrated:.3f} mm with it")  # noqa: T201
     # Measured on scenario 1: 1.165 mm without, 0.024 mm with (the drives close
     # their tension loops on miscalibrated load cells; calibration pre-compensates).
     assert calibrated < 0.5 * plain
-    assert calibrated < 0.1
+    assert calibrated < 0.1 and runs["calibrated"]["completed"]
+    # The uncalibrated run misses the 1 mm tolerance, and says so.
+    assert not runs["plain"]["completed"] and runs["plain"]["reason"] == "goal_missed"
 
 
 def test_a_calibration_for_another_robot_is_refused(run_crhil, scenario2_plan, tmp_path) -> None:

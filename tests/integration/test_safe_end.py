@@ -82,15 +82,22 @@ def assert_safe_end(log: RunLog, exit_code: int, *, enabled: bool = True) -> dic
     assert np.allclose(log.payloads("/setpoints")[-1]["tensions_n"], 0.0, atol=1e-9)
     ramp_t = next(t for t, e in log.messages["/events"] if e["kind"] == "ramp_down")
     tx = decoded_tx(log)
-    beats = [(t, HostState(int(s["HostState"]))) for t, name, s in tx if name == "HostHeartbeat" and t >= ramp_t]
-    # On a simulated clock the last cycle before the ramp shares its instant.
-    while beats and beats[0][1] is not HostState.STOPPING and beats[0][0] == ramp_t:
-        beats.pop(0)
+    last_setpoint_t = max(t for t, name, _ in tx if name == "TensionSetpoint")
+    # In bus order: from the first STOPPING heartbeat to DISABLE, every
+    # heartbeat is STOPPING, one per ramp setpoint (DISABLE's own wait for
+    # DISABLED beats IDLE after it).
+    beats = [(i, t, HostState(int(s["HostState"]))) for i, (t, name, s) in enumerate(tx) if name == "HostHeartbeat"]
+    first = next(i for i, _, b in beats if b is HostState.STOPPING)
+    assert tx[first][0] >= ramp_t
+    disable_i = next(i for i, (_, name, s) in enumerate(tx)
+                     if i > first and name == "HostCommand" and int(s["Command"]) == Command.DISABLE)
+    ramp_beats = [b for i, _, b in beats if first <= i < disable_i]
+    assert all(b is HostState.STOPPING for b in ramp_beats), set(ramp_beats)
+    assert all(b is not HostState.RUNNING for i, _, b in beats if i > first)
     ramp_setpoints = sum(t >= ramp_t for t, _ in log.messages["/setpoints"])
-    assert len(beats) >= ramp_setpoints - 1 and all(b is HostState.STOPPING for _, b in beats), set(beats)
-    assert sum(t >= ramp_t for t, _ in log.messages["/feedback"]) >= len(beats) - 1
+    assert len(ramp_beats) >= ramp_setpoints - 1
     disable_t = max(t for t, name, s in tx if name == "HostCommand" and int(s["Command"]) == Command.DISABLE)
-    assert disable_t >= max(t for t, name, _ in tx if name == "TensionSetpoint")
+    assert disable_t >= last_setpoint_t
     robot = log.config()["robot"]
     assert tension_rate_in_ramps(log) <= robot["max_tension_rate_n_per_s"] * 1.01
     return end
