@@ -4,25 +4,47 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from crhil.records.run_log import read_run_log
 
 
 def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) -> None:
+    import numpy as np
+
+    from crhil.execution.plan_view import load_execution_plan
+
     log_path = tmp_path / "run.mcap"
     out = run_crhil("execute", scenario2_plan, "--sim", "--fast", "--log", log_path, "--json")
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
-    for key in ("completed", "final_tip_error_mm", "duration_s", "cycles", "overruns", "max_tension_n",
-                "limit_violations", "frames_sent", "frames_received", "frames_logged", "replans"):
-        assert key in s
-    assert s["completed"] and s["limit_violations"] == 0
-    assert s["final_tip_error_mm"] < 0.5  # stated tolerance for an exact world: 0.5 mm
-    assert s["replans"] == 0
-    assert s["frames_logged"] == s["emulator_frames_received"] + s["emulator_frames_sent"]
-    assert s["frames_logged"] == s["frames_sent"] + s["frames_received"]
+    assert s["completed"] is True and s["reason"] == "completed" and s["exit_code"] == 0
+    assert s["limit_violations"] == 0 and s["replans"] == 0
+    assert 0.0 <= s["final_tip_error_mm"] < 0.5  # stated tolerance for an exact world: 0.5 mm
+    assert s["final_tip_error_source"] == "emulator ground truth"
+    assert f"{s['final_tip_error_mm']:.3f} mm from the goal" in s["message"]
+    assert s["log"] == str(log_path)
     log = read_run_log(log_path)
-    assert log.complete and len(log.frames()) == s["frames_logged"]
-    assert log.config()["plan"]["planner_name"] == "atlas-rrt-star"
+    assert log.complete and log.config()["plan"]["planner_name"] == "atlas-rrt-star"
+    # Each number in the summary is what the log shows.
+    frames = log.frames()
+    assert len(frames) == s["frames_logged"] == s["frames_sent"] + s["frames_received"]
+    assert s["frames_sent"] == sum(f["direction"] == "tx" for f in frames)
+    assert s["frames_received"] == sum(f["direction"] == "rx" for f in frames)
+    assert s["frames_logged"] == s["emulator_frames_received"] + s["emulator_frames_sent"]
+    assert s["cycles"] == len(log.payloads("/loop/timing")) == len(log.payloads("/setpoints"))
+    assert s["overruns"] == sum(p["overrun"] for p in log.payloads("/loop/timing"))
+    # Every cycle sends a tension setpoint, a length setpoint and a heartbeat.
+    assert s["frames_sent"] >= 3 * s["cycles"]
+    # The simulated clock runs at the control rate: the run took its cycles' time.
+    assert s["duration_s"] == pytest.approx(s["cycles"] / 250.0, rel=0.2)
+    measured = max(max(p["tensions_n"]) for p in log.payloads("/feedback"))
+    assert s["max_tension_n"] == pytest.approx(measured)
+    plan = load_execution_plan(scenario2_plan)
+    planned = max(float(np.max(plan.robot.tendon_tensions(t))) for t in plan.taus)
+    assert 0.9 * planned <= s["max_tension_n"] <= plan.robot.max_tension_n
+    ends = [e for e in log.payloads("/events") if e["kind"] == "end"]
+    assert len(ends) == 1 and ends[0]["reason"] == "completed" and ends[0]["exit_code"] == 0
 
 
 def test_a_plan_for_another_robot_is_refused(run_crhil, scenario2_plan, tmp_path) -> None:

@@ -20,8 +20,12 @@ def test_scenario1_plan_reaches_the_goal_branch(run_crhil, tmp_path) -> None:
     # deflection's azimuth free (F_lambda singular): the rig snaps round the
     # ball there, the estimate leaves the charts, and local replans rejoin the path.
     assert s["replans"] == kinds.count("replan") <= 5
-    if s["replans"]:
-        assert "left_chart" in kinds
+    assert "left_chart" in kinds
+    # Leaving the charts is what sets the replanner to work, and it does work.
+    assert s["replans"] + kinds.count("replan_failed") >= 1
+    first_left = kinds.index("left_chart")
+    assert all(i > first_left for i, k in enumerate(kinds) if k in ("replan", "replan_failed"))
+    assert s["reason"] == "completed" and kinds[-3:] == ["ramp_down", "end", "summary"]
 
 
 def test_a_different_true_world_still_reaches_the_goal_region(run_crhil, tmp_path) -> None:

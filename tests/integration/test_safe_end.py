@@ -186,3 +186,62 @@ def test_a_run_that_misses_the_goal_says_by_how_much(run_crhil, scenario2_plan, 
     assert f"{s['final_tip_error_mm'] - 1.0:.2f} mm beyond" in s["message"]
     assert "goal_missed" in out.stderr.strip().splitlines()[-1]
     assert_safe_end(read_run_log(log_path), 7)
+
+
+def test_a_plan_with_an_out_of_limit_waypoint_is_refused_before_moving(run_crhil, scenario2, tmp_path) -> None:
+    # A plan file whose middle waypoint asks for more tension than the robot allows.
+    import dataclasses
+
+    from crhil import __version__
+    from crhil.model import StaticsModel
+    from crhil.planning import config_from_mapping, plan
+    from crhil.records.plan_file import write_plan
+
+    model = StaticsModel(scenario2.robot, scenario2.world, n_steps=scenario2.n_steps)
+    result = plan(model, scenario2.start, [scenario2.goal], config_from_mapping(scenario2.planner),
+                  rng=np.random.default_rng(0), seed=0, clock=time.perf_counter)
+    assert result.success
+    k = len(result.path) // 2
+    # An extra continuation point inside an edge (node_id -1): the file stays consistent with its tree.
+    bad = dataclasses.replace(result.path[k], node_id=-1, tau=np.array([scenario2.robot.max_tension_n + 20.0,
+                                                                        *result.path[k].tau[1:]]))
+    result = dataclasses.replace(result, path=(*result.path[:k + 1], bad, *result.path[k + 1:]))
+    k += 1
+    plan_path = tmp_path / "over.mcap"
+    write_plan(plan_path, result, robot=scenario2.robot.fingerprint(), problem=scenario2.as_dict(),
+               backbones_m=[model.shape(w.lam, w.tau).positions_m for w in result.path], crhil_version=__version__)
+    log_path = tmp_path / "run.mcap"
+    out = run_crhil("execute", plan_path, "--sim", "--fast", "--log", log_path, "--json")
+    assert out.returncode == 4, out.stderr
+    s = json.loads(out.stdout)
+    assert s["reason"] == "limit_breach" and not s["completed"]
+    assert "before moving" in s["message"] and f"waypoint {k}" in s["message"]
+    log = read_run_log(log_path)
+    assert_safe_end(log, 4, enabled=False)
+    assert end_event(log)["reason"] == "limit_breach"
+
+
+def test_a_non_finite_reading_mid_run_ends_safe(tmp_path, monkeypatch, capsys) -> None:
+    # A reading that turns NaN (a corrupt calibration, a driver bug) after the
+    # feedback was trusted: the run stops (exit 3) through the same safe end.
+    from crhil.cli import main
+    from crhil.execution.executor import Executor
+
+    measured = Executor._measured
+
+    def corrupted(self):  # type: ignore[no-untyped-def]
+        tensions, excursions, length = measured(self)
+        if self.clock.now_ns() - self._t0_ns > 2_000_000_000:
+            tensions = np.array([np.nan, *tensions[1:]])
+        return tensions, excursions, length
+
+    monkeypatch.setattr(Executor, "_measured", corrupted)
+    log_path = tmp_path / "run.mcap"
+    code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
+    s = json.loads(capsys.readouterr().out)
+    assert code == 3 and s["reason"] == "bad_feedback", s["message"]
+    assert "non-finite feedback" in s["message"]
+    log = read_run_log(log_path)
+    assert_safe_end(log, 3)
+    # Logged as null, not NaN: the log stays strict JSON.
+    assert any(p["tensions_n"][0] is None for p in log.payloads("/feedback"))
