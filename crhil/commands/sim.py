@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="run the motor-driver emulator (simulated rig) until Ctrl-C",
         description=(
             "Run the emulator of the four tendon drives and the elongation stage, with the true "
-            "robot's statics, on a CAN bus in real time until SIGINT. Use a bus other processes "
+            "robot's statics, on a CAN bus in real time until SIGINT, SIGTERM or SIGHUP. Use a bus other processes "
             "can reach, e.g. --interface socketcan --channel vcan0. The default 'virtual' "
             "interface only connects buses inside one process, so with it the emulator is only "
             "useful in-process (tests use firmware_interface.Emulator directly)."
@@ -58,8 +58,10 @@ def run(args: argparse.Namespace) -> int:
         rig = rig_from_dict({}, "<nominal rig>", robot=robot, world=world)
 
     stop = threading.Event()
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    # SIGINT, SIGTERM and SIGHUP (a closed terminal) all stop the emulator
+    # cleanly; it drives no motors, so it exits 0 with its counters printed.
+    stop_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in stop_signals}
     bus = bus_from_args(args)
     try:
         with Emulator(bus, WallClock(), rig, lambda_guess=guess) as emulator:
@@ -73,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
             events = emulator.plant_events
     finally:
         bus.shutdown()
-        signal.signal(signal.SIGINT, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     sys.stderr.write(
         f"crhil sim: stopped; frames received {c.frames_received}, sent {c.frames_sent}, "
         f"unknown {c.unknown_frames}, malformed {c.malformed_frames}, snap-throughs "

@@ -245,3 +245,22 @@ def test_a_non_finite_reading_mid_run_ends_safe(tmp_path, monkeypatch, capsys) -
     assert_safe_end(log, 3)
     # Logged as null, not NaN: the log stays strict JSON.
     assert any(p["tensions_n"][0] is None for p in log.payloads("/feedback"))
+
+
+def test_crhil_sim_stops_cleanly_on_sighup(tmp_path) -> None:
+    # The emulator drives no motors: a closed terminal ends it the way Ctrl-C
+    # and SIGTERM do, with its counters printed.
+    signum = signal.SIGHUP
+    proc = subprocess.Popen([*_crhil_command(), "sim", "--channel", "sighup-test"],
+                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        assert "Ctrl-C stops" in proc.stderr.readline()
+        time.sleep(0.2)
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped; frames received" in err and "Traceback" not in err
