@@ -102,25 +102,34 @@ def run(args: argparse.Namespace) -> int:
         fit_tendon_offset=args.fit_tendon_offset,
         **({} if args.reference_mass is None else {"reference_mass_kg": args.reference_mass}))
 
+    from crhil.execution.session import SignalStop, raise_on_signals
+
     wall_start = time.perf_counter()
-    if rig is not None:
-        from calibration.simulated import SimulatedCalibrationRig
+    try:
+        # SIGTERM and SIGHUP stop the rig as Ctrl-C does (the runner's safe stop).
+        with raise_on_signals():
+            if rig is not None:
+                from calibration.simulated import SimulatedCalibrationRig
 
-        with SimulatedCalibrationRig(rig, robot, fast=args.fast) as sim:
-            outcome = run_calibration(sim.driver, sim.clock, routines, operator=sim.operator, base=base,
-                                      settings=settings, world=world)
-    else:
-        from crhil.clock import WallClock
-        from firmware_interface import HostDriver, PromptOperator, bus_from_args
+                with SimulatedCalibrationRig(rig, robot, fast=args.fast) as sim:
+                    outcome = run_calibration(sim.driver, sim.clock, routines, operator=sim.operator, base=base,
+                                              settings=settings, world=world)
+            else:
+                from crhil.clock import WallClock
+                from firmware_interface import HostDriver, PromptOperator, bus_from_args
 
-        bus = bus_from_args(args)
-        try:
-            wall = WallClock()
-            with HostDriver(bus, robot, wall) as driver:
-                outcome = run_calibration(driver, wall, routines, operator=PromptOperator(_ask_on_terminal),
-                                          base=base, settings=settings, world=world)
-        finally:
-            bus.shutdown()
+                bus = bus_from_args(args)
+                try:
+                    wall = WallClock()
+                    with HostDriver(bus, robot, wall) as driver:
+                        outcome = run_calibration(driver, wall, routines, operator=PromptOperator(_ask_on_terminal),
+                                                  base=base, settings=settings, world=world)
+                finally:
+                    bus.shutdown()
+    except SignalStop as exc:
+        sys.stderr.write(f"crhil: calibration stopped by {exc.name} after the rig's safe stop; "
+                         "no calibration written\n")
+        return exc.exit_code
     wall_s = time.perf_counter() - wall_start
     path = write_calibration(outcome.calibration, args.output)
 

@@ -119,6 +119,49 @@ def stop_on_signals(stop: threading.Event) -> Iterator[None]:
             signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
+class SignalStop(KeyboardInterrupt):
+    """SIGINT, SIGTERM or SIGHUP, raised like Ctrl-C by ``raise_on_signals``.
+
+    A ``KeyboardInterrupt``, so code whose safe stop already runs on Ctrl-C
+    (calibration's runner) runs it for the other two as well.
+    ``exit_code`` is the shell's 128 + n.
+    """
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        self.exit_code = 128 + self.signum
+        self.name = signal.Signals(self.signum).name
+        super().__init__(self.name)
+
+
+@contextmanager
+def raise_on_signals() -> Iterator[None]:
+    """While inside, the first SIGINT, SIGTERM or SIGHUP raises ``SignalStop`` in the main thread.
+
+    Later signals are ignored, so they cannot cut the safe stop short. For
+    code that stops safely on an exception; the executor uses
+    ``stop_on_signals`` instead (a request it honours at the next cycle).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised = []
+
+    def handler(signum: int, _frame: Any) -> None:
+        if not raised:
+            raised.append(signum)
+            raise SignalStop(signum)
+
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
 def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
     from crhil.estimation import ManifoldEstimator
 

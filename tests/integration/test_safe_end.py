@@ -264,3 +264,48 @@ def test_crhil_sim_stops_cleanly_on_sighup(tmp_path) -> None:
             proc.kill()
     assert proc.returncode == 0, err
     assert "stopped; frames received" in err and "Traceback" not in err
+
+
+_CALIBRATE_SIGTERM = """
+import json, os, signal, sys
+import calibration.session as cs
+import calibration.simulated as simulated
+from crhil.cli import main
+
+moves = []
+move_to = cs.RigSession.move_to
+
+def move_then_terminate(self, *args, **kwargs):
+    moves.append(1)
+    if len(moves) == 3:  # mid-routine, the drives enabled and under tension
+        os.kill(os.getpid(), signal.SIGTERM)
+    return move_to(self, *args, **kwargs)
+
+cs.RigSession.move_to = move_then_terminate
+seen = {}
+close = simulated.SimulatedCalibrationRig.close
+
+def close_and_look(self):
+    truth = self.emulator.truth()
+    seen["states"] = [s.name for s in truth.states]
+    seen["tensions_n"] = truth.tensions_n.tolist()
+    close(self)
+
+simulated.SimulatedCalibrationRig.close = close_and_look
+code = main(["calibrate", "all", "--sim", "--fast", "-o", sys.argv[1]])
+print(json.dumps({"code": code, "moves": len(moves), **seen}))
+"""
+
+
+def test_sigterm_during_calibration_stops_the_rig_safely(tmp_path) -> None:
+    import sys
+
+    out_path = tmp_path / "cal.toml"
+    proc = subprocess.run([sys.executable, "-c", _CALIBRATE_SIGTERM, str(out_path)], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert r["code"] == 143 and r["moves"] > 3  # the safe stop moved to zero tension itself
+    assert "stopped by SIGTERM" in proc.stderr.strip().splitlines()[-1]
+    assert "ENABLED" not in r["states"] and max(r["tensions_n"]) < 0.05
+    assert not out_path.exists()
