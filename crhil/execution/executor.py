@@ -219,6 +219,8 @@ class Executor:
         self.monitor = monitor
         self.truth = truth
         self.progress = progress
+        # Called at the scene period with the log time (the session records the emulator's truth).
+        self.record_truth: Callable[[int], None] | None = None
         self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing)
         self._last_setpoint: Any = None
@@ -387,6 +389,8 @@ class Executor:
         if t_ns - self._last_scene_ns < self.settings.scene_period_s * 1e9:
             return
         self._last_scene_ns = t_ns
+        if self.record_truth is not None:
+            self.record_truth(t_ns)
         lam, tau = self._estimate_lam, self._estimate_tau
         if lam is None or tau is None:
             return

@@ -109,6 +109,23 @@ def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
     return make
 
 
+def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
+    """Records the emulator's true state on ``/truth`` and each new plant snap as an event."""
+    seen = [0]
+
+    def record(t_ns: int) -> None:
+        truth = emulator.truth()
+        log.write("/truth", t_ns, {"lambda": truth.lam.tolist(), "tau": truth.tau.tolist(),
+                                   "tip_position_m": truth.tip_position_m.tolist()})
+        events = emulator.plant_events
+        for e in events[seen[0]:]:
+            log.event(t_ns, "snap" if e.kind == "snap" else "plant_lost",
+                      f"plant {e.kind}: tau {list(e.tau_from)} -> {list(e.tau_to)}", lambda_to=list(e.lambda_to))
+        seen[0] = len(events)
+
+    return record
+
+
 def run_session(
     plan: ExecutionPlan,
     robot: RobotParameters,
@@ -183,6 +200,8 @@ def run_session(
         )
         if monitor_factory is not None:
             executor.monitor = monitor_factory(plan, executor.event)
+        if emulator is not None:
+            executor.record_truth = _truth_recorder(emulator, log)
         try:
             with _sigint_sets(stop):
                 summary = executor.run()

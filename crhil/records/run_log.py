@@ -7,7 +7,7 @@ reader sees a file without footer as empty). ``close`` writes the summary.
 
 Topics (JSON messages, each with a JSON schema):
 ``/can/frames``, ``/setpoints``, ``/feedback``, ``/estimate``, ``/events``,
-``/loop/timing``, ``/backbone`` (``foxglove.SceneUpdate``). Metadata records
+``/loop/timing``, ``/truth`` (simulated runs), ``/backbone`` (``foxglove.SceneUpdate``). Metadata records
 ``crhil`` (version, schema version) and ``config`` (the resolved robot,
 problem, plan and run configuration as JSON strings).
 """
@@ -82,6 +82,16 @@ TOPICS: dict[str, dict[str, Any]] = {
             "tau": {"type": "array", "items": {"type": "number"}},
             "nis": {"type": "object"},
             "chart": {"type": ["integer", "null"]},
+        },
+    },
+    "/truth": {
+        "title": "crhil.Truth",
+        "description": "the emulator's true state (simulated runs only)",
+        "type": "object",
+        "properties": {
+            "lambda": {"type": "array", "items": {"type": "number"}},
+            "tau": {"type": "array", "items": {"type": "number"}},
+            "tip_position_m": {"type": "array", "items": {"type": "number"}},
         },
     },
     "/events": {
