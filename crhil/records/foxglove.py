@@ -1,70 +1,58 @@
-"""Foxglove ``SceneUpdate`` messages (JSON encoding): backbones and obstacles.
+"""Foxglove messages built with the official foxglove-sdk definitions.
 
-Foxglove recognises the message by its schema name, ``foxglove.SceneUpdate``;
-the JSON schema below is the subset crhil writes. Plan files and run logs
-both use these helpers.
+Scenes (``foxglove.SceneUpdate``: backbones, obstacles and their fields) and
+log lines (``foxglove.Log``: the run's events) are built from the SDK's
+``foxglove.messages`` classes and encoded with them (protobuf); the schema
+written next to them is the SDK's own (``get_schema()``: a protobuf
+``FileDescriptorSet``), so Foxglove and any protobuf reader decode them
+without a copy of ours. Plan files, run logs and the live view all use
+these helpers.
+
+Foxglove defines no schema for plots: its Plot panel reads any numeric
+field, so the numeric topics stay crhil's JSON messages.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from foxglove import messages as fm
 
 SCENE_UPDATE_SCHEMA_NAME = "foxglove.SceneUpdate"
+LOG_SCHEMA_NAME = "foxglove.Log"
+ENCODING = "protobuf"
+FRAME_ID = "base"
 
-_NUM = {"type": "number"}
-_INT = {"type": "integer"}
-_VEC3 = {"type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_COLOR = {"type": "object", "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}}
-SCENE_UPDATE_SCHEMA: dict[str, Any] = {
-    "title": SCENE_UPDATE_SCHEMA_NAME,
-    "description": "An update to the entities displayed in a 3D scene (subset used by crhil)",
-    "type": "object",
-    "properties": {
-        "deletions": {"type": "array"},
-        "entities": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": {"type": "object"}, "frame_id": {"type": "string"}, "id": {"type": "string"},
-            "lifetime": {"type": "object"}, "frame_locked": {"type": "boolean"},
-            "metadata": {"type": "array"}, "arrows": {"type": "array"}, "cubes": {"type": "array"},
-            "spheres": {"type": "array"}, "cylinders": {"type": "array"},
-            "lines": {"type": "array", "items": {"type": "object", "properties": {
-                "type": _INT, "pose": {"type": "object"}, "thickness": _NUM,
-                "scale_invariant": {"type": "boolean"},
-                "points": {"type": "array", "items": _VEC3}, "color": _COLOR,
-                "colors": {"type": "array"}, "indices": {"type": "array"}}}},
-            "triangles": {"type": "array"}, "texts": {"type": "array"}, "models": {"type": "array"},
-        }}},
-    },
-    "required": ["deletions", "entities"],
-}
+_MESSAGE_TYPES: dict[str, Any] = {SCENE_UPDATE_SCHEMA_NAME: fm.SceneUpdate, LOG_SCHEMA_NAME: fm.Log}
 
-_IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+# Event kinds logged above Info on ``foxglove.Log`` (everything else is Info).
+_ERROR_KINDS = frozenset({"stop", "disable_failed", "ramp_failed", "ramp_setpoint_refused", "replan_failed"})
+_WARNING_KINDS = frozenset({"left_chart", "sensor_flagged", "snap", "plant_lost", "relocalized", "ramp_down"})
 
 
-def schema_bytes() -> bytes:
-    return json.dumps(SCENE_UPDATE_SCHEMA).encode()
+def official_schema(name: str) -> tuple[str, str, bytes]:
+    """(name, encoding, data) of the SDK's schema for ``name`` (``foxglove.SceneUpdate``, ``foxglove.Log``)."""
+    schema = _MESSAGE_TYPES[name].get_schema()
+    return schema.name, schema.encoding, bytes(schema.data)
 
 
-def _color(r: float, g: float, b: float, a: float) -> dict[str, float]:
-    return {"r": r, "g": g, "b": b, "a": a}
+def _stamp(t_ns: int) -> fm.Timestamp:
+    return fm.Timestamp(int(t_ns) // 1_000_000_000, int(t_ns) % 1_000_000_000)
 
 
-def _stamp(t_ns: int) -> dict[str, int]:
-    return {"sec": int(t_ns) // 1_000_000_000, "nsec": int(t_ns) % 1_000_000_000}
+def _color(rgba: Sequence[float]) -> fm.Color:
+    r, g, b, a = (float(v) for v in rgba)
+    return fm.Color(r=r, g=g, b=b, a=a)
 
 
-def _entity(entity_id: str, t_ns: int, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
-    e: dict[str, Any] = {
-        "timestamp": _stamp(t_ns), "frame_id": "base", "id": entity_id,
-        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
-    }
-    for key in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
-        e[key] = primitives.get(key, [])
-    return e
+def _pose(position: Sequence[float] = (0.0, 0.0, 0.0),
+          orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0)) -> fm.Pose:
+    x, y, z = (float(v) for v in position)
+    qx, qy, qz, qw = (float(v) for v in orientation)
+    return fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
 def backbone_entity(
@@ -74,42 +62,43 @@ def backbone_entity(
     entity_id: str = "backbone",
     rgba: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 1.0),
     thickness_m: float = 0.002,
-) -> dict[str, Any]:
+) -> fm.SceneEntity:
     """One scene entity: the backbone centreline ``positions_m`` (N, 3) [m] as a line strip."""
-    line = {
-        "type": 0, "pose": _IDENTITY_POSE, "thickness": thickness_m, "scale_invariant": False,
-        "points": [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in np.asarray(positions_m)],
-        "color": _color(*rgba), "colors": [], "indices": [],
-    }
-    return _entity(entity_id, t_ns, lines=[line])
+    line = fm.LinePrimitive(
+        type=fm.LinePrimitiveLineType.LineStrip, pose=_pose(), thickness=float(thickness_m),
+        scale_invariant=False, color=_color(rgba),
+        points=[fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in np.asarray(positions_m)],
+    )
+    return fm.SceneEntity(timestamp=_stamp(t_ns), frame_id=FRAME_ID, id=entity_id, lines=[line])
 
 
-def backbone_scene(points_m: np.ndarray, t_ns: int, *, color: tuple[float, float, float, float]) -> dict[str, Any]:
-    """A SceneUpdate (dict) drawing one backbone (n, 3) [m] as a line strip."""
-    return {"deletions": [], "entities": [backbone_entity(points_m, t_ns=t_ns, rgba=color)]}
+def scene_update(entities: Sequence[fm.SceneEntity]) -> bytes:
+    """A ``foxglove.SceneUpdate`` (encoded) adding or replacing ``entities``."""
+    return bytes(fm.SceneUpdate(entities=list(entities)).encode())
 
 
-def scene_update(entities: list[dict[str, Any]]) -> bytes:
-    """A SceneUpdate message (JSON bytes) adding or replacing ``entities``."""
-    return json.dumps({"deletions": [], "entities": entities}).encode()
+def backbone_scene(points_m: np.ndarray, t_ns: int, *, color: tuple[float, float, float, float],
+                   entity_id: str = "backbone") -> bytes:
+    """A ``foxglove.SceneUpdate`` (encoded) drawing one backbone (n, 3) [m] as a line strip."""
+    return scene_update([backbone_entity(points_m, t_ns=t_ns, entity_id=entity_id, rgba=color)])
 
 
-def _quat_z_to(v: np.ndarray) -> dict[str, float]:
-    """Quaternion rotating +z onto unit vector ``v``."""
+def _quat_z_to(v: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) rotating +z onto unit vector ``v``."""
     z = np.array([0.0, 0.0, 1.0])
     axis = np.cross(z, v)
-    s = np.linalg.norm(axis)
+    s = float(np.linalg.norm(axis))
     c = float(z @ v)
     if s < 1e-12:
-        return {"x": 1.0, "y": 0.0, "z": 0.0, "w": 0.0} if c < 0 else {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+        return (1.0, 0.0, 0.0, 0.0) if c < 0 else (0.0, 0.0, 0.0, 1.0)
     axis = axis / s
     half = 0.5 * math.atan2(s, c)
-    return {"x": float(axis[0] * math.sin(half)), "y": float(axis[1] * math.sin(half)),
-            "z": float(axis[2] * math.sin(half)), "w": float(math.cos(half))}
+    return (float(axis[0] * math.sin(half)), float(axis[1] * math.sin(half)),
+            float(axis[2] * math.sin(half)), float(math.cos(half)))
 
 
-def obstacles_scene(obstacles: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """A SceneUpdate (dict) with each obstacle's solid (opaque) and field (transparent)."""
+def obstacle_entities(obstacles: Sequence[dict[str, Any]], *, t_ns: int = 0) -> list[fm.SceneEntity]:
+    """One entity per obstacle (problem-file tables): its solid (opaque) and field (transparent)."""
     entities = []
     for k, ob in enumerate(obstacles):
         if ob["shape"] == "sphere":
@@ -117,19 +106,52 @@ def obstacles_scene(obstacles: Sequence[dict[str, Any]]) -> dict[str, Any]:
         else:
             a, b = np.asarray(ob["start_m"], dtype=float), np.asarray(ob["end_m"], dtype=float)
         spheres, cylinders = [], []
-        for radius, color in ((ob["radius_m"], _color(0.45, 0.45, 0.45, 1.0)),
-                              (ob["field_radius_m"], _color(1.0, 0.6, 0.2, 0.15))):
-            d = 2.0 * radius
+        for radius, rgba in ((ob["radius_m"], (0.45, 0.45, 0.45, 1.0)),
+                             (ob["field_radius_m"], (1.0, 0.6, 0.2, 0.15))):
+            d = 2.0 * float(radius)
             for c in ((a,) if np.allclose(a, b) else (a, b)):
-                spheres.append({"pose": {"position": {"x": float(c[0]), "y": float(c[1]), "z": float(c[2])},
-                                         "orientation": _IDENTITY_POSE["orientation"]},
-                                "size": {"x": d, "y": d, "z": d}, "color": color})
+                spheres.append(fm.SpherePrimitive(pose=_pose(c), size=fm.Vector3(x=d, y=d, z=d), color=_color(rgba)))
             if not np.allclose(a, b):
-                mid, axis = 0.5 * (a + b), b - a
+                axis = b - a
                 length = float(np.linalg.norm(axis))
-                cylinders.append({"pose": {"position": {"x": float(mid[0]), "y": float(mid[1]), "z": float(mid[2])},
-                                           "orientation": _quat_z_to(axis / length)},
-                                  "size": {"x": d, "y": d, "z": length}, "bottom_scale": 1.0, "top_scale": 1.0,
-                                  "color": color})
-        entities.append(_entity(f"obstacle{k}", 0, spheres=spheres, cylinders=cylinders))
-    return {"deletions": [], "entities": entities}
+                cylinders.append(fm.CylinderPrimitive(
+                    pose=_pose(0.5 * (a + b), _quat_z_to(axis / length)), size=fm.Vector3(x=d, y=d, z=length),
+                    bottom_scale=1.0, top_scale=1.0, color=_color(rgba)))
+        entities.append(fm.SceneEntity(timestamp=_stamp(t_ns), frame_id=FRAME_ID, id=f"obstacle{k}",
+                                       spheres=spheres, cylinders=cylinders))
+    return entities
+
+
+def obstacles_scene(obstacles: Sequence[dict[str, Any]]) -> bytes:
+    """A ``foxglove.SceneUpdate`` (encoded) with each obstacle's solid and field."""
+    return scene_update(obstacle_entities(obstacles))
+
+
+def log_level(kind: str) -> fm.LogLevel:
+    """The ``foxglove.Log`` level of an event kind."""
+    if kind in _ERROR_KINDS:
+        return fm.LogLevel.Error
+    if kind in _WARNING_KINDS:
+        return fm.LogLevel.Warning
+    return fm.LogLevel.Info
+
+
+def log_message(t_ns: int, kind: str, message: str) -> bytes:
+    """A ``foxglove.Log`` (encoded): one event, named by its kind."""
+    return bytes(fm.Log(timestamp=_stamp(t_ns), level=log_level(kind), message=message, name=kind).encode())
+
+
+def decode(schema_name: str, schema_data: bytes, data: bytes) -> dict[str, Any]:
+    """Decode one message with its protobuf schema (a ``FileDescriptorSet``) into a dict.
+
+    Needs the ``protobuf`` package (the ``test`` extra); crhil itself never
+    decodes its scenes.
+    """
+    from google.protobuf import descriptor_pb2, descriptor_pool, json_format, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for f in descriptor_pb2.FileDescriptorSet.FromString(schema_data).file:
+        pool.Add(f)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
+    msg = cls.FromString(data)
+    return json_format.MessageToDict(msg, preserving_proto_field_name=True)

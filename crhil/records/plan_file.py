@@ -1,6 +1,7 @@
 """Plan files: one planner run as MCAP with versioned JSON schemas.
 
-Layout (every message JSON, every schema ``jsonschema``):
+Layout (crhil's messages JSON with ``jsonschema`` schemas; the ``foxglove.*`` scenes are
+Foxglove's own protobuf messages with the SDK's schema, see ``crhil.records.foxglove``):
 
 | topic | schema | messages |
 |---|---|---|
@@ -40,7 +41,8 @@ import numpy as np
 from crhil.errors import PlanFileError
 from crhil.planning.atlas import Chart
 from crhil.planning.result import PlanResult, TreeNode, Waypoint
-from crhil.records.foxglove import SCENE_UPDATE_SCHEMA, backbone_scene, obstacles_scene
+from crhil.records import foxglove
+from crhil.records.foxglove import backbone_scene, obstacles_scene
 
 PLAN_SCHEMA_VERSION = 1
 PROFILE = "crhil.plan"
@@ -235,15 +237,19 @@ def write_plan(
                 (TOPIC_WAYPOINTS, "crhil.plan.Waypoint", SCHEMAS["crhil.plan.Waypoint"]),
                 (TOPIC_CHARTS, "crhil.plan.Chart", SCHEMAS["crhil.plan.Chart"]),
                 (TOPIC_TREE, "crhil.plan.Tree", SCHEMAS["crhil.plan.Tree"]),
-                (TOPIC_BACKBONE, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA),
-                (TOPIC_OBSTACLES, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA),
             ):
                 sid = writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
                 channels[topic] = writer.register_channel(
                     topic, "json", sid, {"schema_version": str(PLAN_SCHEMA_VERSION)})
+            # The scenes are Foxglove's own messages, with the SDK's schema and encoding.
+            name, encoding, data = foxglove.official_schema(foxglove.SCENE_UPDATE_SCHEMA_NAME)
+            scene_sid = writer.register_schema(name, encoding, data)
+            for topic in (TOPIC_BACKBONE, TOPIC_OBSTACLES):
+                channels[topic] = writer.register_channel(
+                    topic, foxglove.ENCODING, scene_sid, {"schema_version": str(PLAN_SCHEMA_VERSION)})
 
-            def put(topic: str, obj: dict[str, Any], t_ns: int = 0, seq: int = 0) -> None:
-                data = json.dumps(obj, allow_nan=False).encode()
+            def put(topic: str, obj: dict[str, Any] | bytes, t_ns: int = 0, seq: int = 0) -> None:
+                data = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
                 writer.add_message(channels[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
 
             put(TOPIC_CONFIG, {
@@ -369,6 +375,9 @@ def _read(path: Path) -> Plan:
             if schema is None:
                 raise _Reject(f"channel {channel.topic} has no schema")
             schema_names[channel.topic] = schema.name
+            if schema.name.startswith("foxglove.") and channel.message_encoding == foxglove.ENCODING:
+                messages.setdefault(channel.topic, []).append(bytes(message.data))  # drawn, never read back
+                continue
             if channel.message_encoding != "json":
                 raise _Reject(f"channel {channel.topic} is {channel.message_encoding!r}, expected json")
             try:

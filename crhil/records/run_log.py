@@ -5,9 +5,12 @@ process that is killed still leaves every record up to its last flush;
 ``read_run_log`` reads such a file with the streaming reader (the indexed
 reader sees a file without footer as empty). ``close`` writes the summary.
 
-Topics (JSON messages, each with a JSON schema):
-``/can/frames``, ``/setpoints``, ``/feedback``, ``/estimate``, ``/events``,
-``/loop/timing``, ``/truth`` (simulated runs), ``/backbone`` (``foxglove.SceneUpdate``). Metadata records
+Topics: JSON messages, each with a JSON schema: ``/can/frames``,
+``/setpoints``, ``/feedback``, ``/estimate``, ``/events``, ``/loop/timing``,
+``/truth`` (simulated runs); and Foxglove's own messages, protobuf with the
+SDK's schemas (``crhil.records.foxglove``): ``/backbone``
+(``foxglove.SceneUpdate``) and ``/log`` (``foxglove.Log``, one per event;
+``read_run_log`` keeps these as bytes). Metadata records
 ``crhil`` (version, schema version) and ``config`` (the resolved robot,
 problem, plan and run configuration as JSON strings).
 """
@@ -112,6 +115,7 @@ TOPICS: dict[str, dict[str, Any]] = {
     },
 }
 BACKBONE_TOPIC = "/backbone"
+LOG_TOPIC = "/log"
 
 
 class RunLogWriter:
@@ -143,10 +147,10 @@ class RunLogWriter:
         for topic, schema in TOPICS.items():
             sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-        sid = self._writer.register_schema(
-            foxglove.SCENE_UPDATE_SCHEMA_NAME, "jsonschema", foxglove.schema_bytes()
-        )
-        self._channels[BACKBONE_TOPIC] = self._writer.register_channel(BACKBONE_TOPIC, "json", sid)
+        for topic, name in ((BACKBONE_TOPIC, foxglove.SCENE_UPDATE_SCHEMA_NAME), (LOG_TOPIC, foxglove.LOG_SCHEMA_NAME)):
+            _, encoding, data = foxglove.official_schema(name)
+            sid = self._writer.register_schema(name, encoding, data)
+            self._channels[topic] = self._writer.register_channel(topic, foxglove.ENCODING, sid)
         self._writer.add_metadata(
             "crhil", {"version": version, "run_log_schema_version": str(RUN_LOG_SCHEMA_VERSION)}
         )
@@ -194,9 +198,12 @@ class RunLogWriter:
         self._frames_t_ns = 0
 
     def event(self, t_ns: int, kind: str, message: str, **extra: Any) -> None:
+        """Record an event on ``/events`` (JSON, with ``extra``) and as a ``foxglove.Log`` line on ``/log``."""
         self.write("/events", t_ns, {"kind": kind, "message": message, **extra})
+        self._raw(LOG_TOPIC, t_ns, foxglove.log_message(t_ns, kind, message))
 
-    def backbone(self, t_ns: int, entities: list[dict[str, Any]]) -> None:
+    def backbone(self, t_ns: int, entities: list[Any]) -> None:
+        """Record a ``foxglove.SceneUpdate`` of ``entities`` (``foxglove.backbone_entity``) on ``/backbone``."""
         self._raw(BACKBONE_TOPIC, t_ns, foxglove.scene_update(entities))
 
     def flush(self) -> None:
@@ -224,7 +231,7 @@ class RunLogWriter:
 
 @dataclass
 class RunLog:
-    """What a run log holds: metadata and JSON messages by topic, in order."""
+    """What a run log holds: metadata and messages by topic, in order (JSON decoded; Foxglove protobuf as bytes)."""
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     messages: dict[str, list[tuple[int, Any]]] = field(default_factory=lambda: defaultdict(list))
@@ -246,6 +253,7 @@ def read_run_log(path: str | Path) -> RunLog:
     p = Path(path)
     log = RunLog()
     topics: dict[int, str] = {}
+    binary: set[int] = set()  # channels whose messages are kept as bytes (Foxglove protobuf)
     try:
         with p.open("rb") as fh:
             for record in StreamReader(fh, skip_magic=False).records:
@@ -253,9 +261,12 @@ def read_run_log(path: str | Path) -> RunLog:
                     log.metadata[record.name] = dict(record.metadata)
                 elif type(record).__name__ == "Channel":
                     topics[record.id] = record.topic  # type: ignore[attr-defined]
+                    if record.message_encoding != "json":  # type: ignore[attr-defined]
+                        binary.add(record.id)  # type: ignore[attr-defined]
                 elif isinstance(record, Message):
                     topic = topics.get(record.channel_id, "?")
-                    log.messages[topic].append((record.log_time, json.loads(record.data)))
+                    payload = bytes(record.data) if record.channel_id in binary else json.loads(record.data)
+                    log.messages[topic].append((record.log_time, payload))
                 elif type(record).__name__ == "Footer":
                     log.complete = True
     except FileNotFoundError:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -57,12 +55,15 @@ def test_round_trip(plan_path, result_and_problem):
 def test_backbones_are_foxglove_scene_updates(plan_path):
     from mcap.reader import make_reader
 
+    from crhil.records.foxglove import decode
+
     with plan_path.open("rb") as fh:
         reader = make_reader(fh)
-        scenes = [(s.name, json.loads(m.data)) for s, c, m in reader.iter_messages(topics=[TOPIC_BACKBONE])]
+        scenes = [(s.name, decode(s.name, s.data, m.data))
+                  for s, c, m in reader.iter_messages(topics=[TOPIC_BACKBONE])]
     assert scenes and all(name == "foxglove.SceneUpdate" for name, _ in scenes)
     line = scenes[0][1]["entities"][0]["lines"][0]
-    assert line["type"] == 0 and len(line["points"]) == 65
+    assert line.get("type", "LINE_STRIP") == "LINE_STRIP" and len(line["points"]) == 65
 
 
 @pytest.mark.parametrize("keep", [0.3, 0.6, 0.95])
