@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,9 @@ def add_execute_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 250)")
     p.add_argument("--no-estimator", action="store_true", help="run without the EKF and chart monitor")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="stream the run to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765; 0: any free "
+                        "port); layout: crhil/records/crhil-layout.json")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -101,9 +105,18 @@ def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
 
     plan = load_execution_plan(plan_path)
     robot, options = options_from_args(args, plan)
-    summary, _ = run_session(plan, robot, options, plan_path=plan_path,
-                             progress=None if args.json else _progress,
-                             monitor_factory=monitor_factory if options.estimator else None)
+    with ExitStack() as stack:
+        sinks: tuple[Any, ...] = ()
+        if args.live is not None:
+            from crhil.records.live import LiveView
+
+            live = stack.enter_context(LiveView(plan, port=args.live))
+            sys.stderr.write(f"live view: {live.url} (Foxglove: open connection; layout {live.layout_path})\n")
+            sys.stderr.flush()
+            sinks = (live,)
+        summary, _ = run_session(plan, robot, options, plan_path=plan_path,
+                                 progress=None if args.json else _progress,
+                                 monitor_factory=monitor_factory if options.estimator else None, sinks=sinks)
     if args.json:
         print_json(summary.as_json())
     else:

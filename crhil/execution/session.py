@@ -136,11 +136,13 @@ def run_session(
     monitor_factory: Callable[..., Any] | None = None,
     on_emulator: Callable[[Any], None] | None = None,
     stop_event: threading.Event | None = None,
+    sinks: tuple[Any, ...] = (),
 ) -> tuple[ExecutionSummary, dict[str, Any]]:
     """Execute ``plan``; returns the summary and sim details (emulator counters).
 
     ``on_emulator`` (tests) receives the emulator before the run starts, to
-    inject faults; ``stop_event`` lets a caller request the SIGINT path.
+    inject faults; ``stop_event`` lets a caller request the SIGINT path;
+    ``sinks`` (``LiveView``) receive the run log's records as they are written.
     """
     from firmware_interface.bus import open_bus
     from firmware_interface.driver import HostDriver
@@ -159,6 +161,8 @@ def run_session(
     details: dict[str, Any] = {}
     emulator = None
     with RunLogWriter(log_path, metadata=metadata, version=__version__) as log:
+        for sink in sinks:
+            log.add_sink(sink)
         if options.sim:
             from firmware_interface.emulator import Emulator
             from firmware_interface.rig import RigParameters

@@ -48,7 +48,7 @@ def _color(rgba: Sequence[float]) -> fm.Color:
     return fm.Color(r=r, g=g, b=b, a=a)
 
 
-def _pose(position: Sequence[float] = (0.0, 0.0, 0.0),
+def _pose(position: Sequence[float] | np.ndarray = (0.0, 0.0, 0.0),
           orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0)) -> fm.Pose:
     x, y, z = (float(v) for v in position)
     qx, qy, qz, qw = (float(v) for v in orientation)
@@ -136,9 +136,14 @@ def log_level(kind: str) -> fm.LogLevel:
     return fm.LogLevel.Info
 
 
+def log_entry(t_ns: int, kind: str, message: str) -> fm.Log:
+    """A ``foxglove.Log``: one event, named by its kind."""
+    return fm.Log(timestamp=_stamp(t_ns), level=log_level(kind), message=message, name=kind)
+
+
 def log_message(t_ns: int, kind: str, message: str) -> bytes:
     """A ``foxglove.Log`` (encoded): one event, named by its kind."""
-    return bytes(fm.Log(timestamp=_stamp(t_ns), level=log_level(kind), message=message, name=kind).encode())
+    return bytes(log_entry(t_ns, kind, message).encode())
 
 
 def decode(schema_name: str, schema_data: bytes, data: bytes) -> dict[str, Any]:

@@ -143,6 +143,7 @@ class RunLogWriter:
         )
         self._writer.start(profile=PROFILE, library=f"crhil {version}")
         self._channels: dict[str, int] = {}
+        self._sinks: list[Any] = []
         self.counts: dict[str, int] = defaultdict(int)
         for topic, schema in TOPICS.items():
             sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
@@ -161,9 +162,20 @@ class RunLogWriter:
         self._frames_t_ns = 0
         self._file.flush()
 
+    def add_sink(self, sink: Any) -> None:
+        """Tee every later record into ``sink.publish(topic, t_ns, payload)``.
+
+        ``payload`` is the JSON message (a dict, not to be modified) or, on
+        ``/backbone``, the encoded ``foxglove.SceneUpdate``. A sink is called
+        from the control cycle and must only store and return (``LiveView``).
+        """
+        self._sinks.append(sink)
+
     def write(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
         """Append one JSON message on ``topic`` at log time ``t_ns``."""
         self._raw(topic, t_ns, json.dumps(payload).encode())
+        for sink in self._sinks:
+            sink.publish(topic, t_ns, payload)
 
     def _raw(self, topic: str, t_ns: int, data: bytes) -> None:
         if self._closed:
@@ -204,7 +216,10 @@ class RunLogWriter:
 
     def backbone(self, t_ns: int, entities: list[Any]) -> None:
         """Record a ``foxglove.SceneUpdate`` of ``entities`` (``foxglove.backbone_entity``) on ``/backbone``."""
-        self._raw(BACKBONE_TOPIC, t_ns, foxglove.scene_update(entities))
+        data = foxglove.scene_update(entities)
+        self._raw(BACKBONE_TOPIC, t_ns, data)
+        for sink in self._sinks:
+            sink.publish(BACKBONE_TOPIC, t_ns, data)
 
     def flush(self) -> None:
         """Write buffered frames and push everything to the file (call once per cycle)."""
