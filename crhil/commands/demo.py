@@ -1,6 +1,11 @@
-"""``crhil demo``: the embedded default. Plan scenario 1 with AtlasRRT*, then
-execute the plan on the simulated rig (emulated drives on a virtual CAN bus)
-and print the summary."""
+"""``crhil demo``: the embedded default. Plan the bundled bar problem (two
+stable branches at one tau, joined by retracting beneath the bar) on the
+manifold of energy minima, then execute the plan on the simulated rig
+(emulated drives on a virtual CAN bus) and print the summary.
+
+Scenario 1, the paper's, is not the default: its start is a saddle of the
+energy (Morse index 1), which a real rod - and the emulator - rolls off.
+"""
 
 from __future__ import annotations
 
@@ -18,14 +23,13 @@ from crhil.errors import ConfigError, CrhilError
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     from crhil.commands.execute import add_execute_arguments
 
-    p = sub.add_parser("demo", help="plan scenario 1 and execute it on the simulated rig (the embedded default)")
-    p.add_argument("--problem", default="scenario1", help="bundled problem (scenario1, scenario2) or a TOML path")
+    from crhil.bench.statics import BUNDLED_PROBLEMS
+
+    p = sub.add_parser("demo", help="plan the bar problem and execute it on the simulated rig (the embedded default)")
+    p.add_argument("--problem", default="bar",
+                   help=f"bundled problem ({', '.join(BUNDLED_PROBLEMS)}; default bar) or a TOML path")
     p.add_argument("--out", default="crhil-demo", help="folder for the plan and the run log")
-    # Scenario 1's paths all cross the singular zero-tension point; how the
-    # rig snaps there decides whether local replanning can rejoin the path.
-    # Seeds 2 and 5 run through, 1 and 3 end in the bounded replan abort
-    # (exit 6); the demo's fixed default is one that runs through.
-    p.add_argument("--seed", type=seed_int, default=2, help="planner seed in [0, 2**32 - 1] (default 2)")
+    p.add_argument("--seed", type=seed_int, default=0, help="planner seed in [0, 2**32 - 1] (default 0)")
     add_execute_arguments(p)
     p.set_defaults(handler=run, sim=True)
 
@@ -36,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from crhil.config import load_problem
     from crhil.model import StaticsModel
     from crhil.planning import config_from_mapping, plan
+    from crhil.planning.result import PlanStatus
     from crhil.records.plan_file import write_plan
 
     refuse_bus_options_with_sim(args)
@@ -53,8 +58,8 @@ def run(args: argparse.Namespace) -> int:
                      make_parents=True)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     config = config_from_mapping(problem.planner, problem.source)
-    # A sampling planner misses on some seeds (scenario 1: about one in ten
-    # to three in ten); the demo tries the next seed, as an operator would.
+    # A sampling planner can miss on a seed; the demo tries the next seed,
+    # as an operator would (the node budget decides: the same on any machine).
     t0 = time.perf_counter()
     for seed in range(args.seed, args.seed + 5):
         sys.stderr.write(f"planning {problem.name} with {config.planner} (seed {seed}) ...\n")
@@ -62,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
                       seed=seed, clock=time.perf_counter)
         if result.success:
             break
+        if result.status in (PlanStatus.INVALID_START, PlanStatus.INVALID_GOAL):
+            raise ConfigError(f"{problem.source}: {result.message}")
         sys.stderr.write(f"  {result.status.value} after {len(result.tree)} nodes\n")
     elapsed = time.perf_counter() - t0
     if not result.success:

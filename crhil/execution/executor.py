@@ -1,14 +1,18 @@
 """Run a plan on the drives: go to the plan's start, verify it, execute, stop safely.
 
 Phases
+    prepare   load the model, and check that every waypoint is a minimum of
+              the energy in the configured world (a rod does not stay on a
+              saddle; a rank-mode plan can pass one): otherwise refuse, exit 5,
+              before anything is enabled
     connect   every drive has sent feedback and a fault-free status (else one
               line, nothing moves)
     enable    drives enabled, holding what they measure; feedback is trusted
               only once every drive has reported again since ENABLE
     approach  a jerk-limited move from the measured state to the plan's start tau
     verify    the measured tensions, length and encoder excursions match the
-              plan's start equilibrium (the excursions tell scenario 1's
-              branches apart); otherwise ramp down and refuse
+              plan's start equilibrium (the excursions tell the bar
+              problem's two branches apart); otherwise ramp down and refuse
     execute   the plan's tau path, timed by ruckig, at the control rate;
               the estimator and chart monitor run alongside
     settle    hold the goal, then measure the final tip: completed only
@@ -51,6 +55,7 @@ from crhil.errors import (
 )
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
+from crhil.execution.preflight import check_waypoints
 from crhil.model import RobotParameters, StaticsModel
 from crhil.records import foxglove
 from crhil.records.run_log import RunLogWriter
@@ -74,6 +79,7 @@ class StopReason(enum.Enum):
     BAD_FEEDBACK = "bad_feedback"
     LIMIT = "limit_breach"
     START_MISMATCH = "start_mismatch"
+    UNSTABLE_PLAN = "unstable_plan"
     REPLAN_FAILED = "replan_failed"
     BAD_INPUT = "bad_input"
     ERROR = "error"
@@ -88,6 +94,7 @@ EXIT_CODES = {
     StopReason.BAD_FEEDBACK: 3,
     StopReason.LIMIT: 4,
     StopReason.START_MISMATCH: 5,
+    StopReason.UNSTABLE_PLAN: 5,
     StopReason.REPLAN_FAILED: 6,
     StopReason.GOAL_MISSED: 7,
     # The shell's 128 + signal number.
@@ -498,8 +505,14 @@ class Executor:
         self.model.measure(np.asarray(self.plan.lams[0]), start_tau)  # compiled library loaded
         if self.estimator_factory is not None:
             self.estimator_factory(self.model, np.asarray(self.plan.lams[0]), start_tau)  # imports, warm-up
+        # Every waypoint must be a minimum of the energy in the configured
+        # world: a rod does not stay on a saddle (a rank-mode plan can pass one).
+        verdict = check_waypoints(self.model, self.plan.lams, self.plan.taus)
+        if not verdict.ok:
+            raise _Stop(StopReason.UNSTABLE_PLAN, f"plan refused before enabling: {verdict.describe()}")
         traj = plan_trajectory(np.asarray(self.plan.taus), self.robot)
-        self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
+        self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, every one a minimum of the "
+                                f"energy, {traj.duration_s:.2f} s")
         return traj
 
     def _check_stop(self) -> None:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crhil.errors import LimitError
 from crhil.model import StaticsModel
 from crhil.model.stability import Check, StabilityMode, Verdict
 
@@ -43,11 +44,15 @@ def check_waypoints(model: StaticsModel, lams: np.ndarray, taus: np.ndarray,
     """The first of the waypoints (K, 6) lambda, (K, 3) tau that ``check`` refuses.
 
     ``check`` defaults to the energy check (converged, full rank,
-    collision-free, Morse index 0).
+    collision-free, Morse index 0). A waypoint outside the robot's limits
+    raises LimitError naming it.
     """
     check = Check(StabilityMode.ENERGY) if check is None else check
     for k, (lam, tau) in enumerate(zip(np.asarray(lams, float), np.asarray(taus, float), strict=True)):
-        eq = model.solve(tau, lam)
+        try:
+            eq = model.solve(tau, lam)
+        except LimitError as exc:
+            raise LimitError(f"waypoint {k}: {exc}") from None
         if eq.converged and float(np.linalg.norm(eq.lam - lam)) > 1e-6 * max(1.0, float(np.linalg.norm(lam))):
             # Newton from the recorded lambda landed elsewhere: the waypoint is
             # not an equilibrium of this world.

@@ -130,7 +130,7 @@ def test_cli_without_a_rig_on_the_bus_fails_cleanly(run_crhil, tmp_path):
     (["all", "--rig", "x.toml"], "--rig and --fast need --sim"),
     (["all", "--fast"], "--rig and --fast need --sim"),
     (["twist", "--sim"], "unknown calibration routine 'twist'"),
-    (["tare", "--sim", "--reference-mass", "-1"], "--reference-mass must be positive"),
+    (["tare", "--sim", "--reference-mass", "-1"], "--reference-mass: must lie in (0, 100] kg"),
     (["tare", "--sim", "--calibration", "missing.toml"], "missing.toml"),
 ])
 def test_cli_bad_arguments_are_one_line(run_crhil, tmp_path, args, message):

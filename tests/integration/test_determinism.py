@@ -45,7 +45,7 @@ def _demo(run_crhil, out) -> tuple[dict, object]:  # type: ignore[no-untyped-def
     result = run_crhil("demo", "--fast", "--json", "--out", out)
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
-    return summary, read_run_log(out / "scenario1-run.mcap")
+    return summary, read_run_log(out / "bar-run.mcap")
 
 
 def test_demo_fast_is_the_same_run_beside_a_busy_loop(run_crhil, tmp_path) -> None:
@@ -58,7 +58,7 @@ def test_demo_fast_is_the_same_run_beside_a_busy_loop(run_crhil, tmp_path) -> No
     assert {k: v for k, v in quiet.items() if k not in _MEASURED} == \
         {k: v for k, v in busy.items() if k not in _MEASURED}
     # The plans are the same file, and the runs the same CAN traffic and events.
-    assert (tmp_path / "quiet" / "scenario1.mcap").read_bytes() == (tmp_path / "busy" / "scenario1.mcap").read_bytes()
+    assert (tmp_path / "quiet" / "bar.mcap").read_bytes() == (tmp_path / "busy" / "bar.mcap").read_bytes()
     assert quiet_log.frames() == busy_log.frames()
     events = [[(t, e["kind"], e.get("rejoin"), e.get("nodes"), e.get("samples"))
                for t, e in log.messages["/events"]] for log in (quiet_log, busy_log)]
@@ -83,7 +83,7 @@ def test_shipped_plans_regenerate_identical_from_the_documented_commands(run_crh
     out = tmp_path / name
     args = [str(out) if a == f"plans/{name}" else a for a in args]
     # One of them beside a busy loop: the machine's load must not matter.
-    with _busy_loop() if name == "scenario1.mcap" else contextlib.nullcontext():
+    with _busy_loop() if name == "bar.mcap" else contextlib.nullcontext():
         result = run_crhil(*args, "--json", cwd=ROOT)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["deadline_hit"] is False
@@ -104,7 +104,9 @@ def _records(path: Path) -> list[tuple[str, int, Any]]:
     with path.open("rb") as fh:
         reader = make_reader(fh)
         out: list[tuple[str, int, Any]] = [("metadata", 0, (m.name, dict(m.metadata))) for m in reader.iter_metadata()]
-        out.extend((channel.topic, message.log_time, json.loads(message.data))
+        # JSON records compare value by value; others (the protobuf scenes) byte for byte.
+        out.extend((channel.topic, message.log_time,
+                    json.loads(message.data) if channel.message_encoding == "json" else message.data)
                    for _, channel, message in reader.iter_messages(log_time_order=False))
     return out
 
@@ -143,9 +145,9 @@ def test_a_wall_time_cap_that_binds_is_reported(run_crhil, tmp_path) -> None:
     # 1 ms cannot hold 300 nodes (each costs several solves): the cap, not
     # the node budget, ends this run, and the output must say so.
     out = tmp_path / "capped.mcap"
-    result = run_crhil("plan", PLANS / "scenario1.toml", "-o", out, "--time-limit", "0.001", "--json")
+    result = run_crhil("plan", PLANS / "bar.toml", "-o", out, "--time-limit", "0.001", "--json")
     assert result.returncode == 1, result.stderr
     summary = json.loads(result.stdout)
     assert summary["deadline_hit"] is True and summary["status"] == "timeout" and summary["nodes"] < 300
-    text = run_crhil("plan", PLANS / "scenario1.toml", "-o", out, "--time-limit", "0.001")
+    text = run_crhil("plan", PLANS / "bar.toml", "-o", out, "--time-limit", "0.001")
     assert "wall-time cap" in text.stdout

@@ -36,12 +36,11 @@ def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> N
         assert s["completed"] == (out.returncode == 0) and s["limit_violations"] == 0
     plain, calibrated = runs["plain"]["final_tip_error_mm"], runs["calibrated"]["final_tip_error_mm"]
     print(f"final tip error: {plain:.3f} mm without calibration, {calibrated:.3f} mm with it")  # noqa: T201
-    # Measured on scenario 1 (before it was found to start on a saddle): 1.165 mm without, 0.024 mm with (the drives close
-    # their tension loops on miscalibrated load cells; calibration pre-compensates).
+    # Measured on the bar problem: 0.427 mm without, 0.006 mm with (the drives
+    # close their tension loops on miscalibrated load cells; calibration
+    # pre-compensates).
     assert calibrated < 0.5 * plain
     assert calibrated < 0.1 and runs["calibrated"]["completed"]
-    # The uncalibrated run misses the 1 mm tolerance, and says so.
-    assert not runs["plain"]["completed"] and runs["plain"]["reason"] == "goal_missed"
 
 
 def test_a_calibration_for_another_robot_is_refused(run_crhil, scenario2_plan, tmp_path) -> None:

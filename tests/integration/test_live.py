@@ -80,8 +80,8 @@ async def _watch(port: int, wanted: set[str]) -> tuple[dict[str, dict], dict[str
 
 
 def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
-    plan = load_execution_plan(PLANS / "scenario1.mcap")
-    proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "scenario1.mcap"), "--sim", "--fast",
+    plan = load_execution_plan(PLANS / "bar.mcap")
+    proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "bar.mcap"), "--sim", "--fast",
                              "--json", "--live", "0", "--log", str(tmp_path / "run.mcap")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -129,7 +129,7 @@ def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
 
 
 def test_the_older_websocket_subprotocol_is_refused() -> None:
-    plan = load_execution_plan(PLANS / "scenario1.mcap")
+    plan = load_execution_plan(PLANS / "bar.mcap")
 
     async def connect(port: int) -> None:
         async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"]):
@@ -140,7 +140,7 @@ def test_the_older_websocket_subprotocol_is_refused() -> None:
 
 
 def test_the_sink_keeps_the_latest_value_and_every_event() -> None:
-    plan = load_execution_plan(PLANS / "scenario1.mcap")
+    plan = load_execution_plan(PLANS / "bar.mcap")
     # A publisher period longer than the test: everything goes out once, at close.
     live = LiveView(plan, port=0, rate_hz=1e-3)
     for k in range(1000):

@@ -29,7 +29,7 @@ def _png_shape(path) -> tuple[int, int]:
 def fast_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("plot-run")
     log_path = folder / "run.mcap"
-    assert main(["execute", str(PLANS / "scenario1.mcap"), "--sim", "--fast", "--json", "--log", str(log_path)]) == 0
+    assert main(["execute", str(PLANS / "bar.mcap"), "--sim", "--fast", "--json", "--log", str(log_path)]) == 0
     return log_path
 
 
@@ -65,7 +65,7 @@ def test_plot_of_a_fast_sim_run(fast_run, tmp_path) -> None:
 
 def test_plot_of_a_sigkilled_real_time_run(tmp_path) -> None:
     log_path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "scenario1.mcap"), "--sim",
+    proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "bar.mcap"), "--sim",
                              "--log", str(log_path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         # Wait until the plan is being followed, then about two seconds more.
