@@ -35,6 +35,14 @@ ROUTINE_ORDER = ("tare", "gain", "slack", "spool", "homing", "stiffness")
 ROUTINE_VERSIONS = {"tare": 1, "gain": 1, "slack": 1, "spool": 1, "homing": 1, "stiffness": 1}
 """Version of each routine's procedure and fit; a routine bumps its own when either changes."""
 DEFAULT_NOMINAL_SPOOL_RADIUS_M = 0.005
+# A plan's robot matches an identified parameter when it lies within this
+# many of the fit's standard deviations of it...
+PLAN_MATCH_SIGMAS = 3.0
+# ... or within this fraction of it: the fits' stated deviations cover the
+# measurement noise only (0.01 % on EI), not what the model leaves out; a
+# 1 % stiffness error moves the tip by about 0.1 mm, well inside the goal
+# tolerance, while the 20 % a mis-specified rod can carry moves it millimetres.
+PLAN_MATCH_RELATIVE = 0.01
 # Tendons 0/2 and 1/3 pull against each other (0, 90, 180, 270 degrees).
 _ANTAGONIST = np.array([2, 3, 0, 1])
 
@@ -366,6 +374,34 @@ class Calibration:
         if offset is not None:
             changes["tendon_offset_m"] = offset
         return replace(robot, **changes)
+
+    def plan_mismatch(self, plan_robot: RobotParameters, robot: RobotParameters) -> str | None:
+        """None when ``plan_robot`` is the robot this calibration identified, else one line why not.
+
+        ``robot`` is the configured (nominal) robot the calibration was made
+        for. Identified parameters (Young's modulus from EI, the tendon
+        offset) must lie within ``PLAN_MATCH_SIGMAS`` of their fit's standard
+        deviation or ``PLAN_MATCH_RELATIVE`` of the identified value; every
+        other parameter must equal the configured robot's.
+        """
+        identified = self.corrected_robot(robot)
+        stds: dict[str, float] = {}
+        rec = self.records.get("stiffness")
+        if rec is not None:
+            stds["youngs_modulus_pa"] = float(rec.values.get("youngs_modulus_std_pa", 0.0))
+            if "tendon_offset_m" in rec.values:
+                stds["tendon_offset_m"] = float(rec.values.get("tendon_offset_std_m", 0.0))
+        ours, theirs = identified.fingerprint(), plan_robot.fingerprint()
+        for key, value in ours.items():
+            planned = theirs.get(key, float("nan"))
+            if key in stds:
+                allowed = max(PLAN_MATCH_SIGMAS * stds[key], PLAN_MATCH_RELATIVE * abs(value))
+                if not abs(planned - value) <= allowed:
+                    return (f"the plan was made for {key} = {planned:.6g}, the calibration identified "
+                            f"{value:.6g} (+-{allowed:.3g})")
+            elif not abs(planned - value) <= 1e-12 * max(1.0, abs(value)):
+                return f"the plan was made for {key} = {planned!r}, the calibrated robot has {value!r}"
+        return None
 
     def check_robot(self, robot: RobotParameters) -> None:
         """ConfigError (one line, naming the file and key) unless ``robot`` is the calibrated one."""

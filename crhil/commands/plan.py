@@ -40,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--time-limit", type=float_in(0.0, 1e6, low_open=True), metavar="S",
                    help="wall-time cap [s], in (0, 1e6] (default none: the node budget decides, the same on "
                         "any machine; a cap that ends the run is reported as deadline_hit)")
+    p.add_argument("--calibration", metavar="FILE",
+                   help="plan for the robot a calibration identified (crhil calibrate): its bending stiffness "
+                        "and tendon offset replace the problem's")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 
@@ -54,8 +57,15 @@ def run(args: argparse.Namespace) -> int:
     from crhil.planning import PlanStatus, config_from_mapping, plan
     from crhil.records.plan_file import write_plan
 
-    out = check_output(Path(args.output), "-o", [args.problem])
+    out = check_output(Path(args.output), "-o", [args.problem, args.calibration])
     problem = load_problem(args.problem)
+    if args.calibration:
+        from dataclasses import replace
+
+        from calibration import load_calibration
+
+        calibration = load_calibration(args.calibration, problem.robot)
+        problem = replace(problem, robot=calibration.corrected_robot(problem.robot))
     if problem.start is None or problem.goal is None:
         raise ConfigError(f"{problem.source}: a plan needs both [start] and [goal]")
     config = config_from_mapping(problem.planner, problem.source, planner=args.planner,

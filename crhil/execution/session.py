@@ -75,8 +75,19 @@ def default_log_path(plan_path: Path) -> Path:
     return plan_path.with_name(f"{plan_path.stem}-run-{stamp}.mcap")
 
 
-def check_robot(plan: ExecutionPlan, robot: RobotParameters) -> None:
-    """Refuse a plan made for another robot configuration (one line naming the keys)."""
+def check_robot(plan: ExecutionPlan, robot: RobotParameters, calibration: Any = None) -> None:
+    """Refuse a plan made for another robot configuration (one line naming the keys).
+
+    With a calibration, the plan must have been made for the robot the
+    calibration identified (``crhil plan --calibration``): a nominal plan on
+    a rod whose stiffness was found 20 % off would miss its goal by millimetres.
+    """
+    if calibration is not None:
+        why = calibration.plan_mismatch(plan.robot, robot)
+        if why is not None:
+            raise ConfigError(f"{plan.source}: {why}: re-plan for the calibrated robot with "
+                              f"`crhil plan PROBLEM.toml --calibration {calibration.source} -o PLAN.mcap`")
+        return
     ours, theirs = robot.fingerprint(), plan.robot.fingerprint()
     differing = [k for k in ours if abs(ours[k] - theirs.get(k, float("nan"))) > 1e-12 * max(1.0, abs(ours[k]))
                  or k not in theirs]
@@ -232,7 +243,7 @@ def _run_session(
     from firmware_interface.bus import open_bus
     from firmware_interface.driver import HostDriver
 
-    check_robot(plan, robot)
+    check_robot(plan, robot, options.calibration)
     log_path = options.log_path or default_log_path(plan_path)
     rig: Any = None
     if options.sim:
