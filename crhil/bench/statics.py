@@ -13,7 +13,7 @@ from crhil.config import load_problem, problem_from_dict
 from crhil.model import StaticsModel
 from crhil.model import reference as ref
 
-BUNDLED_PROBLEMS = ("scenario1", "scenario2", "bar")
+BUNDLED_PROBLEMS = ("scenario1", "scenario2", "bar", "passage", "branches", "excursion")
 
 
 def bundled_problem(name: str):  # type: ignore[no-untyped-def]
