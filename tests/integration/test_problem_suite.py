@@ -1,0 +1,190 @@
+"""The bundled problems of our own design: each end a true minimum, each with a path shown to exist.
+
+A path is shown to exist by hand continuation through via points in tau:
+every point on it is a converged, full-rank, collision-free equilibrium with
+Morse index 0 (``Check()``), reached from its neighbour without a jump in
+Lambda(0). Where it is true, the straight line in tau between start and goal
+(or, when they share one tau, the direct swings) is shown not to be a path,
+so the problem needs its detour.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crhil.bench.statics import BUNDLED_PROBLEMS, bundled_problem
+from crhil.cli import main
+from crhil.model import StaticsModel
+from crhil.model.stability import Check, stability
+
+PLANS = Path(__file__).resolve().parents[2] / "plans"
+# A continuation step whose Lambda(0) moves more than this has jumped branches [N].
+JUMP_LAMBDA0 = 0.3
+# Largest step between two checked points: tensions [N], length [m].
+STEP_TENSION_N = 0.25
+STEP_LENGTH_M = 0.0005
+CHECK = Check()
+
+
+@dataclass(frozen=True)
+class Case:
+    """A problem's hand path and the direct routes that fail.
+
+    Attributes
+    ----------
+    detour
+        (K, 3) [N, N, m] via points in tau from the start's tau to the goal's.
+    direct
+        Routes (each (J, 3) [N, N, m] via points from the start's tau) that
+        a planner would try first and that do not reach the goal.
+    """
+
+    detour: tuple[tuple[float, float, float], ...]
+    direct: tuple[tuple[tuple[float, float, float], ...], ...]
+
+
+CASES = {
+    # Unbend while short, grow through the slot straight, then lean.
+    "passage": Case(
+        detour=((-25.0, 0.0, 0.030), (0.0, 0.0, 0.030), (0.0, 0.0, 0.090), (3.0, 0.0, 0.090)),
+        direct=(((-25.0, 0.0, 0.030), (3.0, 0.0, 0.090)),),
+    ),
+    # Release leaning to +y past the rail's end, lean to -y, tension again.
+    "branches": Case(
+        detour=((20.0, 0.0, 0.085), (20.0, 3.0, 0.085), (5.0, 3.0, 0.085), (5.0, -3.0, 0.085),
+                (20.0, -3.0, 0.085), (20.0, 0.0, 0.085)),
+        direct=(((20.0, 0.0, 0.085), (20.0, -6.0, 0.085), (20.0, 0.0, 0.085)),
+                ((20.0, 0.0, 0.085), (5.0, 0.0, 0.085), (20.0, 0.0, 0.085))),
+    ),
+    # Bend hard while short, grow past the ball, relax onto it.
+    "excursion": Case(
+        detour=((0.0, 0.0, 0.025), (28.0, 0.0, 0.025), (28.0, 0.0, 0.090), (10.0, 0.0, 0.090)),
+        direct=(((0.0, 0.0, 0.025), (10.0, 0.0, 0.090)),
+                # the default tension box's edge: the ends' largest tau1 plus 8 N
+                ((0.0, 0.0, 0.025), (18.0, 0.0, 0.025), (18.0, 0.0, 0.090), (10.0, 0.0, 0.090))),
+    ),
+}
+NAMES = tuple(CASES)
+
+
+@pytest.fixture(scope="module", params=NAMES)
+def suite(request):  # type: ignore[no-untyped-def]
+    problem = bundled_problem(request.param)
+    return request.param, problem, StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+
+
+def _legs(via: np.ndarray):  # type: ignore[no-untyped-def]
+    for a, b in zip(via[:-1], via[1:], strict=True):
+        d = np.abs(b - a)
+        n = max(1, int(np.ceil(max(d[0] / STEP_TENSION_N, d[1] / STEP_TENSION_N, d[2] / STEP_LENGTH_M))))
+        for t in np.linspace(0.0, 1.0, n + 1)[1:]:
+            yield a + t * (b - a)
+
+
+def _follow(model: StaticsModel, lam: np.ndarray, via) -> tuple[list, str]:  # type: ignore[no-untyped-def,type-arg]
+    """Continue from ``lam`` at via[0] through ``via``; the states and "" or why it stopped."""
+    via = np.asarray(via, dtype=float)
+    states = [model.solve(via[0], lam)]
+    for tau in _legs(via):
+        eq = model.solve(tau, states[-1].lam)
+        verdict = CHECK(model, eq)
+        if not verdict.ok:
+            return states, f"{verdict.reason} at tau {np.round(tau, 5).tolist()}"
+        if np.linalg.norm(eq.lambda0 - states[-1].lambda0) >= JUMP_LAMBDA0:
+            return states, f"jump at tau {np.round(tau, 5).tolist()}"
+        states.append(eq)
+    return states, ""
+
+
+def _ends(problem, model):  # type: ignore[no-untyped-def]
+    return (model.solve(problem.start.tau, problem.start.lambda_guess),
+            model.solve(problem.goal.tau, problem.goal.lambda_guess))
+
+
+def test_the_suite_is_bundled_and_the_copies_are_equal() -> None:
+    for name in NAMES:
+        assert name in BUNDLED_PROBLEMS
+        bundled = resources.files("crhil.problems").joinpath(f"{name}.toml").read_text()
+        assert bundled == (PLANS / f"{name}.toml").read_text()
+
+
+def test_both_ends_are_collision_free_minima(suite) -> None:  # type: ignore[no-untyped-def]
+    name, problem, model = suite
+    for which, eq in zip(("start", "goal"), _ends(problem, model), strict=True):
+        assert eq.converged and eq.stable and eq.collision_free, f"{name} {which}: {eq.status}"
+        assert stability(model, eq).morse_index == 0, f"{name} {which}"
+        assert CHECK(model, eq).ok
+        # The guess is on the branch: the solve barely moves it.
+        guess = problem.start.lambda_guess if which == "start" else problem.goal.lambda_guess
+        np.testing.assert_allclose(eq.lam, guess, atol=2e-3)
+
+
+def test_the_ends_through_the_cli(suite, capsys) -> None:  # type: ignore[no-untyped-def]
+    name, problem, _ = suite
+    for end in (problem.start, problem.goal):
+        argv = ["statics", str(PLANS / f"{name}.toml"), "--tau", *map(str, end.tau),
+                "--guess", *map(str, end.lambda_guess), "--json"]
+        assert main(argv) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["converged"] and out["stable"] and out["collision_free"]
+        assert out["clearance_m"] > 3e-4
+
+
+def test_the_hand_path_exists(suite) -> None:  # type: ignore[no-untyped-def]
+    name, problem, model = suite
+    detour = np.asarray(CASES[name].detour)
+    np.testing.assert_array_equal(detour[0], problem.start.tau)
+    np.testing.assert_array_equal(detour[-1], problem.goal.tau)
+    start, goal = _ends(problem, model)
+    states, why = _follow(model, start.lam, detour)
+    assert not why, f"{name}: {why}"
+    np.testing.assert_allclose(states[-1].lam, goal.lam, atol=1e-6)
+
+
+def test_the_direct_routes_are_not_paths(suite) -> None:  # type: ignore[no-untyped-def]
+    name, problem, model = suite
+    start, goal = _ends(problem, model)
+    for route in CASES[name].direct:
+        states, why = _follow(model, start.lam, route)
+        reached = not why and np.allclose(states[-1].lam, goal.lam, atol=1e-6)
+        assert not reached, f"{name}: {route} reaches the goal"
+        if not why:  # it went round and came back to where it began
+            np.testing.assert_allclose(states[-1].lam, start.lam, atol=1e-6)
+
+
+def test_passage_holds_tau1_to_a_few_newtons_in_the_slot() -> None:
+    problem = bundled_problem("passage")
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    centre = model.solve(np.array([0.0, 0.0, 0.060]))
+    assert CHECK(model, centre).ok
+    for sign in (1.0, -1.0):
+        states, why = _follow(model, centre.lam, [(0.0, 0.0, 0.060), (8.0 * sign, 0.0, 0.060)])
+        assert "collision" in why
+        assert 4.0 < abs(states[-1].tau[0]) < 8.0
+
+
+def test_branches_are_mirror_flanks_of_the_rail() -> None:
+    problem = bundled_problem("branches")
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    start, goal = _ends(problem, model)
+    np.testing.assert_array_equal(start.tau, goal.tau)
+    assert start.tip_position_m[1] > 3e-3 and goal.tip_position_m[1] < -3e-3
+    np.testing.assert_allclose(start.tip_position_m * [1, -1, 1], goal.tip_position_m, atol=1e-9)
+
+
+def test_excursion_needs_tens_of_newtons() -> None:
+    problem = bundled_problem("excursion")
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    start, _ = _ends(problem, model)
+    # Growing at 20 N, 10 N above the goal, still runs into the ball.
+    _, why = _follow(model, start.lam, [(0.0, 0.0, 0.025), (20.0, 0.0, 0.025), (20.0, 0.0, 0.090)])
+    assert "collision" in why
+    # The planner's tension box (the ends' plus the problem's margin) holds the detour.
+    peak = max(tau[0] for tau in CASES["excursion"].detour)
+    assert max(problem.start.tau[0], problem.goal.tau[0]) + problem.planner["tension_margin_n"] >= peak
