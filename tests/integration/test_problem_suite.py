@@ -182,9 +182,11 @@ def test_excursion_needs_tens_of_newtons() -> None:
     problem = bundled_problem("excursion")
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     start, _ = _ends(problem, model)
-    # Growing at 20 N, 10 N above the goal, still runs into the ball.
-    _, why = _follow(model, start.lam, [(0.0, 0.0, 0.025), (20.0, 0.0, 0.025), (20.0, 0.0, 0.090)])
-    assert "collision" in why
+    # Growing at any bend the default tension box allows (the ends' tau1 in
+    # [0, 10] N plus 8 N), and even at 20 N, runs into the ball.
+    for t1, t2 in ((6.0, 0.0), (12.0, 0.0), (18.0, 0.0), (18.0, 8.0), (20.0, 0.0)):
+        _, why = _follow(model, start.lam, [(0.0, 0.0, 0.025), (t1, t2, 0.025), (t1, t2, 0.090)])
+        assert "collision" in why, (t1, t2)
     # The planner's tension box (the ends' plus the problem's margin) holds the detour.
     peak = max(tau[0] for tau in CASES["excursion"].detour)
     assert max(problem.start.tau[0], problem.goal.tau[0]) + problem.planner["tension_margin_n"] >= peak
