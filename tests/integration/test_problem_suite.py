@@ -32,7 +32,7 @@ STEP_LENGTH_M = 0.0005
 CHECK = Check()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Case:
     """A problem's hand path and the direct routes that fail.
 
