@@ -53,8 +53,10 @@ def test_demo_fast_is_the_same_run_beside_a_busy_loop(run_crhil, tmp_path) -> No
     with _busy_loop():
         busy, busy_log = _demo(run_crhil, tmp_path / "busy")
     assert quiet["completed"] and quiet["limit_violations"] == 0
-    # The run must exercise what used to depend on the machine: local replanning.
-    assert quiet["replans"] >= 1
+    # The demo's plan passes only minima of the energy: the rig follows it
+    # without a snap or a replan (replanning's work budget is tested in
+    # tests/unit/test_chart_monitor.py on a simulated clock).
+    assert quiet["replans"] == 0 and quiet["plant_events"] == 0
     assert {k: v for k, v in quiet.items() if k not in _MEASURED} == \
         {k: v for k, v in busy.items() if k not in _MEASURED}
     # The plans are the same file, and the runs the same CAN traffic and events.

@@ -112,11 +112,14 @@ def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
     world = scene("/scene/world", received["/scene/world"][0])
     ids = [e["id"] for e in world["entities"]]
     assert ids == [f"obstacle{k}" for k in range(len(plan.world.obstacles))] + ["plan_tip_path"]
+    from crhil.model.statics import default_steps
+
+    n_steps = plan.n_steps or default_steps(plan.world)
     for topic in ("/scene/plan", "/scene/estimate", "/scene/truth"):
         for data in received[topic]:
             (entity,) = scene(topic, data)["entities"]
             pts = np.array([[p.get(k, 0.0) for k in "xyz"] for p in entity["lines"][0]["points"]])
-            assert pts.shape == (plan.n_steps + 1, 3) and entity["frame_id"] == "base"
+            assert pts.shape == (n_steps + 1, 3) and entity["frame_id"] == "base"
             # Every backbone starts at the base and is about as long as the robot (60-110 mm here).
             np.testing.assert_allclose(pts[0], 0.0, atol=1e-12)
             assert 0.06 < np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) < 0.11

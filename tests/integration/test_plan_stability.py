@@ -54,9 +54,36 @@ def test_default_plan_of_scenario2_has_only_minima(run_crhil, tmp_path) -> None:
         assert stability(model, eq).morse_index == 0, k
 
 
-def test_old_plan_files_read_as_rank_mode() -> None:
-    # plans/scenario1.mcap predates the setting.
-    plan = read_plan(PLANS / "scenario1.mcap")
+def test_old_plan_files_read_as_rank_mode(tmp_path) -> None:
+    # A plan file written before the setting existed: its planner settings
+    # have no "stability" (rewrite a shipped plan's config record without it).
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    old = tmp_path / "old.mcap"
+    with (PLANS / "scenario1.mcap").open("rb") as src, old.open("wb") as dst:
+        reader = make_reader(src)
+        writer = Writer(dst)
+        writer.start(profile=reader.get_header().profile, library=reader.get_header().library)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, dict(record.metadata))
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0), dict(channel.metadata))
+            data = message.data
+            if channel.topic == "/plan/config":
+                config = json.loads(data)
+                assert config["planner"].pop("stability") == "rank"
+                data = json.dumps(config).encode()
+            writer.add_message(channels[channel.id], message.log_time, data, message.publish_time,
+                               message.sequence)
+        writer.finish()
+    plan = read_plan(old)
     assert "stability" not in plan.planner
     assert plan.stability == "rank"
 
