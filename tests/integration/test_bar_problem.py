@@ -85,3 +85,18 @@ def test_the_default_planner_finds_the_detour(tmp_path) -> None:  # type: ignore
     taus = np.array([w.tau for w in plan.waypoints])
     # The path retracts beneath the bar's field (its lowest edge is at z = 44 mm).
     assert taus[:, 2].min() < 0.050
+    # Every waypoint is a minimum of the energy (the default, energy mode).
+    from crhil.execution.preflight import check_waypoints
+
+    problem = bundled_problem("bar")
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    assert plan.stability == "energy"
+    assert check_waypoints(model, np.array([w.lam for w in plan.waypoints]), taus).ok
+
+
+def test_both_ends_are_minima_of_the_energy(bar) -> None:  # type: ignore[no-untyped-def]
+    from crhil.model.stability import stability
+
+    problem, model = bar
+    for end in (problem.start, problem.goal):
+        assert stability(model, model.solve(end.tau, end.lambda_guess)).morse_index == 0
