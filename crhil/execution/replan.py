@@ -226,7 +226,7 @@ class ChartMonitor:
             self.deadline_hits += 1
         if not result.success:
             self.failures += 1
-            why = (f"hit the real-clock cap of {self._config.time_limit_s * 1e3:.0f} ms" if deadline_hit
+            why = (f"hit the real-clock cap of {self._config.time_limit_s * 1e3:g} ms" if deadline_hit
                    else f"{result.status.value} after {len(result.tree)} nodes, {result.stats.samples} samples")
             self._event("replan_failed", f"local replan {why} ({elapsed_ms:.0f} ms)"
                         + (f": {result.message}" if result.message else ""), attempt=self.failures,

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from crhil.bench.replan import _scenario_plan
-from crhil.execution.replan import ChartMonitor, ReplanFailed, ReplanSettings
+from crhil.clock import SimulatedClock, WallClock
+from crhil.execution.replan import ChartMonitor, ReplanFailed, ReplanSettings, monitor_factory
 from crhil.trajectory import MotionState
 
 
@@ -43,17 +44,17 @@ def test_an_estimate_off_the_charts_triggers_a_smooth_replan(plan_and_model) -> 
     far = _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
     assert monitor.locate(np.concatenate([far.lam, far.tau]), k) is None
     state = MotionState(position=tau, velocity=np.array([1.0, 0.5, 0.0]), acceleration=np.zeros(3))
-    traj = monitor.on_estimate(1.0, _Update(eq.lam, tau), state)
-    # The equilibrium itself may or may not be covered; force the far estimate through.
-    if traj is None:
-        traj = monitor.on_estimate(2.0, far, state)
-    assert traj is not None and "left_chart" in events
-    if monitor.replans:
-        assert "replan" in events
-        start = traj.at_time(0.0)
-        np.testing.assert_allclose(start.tau, tau, atol=1e-9)
-        np.testing.assert_allclose(start.velocity, state.velocity, atol=1e-9)  # smooth: same velocity
-        np.testing.assert_allclose(traj.at_time(traj.duration_s).tau, plan.taus[-1], atol=1e-6)
+    traj = monitor.on_estimate(2.0, far, state)
+    # Off the charts, the monitor must replan (a work budget, no wall clock:
+    # this outcome is the same on every machine) and rejoin the path smoothly.
+    assert traj is not None and events == ["left_chart", "replan"]
+    assert monitor.replans == 1 and monitor.failures == 0 and not monitor.holding
+    start = traj.at_time(0.0)
+    np.testing.assert_allclose(start.tau, tau, atol=1e-9)
+    np.testing.assert_allclose(start.velocity, state.velocity, atol=1e-9)  # smooth: same velocity
+    np.testing.assert_allclose(traj.at_time(traj.duration_s).tau, plan.taus[-1], atol=1e-6)
+    # The new path is now the monitor's: the far estimate's equilibrium starts it.
+    assert monitor.current in monitor.charts and monitor.current not in plan.charts
 
 
 def test_replanning_gives_up_after_bounded_failures(plan_and_model) -> None:
@@ -70,3 +71,58 @@ def test_replanning_gives_up_after_bounded_failures(plan_and_model) -> None:
     np.testing.assert_allclose(hold.at_time(hold.duration_s).tau, tau)  # a hold, not a move
     with pytest.raises(ReplanFailed, match="failed 2 times"):
         monitor.on_estimate(1.0, bad, state)
+
+
+def test_the_wall_time_cap_applies_on_a_real_clock_only(plan_and_model) -> None:
+    plan, _ = plan_and_model
+    sim = monitor_factory(plan, lambda *a, **k: None, clock=SimulatedClock())
+    real = monitor_factory(plan, lambda *a, **k: None, clock=WallClock())
+    assert sim is not None and real is not None
+    assert not sim.realtime and sim._config.time_limit_s is None
+    assert real.realtime and real._config.time_limit_s == ReplanSettings().wall_time_cap_s
+
+
+def test_a_wall_time_cap_that_binds_is_reported_and_ignored_off_the_real_clock(plan_and_model) -> None:
+    plan, model = plan_and_model
+    cap = ReplanSettings(wall_time_cap_s=1e-9)
+    k = 2
+    tau = plan.taus[k] + np.array([8.0, -8.0, 0.0])  # too far for a direct hop to the path
+    eq = model.solve(tau, plan.lams[k])
+    assert eq.valid
+    far = _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
+    outcomes = {}
+    for realtime in (True, False):
+        events: list = []
+        monitor = ChartMonitor(plan, model, lambda kind, msg, _to=events, **kw: _to.append((kind, msg, kw)),
+                               settings=cap, realtime=realtime)
+        assert monitor.on_estimate(0.0, far, MotionState.at_rest(tau)) is not None
+        outcomes[realtime] = (monitor, events[-1])
+    real, (kind, message, extra) = outcomes[True]
+    assert kind == "replan_failed" and extra["deadline_hit"] is True and "real-clock cap" in message
+    assert real.deadline_hits == 1 and real.failures == 1 and real.holding
+    # Off the real clock the same cap never binds: only work ends the replan.
+    sim, (kind, _, extra) = outcomes[False]
+    assert sim.deadline_hits == 0 and kind in ("replan", "replan_failed")
+    assert extra.get("deadline_hit", False) is False
+
+
+def test_a_replan_starts_from_the_estimate_clamped_into_the_limits(plan_and_model) -> None:
+    plan, model = plan_and_model
+    monitor = ChartMonitor(plan, model)
+    robot = plan.robot
+    # The EKF may put the length a hair past max_length_m while the robot sits on it.
+    tau = np.array([plan.taus[0][0], plan.taus[0][1], robot.max_length_m + 2e-6])
+    assert robot.tau_violation(tau) is not None
+    start = monitor._valid_start(np.concatenate([plan.lams[0], tau]))
+    assert robot.tau_violation(start.tau) is None
+    np.testing.assert_allclose(start.tau, [tau[0], tau[1], robot.max_length_m])
+    assert model.solve(start.tau, start.lam).valid
+    # Through the monitor: the replan from there is planned, not refused as an invalid start.
+    events = []
+    monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append((kind, msg, kw)))
+    eq = model.solve(start.tau, plan.lams[0])
+    monitor.on_estimate(0.0, _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau),
+                        MotionState.at_rest(start.tau))
+    kind, message, extra = events[-1]
+    assert kind in ("replan", "replan_failed") and "outside" not in message
+    assert extra.get("status", "exact") != "invalid_start"
