@@ -21,9 +21,8 @@ from crhil.errors import ConfigError, CrhilError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from crhil.commands.execute import add_execute_arguments
-
     from crhil.bench.statics import BUNDLED_PROBLEMS
+    from crhil.commands.execute import add_execute_arguments
 
     p = sub.add_parser("demo", help="plan the bar problem and execute it on the simulated rig (the embedded default)")
     p.add_argument("--problem", default="bar",

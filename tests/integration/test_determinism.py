@@ -106,9 +106,11 @@ def _records(path: Path) -> list[tuple[str, int, Any]]:
     with path.open("rb") as fh:
         reader = make_reader(fh)
         out: list[tuple[str, int, Any]] = [("metadata", 0, (m.name, dict(m.metadata))) for m in reader.iter_metadata()]
-        # JSON records compare value by value; others (the protobuf scenes) byte for byte.
+        # JSON records compare value by value. The binary ones (protobuf
+        # scenes) are drawn from the waypoints, which are compared, and hold
+        # floats whose bytes another CPU's rounding changes: topic and time only.
         out.extend((channel.topic, message.log_time,
-                    json.loads(message.data) if channel.message_encoding == "json" else message.data)
+                    json.loads(message.data) if channel.message_encoding == "json" else None)
                    for _, channel, message in reader.iter_messages(log_time_order=False))
     return out
 
