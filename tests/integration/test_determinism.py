@@ -52,7 +52,7 @@ def test_demo_fast_is_the_same_run_beside_a_busy_loop(run_crhil, tmp_path) -> No
     quiet, quiet_log = _demo(run_crhil, tmp_path / "quiet")
     with _busy_loop():
         busy, busy_log = _demo(run_crhil, tmp_path / "busy")
-    assert quiet["completed"] and quiet["limit_violations"] == 0
+    assert quiet["completed"] and quiet["limit_violations"] == 0 and quiet["final_tip_error_mm"] < 1.0
     # The demo's plan passes only minima of the energy: the rig follows it
     # without a snap or a replan (replanning's work budget is tested in
     # tests/unit/test_chart_monitor.py on a simulated clock).

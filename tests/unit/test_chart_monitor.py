@@ -126,3 +126,29 @@ def test_a_replan_starts_from_the_estimate_clamped_into_the_limits(plan_and_mode
     kind, message, extra = events[-1]
     assert kind in ("replan", "replan_failed") and "outside" not in message
     assert extra.get("status", "exact") != "invalid_start"
+
+
+def test_a_replan_off_the_real_clock_is_the_same_beside_a_busy_loop(plan_and_model) -> None:
+    import subprocess
+    import sys
+
+    plan, model = plan_and_model
+    k = 2
+    tau = plan.taus[k] + np.array([8.0, -8.0, 0.0])
+    eq = model.solve(tau, plan.lams[k])
+    far = _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
+
+    def replan() -> tuple:
+        monitor = ChartMonitor(plan, model)
+        traj = monitor.on_estimate(0.0, far, MotionState.at_rest(tau))
+        assert traj is not None
+        return monitor.replans, monitor.failures, monitor.taus.tobytes(), monitor.lams.tobytes()
+
+    quiet = replan()
+    busy = subprocess.Popen([sys.executable, "-c", "while 1: pass"])
+    try:
+        loaded = replan()
+    finally:
+        busy.kill()
+        busy.wait()
+    assert quiet == loaded
