@@ -54,7 +54,9 @@ class ReplanSettings:
         extension fails).
     wall_time_cap_s
         Real clock only: a safety cap on one local plan's wall time [s]
-        (None: no cap). Never applied on a simulated clock.
+        (None: no cap). The plan runs inside a control cycle, so the cap
+        stays well below the drives' watchdog (0.25 s by default). Never
+        applied on a simulated clock.
     max_attempts
         Failed replans in a row before execution stops.
     retry_after_s
@@ -226,7 +228,7 @@ class ChartMonitor:
             self.deadline_hits += 1
         if not result.success:
             self.failures += 1
-            why = (f"hit the real-clock cap of {self._config.time_limit_s * 1e3:g} ms" if deadline_hit
+            why = (f"hit the real-clock cap of {(self._config.time_limit_s or 0.0) * 1e3:g} ms" if deadline_hit
                    else f"{result.status.value} after {len(result.tree)} nodes, {result.stats.samples} samples")
             self._event("replan_failed", f"local replan {why} ({elapsed_ms:.0f} ms)"
                         + (f": {result.message}" if result.message else ""), attempt=self.failures,
