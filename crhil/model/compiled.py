@@ -233,7 +233,7 @@ class Backend:
             "measure": [(6,), (6, 9), (4,), (4, 9), (12,)],
             "shape": [(rod.N_CORE + 5, n + 1)],
             "lambda_ad": [(6,)],
-            "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,)],
+            "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,), (6, n)],
         }
         self._out_shapes = out_shapes
         self._calls: dict[str, tuple[object, list[np.ndarray], object]] = {}
@@ -309,11 +309,13 @@ class Backend:
 
     def stability(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """Riccati pivots (6, 6N), Hessian diagonal (6, 6N) and off-diagonal
-        (6, 6(N-1)) blocks (scaled), energy (1,) [J], least |d - b| (1,) [m]."""
+        (6, 6(N-1)) blocks (scaled), energy (1,) [J], least |d - b| (1,) [m],
+        and the scalar LDL^T pivots of each Riccati pivot (6, N)."""
         n = self.layout.n_steps
         out = self._call("stability", lam0, tau, params)
         return [out[0].reshape(6, 6 * n, order="F"), out[1].reshape(6, 6 * n, order="F"),
-                out[2].reshape(6, 6 * max(n - 1, 0), order="F"), out[3].reshape(1), out[4].reshape(1)]
+                out[2].reshape(6, 6 * max(n - 1, 0), order="F"), out[3].reshape(1), out[4].reshape(1),
+                out[5].reshape(6, n, order="F")]
 
     def lambda_ad(self, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Actuation wrench, (6,) [N m, N]."""

@@ -13,7 +13,9 @@ by the trapezoid rule, tip load at node N). The Hessian at dz = 0 is
 therefore block tridiagonal with 6 x 6 blocks, each taken exactly by AD.
 Its inertia follows from a block LDL^T (a discrete Riccati recursion):
 D_1 = H_11, D_{k+1} = H_{k+1,k+1} - H_{k,k+1}^T D_k^-1 H_{k,k+1}, and the
-Morse index is the number of negative eigenvalues of all D_k (Sylvester).
+Morse index is the number of negative eigenvalues of all D_k (Sylvester),
+read from each D_k's own scalar LDL^T pivots (eigenvalues when a pivot is
+too small to trust its sign).
 
 Coordinates are scaled (rotations in rad, translations in units of l) so
 the pivots stay well conditioned.
@@ -173,10 +175,27 @@ def _riccati_step() -> ca.Function:
     return ca.Function("riccati", [d, diag, off], [0.5 * (nxt + nxt.T)])
 
 
-def build_stability(layout: Layout) -> ca.Function:
-    """``stability(L0[6], tau[3], P) -> D[6 x 6N], Hd[6 x 6N], Ho[6 x 6(N-1)], E[1], bd[1]``.
+def _ldl_pivots() -> ca.Function:
+    """(D 6x6) -> the 6 scalar pivots of D = L diag(d) L^T (unit L, no pivoting).
 
-    D holds the Riccati pivots D_1..D_N, Hd the diagonal blocks H_11..H_NN,
+    Their signs are D's inertia (Sylvester) unless a leading minor vanishes;
+    the caller falls back to eigenvalues when a pivot is that small.
+    """
+    a = ca.SX.sym("D", 6, 6)
+    low = [[ca.SX(0.0)] * 6 for _ in range(6)]
+    piv: list[ca.SX] = []
+    for j in range(6):
+        d = a[j, j] - sum((low[j][k] ** 2 * piv[k] for k in range(j)), ca.SX(0.0))
+        piv.append(d)
+        for i in range(j + 1, 6):
+            low[i][j] = (a[i, j] - sum((low[i][k] * low[j][k] * piv[k] for k in range(j)), ca.SX(0.0))) / d
+    return ca.Function("ldl_pivots", [a], [ca.vertcat(*piv)])
+
+
+def build_stability(layout: Layout) -> ca.Function:
+    """``stability(L0[6], tau[3], P) -> D[6 x 6N], Hd[6 x 6N], Ho[6 x 6(N-1)], E[1], bd[1], d[6 x N]``.
+
+    D holds the Riccati pivots D_1..D_N, d their scalar LDL^T pivots (column k for D_k), Hd the diagonal blocks H_11..H_NN,
     Ho the off-diagonal blocks H_12..H_{N-1,N} (all of the scaled Hessian),
     E the discrete total energy [J] and bd the least |d - b| over nodes and
     obstacles [m] (1 without obstacles).
@@ -215,8 +234,9 @@ def build_stability(layout: Layout) -> ca.Function:
     else:
         pivots = first
     energy = ca.sum2(e_seg) + ca.sum2(e_node)
+    scalar = _ldl_pivots().map(n)(pivots)
     return ca.Function(
         "stability", [lam0, tau, params],
-        [ca.densify(pivots), ca.densify(diag), ca.densify(off), energy, ca.mmin(bd)],
-        ["L0", "tau", "P"], ["D", "Hd", "Ho", "E", "bd"],
+        [ca.densify(pivots), ca.densify(diag), ca.densify(off), energy, ca.mmin(bd), ca.densify(scalar)],
+        ["L0", "tau", "P"], ["D", "Hd", "Ho", "E", "bd", "d"],
     )

@@ -25,6 +25,10 @@ from crhil.model.statics import Equilibrium, StaticsModel
 # A node closer than this to a field boundary d = b is reported as on it [m].
 FIELD_BOUNDARY_TOL_M = 1e-9
 
+# A scalar LDL^T pivot below this fraction of its block's largest entry is
+# too close to a vanishing minor to trust its sign.
+PIVOT_RTOL = 1e-10
+
 # Mode names by the dominant component of the lowest eigenvector.
 MODE_OUT_OF_PLANE = "out-of-plane bending"
 MODE_IN_PLANE = "in-plane bending"
@@ -140,11 +144,17 @@ def _inverse_iteration(band: np.ndarray, eigenvalue: float) -> np.ndarray:
 
 def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray, np.ndarray]:
     """Morse index, field-boundary flag, and the Hessian's diagonal and off-diagonal blocks."""
-    pivots, diag, off, _, boundary = model._backend.stability(eq.lambda0, eq.tau, model.params)
-    n = model.layout.n_steps
-    eig = np.linalg.eigvalsh(pivots.reshape(6, n, 6).transpose(1, 0, 2))
+    pivots, diag, off, _, boundary, scalar = model._backend.stability(eq.lambda0, eq.tau, model.params)
     at_boundary = bool(model.world.obstacles) and float(boundary[0]) < FIELD_BOUNDARY_TOL_M
-    return int(np.count_nonzero(eig < 0.0)), at_boundary, diag, off
+    # Scalar pivots give each D_k's inertia unless one is tiny against its
+    # block (a near-vanishing leading minor): then that block's eigenvalues.
+    scale = np.abs(pivots).reshape(6, -1, 6).max(axis=(0, 2))  # (N,)
+    doubtful = np.any(~(np.abs(scalar) > PIVOT_RTOL * scale), axis=0)  # NaN is doubtful too
+    index = int(np.count_nonzero(scalar[:, ~doubtful] < 0.0))
+    if np.any(doubtful):
+        blocks = pivots.reshape(6, -1, 6).transpose(1, 0, 2)[doubtful]
+        index += int(np.count_nonzero(np.linalg.eigvalsh(blocks) < 0.0))
+    return index, at_boundary, diag, off
 
 
 def morse_index(model: StaticsModel, eq: Equilibrium) -> int:

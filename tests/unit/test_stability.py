@@ -173,3 +173,12 @@ def test_statics_cli_reports_the_index(run_crhil, tmp_path) -> None:
     # --guess is lambda = Lambda(0) here (no actuation): the straight column.
     assert result["converged"] and result["morse_index"] == 2 and result["rank_stable"] is True
     assert result["stable"] is False
+
+
+def test_scalar_pivots_count_what_the_block_eigenvalues_count(scenario1, scenario2) -> None:
+    # The fast path (each Riccati pivot D_k's scalar LDL^T signs) against the
+    # eigenvalues of every D_k, on saddles and minima alike.
+    for name, (model, eq), expected in _cases(scenario1, scenario2):
+        pivots = model._backend.stability(eq.lambda0, eq.tau, model.params)[0]
+        blocks = pivots.reshape(6, -1, 6).transpose(1, 0, 2)
+        assert int(np.count_nonzero(np.linalg.eigvalsh(blocks) < 0)) == expected == stability(model, eq).morse_index, name
