@@ -22,7 +22,7 @@ import numpy as np
 from crhil import __version__
 from crhil.clock import SimulatedClock, WallClock
 from crhil.errors import ConfigError
-from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor
+from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
@@ -85,17 +85,81 @@ def check_robot(plan: ExecutionPlan, robot: RobotParameters) -> None:
         raise ConfigError(f"{plan.source}: plan was made for a different robot configuration: {detail}")
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Signals that end a run the safe way (exit code 128 + n)."""
+
+
 @contextmanager
-def _sigint_sets(event: threading.Event) -> Iterator[None]:
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """While inside, SIGINT, SIGTERM and SIGHUP request the safe end instead of killing the process.
+
+    The handler only records the request (``StopRequest.request(signum)``,
+    or ``set()`` for a plain event); later signals change nothing, so a
+    second Ctrl-C cannot cut the ramp-down short. Outside the main thread
+    (where Python cannot install handlers) this does nothing.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, lambda *_: event.set())
+
+    def handler(signum: int, _frame: Any) -> None:
+        request = getattr(stop, "request", None)
+        if request is not None:
+            request(signum)
+        else:
+            stop.set()
+
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+class SignalStop(KeyboardInterrupt):
+    """SIGINT, SIGTERM or SIGHUP, raised like Ctrl-C by ``raise_on_signals``.
+
+    A ``KeyboardInterrupt``, so code whose safe stop already runs on Ctrl-C
+    (calibration's runner) runs it for the other two as well.
+    ``exit_code`` is the shell's 128 + n.
+    """
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        self.exit_code = 128 + self.signum
+        self.name = signal.Signals(self.signum).name
+        super().__init__(self.name)
+
+
+@contextmanager
+def raise_on_signals() -> Iterator[None]:
+    """While inside, the first SIGINT, SIGTERM or SIGHUP raises ``SignalStop`` in the main thread.
+
+    Later signals are ignored, so they cannot cut the safe stop short. For
+    code that stops safely on an exception; the executor uses
+    ``stop_on_signals`` instead (a request it honours at the next cycle).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised = []
+
+    def handler(signum: int, _frame: Any) -> None:
+        if not raised:
+            raised.append(signum)
+            raise SignalStop(signum)
+
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
@@ -109,6 +173,24 @@ def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
     return make
 
 
+def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
+    """Records the emulator's true state on ``/truth`` and each new plant snap as an event."""
+    seen = [0]
+
+    def record(t_ns: int) -> None:
+        truth = emulator.truth()
+        log.write("/truth", t_ns, {"lambda": truth.lam.tolist(), "tau": truth.tau.tolist(),
+                                   "tip_position_m": truth.tip_position_m.tolist()})
+        events = emulator.plant_events
+        for e in events[seen[0]:]:
+            log.event(t_ns, "snap" if e.kind == "snap" else "plant_lost",
+                      f"plant {e.kind} ({e.cause}): tau {list(e.tau_from)} -> {list(e.tau_to)}",
+                      lambda_to=list(e.lambda_to), cause=e.cause)
+        seen[0] = len(events)
+
+    return record
+
+
 def run_session(
     plan: ExecutionPlan,
     robot: RobotParameters,
@@ -119,45 +201,72 @@ def run_session(
     monitor_factory: Callable[..., Any] | None = None,
     on_emulator: Callable[[Any], None] | None = None,
     stop_event: threading.Event | None = None,
+    sinks: tuple[Any, ...] = (),
 ) -> tuple[ExecutionSummary, dict[str, Any]]:
     """Execute ``plan``; returns the summary and sim details (emulator counters).
 
     ``on_emulator`` (tests) receives the emulator before the run starts, to
-    inject faults; ``stop_event`` lets a caller request the SIGINT path.
+    inject faults; ``stop_event`` lets a caller request the safe end. From
+    the main thread, SIGINT, SIGTERM and SIGHUP request it too, for the
+    whole session (see ``stop_on_signals``). ``sinks`` (``LiveView``)
+    receive the run log's records as they are written.
     """
+    stop = stop_event if stop_event is not None else StopRequest()
+    with stop_on_signals(stop):
+        return _run_session(plan, robot, options, plan_path=plan_path, progress=progress,
+                            monitor_factory=monitor_factory, on_emulator=on_emulator, stop=stop, sinks=sinks)
+
+
+def _run_session(
+    plan: ExecutionPlan,
+    robot: RobotParameters,
+    options: SessionOptions,
+    *,
+    plan_path: Path,
+    progress: Callable[[str, float, str], None] | None,
+    monitor_factory: Callable[..., Any] | None,
+    on_emulator: Callable[[Any], None] | None,
+    stop: threading.Event,
+    sinks: tuple[Any, ...],
+) -> tuple[ExecutionSummary, dict[str, Any]]:
     from firmware_interface.bus import open_bus
     from firmware_interface.driver import HostDriver
 
     check_robot(plan, robot)
     log_path = options.log_path or default_log_path(plan_path)
-    stop = stop_event or threading.Event()
+    rig: Any = None
+    if options.sim:
+        from firmware_interface.rig import RigParameters
+
+        world = options.world if options.world is not None else plan.world
+        rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
+        # The emulated robot starts where the plan starts, as an operator
+        # would leave a real one: at the start's tensions and length, on
+        # the start's branch (the drives' brakes hold it until enabled).
+        start_tau = np.asarray(plan.taus[0], dtype=float)
+        rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
+                      feedback_rate_hz=options.settings.rate_hz,
+                      initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
     metadata = {
         "plan": {"source": plan.source, **plan.config},
         "robot": robot.fingerprint(),
         "settings": {k: getattr(options.settings, k) for k in options.settings.__dataclass_fields__},
         "run": {"sim": options.sim, "fast": options.fast, "interface": "virtual" if options.sim else options.interface,
                 "channel": options.channel, "bitrate": options.bitrate,
-                "calibration": getattr(options.calibration, "source", None)},
+                "calibration": getattr(options.calibration, "source", None),
+                "rig": rig.as_dict() if rig is not None else None},
     }
     details: dict[str, Any] = {}
     emulator = None
     with RunLogWriter(log_path, metadata=metadata, version=__version__) as log:
+        for sink in sinks:
+            log.add_sink(sink)
         if options.sim:
             from firmware_interface.emulator import Emulator
-            from firmware_interface.rig import RigParameters
 
             # No busy-wait: the emulator thread shares the GIL with the loop,
             # and a spinning sleeper would hold it.
             clock: Any = SimulatedClock() if options.fast else WallClock(spin_ns=0)
-            world = options.world if options.world is not None else plan.world
-            rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
-            # The emulated robot starts where the plan starts, as an operator
-            # would leave a real one: at the start's tensions and length, on
-            # the start's branch (the drives' brakes hold it until enabled).
-            start_tau = np.asarray(plan.taus[0], dtype=float)
-            rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
-                          feedback_rate_hz=options.settings.rate_hz,
-                          initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
             channel = f"crhil-exec-{os.getpid()}-{next(_channels)}"
             host_bus = open_bus("virtual", channel)
             rig_bus = open_bus("virtual", channel)
@@ -182,10 +291,11 @@ def run_session(
             truth=truth, progress=progress,
         )
         if monitor_factory is not None:
-            executor.monitor = monitor_factory(plan, executor.event)
+            executor.monitor = monitor_factory(plan, executor.event, clock=clock)
+        if emulator is not None:
+            executor.record_truth = _truth_recorder(emulator, log)
         try:
-            with _sigint_sets(stop):
-                summary = executor.run()
+            summary = executor.run()
         finally:
             if emulator is not None:
                 # Let the drives read the last frames, stop them, then drain
@@ -199,6 +309,8 @@ def run_session(
                 c = emulator.counters
                 details["emulator_frames_received"] = int(c.frames_received)
                 details["emulator_frames_sent"] = int(c.frames_sent)
+                details["emulator_frames_dropped"] = int(c.dropped_received + c.dropped_sent)
+                details["faults_injected"] = [{"t_s": t / 1e9, "kind": k, "node": n} for t, k, n in emulator.injected]
                 details["plant_events"] = len(emulator.plant_events)
             host_bus.shutdown()
             if rig_bus is not None:
