@@ -143,9 +143,10 @@ def test_a_wall_time_cap_that_binds_is_reported(run_crhil, tmp_path) -> None:
     # 1 ms cannot hold 300 nodes (each costs several solves): the cap, not
     # the node budget, ends this run, and the output must say so.
     out = tmp_path / "capped.mcap"
-    result = run_crhil("plan", PLANS / "scenario1.toml", "-o", out, "--time-limit", "0.001", "--json")
+    # Scenario 2: scenario 1's start is an energy saddle, refused before planning.
+    result = run_crhil("plan", PLANS / "scenario2.toml", "-o", out, "--time-limit", "0.001", "--json")
     assert result.returncode == 1, result.stderr
     summary = json.loads(result.stdout)
     assert summary["deadline_hit"] is True and summary["status"] == "timeout" and summary["nodes"] < 300
-    text = run_crhil("plan", PLANS / "scenario1.toml", "-o", out, "--time-limit", "0.001")
+    text = run_crhil("plan", PLANS / "scenario2.toml", "-o", out, "--time-limit", "0.001")
     assert "wall-time cap" in text.stdout

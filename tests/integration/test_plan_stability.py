@@ -23,8 +23,8 @@ def test_scenario1_start_is_refused_in_energy_mode(run_crhil, tmp_path) -> None:
 
 
 def test_rank_mode_still_plans_scenario1(run_crhil, tmp_path) -> None:
-    # Seeds 1-3 plan scenario 1 in rank mode (seed 0 ends without a path);
-    # the outcome depends on the seed only (no time limit).
+    # Seeds 0-5 all plan scenario 1 in rank mode; the outcome depends on
+    # the seed only (no time limit).
     out = tmp_path / "p.mcap"
     proc = run_crhil("plan", PLANS / "scenario1.toml", "-o", out, "--stability", "rank", "--seed", 1, "--json")
     assert proc.returncode == 0, proc.stderr
