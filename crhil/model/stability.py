@@ -112,8 +112,8 @@ def _banded(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
     band = np.zeros((12, 6 * n))
     rows, cols = np.triu_indices(6)
     blocks_d = diag.reshape(6, n, 6)  # [i, k, j] = H_kk[i, j]
-    for i, j in zip(rows, cols, strict=True):
-        band[11 + i - j, j::6] = blocks_d[i, :, j]
+    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+        band[11 + r - c, c::6] = blocks_d[r, :, c]
     if n > 1:
         blocks_o = off.reshape(6, n - 1, 6)  # [i, k, j] = H_{k,k+1}[i, j]
         for i in range(6):

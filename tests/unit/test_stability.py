@@ -182,3 +182,11 @@ def test_scalar_pivots_count_what_the_block_eigenvalues_count(scenario1, scenari
         pivots = model._backend.stability(eq.lambda0, eq.tau, model.params)[0]
         blocks = pivots.reshape(6, -1, 6).transpose(1, 0, 2)
         assert int(np.count_nonzero(np.linalg.eigvalsh(blocks) < 0)) == expected == stability(model, eq).morse_index, name
+
+
+def test_bench_statics_reports_the_stability_cost() -> None:
+    from crhil.bench.statics import run_statics_bench
+
+    values = run_statics_bench(samples=20, oracle=False).as_json()
+    assert values["stability_us_median"] > 0.0 and values["stability_with_mode_us_median"] > 0.0
+    assert "Morse index" in run_statics_bench(samples=10, oracle=False).as_text()
