@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 
@@ -54,11 +55,21 @@ def test_default_plan_of_scenario2_has_only_minima(run_crhil, tmp_path) -> None:
         assert stability(model, eq).morse_index == 0, k
 
 
-def test_old_plan_files_read_as_rank_mode() -> None:
-    # plans/scenario1.mcap predates the setting.
-    plan = read_plan(PLANS / "scenario1.mcap")
-    assert "stability" not in plan.planner
-    assert plan.stability == "rank"
+def test_old_plan_files_read_as_rank_mode(scenario2, tmp_path) -> None:
+    # A file written before the setting existed: its planner settings lack it.
+    from crhil.planning import default_config, plan
+    from crhil.records.plan_file import write_plan
+
+    model = StaticsModel(scenario2.robot, scenario2.world)
+    result = plan(model, scenario2.start, [scenario2.goal], default_config(max_nodes=20),
+                  rng=np.random.default_rng(0), seed=0)
+    old = {k: v for k, v in result.config.items() if k != "stability"}
+    path = tmp_path / "old.mcap"
+    write_plan(path, replace(result, config=old), robot=scenario2.robot.fingerprint(), problem=scenario2.as_dict())
+    loaded = read_plan(path)
+    assert "stability" not in loaded.planner and loaded.stability == "rank"
+    write_plan(path, result, robot=scenario2.robot.fingerprint(), problem=scenario2.as_dict())
+    assert read_plan(path).stability == "energy"
 
 
 def test_unknown_stability_is_one_line(run_crhil, tmp_path) -> None:
