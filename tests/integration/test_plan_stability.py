@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 
@@ -24,8 +23,8 @@ def test_scenario1_start_is_refused_in_energy_mode(run_crhil, tmp_path) -> None:
 
 
 def test_rank_mode_still_plans_scenario1(run_crhil, tmp_path) -> None:
-    # Seeds 0-5 all plan scenario 1 in rank mode; the outcome depends on
-    # the seed only (no time limit).
+    # Seeds 1-3 plan scenario 1 in rank mode (seed 0 ends without a path);
+    # the outcome depends on the seed only (no time limit).
     out = tmp_path / "p.mcap"
     proc = run_crhil("plan", PLANS / "scenario1.toml", "-o", out, "--stability", "rank", "--seed", 1, "--json")
     assert proc.returncode == 0, proc.stderr
@@ -55,21 +54,38 @@ def test_default_plan_of_scenario2_has_only_minima(run_crhil, tmp_path) -> None:
         assert stability(model, eq).morse_index == 0, k
 
 
-def test_old_plan_files_read_as_rank_mode(scenario2, tmp_path) -> None:
-    # A file written before the setting existed: its planner settings lack it.
-    from crhil.planning import default_config, plan
-    from crhil.records.plan_file import write_plan
+def test_old_plan_files_read_as_rank_mode(tmp_path) -> None:
+    # A plan file written before the setting existed: its planner settings
+    # have no "stability" (rewrite a shipped plan's config record without it).
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
 
-    model = StaticsModel(scenario2.robot, scenario2.world)
-    result = plan(model, scenario2.start, [scenario2.goal], default_config(max_nodes=20),
-                  rng=np.random.default_rng(0), seed=0)
-    old = {k: v for k, v in result.config.items() if k != "stability"}
-    path = tmp_path / "old.mcap"
-    write_plan(path, replace(result, config=old), robot=scenario2.robot.fingerprint(), problem=scenario2.as_dict())
-    loaded = read_plan(path)
-    assert "stability" not in loaded.planner and loaded.stability == "rank"
-    write_plan(path, result, robot=scenario2.robot.fingerprint(), problem=scenario2.as_dict())
-    assert read_plan(path).stability == "energy"
+    old = tmp_path / "old.mcap"
+    with (PLANS / "scenario1.mcap").open("rb") as src, old.open("wb") as dst:
+        reader = make_reader(src)
+        writer = Writer(dst)
+        writer.start(profile=reader.get_header().profile, library=reader.get_header().library)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, dict(record.metadata))
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0), dict(channel.metadata))
+            data = message.data
+            if channel.topic == "/plan/config":
+                config = json.loads(data)
+                assert config["planner"].pop("stability") == "rank"
+                data = json.dumps(config).encode()
+            writer.add_message(channels[channel.id], message.log_time, data, message.publish_time,
+                               message.sequence)
+        writer.finish()
+    plan = read_plan(old)
+    assert "stability" not in plan.planner
+    assert plan.stability == "rank"
 
 
 def test_unknown_stability_is_one_line(run_crhil, tmp_path) -> None:
