@@ -112,7 +112,8 @@ def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
     else:
         s = summary
         tip = "unknown" if s.final_tip_error_mm is None else f"{s.final_tip_error_mm:.3f} mm ({s.final_tip_error_source})"
-        print(f"{'completed' if s.completed else 'STOPPED'}: {s.message}")  # noqa: T201
+        verdict = "completed" if s.completed else "GOAL MISSED" if s.reason.value == "goal_missed" else "STOPPED"
+        print(f"{verdict}: {s.message}")  # noqa: T201
         print(f"  final tip error {tip}; {s.duration_s:.2f} s, {s.cycles} cycles, "  # noqa: T201
               f"{s.overruns} overruns, cycle p99 {s.loop.get('cycle_us_p99', 0):.0f} us")
         print(f"  max tension {s.max_tension_n:.2f} N, limit violations {s.limit_violations}, "  # noqa: T201

@@ -3,13 +3,16 @@
 Records are written unchunked and the file is flushed every cycle, so a
 process that is killed still leaves every record up to its last flush;
 ``read_run_log`` reads such a file with the streaming reader (the indexed
-reader sees a file without footer as empty). ``close`` writes the summary.
+reader sees a file without footer as empty). ``close`` writes the MCAP
+summary section and footer.
 
 Topics (JSON messages, each with a JSON schema):
 ``/can/frames``, ``/setpoints``, ``/feedback``, ``/estimate``, ``/events``,
-``/loop/timing``, ``/backbone`` (``foxglove.SceneUpdate``). Metadata records
-``crhil`` (version, schema version) and ``config`` (the resolved robot,
-problem, plan and run configuration as JSON strings).
+``/loop/timing``, ``/backbone`` (``foxglove.SceneUpdate``). Every run that
+started ends with an ``end`` event (``reason``, ``exit_code``: the same as
+the process's) and then a ``summary`` event. Metadata records ``crhil``
+(version, schema version) and ``config`` (the resolved robot, problem, plan
+and run configuration as JSON strings).
 """
 
 from __future__ import annotations
@@ -225,6 +228,11 @@ class RunLog:
 
     def payloads(self, topic: str) -> list[Any]:
         return [p for _, p in self.messages.get(topic, [])]
+
+    def end(self) -> dict[str, Any] | None:
+        """The run's ``end`` event (``reason``, ``exit_code``, ``message``), or None if it never ended."""
+        ends = [e for e in self.payloads("/events") if e.get("kind") == "end"]
+        return ends[-1] if ends else None
 
     def frames(self) -> list[dict[str, Any]]:
         """Every logged CAN frame, in order."""

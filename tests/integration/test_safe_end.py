@@ -44,7 +44,7 @@ def commands(log: RunLog) -> list[Command]:
 
 def end_event(log: RunLog) -> dict:
     ends = [e for e in log.payloads("/events") if e["kind"] == "end"]
-    assert len(ends) == 1, ends
+    assert len(ends) == 1 and log.end() == ends[0], ends
     return ends[0]
 
 
@@ -148,24 +148,47 @@ def test_a_stop_requested_before_motion_never_enables_the_drives(tmp_path, monke
 
     prepare = Executor._prepare
 
-    def prepare_then_sigterm(self):  # type: ignore[no-untyped-def]
+    def prepare_then_interrupt(self):  # type: ignore[no-untyped-def]
         traj = prepare(self)
-        os.kill(os.getpid(), signal.SIGTERM)  # handled by crhil's handler: a stop request
+        os.kill(os.getpid(), signal.SIGINT)  # handled by crhil's handler: a stop request
         return traj
 
-    monkeypatch.setattr(Executor, "_prepare", prepare_then_sigterm)
+    monkeypatch.setattr(Executor, "_prepare", prepare_then_interrupt)
     log_path = tmp_path / "run.mcap"
     code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
-    assert code == 143
+    assert code == 130
     s = json.loads(capsys.readouterr().out)
-    assert s["reason"] == "terminated" and not s["completed"]
+    assert s["reason"] == "interrupted" and not s["completed"]
     log = read_run_log(log_path)
-    assert_safe_end(log, 143, enabled=False)
+    assert_safe_end(log, 130, enabled=False)
     kinds = [e["kind"] for e in log.payloads("/events")]
     assert "enabled" not in kinds and "ramp_down" not in kinds
     assert not log.payloads("/setpoints")
-    # The handler is gone afterwards.
-    assert signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None) or callable(signal.getsignal(signal.SIGTERM))
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # crhil's handler is gone
+
+
+def test_a_stop_while_enabling_ramps_down_from_the_measured_state(tmp_path, monkeypatch, capsys) -> None:
+    from crhil.cli import main
+    from firmware_interface.driver import HostDriver
+
+    enable = HostDriver.enable
+
+    def enable_then_interrupt(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        enable(self, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(HostDriver, "enable", enable_then_interrupt)
+    log_path = tmp_path / "run.mcap"
+    code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
+    assert code == 130
+    log = read_run_log(log_path)
+    assert_safe_end(log, 130)
+    kinds = [e["kind"] for e in log.payloads("/events")]
+    assert "approach" not in kinds and "enabled" in kinds
+    # The ramp starts where the drives hold: the tensions measured before ENABLE.
+    first = np.asarray(log.payloads("/setpoints")[0]["tensions_n"])
+    measured = np.asarray(log.payloads("/feedback")[0]["tensions_n"])
+    assert np.max(np.abs(first - measured)) < 0.5 and np.max(first) > 1.0
 
 
 def test_a_run_that_misses_the_goal_says_by_how_much(run_crhil, scenario2_plan, tmp_path) -> None:
