@@ -145,7 +145,7 @@ def raise_on_signals() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    raised = []
+    raised: list[int] = []
 
     def handler(signum: int, _frame: Any) -> None:
         if not raised:
