@@ -2,7 +2,16 @@
 
 Exit codes: 0 a path was found; 1 planning ended without one (the file is
 still written, with the tree); 2 bad input, including a start or goal that
-does not converge, is unstable or collides (nothing is written).
+does not converge, is unstable or collides (nothing is written). In the
+default energy mode a start or goal that is a saddle of the energy is
+unstable: one line names it, its Morse index and its lowest mode.
+
+The node budget (``--max-nodes``) decides the outcome: the same problem and
+seed give the same plan file on any machine, however fast. ``--time-limit``
+is an optional wall-time cap on top; when it ends the run, the outcome
+depends on the machine and says so (status ``timeout`` without a path,
+``deadline_hit`` in the statistics and the summary either way). The plan
+file records no wall-clock time.
 """
 
 from __future__ import annotations
@@ -11,7 +20,8 @@ import argparse
 import time
 from pathlib import Path
 
-from crhil.commands import print_json
+from crhil.commands import float_in, int_in, print_json, seed_int
+from crhil.input_limits import PLANNER_MAX_NODES
 
 PLANNER_CHOICES = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
 
@@ -21,9 +31,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("problem", help="problem TOML (robot, obstacles, start, goal, [planner])")
     p.add_argument("-o", "--output", required=True, help="plan file to write (MCAP)")
     p.add_argument("--planner", choices=PLANNER_CHOICES, help="default: the problem's, else atlas-rrt-star")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--max-nodes", type=int, help="tree size at which to stop (default 300)")
-    p.add_argument("--time-limit", type=float, metavar="S", help="wall-time limit [s]")
+    p.add_argument("--stability", choices=("energy", "rank"),
+                   help="energy: every configuration a minimum of the energy (default); "
+                        "rank: the paper's full-rank test (Table I)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed in [0, 2**32 - 1] (default 0)")
+    p.add_argument("--max-nodes", type=int_in(2, PLANNER_MAX_NODES),
+                   help=f"tree size at which to stop, in [2, {PLANNER_MAX_NODES}] (default 300)")
+    p.add_argument("--time-limit", type=float_in(0.0, 1e6, low_open=True), metavar="S",
+                   help="wall-time cap [s], in (0, 1e6] (default none: the node budget decides, the same on "
+                        "any machine; a cap that ends the run is reported as deadline_hit)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 
@@ -33,18 +49,18 @@ def run(args: argparse.Namespace) -> int:
 
     from crhil.config import load_problem
     from crhil.errors import ConfigError
+    from crhil.io_paths import check_output
     from crhil.model import StaticsModel
     from crhil.planning import PlanStatus, config_from_mapping, plan
     from crhil.records.plan_file import write_plan
 
+    out = check_output(Path(args.output), "-o", [args.problem])
     problem = load_problem(args.problem)
     if problem.start is None or problem.goal is None:
         raise ConfigError(f"{problem.source}: a plan needs both [start] and [goal]")
-    out = Path(args.output)
-    if not out.parent.is_dir():
-        raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
     config = config_from_mapping(problem.planner, problem.source, planner=args.planner,
-                                 max_nodes=args.max_nodes, time_limit_s=args.time_limit)
+                                 max_nodes=args.max_nodes, time_limit_s=args.time_limit,
+                                 stability=args.stability)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
                   seed=args.seed, clock=time.perf_counter)
@@ -57,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         "success": result.success,
         "status": result.status.value,
         "planner": result.planner,
+        "stability": config.stability,
         "seed": args.seed,
         "samples_to_first_path": s.samples_to_first_path,
         "cost_mm": None if not result.success else result.cost_mm,
@@ -69,15 +86,18 @@ def run(args: argparse.Namespace) -> int:
         "projections": s.projections,
         "tangent_evaluations": s.tangent_evaluations,
         "samples": s.samples,
+        "deadline_hit": s.deadline_hit,
         "output": str(out),
     }
+    capped = (f" (stopped by the {config.time_limit_s:g} s wall-time cap: another machine may plan differently)"
+              if s.deadline_hit else "")
     if args.json:
         print_json(summary)
     elif result.success:
         print(f"{result.planner}: path of {len(result.path)} configurations, {result.cost_mm:.1f} mm of tip travel, "  # noqa: T201
               f"first found after {s.samples_to_first_path} nodes; {s.nodes} nodes, {s.charts} charts, "
-              f"{s.projections} solves in {s.time_s:.2f} s -> {out}")
+              f"{s.projections} solves in {s.time_s:.2f} s{capped} -> {out}")
     else:
         print(f"{result.planner}: no path ({result.status.value}) after {s.nodes} nodes and {s.samples} samples "  # noqa: T201
-              f"in {s.time_s:.2f} s; tree written to {out}")
+              f"in {s.time_s:.2f} s{capped}; tree written to {out}")
     return 0 if result.success else 1

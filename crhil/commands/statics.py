@@ -7,23 +7,26 @@ import time
 
 import numpy as np
 
-from crhil.commands import floats, print_json
+from crhil.commands import finite_float, float_in, floats, print_json
 from crhil.errors import ConfigError
+from crhil.input_limits import LAMBDA_GUESS_MAX
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("statics", help="solve the rod statics at one actuation")
     p.add_argument("problem", help="problem TOML (robot and obstacles)")
-    p.add_argument("--tau", nargs=3, type=float, required=True, metavar=("T1", "T2", "L"),
-                   help="actuation: tensions [N] and length [m]")
-    p.add_argument("--guess", nargs=6, type=float, metavar="L", help="initial lambda (default Lambda(0) = 0)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--tau", nargs=3, type=finite_float, required=True, metavar=("T1", "T2", "L"),
+                   help="actuation: tensions [N] and length [m] (within the robot's limits)")
+    p.add_argument("--guess", nargs=6, type=float_in(-LAMBDA_GUESS_MAX, LAMBDA_GUESS_MAX), metavar="L",
+                   help=f"initial lambda [N m, N], each within +-{LAMBDA_GUESS_MAX:g} (default Lambda(0) = 0)")
+    p.add_argument("--json", action="store_true",
+                   help="print one strict JSON object (a non-finite number is null, named in 'non_finite')")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from crhil.config import load_problem
-    from crhil.model import StaticsModel
+    from crhil.model import StaticsModel, stability
 
     problem = load_problem(args.problem)
     tau = np.array(args.tau, dtype=float)
@@ -35,13 +38,19 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     eq = model.solve(tau, guess)
     elapsed = time.perf_counter() - t0
+    st = stability(model, eq, with_mode=True) if eq.converged else None
     result = {
         "converged": bool(eq.converged),
         "status": eq.status,
         "lambda": floats(eq.lam),
         "tau": floats(eq.tau),
         "tip_position_m": floats(eq.tip_position_m),
-        "stable": bool(eq.stable),
+        "stable": bool(eq.stable and st is not None and st.morse_index == 0),
+        "rank_stable": bool(eq.stable),
+        "morse_index": None if st is None else st.morse_index,
+        "mode": "" if st is None else st.mode,
+        "lowest_eigenvalue": None if st is None else st.lowest_eigenvalue,
+        "at_field_boundary": None if st is None else st.at_field_boundary,
         "collision_free": bool(eq.collision_free),
         "clearance_m": eq.clearance_m if problem.world.obstacles else None,
         "rcond": eq.rcond,
@@ -65,6 +74,14 @@ def run(args: argparse.Namespace) -> int:
           f"{'compiled' if model.compiled else 'CasADi VM'})")
     print("lambda   [N m, N]: " + " ".join(f"{v:+.6g}" for v in eq.lam))
     print(f"tip      [mm]    : {tip[0]:+.4f} {tip[1]:+.4f} {tip[2]:+.4f}")
-    print(f"stable: {'yes' if eq.stable else 'no'} (rcond {eq.rcond:.3g}); "
+    assert st is not None
+    if st.morse_index == 0:
+        verdict = f"yes: an energy minimum (lowest mode {st.mode})"
+    else:
+        verdict = f"NO: a saddle, Morse index {st.morse_index} ({st.mode})"
+    print(f"stable: {verdict}")
+    print(f"rank test (paper): {'full rank' if eq.stable else 'rank deficient'} (rcond {eq.rcond:.3g}); "
           f"collision-free: {'yes' if eq.collision_free else 'NO'}")
+    if st.at_field_boundary:
+        print("note: a node lies on a field boundary d = b; its field curvature is taken as zero")
     return 0

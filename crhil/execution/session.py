@@ -173,6 +173,24 @@ def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
     return make
 
 
+def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
+    """Records the emulator's true state on ``/truth`` and each new plant snap as an event."""
+    seen = [0]
+
+    def record(t_ns: int) -> None:
+        truth = emulator.truth()
+        log.write("/truth", t_ns, {"lambda": truth.lam.tolist(), "tau": truth.tau.tolist(),
+                                   "tip_position_m": truth.tip_position_m.tolist()})
+        events = emulator.plant_events
+        for e in events[seen[0]:]:
+            log.event(t_ns, "snap" if e.kind == "snap" else "plant_lost",
+                      f"plant {e.kind} ({e.cause}): tau {list(e.tau_from)} -> {list(e.tau_to)}",
+                      lambda_to=list(e.lambda_to), cause=e.cause)
+        seen[0] = len(events)
+
+    return record
+
+
 def run_session(
     plan: ExecutionPlan,
     robot: RobotParameters,
@@ -183,18 +201,20 @@ def run_session(
     monitor_factory: Callable[..., Any] | None = None,
     on_emulator: Callable[[Any], None] | None = None,
     stop_event: threading.Event | None = None,
+    sinks: tuple[Any, ...] = (),
 ) -> tuple[ExecutionSummary, dict[str, Any]]:
     """Execute ``plan``; returns the summary and sim details (emulator counters).
 
     ``on_emulator`` (tests) receives the emulator before the run starts, to
     inject faults; ``stop_event`` lets a caller request the safe end. From
     the main thread, SIGINT, SIGTERM and SIGHUP request it too, for the
-    whole session (see ``stop_on_signals``).
+    whole session (see ``stop_on_signals``). ``sinks`` (``LiveView``)
+    receive the run log's records as they are written.
     """
     stop = stop_event if stop_event is not None else StopRequest()
     with stop_on_signals(stop):
         return _run_session(plan, robot, options, plan_path=plan_path, progress=progress,
-                            monitor_factory=monitor_factory, on_emulator=on_emulator, stop=stop)
+                            monitor_factory=monitor_factory, on_emulator=on_emulator, stop=stop, sinks=sinks)
 
 
 def _run_session(
@@ -207,6 +227,7 @@ def _run_session(
     monitor_factory: Callable[..., Any] | None,
     on_emulator: Callable[[Any], None] | None,
     stop: threading.Event,
+    sinks: tuple[Any, ...],
 ) -> tuple[ExecutionSummary, dict[str, Any]]:
     from firmware_interface.bus import open_bus
     from firmware_interface.driver import HostDriver
@@ -238,6 +259,8 @@ def _run_session(
     details: dict[str, Any] = {}
     emulator = None
     with RunLogWriter(log_path, metadata=metadata, version=__version__) as log:
+        for sink in sinks:
+            log.add_sink(sink)
         if options.sim:
             from firmware_interface.emulator import Emulator
 
@@ -268,7 +291,9 @@ def _run_session(
             truth=truth, progress=progress,
         )
         if monitor_factory is not None:
-            executor.monitor = monitor_factory(plan, executor.event)
+            executor.monitor = monitor_factory(plan, executor.event, clock=clock)
+        if emulator is not None:
+            executor.record_truth = _truth_recorder(emulator, log)
         try:
             summary = executor.run()
         finally:

@@ -1,6 +1,7 @@
 """Plan files: one planner run as MCAP with versioned JSON schemas.
 
-Layout (every message JSON, every schema ``jsonschema``):
+Layout (crhil's messages JSON with ``jsonschema`` schemas; the ``foxglove.*`` scenes are
+Foxglove's own protobuf messages with the SDK's schema, see ``crhil.records.foxglove``):
 
 | topic | schema | messages |
 |---|---|---|
@@ -40,7 +41,8 @@ import numpy as np
 from crhil.errors import PlanFileError
 from crhil.planning.atlas import Chart
 from crhil.planning.result import PlanResult, TreeNode, Waypoint
-from crhil.records.foxglove import SCENE_UPDATE_SCHEMA, backbone_scene, obstacles_scene
+from crhil.records import foxglove
+from crhil.records.foxglove import backbone_scene, obstacles_scene
 
 PLAN_SCHEMA_VERSION = 1
 PROFILE = "crhil.plan"
@@ -139,7 +141,7 @@ class Plan:
     problem
         ``Problem.as_dict()`` of the problem that was planned.
     planner
-        ``PlannerConfig.as_dict()``.
+        ``PlannerConfig.as_dict()``; its ``stability`` is also ``Plan.stability``.
     metric
         (9,) diagonal of M.
     status
@@ -173,6 +175,15 @@ class Plan:
     @property
     def success(self) -> bool:
         return self.status == "exact"
+
+    @property
+    def stability(self) -> str:
+        """The stability the planner used: ``"energy"`` or ``"rank"``.
+
+        Files written before the planner had energy stability lack the
+        setting; they were planned with the paper's rank test.
+        """
+        return str(self.planner.get("stability", "rank"))
 
     def chart(self, chart_id: int) -> Chart:
         for c in self.charts:
@@ -235,15 +246,19 @@ def write_plan(
                 (TOPIC_WAYPOINTS, "crhil.plan.Waypoint", SCHEMAS["crhil.plan.Waypoint"]),
                 (TOPIC_CHARTS, "crhil.plan.Chart", SCHEMAS["crhil.plan.Chart"]),
                 (TOPIC_TREE, "crhil.plan.Tree", SCHEMAS["crhil.plan.Tree"]),
-                (TOPIC_BACKBONE, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA),
-                (TOPIC_OBSTACLES, "foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA),
             ):
                 sid = writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
                 channels[topic] = writer.register_channel(
                     topic, "json", sid, {"schema_version": str(PLAN_SCHEMA_VERSION)})
+            # The scenes are Foxglove's own messages, with the SDK's schema and encoding.
+            name, encoding, data = foxglove.official_schema(foxglove.SCENE_UPDATE_SCHEMA_NAME)
+            scene_sid = writer.register_schema(name, encoding, data)
+            for topic in (TOPIC_BACKBONE, TOPIC_OBSTACLES):
+                channels[topic] = writer.register_channel(
+                    topic, foxglove.ENCODING, scene_sid, {"schema_version": str(PLAN_SCHEMA_VERSION)})
 
-            def put(topic: str, obj: dict[str, Any], t_ns: int = 0, seq: int = 0) -> None:
-                data = json.dumps(obj, allow_nan=False).encode()
+            def put(topic: str, obj: dict[str, Any] | bytes, t_ns: int = 0, seq: int = 0) -> None:
+                data = obj if isinstance(obj, bytes) else json.dumps(obj, allow_nan=False).encode()
                 writer.add_message(channels[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
 
             put(TOPIC_CONFIG, {
@@ -256,7 +271,7 @@ def write_plan(
                 "status": result.status.value, "planner": result.planner, "seed": result.seed,
                 "cost_mm": None if math.isnan(result.cost_mm) else float(result.cost_mm),
                 "message": result.message, "goal_index": result.goal_index,
-                "stats": result.stats.as_dict(), "counts": counts,
+                "stats": result.stats.as_dict(wall_times=False), "counts": counts,
             })
             for c in path_charts:
                 put(TOPIC_CHARTS, {
@@ -369,6 +384,9 @@ def _read(path: Path) -> Plan:
             if schema is None:
                 raise _Reject(f"channel {channel.topic} has no schema")
             schema_names[channel.topic] = schema.name
+            if schema.name.startswith("foxglove.") and channel.message_encoding == foxglove.ENCODING:
+                messages.setdefault(channel.topic, []).append(bytes(message.data))  # drawn, never read back
+                continue
             if channel.message_encoding != "json":
                 raise _Reject(f"channel {channel.topic} is {channel.message_encoding!r}, expected json")
             try:
@@ -411,6 +429,8 @@ def _read(path: Path) -> Plan:
     planner = _field(cfg, "planner", "config")
     if not isinstance(robot, dict) or not isinstance(problem, dict) or not isinstance(planner, dict):
         raise _Reject("config robot, problem and planner must be objects")
+    if planner.get("stability", "rank") not in ("energy", "rank"):
+        raise _Reject(f"config planner.stability must be 'energy' or 'rank', got {planner['stability']!r}")
     from crhil.model import RobotParameters
 
     known = {f.name for f in fields(RobotParameters)}
