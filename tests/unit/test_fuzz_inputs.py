@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from crhil.cli import main
@@ -223,6 +223,10 @@ PROBLEM_BASE = {**SCENARIO1, "schema_version": 1, "description": "scenario 1, sp
 
 
 @FUZZ
+# The findings that started this file, always run first.
+@example(doc={**PROBLEM_BASE, "robot": {"backbone_radius_m": 1e200}}, command="statics", tau=["3", "0", "0.08"])
+@example(doc={**PROBLEM_BASE, "planner": {"max_nodes": 1_000_000_000}}, command="plan", tau=["3", "0", "0.08"])
+@example(doc={**PROBLEM_BASE, "robot": {"tendon_offset_m": 10**400}}, command="statics", tau=["3", "0", "0.08"])
 @given(doc=mutated(PROBLEM_BASE), command=st.sampled_from(["statics", "plan"]),
        tau=st.sampled_from([["3", "0", "0.08"], ["-12", "0", "0.085"], ["0", "0", "0.1"]]))
 def test_mutated_problem_files_give_a_documented_exit(doc, command, tau):
@@ -258,6 +262,9 @@ RIG_BASE = {"rig": {"seed": 3, "load_cell_noise_n": 0.01, "load_cell_gain": [1.0
 
 
 @FUZZ
+@example(doc={"rig": {"seed": -1}})
+@example(doc={"rig": {"encoder_counts_per_rev": 10**30}})
+@example(doc={"rig": {"robot": {"backbone_radius_m": 1e200}}})
 @given(doc=mutated(RIG_BASE))
 def test_mutated_rig_files_give_a_documented_exit(doc):
     with tempfile.TemporaryDirectory() as folder:
