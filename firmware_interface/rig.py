@@ -2,8 +2,8 @@
 
 Everything in which the emulated rig differs from the nominal robot the
 host plans with: sensor errors, spool radii, slack, drive dynamics, and the
-*true* robot and world its physics uses. Calibration (issue 7) estimates
-some of these back from the rig's frames.
+*true* robot and world its physics uses. Calibration (``crhil calibrate``,
+the ``calibration`` package) estimates some of these back from the rig's frames.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """A whole simulated rig in one process: host driver + emulator on a private virtual bus.
 
-For tests, and for commands that run against the emulator in-process
-(``crhil execute --simulate``, calibration dry runs): one ``SimulatedClock``
-drives both ends, so runs are deterministic and faster than real time.
+For tests, and for ``crhil calibrate --sim --fast`` (through
+``calibration.simulated``): one ``SimulatedClock`` drives both ends, so runs
+are deterministic and faster than real time. ``crhil execute --sim`` wires
+its own emulator in ``crhil.execution.session``.
 """
 
 from __future__ import annotations
