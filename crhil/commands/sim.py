@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 
+from crhil.commands import float_in
 from crhil.errors import ConfigError
 
 
@@ -32,8 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--world", metavar="PROBLEM.toml",
                    help="problem whose robot and obstacles the simulated rig has (default: free space)")
     p.add_argument("--rig", metavar="RIG.toml", help="rig parameters that differ from nominal ([rig] table)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S seconds instead of waiting for Ctrl-C")
+    p.add_argument("--duration", type=float_in(0.0, 1e6, low_open=True, unit="s"), default=None, metavar="S",
+                   help="stop after S seconds, in (0, 1e6], instead of waiting for Ctrl-C")
     p.set_defaults(handler=run)
 
 

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -37,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from crhil.errors import PlanFileError
+from crhil.errors import ConfigError, PlanFileError
+from crhil.io_paths import atomic_write
 from crhil.planning.atlas import Chart
 from crhil.planning.result import PlanResult, TreeNode, Waypoint
 from crhil.records.foxglove import SCENE_UPDATE_SCHEMA, backbone_scene, obstacles_scene
@@ -218,9 +217,8 @@ def write_plan(
     counts = {"waypoints": len(result.path), "charts": len(path_charts), "tree_nodes": len(result.tree),
               "backbones": len(backbones_m)}
     metric = result.config.get("metric") or []
-    fd, tmp = tempfile.mkstemp(prefix=".plan-", suffix=".mcap", dir=path.parent if str(path.parent) else ".")
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with atomic_write(path) as fh:  # a temporary beside `path`, renamed over it once finished
             writer = Writer(fh, compression=CompressionType.ZSTD)
             writer.start(profile=PROFILE, library=f"crhil {version}")
             writer.add_metadata("crhil.plan", {
@@ -279,13 +277,8 @@ def write_plan(
                 if backbones_m:
                     put(TOPIC_BACKBONE, backbone_scene(backbones_m[i], t, color=(0.85, 0.1, 0.1, 1.0)), t, i)
             writer.finish()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a plan is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    except ConfigError as exc:  # the helper's one line for a failed create, write or rename
+        raise PlanFileError(str(exc)) from None
 
 
 # ---------------------------------------------------------------- reading
