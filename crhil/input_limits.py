@@ -72,3 +72,14 @@ PLANNER_INT_RANGES: Mapping[str, tuple[int, int]] = {
 
 PLANNER_NUMBER_MAX = 1e9
 """Every other ``[planner]`` number must be finite with magnitude at most this."""
+
+RIG_INT_RANGES: Mapping[str, tuple[int, int]] = {
+    "seed": (0, SEED_MAX),
+    "n_steps": (4, 1000),
+    "encoder_counts_per_rev": (4, 2**32),
+}
+"""Ranges of the integer ``[rig]`` keys (RIG.toml)."""
+
+RIG_RATE_MAX_HZ = 20_000.0
+"""Most a simulated rig's ``tick_rate_hz``, ``plant_rate_hz`` or ``feedback_rate_hz`` may be: the emulator
+steps every tick, so 1e9 Hz ran for minutes on one simulated second."""

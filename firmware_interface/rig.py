@@ -16,7 +16,7 @@ from typing import Any
 
 from crhil.config import problem_from_dict, read_toml, robot_from_table
 from crhil.errors import ConfigError
-from crhil.input_limits import SEED_MAX
+from crhil.input_limits import RIG_INT_RANGES, RIG_RATE_MAX_HZ
 from crhil.model import RobotParameters, World
 from crhil.model.statics import DEFAULT_STEPS
 
@@ -209,12 +209,15 @@ def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
         elif key in _INT_KEYS:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(f"{where} must be an integer, got {value!r}")
-            if key == "seed" and not 0 <= value <= SEED_MAX:
-                raise ConfigError(f"{where} must be an integer in [0, {SEED_MAX}], got {value!r}")
+            low, high = RIG_INT_RANGES[key]
+            if not low <= value <= high:
+                raise ConfigError(f"{where} must be an integer in [{low}, {high}], got {value!r}")
             values[key] = value
         else:
             if not _is_number(value):
                 raise ConfigError(f"{where} must be a finite number, got {value!r}")
+            if key.endswith("_rate_hz") and not value <= RIG_RATE_MAX_HZ:
+                raise ConfigError(f"{where} must be at most {RIG_RATE_MAX_HZ:g} Hz, got {value!r}")
             values[key] = float(value)
     try:
         return RigParameters(robot=true_robot, world=true_world, **values)
@@ -223,6 +226,8 @@ def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
 
 
 def _is_number(value: Any) -> bool:
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 2**1023:
+        return False  # too large for a float
     return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
 
 

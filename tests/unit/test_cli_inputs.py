@@ -260,10 +260,17 @@ def test_demo_seed_minus_one_is_one_line(crhil, tmp_path):
     one_line(crhil("demo", "--seed", "-1", "--out", tmp_path), "argument --seed")
 
 
-def test_rig_seed_minus_one_is_one_line(crhil, plan_file, tmp_path):
-    rig = _toml(tmp_path, "[rig]\nseed = -1\n", "rig.toml")
+@pytest.mark.parametrize(("text", "key"), [
+    ("seed = -1", "rig.seed"),
+    (f"seed = {2**64}", "rig.seed"),
+    ("tick_rate_hz = 1e9", "rig.tick_rate_hz"),  # ran for minutes per simulated second
+    (f"load_cell_noise_n = {10**400}", "rig.load_cell_noise_n"),  # OverflowError
+    ("n_steps = 100000000", "rig.n_steps"),
+])
+def test_rig_values_out_of_range_are_one_line(crhil, plan_file, tmp_path, text, key):
+    rig = _toml(tmp_path, f"[rig]\n{text}\n", "rig.toml")
     one_line(crhil("execute", plan_file, "--sim", "--fast", "--rig", rig, "--log", tmp_path / "run.mcap"),
-             str(rig), "rig.seed")
+             str(rig), key)
     assert not (tmp_path / "run.mcap").exists()
 
 
