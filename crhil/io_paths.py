@@ -164,7 +164,8 @@ def atomic_write(path: str | Path, flag: str = "", *, text: bool = False) -> Ite
     except OSError as exc:
         raise ConfigError(f"{where}: cannot write: {exc.strerror or exc}") from None
     try:
-        with os.fdopen(fd, "w" if text else "wb", **({"encoding": "utf-8"} if text else {})) as fh:
+        handle: IO = os.fdopen(fd, "w", encoding="utf-8") if text else os.fdopen(fd, "wb")  # type: ignore[type-arg]
+        with handle as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
