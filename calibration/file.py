@@ -509,6 +509,8 @@ def _record(name: str, table: Any, source: str) -> RoutineRecord:
 
 
 def _is_number(v: Any) -> bool:
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) > 2**1023:
+        return False  # a TOML integer too large for a float
     return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
 
 

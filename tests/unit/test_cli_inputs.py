@@ -274,6 +274,21 @@ def test_rig_values_out_of_range_are_one_line(crhil, plan_file, tmp_path, text, 
     assert not (tmp_path / "run.mcap").exists()
 
 
+def test_calibration_with_a_huge_integer_is_one_line(crhil, plan_file, tmp_path):
+    import re
+
+    cal = tmp_path / "cal.toml"
+    code, _, err = crhil("calibrate", "tare", "--sim", "--fast", "-o", cal)
+    assert code == 0, err
+    text, count = re.subn(r"(?m)^(offset_n = )\[[^\]]*\]", lambda m: m.group(1) + f"[{10**400}, 0.0, 0.0, 0.0]",
+                          cal.read_text(), count=1)
+    assert count == 1, cal.read_text()
+    cal.write_text(text)
+    one_line(crhil("execute", plan_file, "--sim", "--fast", "--calibration", cal, "--log", tmp_path / "run.mcap"),
+             str(cal))
+    assert not (tmp_path / "run.mcap").exists()
+
+
 # ------------------------------------------------------ numbers on the command line
 
 
