@@ -16,9 +16,11 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from crhil.errors import ConfigError
+from crhil.model.stability import Check, StabilityMode
 from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
 
 PLANNERS = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
+STABILITY_MODES = ("energy", "rank")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -70,11 +72,23 @@ class PlannerConfig:
         Probability of sampling a goal instead of a random point.
     goal_radius
         A node this close to a goal tries to connect to it.
+    stability
+        ``"energy"``: every node and continuation point is a minimum of the
+        energy (Morse index 0) and an edge must not change the index;
+        ``"rank"``: the paper's set A-bar, rank F_lambda = 6 (for Table I).
     keep_det_sign
         Reject edges on which sign(det F_lambda) changes (stricter than the
-        paper; see ``crhil.planning.continuation``).
+        paper; see ``crhil.planning.continuation``). Energy mode always does.
     min_node_distance
         A new node closer than this to an existing one is dropped.
+    tension_margin_n
+        AtlasRRT* samples and steps only inside the box of tensions spanned
+        by the start and the goals, widened by this margin on each side [N]
+        and cut to the robot's limits; the length keeps its whole range.
+        None: the robot's whole tension range (the paper). Paths between
+        contact branches live within a few newtons of their ends, while the
+        robot's range is +-70 N: sampling all of it spreads the tree where no
+        path goes (the bar problem plans in 0 of 5 seeds without the box).
     lambda_margin
         RRT*-(lambda,tau): half-widths (6,) [N m, N] added around the free-space
         lambda range to make the sampling box.
@@ -101,12 +115,17 @@ class PlannerConfig:
     goal_bias: float = 0.05
     goal_radius: float = 14.0
     min_node_distance: float = 0.5
+    stability: str = "energy"
     keep_det_sign: bool = False
+    tension_margin_n: float | None = 8.0
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
             raise ConfigError(f"planner must be one of {', '.join(PLANNERS)}, got {self.planner!r}")
+        if self.stability not in STABILITY_MODES:
+            raise ConfigError(f"planner.stability must be one of {', '.join(STABILITY_MODES)}, "
+                              f"got {self.stability!r}")
         if self.max_nodes < 2:
             raise ConfigError(f"planner.max_nodes must be at least 2, got {self.max_nodes}")
         if self.time_limit_s is not None and not (self.time_limit_s > 0 and math.isfinite(self.time_limit_s)):
@@ -129,8 +148,16 @@ class PlannerConfig:
                 raise ConfigError(f"planner.{name} must not be negative")
         if self.max_iterations < 1 or self.connect_iterations < 1:
             raise ConfigError("planner.max_iterations and connect_iterations must be at least 1")
+        if self.tension_margin_n is not None and not (
+                self.tension_margin_n > 0 and math.isfinite(self.tension_margin_n)):
+            raise ConfigError(f"planner.tension_margin_n must be a positive number, got {self.tension_margin_n!r}")
         if len(self.lambda_margin) != 6 or any(not (m >= 0 and math.isfinite(m)) for m in self.lambda_margin):
             raise ConfigError("planner.lambda_margin must be 6 non-negative numbers")
+
+    @property
+    def check(self) -> Check:
+        """The validity check of this run's stability mode (modes not named: the inner loops' form)."""
+        return Check(StabilityMode(self.stability), explain=False)
 
     @property
     def sample_budget(self) -> int:
@@ -153,7 +180,8 @@ _PLANNER_DEFAULTS: dict[str, dict[str, Any]] = {
 
 # The paper's values, for reference and for `--paper-settings` style comparisons.
 PAPER: dict[str, dict[str, Any]] = {
-    "atlas-rrt-star": {"chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0},
+    "atlas-rrt-star": {"chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0,
+                       "tension_margin_n": None},
     "rrt-star-tau": {"extension": 7.0},
     "rrt-star-lambda-tau": {"extension": 20.0},
 }
@@ -210,4 +238,4 @@ def _coerce(key: str, value: Any, type_name: Any, source: str) -> Any:
     return float(value)
 
 
-__all__ = ["PAPER", "PLANNERS", "PlannerConfig", "config_from_mapping", "default_config", "replace"]
+__all__ = ["PAPER", "PLANNERS", "STABILITY_MODES", "PlannerConfig", "config_from_mapping", "default_config", "replace"]

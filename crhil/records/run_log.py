@@ -5,9 +5,12 @@ process that is killed still leaves every record up to its last flush;
 ``read_run_log`` reads such a file with the streaming reader (the indexed
 reader sees a file without footer as empty). ``close`` writes the summary.
 
-Topics (JSON messages, each with a JSON schema):
-``/can/frames``, ``/setpoints``, ``/feedback``, ``/estimate``, ``/events``,
-``/loop/timing``, ``/backbone`` (``foxglove.SceneUpdate``). Metadata records
+Topics: JSON messages, each with a JSON schema: ``/can/frames``,
+``/setpoints``, ``/feedback``, ``/estimate``, ``/events``, ``/loop/timing``,
+``/truth`` (simulated runs); and Foxglove's own messages, protobuf with the
+SDK's schemas (``crhil.records.foxglove``): ``/backbone``
+(``foxglove.SceneUpdate``) and ``/log`` (``foxglove.Log``, one per event;
+``read_run_log`` keeps these as bytes). Metadata records
 ``crhil`` (version, schema version) and ``config`` (the resolved robot,
 problem, plan and run configuration as JSON strings).
 """
@@ -84,6 +87,16 @@ TOPICS: dict[str, dict[str, Any]] = {
             "chart": {"type": ["integer", "null"]},
         },
     },
+    "/truth": {
+        "title": "crhil.Truth",
+        "description": "the emulator's true state (simulated runs only)",
+        "type": "object",
+        "properties": {
+            "lambda": {"type": "array", "items": {"type": "number"}},
+            "tau": {"type": "array", "items": {"type": "number"}},
+            "tip_position_m": {"type": "array", "items": {"type": "number"}},
+        },
+    },
     "/events": {
         "title": "crhil.Event",
         "type": "object",
@@ -102,6 +115,7 @@ TOPICS: dict[str, dict[str, Any]] = {
     },
 }
 BACKBONE_TOPIC = "/backbone"
+LOG_TOPIC = "/log"
 
 
 class RunLogWriter:
@@ -129,14 +143,15 @@ class RunLogWriter:
         )
         self._writer.start(profile=PROFILE, library=f"crhil {version}")
         self._channels: dict[str, int] = {}
+        self._sinks: list[Any] = []
         self.counts: dict[str, int] = defaultdict(int)
         for topic, schema in TOPICS.items():
             sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-        sid = self._writer.register_schema(
-            foxglove.SCENE_UPDATE_SCHEMA_NAME, "jsonschema", foxglove.schema_bytes()
-        )
-        self._channels[BACKBONE_TOPIC] = self._writer.register_channel(BACKBONE_TOPIC, "json", sid)
+        for topic, name in ((BACKBONE_TOPIC, foxglove.SCENE_UPDATE_SCHEMA_NAME), (LOG_TOPIC, foxglove.LOG_SCHEMA_NAME)):
+            _, encoding, data = foxglove.official_schema(name)
+            sid = self._writer.register_schema(name, encoding, data)
+            self._channels[topic] = self._writer.register_channel(topic, foxglove.ENCODING, sid)
         self._writer.add_metadata(
             "crhil", {"version": version, "run_log_schema_version": str(RUN_LOG_SCHEMA_VERSION)}
         )
@@ -147,9 +162,20 @@ class RunLogWriter:
         self._frames_t_ns = 0
         self._file.flush()
 
+    def add_sink(self, sink: Any) -> None:
+        """Tee every later record into ``sink.publish(topic, t_ns, payload)``.
+
+        ``payload`` is the JSON message (a dict, not to be modified) or, on
+        ``/backbone``, the encoded ``foxglove.SceneUpdate``. A sink is called
+        from the control cycle and must only store and return (``LiveView``).
+        """
+        self._sinks.append(sink)
+
     def write(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
         """Append one JSON message on ``topic`` at log time ``t_ns``."""
         self._raw(topic, t_ns, json.dumps(payload).encode())
+        for sink in self._sinks:
+            sink.publish(topic, t_ns, payload)
 
     def _raw(self, topic: str, t_ns: int, data: bytes) -> None:
         if self._closed:
@@ -184,10 +210,16 @@ class RunLogWriter:
         self._frames_t_ns = 0
 
     def event(self, t_ns: int, kind: str, message: str, **extra: Any) -> None:
+        """Record an event on ``/events`` (JSON, with ``extra``) and as a ``foxglove.Log`` line on ``/log``."""
         self.write("/events", t_ns, {"kind": kind, "message": message, **extra})
+        self._raw(LOG_TOPIC, t_ns, foxglove.log_message(t_ns, kind, message))
 
-    def backbone(self, t_ns: int, entities: list[dict[str, Any]]) -> None:
-        self._raw(BACKBONE_TOPIC, t_ns, foxglove.scene_update(entities))
+    def backbone(self, t_ns: int, entities: list[Any]) -> None:
+        """Record a ``foxglove.SceneUpdate`` of ``entities`` (``foxglove.backbone_entity``) on ``/backbone``."""
+        data = foxglove.scene_update(entities)
+        self._raw(BACKBONE_TOPIC, t_ns, data)
+        for sink in self._sinks:
+            sink.publish(BACKBONE_TOPIC, t_ns, data)
 
     def flush(self) -> None:
         """Write buffered frames and push everything to the file (call once per cycle)."""
@@ -214,7 +246,7 @@ class RunLogWriter:
 
 @dataclass
 class RunLog:
-    """What a run log holds: metadata and JSON messages by topic, in order."""
+    """What a run log holds: metadata and messages by topic, in order (JSON decoded; Foxglove protobuf as bytes)."""
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     messages: dict[str, list[tuple[int, Any]]] = field(default_factory=lambda: defaultdict(list))
@@ -236,6 +268,7 @@ def read_run_log(path: str | Path) -> RunLog:
     p = Path(path)
     log = RunLog()
     topics: dict[int, str] = {}
+    binary: set[int] = set()  # channels whose messages are kept as bytes (Foxglove protobuf)
     try:
         with p.open("rb") as fh:
             for record in StreamReader(fh, skip_magic=False).records:
@@ -243,9 +276,12 @@ def read_run_log(path: str | Path) -> RunLog:
                     log.metadata[record.name] = dict(record.metadata)
                 elif type(record).__name__ == "Channel":
                     topics[record.id] = record.topic  # type: ignore[attr-defined]
+                    if record.message_encoding != "json":  # type: ignore[attr-defined]
+                        binary.add(record.id)  # type: ignore[attr-defined]
                 elif isinstance(record, Message):
                     topic = topics.get(record.channel_id, "?")
-                    log.messages[topic].append((record.log_time, json.loads(record.data)))
+                    payload = bytes(record.data) if record.channel_id in binary else json.loads(record.data)
+                    log.messages[topic].append((record.log_time, payload))
                 elif type(record).__name__ == "Footer":
                     log.complete = True
     except FileNotFoundError:

@@ -37,9 +37,26 @@ def test_each_row_is_the_median_of_its_own_runs(report):
     for row in report.as_json()["rows"]:
         problem = bundled_problem(row["scenario"])
         model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-        runs = [plan(model, problem.start, [problem.goal], default_config(row["planner"], max_nodes=MAX_NODES),
-                     rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter) for seed in range(SEEDS)]
+
+        def runs_in(mode: str, planner: str = row["planner"], model=model, problem=problem) -> list:
+            config = default_config(planner, max_nodes=MAX_NODES, stability=mode)
+            return [plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(seed), seed=seed,
+                         clock=time.perf_counter) for seed in range(SEEDS)]
+
+        # Table I in the paper's rank stability, energy stability beside it.
+        assert row["stability"] == "rank"
+        runs = runs_in("rank")
         ok = [r for r in runs if r.success]
+        energy = runs_in("energy")
+        e = row["energy"]
+        assert e["runs"] == SEEDS and e["successes"] == sum(r.success for r in energy)
+        assert e["success_rate"] == e["successes"] / SEEDS
+        assert e["projections_median"] == float(np.median([r.stats.projections for r in energy]))
+        if row["scenario"] == "scenario1":
+            assert e["successes"] == 0
+            assert e["invalid_start"].startswith("start is unstable: Morse index 1")
+        else:
+            assert e["invalid_start"] == ""
         assert row["runs"] == SEEDS
         assert row["successes"] == len(ok)
         assert row["success_rate"] == len(ok) / SEEDS
@@ -71,7 +88,7 @@ def test_paper_columns_are_table_one(report):
 
 def test_text_prints_each_row_with_its_numbers(report):
     text = report.as_text().splitlines()
-    assert text[0] == f"Table I side by side: {SEEDS} seeds, medians over successful runs"
+    assert text[0].startswith(f"Table I side by side: {SEEDS} seeds, medians over successful runs; rank stability")
     for row in report.as_json()["rows"]:
         line = next(t for t in text if t.startswith(f"{row['scenario']:<10} {row['planner']:<22} "))
         assert f"{row['successes']:>3}/{row['runs']:<4}" in line
@@ -79,6 +96,7 @@ def test_text_prints_each_row_with_its_numbers(report):
         if row["cost_mm_median"] is not None:
             assert format(row["cost_mm_median"], "8.1f") in line
         assert format(row["paper"]["time_s"], "7.1f") in line
+        assert f"| {row['energy']['successes']:>3}/{row['energy']['runs']:<4}" in line
 
 
 def test_bench_planners_without_seeds_is_one_line(run_crhil):
