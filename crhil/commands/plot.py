@@ -56,8 +56,12 @@ def _cylinder(ax, a, b, radius, color, alpha):  # type: ignore[no-untyped-def]
 
 
 def run(args: argparse.Namespace) -> int:
+    from crhil.io_paths import check_input_file, check_output
     from crhil.records.run_log import PROFILE as RUN_PROFILE
 
+    # Before anything is read: a FIFO would block the profile check, and the figure may not overwrite its input.
+    check_output(Path(args.output), "-o", [args.plan], suffix=".png")
+    check_input_file(args.plan, "plan or run log")
     if mcap_profile(Path(args.plan)) == RUN_PROFILE:
         return _plot_run(args)
     return _plot_plan(args)
@@ -300,12 +304,10 @@ def _plot_run(args: argparse.Namespace) -> int:
     import numpy as np
     from scipy.stats import chi2
 
-    from crhil.errors import ConfigError
+    from crhil.io_paths import atomic_write
     from crhil.records.run_log import read_run_log
 
-    out = Path(args.output)
-    if out.suffix.lower() != ".png":
-        raise ConfigError(f"-o {out}: the figure is written as PNG; name it *.png")
+    out = Path(args.output)  # checked in run()
     log = read_run_log(args.plan)
     model, goal_tip = _run_model(log)
     s = run_series(log, tip_model=model, goal_tip_m=goal_tip)
@@ -368,9 +370,8 @@ def _plot_run(args: argparse.Namespace) -> int:
     fig.suptitle(f"{Path(args.plan).name}: {kind} run, {state}; {len(s['measured_t_s'])} cycles logged")
     fig.tight_layout()
     try:
-        fig.savefig(out, dpi=90)
-    except OSError as exc:
-        raise ConfigError(f"-o {out}: cannot write: {exc.strerror}") from None
+        with atomic_write(out, "-o") as fh:
+            fig.savefig(fh, dpi=90, format="png")
     finally:
         plt.close(fig)
     return 0

@@ -50,7 +50,7 @@ def one_line(result: tuple[int, str, str], *needles: str) -> str:
 @pytest.fixture
 def problem(tmp_path):
     path = tmp_path / "p.toml"
-    shutil.copy(PLANS / "scenario1.toml", path)
+    shutil.copy(PLANS / "scenario2.toml", path)  # its start and goal are minima: it plans
     return path
 
 
