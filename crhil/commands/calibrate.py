@@ -14,7 +14,7 @@ import sys
 import time
 from typing import Any
 
-from crhil.commands import finite_float, refuse_bus_options_with_sim
+from crhil.commands import float_in, refuse_bus_options_with_sim
 from crhil.errors import ConfigError, CrhilError
 
 ROUTINE_NAMES = ("tare", "gain", "slack", "spool", "homing", "stiffness")  # calibration.file.ROUTINE_ORDER
@@ -46,10 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="start from this calibration (the routines run replace their entries)")
     p.add_argument("-o", "--output", default="calibration.toml", metavar="FILE",
                    help="calibration file to write (default calibration.toml)")
-    p.add_argument("--spool-radius", type=finite_float, default=None, metavar="M",
+    p.add_argument("--spool-radius", type=float_in(0.0, 0.1, low_open=True, unit="m"), default=None, metavar="M",
                    help="spool radius the drives' firmware is configured with [m], in (0, 0.1] (default 0.005; "
                         "with --sim the rig's nominal_spool_radius_m)")
-    p.add_argument("--reference-mass", type=finite_float, default=None,
+    p.add_argument("--reference-mass", type=float_in(0.0, 100.0, low_open=True, unit="kg"), default=None,
                    metavar="KG", help="reference mass for the gain routine [kg], in (0, 100] (default 2)")
     p.add_argument("--fit-tendon-offset", action="store_true",
                    help="stiffness: also fit the tendon offset (poorly conditioned in free space)")
