@@ -85,10 +85,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--rig and --fast need --sim")
     refuse_bus_options_with_sim(args)
     check_output(args.output, "-o", [args.calibration, args.rig, args.world])
-    for name in ("spool_radius", "reference_mass"):
+    for name, high, unit in (("spool_radius", 0.1, "m"), ("reference_mass", 100.0, "kg")):
         value = getattr(args, name)
-        if value is not None and not (np.isfinite(value) and value > 0):
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {value}")
+        if value is not None and not (np.isfinite(value) and 0 < value <= high):
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive and at most {high:g} {unit}, got {value}")
     robot, world = RobotParameters(), World()
     if args.world:
         problem = load_problem(args.world)
