@@ -38,27 +38,6 @@ PAPER_TABLE = {
 }
 
 
-class _Progress:
-    """A plain text bar on stderr (no dependency)."""
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.done, self.enabled = total, 0, enabled
-        self.t0 = time.perf_counter()
-
-    def step(self, label: str) -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        width = 30
-        filled = int(width * self.done / self.total)
-        elapsed = time.perf_counter() - self.t0
-        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} "
-                         f"{elapsed:6.0f} s  {label:<40.40}")
-        if self.done == self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
 def _median(values: list[Any]) -> float | None:
     return float(np.median(values)) if values else None
 
@@ -118,6 +97,7 @@ def _ompl_run(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
 def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: float = 60.0,
                       progress: bool = True, max_nodes: int = 300) -> PlannerBenchReport:
     from crhil.bench.ompl_peer import available
+    from crhil.commands.plan import progress_line
     from crhil.model import StaticsModel
     from crhil.planning import PlanStatus, default_config, plan
     from crhil.planning.settings import STABILITY_MODES
@@ -125,7 +105,6 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
     report = PlannerBenchReport(seeds=seeds, ompl_available=available())
     scenarios = ("scenario1", "scenario2")
     use_ompl = ompl and report.ompl_available
-    bar = _Progress(len(scenarios) * seeds * (2 * len(PLANNERS) + (1 if use_ompl else 0)), progress)
     for scenario in scenarios:
         problem = bundled_problem(scenario)
         model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
@@ -134,11 +113,14 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
             for mode in STABILITY_MODES:
                 by_mode[mode] = []
                 for seed in range(seeds):
+                    line = progress_line(f"{scenario} {name} {mode} seed {seed + 1}/{seeds}") if progress else None
                     r = plan(model, problem.start, [problem.goal],
                              default_config(name, max_nodes=max_nodes, stability=mode),
-                             rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
+                             rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter, progress=line)
                     by_mode[mode].append(r)
-                    bar.step(f"{scenario} {name} {mode} seed {seed}")
+                if progress:
+                    done = sum(r.success for r in by_mode[mode])
+                    sys.stderr.write(f"\r{scenario} {name} {mode}: {done}/{seeds} paths\x1b[K\n")
             runs = by_mode["rank"]
             ok = [r for r in runs if r.success]
             runs_e = by_mode["energy"]
@@ -168,9 +150,13 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         if use_ompl:
             runs_o = []
             for seed in range(seeds):
+                if progress:
+                    sys.stderr.write(f"\r{scenario} {OMPL_NAME} seed {seed + 1}/{seeds}\x1b[K")
+                    sys.stderr.flush()
                 runs_o.append(_ompl_run(scenario, seed, ompl_time_limit_s))
-                bar.step(f"{scenario} {OMPL_NAME} seed {seed}")
             ok_o = [r for r in runs_o if r.get("success")]
+            if progress:
+                sys.stderr.write(f"\r{scenario} {OMPL_NAME}: {len(ok_o)}/{seeds} paths\x1b[K\n")
             report.rows.append({
                 "scenario": scenario, "planner": OMPL_NAME, "stability": "rank",
                 "runs": len(runs_o), "successes": len(ok_o),
@@ -198,4 +184,4 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
 def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
     return run_planner_bench(seeds=args.seeds, ompl=not getattr(args, "no_ompl", False),
                              ompl_time_limit_s=getattr(args, "ompl_time_limit", 60.0),
-                             progress=not args.json or sys.stderr.isatty())
+                             progress=not args.json and sys.stderr.isatty())

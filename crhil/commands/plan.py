@@ -17,6 +17,7 @@ file records no wall-clock time.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -47,6 +48,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(handler=run)
 
 
+def progress_line(label: str):  # type: ignore[no-untyped-def]
+    """A ``plan(progress=...)`` callback redrawing one stderr line: nodes, charts, best cost, elapsed time."""
+
+    def show(p) -> None:  # type: ignore[no-untyped-def]
+        best = "no path yet" if p.best_cost_mm != p.best_cost_mm else f"best {p.best_cost_mm:.1f} mm"
+        sys.stderr.write(f"\r{label}: {p.nodes} nodes, {p.charts} charts, {best}, {p.elapsed_s:.1f} s\x1b[K")
+        sys.stderr.flush()
+
+    return show
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -72,8 +84,11 @@ def run(args: argparse.Namespace) -> int:
                                  max_nodes=args.max_nodes, time_limit_s=args.time_limit,
                                  stability=args.stability)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    line = None if args.json or not sys.stderr.isatty() else progress_line(config.planner)
     result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
-                  seed=args.seed, clock=time.perf_counter)
+                  seed=args.seed, clock=time.perf_counter, progress=line)
+    if line is not None:
+        sys.stderr.write("\n")
     if result.status in (PlanStatus.INVALID_START, PlanStatus.INVALID_GOAL):
         raise ConfigError(f"{problem.source}: {result.message}")
     backbones = [model.shape(w.lam, w.tau).positions_m for w in result.path]

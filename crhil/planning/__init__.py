@@ -25,7 +25,7 @@ from crhil.planning.baselines import LambdaTauExtender, TauExtender
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
 from crhil.planning.endpoints import Endpoint
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
-from crhil.planning.rrt_star import run_rrt_star
+from crhil.planning.rrt_star import PlanProgress, run_rrt_star
 from crhil.planning.settings import PAPER, PLANNERS, PlannerConfig, config_from_mapping, default_config
 
 _EXTENDERS = {
@@ -44,6 +44,7 @@ def plan(
     rng: np.random.Generator,
     seed: int | None = None,
     clock: Callable[[], float] | None = None,
+    progress: Callable[[PlanProgress], None] | None = None,
 ) -> PlanResult:
     """Plan a path from ``start`` to any one of ``goals`` with ``config.planner``.
 
@@ -63,9 +64,11 @@ def plan(
     clock
         Seconds as a float, for ``config.time_limit_s`` and the timing
         statistics; None disables both.
+    progress
+        Called with a ``PlanProgress`` a few times a second (needs ``clock``).
     """
     return run_rrt_star(model, start, goals, config, _EXTENDERS[config.planner],  # type: ignore[arg-type]
-                        rng=rng, seed=seed, clock=clock)
+                        rng=rng, seed=seed, clock=clock, progress=progress)
 
 
 __all__ = [
@@ -77,6 +80,7 @@ __all__ = [
     "Edge",
     "Endpoint",
     "Metric",
+    "PlanProgress",
     "PlanResult",
     "PlanStats",
     "PlanStatus",

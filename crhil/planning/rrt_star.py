@@ -158,6 +158,23 @@ class Tree:
         return out[::-1]
 
 
+PROGRESS_PERIOD_S = 0.2  # at most this often, by the injected clock
+
+
+@dataclass(frozen=True, slots=True)
+class PlanProgress:
+    """A running planner's state, for a progress line (``plan(progress=...)``).
+
+    ``best_cost_mm`` is NaN until a path is found; ``elapsed_s`` is by the
+    injected clock.
+    """
+
+    nodes: int
+    charts: int
+    best_cost_mm: float
+    elapsed_s: float
+
+
 class _Budget:
     """The wall-time cap: only a safety cap, off unless ``time_limit_s`` is set.
 
@@ -197,11 +214,14 @@ def run_rrt_star(
     rng: np.random.Generator,
     seed: int | None = None,
     clock: Clock | None = None,
+    progress: Callable[[PlanProgress], None] | None = None,
 ) -> PlanResult:
     """Plan from ``start`` to any of ``goals`` (each with ``tau`` and ``lambda_guess`` or ``lam``).
 
     Never raises for an expected outcome: invalid endpoints, no path and
-    timeouts are statuses of the returned ``PlanResult``.
+    timeouts are statuses of the returned ``PlanResult``. ``progress`` (with
+    a ``clock``) is called every ``PROGRESS_PERIOD_S`` while sampling; it
+    observes and decides nothing.
     """
     budget = _Budget(clock, config.time_limit_s)
     metric = Metric.of(config.metric)
@@ -313,6 +333,7 @@ def run_rrt_star(
     try_goals(0)
     status = PlanStatus.NO_PATH
     deadline_hit = False
+    next_report_s = 0.0
     while len(tree) < config.max_nodes:
         if goal_nodes and config.stop_at_first_path:
             break
@@ -374,6 +395,10 @@ def run_rrt_star(
                 tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
                 counters.rewires += 1
         try_goals(new)
+        if progress is not None and clock is not None and budget.elapsed() >= next_report_s:
+            next_report_s = budget.elapsed() + PROGRESS_PERIOD_S
+            best = min((tree.costs[g] for g in goal_nodes.values()), default=math.nan)
+            progress(PlanProgress(len(tree), len(extender_charts(extender)), float(best), budget.elapsed()))
 
     if goal_nodes:
         status = PlanStatus.EXACT

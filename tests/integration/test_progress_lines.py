@@ -1,0 +1,70 @@
+"""Progress lines of `crhil plan` and `crhil bench planners`: on a TTY only, never with --json."""
+
+from __future__ import annotations
+
+import os
+import pty
+import re
+import subprocess
+
+import pytest
+
+from tests.conftest import PLANS, _crhil_command
+
+
+def _run(args: list[str], *, tty: bool) -> tuple[int, str, str]:
+    """Run crhil with stderr on a pseudo-terminal (``tty``) or a pipe; (exit code, stdout, stderr)."""
+    if not tty:
+        p = subprocess.run([*_crhil_command(), *args], capture_output=True, text=True, timeout=900)
+        return p.returncode, p.stdout, p.stderr
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([*_crhil_command(), *args], stdout=subprocess.PIPE, stderr=slave)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    out = proc.stdout.read().decode()
+    proc.wait(timeout=900)
+    return proc.returncode, out, b"".join(chunks).decode(errors="replace")
+
+
+LINE = re.compile(r"\ratlas-rrt-star: (\d+) nodes, (\d+) charts, (no path yet|best [\d.]+ mm), ([\d.]+) s")
+
+
+def test_plan_shows_a_progress_line_on_a_tty(tmp_path) -> None:
+    code, _, err = _run(["plan", str(PLANS / "scenario2.toml"), "-o", str(tmp_path / "p.mcap"),
+                         "--max-nodes", "150"], tty=True)
+    assert code == 0, err
+    lines = LINE.findall(err)
+    assert len(lines) >= 2, err
+    nodes = [int(n) for n, *_ in lines]
+    assert nodes == sorted(nodes) and nodes[-1] <= 150
+    assert all(int(c) >= 1 for _, c, _, _ in lines)
+    elapsed = [float(t) for *_, t in lines]
+    assert elapsed == sorted(elapsed)
+
+
+@pytest.mark.parametrize("args, tty", [(["--json"], True), ([], False)])
+def test_plan_is_silent_with_json_or_off_a_tty(tmp_path, args, tty) -> None:
+    code, out, err = _run(["plan", str(PLANS / "scenario2.toml"), "-o", str(tmp_path / "p.mcap"),
+                           "--max-nodes", "150", *args], tty=tty)
+    assert code == 0, err
+    assert "nodes," not in err and "\r" not in err
+
+
+def test_bench_planners_shows_one_line_per_row_on_a_tty() -> None:
+    code, out, err = _run(["bench", "planners", "--seeds", "1", "--no-ompl"], tty=True)
+    assert code == 0, err
+    rows = re.findall(r"\r(scenario[12]) ([a-z-]+): (\d)/1 paths", err)
+    assert [(s, p) for s, p, _ in rows] == [(s, p) for s in ("scenario1", "scenario2")
+                                          for p in ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")]
+    assert re.search(r"\rscenario1 atlas-rrt-star seed 1/1: \d+ nodes", err)
+    code, out, err = _run(["bench", "planners", "--seeds", "1", "--no-ompl", "--json"], tty=True)
+    assert code == 0 and "\r" not in err
