@@ -72,6 +72,14 @@ def backbone_entity(
     return fm.SceneEntity(timestamp=_stamp(t_ns), frame_id=FRAME_ID, id=entity_id, lines=[line])
 
 
+def sphere_entity(center_m: np.ndarray, *, t_ns: int, entity_id: str, diameter_m: float,
+                  rgba: tuple[float, float, float, float]) -> fm.SceneEntity:
+    """One scene entity: a sphere of ``diameter_m`` [m] at ``center_m`` (3,) [m]."""
+    d = float(diameter_m)
+    sphere = fm.SpherePrimitive(pose=_pose(center_m), size=fm.Vector3(x=d, y=d, z=d), color=_color(rgba))
+    return fm.SceneEntity(timestamp=_stamp(t_ns), frame_id=FRAME_ID, id=entity_id, spheres=[sphere])
+
+
 def scene_update(entities: Sequence[fm.SceneEntity]) -> bytes:
     """A ``foxglove.SceneUpdate`` (encoded) adding or replacing ``entities``."""
     return bytes(fm.SceneUpdate(entities=list(entities)).encode())

@@ -13,7 +13,7 @@ Channels (Foxglove's own messages where Foxglove has one):
 |---|---|---|
 | ``/scene/estimate`` | ``foxglove.SceneUpdate`` | the estimated backbone (blue) |
 | ``/scene/plan`` | ``foxglove.SceneUpdate`` | the planned backbone at the current setpoint (red) |
-| ``/scene/truth`` | ``foxglove.SceneUpdate`` | the emulator's true backbone (green; simulated runs) |
+| ``/scene/truth`` | ``foxglove.SceneUpdate`` | the emulator's true tip (green sphere; simulated runs) |
 | ``/scene/world`` | ``foxglove.SceneUpdate`` | obstacles, their fields and the plan's tip path (resent each second) |
 | ``/log`` | ``foxglove.Log`` | every event |
 | ``/setpoints``, ``/feedback`` | crhil's JSON | tensions and length, setpoint and measured |
@@ -43,6 +43,7 @@ DEFAULT_PORT = 8765
 DEFAULT_RATE_HZ = 25.0
 WORLD_PERIOD_S = 1.0  # the static scene is resent so a client that joins late sees it
 NIS_BOUND_PROBABILITY = 0.95
+TRUTH_TIP_DIAMETER_M = 0.004
 EVENT_BACKLOG = 1000  # events kept for the publisher; older ones are dropped only past this
 # Tendon tension [N] and length [m] on one scale when locating a setpoint on the plan.
 TAU_SCALE = np.array([1.0, 1.0, 1e3])
@@ -106,8 +107,12 @@ class LiveView:
             raise ConfigError(f"--live {port}: a port is an integer in [0, 65535]")
         self.plan = plan
         self.period_s = 1.0 / float(rate_hz)
-        # A model of our own: the publisher thread never touches the executor's.
-        self._model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+        # The publisher thread never calls the model: models of one layout share
+        # one compiled backend and its buffers with the executor and the
+        # emulator. The plan's backbones are computed here, before the run.
+        model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+        self._plan_backbones = np.array([model.shape(lam, tau).positions_m
+                                         for lam, tau in zip(plan.lams, plan.taus, strict=True)])
         self._context = foxglove.Context()
         try:
             self._server = foxglove.start_server(name="crhil", host=host, port=int(port), context=self._context)
@@ -210,10 +215,16 @@ class LiveView:
                 self._count(topic)
         if "/setpoints" in latest:
             t_ns, p = latest["/setpoints"]
-            self._scene("/scene/plan", t_ns, *self._planned(np.asarray(p["tau"], dtype=float)))
+            entity = fx.backbone_entity(self._planned(np.asarray(p["tau"], dtype=float)), t_ns=t_ns,
+                                        entity_id="plan", rgba=_COLORS["/scene/plan"])
+            self._scenes["/scene/plan"].log(fx.scene_update([entity]), log_time=t_ns)
+            self._count("/scene/plan")
         if "/truth" in latest:
             t_ns, p = latest["/truth"]
-            self._scene("/scene/truth", t_ns, np.asarray(p["lambda"]), np.asarray(p["tau"]))
+            entity = fx.sphere_entity(np.asarray(p["tip_position_m"], dtype=float), t_ns=t_ns, entity_id="truth_tip",
+                                      diameter_m=TRUTH_TIP_DIAMETER_M, rgba=_COLORS["/scene/truth"])
+            self._scenes["/scene/truth"].log(fx.scene_update([entity]), log_time=t_ns)
+            self._count("/scene/truth")
         if "/backbone" in latest:
             t_ns, data = latest["/backbone"]
             # Already an encoded foxglove.SceneUpdate (the run log's); forwarded as it is.
@@ -227,28 +238,17 @@ class LiveView:
                                        "t_s": (now_ns - self._t0_ns) / 1e9}, log_time=now_ns)
             self._count("/status")
 
-    def _scene(self, topic: str, t_ns: int, lam: np.ndarray, tau: np.ndarray) -> None:
-        from crhil.errors import CrhilError
-
-        try:
-            positions = self._model.shape(lam, tau).positions_m
-        except CrhilError:
-            return
-        entity = fx.backbone_entity(positions, t_ns=t_ns, entity_id=topic.rsplit("/", 1)[-1], rgba=_COLORS[topic])
-        self._scenes[topic].log(fx.scene_update([entity]), log_time=t_ns)
-        self._count(topic)
-
-    def _planned(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lambda, tau) of the plan nearest ``tau``: projected on the path, lambda interpolated."""
-        taus, lams = np.asarray(self.plan.taus, dtype=float), np.asarray(self.plan.lams, dtype=float)
+    def _planned(self, tau: np.ndarray) -> np.ndarray:
+        """The plan's backbone (N+1, 3) [m] at ``tau``: projected on the path, between two waypoints' shapes."""
+        taus, shapes = np.asarray(self.plan.taus, dtype=float), self._plan_backbones
         if len(taus) == 1:
-            return lams[0], taus[0]
+            return shapes[0]
         a, b = taus[:-1] * TAU_SCALE, taus[1:] * TAU_SCALE
         d = b - a
         s = np.clip(np.einsum("ij,ij->i", (tau * TAU_SCALE) - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-30),
                     0.0, 1.0)
         k = int(np.argmin(np.linalg.norm(a + s[:, None] * d - tau * TAU_SCALE, axis=1)))
-        return lams[k] + s[k] * (lams[k + 1] - lams[k]), taus[k] + s[k] * (taus[k + 1] - taus[k])
+        return (1.0 - s[k]) * shapes[k] + s[k] * shapes[k + 1]
 
     def _estimate(self, t_ns: int, p: dict[str, Any]) -> None:
         lam, std = p.get("lam"), p.get("std")
@@ -325,7 +325,7 @@ def build_layout() -> str:
         nis += [(f"/estimate/nis.{g}.nis", f"NIS {g}", None), (f"/estimate/nis.{g}.upper", f"{g} chi^2 97.5%", "dotted")]
     scene_topics = {t: fl.BaseRendererSceneUpdateTopicSettings(visible=True)
                     for t in ("/scene/world", "/scene/plan", "/scene/estimate", "/scene/truth")}
-    three_d = fl.ThreeDeePanel(title="crhil: estimate (blue), plan (red), truth (green), obstacles", config=fl.ThreeDeeConfig(
+    three_d = fl.ThreeDeePanel(title="crhil: estimate (blue), plan (red), true tip (green), obstacles", config=fl.ThreeDeeConfig(
         follow_tf=fx.FRAME_ID, topics=scene_topics,  # type: ignore[arg-type]
         camera_state=fl.ThreeDeeCameraState(distance=0.35, phi=70.0, target=(0.0, 0.0, 0.05), perspective=True)))
     log_panel = fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render="/log", show_name=True))

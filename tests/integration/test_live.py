@@ -115,7 +115,7 @@ def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
     from crhil.model.statics import default_steps
 
     n_steps = plan.n_steps or default_steps(plan.world)
-    for topic in ("/scene/plan", "/scene/estimate", "/scene/truth"):
+    for topic in ("/scene/plan", "/scene/estimate"):
         for data in received[topic]:
             (entity,) = scene(topic, data)["entities"]
             pts = np.array([[p.get(k, 0.0) for k in "xyz"] for p in entity["lines"][0]["points"]])
@@ -123,6 +123,11 @@ def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
             # Every backbone starts at the base and is about as long as the robot (60-110 mm here).
             np.testing.assert_allclose(pts[0], 0.0, atol=1e-12)
             assert 0.06 < np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) < 0.11
+    for data in received["/scene/truth"]:
+        (entity,) = scene("/scene/truth", data)["entities"]
+        (sphere,) = entity["spheres"]
+        tip = np.array([sphere["pose"]["position"].get(k, 0.0) for k in "xyz"])
+        assert entity["id"] == "truth_tip" and 0.05 < np.linalg.norm(tip) < 0.11 and tip[2] > 0.0
     nis = json.loads(received["/estimate/nis"][-1])
     assert all(v["lower"] < v["upper"] and v["dof"] >= 1 for v in nis.values())
     lam = json.loads(received["/estimate/lambda"][-1])
