@@ -2,7 +2,9 @@
 
 ``LiveView`` is a recorder sink: the run log tees its records into
 ``publish`` (``RunLogWriter.add_sink``), which only stores them (the latest
-value per topic; events queued, none dropped) and returns. A background
+value per topic; events queued, up to ``EVENT_BACKLOG`` between two publishes)
+and returns; it never calls the model (one compiled backend per layout is
+shared with the executor and the emulator). A background
 thread publishes what is new at display rate (``rate_hz``, default 25 Hz)
 through ``foxglove.start_server``, so the control cycle never waits on a
 client, an encoder or the network. The server listens on loopback only.
