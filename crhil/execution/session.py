@@ -185,14 +185,24 @@ def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
 
 
 def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
-    """Records the emulator's true state on ``/truth`` and each new plant snap as an event."""
+    """Records the emulator's true state on ``/truth`` and each new plant snap as an event.
+
+    Called from the control cycle: when the emulator's tick holds its lock
+    (a snap can take hundreds of ms on a wall clock) the sample is skipped,
+    never waited for.
+    """
     seen = [0]
 
     def record(t_ns: int) -> None:
-        truth = emulator.truth()
+        if not emulator._lock.acquire(blocking=False):
+            return
+        try:
+            truth = emulator.truth()
+            events = emulator.plant_events
+        finally:
+            emulator._lock.release()
         log.write("/truth", t_ns, {"lambda": truth.lam.tolist(), "tau": truth.tau.tolist(),
                                    "tip_position_m": truth.tip_position_m.tolist()})
-        events = emulator.plant_events
         for e in events[seen[0]:]:
             log.event(t_ns, "snap" if e.kind == "snap" else "plant_lost",
                       f"plant {e.kind} ({e.cause}): tau {list(e.tau_from)} -> {list(e.tau_to)}",
