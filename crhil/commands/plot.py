@@ -367,7 +367,7 @@ def _plot_run(args: argparse.Namespace) -> int:
     run_cfg = log.config().get("run", {})
     kind = "simulated" if run_cfg.get("sim") else "rig"
     state = "complete" if log.complete else "cut short (no footer)"
-    fig.suptitle(f"{Path(args.plan).name}: {kind} run, {state}; {len(s['measured_t_s'])} cycles logged")
+    fig.suptitle(f"{Path(args.plan).name}: {kind} run, {state}; {len(s['measured_t_s'])} control cycles logged")
     fig.tight_layout()
     try:
         with atomic_write(out, "-o") as fh:
