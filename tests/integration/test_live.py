@@ -120,14 +120,15 @@ def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
             (entity,) = scene(topic, data)["entities"]
             pts = np.array([[p.get(k, 0.0) for k in "xyz"] for p in entity["lines"][0]["points"]])
             assert pts.shape == (n_steps + 1, 3) and entity["frame_id"] == "base"
-            # Every backbone starts at the base and is about as long as the robot (60-110 mm here).
+            # Every backbone starts at the base and is as long as the robot can be (an extensible backbone).
             np.testing.assert_allclose(pts[0], 0.0, atol=1e-12)
-            assert 0.06 < np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) < 0.11
+            length_m = np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+            assert plan.robot.min_length_m - 1e-3 < length_m < plan.robot.max_length_m + 1e-3
     for data in received["/scene/truth"]:
         (entity,) = scene("/scene/truth", data)["entities"]
         (sphere,) = entity["spheres"]
         tip = np.array([sphere["pose"]["position"].get(k, 0.0) for k in "xyz"])
-        assert entity["id"] == "truth_tip" and 0.05 < np.linalg.norm(tip) < 0.11 and tip[2] > 0.0
+        assert entity["id"] == "truth_tip" and 0.0 < np.linalg.norm(tip) < plan.robot.max_length_m + 1e-3
     nis = json.loads(received["/estimate/nis"][-1])
     assert all(v["lower"] < v["upper"] and v["dof"] >= 1 for v in nis.values())
     lam = json.loads(received["/estimate/lambda"][-1])

@@ -62,9 +62,12 @@ def test_plan_is_silent_with_json_or_off_a_tty(tmp_path, args, tty) -> None:
 def test_bench_planners_shows_one_line_per_row_on_a_tty() -> None:
     code, out, err = _run(["bench", "planners", "--seeds", "1", "--no-ompl"], tty=True)
     assert code == 0, err
-    rows = re.findall(r"\r(scenario[12]) ([a-z-]+): (\d)/1 paths", err)
-    assert [(s, p) for s, p, _ in rows] == [(s, p) for s in ("scenario1", "scenario2")
-                                          for p in ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")]
-    assert re.search(r"\rscenario1 atlas-rrt-star seed 1/1: \d+ nodes", err)
+    from crhil.planning import PLANNERS
+    from crhil.planning.settings import STABILITY_MODES
+
+    rows = re.findall(r"\r(scenario[12]) ([a-z-]+) ([a-z]+): (\d)/1 paths", err)
+    assert [(s, p, m) for s, p, m, _ in rows] == [(s, p, m) for s in ("scenario1", "scenario2")
+                                                for p in PLANNERS for m in STABILITY_MODES]
+    assert re.search(r"\rscenario2 atlas-rrt-star rank seed 1/1: \d+ nodes", err)
     code, out, err = _run(["bench", "planners", "--seeds", "1", "--no-ompl", "--json"], tty=True)
     assert code == 0 and "\r" not in err
