@@ -363,7 +363,7 @@ def _plot_run(args: argparse.Namespace) -> int:
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, ncol=4, loc="upper right")
+            ax.legend(fontsize=7, ncol=4, loc="best", framealpha=0.5)
     run_cfg = log.config().get("run", {})
     kind = "simulated" if run_cfg.get("sim") else "rig"
     state = "complete" if log.complete else "cut short (no footer)"
