@@ -216,16 +216,9 @@ class Backend:
     # -- compiled plumbing -------------------------------------------------
     def _setup_compiled(self) -> None:
         n = self.layout.n_steps
-        self._in_l = np.zeros(6)
-        self._in_tau = np.zeros(3)
-        self._in_p = np.zeros(self.layout.n_params)
         self._newton = self._lib.crhil_newton
         self._newton.restype = ctypes.c_int
         self._newton.argtypes = [ctypes.c_void_p] * 4
-        self._n_in = np.zeros(14)
-        self._n_out = np.zeros(NEWTON_OUT_SIZE)
-        self._n_in_ptr = self._n_in.ctypes.data
-        self._n_out_ptr = self._n_out.ctypes.data
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
             "fe": [(6,), (12,), (1,)],
@@ -236,23 +229,15 @@ class Backend:
             "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,), (6, n)],
         }
         self._out_shapes = out_shapes
-        self._calls: dict[str, tuple[object, list[np.ndarray], object]] = {}
+        self._calls: dict[str, object] = {}
         self._setup_calls(self._lib, _LIBRARIES["solve"])
-        self._j_guess = np.zeros((6, 6), order="F")
-        self._j_guess_ptr = self._j_guess.ctypes.data
 
     def _setup_calls(self, lib: ctypes.CDLL, names: tuple[str, ...]) -> None:
         for name in names:
-            shapes = self._out_shapes[name]
             fn = getattr(lib, f"crhil_call_{name}")
             fn.restype = ctypes.c_int
-            # CasADi outputs are column-major: allocate Fortran order.
-            outs = [np.zeros(s, order="F") for s in shapes]
-            ins = [self._in_tau, self._in_p] if name == "lambda_ad" else [self._in_l, self._in_tau, self._in_p]
-            arg = (_DOUBLE_P * len(ins))(*[_ptr(a) for a in ins])
-            res = (_DOUBLE_P * len(outs))(*[_ptr(a) for a in outs])
             fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-            self._calls[name] = (fn, outs, (arg, res))
+            self._calls[name] = fn
 
     def _call(self, name: str, *inputs: np.ndarray) -> list[np.ndarray]:
         if not self.compiled:
@@ -265,16 +250,19 @@ class Backend:
                 self._stability()
             else:
                 self._full()
-        fn, outs, (arg, res) = self._calls[name]
-        if name == "lambda_ad":
-            self._in_tau[:] = inputs[0]
-            self._in_p[:] = inputs[1]
-        else:
-            self._in_l[:] = inputs[0]
-            self._in_tau[:] = inputs[1]
-            self._in_p[:] = inputs[2]
+        fn = self._calls[name]
+        # Fresh buffers every call: one backend serves every model of its
+        # layout, ctypes releases the GIL during the call, and the executor,
+        # the emulator and calibration's workers call it from their own
+        # threads. Shared buffers would let one thread's inputs overwrite
+        # another's mid-call. (The C side keeps its work arrays on the stack.)
+        ins = [np.ascontiguousarray(a, dtype=float) for a in inputs]
+        # CasADi outputs are column-major: allocate Fortran order.
+        outs = [np.empty(shape, order="F") for shape in self._out_shapes[name]]
+        arg = (_DOUBLE_P * len(ins))(*[_ptr(a) for a in ins])
+        res = (_DOUBLE_P * len(outs))(*[_ptr(a) for a in outs])
         fn(arg, res)  # type: ignore[operator]
-        return [o.copy() for o in outs]
+        return outs
 
     # -- public evaluation --------------------------------------------------
     def fj(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
@@ -345,16 +333,18 @@ class Backend:
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
-        n_in = self._n_in
+        # Fresh buffers every call (thread safety: see ``_call``).
+        n_in = np.empty(14)
         n_in[0:6] = guess
         n_in[6:9] = tau
         n_in[9:14] = (guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
-        j_ptr = None
+        n_out = np.zeros(NEWTON_OUT_SIZE)
+        j_guess = None
         if jacobian_guess is not None:
-            self._j_guess[:] = jacobian_guess
-            j_ptr = self._j_guess_ptr
-        self._newton(self._n_in_ptr, params.ctypes.data, j_ptr, self._n_out_ptr)
-        return self._n_out.copy()
+            j_guess = np.asfortranarray(jacobian_guess, dtype=float)
+        self._newton(n_in.ctypes.data, params.ctypes.data, None if j_guess is None else j_guess.ctypes.data,
+                     n_out.ctypes.data)
+        return n_out
 
 
 # Layout of the block crhil_newton writes (newton.c).
