@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crhil.model import RobotParameters, StaticsModel, World
-from crhil.model.stability import Check, describe_instability, energy_j, stability
+from crhil.model.stability import Check, describe_instability, fall, stability
 from crhil.model.statics import DEFAULT_STEPS, Equilibrium
 
 log = logging.getLogger(__name__)
@@ -41,16 +41,6 @@ LENGTH_DEADBAND_M = 1e-8
 # Lambda(0) rather than lambda: it is identically zero in free space and
 # only contact moves it, while a snap-through moves it by newtons.
 JUMP_LAMBDA0 = 0.5
-# Falling off a saddle: the rod is pushed along its negative mode by these
-# fractions of the push that changes the base moment by the mode's full
-# scale, in this order and each way (the mode's own sign first); the first
-# push from which Newton lands on a minimum of lower energy is the fall.
-FALL_PUSHES = (0.05, 0.1, 0.2, 0.4, 0.8)
-# Base moment change [N m] of a unit push (the size of the bending moments
-# a contact branch carries: scenario 1's branches differ by 0.7 N m).
-FALL_MOMENT_SCALE_NM = 0.1
-# An energy at least this much below the saddle's counts as having fallen [J].
-FALL_ENERGY_DROP_J = 1e-9
 # Where a rod can rest: converged, full rank, collision-free, index 0.
 RESTING = Check()
 
@@ -191,40 +181,12 @@ class Plant:
         st = stability(self.model, eq)  # the mode is computed only when index > 0
         if st.morse_index == 0 or st.mode_shape is None:
             return eq
-        fallen = self._fall(eq, st.mode_shape)
+        fallen = fall(self.model, eq, st)
         if fallen is None:
             log.info("plant: no minimum found below the saddle at tau %s", tau_to.tolist())
             return eq
         self._log_event("snap", tau_from, tau_to, lam_from, fallen.lam, describe_instability(st))
         return fallen
-
-    def _fall(self, saddle: Equilibrium, mode_shape: np.ndarray) -> Equilibrium | None:
-        """The minimum reached by pushing the rod off ``saddle`` along its negative mode.
-
-        The mode (N+1, 6) [rad, m] is a pose variation that vanishes at the
-        clamp; the base strain it implies, (dz_1 - dz_0) / h, times C, is the
-        change of lambda that starts the rod along it. Newton from the
-        pushed lambda, at the same tau, lands on an equilibrium; the first
-        push (smallest first, the mode's own sign first) that lands on a
-        minimum of lower energy than the saddle is where the rod falls.
-        """
-        n = len(mode_shape) - 1
-        h = float(saddle.tau[2]) / n
-        d_lam = self.robot.stiffness_diag * (mode_shape[1] - mode_shape[0]) / h
-        scale = float(np.linalg.norm(d_lam[:3]))
-        if not scale > 0.0:
-            return None
-        d_lam *= FALL_MOMENT_SCALE_NM / scale
-        e_saddle = energy_j(self.model, saddle)
-        for push in FALL_PUSHES:
-            for sign in (1.0, -1.0):
-                cand = self.model.solve(saddle.tau, saddle.lam + sign * push * d_lam,
-                                        max_iterations=SNAP_ITERATIONS)
-                if not RESTING(self.model, cand).ok:
-                    continue
-                if energy_j(self.model, cand) < e_saddle - FALL_ENERGY_DROP_J:
-                    return cand
-        return None
 
     def _tangent(self) -> np.ndarray | None:
         """d lambda / d tau (6, 3) at the present state, from its last Jacobian."""

@@ -250,3 +250,48 @@ class Check:
             if st.morse_index > 0:
                 return Verdict(False, describe_instability(st))
         return _OK
+
+
+# Falling off a saddle: the rod is pushed along its negative mode by these
+# fractions of the push that changes the base moment by ``FALL_MOMENT_SCALE_NM``,
+# smallest first, each way (the mode's own sign first); the first push from
+# which Newton lands on a minimum of lower energy is where the rod falls.
+FALL_PUSHES = (0.05, 0.1, 0.2, 0.4, 0.8)
+# Base moment change [N m] of a unit push (the size of the bending moments a
+# contact branch carries: scenario 1's two branches differ by 0.7 N m).
+FALL_MOMENT_SCALE_NM = 0.1
+# An energy at least this much below the saddle's counts as having fallen [J].
+FALL_ENERGY_DROP_J = 1e-9
+# Newton iterations allowed for a push to settle.
+FALL_ITERATIONS = 200
+
+
+def fall(model: StaticsModel, saddle: Equilibrium, st: Stability | None = None) -> Equilibrium | None:
+    """The minimum a rod reaches when it leaves ``saddle`` along its negative mode, or None.
+
+    The mode (N+1, 6) [rad, m] is a pose variation that vanishes at the
+    clamp; the base strain it implies, (dz_1 - dz_0) / h, times C, is the
+    change of lambda that starts the rod along it. Newton from the pushed
+    lambda, at the same tau, lands on an equilibrium; the first push
+    (``FALL_PUSHES``) that lands on a collision-free minimum of lower energy
+    than the saddle is the fall. ``st`` is the saddle's stability with its
+    mode, if already computed.
+    """
+    st = stability(model, saddle, with_mode=True) if st is None or st.mode_shape is None else st
+    if st.morse_index == 0 or st.mode_shape is None:
+        return None
+    mode_shape = st.mode_shape
+    h = float(saddle.tau[2]) / (len(mode_shape) - 1)
+    d_lam = model.robot.stiffness_diag * (mode_shape[1] - mode_shape[0]) / h
+    scale = float(np.linalg.norm(d_lam[:3]))
+    if not scale > 0.0:
+        return None
+    d_lam = d_lam * (FALL_MOMENT_SCALE_NM / scale)
+    e_saddle = energy_j(model, saddle)
+    resting = Check(explain=False)
+    for push in FALL_PUSHES:
+        for sign in (1.0, -1.0):
+            cand = model.solve(saddle.tau, saddle.lam + sign * push * d_lam, max_iterations=FALL_ITERATIONS)
+            if resting(model, cand).ok and energy_j(model, cand) < e_saddle - FALL_ENERGY_DROP_J:
+                return cand
+    return None

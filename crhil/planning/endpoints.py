@@ -8,6 +8,7 @@ import numpy as np
 
 from crhil.errors import LimitError
 from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, stability
+from crhil.model.stability import energy_j, fall
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,8 +63,13 @@ def resolve(model: StaticsModel, endpoint: Endpoint, role: str,
     if check.mode is StabilityMode.ENERGY:
         st = stability(model, eq)
         if st.morse_index > 0:
+            fallen = fall(model, eq, st)
+            where_to = ("" if fallen is None else
+                        f"; it would roll to the minimum with its tip at "
+                        f"{(np.round(fallen.tip_position_m * 1e3, 1) + 0.0).tolist()} mm "
+                        f"(E {energy_j(model, eq):.4f} J -> {energy_j(model, fallen):.4f} J)")
             return None, (f"{role} is unstable: Morse index {st.morse_index} ({st.mode}) at tau = "
-                          f"{np.round(tau, 6).tolist()}; it is a saddle of the energy, not a minimum")
+                          f"{np.round(tau, 6).tolist()}; it is a saddle of the energy, not a minimum{where_to}")
     elif not check(model, eq).ok:
         return None, f"{where}: {check(model, eq).reason}"
     return eq, ""
