@@ -220,6 +220,10 @@ class ExecutionSummary:
             "overrun_rate": self.loop.get("overrun_rate", 0.0),
             "cycle_us_p50": self.loop.get("cycle_us_p50"),
             "cycle_us_p99": self.loop.get("cycle_us_p99"),
+            # The period as the drives see it (start to start, on the loop's clock).
+            "control_rate_hz": self.loop.get("control_rate_hz"),
+            "worst_period_us": self.loop.get("worst_period_us"),
+            "period_jitter_us_p99": self.loop.get("period_jitter_us_p99"),
             "max_tension_n": self.max_tension_n,
             "limit_violations": self.limit_violations,
             "frames_sent": self.frames_sent,

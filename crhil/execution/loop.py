@@ -6,6 +6,11 @@ deadline; missed slots are skipped rather than run in a burst, so a stall
 (Python pauses for tens of ms now and then) never makes the loop race to
 catch up. Compute time is measured on the wall (``perf_counter_ns``) even on
 a simulated clock, so ``--fast`` runs still report honest per-cycle costs.
+
+The period is what a drive sees: the time from one step's start to the
+next's, on the loop's clock. Its jitter (how far it strays from the nominal
+period) and its worst value include the slots an overrun skipped; the gap
+between two ``run`` calls (one phase to the next) is not a period.
 """
 
 from __future__ import annotations
@@ -35,6 +40,12 @@ class LoopStats:
         Wall time per step [us].
     lateness_us_p99
         How late steps started after their deadline (loop clock) [us].
+    period_jitter_us_p99
+        99th percentile of |start-to-start period - nominal period| (loop clock) [us].
+    worst_period_us
+        Longest start-to-start period (loop clock) [us]; 0 with fewer than two steps.
+    rate_hz
+        The nominal control rate [Hz].
     """
 
     cycles: int
@@ -44,6 +55,9 @@ class LoopStats:
     compute_us_p99: float
     compute_us_max: float
     lateness_us_p99: float
+    period_jitter_us_p99: float = 0.0
+    worst_period_us: float = 0.0
+    rate_hz: float = 0.0
 
     @property
     def overrun_rate(self) -> float:
@@ -59,6 +73,9 @@ class LoopStats:
             "cycle_us_p99": self.compute_us_p99,
             "cycle_us_max": self.compute_us_max,
             "lateness_us_p99": self.lateness_us_p99,
+            "period_jitter_us_p99": self.period_jitter_us_p99,
+            "worst_period_us": self.worst_period_us,
+            "control_rate_hz": self.rate_hz,
         }
 
 
@@ -94,10 +111,12 @@ class FixedRateLoop:
         if not rate_hz > 0:
             raise ValueError("rate_hz must be positive")
         self.clock = clock
+        self.rate_hz = float(rate_hz)
         self.period_ns = int(round(1e9 / rate_hz))
         self._on_timing = on_timing
         self._compute_us: list[float] = []
         self._lateness_us: list[float] = []
+        self._periods_ns: list[int] = []
         self.overruns = 0
         self.skipped_slots = 0
 
@@ -105,10 +124,14 @@ class FixedRateLoop:
         period = self.period_ns
         deadline = self.clock.now_ns()
         cycle = 0
+        last_start: int | None = None
         while max_cycles is None or cycle < max_cycles:
             self.clock.sleep_until(deadline)
             now = self.clock.now_ns()
             self._lateness_us.append((now - deadline) / 1e3)
+            if last_start is not None:
+                self._periods_ns.append(now - last_start)
+            last_start = now
             tick = Tick(cycle, deadline, now)
             w0 = time.perf_counter_ns()
             keep_going = step(tick)
@@ -133,6 +156,8 @@ class FixedRateLoop:
     def stats(self) -> LoopStats:
         c = np.array(self._compute_us) if self._compute_us else np.zeros(1)
         lat = np.array(self._lateness_us) if self._lateness_us else np.zeros(1)
+        periods = np.array(self._periods_ns, dtype=np.int64) if self._periods_ns else np.array([self.period_ns])
+        jitter_us = np.abs(periods - self.period_ns) / 1e3
         return LoopStats(
             cycles=len(self._compute_us),
             overruns=self.overruns,
@@ -141,4 +166,7 @@ class FixedRateLoop:
             compute_us_p99=float(np.percentile(c, 99)),
             compute_us_max=float(c.max()),
             lateness_us_p99=float(np.percentile(lat, 99)),
+            period_jitter_us_p99=float(np.percentile(jitter_us, 99)),
+            worst_period_us=float(periods.max()) / 1e3 if self._periods_ns else 0.0,
+            rate_hz=self.rate_hz,
         )
