@@ -32,6 +32,9 @@ def add_execute_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", metavar="FILE", help="apply a calibration file (crhil calibrate)")
     p.add_argument("--log", metavar="RUN.mcap", help="run log (default: next to the plan)")
     p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 250)")
+    p.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="pin the control cycle to CPU N (real clock only; real-time scheduling and locked "
+                        "memory are used wherever permitted)")
     p.add_argument("--no-estimator", action="store_true", help="run without the EKF and chart monitor")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
@@ -67,6 +70,12 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
 
     if (args.world or args.rig or args.fast) and not args.sim:
         raise ConfigError("--world, --rig and --fast need --sim")
+    if args.cpu is not None:
+        from crhil.execution.realtime import check_cpu
+
+        if args.fast:
+            raise ConfigError("--cpu needs the real clock: not with --fast")
+        check_cpu(args.cpu)
     if args.robot:
         data = read_toml(args.robot)
         unknown = [k for k in data if k != "robot"]
@@ -96,7 +105,7 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
     options = SessionOptions(
         sim=args.sim, fast=args.fast, world=world, rig=rig, interface=args.interface,
         channel=args.channel, bitrate=args.bitrate, log_path=Path(args.log) if args.log else None,
-        calibration=calibration, estimator=not args.no_estimator, settings=settings,
+        calibration=calibration, estimator=not args.no_estimator, settings=settings, cpu=args.cpu,
     )
     return robot, options
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crhil.clock import Clock
+from crhil.execution import realtime
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,6 +123,7 @@ class FixedRateLoop:
 
     def run(self, step: Callable[[Tick], bool], *, max_cycles: int | None = None) -> LoopStats:
         period = self.period_ns
+        realtime.before_loop()
         deadline = self.clock.now_ns()
         cycle = 0
         last_start: int | None = None

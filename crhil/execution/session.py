@@ -10,6 +10,7 @@ import datetime as _dt
 import itertools
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -24,6 +25,7 @@ from crhil.clock import SimulatedClock, WallClock
 from crhil.errors import ConfigError
 from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
 from crhil.execution.plan_view import ExecutionPlan
+from crhil.execution.realtime import realtime
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
 
@@ -55,6 +57,8 @@ class SessionOptions:
         Run the EKF (and, with a monitor factory, the chart monitor).
     settings
         Executor tuning.
+    cpu
+        Pin the control cycle to this CPU (real clock only; see ``crhil.execution.realtime``).
     """
 
     sim: bool = False
@@ -68,6 +72,7 @@ class SessionOptions:
     calibration: Any = None
     estimator: bool = True
     settings: ExecutionSettings = ExecutionSettings()
+    cpu: int | None = None
 
 
 def default_log_path(plan_path: Path) -> Path:
@@ -234,7 +239,8 @@ def run_session(
     receive the run log's records as they are written.
     """
     stop = stop_event if stop_event is not None else StopRequest()
-    with stop_on_signals(stop):
+    with stop_on_signals(stop), realtime(options.cpu, enabled=not options.fast) as notices:
+        sys.stderr.writelines(f"crhil: {line}\n" for line in notices)
         return _run_session(plan, robot, options, plan_path=plan_path, progress=progress,
                             monitor_factory=monitor_factory, on_emulator=on_emulator, stop=stop, sinks=sinks)
 

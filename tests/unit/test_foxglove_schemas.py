@@ -57,7 +57,7 @@ def _write_run_log(path, *, close=True):
     log.backbone(2_500_000_000, [foxglove.backbone_entity(points, t_ns=2_500_000_000, entity_id="estimate",
                                                           rgba=(0.1, 0.4, 1.0, 1.0))])
     log.event(3_000, "stop", "driver fault", reason="driver_fault")
-    log.flush()
+    log.sync()  # written and flushed by the log's writer thread
     if close:
         log.close()
     return log, points

@@ -1,0 +1,136 @@
+"""Real-time hygiene: applied where permitted, a one-line notice where not, undone after.
+
+The system calls are monkeypatched: tests run in parallel on a shared
+machine and must not make themselves SCHED_FIFO or lock their memory.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import gc
+import os
+import resource
+
+import pytest
+
+from crhil.clock import SimulatedClock
+from crhil.errors import ConfigError
+from crhil.execution import realtime
+from crhil.execution.loop import FixedRateLoop
+from tests.conftest import PLANS
+
+
+class _Libc:
+    def __init__(self, result: int, err: int = 0) -> None:
+        self.result, self.err = result, err
+        self.calls: list[str] = []
+
+    def mlockall(self, flags: int) -> int:
+        self.calls.append(f"mlockall {flags}")
+        ctypes.set_errno(self.err)
+        return self.result
+
+    def munlockall(self) -> int:
+        self.calls.append("munlockall")
+        return 0
+
+
+@pytest.fixture()
+def system(monkeypatch):
+    """Records every scheduler, affinity and memory-lock call instead of making it."""
+    calls: list[tuple] = []
+    state = {"policy": os.SCHED_OTHER, "cpus": {0, 1}}
+
+    def setscheduler(pid, policy, param):
+        calls.append(("sched", policy, param.sched_priority))
+        state["policy"] = policy
+
+    monkeypatch.setattr(os, "sched_setscheduler", setscheduler)
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: state["policy"])
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(0))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(state["cpus"]))
+
+    def setaffinity(pid, cpus):
+        calls.append(("affinity", set(cpus)))
+        state["cpus"] = set(cpus)
+
+    monkeypatch.setattr(os, "sched_setaffinity", setaffinity)
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+    libc = _Libc(0)
+    monkeypatch.setattr(realtime, "_libc", lambda: libc)
+    yield calls, libc, state
+    realtime.restore_realtime()
+
+
+def test_where_permitted_the_cycle_is_fifo_locked_and_pinned_and_all_is_undone(system) -> None:
+    calls, libc, state = system
+    notices = realtime.prepare_realtime(1)
+    assert notices == [f"real-time scheduling: SCHED_FIFO priority {realtime.REALTIME_PRIORITY}",
+                       "memory locked (mlockall)", "pinned to CPU 1"]
+    assert calls == [("sched", os.SCHED_FIFO, realtime.REALTIME_PRIORITY), ("affinity", {1})]
+    assert libc.calls == ["mlockall 3"]  # MCL_CURRENT | MCL_FUTURE
+    # The loop freezes the heap before its first cycle.
+    FixedRateLoop(SimulatedClock(), 100.0).run(lambda tick: tick.cycle < 2)
+    assert gc.get_freeze_count() > 0
+    realtime.restore_realtime()
+    assert calls[-2:] == [("sched", os.SCHED_OTHER, 0), ("affinity", {0, 1})]
+    assert libc.calls[-1] == "munlockall" and state["policy"] == os.SCHED_OTHER
+    assert gc.get_freeze_count() == 0 and not realtime.active()
+
+
+def test_where_not_permitted_each_setting_is_one_line_and_the_run_goes_on(system, monkeypatch) -> None:
+    calls, libc, _ = system
+
+    def refused(pid, policy, param):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refused)
+    libc.result, libc.err = -1, errno.EPERM
+    notices = realtime.prepare_realtime(None)
+    assert len(notices) == 2 and all("\n" not in n for n in notices)
+    assert notices[0].startswith("real-time scheduling not permitted (Operation not permitted)")
+    assert "cap_sys_nice" in notices[0]
+    assert notices[1] == "memory not locked: mlockall failed: Operation not permitted"
+    assert realtime.active()
+    realtime.restore_realtime()  # nothing to undo but the frozen heap
+    assert "munlockall" not in libc.calls and not realtime.active()
+
+
+def test_under_a_finite_memlock_limit_memory_is_not_locked(system, monkeypatch) -> None:
+    _, libc, _ = system
+    monkeypatch.setattr(resource, "getrlimit", lambda which: (8 << 20, 8 << 20))
+    monkeypatch.setattr(realtime, "_has_capability", lambda bit: False)
+    notices = realtime.prepare_realtime(None)
+    assert "memory not locked: RLIMIT_MEMLOCK is 8192 KiB" in notices[1] and libc.calls == []
+    # With CAP_IPC_LOCK the limit does not apply.
+    monkeypatch.setattr(realtime, "_has_capability", lambda bit: bit == 14)
+    assert "memory locked (mlockall)" in realtime.prepare_realtime(None)
+
+
+def test_a_cpu_outside_the_process_mask_is_refused(system) -> None:
+    with pytest.raises(ConfigError, match=r"^--cpu 7: not one of this process's CPUs \(0-1\)$"):
+        realtime.prepare_realtime(7)
+    with pytest.raises(ConfigError, match="--cpu -1"):
+        realtime.check_cpu(-1)
+    assert not realtime.active()
+
+
+def test_off_the_real_clock_nothing_is_touched(system) -> None:
+    calls, libc, _ = system
+    with realtime.realtime(0, enabled=False) as notices:
+        FixedRateLoop(SimulatedClock(), 100.0).run(lambda tick: tick.cycle < 2)
+    assert notices == [] and calls == [] and libc.calls == [] and gc.get_freeze_count() == 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sim", "--cpu", "4096"], "crhil: error: --cpu 4096: not one of this process's CPUs"),
+    (["--sim", "--fast", "--cpu", "0"], "crhil: error: --cpu needs the real clock: not with --fast"),
+])
+def test_execute_refuses_a_bad_cpu_in_one_line(capsys, tmp_path, args, message) -> None:
+    from crhil.cli import main
+
+    code = main(["execute", str(PLANS / "scenario2.mcap"), *args, "--log", str(tmp_path / "run.mcap")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith(message)
+    assert not (tmp_path / "run.mcap").exists()
