@@ -5,8 +5,9 @@ thread, the control cycle's, and undoes it after:
 
 - ``SCHED_FIFO`` at ``REALTIME_PRIORITY``, below the kernel's threaded
   interrupt handlers (50 on PREEMPT_RT), so the CAN interrupt still
-  preempts the cycle; threads started later inherit it, and the run log's
-  writer thread drops back to ``SCHED_OTHER`` itself.
+  preempts the cycle. Threads started later inherit it: the run log's
+  writer must (it holds the interpreter lock the cycle waits for), and it
+  mostly sleeps.
 - ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault in the cycle. Only
   when the memory-lock limit cannot bite (``CAP_IPC_LOCK`` or an unlimited
   ``RLIMIT_MEMLOCK``): under a finite limit ``MCL_FUTURE`` would make a

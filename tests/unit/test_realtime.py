@@ -134,3 +134,25 @@ def test_execute_refuses_a_bad_cpu_in_one_line(capsys, tmp_path, args, message) 
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith(message)
     assert not (tmp_path / "run.mcap").exists()
+
+
+def test_a_session_on_the_real_clock_applies_the_settings_and_undoes_them(system, capsys, tmp_path) -> None:
+    from crhil.execution.executor import StopRequest
+    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.session import SessionOptions, run_session
+    from crhil.model import RobotParameters
+
+    calls, libc, state = system
+    stop = StopRequest()
+    stop.request()  # before anything is enabled: the run ends at once, nothing moves
+    plan_path = PLANS / "scenario2.mcap"
+    summary, _ = run_session(load_execution_plan(plan_path), RobotParameters(),
+                             SessionOptions(sim=True, cpu=1, log_path=tmp_path / "run.mcap", estimator=False),
+                             plan_path=plan_path, stop_event=stop)
+    assert summary.reason.value == "interrupted"
+    err = capsys.readouterr().err.splitlines()
+    assert "crhil: pinned to CPU 1" in err and "crhil: memory locked (mlockall)" in err
+    assert calls[0] == ("sched", os.SCHED_FIFO, realtime.REALTIME_PRIORITY) and ("affinity", {1}) in calls
+    # Undone when the session ends.
+    assert state["policy"] == os.SCHED_OTHER and state["cpus"] == {0, 1} and libc.calls[-1] == "munlockall"
+    assert not realtime.active()
