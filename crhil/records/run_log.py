@@ -143,6 +143,7 @@ class RunLogWriter:
     end can still log its ramp and its ``end`` event. ``close`` drains the
     queue, writes the summary section and footer, and ends the thread.
 
+    The queue is unbounded: a disk that stalls costs memory, never a cycle.
     The writer thread keeps the scheduling of the thread that made the log
     (``SCHED_FIFO`` in a real-time run): it holds the interpreter lock the
     cycle needs while it encodes, and at normal priority any other process
@@ -289,7 +290,9 @@ class RunLogWriter:
             if self._closed:
                 return
             self._queue.put([("sync", done)])
-        done.wait()
+        while not done.wait(0.1):
+            if not self._thread.is_alive():
+                break
         self._check()
 
     def close(self) -> None:
@@ -420,7 +423,6 @@ def _encode_frames(frames: list[tuple[int, str, int, bool, int, bytes]]) -> byte
         f'{{"t_ns":{t},"direction":"{d}","arbitration_id":{a},'
         f'"is_extended_id":{"true" if x else "false"},"dlc":{n},"data":"{b.hex()}"}}'
         for t, d, a, x, n, b in frames) + "]}").encode()
-
 
 
 @dataclass
