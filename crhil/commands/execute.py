@@ -31,7 +31,7 @@ def add_execute_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", metavar="ROBOT.toml", help="the configured robot ([robot] table; default: the paper's)")
     p.add_argument("--calibration", metavar="FILE", help="apply a calibration file (crhil calibrate)")
     p.add_argument("--log", metavar="RUN.mcap", help="run log (default: next to the plan)")
-    p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 250)")
+    p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 500)")
     p.add_argument("--cpu", type=int, default=None, metavar="N",
                    help="pin the control cycle to CPU N (real clock only; real-time scheduling and locked "
                         "memory are used wherever permitted)")

@@ -1,9 +1,16 @@
 """Noise parameters, gates and thresholds of the manifold EKF, as one frozen value.
 
 Every standard deviation is one sigma of a zero-mean Gaussian in SI units.
-Process noise is *per update*: the estimator has no clock, so if it runs at a
-different rate than the one these defaults assume (100 Hz), scale the
-``drive_*`` and ``model_*`` terms by sqrt(rate ratio).
+The process noise terms ``drive_tension_std_n``, ``drive_length_std_m`` and
+``model_*`` are given *per update at* ``reference_dt_s`` (100 Hz). They are
+random walks: the increments over disjoint intervals are independent, so
+their variances add, and the variance over an interval dt is q dt (q the
+variance per second). Per update that is Q(dt) = Q_ref dt / dt_ref, a sigma
+of sigma_ref sqrt(dt / dt_ref); the estimator, told its ``dt_s``, applies it
+(see :meth:`EstimatorConfig.process_scale`), so over a second the
+covariance grows the same at any rate. ``drive_rate_fraction`` is not
+rescaled: it is a fraction of the commanded change, which itself shrinks
+with dt (a drive's gain error, not a random walk).
 """
 
 from __future__ import annotations
@@ -72,6 +79,9 @@ class EstimatorConfig:
         be a spike that happened to cancel a cycle's motion). Flagged
         channels are never used again by this estimator (see
         ``ManifoldEstimator.clear_flags``).
+    reference_dt_s
+        The update period the per-update process noise above is tuned for
+        [s] (0.01 s: 100 Hz).
     """
 
     tension_std_n: float = 0.05
@@ -93,6 +103,7 @@ class EstimatorConfig:
     stuck_motion_sigmas: float = 20.0
     stuck_ratio: float = 0.1
     stuck_tests: int = 3
+    reference_dt_s: float = 0.01
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -107,6 +118,16 @@ class EstimatorConfig:
             raise ConfigError(f"estimator.gate_probability must be below 1, got {self.gate_probability!r}")
         if not self.stuck_ratio < 1.0:
             raise ConfigError(f"estimator.stuck_ratio must be below 1, got {self.stuck_ratio!r}")
+
+    def process_scale(self, dt_s: float) -> float:
+        """The factor on the per-update process noise *sigmas* for updates ``dt_s`` apart.
+
+        sqrt(dt_s / reference_dt_s): a random walk's variance grows linearly
+        in time (see the module docstring).
+        """
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ConfigError(f"estimator update period dt_s must be a positive number of seconds, got {dt_s!r}")
+        return math.sqrt(dt_s / self.reference_dt_s)
 
     def as_dict(self) -> dict[str, float | int]:
         """The parameters as a plain dict (for run logs)."""

@@ -19,7 +19,9 @@ Process model (``predict``)
     x_pred = x + Phi dtau_cmd, Phi = [-F_lambda^-1 F_tau; I] (the chart
     basis), with Q = Phi Q_tau Phi^T + Q_model: the drives' tracking error
     moves the state along the manifold, model drift off it. filterpy's EKF
-    predicts linearly; ``_ManifoldFilter.predict_x`` replaces that. Phi is
+    predicts linearly; ``_ManifoldFilter.predict_x`` replaces that. The
+    random-walk parts of Q are scaled to the update period ``dt_s`` (Q ∝ dt,
+    see ``crhil.estimation.config``). Phi is
     taken from the previous update's model evaluation (at that update's
     predicted state), so prediction costs no model call; the staleness is
     second order in the step.
@@ -74,6 +76,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
+from crhil.errors import ConfigError
 from crhil.estimation.config import EstimatorConfig
 from crhil.estimation.result import (
     ACCEPTED,
@@ -147,6 +150,10 @@ class ManifoldEstimator:
         (6,) lambdas [N m, N] on the branches the robot may be on (the plan's
         chart centres, or a problem's ``lambda_guess``es): seeds for
         :meth:`_relocalize` when the excursions keep failing their gate.
+    dt_s
+        Time between updates [s]; the random-walk process noise is scaled to
+        it (Q ∝ dt_s). None: ``config.reference_dt_s``, the period the
+        config's per-update sigmas are tuned for.
 
     Notes
     -----
@@ -165,10 +172,16 @@ class ManifoldEstimator:
         covariance: np.ndarray | None = None,
         config: EstimatorConfig | None = None,
         branch_hints: Sequence[np.ndarray] = (),
+        dt_s: float | None = None,
     ) -> None:
         self.model = model
         self._branch_hints = tuple(_vector(h, (6,), "branch hint") for h in branch_hints)
         self.config = cfg = config if config is not None else EstimatorConfig()
+        self.dt_s = float(cfg.reference_dt_s if dt_s is None else dt_s)
+        try:
+            walk = cfg.process_scale(self.dt_s)
+        except ConfigError as exc:
+            raise EstimationError(str(exc)) from None
         sigma_t = cfg.tension_std_n
         moment = sigma_t * model.robot.tendon_offset_m
         self._scale = np.array([moment] * 3 + [sigma_t] * 3 + [sigma_t, sigma_t, cfg.length_std_m])
@@ -180,7 +193,7 @@ class ManifoldEstimator:
         self._h_scale = self._scale[None, :] / self._sigma[:, None]
         self._outer_scale = np.outer(self._scale, self._scale)
         self._tangent_scale = self._scale[6:][None, :] / self._scale[:, None]
-        self._drive_std = np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
+        self._drive_std = walk * np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
         # Entries of the 15 x 15 innovation covariance inside one group's block.
         self._block_mask = np.zeros((N_ROWS, N_ROWS), dtype=bool)
         for sl in GROUP_ROWS.values():
@@ -190,7 +203,7 @@ class ManifoldEstimator:
             + [cfg.prior_tension_std_n] * 2 + [cfg.prior_length_std_m]
         )
         self._model_var_s = np.concatenate([
-            (np.array([cfg.model_moment_std_nm] * 3 + [cfg.model_force_std_n] * 3) / self._scale[:6]) ** 2,
+            (walk * np.array([cfg.model_moment_std_nm] * 3 + [cfg.model_force_std_n] * 3) / self._scale[:6]) ** 2,
             np.zeros(3),
         ])
         self._model_q_s = np.diag(self._model_var_s)
@@ -290,12 +303,7 @@ class ManifoldEstimator:
         scale = self._scale
         self._cycle += 1
 
-        # Predict along the tangent.
-        tau_var_s = ((self._drive_std + cfg.drive_rate_fraction * np.abs(dtau)) / scale[_TAU]) ** 2
-        phi_s = f.tangent
-        f.Q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
-        tau_before = f.x[6:8, 0] * scale[6:8]
-        f.predict(u=(dtau / scale[_TAU]).reshape(3, 1))
+        tau_before = self._predict(dtau)
         x_pred = f.x[:, 0] * scale
         lam, tau = x_pred[:6], x_pred[6:]
         # A tension through zero changes which tendon pulls: Phi jumps there.
@@ -387,7 +395,30 @@ class ManifoldEstimator:
             x_post = f.x[:, 0] * scale
         return self._finish(x_post, meas.residual, groups, newly, relocalized)
 
+    def predict(self, commanded_delta_tau: np.ndarray) -> None:
+        """Only the prediction of an update: move along the tangent by the
+        commanded tau change and grow the covariance by one period's process noise.
+
+        Parameters
+        ----------
+        commanded_delta_tau
+            (3,) [N, N, m] commanded change of tau over the period.
+        """
+        self._predict(_vector(commanded_delta_tau, (3,), "commanded_delta_tau"))
+
     # -- pieces of an update -------------------------------------------------
+
+    def _predict(self, dtau: np.ndarray) -> np.ndarray:
+        """Predict along the tangent; returns the prior tau1, tau2 (2,) [N]."""
+        f = self._filter
+        scale = self._scale
+        tau_var_s = ((self._drive_std + self.config.drive_rate_fraction * np.abs(dtau)) / scale[_TAU]) ** 2
+        phi_s = f.tangent
+        f.Q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
+        tau_before: np.ndarray = f.x[6:8, 0] * scale[6:8]
+        f.predict(u=(dtau / scale[_TAU]).reshape(3, 1))
+        return tau_before
+
 
     def _innovations(self, h_s: np.ndarray, y_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Whitened innovations and their covariance, sensors given the constraint.

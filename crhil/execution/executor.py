@@ -14,13 +14,16 @@ Phases
               plan's start equilibrium (the excursions tell the bar
               problem's two branches apart); otherwise ramp down and refuse
     execute   the plan's tau path, timed by ruckig, at the control rate;
-              the estimator and chart monitor run alongside
+              the estimator, chart monitor and replanner run beside the
+              cycle in the supervisor (``crhil.execution.supervisor``),
+              whose estimates and splices take effect a stated latency
+              after the cycle sample they answer
     settle    hold the goal, then measure the final tip: completed only
               within ``goal_tip_tolerance_mm``, else the goal was missed
     ramp      the safe end, below
 Every run ends the same way, whatever ended it (the goal reached or missed,
 a fault, a silent node, a limit breach, a non-finite reading, SIGINT,
-SIGTERM or SIGHUP, any exception): once the drives were enabled, a ramp-down
+SIGTERM or SIGHUP, a failed or late supervisor, any exception): once the drives were enabled, a ramp-down
 from the current setpoint state to zero tension (length held) within the
 robot's rate limits, with heartbeat STOPPING and feedback logged; then
 DISABLE, the log's ``end`` event with its reason, and its footer. A stop
@@ -53,15 +56,23 @@ from crhil.errors import (
     PlanFileError,
     RecordFileError,
 )
+from crhil.execution.control import ActiveTrajectory
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.preflight import check_waypoints
+from crhil.execution.supervisor import (
+    CycleSample,
+    Supervision,
+    SupervisorOutput,
+    SupervisorRunner,
+    make_supervisor,
+)
 from crhil.model import RobotParameters, StaticsModel
 from crhil.records import foxglove
 from crhil.records.run_log import RunLogWriter
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory, ramp_down
 
-DEFAULT_RATE_HZ = 250.0
+DEFAULT_RATE_HZ = 500.0
 # How long the safe end resends DISABLE until every drive reports DISABLED.
 DISABLE_TIMEOUT_S = 0.5
 
@@ -81,6 +92,7 @@ class StopReason(enum.Enum):
     START_MISMATCH = "start_mismatch"
     UNSTABLE_PLAN = "unstable_plan"
     REPLAN_FAILED = "replan_failed"
+    SUPERVISOR_FAILED = "supervisor_failed"
     BAD_INPUT = "bad_input"
     ERROR = "error"
 
@@ -88,6 +100,8 @@ class StopReason(enum.Enum):
 EXIT_CODES = {
     StopReason.COMPLETED: 0,
     StopReason.ERROR: 1,
+    # The estimator or monitor failed, or fell behind: an internal fault.
+    StopReason.SUPERVISOR_FAILED: 1,
     StopReason.BAD_INPUT: 2,
     StopReason.DRIVER_FAULT: 3,
     StopReason.NODE_SILENT: 3,
@@ -164,8 +178,17 @@ class ExecutionSettings:
         Period of the backbone scene in the run log.
     progress_period_s
         Period of progress reports.
-    estimator_every
-        Run the estimator every this many cycles (0: no estimator).
+    estimator_rate_hz
+        Rate of the supervisor's samples (estimator, chart monitor) [Hz]; the
+        estimator runs every ``estimator_every`` control cycles, the nearest
+        whole number, and is told its period (0: no estimator).
+    supervisor_latency_s
+        From a cycle sample to the time its estimate and any trajectory
+        splice take effect [s], rounded up to whole control periods. The
+        same on a simulated clock (where the supervisor runs inline) and on
+        the wall clock (where it runs in a worker and must answer within
+        it, else the run stops: ``supervisor_failed``). It covers one local
+        replan (``ReplanSettings.wall_time_cap_s``, 0.1 s) and an update.
     """
 
     rate_hz: float = DEFAULT_RATE_HZ
@@ -177,7 +200,25 @@ class ExecutionSettings:
     goal_tip_tolerance_mm: float = 1.0
     scene_period_s: float = 0.1
     progress_period_s: float = 0.5
-    estimator_every: int = 5
+    estimator_rate_hz: float = 50.0
+    supervisor_latency_s: float = 0.15
+
+    @property
+    def estimator_every(self) -> int:
+        """Control cycles per supervisor sample (0: no estimator)."""
+        if not self.estimator_rate_hz > 0:
+            return 0
+        return max(1, round(self.rate_hz / self.estimator_rate_hz))
+
+    @property
+    def estimator_dt_s(self) -> float:
+        """The estimator's update period [s]: ``estimator_every`` control periods."""
+        return self.estimator_every / self.rate_hz
+
+    @property
+    def supervisor_latency_cycles(self) -> int:
+        """``supervisor_latency_s`` in whole control periods (at least one)."""
+        return max(1, math.ceil(self.supervisor_latency_s * self.rate_hz - 1e-9))
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,7 +307,9 @@ class Executor:
         Optional object with ``setpoints_to_drive`` and ``correct_feedback``.
     estimator_factory
         Optional ``(model, start_lam, start_tau) -> estimator``; the
-        estimator's ``update(reading, dtau)`` runs every ``estimator_every`` cycles.
+        estimator's ``update(reading, dtau)`` runs in the supervisor every
+        ``estimator_every`` cycles, so it must be made for updates
+        ``settings.estimator_dt_s`` apart.
     monitor
         Optional chart monitor / replanner with ``on_estimate(t_s, update, setpoint) -> Trajectory | None``.
     truth
@@ -393,8 +436,11 @@ class Executor:
             "tensions_n": [float(v) for v in tensions], "elongation_m": length,
         })
 
-    def _poll(self) -> None:
-        """Read the bus; faults, silence and non-finite readings become stops."""
+    def _poll(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Read the bus; faults, silence and non-finite readings become stops.
+
+        Returns the corrected feedback: tensions (4,) [N], excursions (4,) [m], length [m].
+        """
         try:
             self.driver.poll()
             self.driver.check_liveness()
@@ -411,6 +457,7 @@ class Executor:
             self._limit_violations += 1
             raise _Stop(StopReason.LIMIT, f"measured tension {np.max(tensions):.2f} N exceeds "
                         f"the robot's {self.robot.max_tension_n:g} N")
+        return tensions, excursions, length
 
     def _log_feedback(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Record the latest (corrected) feedback and return it."""
@@ -424,83 +471,107 @@ class Executor:
 
     def _follow(self, trajectory: Trajectory, phase: str, *, hold_s: float = 0.0,
                 track: bool = False) -> None:
-        """Send ``trajectory`` at the control rate, then hold its end for ``hold_s``."""
-        start_ns = self.clock.now_ns()
+        """Send ``trajectory`` at the control rate, then hold its end for ``hold_s``.
+
+        With ``track``, the supervisor runs beside the cycle: every
+        ``estimator_every`` cycles the cycle hands it a sample, and adopts
+        its outputs (estimates, events, splices, holding) at their effect
+        time. The run does not end while the monitor holds, nor before the
+        supervisor has answered every sample taken up to the end.
+        """
+        active = ActiveTrajectory(trajectory, self.clock.now_ns())
         total = trajectory.duration_s + hold_s
-        current = {"traj": trajectory, "start_ns": start_ns}
+        supervisor = self._start_supervisor(active) if track else None
+        every = self.settings.estimator_every
+        holding = [False]
+        # The first cycle at which time and the monitor said "done": the end
+        # waits for the answers to every sample taken until then.
+        finished_ns: list[int | None] = [None]
 
         def step(tick: Tick) -> bool:
             self._check_stop()
-            self._poll()
-            t_s = (tick.now_ns - current["start_ns"]) / 1e9
-            traj = current["traj"]
-            setpoint = traj.at_time(min(t_s, traj.duration_s))
-            if track:
-                replacement = self._estimate(tick, setpoint)
-                if replacement is not None:
-                    current["traj"], current["start_ns"] = replacement, tick.now_ns
-                    setpoint = replacement.at_time(0.0)
-                    t_s = 0.0
+            tensions, excursions, length = self._poll()
+            if supervisor is not None:
+                self._adopt(supervisor, tick.now_ns, active, holding)
+            setpoint = active.setpoint(tick.now_ns)
+            t_s = active.elapsed_s(tick.now_ns)
             self._send(setpoint)
+            if supervisor is not None and every > 0 and tick.cycle % every == 0 and finished_ns[0] is None:
+                supervisor.submit(CycleSample(t_ns=tick.now_ns, tensions_n=tensions, excursions_m=excursions,
+                                              length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float)))
             self._scene(tick.now_ns)
-            holding = track and self.monitor is not None and getattr(self.monitor, "holding", False)
-            done = t_s >= current["traj"].duration_s + hold_s and not holding
+            done = t_s >= active.trajectory.duration_s + hold_s and not holding[0]
+            if supervisor is not None:
+                if not done:
+                    finished_ns[0] = None
+                else:
+                    if finished_ns[0] is None:
+                        finished_ns[0] = tick.now_ns
+                    done = supervisor.settled(finished_ns[0])
             self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
                          f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
                          f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
             return not done
 
-        self._loop.run(step)
+        try:
+            self._loop.run(step)
+        finally:
+            if supervisor is not None:
+                supervisor.close()
 
-    # -- estimation --------------------------------------------------------------
-    def _estimate(self, tick: Tick, setpoint: Any) -> Trajectory | None:
-        every = self.settings.estimator_every
-        if self._estimator is None or every <= 0 or tick.cycle % every:
+    # -- the supervisor -----------------------------------------------------------
+    def _start_supervisor(self, active: ActiveTrajectory) -> SupervisorRunner | None:
+        """The estimator (started at the plan's start) and the monitor, beside the cycle."""
+        if self.estimator_factory is None or self.settings.estimator_every <= 0:
             return None
-        from crhil.estimation import SensorReading
+        start_tau = np.asarray(self.plan.taus[0], dtype=float)
+        self._estimator = self.estimator_factory(self.model, np.asarray(self.plan.lams[0]), start_tau)
+        work = Supervision(
+            model=self.model, estimator=self._estimator, monitor=self.monitor, trajectory=active.trajectory,
+            trajectory_start_ns=active.start_ns, tau_cmd=start_tau, t0_ns=self._t0_ns,
+            latency_ns=self.settings.supervisor_latency_cycles * self._loop.period_ns,
+            scene_period_ns=int(self.settings.scene_period_s * 1e9),
+        )
+        # A simulated clock runs the work at fixed points of its time: the
+        # same run on any machine. The wall clock runs it in a worker.
+        return make_supervisor(work, clock=self.clock, period_ns=self._loop.period_ns)
 
-        tensions, excursions, length = self._measured()
-        if not (np.all(np.isfinite(tensions)) and np.all(np.isfinite(excursions)) and math.isfinite(length)):
-            return None
-        tau_cmd = np.asarray(setpoint.tau, dtype=float)
-        dtau = tau_cmd - self._estimator_tau_cmd
-        self._estimator_tau_cmd = tau_cmd
-        update = self._estimator.update(SensorReading(tension_n=tensions, excursion_m=excursions,
-                                                       length_m=length), dtau)
-        self._estimate_lam, self._estimate_tau = np.asarray(update.lam), np.asarray(update.tau)
-        payload = update.as_dict()
-        self.log.write("/estimate", tick.now_ns, payload)
-        if getattr(update, "relocalized", False):
-            self._event("relocalized", "estimator moved to another branch", lam=self._estimate_lam.tolist())
-        for name in getattr(update, "newly_flagged", ()):
-            self._event("sensor_flagged", f"sensor {name} flagged and no longer trusted")
-        if self.monitor is not None:
-            from crhil.execution.replan import ReplanFailed
+    def _adopt(self, supervisor: SupervisorRunner, now_ns: int, active: ActiveTrajectory,
+               holding: list[bool]) -> None:
+        """Take the supervisor's outputs in effect by ``now_ns``; its failure stops the run."""
+        outputs, failure = supervisor.due(now_ns)
+        for out in outputs:
+            self._take(out, active, holding)
+        if failure is not None:
+            if failure.traceback:
+                self._event("supervisor_failed", failure.message, traceback=failure.traceback)
+            raise _Stop(StopReason(failure.reason), failure.message)
 
-            t_s = (tick.now_ns - self._t0_ns) / 1e9
-            try:
-                replacement = self.monitor.on_estimate(t_s, update, self._state)
-            except ReplanFailed as exc:
-                raise _Stop(StopReason.REPLAN_FAILED, str(exc)) from None
-            self._replans = self.monitor.replans
-            return replacement
-        return None
+    def _take(self, out: SupervisorOutput, active: ActiveTrajectory, holding: list[bool]) -> None:
+        update = out.update
+        if update is not None:
+            self._estimate_lam, self._estimate_tau = np.asarray(update.lam), np.asarray(update.tau)
+            # Stamped with the sample's time: the estimate is of that moment.
+            self.log.write("/estimate", out.sample_ns, update.as_dict())
+        for kind, message, extra in out.events:
+            self._event(kind, message, **extra)
+        if out.backbone_m is not None:
+            self.log.backbone(out.sample_ns, [foxglove.backbone_entity(
+                out.backbone_m, t_ns=out.sample_ns, entity_id="estimate", rgba=(0.1, 0.4, 1.0, 1.0))])
+        if out.failure is not None:
+            return
+        if out.splice is not None:
+            active.splice(out.splice, out.effect_ns)
+        holding[0] = out.holding
+        self._replans = max(self._replans, out.replans)
 
     def _scene(self, t_ns: int) -> None:
+        """The emulator's truth at the scene period (the estimated backbone is the supervisor's)."""
         if t_ns - self._last_scene_ns < self.settings.scene_period_s * 1e9:
             return
         self._last_scene_ns = t_ns
         if self.record_truth is not None:
             self.record_truth(t_ns)
-        lam, tau = self._estimate_lam, self._estimate_tau
-        if lam is None or tau is None:
-            return
-        try:
-            shape = self.model.shape(lam, tau)
-        except CrhilError:
-            return
-        self.log.backbone(t_ns, [foxglove.backbone_entity(shape.positions_m, t_ns=t_ns, entity_id="estimate",
-                                                           rgba=(0.1, 0.4, 1.0, 1.0))])
 
     # -- phases -------------------------------------------------------------------
     def _prepare(self) -> Trajectory:
@@ -762,10 +833,6 @@ class Executor:
             self._await_feedback()
             self._approach()
             self._verify_start()
-            if self.estimator_factory is not None:
-                self._estimator = self.estimator_factory(self.model, np.asarray(self.plan.lams[0]),
-                                                         np.asarray(self.plan.taus[0]))
-                self._estimator_tau_cmd = np.asarray(self.plan.taus[0], dtype=float)
             self._event("execute", f"plan: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
             self._follow(traj, "execute", hold_s=self.settings.settle_s, track=True)
             tip_error, source = self._final_tip_error_mm()

@@ -15,10 +15,11 @@ state so the motion stays smooth. A replan that fails holds the robot
 
 The budget that decides a replan's outcome is work, never wall time, so a
 run on the simulated clock does the same thing on any machine, however
-busy. On a real clock a local plan stalls the control loop while it runs,
-so there a wall-time cap (``wall_time_cap_s``) bounds it as well; when the
-cap ends a replan the event says so (``deadline_hit``), and the monitor
-counts it (``deadline_hits``).
+busy. The monitor runs in the supervisor (``crhil.execution.supervisor``),
+off the control cycle; on a real clock its output must still be there by
+the supervisor's stated latency, so a wall-time cap (``wall_time_cap_s``)
+bounds a local plan as well; when the cap ends a replan the event says so
+(``deadline_hit``), and the monitor counts it (``deadline_hits``).
 """
 
 from __future__ import annotations
@@ -54,9 +55,9 @@ class ReplanSettings:
         extension fails).
     wall_time_cap_s
         Real clock only: a safety cap on one local plan's wall time [s]
-        (None: no cap). The plan runs inside a control cycle, so the cap
-        stays well below the drives' watchdog (0.25 s by default). Never
-        applied on a simulated clock.
+        (None: no cap). The plan runs in the supervisor, whose output is
+        due within its latency (``ExecutionSettings.supervisor_latency_s``),
+        so the cap stays below that. Never applied on a simulated clock.
     max_attempts
         Failed replans in a row before execution stops.
     retry_after_s
@@ -132,6 +133,10 @@ class ChartMonitor:
         self.taus = np.asarray(taus, dtype=float)
         self.chart_ids = [int(c) for c in chart_ids]
         self.charts = dict(charts)
+
+    def events_to(self, sink: Any) -> None:
+        """Send the monitor's events to ``sink(kind, message, **extra)`` from now on."""
+        self._sink = sink
 
     def _event(self, kind: str, message: str, **extra: Any) -> None:
         if self._sink is not None:

@@ -179,13 +179,14 @@ def raise_on_signals() -> Iterator[None]:
         yield
 
 
-def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
+def _estimator_factory(plan: ExecutionPlan, dt_s: float):  # type: ignore[no-untyped-def]
+    """The run's EKF, told its update period ``dt_s`` [s] (its process noise scales with it)."""
     from crhil.estimation import ManifoldEstimator
 
     hints = tuple(np.asarray(plan.lams[i]) for i in sorted({0, len(plan.lams) // 2, len(plan.lams) - 1}))
 
     def make(model, lam, tau):  # type: ignore[no-untyped-def]
-        return ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints)
+        return ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints, dt_s=dt_s)
 
     return make
 
@@ -314,7 +315,8 @@ def _run_session(
         executor = Executor(
             plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
             stop_event=stop, calibration=options.calibration,
-            estimator_factory=_estimator_factory(plan) if options.estimator else None,
+            estimator_factory=(_estimator_factory(plan, options.settings.estimator_dt_s)
+                               if options.estimator else None),
             monitor=None,
             truth=truth, progress=progress,
         )
