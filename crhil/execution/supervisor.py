@@ -298,10 +298,11 @@ class ThreadedSupervisor:
 
     def __init__(self, work: Supervision, *, name: str = "crhil-supervisor") -> None:
         self.work = work
-        self._inbox: queue.SimpleQueue[CycleSample | None] = queue.SimpleQueue()
+        self._inbox: queue.SimpleQueue[CycleSample | threading.Event | None] = queue.SimpleQueue()
         self._outbox: queue.SimpleQueue[SupervisorOutput] = queue.SimpleQueue()
         self._outstanding: list[int] = []  # sample times submitted, output not yet received
         self._pending: list[SupervisorOutput] = []
+        self._closed = threading.Event()
         self._previous_switch = sys.getswitchinterval()
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -310,13 +311,22 @@ class ThreadedSupervisor:
     def _run(self) -> None:
         while True:
             sample = self._inbox.get()
-            if sample is None:
+            if sample is None or self._closed.is_set():
                 return
+            if isinstance(sample, threading.Event):
+                sample.set()
+                continue
             self._outbox.put(self.work.process(sample))
 
     def submit(self, sample: CycleSample) -> None:
         self._outstanding.append(sample.t_ns)
         self._inbox.put(sample)
+
+    def wait_answered(self, timeout_s: float) -> bool:
+        """Block until the worker has answered every sample submitted so far (replays, tests)."""
+        marker = threading.Event()
+        self._inbox.put(marker)
+        return marker.wait(timeout_s)
 
     def due(self, now_ns: int) -> tuple[list[SupervisorOutput], Failure | None]:
         while True:
@@ -341,7 +351,11 @@ class ThreadedSupervisor:
         return not any(t <= t_ns for t in self._outstanding) and not any(o.sample_ns <= t_ns for o in self._pending)
 
     def close(self, timeout_s: float = 0.2) -> None:
-        """Stop the worker; a hung one is left behind (a daemon), never waited for long."""
+        """Stop the worker; a hung one is left behind (a daemon), never waited for long.
+
+        Samples it has not started are dropped.
+        """
+        self._closed.set()
         self._inbox.put(None)
         self._thread.join(timeout_s)
         sys.setswitchinterval(self._previous_switch)

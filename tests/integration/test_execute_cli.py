@@ -44,8 +44,11 @@ def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) ->
     assert s["period_jitter_us_p99"] == pytest.approx(np.percentile(np.abs(np.array(periods_us) - 4000.0), 99))
     # Every cycle sends a tension setpoint, a length setpoint and a heartbeat.
     assert s["frames_sent"] >= 3 * s["cycles"]
-    # The simulated clock runs at the control rate: the run took its cycles' time.
-    assert s["duration_s"] == pytest.approx(s["cycles"] / 250.0, rel=0.2)
+    # The simulated clock runs at the (default) control rate: the run took its cycles' time.
+    from crhil.execution.executor import DEFAULT_RATE_HZ
+
+    assert DEFAULT_RATE_HZ == 500.0
+    assert s["duration_s"] == pytest.approx(s["cycles"] / DEFAULT_RATE_HZ, rel=0.2)
     measured = max(max(p["tensions_n"]) for p in log.payloads("/feedback"))
     assert s["max_tension_n"] == pytest.approx(measured)
     plan = load_execution_plan(scenario2_plan)
