@@ -62,10 +62,10 @@ Cost and rate
     few solves, once. Measured on this (shared, 2-core) machine by
     ``crhil.bench.estimation.run_estimator_bench``: ~1.1 ms median per
     update, of which ~0.4-0.5 ms is ``measure`` and ~0.25-0.35 ms the filter
-    itself. Run it at 100 Hz (every 10th cycle of a 1 kHz loop, with the
-    commanded tau change summed over the skipped cycles) and off the
-    setpoint path of its cycle; every cycle only once one update fits the
-    loop's budget.
+    itself. It runs off the control cycle, in the executor's supervisor
+    (``crhil.execution.supervisor``), at 50 Hz by default (every 10th cycle
+    of the 500 Hz loop, with the commanded tau change summed over the
+    skipped cycles), told its period ``dt_s``.
 """
 
 from __future__ import annotations
