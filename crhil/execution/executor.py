@@ -189,6 +189,11 @@ class ExecutionSettings:
         the wall clock (where it runs in a worker and must answer within
         it, else the run stops: ``supervisor_failed``). It covers one local
         replan (``ReplanSettings.wall_time_cap_s``, 0.1 s) and an update.
+    supervisor_timeout_s
+        Wall clock: the longest the cycle waits for any answer from the
+        supervisor [s] (25 estimator periods at 50 Hz) before it stops the
+        run (``supervisor_failed``). An estimate may come late; a splice
+        may not (it must arrive before the cycle reaches its effect time).
     """
 
     rate_hz: float = DEFAULT_RATE_HZ
@@ -202,6 +207,7 @@ class ExecutionSettings:
     progress_period_s: float = 0.5
     estimator_rate_hz: float = 50.0
     supervisor_latency_s: float = 0.15
+    supervisor_timeout_s: float = 0.5
 
     @property
     def estimator_every(self) -> int:
@@ -534,7 +540,8 @@ class Executor:
         )
         # A simulated clock runs the work at fixed points of its time: the
         # same run on any machine. The wall clock runs it in a worker.
-        return make_supervisor(work, clock=self.clock, period_ns=self._loop.period_ns)
+        return make_supervisor(work, clock=self.clock, period_ns=self._loop.period_ns,
+                               timeout_ns=int(self.settings.supervisor_timeout_s * 1e9))
 
     def _adopt(self, supervisor: SupervisorRunner, now_ns: int, active: ActiveTrajectory,
                holding: list[bool]) -> None:

@@ -21,9 +21,13 @@ Two runners, one piece of work (:class:`Supervision`):
   CasADi's compiled calls release the GIL, and the cycle's wait for the GIL
   is bounded by ``sys.setswitchinterval`` (set to ``SWITCH_INTERVAL_S``
   while it runs), so the worker's Python and numpy cost only delays the
-  cycle by a fraction of a millisecond (measured: see ``crhil bench loop``).
-  An output not there by its effect time is a failure, as is an exception
-  in the worker: the cycle stops the run safe (``supervisor_failed``).
+  cycle by a fraction of a millisecond (measured:
+  ``python -m crhil.bench.estimation``). A late estimate is only late (it
+  is recorded at its sample's time all the same), but a splice that
+  arrives after the cycle has passed its effect time could not join the
+  trajectory smoothly: that is a failure, as is no answer at all within
+  the timeout (a hung or dead worker) and an exception in the worker. The
+  cycle then stops the run safe (``supervisor_failed``).
 
 The work is pure of clocks: it learns time only from the samples.
 """
@@ -291,13 +295,24 @@ class SynchronousSupervisor:
 class ThreadedSupervisor:
     """Runs the work in a worker thread: for the wall clock.
 
-    ``due(now_ns)`` reports a failure when the worker raised, or when the
-    output of a sample is still missing at its effect time (a slow, hung or
-    dead worker); the worker is never waited for.
+    ``due(now_ns)`` reports a failure when the worker raised, when a splice
+    arrives after the cycle has passed its effect time, or when a sample
+    has had no answer for ``timeout_ns`` (a slow, hung or dead worker); the
+    worker is never waited for.
+
+    Parameters
+    ----------
+    work
+        The work.
+    timeout_ns
+        Longest wait for the answer to a sample [ns] (None: the work's latency).
     """
 
-    def __init__(self, work: Supervision, *, name: str = "crhil-supervisor") -> None:
+    def __init__(self, work: Supervision, *, timeout_ns: int | None = None,
+                 name: str = "crhil-supervisor") -> None:
         self.work = work
+        self.timeout_ns = max(int(timeout_ns if timeout_ns is not None else work.latency_ns), work.latency_ns)
+        self._previous_now_ns: int | None = None
         self._inbox: queue.SimpleQueue[CycleSample | threading.Event | None] = queue.SimpleQueue()
         self._outbox: queue.SimpleQueue[SupervisorOutput] = queue.SimpleQueue()
         self._outstanding: list[int] = []  # sample times submitted, output not yet received
@@ -329,22 +344,30 @@ class ThreadedSupervisor:
         return marker.wait(timeout_s)
 
     def due(self, now_ns: int) -> tuple[list[SupervisorOutput], Failure | None]:
+        previous_ns, self._previous_now_ns = self._previous_now_ns, now_ns
+        failure: Failure | None = None
         while True:
             try:
                 out = self._outbox.get_nowait()
             except queue.Empty:
                 break
             self._outstanding.remove(out.sample_ns)
+            if (out.splice is not None and previous_ns is not None and previous_ns >= out.effect_ns
+                    and failure is None and out.failure is None):
+                # The cycle already sent the old trajectory at or after the splice's start.
+                failure = Failure(reason="supervisor_failed", message=(
+                    f"supervisor failed: a trajectory splice arrived {(now_ns - out.effect_ns) / 1e6:.0f} ms after "
+                    f"its effect time ({self.work.latency_ns / 1e6:.0f} ms after its sample): the worker is too slow"))
             self._pending.append(out)
         ready = [o for o in self._pending if o.effect_ns <= now_ns or o.failure is not None]
         self._pending = [o for o in self._pending if o not in ready]
-        failure = next((o.failure for o in ready if o.failure is not None), None)
+        failure = failure or next((o.failure for o in ready if o.failure is not None), None)
         if failure is None and self._outstanding:
-            late_ns = now_ns - (self._outstanding[0] + self.work.latency_ns)
-            if late_ns >= 0:
+            waited_ns = now_ns - self._outstanding[0]
+            if waited_ns > self.timeout_ns:
                 failure = Failure(reason="supervisor_failed", message=(
-                    f"supervisor failed: no estimate {self.work.latency_ns / 1e6:.0f} ms after its sample "
-                    f"(the stated latency), {late_ns / 1e6:.0f} ms late: the worker is slow or hung"))
+                    f"supervisor failed: no estimate for {waited_ns / 1e6:.0f} ms (timeout "
+                    f"{self.timeout_ns / 1e6:.0f} ms): the worker is slow or hung"))
         return ready, failure
 
     def settled(self, t_ns: int) -> bool:
@@ -370,12 +393,12 @@ class ThreadedSupervisor:
 SupervisorRunner = SynchronousSupervisor | ThreadedSupervisor
 
 
-def make_supervisor(work: Supervision, *, clock: Any, period_ns: int) -> SupervisorRunner:
+def make_supervisor(work: Supervision, *, clock: Any, period_ns: int, timeout_ns: int | None = None) -> SupervisorRunner:
     """The runner for ``clock``: on a ``SimulatedClock`` the work runs at fixed points of
     simulated time; on any other clock (the wall) in a worker thread."""
     from crhil.clock import SimulatedClock
 
     if isinstance(clock, SimulatedClock):
         return SynchronousSupervisor(work, clock=clock, period_ns=period_ns)
-    return ThreadedSupervisor(work)
+    return ThreadedSupervisor(work, timeout_ns=timeout_ns)
 

@@ -163,6 +163,7 @@ def test_a_hung_monitor_on_the_wall_clock_is_detected_and_the_run_stops_safe(lin
                                  plan_path=tmp_path / "plan.mcap", monitor_factory=lambda *a, **k: monitor)
     finally:
         monitor.release.set()
-    assert "no estimate" in summary.message and "hung" in summary.message
+    assert "no estimate for" in summary.message and "timeout 500 ms" in summary.message
+    assert "hung" in summary.message
     _assert_stopped_safe(summary, tmp_path / "run.mcap")
     assert monitor.calls == 2
