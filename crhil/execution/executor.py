@@ -23,11 +23,12 @@ Phases
     ramp      the safe end, below
 Every run ends the same way, whatever ended it (the goal reached or missed,
 a fault, a silent node, a limit breach, a non-finite reading, SIGINT,
-SIGTERM or SIGHUP, a failed or late supervisor, any exception): once the drives were enabled, a ramp-down
-from the current setpoint state to zero tension (length held) within the
-robot's rate limits, with heartbeat STOPPING and feedback logged; then
-DISABLE, the log's ``end`` event with its reason, and its footer. A stop
-requested before the drives are enabled ends the run without enabling them.
+SIGTERM or SIGHUP, a failed or silent supervisor, any exception): once the
+drives were enabled, a ramp-down from the current setpoint state to zero
+tension (length held) within the robot's rate limits, with heartbeat
+STOPPING and feedback logged; then DISABLE, the log's ``end`` event with
+its reason, and its footer. A stop requested before the drives are enabled
+ends the run without enabling them.
 Feedback is trusted only once every node has reported since ENABLE.
 """
 
@@ -185,10 +186,11 @@ class ExecutionSettings:
     supervisor_latency_s
         From a cycle sample to the time its estimate and any trajectory
         splice take effect [s], rounded up to whole control periods. The
-        same on a simulated clock (where the supervisor runs inline) and on
-        the wall clock (where it runs in a worker and must answer within
-        it, else the run stops: ``supervisor_failed``). It covers one local
-        replan (``ReplanSettings.wall_time_cap_s``, 0.1 s) and an update.
+        same on a simulated clock (where the supervisor's work runs at fixed
+        points of simulated time) and on the wall clock (where it runs in a
+        worker thread, and a splice that misses its effect time stops the
+        run: ``supervisor_failed``). It covers one local replan
+        (``ReplanSettings.wall_time_cap_s``, 0.1 s) and an update.
     supervisor_timeout_s
         Wall clock: the longest the cycle waits for any answer from the
         supervisor [s] (25 estimator periods at 50 Hz) before it stops the
