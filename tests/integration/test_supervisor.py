@@ -46,9 +46,14 @@ def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_s
                              plan_path=tmp_path / "plan.mcap")
     assert summary.completed, summary.message
     log = read_run_log(tmp_path / "run.mcap")
+    # 500 Hz by default, and the emulated drives report at the control rate.
+    config = log.config()
+    assert config["settings"]["rate_hz"] == 500.0 and config["settings"]["estimator_rate_hz"] == 50.0
+    assert config["run"]["rig"]["feedback_rate_hz"] == 500.0
     logged = log.messages["/estimate"]
     # 50 Hz over the execute phase (and its end), not a handful.
     assert len(logged) >= 40
+    assert {b - a for (a, _), (b, _) in zip(logged, logged[1:])} == {20_000_000}
     samples = []
     for t_ns, _ in logged:
         fb = _last_at(log.messages["/feedback"], t_ns)
