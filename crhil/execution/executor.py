@@ -513,9 +513,9 @@ class Executor:
                 if not done:
                     finished_ns[0] = None
                 else:
-                    if finished_ns[0] is None:
-                        finished_ns[0] = tick.now_ns
-                    done = supervisor.settled(finished_ns[0])
+                    finished = tick.now_ns if finished_ns[0] is None else finished_ns[0]
+                    finished_ns[0] = finished
+                    done = supervisor.settled(finished)
             self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
                          f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
                          f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
