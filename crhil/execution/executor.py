@@ -69,7 +69,6 @@ from crhil.execution.supervisor import (
     make_supervisor,
 )
 from crhil.model import RobotParameters, StaticsModel
-from crhil.records import foxglove
 from crhil.records.run_log import RunLogWriter
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory, ramp_down
 
@@ -561,12 +560,12 @@ class Executor:
         if update is not None:
             self._estimate_lam, self._estimate_tau = np.asarray(update.lam), np.asarray(update.tau)
             # Stamped with the sample's time: the estimate is of that moment.
-            self.log.write("/estimate", out.sample_ns, update.as_dict())
+            self.log.write("/estimate", out.sample_ns,
+                           out.estimate_record if out.estimate_record is not None else update.as_dict())
         for kind, message, extra in out.events:
             self._event(kind, message, **extra)
-        if out.backbone_m is not None:
-            self.log.backbone(out.sample_ns, [foxglove.backbone_entity(
-                out.backbone_m, t_ns=out.sample_ns, entity_id="estimate", rgba=(0.1, 0.4, 1.0, 1.0))])
+        if out.scene_entity is not None:
+            self.log.backbone(out.sample_ns, [out.scene_entity])
         if out.failure is not None:
             return
         if out.splice is not None:

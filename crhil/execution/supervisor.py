@@ -110,6 +110,9 @@ class SupervisorOutput:
         Replans so far.
     backbone_m
         (n, 3) [m] the estimated backbone for the scene, or None.
+    estimate_record, scene_entity
+        The estimate's ``/estimate`` payload and the backbone's scene
+        entity, built here so the cycle only queues them.
     failure
         Set when the work failed; the run must stop.
     """
@@ -122,6 +125,8 @@ class SupervisorOutput:
     holding: bool = False
     replans: int = 0
     backbone_m: np.ndarray | None = None
+    estimate_record: dict[str, Any] | None = None
+    scene_entity: Any = None
     failure: Failure | None = None
 
 
@@ -228,14 +233,20 @@ class Supervision:
             splice = self.monitor.on_estimate(t_s, update, self.state_at(effect_ns))
             if splice is not None:
                 self._timeline = [*[e for e in self._timeline if e[0] < effect_ns], (effect_ns, splice)]
-        backbone = None
+        backbone = entity = None
         if sample.t_ns - self._last_scene_ns >= self.scene_period_ns:
             self._last_scene_ns = sample.t_ns
             try:
                 backbone = np.asarray(self.model.shape(np.asarray(update.lam), np.asarray(update.tau)).positions_m)
             except CrhilError:
                 backbone = None
-        return self._status(sample, effect_ns, update=update, splice=splice, backbone_m=backbone)
+            if backbone is not None:
+                from crhil.records import foxglove
+
+                entity = foxglove.backbone_entity(backbone, t_ns=sample.t_ns, entity_id="estimate",
+                                                  rgba=(0.1, 0.4, 1.0, 1.0))
+        return self._status(sample, effect_ns, update=update, splice=splice, backbone_m=backbone,
+                            estimate_record=update.as_dict(), scene_entity=entity)
 
 
 class SynchronousSupervisor:
