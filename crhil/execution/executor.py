@@ -355,7 +355,7 @@ class Executor:
         self.truth = truth
         self.progress = progress
         # Called at the scene period with the log time (the session records the emulator's truth).
-        self.record_truth: Callable[[int], None] | None = None
+        self.record_truth: Callable[[int], bool | None] | None = None
         self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing)
         self._last_setpoint: Any = None
@@ -574,12 +574,16 @@ class Executor:
         self._replans = max(self._replans, out.replans)
 
     def _scene(self, t_ns: int) -> None:
-        """The emulator's truth at the scene period (the estimated backbone is the supervisor's)."""
+        """The emulator's truth at the scene period (the estimated backbone is the supervisor's).
+
+        A recorder that could not sample this cycle (it returns False: the
+        emulator was busy) is asked again next cycle.
+        """
         if t_ns - self._last_scene_ns < self.settings.scene_period_s * 1e9:
             return
+        if self.record_truth is not None and self.record_truth(t_ns) is False:
+            return
         self._last_scene_ns = t_ns
-        if self.record_truth is not None:
-            self.record_truth(t_ns)
 
     # -- phases -------------------------------------------------------------------
     def _prepare(self) -> Trajectory:

@@ -191,18 +191,18 @@ def _estimator_factory(plan: ExecutionPlan, dt_s: float):  # type: ignore[no-unt
     return make
 
 
-def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
+def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], bool]:
     """Records the emulator's true state on ``/truth`` and each new plant snap as an event.
 
     Called from the control cycle: when the emulator's tick holds its lock
     (a snap can take hundreds of ms on a wall clock) the sample is skipped,
-    never waited for.
+    never waited for (it returns False, and the executor tries again next cycle).
     """
     seen = [0]
 
-    def record(t_ns: int) -> None:
+    def record(t_ns: int) -> bool:
         if not emulator._lock.acquire(blocking=False):
-            return
+            return False
         try:
             truth = emulator.truth()
             events = emulator.plant_events
@@ -215,6 +215,7 @@ def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
                       f"plant {e.kind} ({e.cause}): tau {list(e.tau_from)} -> {list(e.tau_to)}",
                       lambda_to=list(e.lambda_to), cause=e.cause)
         seen[0] = len(events)
+        return True
 
     return record
 
