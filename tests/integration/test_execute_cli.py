@@ -35,19 +35,19 @@ def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) ->
     assert s["cycles"] == len(log.payloads("/loop/timing")) == len(log.payloads("/setpoints"))
     assert s["overruns"] == sum(p["overrun"] for p in log.payloads("/loop/timing"))
     # The period figures are the log's: start to start within each phase's loop
-    # (its cycle count restarts at 0), at the nominal 250 Hz.
-    assert s["control_rate_hz"] == 250.0
+    # (its cycle count restarts at 0), at the nominal (default) 500 Hz.
+    from crhil.execution.executor import DEFAULT_RATE_HZ
+
+    assert s["control_rate_hz"] == DEFAULT_RATE_HZ == 500.0
+    period_us = 1e6 / DEFAULT_RATE_HZ
     timing = log.messages["/loop/timing"]
     periods_us = [(t - t_prev) / 1e3 for (t_prev, _), (t, p) in zip(timing[:-1], timing[1:], strict=True)
                   if p["cycle"] > 0]
-    assert s["worst_period_us"] == pytest.approx(max(periods_us)) and s["worst_period_us"] >= 4000.0
-    assert s["period_jitter_us_p99"] == pytest.approx(np.percentile(np.abs(np.array(periods_us) - 4000.0), 99))
+    assert s["worst_period_us"] == pytest.approx(max(periods_us)) and s["worst_period_us"] >= period_us
+    assert s["period_jitter_us_p99"] == pytest.approx(np.percentile(np.abs(np.array(periods_us) - period_us), 99))
     # Every cycle sends a tension setpoint, a length setpoint and a heartbeat.
     assert s["frames_sent"] >= 3 * s["cycles"]
-    # The simulated clock runs at the (default) control rate: the run took its cycles' time.
-    from crhil.execution.executor import DEFAULT_RATE_HZ
-
-    assert DEFAULT_RATE_HZ == 500.0
+    # The simulated clock runs at the control rate: the run took its cycles' time.
     assert s["duration_s"] == pytest.approx(s["cycles"] / DEFAULT_RATE_HZ, rel=0.2)
     measured = max(max(p["tensions_n"]) for p in log.payloads("/feedback"))
     assert s["max_tension_n"] == pytest.approx(measured)

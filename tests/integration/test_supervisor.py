@@ -53,7 +53,7 @@ def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_s
     logged = log.messages["/estimate"]
     # 50 Hz over the execute phase (and its end), not a handful.
     assert len(logged) >= 40
-    assert {b - a for (a, _), (b, _) in zip(logged, logged[1:])} == {20_000_000}
+    assert {b - a for (a, _), (b, _) in zip(logged[:-1], logged[1:], strict=True)} == {20_000_000}
     samples = []
     for t_ns, _ in logged:
         fb = _last_at(log.messages["/feedback"], t_ns)
