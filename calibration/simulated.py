@@ -7,9 +7,7 @@ real-time thread on the wall clock, as a rig would.
 
 from __future__ import annotations
 
-import itertools
 import math
-import os
 from typing import Any
 
 import numpy as np
@@ -17,14 +15,10 @@ import numpy as np
 from calibration.file import ROUTINE_ORDER, ROUTINE_VERSIONS, Calibration, RoutineRecord, utc_now
 from crhil.clock import Clock, WallClock
 from crhil.model import RobotParameters
-from firmware_interface.bus import open_bus
 from firmware_interface.driver import HostDriver
-from firmware_interface.emulator import Emulator
 from firmware_interface.operator import SimulatedOperator
 from firmware_interface.rig import RigParameters
-from firmware_interface.simrig import SimulatedRig
-
-_channels = itertools.count()
+from firmware_interface.simrig import InProcessRig, SimulatedRig
 
 
 class SimulatedCalibrationRig:
@@ -41,7 +35,7 @@ class SimulatedCalibrationRig:
     def __init__(self, rig: RigParameters, robot: RobotParameters, *, fast: bool = True) -> None:
         self.rig = rig
         self._sim: SimulatedRig | None = None
-        self._buses = []
+        self._inproc: InProcessRig | None = None
         if fast:
             self._sim = SimulatedRig(rig, robot=robot)
             self.clock: Clock = self._sim.clock
@@ -49,11 +43,9 @@ class SimulatedCalibrationRig:
             self.driver = self._sim.driver
         else:
             self.clock = WallClock()
-            channel = f"crhil-calibrate-{os.getpid()}-{next(_channels)}"
-            host_bus, rig_bus = open_bus("virtual", channel), open_bus("virtual", channel)
-            self._buses = [host_bus, rig_bus]
-            self.emulator = Emulator(rig_bus, self.clock, rig).start()
-            self.driver = HostDriver(host_bus, robot, self.clock)
+            self._inproc = InProcessRig(rig, self.clock, prefix="crhil-calibrate").start()
+            self.emulator = self._inproc.emulator
+            self.driver = HostDriver(self._inproc.host_bus, robot, self.clock)
         self.operator = SimulatedOperator(self.emulator)
 
     def close(self) -> None:
@@ -61,9 +53,8 @@ class SimulatedCalibrationRig:
             self._sim.close()
             return
         self.driver.close()
-        self.emulator.close()
-        for bus in self._buses:
-            bus.shutdown()
+        if self._inproc is not None:
+            self._inproc.close()
 
     def __enter__(self) -> SimulatedCalibrationRig:
         return self

@@ -122,17 +122,13 @@ seed_int = int_in(0, SEED_MAX)
 
 
 def refuse_bus_options_with_sim(args: argparse.Namespace) -> None:
-    """``--sim`` runs on a private virtual bus: a bus option given with it is an error, not ignored."""
+    """``--sim`` runs on a private bus of its own: a bus option given with it is an error, not ignored."""
     from crhil.errors import ConfigError
-    from firmware_interface.bus import DEFAULT_BITRATE, DEFAULT_CHANNEL, DEFAULT_INTERFACE
 
     if not getattr(args, "sim", False):
         return
-    given = [flag for flag, value, default in (
-        ("--interface", getattr(args, "interface", DEFAULT_INTERFACE), DEFAULT_INTERFACE),
-        ("--channel", getattr(args, "channel", DEFAULT_CHANNEL), DEFAULT_CHANNEL),
-        ("--bitrate", getattr(args, "bitrate", DEFAULT_BITRATE), DEFAULT_BITRATE),
-    ) if value != default]
+    given = [flag for flag, key in (("--interface", "interface"), ("--channel", "channel"), ("--bitrate", "bitrate"))
+             if getattr(args, key, None) is not None]
     if given:
-        raise ConfigError(f"{given[0]} selects a CAN bus, but --sim runs on its own in-process virtual bus; "
+        raise ConfigError(f"{given[0]} selects a CAN bus, but --sim runs on its own private bus; "
                           f"drop {', '.join(given)} or --sim")

@@ -23,7 +23,9 @@ EXIT_CODES_HELP = (
 def add_execute_arguments(p: argparse.ArgumentParser) -> None:
     from firmware_interface.bus import add_bus_arguments
 
-    p.add_argument("--sim", action="store_true", help="run against the drive emulator on a virtual CAN bus")
+    p.add_argument("--sim", action="store_true",
+                   help="run against the drive emulator: in its own process (crhil sim) on a private udp_multicast "
+                        "group in real time; with --fast in this process on a simulated clock")
     p.add_argument("--world", metavar="PROBLEM.toml", help="--sim: the true world (default: the plan's)")
     p.add_argument("--rig", metavar="RIG.toml", help="--sim: true rig parameters (see firmware_interface/README.md)")
     p.add_argument("--fast", action="store_true", help="--sim: simulated clock, as fast as the machine allows")
@@ -31,7 +33,8 @@ def add_execute_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", metavar="ROBOT.toml", help="the configured robot ([robot] table; default: the paper's)")
     p.add_argument("--calibration", metavar="FILE", help="apply a calibration file (crhil calibrate)")
     p.add_argument("--log", metavar="RUN.mcap", help="run log (default: next to the plan)")
-    p.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 250)")
+    p.add_argument("--rate", type=float, default=None,
+                   help="control rate [Hz] in [10, 1000] (default: the executor's DEFAULT_RATE_HZ)")
     p.add_argument("--no-estimator", action="store_true", help="run without the EKF and chart monitor")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
@@ -93,9 +96,18 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
         if not 10.0 <= args.rate <= 1000.0:
             raise ConfigError(f"--rate must lie in [10, 1000] Hz, got {args.rate:g}")
         settings = replace(settings, rate_hz=args.rate)
+    bus: dict[str, Any] = {}
+    if not args.sim:
+        from firmware_interface.bus import bus_choice_from_args
+
+        choice = bus_choice_from_args(args)
+        bus = dict(interface=choice.interface, channel=choice.channel, bitrate=choice.bitrate,
+                   bus_source=choice.source)
+        # One line: which bus the operator's command drives, and why that one.
+        sys.stderr.write(f"crhil execute: CAN bus {choice.describe()}\n")
+        sys.stderr.flush()
     options = SessionOptions(
-        sim=args.sim, fast=args.fast, world=world, rig=rig, interface=args.interface,
-        channel=args.channel, bitrate=args.bitrate, log_path=Path(args.log) if args.log else None,
+        sim=args.sim, fast=args.fast, world=world, rig=rig, **bus, log_path=Path(args.log) if args.log else None,
         calibration=calibration, estimator=not args.no_estimator, settings=settings,
     )
     return robot, options

@@ -1,7 +1,9 @@
 """``crhil sim``: run the drive emulator as its own process, in real time.
 
-For a lab's vcan setup: ``crhil sim --interface socketcan --channel vcan0``
-in one terminal, the host commands on the same channel in another.
+Between processes on this machine: ``crhil sim --interface udp_multicast
+--channel 239.74.163.2 --plan PLAN.mcap`` in one terminal, ``crhil execute
+PLAN.mcap --interface udp_multicast --channel 239.74.163.2`` in another.
+On a lab PC with vcan: ``--interface socketcan --channel vcan0``.
 """
 
 from __future__ import annotations
@@ -23,61 +25,126 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="run the motor-driver emulator (simulated rig) until Ctrl-C",
         description=(
             "Run the emulator of the four tendon drives and the elongation stage, with the true "
-            "robot's statics, on a CAN bus in real time until SIGINT, SIGTERM or SIGHUP. Use a bus other processes "
-            "can reach, e.g. --interface socketcan --channel vcan0. The default 'virtual' "
-            "interface only connects buses inside one process, so with it the emulator is only "
-            "useful in-process (tests use firmware_interface.Emulator directly)."
+            "robot's statics, on a CAN bus in real time until SIGINT, SIGTERM or SIGHUP. Use a bus other "
+            "processes can reach: --interface udp_multicast --channel GROUP[:PORT] on this machine, or "
+            "--interface socketcan --channel vcan0. With --plan the robot starts where the plan starts (its "
+            "tensions, length and branch) in the plan's world. Prints one line starting 'crhil sim: ready' "
+            "on stderr once the drives run."
         ),
     )
     add_bus_arguments(p)
+    p.add_argument("--plan", metavar="PLAN.mcap",
+                   help="set the robot up at this plan's start, in its world (default: straight, free space)")
     p.add_argument("--world", metavar="PROBLEM.toml",
-                   help="problem whose robot and obstacles the simulated rig has (default: free space)")
-    p.add_argument("--rig", metavar="RIG.toml", help="rig parameters that differ from nominal ([rig] table)")
+                   help="problem whose world (and, without --plan, robot) the rig has (default: the plan's)")
+    p.add_argument("--rig", metavar="RIG.toml",
+                   help="rig parameters that differ from nominal ([rig] table; [faults] fire on this clock)")
+    p.add_argument("--rate", type=float_in(10.0, 1000.0, unit="Hz"), default=None, metavar="HZ",
+                   help="feedback rate [Hz] in [10, 1000] (default: crhil execute's control rate)")
     p.add_argument("--duration", type=float_in(0.0, 1e6, low_open=True, unit="s"), default=None, metavar="S",
                    help="stop after S seconds, in (0, 1e6], instead of waiting for Ctrl-C")
+    p.add_argument("--control-port", type=int, default=None, metavar="PORT",
+                   help="serve the simulated rig's control channel (faults, ground truth) on 127.0.0.1:PORT "
+                        "(0: any free port, printed on the ready line)")
+    # Used by `crhil execute --sim`, which spawns this command: the rig it resolved, and "stop with me".
+    p.add_argument("--setup", help=argparse.SUPPRESS)
+    p.add_argument("--stop-on-stdin-close", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """(rig, lambda_guess) from --setup, or --plan/--world/--rig/--rate."""
     import numpy as np
 
-    from crhil.clock import WallClock
     from crhil.config import load_problem
-    from firmware_interface import Emulator, bus_from_args, load_rig, rig_from_dict
+    from firmware_interface.rig import load_rig, rig_from_dict
+    from firmware_interface.simrig import read_setup, rig_at_start
 
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration must be positive, got {args.duration}")
+    if args.setup:
+        if args.plan or args.world or args.rig or args.rate is not None:
+            raise ConfigError("--setup already holds the rig: drop --plan, --world, --rig and --rate")
+        return read_setup(args.setup)
+    problem = load_problem(args.world) if args.world else None
+    if args.plan:
+        from crhil.execution.executor import ExecutionSettings
+        from crhil.execution.plan_view import load_execution_plan
+
+        plan = load_execution_plan(args.plan)
+        world = problem.world if problem is not None else plan.world
+        rig = load_rig(args.rig, robot=plan.robot, world=world) if args.rig else None
+        rate = args.rate if args.rate is not None else ExecutionSettings().rate_hz
+        rig = rig_at_start(rig, robot=plan.robot, world=world, start_tau=np.asarray(plan.taus[0]),
+                           feedback_rate_hz=rate)
+        return rig, np.asarray(plan.lams[0], dtype=float)
     robot = world = guess = None
-    if args.world:
-        problem = load_problem(args.world)
+    if problem is not None:
         robot, world = problem.robot, problem.world
         if problem.start is not None and problem.start.lambda_guess is not None:
             guess = np.array(problem.start.lambda_guess)
-    if args.rig:
-        rig = load_rig(args.rig, robot=robot, world=world)
-    else:
-        rig = rig_from_dict({}, "<nominal rig>", robot=robot, world=world)
+    rig = load_rig(args.rig, robot=robot, world=world) if args.rig else \
+        rig_from_dict({}, "<nominal rig>", robot=robot, world=world)
+    if args.rate is not None:
+        from dataclasses import replace
+
+        rig = replace(rig, feedback_rate_hz=float(args.rate))
+    return rig, guess
+
+
+def _stop_when_stdin_closes(stop: threading.Event) -> None:
+    def watch() -> None:
+        try:
+            while sys.stdin.buffer.read(4096):
+                pass
+        except (OSError, ValueError):
+            pass
+        stop.set()
+
+    threading.Thread(target=watch, name="crhil-sim-parent", daemon=True).start()
+
+
+def run(args: argparse.Namespace) -> int:
+    from crhil.io_paths import check_input_file
+    from firmware_interface.bus import bus_choice_from_args, open_bus
+    from firmware_interface.simrig import READY_PREFIX, serve_emulator
+
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be positive, got {args.duration}")
+    if args.control_port is not None and not 0 <= args.control_port <= 65535:
+        raise ConfigError(f"--control-port must be in [0, 65535], got {args.control_port}")
+    for flag in ("plan", "world", "rig", "setup"):
+        if getattr(args, flag):
+            check_input_file(getattr(args, flag), f"--{flag}")
+    rig, guess = _resolve_rig(args)
+    choice = bus_choice_from_args(args)
 
     stop = threading.Event()
     # SIGINT, SIGTERM and SIGHUP (a closed terminal) all stop the emulator
     # cleanly; it drives no motors, so it exits 0 with its counters printed.
     stop_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in stop_signals}
-    bus = bus_from_args(args)
+    if args.stop_on_stdin_close:
+        _stop_when_stdin_closes(stop)
+
+    def ready(_emulator, server) -> None:  # type: ignore[no-untyped-def]
+        control = f"; control 127.0.0.1:{server.port}" if server is not None else ""
+        sys.stderr.write(
+            f"{READY_PREFIX}: emulating 5 drives on {choice.describe()}, "
+            f"{len(rig.world.obstacles)} obstacles, watchdog {rig.watchdog_timeout_s * 1e3:.0f} ms, "
+            f"feedback {rig.feedback_rate_hz:g} Hz; Ctrl-C stops{control}\n")
+        sys.stderr.flush()
+
     try:
-        with Emulator(bus, WallClock(), rig, lambda_guess=guess) as emulator:
-            sys.stderr.write(
-                f"crhil sim: emulating 5 drives on {args.interface}:{args.channel} "
-                f"({len(rig.world.obstacles)} obstacles, watchdog {rig.watchdog_timeout_s * 1e3:.0f} ms, "
-                f"feedback {rig.feedback_rate_hz:g} Hz); Ctrl-C stops\n")
-            sys.stderr.flush()
-            stop.wait(args.duration)
-            c = emulator.counters
-            events = emulator.plant_events
+        bus = open_bus(choice.interface, choice.channel, choice.bitrate)
+        try:
+            emulator = serve_emulator(bus, rig, lambda_guess=guess, stop=stop, control_port=args.control_port,
+                                      duration_s=args.duration, on_ready=ready)
+        finally:
+            bus.shutdown()
     finally:
-        bus.shutdown()
         for s, handler in previous.items():
             signal.signal(s, handler)
+    c = emulator.counters
+    events = emulator.plant_events
     sys.stderr.write(
         f"crhil sim: stopped; frames received {c.frames_received}, sent {c.frames_sent}, "
         f"unknown {c.unknown_frames}, malformed {c.malformed_frames}, snap-throughs "

@@ -7,12 +7,10 @@ together; ``run_session`` is what the CLI calls and what tests drive.
 from __future__ import annotations
 
 import datetime as _dt
-import itertools
-import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,8 +25,6 @@ from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
 
-_channels = itertools.count()
-
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SessionOptions:
@@ -37,9 +33,11 @@ class SessionOptions:
     Attributes
     ----------
     sim
-        Run against the emulator on a private virtual bus.
+        Run against the emulator: with ``fast`` in this process on a private
+        virtual bus; without, in its own process (``crhil sim``) on a private
+        udp_multicast group, in real time.
     fast
-        With ``sim``: a simulated clock, as fast as the machine allows.
+        With ``sim``: a simulated clock, as fast as the machine allows (deterministic).
     world
         With ``sim``: the true world (default: the plan's).
     rig
@@ -47,6 +45,8 @@ class SessionOptions:
         world and initial length are replaced by the run's.
     interface, channel, bitrate
         The bus for a real rig.
+    bus_source
+        Where that choice came from (``firmware_interface.bus.BusChoice.source``), for the log.
     log_path
         Run log (default next to the plan).
     calibration
@@ -64,6 +64,7 @@ class SessionOptions:
     interface: str = "socketcan"
     channel: str = "can0"
     bitrate: int = 1_000_000
+    bus_source: str = "default: nothing configured"
     log_path: Path | None = None
     calibration: Any = None
     estimator: bool = True
@@ -185,23 +186,23 @@ def _estimator_factory(plan: ExecutionPlan):  # type: ignore[no-untyped-def]
     return make
 
 
-def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
-    """Records the emulator's true state on ``/truth`` and each new plant snap as an event.
+def _truth_recorder(control: Any, log: RunLogWriter) -> Callable[[int], None]:
+    """Records the simulated rig's true state on ``/truth`` and each new plant snap as an event.
 
-    Called from the control cycle: when the emulator's tick holds its lock
-    (a snap can take hundreds of ms on a wall clock) the sample is skipped,
-    never waited for.
+    Called from the control cycle, so it only takes what ``truth_nowait``
+    has (in-process: skipped while the emulator's tick holds its lock, a
+    snap can take hundreds of ms; own process: the last polled snapshot).
     """
-    seen = [0]
+    seen = [0, -1]
 
     def record(t_ns: int) -> None:
-        if not emulator._lock.acquire(blocking=False):
+        snap = control.truth_nowait()
+        if snap is None:
             return
-        try:
-            truth = emulator.truth()
-            events = emulator.plant_events
-        finally:
-            emulator._lock.release()
+        truth, events = snap
+        if truth.time_ns == seen[1]:
+            return  # nothing new since the last sample
+        seen[1] = truth.time_ns
         log.write("/truth", t_ns, {"lambda": truth.lam.tolist(), "tau": truth.tau.tolist(),
                                    "tip_position_m": truth.tip_position_m.tolist()})
         for e in events[seen[0]:]:
@@ -211,6 +212,36 @@ def _truth_recorder(emulator: Any, log: RunLogWriter) -> Callable[[int], None]:
         seen[0] = len(events)
 
     return record
+
+
+FINAL_DRAIN_S = 0.02
+"""After the run: time for the drives to read the host's last frames before they stop ticking."""
+
+
+def _final_sim_details(control: Any, driver: Any, clock: Any) -> dict[str, Any]:
+    """Stop the simulated drives and read their counters, so both sides' frame counts are final.
+
+    The drives first read the last frames, then stop; what they sent is
+    drained after. A failure here (the emulator process gone) is reported
+    in the details, never raised over the run's own outcome.
+    """
+    clock.sleep_until(clock.now_ns() + round(FINAL_DRAIN_S * 1e9))
+    try:
+        control.stop()
+    except Exception as exc:  # noqa: BLE001 — the run's outcome stands; say why the counts are missing
+        return {"emulator_error": str(exc)}
+    if not isinstance(clock, SimulatedClock):
+        # Frames in flight between the processes when the drives stopped.
+        clock.sleep_until(clock.now_ns() + round(FINAL_DRAIN_S * 1e9))
+    try:
+        driver.poll()
+    except Exception:  # noqa: BLE001 — faults at shutdown change nothing now
+        pass
+    c = control.counters()
+    return {"emulator_frames_received": int(c.frames_received), "emulator_frames_sent": int(c.frames_sent),
+            "emulator_frames_dropped": int(c.dropped_received + c.dropped_sent),
+            "faults_injected": [{"t_s": t / 1e9, "kind": k, "node": n} for t, k, n in control.injected()],
+            "plant_events": len(control.plant_events())}
 
 
 def run_session(
@@ -227,8 +258,9 @@ def run_session(
 ) -> tuple[ExecutionSummary, dict[str, Any]]:
     """Execute ``plan``; returns the summary and sim details (emulator counters).
 
-    ``on_emulator`` (tests) receives the emulator before the run starts, to
-    inject faults; ``stop_event`` lets a caller request the safe end. From
+    ``on_emulator`` (tests) receives, before the run starts, the emulator
+    (``--fast``: in this process) or the ``SimControl`` of the emulator
+    process, to inject faults; ``stop_event`` lets a caller request the safe end. From
     the main thread, SIGINT, SIGTERM and SIGHUP request it too, for the
     whole session (see ``stop_on_signals``). ``sinks`` (``LiveView``)
     receive the run log's records as they are written.
@@ -258,52 +290,60 @@ def _run_session(
     log_path = options.log_path or default_log_path(plan_path)
     rig: Any = None
     if options.sim:
-        from firmware_interface.rig import RigParameters
+        from firmware_interface.simrig import rig_at_start
 
         world = options.world if options.world is not None else plan.world
-        rig = options.rig if options.rig is not None else RigParameters(robot=plan.robot)
-        # The emulated robot starts where the plan starts, as an operator
-        # would leave a real one: at the start's tensions and length, on
-        # the start's branch (the drives' brakes hold it until enabled).
-        start_tau = np.asarray(plan.taus[0], dtype=float)
-        rig = replace(rig, world=world, initial_length_m=float(start_tau[2]),
-                      feedback_rate_hz=options.settings.rate_hz,
-                      initial_tensions_n=tuple(float(t) for t in rig.robot.tendon_tensions(start_tau)))
+        rig = rig_at_start(options.rig, robot=plan.robot, world=world, start_tau=np.asarray(plan.taus[0], dtype=float),
+                           feedback_rate_hz=options.settings.rate_hz)
+    interface = ("virtual" if options.fast else "udp_multicast") if options.sim else options.interface
     metadata = {
         "plan": {"source": plan.source, **plan.config},
         "robot": robot.fingerprint(),
         "settings": {k: getattr(options.settings, k) for k in options.settings.__dataclass_fields__},
-        "run": {"sim": options.sim, "fast": options.fast, "interface": "virtual" if options.sim else options.interface,
-                "channel": options.channel, "bitrate": options.bitrate,
+        "run": {"sim": options.sim, "fast": options.fast, "interface": interface,
+                "channel": None if options.sim else options.channel, "bitrate": options.bitrate,
+                "bus_source": "private (--sim)" if options.sim else options.bus_source,
                 "calibration": getattr(options.calibration, "source", None),
                 "rig": rig.as_dict() if rig is not None else None},
     }
     details: dict[str, Any] = {}
-    emulator = None
-    with RunLogWriter(log_path, metadata=metadata, version=__version__) as log:
+    with RunLogWriter(log_path, metadata=metadata, version=__version__) as log, ExitStack() as resources:
         for sink in sinks:
             log.add_sink(sink)
-        if options.sim:
-            from firmware_interface.emulator import Emulator
+        control: Any = None
+        lambda_guess = np.asarray(plan.lams[0], dtype=float)
+        if options.sim and options.fast:
+            from firmware_interface.simrig import InProcessRig
 
-            # No busy-wait: the emulator thread shares the GIL with the loop,
-            # and a spinning sleeper would hold it.
-            clock: Any = SimulatedClock() if options.fast else WallClock(spin_ns=0)
-            channel = f"crhil-exec-{os.getpid()}-{next(_channels)}"
-            host_bus = open_bus("virtual", channel)
-            rig_bus = open_bus("virtual", channel)
-            emulator = Emulator(rig_bus, clock, rig, lambda_guess=np.asarray(plan.lams[0]))
+            clock: Any = SimulatedClock()
+            inproc = resources.enter_context(InProcessRig(rig, clock, lambda_guess=lambda_guess, prefix="crhil-exec"))
             if on_emulator is not None:
-                on_emulator(emulator)
-            emulator.start()
-            truth: Callable[[], np.ndarray] | None = lambda: np.asarray(emulator.truth().tip_position_m)  # noqa: E731
-            log.event(clock.now_ns(), "sim", f"emulated rig on virtual channel {channel}"
-                      + (" (simulated clock)" if options.fast else " (real time)"))
+                on_emulator(inproc.emulator)
+            inproc.start()
+            control, host_bus = inproc.control, inproc.host_bus
+            log.event(clock.now_ns(), "sim", f"emulated rig on virtual channel {inproc.channel} (simulated clock)")
+        elif options.sim:
+            from firmware_interface.simrig import EmulatorProcess
+
+            clock = WallClock()
+            # Stopped at every end: the ExitStack closes it after the drives are read out (below).
+            process = resources.enter_context(EmulatorProcess(rig, lambda_guess=lambda_guess))
+            control = process.control
+            if on_emulator is not None:
+                on_emulator(control)
+            host_bus = open_bus(process.interface, process.channel)
+            resources.callback(host_bus.shutdown)
+            log.event(clock.now_ns(), "sim", f"emulator process {process.pid} on udp_multicast {process.channel} "
+                      "(real time)")
         else:
             clock = WallClock()
             host_bus = open_bus(options.interface, options.channel, options.bitrate)
-            rig_bus = None
-            truth = None
+            resources.callback(host_bus.shutdown)
+            log.event(clock.now_ns(), "bus", f"CAN bus {options.interface}:{options.channel} "
+                      f"(from {options.bus_source})")
+        truth: Callable[[], np.ndarray] | None = None
+        if control is not None:
+            truth = lambda: np.asarray(control.truth().tip_position_m)  # noqa: E731
         driver = HostDriver(host_bus, robot, clock, frame_hook=log.frame)
         executor = Executor(
             plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
@@ -314,29 +354,13 @@ def _run_session(
         )
         if monitor_factory is not None:
             executor.monitor = monitor_factory(plan, executor.event, clock=clock)
-        if emulator is not None:
-            executor.record_truth = _truth_recorder(emulator, log)
+        if control is not None:
+            executor.record_truth = _truth_recorder(control, log)
         try:
             summary = executor.run()
         finally:
-            if emulator is not None:
-                # Let the drives read the last frames, stop them, then drain
-                # what they sent, so both sides' frame counts are final.
-                clock.sleep_until(clock.now_ns() + 20_000_000)
-                emulator.close()
-                try:
-                    driver.poll()
-                except Exception:  # noqa: BLE001 — faults at shutdown change nothing now
-                    pass
-                c = emulator.counters
-                details["emulator_frames_received"] = int(c.frames_received)
-                details["emulator_frames_sent"] = int(c.frames_sent)
-                details["emulator_frames_dropped"] = int(c.dropped_received + c.dropped_sent)
-                details["faults_injected"] = [{"t_s": t / 1e9, "kind": k, "node": n} for t, k, n in emulator.injected]
-                details["plant_events"] = len(emulator.plant_events)
-            host_bus.shutdown()
-            if rig_bus is not None:
-                rig_bus.shutdown()
+            if control is not None:
+                details.update(_final_sim_details(control, driver, clock))
         log.flush()
         counters = driver.counters
         summary = replace(summary, frames_sent=int(counters.frames_sent),
