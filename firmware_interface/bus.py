@@ -45,6 +45,8 @@ DEFAULT_CHANNEL = "can0"
 DEFAULT_BITRATE = 1_000_000
 DEFAULT_MULTICAST_PORT = 43113
 """python-can's udp_multicast port."""
+DEFAULT_MULTICAST_CHANNEL = f"239.74.163.2:{DEFAULT_MULTICAST_PORT}"
+"""python-can's IPv4 udp_multicast group and port (``crhil sim``'s default bus)."""
 MULTICAST_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 """Asked for (the kernel caps it at ``net.core.rmem_max``): ~16k frames, seconds of traffic."""
 
@@ -275,11 +277,12 @@ def open_bus(interface: str, channel: str, bitrate: int = DEFAULT_BITRATE) -> ca
         raise DriverError(f"cannot open CAN bus {interface}:{channel}: {detail}{hint}") from None
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--interface``, ``--channel`` and ``--bitrate`` (not given: python-can's configuration)."""
+def add_bus_arguments(parser: argparse.ArgumentParser, description: str | None = None) -> None:
+    """Add ``--interface``, ``--channel`` and ``--bitrate`` (not given: None, see ``choose_bus``)."""
     group = parser.add_argument_group(
-        "CAN bus", "Not given: python-can's configuration (CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE, ~/.canrc, "
-                   f"/etc/can.conf), else {DEFAULT_INTERFACE} on {DEFAULT_CHANNEL}. Given flags win.")
+        "CAN bus", description or (
+            "Not given: python-can's configuration (CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE, ~/.canrc, "
+            f"/etc/can.conf), else {DEFAULT_INTERFACE} on {DEFAULT_CHANNEL}. Given flags win."))
     group.add_argument("--interface", default=None,
                        help="python-can interface: socketcan in a lab, udp_multicast between processes here")
     group.add_argument("--channel", default=None,

@@ -14,7 +14,7 @@ PLANS = ROOT / "plans"
 for _name in list(os.environ):
     if _name.startswith("CAN_"):
         del os.environ[_name]
-os.environ["CAN_CONFIG"] = os.devnull
+os.environ["CAN_CONFIG"] = "{}"  # python-can reads it as JSON: an empty configuration
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -27,12 +27,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "Run the emulator of the four tendon drives and the elongation stage, with the true "
             "robot's statics, on a CAN bus in real time until SIGINT, SIGTERM or SIGHUP. Use a bus other "
             "processes can reach: --interface udp_multicast --channel GROUP[:PORT] on this machine, or "
-            "--interface socketcan --channel vcan0. With --plan the robot starts where the plan starts (its "
+            "--interface socketcan --channel vcan0 (the 'virtual' interface only connects buses inside one process"
+            "). With --plan the robot starts where the plan starts (its "
             "tensions, length and branch) in the plan's world. Prints one line starting 'crhil sim: ready' "
             "on stderr once the drives run."
         ),
     )
-    add_bus_arguments(p)
+    add_bus_arguments(p, description=(
+        "Exactly the bus given, never python-can's configuration (an emulator on the lab's can0 would answer "
+        "for the real drives). Default: udp_multicast on 239.74.163.2:43113, this machine only."))
     p.add_argument("--plan", metavar="PLAN.mcap",
                    help="set the robot up at this plan's start, in its world (default: straight, free space)")
     p.add_argument("--world", metavar="PROBLEM.toml",
@@ -90,6 +93,22 @@ def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return rig, guess
 
 
+def _sim_bus(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """The emulator's bus: what the flags say, udp_multicast on python-can's group by default."""
+    from firmware_interface.bus import DEFAULT_BITRATE, DEFAULT_MULTICAST_CHANNEL, BusChoice
+
+    interface = args.interface or "udp_multicast"
+    channel = args.channel
+    if channel is None:
+        defaults = {"udp_multicast": DEFAULT_MULTICAST_CHANNEL, "virtual": "crhil"}
+        if interface not in defaults:
+            raise ConfigError(f"--interface {interface} needs --channel (e.g. vcan0)")
+        channel = defaults[interface]
+    flags = [f for f, v in (("--interface", args.interface), ("--channel", args.channel)) if v is not None]
+    return BusChoice(interface, channel, args.bitrate if args.bitrate is not None else DEFAULT_BITRATE,
+                     ", ".join(flags) if flags else "crhil sim's default")
+
+
 def _stop_when_stdin_closes(stop: threading.Event) -> None:
     def watch() -> None:
         try:
@@ -104,7 +123,7 @@ def _stop_when_stdin_closes(stop: threading.Event) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from crhil.io_paths import check_input_file
-    from firmware_interface.bus import bus_choice_from_args, open_bus
+    from firmware_interface.bus import open_bus
     from firmware_interface.simrig import READY_PREFIX, serve_emulator
 
     if args.duration is not None and not args.duration > 0:
@@ -114,8 +133,8 @@ def run(args: argparse.Namespace) -> int:
     for flag in ("plan", "world", "rig", "setup"):
         if getattr(args, flag):
             check_input_file(getattr(args, flag), f"--{flag}")
+    choice = _sim_bus(args)
     rig, guess = _resolve_rig(args)
-    choice = bus_choice_from_args(args)
 
     stop = threading.Event()
     # SIGINT, SIGTERM and SIGHUP (a closed terminal) all stop the emulator

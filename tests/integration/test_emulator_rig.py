@@ -95,7 +95,7 @@ def test_crhil_sim_runs_for_a_duration_and_reports(run_crhil, tmp_path):
 
     out = run_crhil("sim", "--world", PLANS / "scenario1.toml", "--rig", rig, "--duration", "0.5", timeout=120)
     assert out.returncode == 0, out.stderr
-    assert "emulating 5 drives on virtual:crhil (1 obstacles" in out.stderr
+    assert "emulating 5 drives on udp_multicast:239.74.163.2:43113 at 1000000 bit/s (from crhil sim's default), 1 obstacles" in out.stderr
     sent = int(out.stderr.split("sent ")[1].split(",")[0])
     assert 100 < sent < 600  # 5 nodes at 100 Hz for 0.5 s, plus status frames
 
@@ -103,7 +103,7 @@ def test_crhil_sim_runs_for_a_duration_and_reports(run_crhil, tmp_path):
 def test_crhil_sim_stops_cleanly_on_sigint():
     from tests.conftest import _crhil_command
 
-    proc = subprocess.Popen([*_crhil_command(), "sim", "--channel", "sigint-test"],
+    proc = subprocess.Popen([*_crhil_command(), "sim", "--interface", "virtual", "--channel", "sigint-test"],
                             stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stderr is not None

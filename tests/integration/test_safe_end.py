@@ -274,7 +274,7 @@ def test_crhil_sim_stops_cleanly_on_sighup(tmp_path) -> None:
     # The emulator drives no motors: a closed terminal ends it the way Ctrl-C
     # and SIGTERM do, with its counters printed.
     signum = signal.SIGHUP
-    proc = subprocess.Popen([*_crhil_command(), "sim", "--channel", "sighup-test"],
+    proc = subprocess.Popen([*_crhil_command(), "sim", "--interface", "virtual", "--channel", "sighup-test"],
                             stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stderr is not None

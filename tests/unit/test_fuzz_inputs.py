@@ -271,7 +271,7 @@ def test_mutated_rig_files_give_a_documented_exit(doc):
     with tempfile.TemporaryDirectory() as folder:
         path = _write(folder, "rig.toml", toml_document(doc))
         # The emulator as its own command, for 10 ms: it reads the whole rig and starts the plant.
-        check_contract(run_cli(["sim", "--rig", path, "--duration", "0.01", "--channel", f"fuzz-{os.getpid()}"]),
+        check_contract(run_cli(["sim", "--rig", path, "--duration", "0.01", "--interface", "virtual", "--channel", f"fuzz-{os.getpid()}"]),
                        {0, 2})
 
 
