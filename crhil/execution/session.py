@@ -233,10 +233,12 @@ def _final_sim_details(control: Any, driver: Any, clock: Any) -> dict[str, Any]:
     if not isinstance(clock, SimulatedClock):
         # Frames in flight between the processes when the drives stopped.
         clock.sleep_until(clock.now_ns() + round(FINAL_DRAIN_S * 1e9))
-    try:
-        driver.poll()
-    except Exception:  # noqa: BLE001 — faults at shutdown change nothing now
-        pass
+    for _ in range(10_000):  # each poll takes a bounded batch; drain what the drives sent to the last frame
+        try:
+            if driver.poll() == 0:
+                break
+        except Exception:  # noqa: BLE001 — faults at shutdown change nothing now
+            pass
     c = control.counters()
     return {"emulator_frames_received": int(c.frames_received), "emulator_frames_sent": int(c.frames_sent),
             "emulator_frames_dropped": int(c.dropped_received + c.dropped_sent),
@@ -323,16 +325,18 @@ def _run_session(
             control, host_bus = inproc.control, inproc.host_bus
             log.event(clock.now_ns(), "sim", f"emulated rig on virtual channel {inproc.channel} (simulated clock)")
         elif options.sim:
-            from firmware_interface.simrig import EmulatorProcess
+            from firmware_interface.simrig import EmulatorProcess, private_multicast_channel
 
             clock = WallClock()
+            # The host joins the group first, so it hears the drives' very first frame.
+            channel = private_multicast_channel()
+            host_bus = open_bus("udp_multicast", channel)
+            resources.callback(host_bus.shutdown)
             # Stopped at every end: the ExitStack closes it after the drives are read out (below).
-            process = resources.enter_context(EmulatorProcess(rig, lambda_guess=lambda_guess))
+            process = resources.enter_context(EmulatorProcess(rig, lambda_guess=lambda_guess, channel=channel))
             control = process.control
             if on_emulator is not None:
                 on_emulator(control)
-            host_bus = open_bus(process.interface, process.channel)
-            resources.callback(host_bus.shutdown)
             log.event(clock.now_ns(), "sim", f"emulator process {process.pid} on udp_multicast {process.channel} "
                       "(real time)")
         else:
