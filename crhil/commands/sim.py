@@ -97,7 +97,12 @@ def _sim_bus(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     """The emulator's bus: what the flags say, udp_multicast on python-can's group by default."""
     from firmware_interface.bus import DEFAULT_BITRATE, DEFAULT_MULTICAST_CHANNEL, BusChoice
 
+    import can
+
     interface = args.interface or "udp_multicast"
+    if interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"--interface {interface!r} is not a python-can interface "
+                          f"(known: {', '.join(sorted(can.VALID_INTERFACES))})")
     channel = args.channel
     if channel is None:
         defaults = {"udp_multicast": DEFAULT_MULTICAST_CHANNEL, "virtual": "crhil"}
