@@ -95,9 +95,9 @@ def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
 
 def _sim_bus(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     """The emulator's bus: what the flags say, udp_multicast on python-can's group by default."""
-    from firmware_interface.bus import DEFAULT_BITRATE, DEFAULT_MULTICAST_CHANNEL, BusChoice
-
     import can
+
+    from firmware_interface.bus import DEFAULT_BITRATE, DEFAULT_MULTICAST_CHANNEL, BusChoice
 
     interface = args.interface or "udp_multicast"
     if interface not in can.VALID_INTERFACES:
