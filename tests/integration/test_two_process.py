@@ -194,3 +194,15 @@ def test_the_control_channel_injects_a_fault_in_the_other_process(tmp_path) -> N
     assert summary.reason is StopReason.NODE_SILENT and summary.exit_code == 3, summary.message
     assert "elongation" in summary.message
     assert details["emulator_frames_received"] == summary.frames_sent
+
+
+def test_rig_faults_fire_in_the_emulator_process(tmp_path) -> None:
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[faults]\nsilence = { node = "tendon2", at_s = 3.0 }\n')
+    out = subprocess.run([*_crhil_command(), "execute", str(SCENARIO2), "--sim", "--rig", str(rig), "--json",
+                          "--log", str(tmp_path / "run.mcap")], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 3, out.stderr
+    s = json.loads(out.stdout)
+    assert s["reason"] == "node_silent" and "tendon2" in s["message"]
+    assert [(f["kind"], f["node"]) for f in s["faults_injected"]] == [("silence", "tendon2")]
+    assert s["faults_injected"][0]["t_s"] >= 3.0
