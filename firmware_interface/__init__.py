@@ -4,8 +4,10 @@
 - ``Codec``: cantools encode (strict) / decode (never raises) of its frames.
 - ``HostDriver``: the host client over any python-can bus.
 - ``Emulator``: the five drives and the true robot, a second node on the bus.
-- ``SimulatedRig``: driver + emulator on a private virtual bus and one simulated clock.
-- ``open_bus`` / ``add_bus_arguments``: bus choice as configuration.
+- ``SimulatedRig`` / ``InProcessRig`` / ``EmulatorProcess``: the simulated rig in this
+  process (private virtual bus) or its own (``crhil sim``), with a ``SimControl``.
+- ``open_bus`` / ``choose_bus`` / ``add_bus_arguments``: exactly the bus given, or the operator's
+  default (python-can's configuration, else socketcan on can0).
 - ``bus_budget``: worst-case bus load of the control cycle.
 
 Names are imported on first use, so ``crhil`` commands that only register
@@ -23,8 +25,10 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         DEFAULT_BITRATE,
         DEFAULT_CHANNEL,
         DEFAULT_INTERFACE,
+        BusChoice,
         add_bus_arguments,
         bus_from_args,
+        choose_bus,
         open_bus,
     )
     from firmware_interface.driver import (  # noqa: F401
@@ -57,12 +61,19 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         load_database,
     )
     from firmware_interface.rig import RigParameters, load_rig, rig_from_dict  # noqa: F401
-    from firmware_interface.simrig import SimulatedRig  # noqa: F401
+    from firmware_interface.simrig import (  # noqa: F401
+        EmulatorProcess,
+        InProcessRig,
+        LocalSimControl,
+        RemoteSimControl,
+        SimControl,
+        SimulatedRig,
+    )
 
 _EXPORTS = {
     "budget": ("BusBudget", "bus_budget", "frame_bits_worst_case"),
-    "bus": ("DEFAULT_BITRATE", "DEFAULT_CHANNEL", "DEFAULT_INTERFACE", "add_bus_arguments", "bus_from_args",
-            "open_bus"),
+    "bus": ("DEFAULT_BITRATE", "DEFAULT_CHANNEL", "DEFAULT_INTERFACE", "BusChoice", "add_bus_arguments",
+            "bus_from_args", "choose_bus", "open_bus"),
     "driver": ("RX", "TX", "DriverCounters", "Feedback", "FrameHook", "HostDriver", "NodeStatus"),
     "emulator": ("Emulator", "EmulatorCounters", "GroundTruth"),
     "operator": ("Operator", "PromptOperator", "ReferenceLoad", "SimulatedOperator"),
@@ -70,7 +81,8 @@ _EXPORTS = {
     "protocol": ("DEFAULT_CONTROL_RATE_HZ", "NODE_NAMES", "TENDON_COUNT", "Codec", "Command", "DriveState",
                  "FaultCode", "HostState", "dbc_path", "load_database"),
     "rig": ("RigParameters", "load_rig", "rig_from_dict"),
-    "simrig": ("SimulatedRig",),
+    "simrig": ("EmulatorProcess", "InProcessRig", "LocalSimControl", "RemoteSimControl", "SimControl",
+               "SimulatedRig"),
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)

@@ -89,8 +89,9 @@ def rig_at_start(rig: RigParameters | None, *, robot: RobotParameters, world: Wo
     """
     base = rig if rig is not None else RigParameters(robot=robot)
     tau = np.asarray(start_tau, dtype=float)
+    t0, t1, t2, t3 = (float(t) for t in base.robot.tendon_tensions(tau))
     return replace(base, world=world, initial_length_m=float(tau[2]), feedback_rate_hz=float(feedback_rate_hz),
-                   initial_tensions_n=tuple(float(t) for t in base.robot.tendon_tensions(tau)))
+                   initial_tensions_n=(t0, t1, t2, t3))
 
 
 # -- the control interface ---------------------------------------------------------------------------------

@@ -79,13 +79,13 @@ def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         rig = rig_at_start(rig, robot=plan.robot, world=world, start_tau=np.asarray(plan.taus[0]),
                            feedback_rate_hz=rate)
         return rig, np.asarray(plan.lams[0], dtype=float)
-    robot = world = guess = None
+    robot, free_world, guess = None, None, None
     if problem is not None:
-        robot, world = problem.robot, problem.world
+        robot, free_world = problem.robot, problem.world
         if problem.start is not None and problem.start.lambda_guess is not None:
             guess = np.array(problem.start.lambda_guess)
-    rig = load_rig(args.rig, robot=robot, world=world) if args.rig else \
-        rig_from_dict({}, "<nominal rig>", robot=robot, world=world)
+    rig = load_rig(args.rig, robot=robot, world=free_world) if args.rig else \
+        rig_from_dict({}, "<nominal rig>", robot=robot, world=free_world)
     if args.rate is not None:
         from dataclasses import replace
 
