@@ -325,6 +325,21 @@ class Emulator:
         with self._lock:
             self._tendons[self._tendon_index(tendon)].reference_mass_kg = mass_kg
 
+    def place(self, lambda_guess: np.ndarray) -> None:
+        """Put the robot on the equilibrium nearest ``lambda_guess`` (6,) at its present tensions and length.
+
+        What an operator does by pushing the rod onto another branch before
+        a run (the drives' brakes keep the tensions). Events are kept.
+        """
+        guess = np.asarray(lambda_guess, dtype=float)
+        if guess.shape != (6,) or not np.all(np.isfinite(guess)):
+            raise ConfigError(f"place: lambda_guess must be 6 finite numbers, got {lambda_guess!r}")
+        with self._lock:
+            events = self.plant.events
+            self.plant = Plant(self.rig.robot, self.rig.world, tensions_n=np.array([t.tension_n for t in self._tendons]),
+                               length_m=self._stage.position_m, lambda_guess=guess, n_steps=self.rig.n_steps)
+            self.plant.events = events
+
     @property
     def counters(self) -> EmulatorCounters:
         with self._lock:

@@ -61,8 +61,8 @@ READY_TIMEOUT_S = 120.0
 """Longest wait for the emulator process's ready line (a first run compiles the plant's model)."""
 STOP_TIMEOUT_S = 5.0
 """Grace after SIGTERM before an emulator process is killed."""
-INJECTIONS = ("set_drop_rate", "set_delay", "stick_sensor", "silence", "reset", "hang_reference_mass")
-"""The emulator's injection methods a ``SimControl`` forwards."""
+INJECTIONS = ("set_drop_rate", "set_delay", "stick_sensor", "silence", "reset", "hang_reference_mass", "place")
+"""The emulator's injection (and placing) methods a ``SimControl`` forwards."""
 
 
 def rig_at_start(rig: RigParameters | None, *, robot: RobotParameters, world: World, start_tau: np.ndarray,
@@ -106,6 +106,10 @@ class SimControl(Protocol):
     def silence(self, node: int | str, silent: bool = True) -> None: ...
     def reset(self, node: int | str) -> None: ...
     def hang_reference_mass(self, tendon: int, mass_kg: float | None) -> None: ...
+
+    def place(self, lambda_guess: Any) -> None:
+        """Put the robot on the branch nearest ``lambda_guess`` (6,) at its present tensions and length."""
+        ...
 
     def truth(self) -> GroundTruth:
         """The true state now (may wait for the emulator's tick)."""
@@ -230,7 +234,7 @@ class ControlServer:
     def _dispatch(self, op: str, args: list[Any]) -> Any:
         local = self._local
         if op in INJECTIONS:
-            getattr(local, op)(*args)
+            getattr(local, op)(*args)  # JSON lists are fine where arrays are expected
             return None
         if op == "truth":
             return _truth_to_json(local.truth())
@@ -292,7 +296,8 @@ class RemoteSimControl:
 
     def __getattr__(self, name: str) -> Any:
         if name in INJECTIONS:
-            return lambda *args: self._call(name, *args)
+            return lambda *args: self._call(name, *(np.asarray(a).tolist() if isinstance(a, np.ndarray) else a
+                                                    for a in args))
         raise AttributeError(name)
 
     def truth(self) -> GroundTruth:

@@ -206,3 +206,31 @@ def test_rig_faults_fire_in_the_emulator_process(tmp_path) -> None:
     assert s["reason"] == "node_silent" and "tendon2" in s["message"]
     assert [(f["kind"], f["node"]) for f in s["faults_injected"]] == [("silence", "tendon2")]
     assert s["faults_injected"][0]["t_s"] >= 3.0
+
+
+def test_placing_the_robot_on_another_branch_through_the_control_channel(bar, tmp_path) -> None:
+    # The plan starts on the bar's goal branch; the operator left the rod on the start branch (same tau).
+    from crhil.execution.executor import StopReason
+    from crhil.execution.plan_view import ExecutionPlan
+    from crhil.execution.session import SessionOptions, run_session
+    from crhil.model import StaticsModel
+
+    model = StaticsModel(bar.robot, bar.world)
+    start = model.solve(np.array(bar.start.tau), bar.start.lambda_guess)
+    goal = model.solve(np.array(bar.goal.tau), bar.goal.lambda_guess)
+    plan = ExecutionPlan(source="wrong-branch", robot=bar.robot, world=bar.world, n_steps=None,
+                         lams=np.array([goal.lam, goal.lam]), taus=np.array([goal.tau, goal.tau]),
+                         tips=np.array([goal.tip_position_m] * 2), chart_ids=-np.ones(2, int))
+    truths = []
+
+    def push_onto_the_start_branch(control):  # type: ignore[no-untyped-def]
+        truths.append(control.truth().tip_position_m)
+        control.place(start.lam)
+        truths.append(control.truth().tip_position_m)
+
+    options = SessionOptions(sim=True, fast=False, log_path=tmp_path / "run.mcap", estimator=False)
+    summary, _ = run_session(plan, plan.robot, options, plan_path=tmp_path / "p.mcap",
+                             on_emulator=push_onto_the_start_branch)
+    assert np.linalg.norm(truths[0] - goal.tip_position_m) < 1e-4
+    assert np.linalg.norm(truths[1] - start.tip_position_m) < 1e-4
+    assert summary.reason is StopReason.START_MISMATCH and summary.exit_code == 5, summary.message
