@@ -16,19 +16,24 @@ Explicit flags win key by key. The simulated rig never consults any of this:
 it passes its private bus explicitly.
 
 ``udp_multicast`` joins processes on one machine (the emulator in its own
-process). python-can's bus there would send with a TTL of 1 (onto the local
-network) and hand every process its own frames back; ``open_bus`` opens it
-with a TTL of 0 (never leaves the host), drops the echo of frames this end
-sent (on CAN one identifier has one transmitter), and enlarges the receive
-buffer so a reader stalled for tens of ms loses nothing. Its channel is
-``GROUP`` or ``GROUP:PORT`` (IPv4), e.g. ``239.74.163.2:43113``.
+process). python-can's own bus there joins the group on the default
+interface and sends with a TTL of 1 (onto the local network), and hands
+every process its own frames back. ``open_bus`` speaks the same frames
+(python-can's msgpack encoding) on a socket that joins and sends on the
+loopback interface only with a TTL of 0 (nothing leaves the host), drops
+the echo of frames this end sent (on CAN one identifier has one
+transmitter), and enlarges the receive buffer so a reader stalled for tens
+of ms loses nothing. Its channel is ``GROUP`` or ``GROUP:PORT`` (IPv4),
+e.g. ``239.74.163.2:43113``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import select
 import socket
 import time
 from dataclasses import dataclass
@@ -189,51 +194,89 @@ def _multicast_address(channel: str) -> tuple[str, int]:
     return group, port
 
 
+def _loopback_multicast_socket(group: str, port: int) -> socket.socket:
+    """A UDP socket in ``group`` on the loopback interface only, sending with TTL 0."""
+    try:
+        group_bytes = socket.inet_aton(group)
+    except OSError:
+        raise ConfigError(f"--channel {group!r}: udp_multicast needs an IPv4 multicast group, e.g. 239.74.163.2") \
+            from None
+    if not 224 <= group_bytes[0] <= 239:
+        raise ConfigError(f"--channel {group!r} is not an IPv4 multicast group (224.0.0.0 to 239.255.255.255)")
+    loopback = socket.inet_aton("127.0.0.1")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        # TTL 0 and the loopback interface for sending and membership: nothing, not even an
+        # IGMP report, reaches a network; IP_MULTICAST_LOOP delivers to this host's members.
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        with contextlib.suppress(OSError):  # the default buffer works; it only tolerates shorter stalls
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, MULTICAST_RECEIVE_BUFFER_BYTES)
+        sock.bind((group, port))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group_bytes + loopback)
+        sock.setblocking(False)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 def _open_loopback_multicast(channel: str) -> can.BusABC:
     import can
-    from can.interfaces.udp_multicast import UdpMulticastBus
+    from can.interfaces.udp_multicast.utils import is_msgpack_installed, pack_message, unpack_message
 
+    is_msgpack_installed()
     group, port = _multicast_address(channel)
+    sock = _loopback_multicast_socket(group, port)
 
     class LoopbackMulticastBus(can.BusABC):  # type: ignore[misc]
-        """udp_multicast kept on this host (TTL 0), without the echo of its own frames."""
+        """python-can's udp_multicast frames (msgpack) on loopback, without the echo of its own frames."""
 
         def __init__(self) -> None:
-            # hop_limit 0: the kernel delivers to this host's members only.
-            self._inner = UdpMulticastBus(channel=group, port=port, hop_limit=0, fd=False)
+            self._sock = sock
+            self._destination = (group, port)
             self._sent_ids: set[tuple[int, bool]] = set()
-            try:
-                sock = socket.socket(fileno=os.dup(self._inner.fileno()))
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, MULTICAST_RECEIVE_BUFFER_BYTES)
-                finally:
-                    sock.close()
-            except OSError:
-                pass  # the default buffer still works; it only tolerates shorter stalls
             super().__init__(channel=f"{group}:{port}")
-            self.channel_info = f"udp_multicast {group}:{port} (this host only)"
+            self.channel_info = f"udp_multicast {group}:{port} on loopback"
 
         def send(self, msg: can.Message, timeout: float | None = None) -> None:
             self._sent_ids.add((msg.arbitration_id, msg.is_extended_id))
-            self._inner.send(msg, timeout)
+            try:
+                self._sock.sendto(pack_message(msg), self._destination)
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_multicast send failed: {exc}") from None
 
         def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
             end = None if timeout is None else time.monotonic() + timeout
             while True:
-                remaining = None if end is None else max(end - time.monotonic(), 0.0)
-                msg = self._inner.recv(remaining)
-                if msg is None:
-                    return None, False
+                try:
+                    data = self._sock.recv(65536)
+                except BlockingIOError:
+                    remaining = None if end is None else end - time.monotonic()
+                    if remaining is not None and remaining <= 0.0:
+                        return None, False
+                    select.select([self._sock], [], [], remaining)
+                    continue
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from None
+                try:
+                    msg = unpack_message(data, replace={"timestamp": time.time()}, check=True)
+                except Exception as exc:  # noqa: BLE001 — a stray datagram on the group is a bus error
+                    raise can.CanOperationError(f"could not unpack a udp_multicast frame: {exc}") from None
                 if (msg.arbitration_id, msg.is_extended_id) not in self._sent_ids:
                     return msg, False
-                # An echo of our own frame: read on (a non-blocking read looks until the socket is empty).
+                # An echo of our own frame: read on.
 
         def fileno(self) -> int:
-            return int(self._inner.fileno())
+            return self._sock.fileno()
 
         def shutdown(self) -> None:
             if not self._is_shutdown:
-                self._inner.shutdown()
+                self._sock.close()
             super().shutdown()
 
     return LoopbackMulticastBus()

@@ -15,6 +15,8 @@ from firmware_interface.bus import choose_bus, open_bus
 from tests.conftest import PLANS, _crhil_command
 
 SCENARIO2 = PLANS / "scenario2.mcap"
+# Resolved before any test moves HOME: the compiled models stay in the shared cache.
+_MODEL_CACHE = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
 
 
 @pytest.fixture
@@ -109,7 +111,7 @@ def test_loopback_multicast_drops_its_own_echo_and_stays_on_this_host() -> None:
 def _bare_execute(home: Path, tmp_path: Path, extra_env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     # The compiled-model cache stays where it is; only python-can's view of HOME changes.
-    env.setdefault("XDG_CACHE_HOME", str(Path.home() / ".cache"))
+    env.setdefault("XDG_CACHE_HOME", _MODEL_CACHE)
     env.update(HOME=str(home), **extra_env)
     return subprocess.run([*_crhil_command(), "execute", str(SCENARIO2), "--log", str(tmp_path / "run.mcap"), *args],
                           capture_output=True, text=True, timeout=300, env=env)
