@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--rig", metavar="RIG.toml",
                    help="rig parameters that differ from nominal ([rig] table; [faults] fire on this clock)")
     p.add_argument("--rate", type=float_in(10.0, 1000.0, unit="Hz"), default=None, metavar="HZ",
-                   help="feedback rate [Hz] in [10, 1000] (default: crhil execute's control rate)")
+                   help="feedback rate [Hz] in [10, 1000] (default: with --plan crhil execute's control rate, else the rig's feedback_rate_hz)")
     p.add_argument("--duration", type=float_in(0.0, 1e6, low_open=True, unit="s"), default=None, metavar="S",
                    help="stop after S seconds, in (0, 1e6], instead of waiting for Ctrl-C")
     p.add_argument("--control-port", type=int, default=None, metavar="PORT",
