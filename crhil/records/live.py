@@ -307,7 +307,7 @@ def build_layout() -> str:
         return fl.PlotPanel(title=title, config=fl.PlotConfig(
             paths=[fl.PlotSeries(value=v, label=label, line_style=style)  # type: ignore[arg-type]
                    for v, label, style in series],
-            y_axis_label=y_label, show_legend=True, legend_display="top", time_window_mode="sliding",
+            y_axis_label=y_label, show_legend=True, legend_display="left", time_window_mode="sliding",
             following_view_width=15.0))
 
     tension: Series = [(f"/setpoints.tensions_n[{i}]", f"T{i + 1} setpoint", "dashed") for i in range(4)] + [
@@ -329,7 +329,12 @@ def build_layout() -> str:
                     for t in ("/scene/world", "/scene/plan", "/scene/estimate", "/scene/truth")}
     three_d = fl.ThreeDeePanel(title="crhil: estimate (blue), plan (red), true tip (green), obstacles", config=fl.ThreeDeeConfig(
         follow_tf=fx.FRAME_ID, topics=scene_topics,  # type: ignore[arg-type]
-        camera_state=fl.ThreeDeeCameraState(distance=0.35, phi=70.0, target=(0.0, 0.0, 0.05), perspective=True)))
+        # The base frame's axes are drawn a metre long by default: hidden, they would cover the backbone.
+        transforms={f"frame:{fx.FRAME_ID}": fl.BaseRendererLayerSettingsTransform(visible=False)},
+        layers={"grid": fl.BaseRendererGridLayerSettings(instance_id="grid", frame_id=fx.FRAME_ID, size=0.2,
+                                                         divisions=10)},
+        camera_state=fl.ThreeDeeCameraState(distance=0.35, phi=70.0, target_offset=(0.0, 0.0, 0.05), perspective=True,
+                                          near=0.005, far=10.0)))
     log_panel = fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render="/log", show_name=True))
     left = fl.SplitContainer(direction="column", items=[fl.SplitItem(proportion=3, content=three_d),
                                                         fl.SplitItem(proportion=1, content=log_panel)])
