@@ -1,4 +1,4 @@
-"""Planning on the stable-equilibrium manifold: AtlasRRT* and the paper's baselines.
+"""Planning on the stable-equilibrium manifold: bidirectional AtlasRRT*, AtlasRRT* and the paper's baselines.
 
 Pure math: no files, CAN, clocks or threads. A time limit needs a clock
 callable (e.g. ``time.perf_counter``) passed in by the caller.
@@ -20,19 +20,12 @@ import numpy as np
 
 from crhil.model import StaticsModel
 from crhil.planning.atlas import Atlas, Chart, Metric
-from crhil.planning.atlas_rrt_star import make_atlas_extender
-from crhil.planning.baselines import LambdaTauExtender, TauExtender
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
 from crhil.planning.endpoints import Endpoint
+from crhil.planning.registry import DEFAULT_PLANNER, REGISTRY
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
-from crhil.planning.rrt_star import PlanProgress, run_rrt_star
+from crhil.planning.rrt_star import PlanProgress
 from crhil.planning.settings import PAPER, PLANNERS, PlannerConfig, config_from_mapping, default_config
-
-_EXTENDERS = {
-    "atlas-rrt-star": make_atlas_extender,
-    "rrt-star-tau": TauExtender,
-    "rrt-star-lambda-tau": LambdaTauExtender,
-}
 
 
 def plan(
@@ -67,11 +60,12 @@ def plan(
     progress
         Called with a ``PlanProgress`` a few times a second (needs ``clock``).
     """
-    return run_rrt_star(model, start, goals, config, _EXTENDERS[config.planner],  # type: ignore[arg-type]
-                        rng=rng, seed=seed, clock=clock, progress=progress)
+    return REGISTRY[config.planner].run(model, start, goals, config, rng=rng, seed=seed, clock=clock,  # type: ignore[no-any-return]
+                                        progress=progress)
 
 
 __all__ = [
+    "DEFAULT_PLANNER",
     "PAPER",
     "PLANNERS",
     "Atlas",

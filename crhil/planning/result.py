@@ -66,6 +66,9 @@ class TreeNode:
         Tip path length from the start [mm].
     chart_id
         Chart covering the node, -1 for planners without an atlas.
+    tree_id
+        0 for the start tree; 1 for a bidirectional planner's goal tree,
+        whose roots are the goals and whose costs are costs to the goal.
     """
 
     node_id: int
@@ -75,6 +78,7 @@ class TreeNode:
     tip_position_m: np.ndarray
     cost_mm: float
     chart_id: int
+    tree_id: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,6 +164,11 @@ class PlanResult:
         Why the run failed early (invalid start or goal), else "".
     goal_index
         Which of the goals the path reaches, -1 without a path.
+    config
+        The resolved planner settings.
+    links
+        (start-tree node, goal-tree node) pairs joined by a continuation
+        that the path crosses (bidirectional planners; empty otherwise).
     """
 
     status: PlanStatus
@@ -173,6 +182,7 @@ class PlanResult:
     message: str = ""
     goal_index: int = -1
     config: dict[str, Any] = field(default_factory=dict)
+    links: tuple[tuple[int, int], ...] = ()
 
     @property
     def success(self) -> bool:

@@ -23,6 +23,7 @@ from typing import Protocol
 import numpy as np
 
 from crhil.model import Check, StabilityMode, StaticsModel
+from crhil.planning import path_charts
 from crhil.planning.atlas import Atlas, Metric
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
 from crhil.planning.endpoints import as_endpoint, resolve
@@ -449,7 +450,7 @@ def extender_charts(extender: Extender) -> tuple:  # type: ignore[type-arg]
 
 def _waypoints(tree: Tree, nodes: list[int], extender: Extender,
                config: PlannerConfig) -> tuple[tuple[Waypoint, ...], tuple]:  # type: ignore[type-arg]
-    """The path's configurations with the chart covering each.
+    """The path's configurations with the chart covering each (``crhil.planning.path_charts``).
 
     Planners without an atlas get one built along the path, so the executor
     can monitor chart membership whatever planned the path.
@@ -457,52 +458,30 @@ def _waypoints(tree: Tree, nodes: list[int], extender: Extender,
     atlas: Atlas | None = getattr(extender, "atlas", None)
     if atlas is None:
         atlas = Atlas(Metric.of(config.metric), radius=config.chart_radius, epsilon=config.chart_epsilon)
-    states: list[tuple[State, int]] = []
-    for n in nodes:
-        states.extend((s, -1) for s in tree.edges[n])
-        states.append((tree.states[n], n))
-    points: list[Waypoint] = []
-    current: int | None = tree.charts[nodes[0]] if tree.charts[nodes[0]] >= 0 else None
-    for s, n in states:
-        x = s.x
-        cid = None
-        if current is not None and atlas.contains(current, x):
-            cid = current
-        elif n >= 0 and tree.charts[n] >= 0 and atlas.contains(tree.charts[n], x):
-            cid = tree.charts[n]
-        else:
-            for j in ([] if current is None else atlas.neighbour_ids(current)):
-                if atlas.contains(j, x):
-                    cid = j
-                    break
-        if cid is None:
-            cid = _nearest_covering(atlas, x)
-        if cid is None:
-            # A continuation point outside every chart: open one at the
-            # nearest path node, whose tangent the tree already knows.
-            k = n if n >= 0 else nodes[min(len(nodes) - 1, _node_index(nodes, tree, s))]
-            cid = atlas.add(tree.states[k].x, tree.basis(k))
-            if not atlas.contains(cid, x):
-                cid = atlas.add(x, np.vstack([tree.tangent(k), np.eye(3)]))
-        current = cid
-        points.append(Waypoint(s.lam, s.tau, cid, s.tip_position_m, n))
-    return tuple(points), atlas.charts()
+    return path_charts.assign(atlas, path_points(tree, nodes)), atlas.charts()
 
 
-def _node_index(nodes: list[int], tree: Tree, s: State) -> int:
-    """Index in ``nodes`` of the node whose incoming edge holds continuation point ``s``."""
-    for i, n in enumerate(nodes):
-        if any(p is s for p in tree.edges[n]):
-            return i
-    return len(nodes) - 1
+def path_points(tree: Tree, nodes: list[int], *, offset: int = 0,
+                reverse: bool = False) -> list[path_charts.PathPoint]:
+    """The configurations of ``tree``'s path through ``nodes`` (root first) as path points.
 
+    ``reverse`` walks it the other way (a goal tree's path, goal root last):
+    each edge's continuation points in reverse order. A continuation point
+    is owned by the node whose incoming edge holds it. ``offset`` is added
+    to node ids (the second tree's nodes follow the first's in the file).
+    """
+    def owner(k: int) -> tuple:  # type: ignore[type-arg]
+        return (lambda: tree.basis(k)), tree.states[k].x
 
-def _nearest_covering(atlas: Atlas, x: np.ndarray) -> int | None:
-    if not len(atlas):
-        return None
-    origins = np.array([atlas.origin(i) for i in range(len(atlas))])
-    order = np.argsort(atlas.metric.norms(origins - x))
-    for i in order[:8].tolist():
-        if atlas.contains(i, x):
-            return i
-    return None
+    points: list[path_charts.PathPoint] = []
+    if not reverse:
+        for n in nodes:
+            basis, x = owner(n)
+            points.extend(path_charts.PathPoint(s, -1, -1, basis, x) for s in tree.edges[n])
+            points.append(path_charts.PathPoint(tree.states[n], n + offset, tree.charts[n], basis, x))
+        return points
+    for n in reversed(nodes):
+        basis, x = owner(n)
+        points.append(path_charts.PathPoint(tree.states[n], n + offset, tree.charts[n], basis, x))
+        points.extend(path_charts.PathPoint(s, -1, -1, basis, x) for s in reversed(tree.edges[n]))
+    return points

@@ -4,8 +4,9 @@ The paper (Wang & Chen, section V) used R = 10, epsilon = 5, beta = 5,
 M = diag(1e2, 1e2, 1e2, 0.8, 0.8, 0.8, 1, 1, 1e4) and tree extension
 distances 20 (RRT*-(lambda,tau)) and 7 (RRT*-tau, no lambda component);
 AtlasRRT* solved psi straight from the random sample at delta*beta*R.
-``PAPER`` holds those. ``DEFAULTS`` are ours, tuned on scenarios 1 and 2
+``PAPER`` holds those (from ``crhil.planning.registry``); ``PlannerConfig``'s defaults are ours, tuned on scenarios 1 and 2
 (see plans/README.md for the measurements behind each change).
+``crhil plan --paper-settings`` plans with ``PAPER``.
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ from typing import Any
 from crhil.errors import ConfigError
 from crhil.model.stability import Check, StabilityMode
 from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
+from crhil.planning.registry import DEFAULT_PLANNER, PLANNERS, REGISTRY
 
-PLANNERS = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
 STABILITY_MODES = ("energy", "rank")
 
 
@@ -30,7 +31,8 @@ class PlannerConfig:
     Attributes
     ----------
     planner
-        ``atlas-rrt-star``, ``rrt-star-tau`` or ``rrt-star-lambda-tau``.
+        A name of ``crhil.planning.registry`` (``atlas-birrt-star``, the
+        default; ``atlas-rrt-star``, ``rrt-star-tau``, ``rrt-star-lambda-tau``).
     max_nodes
         Stop when the tree holds this many nodes (the paper: 300).
     time_limit_s
@@ -94,7 +96,7 @@ class PlannerConfig:
         lambda range to make the sampling box.
     """
 
-    planner: str = "atlas-rrt-star"
+    planner: str = DEFAULT_PLANNER
     max_nodes: int = 300
     time_limit_s: float | None = None
     max_samples: int = 0
@@ -171,34 +173,27 @@ class PlannerConfig:
         return d
 
 
-# Per-planner defaults where the planners differ.
-_PLANNER_DEFAULTS: dict[str, dict[str, Any]] = {
-    "atlas-rrt-star": {},
-    "rrt-star-tau": {"extension": 7.0},
-    "rrt-star-lambda-tau": {"extension": 20.0},
-}
-
-# The paper's values, for reference and for `--paper-settings` style comparisons.
-PAPER: dict[str, dict[str, Any]] = {
-    "atlas-rrt-star": {"chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0,
-                       "tension_margin_n": None},
-    "rrt-star-tau": {"extension": 7.0},
-    "rrt-star-lambda-tau": {"extension": 20.0},
-}
+# The paper's values per planner (from the registry): R, epsilon, beta, the
+# delta beta R extension, the whole tension range, the baselines' extensions.
+PAPER: dict[str, dict[str, Any]] = {name: dict(spec.paper) for name, spec in REGISTRY.items()}
 
 
-def default_config(planner: str = "atlas-rrt-star", **overrides: Any) -> PlannerConfig:
-    """Our defaults for ``planner``, with ``overrides`` applied."""
-    if planner not in PLANNERS:
+def default_config(planner: str = DEFAULT_PLANNER, *, paper: bool = False, **overrides: Any) -> PlannerConfig:
+    """Our defaults for ``planner`` (the paper's with ``paper``), with ``overrides`` applied."""
+    if planner not in REGISTRY:
         raise ConfigError(f"planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
-    values = {**_PLANNER_DEFAULTS[planner], **overrides}
+    spec = REGISTRY[planner]
+    values = {**spec.defaults, **(spec.paper if paper else {}), **overrides}
     return PlannerConfig(planner=planner, **values)
 
 
-def config_from_mapping(table: Mapping[str, Any], source: str = "<memory>", **overrides: Any) -> PlannerConfig:
+def config_from_mapping(table: Mapping[str, Any], source: str = "<memory>", *, paper: bool = False,
+                        **overrides: Any) -> PlannerConfig:
     """A PlannerConfig from a problem's ``[planner]`` table; unknown keys are errors.
 
     ``overrides`` (e.g. from the command line) win over the table; None values are ignored.
+    ``paper`` (``--paper-settings``): the paper's values of the chosen planner win over
+    the table too (a problem tuned for our planner plans with the paper's), the overrides still win.
     """
     known = {f.name: f for f in fields(PlannerConfig)}
     values: dict[str, Any] = {}
@@ -206,8 +201,12 @@ def config_from_mapping(table: Mapping[str, Any], source: str = "<memory>", **ov
         if key not in known:
             raise ConfigError(f"{source}: planner.{key} is not a known key (known: {', '.join(sorted(known))})")
         values[key] = _coerce(key, value, known[key].type, source)
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    planner = values.pop("planner", "atlas-rrt-star")
+    given = {k: v for k, v in overrides.items() if v is not None}
+    planner = given.get("planner", values.get("planner", DEFAULT_PLANNER))
+    if paper and planner in REGISTRY:
+        values.update(REGISTRY[planner].paper)
+    values.update(given)
+    values.pop("planner", None)
     try:
         return default_config(planner, **values)
     except ConfigError as exc:
@@ -238,4 +237,4 @@ def _coerce(key: str, value: Any, type_name: Any, source: str) -> Any:
     return float(value)
 
 
-__all__ = ["PAPER", "PLANNERS", "STABILITY_MODES", "PlannerConfig", "config_from_mapping", "default_config", "replace"]
+__all__ = ["DEFAULT_PLANNER", "PAPER", "PLANNERS", "STABILITY_MODES", "PlannerConfig", "config_from_mapping", "default_config", "replace"]

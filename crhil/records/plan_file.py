@@ -64,13 +64,13 @@ def _vec(n: int) -> dict[str, Any]:
     return {"type": "array", "items": _NUM, "minItems": n, "maxItems": n}
 
 
-def _schema(name: str, properties: dict[str, Any]) -> dict[str, Any]:
+def _schema(name: str, properties: dict[str, Any], optional: tuple[str, ...] = ()) -> dict[str, Any]:
     return {
         "$id": f"{name}.v{PLAN_SCHEMA_VERSION}",
         "title": name,
         "type": "object",
         "properties": properties,
-        "required": sorted(properties),
+        "required": sorted(set(properties) - set(optional)),
     }
 
 
@@ -111,11 +111,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "neighbours": {"type": "array", "items": {"type": "object", "properties": {
             "chart_id": _INT, "y": _vec(3)}, "required": ["chart_id", "y"]}},
     }),
+    # A two-tree planner's goal-tree nodes carry tree_id 1 (absent: 0), and
+    # ``links`` lists the (start-tree node, goal-tree node) joins its path crosses.
     "crhil.plan.Tree": _schema("crhil.plan.Tree", {
         "nodes": {"type": "array", "items": {"type": "object", "properties": {
             "node_id": _INT, "parent_id": _INT, "lambda": _vec(6), "tau": _vec(3),
-            "tip_position_m": _vec(3), "cost_mm": _NUM, "chart_id": _INT}}},
-    }),
+            "tip_position_m": _vec(3), "cost_mm": _NUM, "chart_id": _INT, "tree_id": _INT}}},
+        "links": {"type": "array", "items": {"type": "array", "items": _INT, "minItems": 2, "maxItems": 2}},
+    }, optional=("links",)),
 }
 
 @dataclass(frozen=True, slots=True)
@@ -152,7 +155,9 @@ class Plan:
     charts
         The charts the path passes through (waypoint ``chart_id`` refers to these).
     tree
-        Every tree node.
+        Every tree node (a two-tree planner's goal tree after the start tree, ``tree_id`` 1).
+    links
+        (start-tree node, goal-tree node) joins the path may cross.
     """
 
     metadata: PlanMetadata
@@ -170,6 +175,7 @@ class Plan:
     waypoints: tuple[Waypoint, ...]
     charts: tuple[Chart, ...]
     tree: tuple[TreeNode, ...]
+    links: tuple[tuple[int, int], ...] = ()
 
     @property
     def success(self) -> bool:
@@ -278,10 +284,15 @@ def write_plan(
                     "neighbours": [{"chart_id": int(j), "y": _floats(y)}
                                    for j, y in zip(c.neighbour_ids, c.neighbour_y, strict=True)],
                 })
-            put(TOPIC_TREE, {"nodes": [{
+            # One-tree files keep the one-tree layout: tree_id and links only when there is a second tree.
+            tree_msg: dict[str, Any] = {"nodes": [{
                 "node_id": n.node_id, "parent_id": n.parent_id, "lambda": _floats(n.lam), "tau": _floats(n.tau),
                 "tip_position_m": _floats(n.tip_position_m), "cost_mm": float(n.cost_mm), "chart_id": n.chart_id,
-            } for n in result.tree]})
+                **({"tree_id": n.tree_id} if n.tree_id else {}),
+            } for n in result.tree]}
+            if result.links:
+                tree_msg["links"] = [[int(a), int(b)] for a, b in result.links]
+            put(TOPIC_TREE, tree_msg)
             put(TOPIC_OBSTACLES, obstacles_scene(problem.get("obstacle", [])))
             for i, w in enumerate(result.path):
                 t = i * WAYPOINT_PERIOD_NS
@@ -456,8 +467,9 @@ def _read(path: Path) -> Plan:
         if _int(_field(counts, key, "result counts"), f"counts.{key}") != found:
             raise _Reject(f"{found} messages on {topic}, the result says {counts[key]} (file cut short?)")
 
+    tree_msg = messages[TOPIC_TREE][0]
     tree_nodes = []
-    for k, n in enumerate(_field(messages[TOPIC_TREE][0], "nodes", "tree")):
+    for k, n in enumerate(_field(tree_msg, "nodes", "tree")):
         what = f"tree node {k}"
         node = TreeNode(
             node_id=_int(_field(n, "node_id", what), what),
@@ -467,12 +479,30 @@ def _read(path: Path) -> Plan:
             tip_position_m=_array(_field(n, "tip_position_m", what), (3,), f"{what} tip"),
             cost_mm=_number(_field(n, "cost_mm", what), f"{what} cost"),
             chart_id=_int(_field(n, "chart_id", what), what),
+            tree_id=_int(n.get("tree_id", 0), f"{what} tree_id") if isinstance(n, dict) else 0,
         )
+        if node.tree_id not in (0, 1):
+            raise _Reject(f"{what} has tree_id {node.tree_id}, not 0 (start tree) or 1 (goal tree)")
         if node.node_id != k or not (-1 <= node.parent_id < len(_field(messages[TOPIC_TREE][0], "nodes", "tree"))):
             raise _Reject(f"{what} has a bad id or parent")
         tree_nodes.append(node)
     if _int(_field(counts, "tree_nodes", "result counts"), "counts.tree_nodes") != len(tree_nodes):
         raise _Reject("tree node count disagrees with the result")
+    for node in tree_nodes:
+        if node.parent_id >= 0 and tree_nodes[node.parent_id].tree_id != node.tree_id:
+            raise _Reject(f"tree node {node.node_id}'s parent {node.parent_id} is in the other tree")
+    raw_links = tree_msg.get("links", []) if isinstance(tree_msg, dict) else []
+    if not isinstance(raw_links, list):
+        raise _Reject("tree links must be a list of [start-tree node, goal-tree node] pairs")
+    links = []
+    for k, pair in enumerate(raw_links):
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise _Reject(f"tree link {k} must be a pair of node ids")
+        a, b = (_int(v, f"tree link {k}") for v in pair)
+        if not (0 <= a < len(tree_nodes) and 0 <= b < len(tree_nodes)) \
+                or tree_nodes[a].tree_id != 0 or tree_nodes[b].tree_id != 1:
+            raise _Reject(f"tree link {k} must join a start-tree node to a goal-tree node, got {[a, b]}")
+        links.append((a, b))
 
     charts = []
     for k, c in enumerate(messages.get(TOPIC_CHARTS, [])):
@@ -509,17 +539,23 @@ def _read(path: Path) -> Plan:
         if not (-1 <= wp.node_id < len(tree_nodes)):
             raise _Reject(f"{what} refers to node {wp.node_id}, which the tree does not hold")
         waypoints.append(wp)
-    _check_path(waypoints, tree_nodes, status)
+    _check_path(waypoints, tree_nodes, status, links)
     return Plan(
         metadata=metadata, robot={k: float(v) for k, v in robot.items()}, problem=problem, planner=planner,
         metric=metric, status=status, planner_name=str(_field(res, "planner", "result")), seed=seed,
         cost_mm=cost_mm, message=str(_field(res, "message", "result")),
         goal_index=_int(_field(res, "goal_index", "result"), "goal_index"), stats=stats,
-        waypoints=tuple(waypoints), charts=tuple(charts), tree=tuple(tree_nodes),
+        waypoints=tuple(waypoints), charts=tuple(charts), tree=tuple(tree_nodes), links=tuple(links),
     )
 
 
-def _check_path(waypoints: list[Waypoint], tree: list[TreeNode], status: str) -> None:
+def _check_path(waypoints: list[Waypoint], tree: list[TreeNode], status: str,
+                links: list[tuple[int, int]] | None = None) -> None:
+    """The path's nodes must be consecutive edges of the trees, walked either way, or a link.
+
+    A start-tree edge is walked parent to child, a goal-tree edge child to
+    parent (towards the goal root); a link joins the two trees once.
+    """
     if status == "exact" and not waypoints:
         raise _Reject("status is exact but the path is empty")
     if status != "exact" and waypoints:
@@ -529,9 +565,16 @@ def _check_path(waypoints: list[Waypoint], tree: list[TreeNode], status: str) ->
     nodes = [w for w in waypoints if w.node_id >= 0]
     if waypoints[0].node_id != 0 or waypoints[-1].node_id < 0:
         raise _Reject("the path must start at the tree root and end at a tree node")
+    joins = set(links or ())
     for a, b in zip(nodes, nodes[1:], strict=False):
-        if tree[b.node_id].parent_id != a.node_id:
+        ta, tb = tree[a.node_id], tree[b.node_id]
+        forward = tb.parent_id == a.node_id and ta.tree_id == 0
+        backward = ta.parent_id == b.node_id and ta.tree_id == 1
+        if not (forward or backward or (a.node_id, b.node_id) in joins):
             raise _Reject(f"path node {b.node_id} does not follow node {a.node_id} in the tree")
+    last = tree[nodes[-1].node_id]
+    if last.tree_id == 1 and last.parent_id != -1:
+        raise _Reject(f"the path ends at goal-tree node {last.node_id}, which is not a goal (a root of that tree)")
     for w in nodes:
         n = tree[w.node_id]
         if not (np.allclose(n.lam, w.lam, rtol=0, atol=1e-9) and np.allclose(n.tau, w.tau, rtol=0, atol=1e-12)):

@@ -1,0 +1,378 @@
+"""Bidirectional AtlasRRT*: a start tree and a goal tree on one atlas, joined by a continuation.
+
+The paper's closing remark, and OMPL's RRTConnect/BiTRRT idea, on the
+equilibrium manifold. Both ends are known equilibria, so both grow:
+
+- the trees alternate; each grows as AtlasRRT* does (chart sampling,
+  steering in the nearest node's chart, partial continuation edges that
+  keep the progress their solves paid for, lazy choose-parent and rewiring
+  as in ``crhil.planning.rrt_star``);
+- goal-biased chart expansion: with probability ``goal_bias`` the sample is
+  the other tree's newest node, so the trees steer at each other;
+- after every new node the other tree tries to join it: its nearest node,
+  when within ``goal_radius``, is continued onto the new node (an edge that
+  must arrive at that very equilibrium); otherwise the other tree takes one
+  greedy step towards it (RRTConnect's connect, one step per iteration);
+- informed sampling once a path exists: a chart whose origin's tip cannot
+  lie on a path shorter than the best (straight tip distance from the start
+  plus to the goal, a lower bound of the tip path length) is not sampled.
+
+Edges are reversible. A goal-tree edge runs parent -> child in the file,
+and the path walks it child -> parent: the same configurations in the other
+order. Continuation on F = 0 holds both ways: every point is the same
+checked equilibrium, the swept-backbone test is symmetric in its two ends,
+and the det F_lambda sign rule (energy mode: the sign never changes along
+an edge, every point a minimum) asks only that all points share one sign,
+which the goal root's sign fixes for the whole goal tree. A join needs the
+two trees' signs equal; it is refused otherwise.
+
+The written tree numbers the start tree's nodes first and the goal tree's
+after them (``TreeNode.tree_id`` 1; a goal-tree node's cost is its cost to
+the goal); the join is a ``PlanResult.links`` pair (start-tree node,
+goal-tree node), checked by the plan file like a tree edge.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from crhil.model import Check, StabilityMode, StaticsModel
+from crhil.planning import path_charts
+from crhil.planning.atlas import Metric
+from crhil.planning.atlas_rrt_star import AtlasExtender
+from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
+from crhil.planning.endpoints import as_endpoint, resolve
+from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode
+from crhil.planning.rrt_star import (
+    PROGRESS_PERIOD_S,
+    Counters,
+    PlanProgress,
+    Proposal,
+    Tree,
+    _Budget,
+    _is_ancestor,
+    path_points,
+)
+from crhil.planning.settings import PlannerConfig
+
+Clock = Callable[[], float]
+_ZERO3 = np.zeros(3)
+INFORMED_DRAWS = 8  # charts drawn per sample before an informed draw gives up and keeps the last
+START, GOAL = 0, 1
+
+
+@dataclass(frozen=True, slots=True)
+class _Join:
+    """A continuation from start-tree node ``a`` to goal-tree node ``b``: its inner points, a to b."""
+
+    a: int
+    b: int
+    states: tuple[State, ...]
+    cost_mm: float
+
+
+def run_bidirectional(
+    model: StaticsModel,
+    start: object,
+    goals: Sequence[object],
+    config: PlannerConfig,
+    *,
+    rng: np.random.Generator,
+    seed: int | None = None,
+    clock: Clock | None = None,
+    progress: Callable[[PlanProgress], None] | None = None,
+) -> PlanResult:
+    """Plan from ``start`` to any of ``goals`` with two trees; the same contract as ``run_rrt_star``.
+
+    ``config.max_nodes`` counts the nodes of both trees. Each goal is a
+    root of the goal tree.
+    """
+    budget = _Budget(clock, config.time_limit_s)
+    metric = Metric.of(config.metric)
+    counters = Counters()
+    settings = ContinuationSettings(
+        step=config.continuation_step, max_halvings=config.max_halvings,
+        max_iterations=config.max_iterations, keep_det_sign=config.keep_det_sign, check=config.check,
+    )
+
+    def empty(status: PlanStatus, message: str) -> PlanResult:
+        stats = PlanStats(0, 0, 0, counters.projections, 0, None, budget.elapsed(), None, 0, 0, 0)
+        return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
+                          config=config.as_dict())
+
+    endpoint_check = Check(StabilityMode(config.stability))
+    start_eq, why = resolve(model, as_endpoint(start), "start", endpoint_check)
+    counters.projections += 1
+    if start_eq is None:
+        return empty(PlanStatus.INVALID_START, why)
+    if not goals:
+        return empty(PlanStatus.INVALID_GOAL, "no goal given")
+    goal_states: list[State] = []
+    goal_ids: list[int] = []
+    why = ""
+    for k, g in enumerate(goals):
+        eq, why_k = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", endpoint_check)
+        counters.projections += 1
+        if eq is None:
+            why = why or why_k
+            continue
+        goal_states.append(State.of(eq, model))
+        goal_ids.append(k)
+    if not goal_states:
+        return empty(PlanStatus.INVALID_GOAL, why)
+
+    def tangent_at(state: State) -> np.ndarray:
+        counters.tangents += 1
+        _, f_lam, f_tau = model.residual_jacobian(state.lam, state.tau)
+        return -np.linalg.solve(f_lam, f_tau)
+
+    root = State.of(start_eq, model)
+    trees = (Tree(metric, config.max_nodes + 1, tangent_at), Tree(metric, config.max_nodes + 1, tangent_at))
+    extender = AtlasExtender(model, root, config, counters)
+    extender.bound([root, *goal_states])
+    trees[START].add(root, -1, 0.0, ())
+    trees[START].charts[0] = extender.added(trees[START], 0, -1)
+    goal_root_of: dict[int, int] = {}  # goal-tree root node -> goal index
+    for k, g in enumerate(goal_states):
+        n = trees[GOAL].add(g, -1, 0.0, ())
+        trees[GOAL].charts[n] = extender.added(trees[GOAL], n, -1)
+        goal_root_of[n] = k
+    chart_tips: dict[int, np.ndarray] = {}  # chart -> tip of the node that opened it (informed sampling)
+    for side in (START, GOAL):
+        for n in range(len(trees[side])):
+            chart_tips.setdefault(trees[side].charts[n], trees[side].states[n].tip_position_m)
+    start_tip = root.tip_position_m
+    goal_tips = np.array([g.tip_position_m for g in goal_states])
+    joins: list[_Join] = []
+    first_path_nodes: int | None = None
+    first_path_time: float | None = None
+
+    def total_nodes() -> int:
+        return len(trees[START]) + len(trees[GOAL])
+
+    def edge(a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None,
+             optional: bool = False) -> Edge:
+        counters.edge_checks += 1
+        if optional:
+            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
+                              max_halvings=config.connect_halvings, max_iterations=config.connect_iterations)
+        else:
+            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
+                              partial=lam_target is None)
+        counters.projections += e.solves
+        return e
+
+    # As in the one-tree loop: the tangent at ``a`` must predict the far
+    # node's lambda before any solve (a cheap filter of cross-branch joins).
+    def connect(tree: Tree, a: int, b_state: State, optional: bool = True) -> Edge | None:
+        sa = tree.states[a]
+        if sa.det_sign != b_state.det_sign and (settings.det_sign_fixed or not optional):
+            return None
+        slope = tree.tangent(a) @ (b_state.tau - sa.tau)
+        mismatch = metric.norm(np.concatenate([b_state.lam - sa.lam - slope, _ZERO3]))
+        if mismatch > config.connect_mismatch * metric.norm(b_state.x - sa.x):
+            return None
+        return edge(sa, b_state.tau, slope, b_state.lam, optional)
+
+    def best_join() -> tuple[float, _Join | None]:
+        best, which = math.inf, None
+        for j in joins:
+            c = trees[START].costs[j.a] + j.cost_mm + trees[GOAL].costs[j.b]
+            if c < best:
+                best, which = c, j
+        return best, which
+
+    def record_join(side: int, n: int, m: int, e: Edge) -> None:
+        """A valid edge from ``trees[side]`` node ``n`` onto the other tree's node ``m``."""
+        nonlocal first_path_nodes, first_path_time
+        inner = e.states[:-1]
+        if side == START:
+            joins.append(_Join(n, m, inner, e.cost_mm))
+        else:
+            joins.append(_Join(m, n, tuple(reversed(inner)), e.cost_mm))
+        if first_path_nodes is None:
+            first_path_nodes = total_nodes()
+            first_path_time = budget.elapsed()
+
+    def try_join(side: int, n: int) -> None:
+        """Join node ``n`` of ``trees[side]`` to the other tree, or step the other tree towards it."""
+        other = trees[1 - side]
+        s = trees[side].states[n]
+        m = other.nearest(s.x)
+        if metric.norm(other.states[m].x - s.x) <= config.goal_radius:
+            e = connect(trees[side], n, other.states[m], optional=False)
+            if e is not None and e.valid:
+                record_join(side, n, m, e)
+            return
+        # One greedy step of the other tree towards n (RRTConnect's connect).
+        grown = grow(1 - side, _steer(other, m, s, config, metric, extender))
+        if grown is not None and metric.norm(other.states[grown].x - s.x) <= config.goal_radius:
+            e = connect(other, grown, s, optional=False)
+            if e is not None and e.valid:
+                record_join(1 - side, grown, n, e)
+
+    def grow(side: int, proposal: Proposal | None) -> int | None:
+        """Extend ``trees[side]`` by ``proposal`` with RRT*'s choose-parent and rewiring; the new node or None."""
+        if proposal is None or total_nodes() >= config.max_nodes:
+            counters.failed += proposal is None
+            return None
+        tree = trees[side]
+        near = proposal.near
+        near_state = tree.states[near]
+        ext = edge(near_state, proposal.tau, tree.tangent(near) @ (proposal.tau - near_state.tau), None)
+        if not ext.valid:
+            counters.failed += 1
+            return None
+        new_state = ext.end
+        closest = tree.nearest(new_state.x)
+        if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
+            counters.failed += 1
+            return None
+        best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
+        neighbours = tree.within(new_state.x, config.neighbour_radius)
+        tip = new_state.tip_position_m
+        bounds = sorted((tree.costs[j] + tree.tip_distance_mm(j, tip), j) for j in neighbours.tolist() if j != near)
+        for bound, j in bounds[: config.max_rewire_checks]:
+            if bound >= best_cost:
+                break
+            e = connect(tree, j, new_state)
+            if e is not None and e.valid and tree.costs[j] + e.cost_mm < best_cost:
+                best_parent, best_cost, best_edge = j, tree.costs[j] + e.cost_mm, e.states[:-1]
+                break
+        new = tree.add(new_state, best_parent, best_cost, best_edge)
+        tree.charts[new] = extender.added(tree, new, proposal.chart)
+        chart_tips.setdefault(tree.charts[new], tip)
+        gains = []
+        for j in neighbours.tolist():
+            if j == best_parent:
+                continue
+            bound = best_cost + tree.tip_distance_mm(j, tip)
+            if bound < tree.costs[j]:
+                gains.append((bound - tree.costs[j], j))
+        gains.sort()
+        for _, j in gains[: config.max_rewire_checks]:
+            e = connect(tree, new, tree.states[j])
+            if e is not None and e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
+                tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
+                counters.rewires += 1
+        return new
+
+    def informed_chart_ok(cid: int, best_mm: float) -> bool:
+        tip = chart_tips.get(cid)
+        if tip is None or not math.isfinite(best_mm):
+            return True
+        bound_mm = (np.linalg.norm(tip - start_tip) + np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3
+        return bool(bound_mm < best_mm)
+
+    for n in range(len(trees[GOAL])):
+        e = connect(trees[START], 0, trees[GOAL].states[n], optional=False) \
+            if metric.norm(trees[GOAL].states[n].x - root.x) <= config.goal_radius else None
+        if e is not None and e.valid:
+            record_join(START, 0, n, e)
+
+    status = PlanStatus.NO_PATH
+    deadline_hit = False
+    next_report_s = 0.0
+    side = START
+    while total_nodes() < config.max_nodes:
+        if joins and config.stop_at_first_path:
+            break
+        if budget.expired():
+            status = PlanStatus.TIMEOUT
+            deadline_hit = True
+            break
+        if counters.samples >= config.sample_budget:
+            break
+        counters.samples += 1
+        tree, other = trees[side], trees[1 - side]
+        target = None
+        if config.goal_bias > 0.0 and rng.random() < config.goal_bias:
+            target = other.states[len(other) - 1]
+        best_mm = best_join()[0]
+        proposal = _informed_propose(extender, tree, rng, target, best_mm, informed_chart_ok)
+        new = grow(side, proposal)
+        if new is not None:
+            try_join(side, new)
+        side = 1 - side
+        if progress is not None and clock is not None and budget.elapsed() >= next_report_s:
+            next_report_s = budget.elapsed() + PROGRESS_PERIOD_S
+            progress(PlanProgress(total_nodes(), len(extender.atlas), float(best_join()[0]) if joins else math.nan,
+                                  budget.elapsed()))
+
+    best_cost, join = best_join()
+    if join is not None:
+        status = PlanStatus.EXACT
+    offset = len(trees[START])
+    path: tuple = ()  # type: ignore[type-arg]
+    links: tuple[tuple[int, int], ...] = ()
+    goal_index = -1
+    cost = math.nan
+    if join is not None:
+        a_nodes = trees[START].path_to(join.a)
+        b_nodes = trees[GOAL].path_to(join.b)
+        points = path_points(trees[START], a_nodes)
+        b_basis, b_x = (lambda: trees[GOAL].basis(join.b)), trees[GOAL].states[join.b].x
+        points.extend(path_charts.PathPoint(s, -1, -1, b_basis, b_x) for s in join.states)
+        points.extend(path_points(trees[GOAL], b_nodes, offset=offset, reverse=True))
+        path = path_charts.assign(extender.atlas, points)
+        links = ((join.a, join.b + offset),)
+        goal_index = goal_ids[goal_root_of[b_nodes[0]]]
+        cost = best_cost
+    charts = extender.atlas.charts()
+    nodes = tuple(
+        TreeNode(i + (offset if side_ == GOAL else 0),
+                 (p + offset if side_ == GOAL and p >= 0 else p), s.lam, s.tau, s.tip_position_m,
+                 trees[side_].costs[i], trees[side_].charts[i], tree_id=side_)
+        for side_ in (START, GOAL)
+        for i, (s, p) in enumerate(zip(trees[side_].states, trees[side_].parents, strict=True))
+    )
+    stats = PlanStats(
+        samples=counters.samples, nodes=total_nodes(), charts=len(charts), projections=counters.projections,
+        tangent_evaluations=counters.tangents, samples_to_first_path=first_path_nodes, time_s=budget.elapsed(),
+        time_to_first_path_s=first_path_time, edge_checks=counters.edge_checks, rewires=counters.rewires,
+        failed_extensions=counters.failed, deadline_hit=deadline_hit,
+    )
+    return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
+                      goal_index=goal_index, config=config.as_dict(), links=links)
+
+
+def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: Metric,
+           extender: AtlasExtender) -> Proposal | None:
+    """A step from ``tree``'s node ``near`` towards ``target`` in the node's chart, cut to ``extension``."""
+    atlas = extender.atlas
+    c_near = tree.charts[near]
+    near_state = tree.states[near]
+    dy = atlas.coordinates(c_near, target.x) - atlas.coordinates(c_near, near_state.x)
+    span = metric.norm(atlas.basis(c_near) @ dy)
+    if span < 1e-9:
+        return None
+    reach = min(config.extension or config.exploration * config.chart_radius, span)
+    tau = np.clip(near_state.tau + dy * (reach / span), extender.lo, extender.hi)
+    if metric.tau_norm(tau - near_state.tau) < 1e-9:
+        return None
+    return Proposal(near, tau, None, c_near)
+
+
+def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Generator, target: State | None,
+                      best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
+    """AtlasRRT*'s SAMPLE and STEER; once a path exists, charts that cannot shorten it are redrawn."""
+    if target is not None or not math.isfinite(best_mm):
+        return extender.propose(tree, rng, target)
+    choose = extender.atlas.choose
+    for _ in range(INFORMED_DRAWS - 1):
+        state = rng.bit_generator.state
+        cid = choose(rng)
+        if chart_ok(cid, best_mm):
+            # propose draws (and counts) this chart again; a refused chart
+            # keeps its count, which makes the paper's rule draw it less.
+            extender.atlas.samples[cid] -= 1
+            rng.bit_generator.state = state
+            break
+    return extender.propose(tree, rng, None)
+
+
+__all__ = ["run_bidirectional"]

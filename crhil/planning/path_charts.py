@@ -1,0 +1,95 @@
+"""Which chart of the atlas covers each configuration of a path.
+
+One implementation for every planner: the one-tree loop, the two-tree loop
+and the baselines (which have no atlas: one is built along the path, so the
+executor can monitor chart membership whatever planned the path).
+
+A path is a sequence of ``PathPoint``: a configuration, the tree node it
+is (or -1 for a continuation point inside an edge), the chart the tree
+filed that node in, and the basis of the node that owns the point (the
+node whose edge holds it), used to open a chart where none covers it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from crhil.planning.atlas import Atlas
+from crhil.planning.continuation import State
+from crhil.planning.result import Waypoint
+
+NEAREST_ORIGINS_TRIED = 8  # charts tried, nearest origin first, when neither the current chart nor its neighbours cover
+
+
+@dataclass(frozen=True, slots=True)
+class PathPoint:
+    """One configuration of a path, as the chart assignment needs it.
+
+    Attributes
+    ----------
+    state
+        The configuration.
+    node_id
+        Its id in the written tree, -1 for a continuation point.
+    node_chart
+        The chart the tree filed the node in (-1: none, or a continuation point).
+    owner_basis
+        Returns Phi (9, 3) at the tree node that owns this point (its own
+        node, or the node whose edge holds it).
+    owner_x
+        (9,) that owner's configuration (where a chart is opened first).
+    """
+
+    state: State
+    node_id: int
+    node_chart: int
+    owner_basis: Callable[[], np.ndarray]
+    owner_x: np.ndarray
+
+
+def assign(atlas: Atlas, points: Sequence[PathPoint]) -> tuple[Waypoint, ...]:
+    """Waypoints for ``points`` with the chart covering each; charts are opened in ``atlas`` where needed.
+
+    Tries the current chart, then the node's own chart, then the current
+    chart's neighbours, then the charts with the nearest origins; a point
+    no chart covers gets a chart at its owner node (or at itself when the
+    owner's chart does not reach it).
+    """
+    out: list[Waypoint] = []
+    current: int | None = points[0].node_chart if points and points[0].node_chart >= 0 else None
+    for p in points:
+        x = p.state.x
+        cid = covering(atlas, x, current, p.node_chart)
+        if cid is None:
+            basis = p.owner_basis()
+            cid = atlas.add(p.owner_x, basis)
+            if not atlas.contains(cid, x):
+                cid = atlas.add(x, basis)
+        current = cid
+        out.append(Waypoint(p.state.lam, p.state.tau, cid, p.state.tip_position_m, p.node_id))
+    return tuple(out)
+
+
+def covering(atlas: Atlas, x: np.ndarray, current: int | None, hint: int = -1) -> int | None:
+    """The chart covering ``x`` (9,): ``current``, ``hint``, ``current``'s neighbours, then nearest origins."""
+    if current is not None and atlas.contains(current, x):
+        return current
+    if hint >= 0 and atlas.contains(hint, x):
+        return hint
+    for j in ([] if current is None else atlas.neighbour_ids(current)):
+        if atlas.contains(j, x):
+            return j
+    if not len(atlas):
+        return None
+    origins = np.array([atlas.origin(i) for i in range(len(atlas))])
+    order = np.argsort(atlas.metric.norms(origins - x))
+    for i in order[:NEAREST_ORIGINS_TRIED].tolist():
+        if atlas.contains(i, x):
+            return i
+    return None
+
+
+__all__ = ["PathPoint", "assign", "covering"]
