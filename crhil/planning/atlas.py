@@ -303,13 +303,19 @@ class Atlas:
     def charts(self) -> tuple[Chart, ...]:
         return tuple(self.chart(i) for i in range(len(self)))
 
-    def choose(self, rng: np.random.Generator) -> int:
-        """Pick a chart with the paper's p_i proportional to (max N - N_i)^2 and count it."""
-        counts = np.asarray(self.samples, dtype=float)
+    def choose(self, rng: np.random.Generator, among: list[int] | None = None) -> int:
+        """Pick a chart with the paper's p_i proportional to (max N - N_i)^2 and count it.
+
+        ``among``: only these chart ids compete (a two-tree planner samples
+        each tree's own charts); None: all of them.
+        """
+        ids = np.arange(len(self.samples)) if among is None else np.asarray(among, dtype=int)
+        counts = np.asarray(self.samples, dtype=float)[ids]
         weights = (counts.max() - counts) ** 2
         total = weights.sum()
         # All counts equal gives all-zero weights: the paper's rule is then
         # undefined, and uniform is its limit.
-        cid = int(rng.integers(len(counts))) if total <= 0.0 else int(rng.choice(len(counts), p=weights / total))
+        k = int(rng.integers(len(counts))) if total <= 0.0 else int(rng.choice(len(counts), p=weights / total))
+        cid = int(ids[k])
         self.samples[cid] += 1
         return cid

@@ -54,21 +54,31 @@ class AtlasExtender:
         cid = self.atlas.assign(proposal_chart, x) if proposal_chart >= 0 else None
         return self.atlas.add(x, tree.basis(node)) if cid is None else cid
 
-    def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None) -> Proposal | None:
-        atlas, metric = self.atlas, self.metric
-        c = -1
+    def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None,
+                among: list[int] | None = None) -> Proposal | None:
+        """SAMPLE (a chart, ``among`` these ids when given; or ``goal``) and STEER from the nearest node."""
         delta = rng.uniform(0.5, 1.0)
         if goal is None:
-            c = atlas.choose(rng)
-            # Uniform direction in the metric: y = L^-T z with G = L L^T, so
-            # ||Phi y||_M = |z|. A plain normal y would point almost only
-            # along the length, which M weighs 100 per metre-unit.
-            z = rng.normal(size=3)
-            z *= delta * self.config.exploration * self.config.chart_radius / np.linalg.norm(z)
-            y = atlas.whiten(c, z)
-            x_rand = atlas.origin(c) + atlas.basis(c) @ y
+            c, x_rand = self.sample(rng, delta, among)
         else:
-            x_rand = goal.x
+            c, x_rand = -1, goal.x
+        return self.steer(tree, x_rand, c, delta)
+
+    def sample(self, rng: np.random.Generator, delta: float, among: list[int] | None = None) -> tuple[int, np.ndarray]:
+        """A chart by the paper's rule and a point at delta beta R from its origin: (chart id, x (9,))."""
+        atlas = self.atlas
+        c = atlas.choose(rng, among)
+        # Uniform direction in the metric: y = L^-T z with G = L L^T, so
+        # ||Phi y||_M = |z|. A plain normal y would point almost only
+        # along the length, which M weighs 100 per metre-unit.
+        z = rng.normal(size=3)
+        z *= delta * self.config.exploration * self.config.chart_radius / np.linalg.norm(z)
+        y = atlas.whiten(c, z)
+        return c, atlas.origin(c) + atlas.basis(c) @ y
+
+    def steer(self, tree: Tree, x_rand: np.ndarray, c: int, delta: float) -> Proposal | None:
+        """Algorithm 1's step from ``x_rand``'s nearest node, in that node's chart (``c``: the sample's chart)."""
+        atlas, metric = self.atlas, self.metric
         near = tree.nearest(x_rand)
         near_state = tree.states[near]
         c_near = tree.charts[near]

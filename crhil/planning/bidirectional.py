@@ -142,9 +142,19 @@ def run_bidirectional(
         trees[GOAL].charts[n] = extender.added(trees[GOAL], n, -1)
         goal_root_of[n] = k
     chart_tips: dict[int, np.ndarray] = {}  # chart -> tip of the node that opened it (informed sampling)
+    side_charts: tuple[list[int], list[int]] = ([], [])  # the charts each tree's nodes are filed in
+    side_chart_set: tuple[set[int], set[int]] = (set(), set())
+
+    def filed(side: int, node: int) -> None:
+        cid = trees[side].charts[node]
+        chart_tips.setdefault(cid, trees[side].states[node].tip_position_m)
+        if cid not in side_chart_set[side]:
+            side_chart_set[side].add(cid)
+            side_charts[side].append(cid)
+
     for side in (START, GOAL):
         for n in range(len(trees[side])):
-            chart_tips.setdefault(trees[side].charts[n], trees[side].states[n].tip_position_m)
+            filed(side, n)
     start_tip = root.tip_position_m
     goal_tips = np.array([g.tip_position_m for g in goal_states])
     joins: list[_Join] = []
@@ -245,7 +255,7 @@ def run_bidirectional(
                 break
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
-        chart_tips.setdefault(tree.charts[new], tip)
+        filed(side, new)
         gains = []
         for j in neighbours.tolist():
             if j == best_parent:
@@ -293,7 +303,7 @@ def run_bidirectional(
         if config.goal_bias > 0.0 and rng.random() < config.goal_bias:
             target = other.states[len(other) - 1]
         best_mm = best_join()[0]
-        proposal = _informed_propose(extender, tree, rng, target, best_mm, informed_chart_ok)
+        proposal = _informed_propose(extender, tree, rng, target, side_charts[side], best_mm, informed_chart_ok)
         new = grow(side, proposal)
         if new is not None:
             try_join(side, new)
@@ -358,21 +368,24 @@ def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: 
 
 
 def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Generator, target: State | None,
-                      best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
-    """AtlasRRT*'s SAMPLE and STEER; once a path exists, charts that cannot shorten it are redrawn."""
-    if target is not None or not math.isfinite(best_mm):
+                      among: list[int], best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
+    """AtlasRRT*'s SAMPLE among this tree's charts and STEER; once a path exists, charts that cannot shorten it are redrawn.
+
+    Each tree samples its own charts: on the shared atlas the other tree's
+    charts, far away, would steer this tree's nodes always the same way
+    (excursion: the start tree never left its root in 6 of 10 seeds).
+    """
+    if target is not None:
         return extender.propose(tree, rng, target)
-    choose = extender.atlas.choose
-    for _ in range(INFORMED_DRAWS - 1):
-        state = rng.bit_generator.state
-        cid = choose(rng)
-        if chart_ok(cid, best_mm):
-            # propose draws (and counts) this chart again; a refused chart
-            # keeps its count, which makes the paper's rule draw it less.
-            extender.atlas.samples[cid] -= 1
-            rng.bit_generator.state = state
-            break
-    return extender.propose(tree, rng, None)
+    delta = rng.uniform(0.5, 1.0)
+    cid, x_rand = extender.sample(rng, delta, among)
+    if math.isfinite(best_mm):
+        for _ in range(INFORMED_DRAWS - 1):
+            if chart_ok(cid, best_mm):
+                break
+            # A refused chart keeps its count, so the paper's rule draws it less.
+            cid, x_rand = extender.sample(rng, delta, among)
+    return extender.steer(tree, x_rand, cid, delta)
 
 
 __all__ = ["run_bidirectional"]
