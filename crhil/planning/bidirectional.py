@@ -9,10 +9,11 @@ equilibrium manifold. Both ends are known equilibria, so both grow:
   as in ``crhil.planning.rrt_star``);
 - goal-biased chart expansion: with probability ``goal_bias`` the sample is
   the other tree's newest node, so the trees steer at each other;
-- after every new node the other tree tries to join it: its nearest node,
-  when within ``goal_radius``, is continued onto the new node (an edge that
-  must arrive at that very equilibrium); otherwise the other tree takes one
-  greedy step towards it (RRTConnect's connect, one step per iteration);
+- after every new node the other tree tries to join it: the new node is
+  continued onto each of the other tree's ``JOIN_CANDIDATES`` nearest nodes
+  within ``goal_radius`` (an edge that must arrive at that very
+  equilibrium) until one holds; with none that near, the other tree takes
+  one greedy step towards it (RRTConnect's connect, one step per iteration);
 - informed sampling once a path exists: a chart whose origin's tip cannot
   lie on a path shorter than the best (straight tip distance from the start
   plus to the goal, a lower bound of the tip path length) is not sampled.
@@ -61,6 +62,7 @@ from crhil.planning.settings import PlannerConfig
 
 Clock = Callable[[], float]
 _ZERO3 = np.zeros(3)
+JOIN_CANDIDATES = 3  # the other tree's nearest nodes within goal_radius a new node tries to join
 INFORMED_DRAWS = 8  # charts drawn per sample before an informed draw gives up and keeps the last
 START, GOAL = 0, 1
 
@@ -212,12 +214,16 @@ def run_bidirectional(
         """Join node ``n`` of ``trees[side]`` to the other tree, or step the other tree towards it."""
         other = trees[1 - side]
         s = trees[side].states[n]
-        m = other.nearest(s.x)
-        if metric.norm(other.states[m].x - s.x) <= config.goal_radius:
-            e = connect(trees[side], n, other.states[m], optional=False)
-            if e is not None and e.valid:
-                record_join(side, n, m, e)
+        candidates = other.within(s.x, config.goal_radius)
+        if len(candidates):
+            # Nearest first; the tangent test drops cross-branch pairs before any solve.
+            for m in candidates[:JOIN_CANDIDATES].tolist():
+                e = connect(trees[side], n, other.states[m], optional=False)
+                if e is not None and e.valid:
+                    record_join(side, n, m, e)
+                    return
             return
+        m = other.nearest(s.x)
         # One greedy step of the other tree towards n (RRTConnect's connect).
         grown = grow(1 - side, _steer(other, m, s, config, metric, extender))
         if grown is not None and metric.norm(other.states[grown].x - s.x) <= config.goal_radius:
