@@ -1,14 +1,19 @@
-"""The OMPL peer: AtlasStateSpace + RRTstar on crhil's compiled residual and validity check.
+"""The OMPL peer: AtlasStateSpace + one of OMPL's planners on crhil's compiled residual and validity check.
 
-Run one seed per process (``python -m crhil.bench.ompl_peer SCENARIO SEED
-TIME_LIMIT_S``): OMPL 2.0.1's ``RNG.setSeed`` works only before its first
-random number in a process. Prints one JSON object.
+Run one seed per process (``python -m crhil.bench.ompl_peer PROBLEM SEED
+TIME_LIMIT_S [PLANNER [STABILITY]]``): OMPL 2.0.1's ``RNG.setSeed`` works
+only before its first random number in a process. Prints one JSON object.
+``PLANNER`` is a key of ``OMPL_PLANNERS`` (default ``OMPL_BEST``);
+``STABILITY`` is ``energy`` or ``rank`` (default: the problem's
+``[planner] stability``, else energy).
 
 The ambient coordinates are z = sqrt(M) x, so OMPL's Euclidean distances
 are crhil's metric M; the constraint is F(z / sqrt(M)) with the Jacobian
 [F_lambda F_tau] diag(1/sqrt(M)), both from ``StaticsModel.residual_jacobian``.
-A state is valid when Newton at its tau, started from its lambda, converges
-to a stable, collision-free equilibrium -- crhil's own check. Charts use
+A state is valid when its tau is within the robot's limits and Newton at
+its tau, started from its lambda, converges to an equilibrium that passes
+crhil's own ``Check`` (energy: a minimum of the energy; rank: the paper's
+full rank), collision-free. Charts use
 crhil's R and epsilon; OMPL's delta (its interpolation step) is 0.5, the
 largest this binding accepts for our extent. Cost is the tip path length
 along OMPL's solution path, as for crhil's planners.
@@ -24,6 +29,12 @@ from typing import Any
 import numpy as np
 
 
+# OMPL planners tried on AtlasStateSpace (all take the same space information).
+OMPL_PLANNERS = ("RRTstar", "RRTConnect", "BiTRRT", "PRM", "BITstar")
+# The best of them on the suite (plans/README.md has the measurement).
+OMPL_BEST = "RRTConnect"
+
+
 def available() -> bool:
     try:
         import ompl  # noqa: F401
@@ -32,7 +43,8 @@ def available() -> bool:
     return True
 
 
-def run_peer(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
+def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = OMPL_BEST,
+             stability: str | None = None) -> dict[str, Any]:
     from ompl import util as ou
 
     ou.RNG.setSeed(seed + 1)  # before any other OMPL call: see the module docstring
@@ -41,11 +53,12 @@ def run_peer(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
     from ompl import geometric as og
 
     from crhil.bench.statics import bundled_problem
-    from crhil.model import StaticsModel
-    from crhil.planning import default_config
+    from crhil.model import Check, StabilityMode, StaticsModel
+    from crhil.planning import config_from_mapping
 
     problem = bundled_problem(scenario)
-    config = default_config()
+    config = config_from_mapping(problem.planner, scenario, stability=stability)
+    check = Check(StabilityMode(config.stability), explain=False)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     scale = np.sqrt(np.asarray(config.metric))
     counters = {"function": 0, "jacobian": 0, "valid": 0}
@@ -87,7 +100,7 @@ def run_peer(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
         if problem.robot.tau_violation(x[6:]):
             return False
         eq = model.solve(x[6:], x[:6])
-        return bool(eq.valid)  # a plain bool: the binding rejects numpy.bool_
+        return bool(check(model, eq).ok)  # a plain bool: the binding rejects numpy.bool_
 
     setup.setStateValidityChecker(valid)
     start_eq = model.solve(np.array(problem.start.tau), problem.start.lambda_guess)
@@ -98,9 +111,11 @@ def run_peer(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
     space.anchorChart(start)
     space.anchorChart(goal)
     setup.setStartAndGoalStates(start, goal, 1.0)
-    planner = og.RRTstar(info)
-    planner.setRange(config.extension)
-    planner.setKNearest(False)
+    planner = getattr(og, planner_name)(info)
+    if hasattr(planner, "setRange"):
+        planner.setRange(config.extension)
+    if hasattr(planner, "setKNearest"):
+        planner.setKNearest(False)
     setup.setPlanner(planner)
     space.setRho(config.chart_radius)
     space.setEpsilon(config.chart_epsilon)
@@ -135,7 +150,8 @@ def run_peer(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
         planner.getPlannerData(data)
         nodes = int(data.numVertices())
     return {
-        "scenario": scenario, "seed": seed, "success": success, "time_s": elapsed, "cost_mm": cost_mm,
+        "scenario": scenario, "seed": seed, "planner": planner_name, "stability": config.stability,
+        "success": success, "time_s": elapsed, "cost_mm": cost_mm,
         "nodes": nodes, "path_states": states, "charts": int(space.getChartCount()),
         "validity_checks": counters["valid"], "constraint_evaluations": counters["function"] + counters["jacobian"],
     }
@@ -143,7 +159,9 @@ def run_peer(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
 
 def main(argv: list[str]) -> int:
     scenario, seed, limit = argv[0], int(argv[1]), float(argv[2])
-    result = run_peer(scenario, seed, limit)
+    planner = argv[3] if len(argv) > 3 else OMPL_BEST
+    stability = argv[4] if len(argv) > 4 else None
+    result = run_peer(scenario, seed, limit, planner, stability)
     sys.stdout.write(json.dumps(result) + "\n")
     sys.stdout.flush()
     return 0

@@ -1,13 +1,22 @@
-"""``crhil bench planners``: the paper's Table I, side by side with our planners and OMPL.
+"""``crhil bench planners``: every planner on every bundled problem, Table I side by side, and OMPL.
 
-Runs AtlasRRT*, RRT*-tau and RRT*-(lambda,tau) on scenarios 1 and 2 with
-the same seeds (300 nodes each, our defaults), in the paper's rank
-stability (Table I as the paper defines it: the set A-bar) and, beside it,
-in energy stability (every configuration a minimum of the energy; scenario
-1's start is a saddle, so none plans there), and OMPL's AtlasStateSpace +
-RRTstar on the same compiled residual and validity check (one subprocess
-per seed, see ``crhil.bench.ompl_peer``; stopped at its first path or the
-time limit). Medians over successful runs; a progress bar on stderr.
+Two tables from one run, the same seeds everywhere (300 nodes each):
+
+- **the suite**: every planner of ``crhil.planning.registry`` on every
+  bundled problem (``crhil.bench.statics.BUNDLED_PROBLEMS``) with our
+  settings, in energy stability except scenario 1 (rank: its start is a
+  saddle of the energy). The row of the planner ``crhil plan`` uses by
+  default carries ``default: true``. OMPL's best planner on AtlasStateSpace
+  (``crhil.bench.ompl_peer.OMPL_BEST``; others with ``--ompl-planners``)
+  runs on the same problems, modes and validity check, one subprocess per
+  seed, stopped at its first path or the time limit.
+- **Table I**: the paper's three planners and our default on scenarios 1
+  and 2 in the paper's rank stability, with the paper's settings
+  (``--paper-settings``) and with ours side by side, next to the paper's
+  published numbers.
+
+Medians over successful runs; ``time_s`` is the whole run, ``first_s`` the
+time to the first path. A progress line per row on stderr on a TTY.
 """
 
 from __future__ import annotations
@@ -17,15 +26,19 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from crhil.bench.statics import bundled_problem
+from crhil.bench.statics import BUNDLED_PROBLEMS, bundled_problem
+from crhil.planning.registry import DEFAULT_PLANNER, PAPER_PLANNERS, PLANNERS
 
-PLANNERS = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
-OMPL_NAME = "ompl-atlas-rrtstar"
+TABLE_I_PROBLEMS = ("scenario1", "scenario2")
+# Scenario 1's start is a saddle of the energy: it plans in the paper's rank stability.
+SUITE_STABILITY = {"scenario1": "rank"}
+OMPL_PREFIX = "ompl-atlas-"
 # Wang & Chen, Table I (Matlab, 8 cores, 5 seeds, 300 nodes): samples before
 # a path, path cost [mm], total time [s]; None where RRT*-tau found no path.
 PAPER_TABLE = {
@@ -38,50 +51,98 @@ PAPER_TABLE = {
 }
 
 
+def suite_stability(problem: str) -> str:
+    """The stability a suite problem is benchmarked in."""
+    return SUITE_STABILITY.get(problem, "energy")
+
+
 def _median(values: list[Any]) -> float | None:
+    values = [v for v in values if v is not None]
     return float(np.median(values)) if values else None
+
+
+def summarise(runs: list[Any]) -> dict[str, Any]:
+    """The medians of a list of ``PlanResult`` (one per seed)."""
+    from crhil.planning import PlanStatus
+
+    ok = [r for r in runs if r.success]
+    invalid = sorted({r.message for r in runs if r.status is PlanStatus.INVALID_START})
+    return {
+        "runs": len(runs), "successes": len(ok), "success_rate": len(ok) / len(runs) if runs else 0.0,
+        "samples_median": _median([r.stats.samples_to_first_path for r in ok]),
+        "cost_mm_median": _median([r.cost_mm for r in ok]),
+        "time_s_median": _median([r.stats.time_s for r in runs]),
+        "time_to_first_path_s_median": _median([r.stats.time_to_first_path_s for r in ok]),
+        "projections_median": _median([r.stats.projections for r in runs]),
+        "nodes_median": _median([r.stats.nodes for r in runs]),
+        "invalid_start": invalid[0] if invalid else "",
+    }
+
+
+def _summarise_ompl(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in runs if r.get("success")]
+    return {
+        "runs": len(runs), "successes": len(ok), "success_rate": len(ok) / len(runs) if runs else 0.0,
+        "samples_median": _median([r.get("nodes") for r in ok]),
+        "cost_mm_median": _median([r.get("cost_mm") for r in ok]),
+        "time_s_median": _median([r.get("time_s") for r in runs]),
+        "time_to_first_path_s_median": _median([r.get("time_s") for r in ok]),
+        "projections_median": None,
+        "nodes_median": _median([r.get("nodes") for r in runs]),
+        "errors": sorted({r["error"] for r in runs if "error" in r}),
+    }
 
 
 @dataclass
 class PlannerBenchReport:
     rows: list[dict[str, Any]] = field(default_factory=list)
+    table_i: list[dict[str, Any]] = field(default_factory=list)
     seeds: int = 0
+    max_nodes: int = 300
     ompl_available: bool = False
     notes: list[str] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
-        return {"rows": self.rows, "seeds": self.seeds, "ompl_available": self.ompl_available, "notes": self.notes}
+        return {"rows": self.rows, "table_i": self.table_i, "seeds": self.seeds, "max_nodes": self.max_nodes,
+                "default_planner": DEFAULT_PLANNER, "ompl_available": self.ompl_available, "notes": self.notes}
 
     def as_text(self) -> str:
         def f(v: Any, fmt: str) -> str:
             width = int(fmt.split(".")[0])
             return f"{'-':>{width}}" if v is None else format(v, fmt)
 
-        head = (f"{'scenario':<10} {'planner':<22} {'success':>8} {'samples':>8} {'cost mm':>8} {'time s':>8} "
-                f"{'first s':>8} {'solves':>7} | {'paper samples':>13} {'cost':>6} {'time s':>7} "
-                f"| {'energy':>8} {'cost mm':>8} {'time s':>7}")
-        lines = [f"Table I side by side: {self.seeds} seeds, medians over successful runs; rank stability "
-                 "(the paper's), then energy stability (minima only)", head, "-" * len(head)]
+        def cells(s: dict[str, Any]) -> str:
+            return (f"{s['successes']:>3}/{s['runs']:<4} {f(s['samples_median'], '7.0f')} "
+                    f"{f(s['cost_mm_median'], '8.1f')} {f(s['time_to_first_path_s_median'], '7.2f')} "
+                    f"{f(s['time_s_median'], '7.2f')}")
+
+        stat_head = f"{'success':>8} {'nodes1':>7} {'cost mm':>8} {'first s':>7} {'time s':>7}"
+        head = f"{'problem':<10} {'planner':<24} {'mode':<6} {stat_head} {'solves':>7}"
+        lines = [f"The suite: {self.seeds} seeds, {self.max_nodes} nodes, our settings, medians over successful "
+                 "runs (* the default planner)", head, "-" * len(head)]
         for r in self.rows:
-            p = r.get("paper") or {}
-            e = r.get("energy")
-            energy = (f"| {e['successes']:>3}/{e['runs']:<4} {f(e['cost_mm_median'], '8.1f')} "
-                      f"{f(e['time_s_median'], '7.2f')}" if e else f"| {'-':>8}")
-            lines.append(
-                f"{r['scenario']:<10} {r['planner']:<22} {r['successes']:>3}/{r['runs']:<4} "
-                f"{f(r['samples_median'], '8.0f')} {f(r['cost_mm_median'], '8.1f')} {f(r['time_s_median'], '8.2f')} "
-                f"{f(r.get('time_to_first_path_s_median'), '8.2f')} {f(r.get('projections_median'), '7.0f')} | "
-                f"{f(p.get('samples'), '13.1f')} {f(p.get('cost_mm'), '6.1f')} {f(p.get('time_s'), '7.1f')} "
-                + energy)
-        refused = {(r["scenario"], r["energy"]["invalid_start"]) for r in self.rows
-                   if r.get("energy") and r["energy"].get("invalid_start")}
-        lines.extend(f"energy, {scenario}: {why}" for scenario, why in sorted(refused))
+            mark = "*" if r.get("default") else " "
+            lines.append(f"{r['problem']:<10} {r['planner'] + mark:<24} {r['stability']:<6} {cells(r)} "
+                         f"{f(r.get('projections_median'), '7.0f')}")
+        if self.table_i:
+            head = (f"{'problem':<10} {'planner':<24} | paper settings {stat_head} | ours {stat_head} "
+                    f"| {'paper samples':>13} {'cost':>6} {'time s':>7}")
+            lines += ["", "Table I (rank stability): the paper's settings and ours side by side, the paper's numbers",
+                      head, "-" * len(head)]
+            for r in self.table_i:
+                p = r.get("paper") or {}
+                mark = "*" if r.get("default") else " "
+                lines.append(f"{r['problem']:<10} {r['planner'] + mark:<24} | {'':14} {cells(r['paper_settings'])} "
+                             f"| {'':4} {cells(r['ours'])} | {f(p.get('samples'), '13.1f')} "
+                             f"{f(p.get('cost_mm'), '6.1f')} {f(p.get('time_s'), '7.1f')}")
+        refused = {(r["problem"], r["invalid_start"]) for r in self.rows if r.get("invalid_start")}
+        lines.extend(f"{problem}: {why}" for problem, why in sorted(refused))
         lines.extend(self.notes)
         return "\n".join(lines)
 
 
-def _ompl_run(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "crhil.bench.ompl_peer", scenario, str(seed), str(time_limit_s)]
+def _ompl_run(problem: str, seed: int, time_limit_s: float, planner: str, stability: str) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "crhil.bench.ompl_peer", problem, str(seed), str(time_limit_s), planner, stability]
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=time_limit_s * 3 + 60,
                              env={**os.environ, "PYTHONWARNINGS": "ignore"})
@@ -89,99 +150,107 @@ def _ompl_run(scenario: str, seed: int, time_limit_s: float) -> dict[str, Any]:
         return {"success": False, "time_s": time_limit_s, "error": "timeout"}
     for line in reversed(out.stdout.splitlines()):
         if line.startswith("{"):
-            return json.loads(line)
+            return json.loads(line)  # type: ignore[no-any-return]
     tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
     return {"success": False, "time_s": None, "error": tail}
 
 
 def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: float = 60.0,
-                      progress: bool = True, max_nodes: int = 300) -> PlannerBenchReport:
-    from crhil.bench.ompl_peer import available
+                      progress: bool = True, max_nodes: int = 300,
+                      problems: Sequence[str] = BUNDLED_PROBLEMS, planners: Sequence[str] = PLANNERS,
+                      table_i: bool = True, ompl_planners: Sequence[str] | None = None) -> PlannerBenchReport:
+    from crhil.bench.ompl_peer import OMPL_BEST, available
     from crhil.commands.plan import progress_line
     from crhil.model import StaticsModel
-    from crhil.planning import PlanStatus, default_config, plan
-    from crhil.planning.settings import STABILITY_MODES
+    from crhil.planning import config_from_mapping, plan
 
-    report = PlannerBenchReport(seeds=seeds, ompl_available=available())
-    scenarios = ("scenario1", "scenario2")
+    report = PlannerBenchReport(seeds=seeds, max_nodes=max_nodes, ompl_available=available())
     use_ompl = ompl and report.ompl_available
-    for scenario in scenarios:
-        problem = bundled_problem(scenario)
+    cache: dict[tuple[str, str, str, bool], list[Any]] = {}
+
+    def runs(name: str, problem_name: str, mode: str, paper: bool) -> list[Any]:
+        key = (problem_name, name, mode, paper)
+        if key in cache:
+            return cache[key]
+        problem = bundled_problem(problem_name)
         model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-        for name in PLANNERS:
-            by_mode: dict[str, list[Any]] = {}
-            for mode in STABILITY_MODES:
-                by_mode[mode] = []
-                for seed in range(seeds):
-                    line = progress_line(f"{scenario} {name} {mode} seed {seed + 1}/{seeds}") if progress else None
-                    r = plan(model, problem.start, [problem.goal],
-                             default_config(name, max_nodes=max_nodes, stability=mode),
-                             rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter, progress=line)
-                    by_mode[mode].append(r)
-                if progress:
-                    done = sum(r.success for r in by_mode[mode])
-                    sys.stderr.write(f"\r{scenario} {name} {mode}: {done}/{seeds} paths\x1b[K\n")
-            runs = by_mode["rank"]
-            ok = [r for r in runs if r.success]
-            runs_e = by_mode["energy"]
-            ok_e = [r for r in runs_e if r.success]
-            invalid = sorted({r.message for r in runs_e if r.status is PlanStatus.INVALID_START})
-            paper = PAPER_TABLE.get((scenario, name))
-            report.rows.append({
-                "scenario": scenario, "planner": name, "stability": "rank",
-                "runs": len(runs), "successes": len(ok),
-                "success_rate": len(ok) / len(runs),
-                "samples_median": _median([r.stats.samples_to_first_path for r in ok]),
-                "cost_mm_median": _median([r.cost_mm for r in ok]),
-                "time_s_median": _median([r.stats.time_s for r in runs]),
-                "time_to_first_path_s_median": _median([r.stats.time_to_first_path_s for r in ok]),
-                "projections_median": _median([r.stats.projections for r in runs]),
-                "nodes_median": _median([r.stats.nodes for r in runs]),
-                "paper": None if paper is None else {"samples": paper[0], "cost_mm": paper[1], "time_s": paper[2]},
-                "energy": {
-                    "runs": len(runs_e), "successes": len(ok_e), "success_rate": len(ok_e) / len(runs_e),
-                    "samples_median": _median([r.stats.samples_to_first_path for r in ok_e]),
-                    "cost_mm_median": _median([r.cost_mm for r in ok_e]),
-                    "time_s_median": _median([r.stats.time_s for r in runs_e]),
-                    "projections_median": _median([r.stats.projections for r in runs_e]),
-                    "invalid_start": invalid[0] if invalid else "",
-                },
-            })
-        if use_ompl:
+        config = config_from_mapping(problem.planner, f"<bundled {problem_name}.toml>", paper=paper,
+                                     planner=name, max_nodes=max_nodes, stability=mode)
+        settings = "paper" if paper else "ours"
+        out = []
+        for seed in range(seeds):
+            line = (progress_line(f"{problem_name} {name} {mode} {settings} seed {seed + 1}/{seeds}")
+                    if progress else None)
+            out.append(plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(seed),
+                            seed=seed, clock=time.perf_counter, progress=line))
+        if progress:
+            done = sum(r.success for r in out)
+            sys.stderr.write(f"\r{problem_name} {name} {mode} {settings}: {done}/{seeds} paths\x1b[K\n")
+        cache[key] = out
+        return out
+
+    for problem_name in problems:
+        mode = suite_stability(problem_name)
+        for name in planners:
+            report.rows.append({"problem": problem_name, "planner": name, "default": name == DEFAULT_PLANNER,
+                                "stability": mode, "settings": "ours",
+                                **summarise(runs(name, problem_name, mode, False))})
+        for ompl_name in (ompl_planners or (OMPL_BEST,)) if use_ompl else ():
             runs_o = []
             for seed in range(seeds):
                 if progress:
-                    sys.stderr.write(f"\r{scenario} {OMPL_NAME} seed {seed + 1}/{seeds}\x1b[K")
+                    sys.stderr.write(f"\r{problem_name} {OMPL_PREFIX}{ompl_name.lower()} {mode} "
+                                     f"seed {seed + 1}/{seeds}\x1b[K")
                     sys.stderr.flush()
-                runs_o.append(_ompl_run(scenario, seed, ompl_time_limit_s))
-            ok_o = [r for r in runs_o if r.get("success")]
+                runs_o.append(_ompl_run(problem_name, seed, ompl_time_limit_s, ompl_name, mode))
+            row = {"problem": problem_name, "planner": OMPL_PREFIX + ompl_name.lower(), "default": False,
+                   "stability": mode, "settings": "ompl", **_summarise_ompl(runs_o)}
             if progress:
-                sys.stderr.write(f"\r{scenario} {OMPL_NAME}: {len(ok_o)}/{seeds} paths\x1b[K\n")
-            report.rows.append({
-                "scenario": scenario, "planner": OMPL_NAME, "stability": "rank",
-                "runs": len(runs_o), "successes": len(ok_o),
-                "success_rate": len(ok_o) / len(runs_o),
-                "samples_median": _median([r["nodes"] for r in ok_o if r.get("nodes") is not None]),
-                "cost_mm_median": _median([r["cost_mm"] for r in ok_o]),
-                "time_s_median": _median([r["time_s"] for r in runs_o if r.get("time_s") is not None]),
-                "time_to_first_path_s_median": _median([r["time_s"] for r in ok_o]),
-                "projections_median": None,
-                "nodes_median": _median([r["nodes"] for r in runs_o if r.get("nodes") is not None]),
-                "errors": sorted({r["error"] for r in runs_o if "error" in r}),
-                "paper": None,
-            })
+                sys.stderr.write(f"\r{problem_name} {row['planner']} {mode}: {row['successes']}/{seeds} paths\x1b[K\n")
+            report.rows.append(row)
+    if table_i:
+        for problem_name in (p for p in TABLE_I_PROBLEMS if p in problems):
+            for name in (*PAPER_PLANNERS, DEFAULT_PLANNER):
+                if name not in planners:
+                    continue
+                paper = PAPER_TABLE.get((problem_name, name))
+                report.table_i.append({
+                    "problem": problem_name, "planner": name, "default": name == DEFAULT_PLANNER,
+                    "stability": "rank",
+                    "paper_settings": summarise(runs(name, problem_name, "rank", True)),
+                    "ours": summarise(runs(name, problem_name, "rank", False)),
+                    "paper": None if paper is None else {"samples": paper[0], "cost_mm": paper[1], "time_s": paper[2]},
+                })
     if not report.ompl_available:
-        report.notes.append("OMPL: unavailable (pip install 'crhil[peers]' for the OMPL row)")
+        report.notes.append("OMPL: unavailable (pip install 'crhil[peers]' for the OMPL rows)")
     elif use_ompl:
-        report.notes.append(f"OMPL: stops at its first path or after {ompl_time_limit_s:g} s; its samples are "
-                            "tree vertices at that moment, its time is the time to that first path.")
-    report.notes.append("ours: time is the whole 300-node run; 'first s' is the time to the first path.")
-    report.notes.append("energy: the same planners and seeds with [planner] stability = \"energy\" (the default); "
-                        "OMPL's peer checks rank stability only.")
+        report.notes.append(f"OMPL: AtlasStateSpace, crhil's residual and Check at OMPL's states (delta 0.5); stops "
+                            f"at its first path or after {ompl_time_limit_s:g} s; nodes1 is its tree at that moment.")
+    report.notes.append(f"ours: time s is the whole {max_nodes}-node run; first s the time to the first path; nodes1 "
+                        "the nodes in the tree(s) when it appeared.")
     return report
 
 
+def _names(text: str | None, known: Sequence[str], flag: str) -> tuple[str, ...]:
+    from crhil.errors import ConfigError
+
+    if not text:
+        return tuple(known)
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise ConfigError(f"{flag}: unknown {', '.join(unknown) or 'empty list'} (known: {', '.join(known)})")
+    return names
+
+
 def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
+    from crhil.bench.ompl_peer import OMPL_PLANNERS
+
+    problems = _names(getattr(args, "problems", None), BUNDLED_PROBLEMS, "--problems")
+    planners = _names(getattr(args, "planners", None), PLANNERS, "--planners")
+    ompl_planners = _names(getattr(args, "ompl_planners", None), OMPL_PLANNERS, "--ompl-planners") \
+        if getattr(args, "ompl_planners", None) else None
     return run_planner_bench(seeds=args.seeds, ompl=not getattr(args, "no_ompl", False),
                              ompl_time_limit_s=getattr(args, "ompl_time_limit", 60.0),
-                             progress=not args.json and sys.stderr.isatty())
+                             progress=not args.json and sys.stderr.isatty(), problems=problems, planners=planners,
+                             table_i=not getattr(args, "no_table_i", False), ompl_planners=ompl_planners)

@@ -16,7 +16,8 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "statics": ("crhil.bench.statics", "run_from_args", "solve and evaluation times, tip error vs the oracle"),
     "bus": ("crhil.bench.bus", "run_from_args", "worst-case CAN bus load of the control cycle"),
     "loop": ("crhil.bench.loop", "run_from_args", "control-cycle cost, wall-clock overruns, estimator and replan cost"),
-    "planners": ("crhil.bench.planners", "run_from_args", "Table I: the three planners and OMPL on scenarios 1-2"),
+    "planners": ("crhil.bench.planners", "run_from_args",
+                 "every planner and OMPL's best on the bundled problems; Table I, the paper's settings beside ours"),
 }
 
 
@@ -35,6 +36,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="bus: bit rate [bit/s], in [1e4, 8e6] (default 1000000)")
     p.add_argument("--duration", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
                    help="loop: wall-clock run length [s], in (0, 86400]")
+    p.add_argument("--problems", metavar="LIST",
+                   help="planners: comma-separated bundled problems (default all: "
+                        "scenario1,scenario2,bar,passage,branches,excursion)")
+    p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
+    p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
+    p.add_argument("--ompl-planners", metavar="LIST",
+                   help="planners: comma-separated OMPL planners on AtlasStateSpace (RRTstar, RRTConnect, BiTRRT, "
+                        "PRM, BITstar; default the best, RRTConnect)")
     p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
     p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
                    metavar="S", help="planners: OMPL's time limit per seed [s], in (0, 86400]")

@@ -24,14 +24,21 @@ from pathlib import Path
 from crhil.commands import float_in, int_in, print_json, seed_int
 from crhil.input_limits import PLANNER_MAX_NODES
 
-PLANNER_CHOICES = ("atlas-rrt-star", "rrt-star-tau", "rrt-star-lambda-tau")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from crhil.planning.registry import DEFAULT_PLANNER, REGISTRY
+
     p = sub.add_parser("plan", help="plan a path on the stable-equilibrium manifold (AtlasRRT* or a baseline)")
     p.add_argument("problem", help="problem TOML (robot, obstacles, start, goal, [planner])")
     p.add_argument("-o", "--output", required=True, help="plan file to write (MCAP)")
-    p.add_argument("--planner", choices=PLANNER_CHOICES, help="default: the problem's, else atlas-rrt-star")
+    p.add_argument("--planner", choices=tuple(REGISTRY),
+                   help=f"default: the problem's, else {DEFAULT_PLANNER}; "
+                        + "; ".join(f"{name}: {spec.summary}" for name, spec in REGISTRY.items()))
+    p.add_argument("--paper-settings", action="store_true",
+                   help="the paper's settings for the planner (R = 10, epsilon = 5, beta = 5, the delta beta R "
+                        "extension over the whole tension range; the baselines' extensions 7 and 20), over the "
+                        "problem's [planner] table; --max-nodes and --stability still apply")
     p.add_argument("--stability", choices=("energy", "rank"),
                    help="energy: every configuration a minimum of the energy (default); "
                         "rank: the paper's full-rank test (Table I)")
@@ -80,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         problem = replace(problem, robot=calibration.corrected_robot(problem.robot))
     if problem.start is None or problem.goal is None:
         raise ConfigError(f"{problem.source}: a plan needs both [start] and [goal]")
-    config = config_from_mapping(problem.planner, problem.source, planner=args.planner,
+    config = config_from_mapping(problem.planner, problem.source, paper=args.paper_settings, planner=args.planner,
                                  max_nodes=args.max_nodes, time_limit_s=args.time_limit,
                                  stability=args.stability)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
@@ -99,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         "status": result.status.value,
         "planner": result.planner,
         "stability": config.stability,
+        "paper_settings": bool(args.paper_settings),
         "seed": args.seed,
         "samples_to_first_path": s.samples_to_first_path,
         "cost_mm": None if not result.success else result.cost_mm,
