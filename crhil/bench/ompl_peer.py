@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-
 # OMPL planners tried on AtlasStateSpace (all take the same space information).
 OMPL_PLANNERS = ("RRTstar", "RRTConnect", "BiTRRT", "PRM", "BITstar")
 # The best of them on the suite (plans/README.md has the measurement).

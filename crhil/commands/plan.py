@@ -25,7 +25,6 @@ from crhil.commands import float_in, int_in, print_json, seed_int
 from crhil.input_limits import PLANNER_MAX_NODES
 
 
-
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     from crhil.planning.registry import DEFAULT_PLANNER, REGISTRY
 
