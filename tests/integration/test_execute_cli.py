@@ -25,7 +25,7 @@ def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) ->
     assert f"{s['final_tip_error_mm']:.3f} mm from the goal" in s["message"]
     assert s["log"] == str(log_path)
     log = read_run_log(log_path)
-    assert log.complete and log.config()["plan"]["planner_name"] == "atlas-rrt-star"
+    assert log.complete and log.config()["plan"]["planner_name"] == "atlas-birrt-star"
     # Each number in the summary is what the log shows.
     frames = log.frames()
     assert len(frames) == s["frames_logged"] == s["frames_sent"] + s["frames_received"]

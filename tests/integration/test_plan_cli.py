@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from crhil.planning.registry import DEFAULT_PLANNER
 from tests.conftest import PLANS
 
 
@@ -23,7 +24,7 @@ def test_plan_writes_a_file_and_prints_the_summary(planned):
     for key in ("success", "samples_to_first_path", "cost_mm", "time_s", "nodes", "charts", "projections",
                 "planner", "seed"):
         assert key in d
-    assert d["success"] is True and d["planner"] == "atlas-rrt-star" and d["seed"] == 0
+    assert d["success"] is True and d["planner"] == DEFAULT_PLANNER and d["seed"] == 0
     assert d["nodes"] == 120 and d["cost_mm"] > 0 and out.stat().st_size > 1000
 
 

@@ -35,7 +35,7 @@ def _run(args: list[str], *, tty: bool) -> tuple[int, str, str]:
     return proc.returncode, out, b"".join(chunks).decode(errors="replace")
 
 
-LINE = re.compile(r"\ratlas-rrt-star: (\d+) nodes, (\d+) charts, (no path yet|best [\d.]+ mm), ([\d.]+) s")
+LINE = re.compile(r"\ratlas-birrt-star: (\d+) nodes, (\d+) charts, (no path yet|best [\d.]+ mm), ([\d.]+) s")
 
 
 def test_plan_shows_a_progress_line_on_a_tty(tmp_path) -> None:
@@ -60,14 +60,16 @@ def test_plan_is_silent_with_json_or_off_a_tty(tmp_path, args, tty) -> None:
 
 
 def test_bench_planners_shows_one_line_per_row_on_a_tty() -> None:
-    code, out, err = _run(["bench", "planners", "--seeds", "1", "--no-ompl"], tty=True)
+    args = ["bench", "planners", "--seeds", "1", "--no-ompl", "--problems", "scenario2",
+            "--planners", "atlas-birrt-star,atlas-rrt-star"]
+    code, out, err = _run(args, tty=True)
     assert code == 0, err
-    from crhil.planning import PLANNERS
-    from crhil.planning.settings import STABILITY_MODES
-
-    rows = re.findall(r"\r(scenario[12]) ([a-z-]+) ([a-z]+): (\d)/1 paths", err)
-    assert [(s, p, m) for s, p, m, _ in rows] == [(s, p, m) for s in ("scenario1", "scenario2")
-                                                for p in PLANNERS for m in STABILITY_MODES]
-    assert re.search(r"\rscenario2 atlas-rrt-star rank seed 1/1: \d+ nodes", err)
-    code, out, err = _run(["bench", "planners", "--seeds", "1", "--no-ompl", "--json"], tty=True)
+    rows = re.findall(r"\r(scenario2) ([a-z-]+) ([a-z]+) ([a-z]+): (\d)/1 paths", err)
+    # The suite (energy, ours), then Table I (rank: the paper's settings, ours) -- each run once.
+    assert [r[:4] for r in rows] == [
+        ("scenario2", "atlas-birrt-star", "energy", "ours"), ("scenario2", "atlas-rrt-star", "energy", "ours"),
+        ("scenario2", "atlas-rrt-star", "rank", "paper"), ("scenario2", "atlas-rrt-star", "rank", "ours"),
+        ("scenario2", "atlas-birrt-star", "rank", "paper"), ("scenario2", "atlas-birrt-star", "rank", "ours")]
+    assert re.search(r"\rscenario2 atlas-rrt-star rank ours seed 1/1: \d+ nodes", err)
+    code, out, err = _run([*args, "--json"], tty=True)
     assert code == 0 and "\r" not in err

@@ -33,7 +33,7 @@ def plan_path(tmp_path, result_and_problem):
 def test_round_trip(plan_path, result_and_problem):
     result, problem, _ = result_and_problem
     p = read_plan(plan_path)
-    assert p.success and p.status == "exact" and p.seed == 0 and p.planner_name == "atlas-rrt-star"
+    assert p.success and p.status == "exact" and p.seed == 0 and p.planner_name == "atlas-birrt-star"
     assert p.metadata.plan_schema_version == 1
     assert p.robot == problem.robot.fingerprint()
     assert p.problem["name"] == "scenario2" and p.planner["max_nodes"] == 80
