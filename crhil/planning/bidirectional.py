@@ -24,8 +24,9 @@ order. Continuation on F = 0 holds both ways: every point is the same
 checked equilibrium, the swept-backbone test is symmetric in its two ends,
 and the det F_lambda sign rule (energy mode: the sign never changes along
 an edge, every point a minimum) asks only that all points share one sign,
-which the goal root's sign fixes for the whole goal tree. A join needs the
-two trees' signs equal; it is refused otherwise.
+which the goal root's sign fixes for the whole goal tree. In energy mode a
+join therefore needs the two trees' signs equal and is refused otherwise,
+before any solve; rank mode (the paper's) lets the sign change, both ways.
 
 The written tree numbers the start tree's nodes first and the goal tree's
 after them (``TreeNode.tree_id`` 1; a goal-tree node's cost is its cost to
@@ -182,8 +183,8 @@ def run_bidirectional(
     # node's lambda before any solve (a cheap filter of cross-branch joins).
     def connect(tree: Tree, a: int, b_state: State, optional: bool = True) -> Edge | None:
         sa = tree.states[a]
-        if sa.det_sign != b_state.det_sign and (settings.det_sign_fixed or not optional):
-            return None
+        if settings.det_sign_fixed and sa.det_sign != b_state.det_sign:
+            return None  # continuation would refuse it at its first step that lands
         slope = tree.tangent(a) @ (b_state.tau - sa.tau)
         mismatch = metric.norm(np.concatenate([b_state.lam - sa.lam - slope, _ZERO3]))
         if mismatch > config.connect_mismatch * metric.norm(b_state.x - sa.x):
@@ -233,8 +234,10 @@ def run_bidirectional(
 
     def grow(side: int, proposal: Proposal | None) -> int | None:
         """Extend ``trees[side]`` by ``proposal`` with RRT*'s choose-parent and rewiring; the new node or None."""
-        if proposal is None or total_nodes() >= config.max_nodes:
-            counters.failed += proposal is None
+        if proposal is None:
+            counters.failed += 1
+            return None
+        if total_nodes() >= config.max_nodes:
             return None
         tree = trees[side]
         near = proposal.near
