@@ -29,7 +29,8 @@ from typing import Any
 import numpy as np
 
 # OMPL planners tried on AtlasStateSpace (all take the same space information).
-OMPL_PLANNERS = ("RRTstar", "RRTConnect", "BiTRRT", "PRM", "BITstar")
+# OMPL 2.0.1's Python bindings have no BiTRRT (nor TRRT); BKPIECE1 is their other two-tree planner.
+OMPL_PLANNERS = ("RRTstar", "RRTConnect", "BKPIECE1", "PRM", "BITstar")
 # The best of them on the suite (plans/README.md has the measurement).
 OMPL_BEST = "RRTConnect"
 

@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
     p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
     p.add_argument("--ompl-planners", metavar="LIST",
-                   help="planners: comma-separated OMPL planners on AtlasStateSpace (RRTstar, RRTConnect, BiTRRT, "
+                   help="planners: comma-separated OMPL planners on AtlasStateSpace (RRTstar, RRTConnect, BKPIECE1, "
                         "PRM, BITstar; default the best, RRTConnect)")
     p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
     p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
