@@ -100,10 +100,12 @@ class PlannerBenchReport:
     seeds: int = 0
     max_nodes: int = 300
     ompl_available: bool = False
+    first_path: bool = False
     notes: list[str] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
         return {"rows": self.rows, "table_i": self.table_i, "seeds": self.seeds, "max_nodes": self.max_nodes,
+                "first_path": self.first_path,
                 "default_planner": DEFAULT_PLANNER, "ompl_available": self.ompl_available, "notes": self.notes}
 
     def as_text(self) -> str:
@@ -158,13 +160,14 @@ def _ompl_run(problem: str, seed: int, time_limit_s: float, planner: str, stabil
 def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: float = 60.0,
                       progress: bool = True, max_nodes: int = 300,
                       problems: Sequence[str] = BUNDLED_PROBLEMS, planners: Sequence[str] = PLANNERS,
-                      table_i: bool = True, ompl_planners: Sequence[str] | None = None) -> PlannerBenchReport:
+                      table_i: bool = True, ompl_planners: Sequence[str] | None = None,
+                      first_path: bool = False) -> PlannerBenchReport:
     from crhil.bench.ompl_peer import OMPL_BEST, available
     from crhil.commands.plan import progress_line
     from crhil.model import StaticsModel
     from crhil.planning import config_from_mapping, plan
 
-    report = PlannerBenchReport(seeds=seeds, max_nodes=max_nodes, ompl_available=available())
+    report = PlannerBenchReport(seeds=seeds, max_nodes=max_nodes, ompl_available=available(), first_path=first_path)
     use_ompl = ompl and report.ompl_available
     cache: dict[tuple[str, str, str, bool], list[Any]] = {}
 
@@ -175,7 +178,8 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         problem = bundled_problem(problem_name)
         model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
         config = config_from_mapping(problem.planner, f"<bundled {problem_name}.toml>", paper=paper,
-                                     planner=name, max_nodes=max_nodes, stability=mode)
+                                     planner=name, max_nodes=max_nodes, stability=mode,
+                                     stop_at_first_path=first_path or None)
         settings = "paper" if paper else "ours"
         out = []
         for seed in range(seeds):
@@ -226,8 +230,13 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
     elif use_ompl:
         report.notes.append(f"OMPL: AtlasStateSpace, crhil's residual and Check at OMPL's states (delta 0.5); stops "
                             f"at its first path or after {ompl_time_limit_s:g} s; nodes1 is its tree at that moment.")
-    report.notes.append(f"ours: time s is the whole {max_nodes}-node run; first s the time to the first path; nodes1 "
-                        "the nodes in the tree(s) when it appeared.")
+    if first_path:
+        report.notes.append(f"--first-path: each run stops at its first path (within {max_nodes} nodes): success, "
+                            f"nodes1 and first s are those of the {max_nodes}-node run (nothing before the first "
+                            "path depends on what follows), cost is the first path's, time s is first s.")
+    else:
+        report.notes.append(f"ours: time s is the whole {max_nodes}-node run; first s the time to the first path; "
+                            "nodes1 the nodes in the tree(s) when it appeared.")
     return report
 
 
@@ -253,4 +262,5 @@ def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
     return run_planner_bench(seeds=args.seeds, ompl=not getattr(args, "no_ompl", False),
                              ompl_time_limit_s=getattr(args, "ompl_time_limit", 60.0),
                              progress=not args.json and sys.stderr.isatty(), problems=problems, planners=planners,
-                             table_i=not getattr(args, "no_table_i", False), ompl_planners=ompl_planners)
+                             table_i=not getattr(args, "no_table_i", False), ompl_planners=ompl_planners,
+                             first_path=getattr(args, "first_path", False))

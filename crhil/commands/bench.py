@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "scenario1,scenario2,bar,passage,branches,excursion)")
     p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
     p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
+    p.add_argument("--first-path", action="store_true",
+                   help="planners: stop each run at its first path (reach and time to it, cheaply; the same "
+                        "first path as the full run)")
     p.add_argument("--ompl-planners", metavar="LIST",
                    help="planners: comma-separated OMPL planners on AtlasStateSpace (RRTstar, RRTConnect, BKPIECE1, "
                         "PRM, BITstar; default the best, RRTConnect)")
