@@ -115,3 +115,18 @@ def test_bench_planners_refuses_an_unknown_problem_in_one_line(run_crhil):
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "--problems" in lines[0] and "moon" in lines[0] and "Traceback" not in out.stderr
+
+
+def test_first_path_mode_reports_the_full_runs_reach(report):
+    """--first-path stops each run at its first path: the same successes and nodes to it as the full run."""
+    from crhil.bench.planners import run_planner_bench
+
+    quick = run_planner_bench(seeds=SEEDS, ompl=False, progress=False, max_nodes=MAX_NODES, problems=PROBLEMS,
+                              table_i=False, first_path=True).as_json()
+    assert quick["first_path"] is True and not quick["table_i"]
+    full = {(r["problem"], r["planner"]): r for r in report.as_json()["rows"]}
+    for row in quick["rows"]:
+        whole = full[(row["problem"], row["planner"])]
+        assert (row["successes"], row["samples_median"]) == (whole["successes"], whole["samples_median"])
+        if row["successes"]:
+            assert row["nodes_median"] <= whole["nodes_median"]
