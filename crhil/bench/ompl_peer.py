@@ -31,8 +31,8 @@ import numpy as np
 # OMPL planners tried on AtlasStateSpace (all take the same space information).
 # OMPL 2.0.1's Python bindings have no BiTRRT (nor TRRT); BKPIECE1 is their other two-tree planner.
 OMPL_PLANNERS = ("RRTstar", "RRTConnect", "BKPIECE1", "PRM", "BITstar")
-# The best of them on the suite (plans/README.md has the measurement).
-OMPL_BEST = "RRTConnect"
+# The best of them where measured (plans/README.md): the only one that planned scenario 1 in 10 s.
+OMPL_BEST = "PRM"
 
 
 def available() -> bool:

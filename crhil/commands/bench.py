@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "first path as the full run)")
     p.add_argument("--ompl-planners", metavar="LIST",
                    help="planners: comma-separated OMPL planners on AtlasStateSpace (RRTstar, RRTConnect, BKPIECE1, "
-                        "PRM, BITstar; default the best, RRTConnect)")
+                        "PRM, BITstar; default the best, PRM)")
     p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
     p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
                    metavar="S", help="planners: OMPL's time limit per seed [s], in (0, 86400]")
