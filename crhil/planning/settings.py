@@ -71,9 +71,11 @@ class PlannerConfig:
         An optional edge is tried only if the tangent at its first node
         predicts the far node's lambda to within this fraction of their distance.
     goal_bias
-        Probability of sampling a goal instead of a random point.
+        Probability of sampling a goal instead of a random point (the
+        two-tree planner: the other tree's newest node).
     goal_radius
-        A node this close to a goal tries to connect to it.
+        A node this close to a goal tries to connect to it (the two-tree
+        planner: to the other tree's nodes this close).
     stability
         ``"energy"``: every node and continuation point is a minimum of the
         energy (Morse index 0) and an edge must not change the index;
