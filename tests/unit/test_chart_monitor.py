@@ -37,11 +37,12 @@ def test_an_estimate_off_the_charts_triggers_a_smooth_replan(plan_and_model) -> 
     events = []
     monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append(kind))
     k = 2
-    # Same tau, lambda far off: no chart of the path is valid there.
+    # Same tau, lambda far off: no chart of the path is valid there. (The
+    # two-tree planner's atlas reaches 1x this offset; 1.5x is off it.)
     tau = plan.taus[k] + np.array([3.0, -3.0, 0.0])
     eq = model.solve(tau, plan.lams[k])
     assert eq.valid
-    far = _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
+    far = _Update(eq.lam + 1.5 * np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
     assert monitor.locate(np.concatenate([far.lam, far.tau]), k) is None
     state = MotionState(position=tau, velocity=np.array([1.0, 0.5, 0.0]), acceleration=np.zeros(3))
     traj = monitor.on_estimate(2.0, far, state)
