@@ -75,7 +75,7 @@ def run_crhil():
     return run
 
 
-def write_plan_file(problem, path, seed=0):
+def write_plan_file(problem, path, seed=0, planner=None):
     """Plan ``problem`` with its planner settings and write the plan file (tests' fixture helper)."""
     import time
 
@@ -87,7 +87,7 @@ def write_plan_file(problem, path, seed=0):
     from crhil.records.plan_file import write_plan
 
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-    result = plan(model, problem.start, [problem.goal], config_from_mapping(problem.planner),
+    result = plan(model, problem.start, [problem.goal], config_from_mapping(problem.planner, planner=planner),
                   rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
     assert result.success, result.status
     backbones = [model.shape(w.lam, w.tau).positions_m for w in result.path]
