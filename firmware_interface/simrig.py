@@ -545,6 +545,12 @@ class EmulatorProcess:
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True)
         self.pid = self.proc.pid
+        # The drives are another machine's: a host pinned with --cpu must not
+        # pin its emulator to the same core (the child inherits the mask).
+        try:
+            os.sched_setaffinity(self.pid, range(os.cpu_count() or 1))
+        except (AttributeError, OSError):
+            pass
         try:
             port = self._wait_ready(ready_timeout_s)
             self.control = RemoteSimControl(port)
