@@ -368,6 +368,7 @@ class Executor:
         self._estimate_tau: np.ndarray | None = None
         self._last_scene_ns = -(10**18)
         self._last_progress = -1e9
+        self._finished_phase: str | None = None
         self._t0_ns = clock.now_ns()
         self._enabled = False
         self._enable_ns: int | None = None
@@ -391,9 +392,19 @@ class Executor:
         if self.progress is None:
             return
         now = time.monotonic()
-        if now - self._last_progress >= self.settings.progress_period_s or fraction >= 1.0:
-            self._last_progress = now
-            self.progress(phase, fraction, text)
+        # The 100 % line once per phase (the end can wait for the supervisor's
+        # last answers); a phase that goes on after it (a replan) reports again.
+        if fraction >= 1.0:
+            if self._finished_phase == phase:
+                return
+            self._finished_phase = phase
+        else:
+            if self._finished_phase == phase:
+                self._finished_phase = None
+            if now - self._last_progress < self.settings.progress_period_s:
+                return
+        self._last_progress = now
+        self.progress(phase, fraction, text)
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray, float]:
         fb = self.driver.feedback()

@@ -111,3 +111,14 @@ def test_the_wrong_branch_is_refused_before_moving(bar, tmp_path) -> None:
                              on_emulator=start_on_the_other_branch)
     assert summary.reason is StopReason.START_MISMATCH and summary.exit_code == 5
     assert "another branch" in summary.message
+
+
+def test_each_phase_reports_its_end_once(line_plan, tmp_path) -> None:
+    # The execute phase's end waits for the supervisor's last answers (its
+    # latency): the 100 % line is still written once, not every cycle.
+    reports: list[tuple[str, float]] = []
+    summary, _ = _run(line_plan, tmp_path, progress=lambda phase, fraction, text: reports.append((phase, fraction)))
+    assert summary.completed, summary.message
+    ends = [phase for phase, fraction in reports if fraction >= 1.0]
+    assert "execute" in ends and "approach" in ends
+    assert len(ends) == len(set(ends)), ends
