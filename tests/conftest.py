@@ -75,6 +75,26 @@ def run_crhil():
     return run
 
 
+def straight_line_plan(problem, count):  # type: ignore[no-untyped-def]
+    """An ExecutionPlan along the straight tau line from ``problem``'s start to its goal, by continuation."""
+    import numpy as np
+
+    from crhil.execution.plan_view import ExecutionPlan
+    from crhil.model import StaticsModel
+
+    model = StaticsModel(problem.robot, problem.world)
+    taus = np.linspace(problem.start.tau, problem.goal.tau, count)
+    lams, tips, lam = [], [], None
+    for tau in taus:
+        eq = model.solve(tau, lam)
+        assert eq.valid
+        lam = eq.lam
+        lams.append(eq.lam)
+        tips.append(eq.tip_position_m)
+    return ExecutionPlan(source="line", robot=problem.robot, world=problem.world, n_steps=None,
+                         lams=np.array(lams), taus=taus, tips=np.array(tips), chart_ids=-np.ones(count, int))
+
+
 def write_plan_file(problem, path, seed=0, planner=None):
     """Plan ``problem`` with its planner settings and write the plan file (tests' fixture helper)."""
     import time

@@ -47,7 +47,7 @@ from crhil.planning import path_charts
 from crhil.planning.atlas import Metric
 from crhil.planning.atlas_rrt_star import AtlasExtender
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
-from crhil.planning.endpoints import as_endpoint, resolve
+from crhil.planning.endpoints import resolve_ends
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode
 from crhil.planning.rrt_star import (
     PROGRESS_PERIOD_S,
@@ -107,26 +107,14 @@ def run_bidirectional(
         return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
                           config=config.as_dict())
 
-    endpoint_check = Check(StabilityMode(config.stability))
-    start_eq, why = resolve(model, as_endpoint(start), "start", endpoint_check)
-    counters.projections += 1
-    if start_eq is None:
-        return empty(PlanStatus.INVALID_START, why)
-    if not goals:
-        return empty(PlanStatus.INVALID_GOAL, "no goal given")
-    goal_states: list[State] = []
-    goal_ids: list[int] = []
-    why = ""
-    for k, g in enumerate(goals):
-        eq, why_k = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", endpoint_check)
-        counters.projections += 1
-        if eq is None:
-            why = why or why_k
-            continue
-        goal_states.append(State.of(eq, model))
-        goal_ids.append(k)
-    if not goal_states:
-        return empty(PlanStatus.INVALID_GOAL, why)
+    ends = resolve_ends(model, start, goals, Check(StabilityMode(config.stability)))
+    counters.projections += ends.solves
+    if ends.failed:
+        return empty(PlanStatus.INVALID_START if ends.failed == "start" else PlanStatus.INVALID_GOAL, ends.why)
+    assert ends.start is not None
+    start_eq = ends.start
+    goal_states = [State.of(eq, model) for eq in ends.goals]
+    goal_ids = list(ends.goal_ids)
 
     def tangent_at(state: State) -> np.ndarray:
         counters.tangents += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,3 +74,52 @@ def resolve(model: StaticsModel, endpoint: Endpoint, role: str,
     elif not check(model, eq).ok:
         return None, f"{where}: {check(model, eq).reason}"
     return eq, ""
+
+
+@dataclass(frozen=True, slots=True)
+class ResolvedEnds:
+    """A planning problem's start and goals, solved and checked.
+
+    Attributes
+    ----------
+    start
+        The start's equilibrium, or None when it fails.
+    goals, goal_ids
+        The goals that pass, and their indices in the goals given. With
+        several goals (a replan rejoining a path), a goal that fails the
+        check (e.g. a saddle waypoint of a rank-mode plan) is dropped; the
+        problem is invalid only when none is left.
+    failed, why
+        "" when the problem can be planned; else "start" or "goal", and the
+        one-line reason.
+    solves
+        Statics solves done.
+    """
+
+    start: Equilibrium | None
+    goals: tuple[Equilibrium, ...]
+    goal_ids: tuple[int, ...]
+    failed: str
+    why: str
+    solves: int
+
+
+def resolve_ends(model: StaticsModel, start: object, goals: Sequence[object], check: Check) -> ResolvedEnds:
+    """Solve and check a problem's start and every goal (see ``resolve``), as every planner does first."""
+    start_eq, why = resolve(model, as_endpoint(start), "start", check)
+    if start_eq is None:
+        return ResolvedEnds(None, (), (), "start", why, 1)
+    if not goals:
+        return ResolvedEnds(start_eq, (), (), "goal", "no goal given", 1)
+    found: list[Equilibrium] = []
+    ids: list[int] = []
+    why = ""
+    for k, g in enumerate(goals):
+        eq, why_k = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", check)
+        if eq is None:
+            why = why or why_k
+            continue
+        found.append(eq)
+        ids.append(k)
+    return ResolvedEnds(start_eq, tuple(found), tuple(ids), "" if found else "goal", "" if found else why,
+                        1 + len(goals))

@@ -17,22 +17,13 @@ from crhil.execution.supervisor import CycleSample, Supervision, ThreadedSupervi
 from crhil.model import StaticsModel
 from crhil.records.run_log import read_run_log
 from crhil.trajectory import plan_trajectory
+from tests.conftest import straight_line_plan
 
 
 @pytest.fixture(scope="module")
 def line_plan(scenario2) -> ExecutionPlan:
     """Scenario 2's start to goal along a straight tau line, solved by continuation."""
-    model = StaticsModel(scenario2.robot, scenario2.world)
-    taus = np.linspace(scenario2.start.tau, scenario2.goal.tau, 8)
-    lams, tips, lam = [], [], None
-    for tau in taus:
-        eq = model.solve(tau, lam)
-        assert eq.valid
-        lam = eq.lam
-        lams.append(eq.lam)
-        tips.append(eq.tip_position_m)
-    return ExecutionPlan(source="line", robot=scenario2.robot, world=scenario2.world, n_steps=None,
-                         lams=np.array(lams), taus=taus, tips=np.array(tips), chart_ids=-np.ones(len(taus), int))
+    return straight_line_plan(scenario2, 8)
 
 
 def _last_at(records: list, t_ns: int) -> dict:  # type: ignore[type-arg]
