@@ -1,4 +1,4 @@
-"""An extended Kalman filter on the manifold F(lambda, tau) = 0 (filterpy inside).
+"""An extended Kalman filter on the manifold F(lambda, tau) = 0.
 
 State
     x = (lambda, tau) in R^9: lambda = C u(0) [N m, N] and tau = (t1, t2, l)
@@ -9,7 +9,7 @@ State
     would have to trust tau, and would lose that.
 
 Scaling
-    Inside, filterpy works on the dimensionless x_s = x / d with d one
+    Inside, the filter works on the dimensionless x_s = x / d with d one
     tension sigma's worth of each unit (moments sigma_T r_t, forces and
     tensions sigma_T, length sigma_l), and on measurements divided by their
     own sigmas (so R = I). Raw units would mix 1e-12 m^2 with 1 N^2 in one
@@ -18,8 +18,7 @@ Scaling
 Process model (``predict``)
     x_pred = x + Phi dtau_cmd, Phi = [-F_lambda^-1 F_tau; I] (the chart
     basis), with Q = Phi Q_tau Phi^T + Q_model: the drives' tracking error
-    moves the state along the manifold, model drift off it. filterpy's EKF
-    predicts linearly; ``_ManifoldFilter.predict_x`` replaces that. The
+    moves the state along the manifold, model drift off it. The
     random-walk parts of Q are scaled to the update period ``dt_s`` (Q ∝ dt,
     see ``crhil.estimation.config``). Phi is
     taken from the previous update's model evaluation (at that update's
@@ -54,6 +53,17 @@ Gating
     estimator re-solves the statics at its tau from a few seeds and moves to
     the equilibrium the excursions fit best (relocalisation).
 
+Arithmetic: filterpy's, without filterpy
+    The predict and the update are filterpy's ``ExtendedKalmanFilter``
+    equations (P + Q with F = I; S = H P H^T + R, K = P H^T S^-1, the
+    Joseph form (I - K H) P (I - K H)^T + K R K^T), written out on
+    preallocated rows and with LAPACK's ``dgesv`` called directly: filterpy's
+    ``scipy.linalg.inv``, its copies of x, P and z, and numpy.linalg's
+    per-call wrappers cost more than the 15 x 9 algebra itself. The filterpy
+    implementation is kept as the reference
+    (:class:`crhil.estimation.reference.FilterpyManifoldEstimator`); on the
+    same samples the two agree to rounding (a test holds them together).
+
 Cost and rate
     One ``StaticsModel.measure`` per update, at the predicted state, gives
     the excursions, F, [F_lambda F_tau] (the constraint row, the corrector
@@ -70,10 +80,11 @@ Cost and rate
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
+from scipy.linalg import lapack
 from scipy.stats import chi2
 
 from crhil.errors import ConfigError
@@ -95,36 +106,48 @@ from crhil.estimation.sensors import (
     SENSOR_GROUPS,
     EstimationError,
     SensorReading,
-    tension_model,
 )
 from crhil.model import Measurement, StaticsModel
 
 _TAU = slice(6, 9)
 _EYE3 = np.eye(3)
+_EYE9 = np.eye(9)
 _GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
+_ALL_ROWS = np.arange(N_ROWS)
+_GROUP_SLICES = tuple((name, GROUP_ROWS[name]) for name in GROUPS)
+_dgesv = lapack.dgesv
+_dgetrf = lapack.dgetrf
+_dgetri = lapack.dgetri
 
 
-class _ManifoldFilter(ExtendedKalmanFilter):  # type: ignore[misc]
-    """filterpy's EKF whose prediction moves along the manifold tangent.
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a^-1 b by LU with partial pivoting (LAPACK dgesv, as numpy.linalg.solve).
 
-    ``u`` is the commanded tau change in scaled units, (3, 1); ``tangent``
-    the scaled chart basis (9, 3). F stays the identity: the derivative of
-    Phi(x) dtau in x is second order in the step.
+    Raises ``numpy.linalg.LinAlgError`` where numpy.linalg.solve would (an
+    exactly singular ``a``), at a tenth of its cost on these small systems.
     """
+    _, _, x, info = _dgesv(a, b)
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return x  # type: ignore[no-any-return]
 
-    def __init__(self) -> None:
-        super().__init__(dim_x=9, dim_z=N_ROWS)
-        self.tangent = np.zeros((9, 3))
 
-    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[assignment]
-        self.x = self.x + self.tangent @ u  # type: ignore[has-type]
+def _inverse(a: np.ndarray) -> np.ndarray:
+    """a^-1 by LU (LAPACK dgetrf + dgetri): what ``scipy.linalg.inv`` computes
+    for a general matrix, bit for bit, without its checks and condition estimate."""
+    lu, piv, info = _dgetrf(a)
+    if info == 0:
+        inv, info = _dgetri(lu, piv)
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return inv  # type: ignore[no-any-return]
 
 
 def _vector(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.shape != shape:
         raise EstimationError(f"{name} must have shape {shape}, got {array.shape}")
-    if not np.isfinite(array.sum()):
+    if not math.isfinite(array.sum()):
         raise EstimationError(f"{name} must be finite, got {array.tolist()}")
     return array
 
@@ -185,10 +208,12 @@ class ManifoldEstimator:
         sigma_t = cfg.tension_std_n
         moment = sigma_t * model.robot.tendon_offset_m
         self._scale = np.array([moment] * 3 + [sigma_t] * 3 + [sigma_t, sigma_t, cfg.length_std_m])
+        self._scale_tau = self._scale[_TAU].copy()
         self._sigma = np.array(
             [cfg.tension_std_n] * 4 + [cfg.excursion_std_m] * 4 + [cfg.length_std_m]
             + [cfg.residual_moment_std_nm] * 3 + [cfg.residual_force_std_n] * 3
         )
+        self._sensor_sigma = self._sigma[:N_SENSOR_ROWS].copy()
         # Whitening of H: H_s = H * d[None, :] / sigma[:, None].
         self._h_scale = self._scale[None, :] / self._sigma[:, None]
         self._outer_scale = np.outer(self._scale, self._scale)
@@ -208,9 +233,15 @@ class ManifoldEstimator:
         ])
         self._model_q_s = np.diag(self._model_var_s)
         self._gates = {k: float(chi2.ppf(cfg.gate_probability, k)) for k in range(1, 7)}
-        self._filter = _ManifoldFilter()
-        self._h = np.zeros((N_ROWS, 9))
-        self._h[8, 8] = 1.0
+        self._stuck_motion = cfg.stuck_motion_sigmas * self._sensor_sigma
+        # Work rows of one update, reused: the stacked prediction h (15,), its
+        # Jacobian H (15, 9) (the length row and the tension rows' zeros are
+        # constant) and the readings with the constraint's zeros (15,).
+        self._h = np.zeros(N_ROWS)
+        self._big_h = np.zeros((N_ROWS, 9))
+        self._big_h[8, 8] = 1.0
+        self._z = np.zeros(N_ROWS)
+        self._s_c = np.zeros((N_ROWS, N_ROWS))
         self.reset(lam=lam, tau=tau, covariance=covariance)
 
     # -- state -------------------------------------------------------------
@@ -226,11 +257,12 @@ class ManifoldEstimator:
             if not np.allclose(cov, cov.T, rtol=1e-9, atol=0.0) or np.any(np.linalg.eigvalsh(cov) <= 0.0):
                 raise EstimationError("covariance must be symmetric positive definite")
             p_s = cov / np.outer(self._scale, self._scale)
-        f = self._filter
-        f.x = (np.concatenate([lam, tau]) / self._scale).reshape(9, 1)
-        f.P = p_s
+        # Scaled state (9,), covariance (9, 9) and chart basis Phi (9, 3).
+        self._x = np.concatenate([lam, tau]) / self._scale
+        self._p = p_s
         residual, f_lam, f_tau = self.model.residual_jacobian(lam, tau)
-        f.tangent = self._scaled_tangent((f_lam, f_tau))
+        self._tangent = self._scaled_tangent((f_lam, f_tau))
+        self._q = np.zeros((9, 9))
         # F at the current estimate, linearised: what the next prediction should keep.
         self._expected_residual = residual
         self._cycle = 0
@@ -256,12 +288,12 @@ class ManifoldEstimator:
     @property
     def x(self) -> np.ndarray:
         """Current estimate (lambda, tau), (9,) [N m, N, N, N, m]."""
-        return self._filter.x[:, 0] * self._scale
+        return self._x * self._scale  # type: ignore[no-any-return]
 
     @property
     def covariance(self) -> np.ndarray:
         """(9, 9) current covariance, raw units squared."""
-        return self._filter.P * self._outer_scale
+        return self._p * self._outer_scale  # type: ignore[no-any-return]
 
     @property
     def last(self) -> EstimatorUpdate | None:
@@ -276,7 +308,7 @@ class ManifoldEstimator:
         phi = np.empty((9, 3))
         phi[:6] = -f_lam_inv_f_tau
         phi[6:] = _EYE3
-        return phi * self._tangent_scale
+        return phi * self._tangent_scale  # type: ignore[no-any-return]
 
     # -- one cycle -----------------------------------------------------------
 
@@ -299,36 +331,46 @@ class ManifoldEstimator:
             raise EstimationError(f"reading must be a SensorReading, got {type(reading).__name__}")
         dtau = _vector(commanded_delta_tau, (3,), "commanded_delta_tau")
         cfg = self.config
-        f = self._filter
         scale = self._scale
         self._cycle += 1
 
-        tau_before = self._predict(dtau)
-        x_pred = f.x[:, 0] * scale
+        t1_before, t2_before = self._predict(dtau)
+        x_pred = self._x * scale
         lam, tau = x_pred[:6], x_pred[6:]
+        t1, t2 = float(tau[0]), float(tau[1])
         # A tension through zero changes which tendon pulls: Phi jumps there.
-        crossed = [i for i in (0, 1) if tau_before[i] * tau[i] < 0.0]
+        crossed = [i for i, (a, b) in enumerate(((t1_before, t1), (t2_before, t2))) if a * b < 0.0]
 
         # The one model evaluation of the update.
         meas = self.model.measure(lam, tau)
-        tensions, tension_jac = tension_model(tau)
-        h = np.concatenate([tensions, meas.tendon_excursions_m, tau[2:3], meas.residual])
-        big_h = self._h
-        big_h[0:4, 6:8] = tension_jac
-        big_h[4:8] = meas.excursion_jacobian
-        big_h[9:15] = meas.jacobian
+        jac = meas.jacobian
+        exc_jac = meas.excursion_jacobian
+        h = self._h
+        big_h = self._big_h
+        # The load cells, T(tau) (``sensors.tension_model``), written in place.
+        h[0], h[1], h[2], h[3] = max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0)
+        for axis, t in ((0, t1), (1, t2)):
+            pos = 1.0 if t > 0.0 else 0.5 if t == 0.0 else 0.0
+            big_h[axis, 6 + axis] = pos
+            big_h[axis + 2, 6 + axis] = -(1.0 - pos)
+        h[4:8] = meas.tendon_excursions_m
+        h[8] = tau[2]
+        h[9:15] = meas.residual
+        big_h[4:8] = exc_jac
+        big_h[9:15] = jac
         # A sum is NaN or inf if any term is: one reduction instead of a mask.
-        if not np.isfinite(h.sum() + big_h.sum()):
+        if not math.isfinite(h.sum() + big_h.sum()):
             return self._finish(x_pred, meas.residual, self._unavailable_groups(), ())
 
-        jac = meas.jacobian
         f_lam = jac[:, :6]
         if crossed:
             tangent_s = self._scaled_tangent((f_lam, jac[:, 6:]))
             self._cross_kink(crossed, tangent_s, tau)
-            x_pred = f.x[:, 0] * scale
-            h[4:8] = meas.tendon_excursions_m + meas.excursion_jacobian @ (x_pred - np.concatenate([lam, tau]))
-            h[9:15] = meas.residual + meas.jacobian @ (x_pred - np.concatenate([lam, tau]))
+            x_moved = self._x * scale
+            shift = x_moved - x_pred
+            x_pred = x_moved
+            h[4:8] = meas.tendon_excursions_m + exc_jac @ shift
+            h[9:15] = meas.residual + jac @ shift
             # Re-linearised: measure what drift the corrector still has to remove.
             meas_residual = h[9:15].copy()
         else:
@@ -345,54 +387,57 @@ class ManifoldEstimator:
         try:
             if tangent_s is None:
                 # One factorisation of F_lambda for next cycle's Phi and this corrector.
-                sol = np.linalg.solve(f_lam, np.column_stack([jac[:, 6:], drift]))
+                sol = _solve(f_lam, np.column_stack([jac[:, 6:], drift]))
                 tangent_s = self._tangent_from(sol[:, :3])
                 dlam = -sol[:, 3]
             else:
-                dlam = -np.linalg.solve(f_lam, drift)
+                dlam = -_solve(f_lam, drift)
         except np.linalg.LinAlgError:
             # F_lambda singular: a fold. Keep last cycle's Phi and skip the corrector.
-            tangent_s = f.tangent if tangent_s is None else tangent_s
+            tangent_s = self._tangent if tangent_s is None else tangent_s
             dlam = np.zeros(6)
-        if np.isfinite(dlam.sum()):
-            f.x[:6, 0] += dlam / scale[:6]
-            x_pred = f.x[:, 0] * scale
-            h[4:8] += meas.excursion_jacobian[:, :6] @ dlam
+        if math.isfinite(dlam.sum()):
+            self._x[:6] += dlam / scale[:6]
+            x_pred = self._x * scale
+            h[4:8] += exc_jac[:, :6] @ dlam
             h[9:15] = self._expected_residual
 
         z_sensor = reading.stacked()
-        y = np.concatenate([z_sensor, np.zeros(6)]) - h
+        z = self._z
+        z[:N_SENSOR_ROWS] = z_sensor
+        y = z - h
         y_s = y / self._sigma
         h_s = big_h * self._h_scale
+        h_sensor = h[:N_SENSOR_ROWS]
 
-        newly = self._check_stuck(z_sensor, h[:N_SENSOR_ROWS])
+        newly = self._check_stuck(z_sensor, h_sensor)
         usable = np.ones(N_ROWS, dtype=bool)
         usable[:N_SENSOR_ROWS] = np.isfinite(z_sensor) & ~self._flagged
 
         y_c, s_c = self._innovations(h_s, y_s)
         results, rows = self._gate(y, y_c, s_c, usable)
 
-        if results["excursion"].status == REJECTED:
+        excursion = results["excursion"].status
+        if excursion == REJECTED:
             self._excursion_rejections += 1
-        elif results["excursion"].status != UNAVAILABLE:
+        elif excursion != UNAVAILABLE:
             self._excursion_rejections = 0
 
-        self._accept_references(z_sensor, h[:N_SENSOR_ROWS], results)
-        idx = np.flatnonzero(rows)
-        h_used = h_s[idx]
-        y_used = y_s[idx].reshape(-1, 1)
-        # filterpy's update with our stacked, whitened rows: z = y, h(x) = 0 at the
-        # prediction, so x += K y. Its Joseph form keeps P symmetric.
-        f.update(y_used, lambda _x: h_used, lambda _x: np.zeros((len(idx), 1)), R=np.eye(len(idx)))
-        f.tangent = tangent_s
-        x_post = f.x[:, 0] * scale
-        self._expected_residual = h[9:15] + meas.jacobian @ (x_post - x_pred)
+        self._accept_references(z_sensor, h_sensor, results)
+        if rows is None:
+            self._correct(h_s, y_s)
+        else:
+            idx = np.flatnonzero(rows)
+            self._correct(h_s[idx], y_s[idx])
+        self._tangent = tangent_s
+        x_post = self._x * scale
+        self._expected_residual = h[9:15] + jac @ (x_post - x_pred)
         groups = tuple(results[name] for name in GROUPS)
         relocalized = False
         if self._excursion_rejections >= cfg.relocalize_after:
             self._excursion_rejections = 0
             relocalized = self._relocalize(z_sensor[4:8], usable[4:8])
-            x_post = f.x[:, 0] * scale
+            x_post = self._x * scale
         return self._finish(x_post, meas.residual, groups, newly, relocalized)
 
     def predict(self, commanded_delta_tau: np.ndarray) -> None:
@@ -408,17 +453,34 @@ class ManifoldEstimator:
 
     # -- pieces of an update -------------------------------------------------
 
-    def _predict(self, dtau: np.ndarray) -> np.ndarray:
-        """Predict along the tangent; returns the prior tau1, tau2 (2,) [N]."""
-        f = self._filter
-        scale = self._scale
-        tau_var_s = ((self._drive_std + self.config.drive_rate_fraction * np.abs(dtau)) / scale[_TAU]) ** 2
-        phi_s = f.tangent
-        f.Q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
-        tau_before: np.ndarray = f.x[6:8, 0] * scale[6:8]
-        f.predict(u=(dtau / scale[_TAU]).reshape(3, 1))
-        return tau_before
+    def _predict(self, dtau: np.ndarray) -> tuple[float, float]:
+        """Predict along the tangent (filterpy's predict with F = I); returns the prior tau1, tau2 [N]."""
+        scale_tau = self._scale_tau
+        tau_var_s = ((self._drive_std + self.config.drive_rate_fraction * np.abs(dtau)) / scale_tau) ** 2
+        phi_s = self._tangent
+        q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
+        x = self._x
+        t1_before, t2_before = float(x[6]) * float(scale_tau[0]), float(x[7]) * float(scale_tau[1])
+        self._x = x + phi_s @ (dtau / scale_tau)
+        self._p = self._p + q
+        self._q = q
+        return t1_before, t2_before
 
+    def _correct(self, h_used: np.ndarray, y_used: np.ndarray) -> None:
+        """filterpy's EKF update with the stacked, whitened rows (R = I).
+
+        z = y and h(x) = 0 at the prediction, so x += K y; the Joseph form
+        (I - K H) P (I - K H)^T + K K^T keeps P symmetric. K = P H^T S^-1
+        comes from one LU solve, S^T K^T = H P (filterpy inverts S).
+        """
+        p = self._p
+        pht = p @ h_used.T
+        s = h_used @ pht
+        s.flat[:: s.shape[0] + 1] += 1.0
+        gain = pht @ _inverse(s)
+        self._x = self._x + gain @ y_used
+        i_kh = _EYE9 - gain @ h_used
+        self._p = i_kh @ p @ i_kh.T + gain @ gain.T
 
     def _innovations(self, h_s: np.ndarray, y_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Whitened innovations and their covariance, sensors given the constraint.
@@ -433,42 +495,51 @@ class ManifoldEstimator:
         y_c
             (15,) sensor rows conditioned on the constraint, constraint rows plain.
         s_c
-            (15, 15) whose diagonal blocks are the matching covariances.
+            (15, 15) whose diagonal blocks are the matching covariances
+            (the off-diagonal blocks are zero).
         """
-        p = self._filter.P
+        p = self._p
         h_f = h_s[9:15]
         ph_f = p @ h_f.T
-        s_f = h_f @ ph_f + np.eye(6)
-        gain = np.linalg.solve(s_f, ph_f.T).T
+        s_f = h_f @ ph_f
+        s_f.flat[::7] += 1.0
+        gain = _solve(s_f, ph_f.T).T
         p_c = p - gain @ ph_f.T
         h_z = h_s[:9]
         y_c = y_s.copy()
         y_c[:9] -= h_z @ (gain @ y_s[9:15])
-        s_c = np.zeros((N_ROWS, N_ROWS))
-        s_c[:9, :9] = h_z @ p_c @ h_z.T + np.eye(9)
+        s_c = self._s_c
+        s_z = h_z @ p_c @ h_z.T
+        s_z.flat[::10] += 1.0
+        s_c[:9, :9] = s_z
         s_c[9:, 9:] = s_f
         return y_c, s_c
 
     def _gate(
         self, y: np.ndarray, y_s: np.ndarray, s_full: np.ndarray, usable: np.ndarray
-    ) -> tuple[dict[str, GroupResult], np.ndarray]:
-        """Test each sensor group; the constraint is always fused."""
+    ) -> tuple[dict[str, GroupResult], np.ndarray | None]:
+        """Test each sensor group; the constraint is always fused.
+
+        Returns the group results and the rows to fuse (None: all of them).
+        """
         results: dict[str, GroupResult] = {}
-        rows = np.zeros(N_ROWS, dtype=bool)
         all_usable = bool(usable.all())
         # Every group's NIS from one solve: the group blocks of S, block-diagonal,
         # unusable rows replaced by identity rows with zero innovation.
         blocks = np.where(self._block_mask, s_full, 0.0)
-        y_b = y_s.copy()
-        if not all_usable:
+        if all_usable:
+            y_b = y_s
+        else:
+            y_b = y_s.copy()
             bad = ~usable
             blocks[bad, :] = 0.0
             blocks[:, bad] = 0.0
             blocks[bad, bad] = 1.0
             y_b[bad] = 0.0
-        terms = y_b * np.linalg.solve(blocks, y_b)
-        for name in GROUPS:
-            sl = GROUP_ROWS[name]
+        terms = y_b * _solve(blocks, y_b)
+        # None while every row so far is fused (the common case: no index arrays).
+        rows: np.ndarray | None = None if all_usable else np.zeros(N_ROWS, dtype=bool)
+        for name, sl in _GROUP_SLICES:
             if all_usable:
                 idx = _GROUP_INDEX[name]
                 excluded: tuple[str, ...] = ()
@@ -480,7 +551,8 @@ class ManifoldEstimator:
                 continue
             nis = float(terms[sl].sum())
             if name == "constraint":
-                rows[idx] = True
+                if rows is not None:
+                    rows[idx] = True
                 results[name] = GroupResult(name, ACCEPTED, nis, len(idx), np.inf, y[sl].copy(), excluded)
                 continue
             gate = self._gates[len(idx)]
@@ -494,7 +566,11 @@ class ManifoldEstimator:
                     if best[0] <= self._gates[len(idx) - 1]:
                         status, used = PARTIAL, np.delete(idx, best[1])
                         excluded = (*excluded, CHANNELS[idx[best[1]]])
-            rows[used] = True
+            if rows is None and status != ACCEPTED:
+                # From here on, mark the fused rows (the groups before were fused whole).
+                rows = _ALL_ROWS < sl.start
+            if rows is not None:
+                rows[used] = True
             results[name] = GroupResult(name, status, nis, len(idx), gate, y[sl].copy(), excluded)
         return results, rows
 
@@ -508,15 +584,14 @@ class ManifoldEstimator:
         between tension and lambda, and the update moves along the wrong
         tangent).
         """
-        f = self._filter
-        q = f.Q
+        q = self._q
         jump = np.eye(9)
         for i in crossed:
             col = 6 + i
-            diff = tangent_s[:, i] - f.tangent[:, i]
-            f.x[:, 0] += diff * (tau_pred[i] / self._scale[col])
+            diff = tangent_s[:, i] - self._tangent[:, i]
+            self._x += diff * (tau_pred[i] / self._scale[col])
             jump[:, col] += diff
-        f.P = jump @ (f.P - q) @ jump.T + q
+        self._p = jump @ (self._p - q) @ jump.T + q
 
     def _relocalize(self, excursion_m: np.ndarray, usable: np.ndarray) -> bool:
         """Find the equilibrium branch the excursions agree with; True if it moved.
@@ -553,15 +628,14 @@ class ManifoldEstimator:
         if best is None or best[0] >= current_misfit:
             return False
         _, lam, meas = best
-        f = self._filter
         scale = self._scale
-        p_tau = f.P[6:, 6:].copy()
+        p_tau = self._p[6:, 6:].copy()
         tangent_s = self._scaled_tangent((meas.jacobian[:, :6], meas.jacobian[:, 6:]))
         # On the new branch lambda is what tau makes it: its covariance is tau's
         # mapped through the tangent, plus the drift allowance.
-        f.x = (np.concatenate([lam, tau]) / scale).reshape(9, 1)
-        f.P = tangent_s @ p_tau @ tangent_s.T + np.diag(self._model_var_s)
-        f.tangent = tangent_s
+        self._x = np.concatenate([lam, tau]) / scale
+        self._p = tangent_s @ p_tau @ tangent_s.T + np.diag(self._model_var_s)
+        self._tangent = tangent_s
         self._expected_residual = meas.residual
         # The jump is no evidence that a sensor stood still.
         self._ref_z[:] = np.nan
@@ -571,11 +645,16 @@ class ManifoldEstimator:
     def _check_stuck(self, z: np.ndarray, h: np.ndarray) -> tuple[str, ...]:
         """Flag channels that stood still while the model says they moved."""
         cfg = self.config
-        fresh = np.isfinite(z) & np.isnan(self._ref_z)
-        self._ref_z[fresh] = z[fresh]
-        self._ref_h[fresh] = h[fresh]
+        finite = np.isfinite(z)
+        fresh = finite & np.isnan(self._ref_z)
+        if fresh.any():
+            self._ref_z[fresh] = z[fresh]
+            self._ref_h[fresh] = h[fresh]
         moved_h = np.abs(h - self._ref_h)
-        due = np.isfinite(z) & ~self._flagged & (moved_h > cfg.stuck_motion_sigmas * self._sigma[:N_SENSOR_ROWS])
+        due = finite & ~self._flagged & (moved_h > self._stuck_motion)
+        if not due.any():
+            self._due = due
+            return ()
         still = due & (np.abs(z - self._ref_z) < cfg.stuck_ratio * moved_h)
         # One still sample can be a spike that cancelled a cycle's motion; a
         # stuck channel stays still test after test (its reference stays put).
@@ -590,7 +669,10 @@ class ManifoldEstimator:
     def _accept_references(self, z: np.ndarray, h: np.ndarray, results: dict[str, GroupResult]) -> None:
         """Channels that passed a stuck test move their reference, unless their
         group was rejected (a spike must not become the reference)."""
-        due = self._due.copy()
+        due = self._due
+        if not due.any():
+            return
+        due = due.copy()
         for name in SENSOR_GROUPS:
             if not results[name].fused:
                 due[GROUP_ROWS[name]] = False
@@ -621,7 +703,7 @@ class ManifoldEstimator:
             flagged=self.flagged,
             newly_flagged=newly,
             relocalized=relocalized,
-            predicted_residual=np.asarray(residual, dtype=float).copy(),
+            predicted_residual=np.array(residual, dtype=float),
         )
         self._last = result
         return result
