@@ -114,8 +114,13 @@ _EYE3 = np.eye(3)
 _EYE9 = np.eye(9)
 _GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
 _ALL_ROWS = np.arange(N_ROWS)
-_GROUP_SLICES = tuple((name, GROUP_ROWS[name]) for name in GROUPS)
+_SENSOR_SLICES = tuple(GROUP_ROWS[name] for name in SENSOR_GROUPS)
+_SENSOR_STARTS = np.array([sl.start for sl in _SENSOR_SLICES])
 _dgesv = lapack.dgesv
+_dgetrf = lapack.dgetrf
+_dgetri = lapack.dgetri
+_sum = np.add.reduce
+_count = np.count_nonzero
 _dgetrf = lapack.dgetrf
 _dgetri = lapack.dgetri
 
@@ -143,11 +148,22 @@ def _inverse(a: np.ndarray) -> np.ndarray:
     return inv  # type: ignore[no-any-return]
 
 
+def _inverse(a: np.ndarray) -> np.ndarray:
+    """a^-1 by LU (LAPACK dgetrf + dgetri): what ``scipy.linalg.inv`` computes
+    for a general matrix, bit for bit, without its checks and condition estimate."""
+    lu, piv, info = _dgetrf(a)
+    if info == 0:
+        inv, info = _dgetri(lu, piv)
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return inv  # type: ignore[no-any-return]
+
+
 def _vector(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.shape != shape:
         raise EstimationError(f"{name} must have shape {shape}, got {array.shape}")
-    if not math.isfinite(array.sum()):
+    if not math.isfinite(_sum(array, None)):
         raise EstimationError(f"{name} must be finite, got {array.tolist()}")
     return array
 
@@ -219,9 +235,9 @@ class ManifoldEstimator:
         self._outer_scale = np.outer(self._scale, self._scale)
         self._tangent_scale = self._scale[6:][None, :] / self._scale[:, None]
         self._drive_std = walk * np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
-        # Entries of the 15 x 15 innovation covariance inside one group's block.
-        self._block_mask = np.zeros((N_ROWS, N_ROWS), dtype=bool)
-        for sl in GROUP_ROWS.values():
+        # Entries of the sensors' 9 x 9 innovation covariance inside one group's block.
+        self._block_mask = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS), dtype=bool)
+        for sl in _SENSOR_SLICES:
             self._block_mask[sl, sl] = True
         self._prior_std = np.array(
             [cfg.prior_moment_std_nm] * 3 + [cfg.prior_force_std_n] * 3
@@ -241,7 +257,10 @@ class ManifoldEstimator:
         self._big_h = np.zeros((N_ROWS, 9))
         self._big_h[8, 8] = 1.0
         self._z = np.zeros(N_ROWS)
-        self._s_c = np.zeros((N_ROWS, N_ROWS))
+        # Right-hand sides, in LAPACK's order, of the corrector's solve [F_tau drift]
+        # (6, 4) and of the gate's [S_fs y_f] (6, 10).
+        self._corrector_rhs = np.zeros((6, 4), order="F")
+        self._gate_rhs = np.zeros((N_ROWS - N_SENSOR_ROWS, N_SENSOR_ROWS + 1), order="F")
         self.reset(lam=lam, tau=tau, covariance=covariance)
 
     # -- state -------------------------------------------------------------
@@ -283,7 +302,7 @@ class ManifoldEstimator:
     @property
     def flagged(self) -> tuple[str, ...]:
         """Channels flagged stuck, in ``CHANNELS`` order."""
-        return tuple(CHANNELS[i] for i in np.flatnonzero(self._flagged)) if self._flagged.any() else ()
+        return tuple(CHANNELS[i] for i in np.flatnonzero(self._flagged)) if _count(self._flagged) else ()
 
     @property
     def x(self) -> np.ndarray:
@@ -339,7 +358,7 @@ class ManifoldEstimator:
         lam, tau = x_pred[:6], x_pred[6:]
         t1, t2 = float(tau[0]), float(tau[1])
         # A tension through zero changes which tendon pulls: Phi jumps there.
-        crossed = [i for i, (a, b) in enumerate(((t1_before, t1), (t2_before, t2))) if a * b < 0.0]
+        crossed = [i for i, prior, now in ((0, t1_before, t1), (1, t2_before, t2)) if prior * now < 0.0]
 
         # The one model evaluation of the update.
         meas = self.model.measure(lam, tau)
@@ -359,7 +378,7 @@ class ManifoldEstimator:
         big_h[4:8] = exc_jac
         big_h[9:15] = jac
         # A sum is NaN or inf if any term is: one reduction instead of a mask.
-        if not math.isfinite(h.sum() + big_h.sum()):
+        if not math.isfinite(_sum(h) + _sum(big_h, None)):
             return self._finish(x_pred, meas.residual, self._unavailable_groups(), ())
 
         f_lam = jac[:, :6]
@@ -387,7 +406,10 @@ class ManifoldEstimator:
         try:
             if tangent_s is None:
                 # One factorisation of F_lambda for next cycle's Phi and this corrector.
-                sol = _solve(f_lam, np.column_stack([jac[:, 6:], drift]))
+                rhs = self._corrector_rhs
+                rhs[:, :3] = jac[:, 6:]
+                rhs[:, 3] = drift
+                sol = _solve(f_lam, rhs)
                 tangent_s = self._tangent_from(sol[:, :3])
                 dlam = -sol[:, 3]
             else:
@@ -396,26 +418,33 @@ class ManifoldEstimator:
             # F_lambda singular: a fold. Keep last cycle's Phi and skip the corrector.
             tangent_s = self._tangent if tangent_s is None else tangent_s
             dlam = np.zeros(6)
-        if math.isfinite(dlam.sum()):
+        if math.isfinite(_sum(dlam)):
             self._x[:6] += dlam / scale[:6]
             x_pred = self._x * scale
             h[4:8] += exc_jac[:, :6] @ dlam
             h[9:15] = self._expected_residual
 
-        z_sensor = reading.stacked()
         z = self._z
-        z[:N_SENSOR_ROWS] = z_sensor
+        z[0:4] = reading.tension_n
+        z[4:8] = reading.excursion_m
+        z[8] = reading.length_m
+        z_sensor = z[:N_SENSOR_ROWS]
         y = z - h
         y_s = y / self._sigma
         h_s = big_h * self._h_scale
         h_sensor = h[:N_SENSOR_ROWS]
 
-        newly = self._check_stuck(z_sensor, h_sensor)
-        usable = np.ones(N_ROWS, dtype=bool)
-        usable[:N_SENSOR_ROWS] = np.isfinite(z_sensor) & ~self._flagged
+        finite = np.isfinite(z_sensor)
+        newly = self._check_stuck(z_sensor, h_sensor, finite)
+        usable = finite & ~self._flagged
 
-        y_c, s_c = self._innovations(h_s, y_s)
-        results, rows = self._gate(y, y_c, s_c, usable)
+        # H P H^T + R of every row: the gate's covariances and, when every row is
+        # fused (the common case), the update's S.
+        p = self._p
+        pht = p @ h_s.T
+        s_all = h_s @ pht
+        s_all.flat[:: N_ROWS + 1] += 1.0
+        results, rows = self._gate(y, y_s, s_all, usable)
 
         excursion = results["excursion"].status
         if excursion == REJECTED:
@@ -425,10 +454,14 @@ class ManifoldEstimator:
 
         self._accept_references(z_sensor, h_sensor, results)
         if rows is None:
-            self._correct(h_s, y_s)
+            self._correct(h_s, y_s, pht, s_all)
         else:
             idx = np.flatnonzero(rows)
-            self._correct(h_s[idx], y_s[idx])
+            h_used = h_s[idx]
+            pht = p @ h_used.T
+            s_used = h_used @ pht
+            s_used.flat[:: len(idx) + 1] += 1.0
+            self._correct(h_used, y_s[idx], pht, s_used)
         self._tangent = tangent_s
         x_post = self._x * scale
         self._expected_residual = h[9:15] + jac @ (x_post - x_pred)
@@ -436,7 +469,7 @@ class ManifoldEstimator:
         relocalized = False
         if self._excursion_rejections >= cfg.relocalize_after:
             self._excursion_rejections = 0
-            relocalized = self._relocalize(z_sensor[4:8], usable[4:8])
+            relocalized = self._relocalize(z_sensor[4:8].copy(), usable[4:8])
             x_post = self._x * scale
         return self._finish(x_post, meas.residual, groups, newly, relocalized)
 
@@ -466,94 +499,88 @@ class ManifoldEstimator:
         self._q = q
         return t1_before, t2_before
 
-    def _correct(self, h_used: np.ndarray, y_used: np.ndarray) -> None:
+    def _correct(self, h_used: np.ndarray, y_used: np.ndarray, pht: np.ndarray, s: np.ndarray) -> None:
         """filterpy's EKF update with the stacked, whitened rows (R = I).
 
         z = y and h(x) = 0 at the prediction, so x += K y; the Joseph form
-        (I - K H) P (I - K H)^T + K K^T keeps P symmetric. K = P H^T S^-1
-        comes from one LU solve, S^T K^T = H P (filterpy inverts S).
+        (I - K H) P (I - K H)^T + K K^T keeps P symmetric. ``pht`` is P H^T
+        (9, m) and ``s`` = H P H^T + I (m, m), computed as filterpy does; K =
+        P H^T S^-1 with S inverted as filterpy does (``_inverse``): the first
+        updates from a wide prior have cond(S) ~ 1e9, where any other way
+        to form K differs from filterpy's by ~1e-3 sigma in x.
         """
-        p = self._p
-        pht = p @ h_used.T
-        s = h_used @ pht
-        s.flat[:: s.shape[0] + 1] += 1.0
         gain = pht @ _inverse(s)
         self._x = self._x + gain @ y_used
         i_kh = _EYE9 - gain @ h_used
-        self._p = i_kh @ p @ i_kh.T + gain @ gain.T
+        self._p = i_kh @ self._p @ i_kh.T + gain @ gain.T
 
-    def _innovations(self, h_s: np.ndarray, y_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened innovations and their covariance, sensors given the constraint.
+    def _gate(
+        self, y: np.ndarray, y_s: np.ndarray, s_all: np.ndarray, usable: np.ndarray
+    ) -> tuple[dict[str, GroupResult], np.ndarray | None]:
+        """Test each sensor group given the constraint; the constraint is always fused.
 
         The sensor groups are tested as they would be after fusing F = 0
         first: the process noise off the manifold (``model_*``), which the
         constraint removes at once, must not widen their gates. The stacked
-        update that follows is the same as fusing sequentially.
+        update that follows is the same as fusing sequentially. Given the
+        constraint rows f, the sensor rows s have the innovation
+        y_s - S_sf S_ff^-1 y_f and its covariance S_ss - S_sf S_ff^-1 S_fs
+        (one solve with S_ff).
+
+        Parameters
+        ----------
+        y
+            (15,) raw innovations (kept in the results).
+        y_s
+            (15,) whitened innovations.
+        s_all
+            (15, 15) their covariance H P H^T + I.
+        usable
+            (9,) sensor channels that reported and are not flagged.
 
         Returns
         -------
-        y_c
-            (15,) sensor rows conditioned on the constraint, constraint rows plain.
-        s_c
-            (15, 15) whose diagonal blocks are the matching covariances
-            (the off-diagonal blocks are zero).
+        results
+            Per group name.
+        rows
+            (15,) the rows to fuse, or None for all of them.
         """
-        p = self._p
-        h_f = h_s[9:15]
-        ph_f = p @ h_f.T
-        s_f = h_f @ ph_f
-        s_f.flat[::7] += 1.0
-        gain = _solve(s_f, ph_f.T).T
-        p_c = p - gain @ ph_f.T
-        h_z = h_s[:9]
-        y_c = y_s.copy()
-        y_c[:9] -= h_z @ (gain @ y_s[9:15])
-        s_c = self._s_c
-        s_z = h_z @ p_c @ h_z.T
-        s_z.flat[::10] += 1.0
-        s_c[:9, :9] = s_z
-        s_c[9:, 9:] = s_f
-        return y_c, s_c
-
-    def _gate(
-        self, y: np.ndarray, y_s: np.ndarray, s_full: np.ndarray, usable: np.ndarray
-    ) -> tuple[dict[str, GroupResult], np.ndarray | None]:
-        """Test each sensor group; the constraint is always fused.
-
-        Returns the group results and the rows to fuse (None: all of them).
-        """
-        results: dict[str, GroupResult] = {}
-        all_usable = bool(usable.all())
-        # Every group's NIS from one solve: the group blocks of S, block-diagonal,
-        # unusable rows replaced by identity rows with zero innovation.
-        blocks = np.where(self._block_mask, s_full, 0.0)
+        n = N_SENSOR_ROWS
+        s_sf = s_all[:n, n:]
+        rhs = self._gate_rhs
+        rhs[:, :n] = s_all[n:, :n]
+        rhs[:, n] = y_s[n:]
+        sol = _solve(s_all[n:, n:], rhs)
+        s_c = s_all[:n, :n] - s_sf @ sol[:, :n]
+        y_c = y_s[:n] - s_sf @ sol[:, n]
+        nis_f = float(y_s[n:] @ sol[:, n])
+        # The sensor groups' NIS from one solve: the group blocks of S_c,
+        # block-diagonal, unusable rows replaced by identity rows with zero innovation.
+        blocks = np.where(self._block_mask, s_c, 0.0)
+        all_usable = _count(usable) == n
         if all_usable:
-            y_b = y_s
+            y_b = y_c
         else:
-            y_b = y_s.copy()
+            y_b = y_c.copy()
             bad = ~usable
             blocks[bad, :] = 0.0
             blocks[:, bad] = 0.0
             blocks[bad, bad] = 1.0
             y_b[bad] = 0.0
-        terms = y_b * _solve(blocks, y_b)
+        group_nis = np.add.reduceat(y_b * _solve(blocks, y_b), _SENSOR_STARTS).tolist()
+        y_kept = y.copy()
+        results: dict[str, GroupResult] = {}
         # None while every row so far is fused (the common case: no index arrays).
         rows: np.ndarray | None = None if all_usable else np.zeros(N_ROWS, dtype=bool)
-        for name, sl in _GROUP_SLICES:
+        for name, sl, nis in zip(SENSOR_GROUPS, _SENSOR_SLICES, group_nis, strict=True):
             if all_usable:
                 idx = _GROUP_INDEX[name]
                 excluded: tuple[str, ...] = ()
             else:
                 idx = _GROUP_INDEX[name][usable[sl]]
-                excluded = tuple(CHANNELS[i] for i in range(sl.start, sl.stop) if i < N_SENSOR_ROWS and not usable[i])
+                excluded = tuple(CHANNELS[i] for i in range(sl.start, sl.stop) if not usable[i])
             if len(idx) == 0:
-                results[name] = GroupResult(name, UNAVAILABLE, np.nan, 0, np.nan, y[sl].copy(), excluded)
-                continue
-            nis = float(terms[sl].sum())
-            if name == "constraint":
-                if rows is not None:
-                    rows[idx] = True
-                results[name] = GroupResult(name, ACCEPTED, nis, len(idx), np.inf, y[sl].copy(), excluded)
+                results[name] = GroupResult(name, UNAVAILABLE, np.nan, 0, np.nan, y_kept[sl], excluded)
                 continue
             gate = self._gates[len(idx)]
             status, used = ACCEPTED, idx
@@ -562,16 +589,19 @@ class ManifoldEstimator:
                 if len(idx) > 1:
                     # One bad channel (a spike) should not cost the group: drop the
                     # channel whose removal lowers the NIS most, if that passes.
-                    best = min((_nis(y_s, s_full, np.delete(idx, k)), k) for k in range(len(idx)))
+                    best = min((_nis(y_c, s_c, np.delete(idx, k)), k) for k in range(len(idx)))
                     if best[0] <= self._gates[len(idx) - 1]:
                         status, used = PARTIAL, np.delete(idx, best[1])
                         excluded = (*excluded, CHANNELS[idx[best[1]]])
-            if rows is None and status != ACCEPTED:
-                # From here on, mark the fused rows (the groups before were fused whole).
-                rows = _ALL_ROWS < sl.start
+                if rows is None:
+                    # From here on, mark the fused rows (the groups before were fused whole).
+                    rows = _ALL_ROWS < sl.start
             if rows is not None:
                 rows[used] = True
-            results[name] = GroupResult(name, status, nis, len(idx), gate, y[sl].copy(), excluded)
+            results[name] = GroupResult(name, status, nis, len(idx), gate, y_kept[sl], excluded)
+        if rows is not None:
+            rows[n:] = True
+        results["constraint"] = GroupResult("constraint", ACCEPTED, nis_f, N_ROWS - n, np.inf, y_kept[n:], ())
         return results, rows
 
     def _cross_kink(self, crossed: list[int], tangent_s: np.ndarray, tau_pred: np.ndarray) -> None:
@@ -642,26 +672,29 @@ class ManifoldEstimator:
         self._still_tests[:] = 0
         return True
 
-    def _check_stuck(self, z: np.ndarray, h: np.ndarray) -> tuple[str, ...]:
-        """Flag channels that stood still while the model says they moved."""
+    def _check_stuck(self, z: np.ndarray, h: np.ndarray, finite: np.ndarray) -> tuple[str, ...]:
+        """Flag channels that stood still while the model says they moved (``finite``: z reported)."""
         cfg = self.config
-        finite = np.isfinite(z)
-        fresh = finite & np.isnan(self._ref_z)
-        if fresh.any():
-            self._ref_z[fresh] = z[fresh]
+        ref_z = self._ref_z
+        fresh = finite & np.isnan(ref_z)
+        if _count(fresh):
+            ref_z[fresh] = z[fresh]
             self._ref_h[fresh] = h[fresh]
         moved_h = np.abs(h - self._ref_h)
-        due = finite & ~self._flagged & (moved_h > self._stuck_motion)
-        if not due.any():
+        due = (moved_h > self._stuck_motion) & finite & ~self._flagged
+        if not _count(due):
             self._due = due
             return ()
-        still = due & (np.abs(z - self._ref_z) < cfg.stuck_ratio * moved_h)
+        still = due & (np.abs(z - ref_z) < cfg.stuck_ratio * moved_h)
+        if not _count(still):
+            self._due = due
+            return ()
         # One still sample can be a spike that cancelled a cycle's motion; a
         # stuck channel stays still test after test (its reference stays put).
         self._still_tests[still] += 1
         stuck = still & (self._still_tests >= cfg.stuck_tests)
         self._due = due & ~still
-        if not stuck.any():
+        if not _count(stuck):
             return ()
         self._flagged |= stuck
         return tuple(CHANNELS[i] for i in np.flatnonzero(stuck))
@@ -670,7 +703,7 @@ class ManifoldEstimator:
         """Channels that passed a stuck test move their reference, unless their
         group was rejected (a spike must not become the reference)."""
         due = self._due
-        if not due.any():
+        if not _count(due):
             return
         due = due.copy()
         for name in SENSOR_GROUPS:
