@@ -1,12 +1,17 @@
 """Estimator timing and accuracy on scenario 2 (for ``crhil bench loop``).
 
-Not wired to the CLI here: ``crhil bench loop`` reports
-``estimator_update_us_median`` from :func:`estimator_update_us_median`, or
-the whole :func:`run_estimator_bench` report.
+``python -m crhil.bench.estimation [--json]`` times the estimator update
+before and after in one run: the lean path (``ManifoldEstimator``) and the
+filterpy implementation it replaced (``FilterpyManifoldEstimator``), on the
+same samples, rounds interleaved, with medians side by side and how far
+their estimates differ. ``--placement`` runs
+:func:`run_worker_placement_bench` instead. ``crhil bench loop`` reports
+``estimator_update_us_median`` from :func:`estimator_update_us_median`.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,12 +34,22 @@ class EstimatorBenchReport:
         v = self.values
         nis = "  ".join(f"{g} {v['nis_mean'][g]:.2f}/{v['nis_dof'][g]}" for g in GROUPS)
         return "\n".join([
-            f"estimator on scenario 2, {v['updates']} updates along start -> goal "
+            f"estimator on scenario 2, {v['updates']} updates along start -> goal x {v['rounds']} rounds "
             f"({v['n_steps']} RK4 steps, {'compiled C' if v['compiled'] else 'CasADi VM'})",
-            f"one update (predict + correct):  median {v['estimator_update_us_median']:8.1f} us"
-            f"   p99 {v['estimator_update_us_p99']:8.1f} us",
-            f"  of which StaticsModel.measure: median {v['measure_us_median']:8.1f} us (one call per update)",
-            f"  the rest (filter, gating):     median {v['overhead_us_median']:8.1f} us",
+            "one update (predict + correct)     lean (now)    filterpy (before)",
+            f"  median wall                    {v['estimator_update_us_median']:8.1f} us  "
+            f"{v['reference_update_us_median']:8.1f} us   ({v['update_speedup']:.2f}x)",
+            f"  p99 wall                       {v['estimator_update_us_p99']:8.1f} us  "
+            f"{v['reference_update_us_p99']:8.1f} us",
+            f"  median CPU time of the thread  {v['estimator_update_cpu_us_median']:8.1f} us  "
+            f"{v['reference_update_cpu_us_median']:8.1f} us",
+            f"  of which StaticsModel.measure  {v['measure_us_median']:8.1f} us  "
+            f"{v['reference_measure_us_median']:8.1f} us   (one call per update; "
+            f"{v['measure_alone_us_median']:.1f} us back to back)",
+            f"  the rest (filter, gating)      {v['overhead_us_median']:8.1f} us  "
+            f"{v['reference_overhead_us_median']:8.1f} us   ({v['overhead_speedup']:.2f}x)",
+            f"lean vs filterpy on the same samples: max |dx| {v['max_x_difference_sigmas']:.1e} sigma, "
+            f"max |dP| {v['max_covariance_difference']:.1e} sigma_i sigma_j, same decisions: {v['same_decisions']}",
             f"mean NIS / dof: {nis}",
             f"max |lambda error|: moments {v['max_moment_error_nm']:.2e} N m, forces {v['max_force_error_n']:.2e} N;"
             f" max |tau1,2 error| {v['max_tension_error_n']:.2e} N",
@@ -42,13 +57,60 @@ class EstimatorBenchReport:
         ])
 
 
-def run_estimator_bench(*, updates: int = 300, seed: int = 0) -> EstimatorBenchReport:
-    """Time ``ManifoldEstimator.update`` along scenario 2's start -> goal line.
+class _TimedMeasure:
+    """The statics model, with the wall time of each ``measure`` call kept (the update's one model call)."""
+
+    def __init__(self, model: StaticsModel) -> None:
+        self._model = model
+        self.times_ns: list[int] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._model, name)
+
+    def measure(self, lam: np.ndarray, tau: np.ndarray) -> Any:
+        t0 = time.perf_counter_ns()
+        out = self._model.measure(lam, tau)
+        self.times_ns.append(time.perf_counter_ns() - t0)
+        return out
+
+
+def _timed_run(cls: Any, model: StaticsModel, start: Any, steps: list[Any], config: EstimatorConfig,
+               times: dict[str, np.ndarray]) -> list[Any]:
+    """One pass of ``cls`` over ``steps``: per update the wall time, the thread's CPU time and the wall
+    time of its ``measure`` call [ns] into ``times["wall"]``, ``["cpu"]``, ``["measure"]``."""
+    timed = _TimedMeasure(model)
+    estimator = cls(timed, lam=start.lam, tau=start.tau, config=config)
+    results = []
+    for k, step in enumerate(steps[1:]):
+        calls = len(timed.times_ns)
+        c0 = time.thread_time_ns()
+        t0 = time.perf_counter_ns()
+        result = estimator.update(step.reading, step.commanded_delta_tau)
+        times["wall"][k] = time.perf_counter_ns() - t0
+        times["cpu"][k] = time.thread_time_ns() - c0
+        times["measure"][k] = sum(timed.times_ns[calls:])
+        results.append(result)
+    return results
+
+
+def _decisions(result: Any) -> tuple[Any, ...]:
+    return (tuple((g.status, g.excluded) for g in result.groups), result.flagged, result.relocalized)
+
+
+def run_estimator_bench(*, updates: int = 300, seed: int = 0, rounds: int = 5) -> EstimatorBenchReport:
+    """Time ``ManifoldEstimator.update`` along scenario 2's start -> goal line, beside the filterpy reference.
 
     The motion (truth by continuation, noisy readings) is simulated first;
-    only the updates are timed, then the model's ``measure`` alone at the
-    same states, so the filter's own cost is visible next to the model's.
+    only the updates are timed. Each round runs the lean path and the
+    filterpy reference over the same samples, in alternating order (the
+    machine's load falls on both alike). Each update's one ``measure``
+    call is timed inside it, so the model's cost and the filter's (the
+    rest of the same update) are told apart; ``measure`` alone, back to
+    back at the same states, is the model's floor (warm caches). Medians
+    over every update of every round.
     """
+    from crhil.estimation.reference import FilterpyManifoldEstimator
+
     problem = bundled_problem("scenario2")
     assert problem.start is not None and problem.goal is not None
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
@@ -58,34 +120,55 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0) -> EstimatorBenchR
     steps = simulate_motion(
         model, line_path(problem.start.tau, problem.goal.tau, updates), start.lam, rng, config=config
     )
-    estimator = ManifoldEstimator(model, lam=start.lam, tau=start.tau, config=config)
-    times = np.empty(updates)
-    results = []
-    for k, step in enumerate(steps[1:]):
-        t0 = time.perf_counter()
-        result = estimator.update(step.reading, step.commanded_delta_tau)
-        times[k] = time.perf_counter() - t0
-        results.append(result)
-    measure_times = np.empty(updates)
-    for k, result in enumerate(results):
-        t0 = time.perf_counter()
-        model.measure(result.lam, result.tau)
-        measure_times[k] = time.perf_counter() - t0
+    variants = {"lean": ManifoldEstimator, "reference": FilterpyManifoldEstimator}
+    times = {name: {kind: np.empty((rounds, updates)) for kind in ("wall", "cpu", "measure")} for name in variants}
+    last: dict[str, list[Any]] = {}
+    for r in range(rounds):
+        for name in (variants if r % 2 == 0 else reversed(list(variants))):
+            last[name] = _timed_run(variants[name], model, start, steps, config,
+                                    {kind: t[r] for kind, t in times[name].items()})
+    results, reference = last["lean"], last["reference"]
+    # The model's measure alone, back to back at the same states (warm caches: a floor).
+    measure_alone = np.empty((rounds, updates))
+    for r in range(rounds):
+        for k, result in enumerate(results):
+            t0 = time.perf_counter_ns()
+            model.measure(result.lam, result.tau)
+            measure_alone[r, k] = time.perf_counter_ns() - t0
 
     errors = np.array([r.x - np.concatenate([s.lam, s.tau]) for r, s in zip(results, steps[1:], strict=True)])
+    sigma = [np.sqrt(np.diag(b.covariance)) for b in reference]
     nis_mean = {g: float(np.nanmean([r.group(g).nis for r in results])) for g in GROUPS}
     nis_dof = {g: int(np.median([r.group(g).dof for r in results])) for g in GROUPS}
-    update_us = float(np.median(times) * 1e6)
-    measure_us = float(np.median(measure_times) * 1e6)
+
+    def median_us(values: np.ndarray) -> float:
+        return float(np.median(values) / 1e3)
+
+    lean, ref = times["lean"], times["reference"]
     values: dict[str, Any] = {
         "updates": updates,
+        "rounds": rounds,
         "n_steps": model.layout.n_steps,
         "compiled": model.compiled,
-        "estimator_update_us_median": update_us,
-        "estimator_update_us_p99": float(np.percentile(times, 99) * 1e6),
-        "measure_us_median": measure_us,
-        # Difference of medians: pairing single samples would mix the noise of both.
-        "overhead_us_median": update_us - measure_us,
+        "estimator_update_us_median": median_us(lean["wall"]),
+        "estimator_update_us_p99": float(np.percentile(lean["wall"], 99) / 1e3),
+        "estimator_update_cpu_us_median": median_us(lean["cpu"]),
+        "reference_update_us_median": median_us(ref["wall"]),
+        "reference_update_us_p99": float(np.percentile(ref["wall"], 99) / 1e3),
+        "reference_update_cpu_us_median": median_us(ref["cpu"]),
+        "update_speedup": median_us(ref["wall"]) / median_us(lean["wall"]),
+        # The update's own measure call, and the rest of the same update (paired within each update).
+        "measure_us_median": median_us(lean["measure"]),
+        "reference_measure_us_median": median_us(ref["measure"]),
+        "overhead_us_median": median_us(lean["wall"] - lean["measure"]),
+        "reference_overhead_us_median": median_us(ref["wall"] - ref["measure"]),
+        "measure_alone_us_median": median_us(measure_alone),
+        "overhead_speedup": median_us(ref["wall"] - ref["measure"]) / median_us(lean["wall"] - lean["measure"]),
+        "max_x_difference_sigmas": float(max(np.max(np.abs(a.x - b.x) / sd)
+                                             for a, b, sd in zip(results, reference, sigma, strict=True))),
+        "max_covariance_difference": float(max(np.max(np.abs(a.covariance - b.covariance) / np.outer(sd, sd))
+                                               for a, b, sd in zip(results, reference, sigma, strict=True))),
+        "same_decisions": all(_decisions(a) == _decisions(b) for a, b in zip(results, reference, strict=True)),
         "nis_mean": nis_mean,
         "nis_dof": nis_dof,
         "max_moment_error_nm": float(np.abs(errors[:, 0:3]).max()),
@@ -98,7 +181,7 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0) -> EstimatorBenchR
 
 
 def estimator_update_us_median(*, updates: int = 300, seed: int = 0) -> float:
-    """Median microseconds of one estimator update on scenario 2."""
+    """Median microseconds of one estimator update on scenario 2 (the lean path)."""
     return float(run_estimator_bench(updates=updates, seed=seed).values["estimator_update_us_median"])
 
 
@@ -232,8 +315,27 @@ def run_worker_placement_bench(*, seconds: float = 10.0, rate_hz: float = 500.0,
     return results
 
 
-if __name__ == "__main__":
+def main(argv: list[str] | None = None) -> int:
+    """``python -m crhil.bench.estimation``: the update bench, before and after (or ``--placement``)."""
     import json
     import sys
 
-    sys.stdout.write(json.dumps(run_worker_placement_bench(), indent=1) + "\n")
+    parser = argparse.ArgumentParser(prog="python -m crhil.bench.estimation", description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--placement", action="store_true",
+                        help="the cycle's lateness with the EKF in a thread or a process instead (JSON)")
+    parser.add_argument("--updates", type=int, default=300, help="updates per round (default 300)")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of each variant (default 5)")
+    args = parser.parse_args(argv)
+    if args.updates < 1 or args.rounds < 1:
+        parser.error("--updates and --rounds must be positive")
+    if args.placement:
+        sys.stdout.write(json.dumps(run_worker_placement_bench(), indent=1) + "\n")
+        return 0
+    report = run_estimator_bench(updates=args.updates, rounds=args.rounds)
+    sys.stdout.write((json.dumps(report.as_json(), indent=1) if args.json else report.as_text()) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -30,7 +30,8 @@ def _last_at(records: list, t_ns: int) -> dict:  # type: ignore[type-arg]
     return [p for t, p in records if t == t_ns][-1]
 
 
-def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_same(line_plan, tmp_path) -> None:
+def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_same(line_plan, tmp_path,
+                                                                                    monkeypatch) -> None:
     settings = ExecutionSettings()
     summary, _ = run_session(line_plan, line_plan.robot,
                              SessionOptions(sim=True, fast=True, log_path=tmp_path / "run.mcap", settings=settings),
@@ -88,6 +89,26 @@ def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_s
         # ... and what the run logged is that estimate (JSON floats round-trip exactly).
         assert entry["lam"] == old.lam.tolist() and entry["tau"] == old.tau.tolist(), t_ns
     assert sum(o.backbone_m is not None for o in outputs) >= 5
+
+    # The same log through the filterpy implementation the lean estimator replaced (the session's own
+    # factory, hints and period): the same decisions, the estimate to rounding (measured 8e-12 sigma, P 2e-15).
+    import crhil.estimation
+    from crhil.estimation.reference import FilterpyManifoldEstimator
+
+    monkeypatch.setattr(crhil.estimation, "ManifoldEstimator", FilterpyManifoldEstimator)
+    reference = session._estimator_factory(line_plan, settings.estimator_dt_s)(model, start_lam, start_tau)
+    monkeypatch.undo()
+    assert isinstance(reference, FilterpyManifoldEstimator)
+    previous = start_tau
+    for s, old in zip(samples, inline_updates, strict=True):
+        dtau = s.tau_cmd - previous
+        previous = s.tau_cmd
+        ref = reference.update(SensorReading(tension_n=s.tensions_n, excursion_m=s.excursions_m,
+                                             length_m=s.length_m), dtau)
+        assert [g.status for g in ref.groups] == [g.status for g in old.groups]
+        sigma = np.sqrt(np.diag(ref.covariance))
+        assert np.all(np.abs(old.x - ref.x) <= 1e-9 * sigma)
+        assert np.all(np.abs(old.covariance - ref.covariance) <= 1e-12 * np.outer(sigma, sigma))
 
 
 class _Raising:
