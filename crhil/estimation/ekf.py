@@ -56,23 +56,31 @@ Gating
 Arithmetic: filterpy's, without filterpy
     The predict and the update are filterpy's ``ExtendedKalmanFilter``
     equations (P + Q with F = I; S = H P H^T + R, K = P H^T S^-1, the
-    Joseph form (I - K H) P (I - K H)^T + K R K^T), written out on
-    preallocated rows and with LAPACK's ``dgesv`` called directly: filterpy's
-    ``scipy.linalg.inv``, its copies of x, P and z, and numpy.linalg's
-    per-call wrappers cost more than the 15 x 9 algebra itself. The filterpy
-    implementation is kept as the reference
+    Joseph form (I - K H) P (I - K H)^T + K R K^T) in the same order,
+    written out with LAPACK called directly: filterpy's ``scipy.linalg.inv``
+    (its checks and condition estimate), its copies of x, P and z, and
+    numpy.linalg's per-call wrappers cost more than the 15 x 9 algebra. S
+    is still inverted as ``scipy.linalg.inv`` does (getrf + getri, the same
+    bits): from the wide default prior cond(S) ~ 1e9, and a solve in its
+    place, although nearer the exact gain, moves the first estimates by
+    ~1e-3 sigma. One S serves the gate too (its covariances given the
+    constraint are S's Schur complement). The filterpy implementation is
+    kept as the reference
     (:class:`crhil.estimation.reference.FilterpyManifoldEstimator`); on the
-    same samples the two agree to rounding (a test holds them together).
+    same samples the two take the same decisions and agree to ~1e-11 sigma
+    (``tests/unit/test_estimation_reference.py``).
 
 Cost and rate
     One ``StaticsModel.measure`` per update, at the predicted state, gives
     the excursions, F, [F_lambda F_tau] (the constraint row, the corrector
     and next cycle's Phi) in one call; the rest is 15 x 9 linear algebra.
     A tension crossing zero costs nothing extra; a relocalisation costs a
-    few solves, once. Measured on this (shared, 2-core) machine by
-    ``crhil.bench.estimation.run_estimator_bench``: ~1.1 ms median per
-    update, of which ~0.4-0.5 ms is ``measure`` and ~0.25-0.35 ms the filter
-    itself. It runs off the control cycle, in the executor's supervisor
+    few solves, once. ``python -m crhil.bench.estimation`` times it beside
+    the filterpy reference on the same samples; on this (shared, 2-core,
+    busy) machine: ~330 us median per update (filterpy: ~460 us), of which
+    ~220 us is ``measure`` (64 RK4 steps with 9 sensitivity directions; the
+    same in both) and ~105 us the filter itself (filterpy: ~225 us). It runs
+    off the control cycle, in the executor's supervisor
     (``crhil.execution.supervisor``), at 50 Hz by default (every 10th cycle
     of the 500 Hz loop, with the commanded tau change summed over the
     skipped cycles), told its period ``dt_s``.

@@ -20,6 +20,11 @@ closer to the exact gain but 1.4e-3 sigma away from filterpy's.
 
 from __future__ import annotations
 
+import json
+import math
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -137,3 +142,16 @@ def test_prediction_alone_and_a_given_covariance_match_filterpy(s2) -> None:
     np.testing.assert_allclose(lean.x, reference.x, rtol=1e-14, atol=0.0)
     _assert_same([lean.update(s.reading, s.commanded_delta_tau) for s in steps[4:10]],
                  [reference.update(s.reading, s.commanded_delta_tau) for s in steps[4:10]])
+
+
+def test_the_bench_times_both_on_the_same_samples_and_reports_their_agreement() -> None:
+    out = subprocess.run([sys.executable, "-m", "crhil.bench.estimation", "--json", "--updates", "20", "--rounds", "2"],
+                         capture_output=True, text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stderr
+    v = json.loads(out.stdout)
+    assert (v["updates"], v["rounds"]) == (20, 2)
+    for key in ("estimator_update_us_median", "reference_update_us_median", "measure_us_median",
+                "overhead_us_median", "reference_overhead_us_median", "estimator_update_cpu_us_median"):
+        assert math.isfinite(v[key]) and v[key] > 0.0, key
+    assert v["same_decisions"] is True
+    assert v["max_x_difference_sigmas"] <= X_TOL_SIGMAS and v["max_covariance_difference"] <= P_TOL
