@@ -129,8 +129,6 @@ _dgetrf = lapack.dgetrf
 _dgetri = lapack.dgetri
 _sum = np.add.reduce
 _count = np.count_nonzero
-_dgetrf = lapack.dgetrf
-_dgetri = lapack.dgetri
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -143,17 +141,6 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if info > 0:
         raise np.linalg.LinAlgError("Singular matrix")
     return x  # type: ignore[no-any-return]
-
-
-def _inverse(a: np.ndarray) -> np.ndarray:
-    """a^-1 by LU (LAPACK dgetrf + dgetri): what ``scipy.linalg.inv`` computes
-    for a general matrix, bit for bit, without its checks and condition estimate."""
-    lu, piv, info = _dgetrf(a)
-    if info == 0:
-        inv, info = _dgetri(lu, piv)
-    if info != 0:
-        raise np.linalg.LinAlgError("Singular matrix")
-    return inv  # type: ignore[no-any-return]
 
 
 def _inverse(a: np.ndarray) -> np.ndarray:
