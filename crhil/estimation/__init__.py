@@ -1,7 +1,9 @@
 """State estimation: an EKF of (lambda, tau) on the manifold F(lambda, tau) = 0.
 
-Pure math: no CAN, files, clocks or threads. filterpy works inside
-``ManifoldEstimator``; callers see only crhil's values.
+Pure math: no CAN, files, clocks or threads. ``ManifoldEstimator``
+computes filterpy's EKF equations itself (cheaper than through filterpy);
+``crhil.estimation.reference`` keeps the filterpy implementation it is held
+to. Callers see only crhil's values.
 """
 
 from crhil.estimation.config import EstimatorConfig

@@ -251,6 +251,7 @@ class ManifoldEstimator:
         self._h = np.zeros(N_ROWS)
         self._big_h = np.zeros((N_ROWS, 9))
         self._big_h[8, 8] = 1.0
+        self._tension_slopes: tuple[float, float] | None = None  # those in _big_h's tension rows
         self._z = np.zeros(N_ROWS)
         # Right-hand sides, in LAPACK's order, of the corrector's solve [F_tau drift]
         # (6, 4) and of the gate's [S_fs y_f] (6, 10).
@@ -361,12 +362,15 @@ class ManifoldEstimator:
         exc_jac = meas.excursion_jacobian
         h = self._h
         big_h = self._big_h
-        # The load cells, T(tau) (``sensors.tension_model``), written in place.
-        h[0], h[1], h[2], h[3] = max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0)
-        for axis, t in ((0, t1), (1, t2)):
-            pos = 1.0 if t > 0.0 else 0.5 if t == 0.0 else 0.0
-            big_h[axis, 6 + axis] = pos
-            big_h[axis + 2, 6 + axis] = -(1.0 - pos)
+        # The load cells, T(tau) (``sensors.tension_model``), written in place; their
+        # Jacobian's slopes change only where a tension changes sign.
+        h[0:4] = (max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0))
+        slopes = (1.0 if t1 > 0.0 else 0.5 if t1 == 0.0 else 0.0, 1.0 if t2 > 0.0 else 0.5 if t2 == 0.0 else 0.0)
+        if slopes != self._tension_slopes:
+            for axis, pos in enumerate(slopes):
+                big_h[axis, 6 + axis] = pos
+                big_h[axis + 2, 6 + axis] = -(1.0 - pos)
+            self._tension_slopes = slopes
         h[4:8] = meas.tendon_excursions_m
         h[8] = tau[2]
         h[9:15] = meas.residual
