@@ -30,7 +30,7 @@ from firmware_interface.protocol import (
     Command,
     DriveState,
     FaultCode,
-    FrameStatus,
+    FrameLayout,
     HostState,
     fault_reason,
 )
@@ -185,6 +185,11 @@ class HostDriver:
         self.robot = robot
         self.clock = clock
         self.codec = codec or Codec()
+        # The cycle's frames packed and unpacked through the DBC-derived layouts.
+        self._tension_layout = self.codec.layout("TensionSetpoint")
+        self._length_layout = self.codec.layout("ElongationSetpoint")
+        self._heartbeat_layout = self.codec.layout("HostHeartbeat")
+        self._receivers = self._receive_table()
         self.node_timeout_ns = round(node_timeout_s * 1e9)
         self.frame_hook = frame_hook
         self._nodes = [_Node() for _ in NODE_NAMES]
@@ -304,18 +309,21 @@ class HostDriver:
             raise LimitError(
                 f"elongation setpoint {length:g} m is outside [{robot.min_length_m:g}, {robot.max_length_m:g}] m")
         counter = self._setpoint_counter
-        tension_frame = self.codec.encode("TensionSetpoint", {
-            **{f"Tension{i}": float(v) for i, v in enumerate(tensions)}, "Counter": counter})
-        length_frame = self.codec.encode("ElongationSetpoint", {"Length": length, "Counter": counter})
+        t0, t1, t2, t3 = tensions.tolist()
+        # Both frames are packed (and range-checked against the DBC) before either is sent.
+        tension_data = self._tension_layout.pack(t0, t1, t2, t3, counter)
+        length_data = self._length_layout.pack(length, counter)
         self._setpoint_counter = (counter + 1) % 256
-        self._send(tension_frame)
-        self._send(length_frame)
+        self._send(can.Message(arbitration_id=self._tension_layout.frame_id, is_extended_id=False,
+                               data=tension_data))
+        self._send(can.Message(arbitration_id=self._length_layout.frame_id, is_extended_id=False,
+                               data=length_data))
 
     def heartbeat(self, state: HostState = HostState.RUNNING) -> None:
         """Tell the drives the host is alive (feeds their watchdogs)."""
-        frame = self.codec.encode("HostHeartbeat", {"Counter": self._heartbeat_counter, "HostState": int(state)})
+        data = self._heartbeat_layout.pack(self._heartbeat_counter, int(state))
         self._heartbeat_counter = (self._heartbeat_counter + 1) % 256
-        self._send(frame)
+        self._send(can.Message(arbitration_id=self._heartbeat_layout.frame_id, is_extended_id=False, data=data))
 
     # -- receiving -----------------------------------------------------------
 
@@ -354,40 +362,68 @@ class HostDriver:
             raise first
         return n
 
+    def _receive_table(self) -> dict[int, tuple[str, int, FrameLayout]]:
+        """Frame id -> (kind, node index, layout) for every message the host may receive."""
+        # The order ``FrameLayout.unpack`` returns (the DBC's); ``_handle`` unpacks in it.
+        expected = {"tendon": ("Tension", "Payout", "State", "Counter"),
+                    "elongation": ("Position", "State", "Counter"),
+                    "status": ("State", "FaultCode", "BootCount", "UptimeMs")}
+        table: dict[int, tuple[str, int, FrameLayout]] = {}
+        for message in self.codec.database.messages:
+            name = message.name
+            layout = self.codec.layout(name)
+            if name in _HOST_MESSAGES:
+                table[layout.frame_id] = ("host", -1, layout)
+            elif name.startswith("TendonFeedback"):
+                table[layout.frame_id] = ("tendon", int(name[-1]), layout)
+            elif name == "ElongationFeedback":
+                table[layout.frame_id] = ("elongation", ELONGATION_NODE, layout)
+            elif name.startswith("DriverStatus"):
+                table[layout.frame_id] = ("status", int(name[-1]), layout)
+            else:
+                table[layout.frame_id] = ("other", -1, layout)
+            kind = table[layout.frame_id][0]
+            if kind in expected and layout.signal_names != expected[kind]:
+                raise DriverError(f"{name}: the DBC's signals {layout.signal_names} are not the {expected[kind]} "
+                                  "the host driver reads")
+        return table
+
     def _handle(self, frame: can.Message, now: int, pending: list[DriverFaultError]) -> None:
-        decoded = self.codec.decode(frame)
-        if decoded.status is FrameStatus.UNKNOWN_ID:
+        entry = self._receivers.get(frame.arbitration_id)
+        if entry is None or frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
             self._counts["unknown_frames"] += 1
             return
-        if decoded.status is FrameStatus.MALFORMED:
+        kind, i, layout = entry
+        if len(frame.data) != layout.length:
             self._counts["malformed_frames"] += 1
             return
-        name, s = decoded.name, decoded.signals
-        if name in _HOST_MESSAGES:
+        if kind == "host":
             self._counts["foreign_frames"] += 1  # another host on the bus
             return
-        if name.startswith("TendonFeedback"):
-            i = int(name[-1])
-            self._tensions[i] = s["Tension"]
-            self._payouts[i] = s["Payout"]
-            self._seen(i, now, int(s["State"]), int(s["Counter"]))
-        elif name == "ElongationFeedback":
-            self._elongation = float(s["Position"])
+        values = layout.unpack(frame.data)  # in the DBC's signal order
+        if kind == "tendon":
+            tension, payout, state, counter = values
+            self._tensions[i] = tension
+            self._payouts[i] = payout
+            self._seen(i, now, int(state), int(counter))
+        elif kind == "elongation":
+            position, state, counter = values
+            self._elongation = float(position)
             if self._zero_length_m is None:
                 # Power-up convention: drives zero their encoders at boot, with the stage where it is now.
                 self._zero_length_m = self._elongation
-            self._seen(ELONGATION_NODE, now, int(s["State"]), int(s["Counter"]))
-        elif name.startswith("DriverStatus"):
-            i = int(name[-1])
+            self._seen(ELONGATION_NODE, now, int(state), int(counter))
+        elif kind == "status":
+            state, fault, boot, _uptime_ms = values
             node = self._nodes[i]
-            self._seen(i, now, int(s["State"]), None)
-            boot = int(s["BootCount"])
+            self._seen(i, now, int(state), None)
+            boot = int(boot)
             if node.boot_count is not None and boot != node.boot_count:
                 pending.append(DriverFaultError(
                     NODE_NAMES[i], int(FaultCode.RESET),
                     f"{fault_reason(FaultCode.RESET)} (boot count {node.boot_count} -> {boot})"))
             node.boot_count = boot
-            fault = int(s["FaultCode"])
+            fault = int(fault)
             node.fault = fault
             if fault == FaultCode.NONE:
                 node.reported_fault = fault
