@@ -13,6 +13,15 @@ thread, the control cycle's, and undoes it after:
   ``RLIMIT_MEMLOCK``): under a finite limit ``MCL_FUTURE`` would make a
   later allocation fail instead of a page fault.
 - CPU affinity (``--cpu N``), optional.
+- No deep CPU idle state: ``/dev/cpu_dma_latency`` held open with 0
+  written (the kernel's PM QoS request, what cyclictest does), so a core
+  that idles between cycles wakes in microseconds, not in the hundreds a
+  halted virtual CPU (cpuidle ``haltpoll``) or a C-state takes. Closing
+  the file, at the end, withdraws the request. It needs write access to
+  the device (root, or a udev rule for the operator).
+- The interpreter's switch interval, ``SWITCH_INTERVAL_S`` for the run:
+  how long the cycle can wait for the interpreter lock that the run log's
+  writer or the supervisor holds (Python's default, 5 ms, is 2.5 periods).
 - The garbage collector: ``gc.freeze()`` at the start of every
   ``FixedRateLoop.run`` (after the model, the drives and the log are set
   up), so a full collection, which walks every object of the process,
@@ -31,6 +40,8 @@ import ctypes.util
 import gc
 import os
 import resource
+import struct
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -40,6 +51,11 @@ from crhil.errors import ConfigError
 
 REALTIME_PRIORITY = 20
 """SCHED_FIFO priority of the control cycle (1..99; threaded IRQs run at 50)."""
+
+SWITCH_INTERVAL_S = 1e-4
+"""The interpreter's switch interval during a real-time run [s]."""
+CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
+"""The PM QoS device: while a file holds 0 written to it, no CPU enters an idle state with any exit latency."""
 
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
@@ -54,6 +70,8 @@ class _Applied:
     locked: bool = False
     affinity: set[int] | None = None
     gc_frozen: bool = False
+    latency_fd: int | None = None  # holds the PM QoS request while open
+    switch_interval_s: float | None = None  # the previous one
     notices: list[str] = field(default_factory=list)
 
 
@@ -119,6 +137,25 @@ def _lock_memory(applied: _Applied) -> None:
     applied.locked = True
 
 
+def _hold_off_idle_states(applied: _Applied) -> None:
+    try:
+        fd = os.open(CPU_DMA_LATENCY_PATH, os.O_WRONLY)
+    except OSError as exc:
+        applied.notices.append(
+            f"CPU idle states not held off: {CPU_DMA_LATENCY_PATH}: {os.strerror(exc.errno or 0) or exc} "
+            "(write access to it: root, or a udev rule for the operator)")
+        return
+    try:
+        os.write(fd, struct.pack("i", 0))
+    except OSError as exc:
+        os.close(fd)
+        applied.notices.append(f"CPU idle states not held off: writing {CPU_DMA_LATENCY_PATH} failed: "
+                               f"{os.strerror(exc.errno or 0) or exc}")
+        return
+    applied.latency_fd = fd
+    applied.notices.append("CPU idle states held off (PM QoS cpu_dma_latency 0 us)")
+
+
 def _set_fifo(applied: _Applied) -> None:
     try:
         previous = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
@@ -167,6 +204,9 @@ def prepare_realtime(cpu: int | None) -> list[str]:
             applied.notices.append(f"pinned to CPU {cpu}")
         except OSError as exc:
             applied.notices.append(f"not pinned to CPU {cpu}: {exc.strerror or exc}")
+    _hold_off_idle_states(applied)
+    applied.switch_interval_s = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     _applied = applied
     return list(applied.notices)
 
@@ -179,7 +219,7 @@ def before_loop() -> None:
 
 
 def restore_realtime() -> None:
-    """Undo what ``prepare_realtime`` did (scheduler, memory lock, affinity, frozen heap)."""
+    """Undo what ``prepare_realtime`` did (scheduler, memory lock, affinity, idle states, switch interval, frozen heap)."""
     global _applied
     applied, _applied = _applied, None
     if applied is None:
@@ -199,6 +239,10 @@ def restore_realtime() -> None:
             pass
     if applied.gc_frozen:
         gc.unfreeze()
+    if applied.latency_fd is not None:
+        os.close(applied.latency_fd)
+    if applied.switch_interval_s is not None:
+        sys.setswitchinterval(applied.switch_interval_s)
 
 
 def active() -> bool:

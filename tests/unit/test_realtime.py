@@ -11,6 +11,8 @@ import errno
 import gc
 import os
 import resource
+import struct
+import sys
 
 import pytest
 
@@ -37,8 +39,11 @@ class _Libc:
 
 
 @pytest.fixture()
-def system(monkeypatch):
-    """Records every scheduler, affinity and memory-lock call instead of making it."""
+def system(monkeypatch, tmp_path):
+    """Records every scheduler, affinity and memory-lock call instead of making it.
+
+    The PM QoS device is a plain file here (``state["qos"]``): what a run wrote to it.
+    """
     calls: list[tuple] = []
     state = {"policy": os.SCHED_OTHER, "cpus": {0, 1}}
 
@@ -59,15 +64,25 @@ def system(monkeypatch):
     monkeypatch.setattr(resource, "getrlimit", lambda which: (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
     libc = _Libc(0)
     monkeypatch.setattr(realtime, "_libc", lambda: libc)
+    state["qos"] = tmp_path / "cpu_dma_latency"
+    state["qos"].write_bytes(b"")
+    monkeypatch.setattr(realtime, "CPU_DMA_LATENCY_PATH", str(state["qos"]))
     yield calls, libc, state
     realtime.restore_realtime()
 
 
 def test_where_permitted_the_cycle_is_fifo_locked_and_pinned_and_all_is_undone(system) -> None:
     calls, libc, state = system
+    switch = sys.getswitchinterval()
+    open_fds = set(os.listdir("/proc/self/fd"))
     notices = realtime.prepare_realtime(1)
     assert notices == [f"real-time scheduling: SCHED_FIFO priority {realtime.REALTIME_PRIORITY}",
-                       "memory locked (mlockall)", "pinned to CPU 1"]
+                       "memory locked (mlockall)", "pinned to CPU 1",
+                       "CPU idle states held off (PM QoS cpu_dma_latency 0 us)"]
+    # The PM QoS request (0 us, a native int) is held while the run goes on.
+    assert state["qos"].read_bytes() == struct.pack("i", 0)
+    assert len(set(os.listdir("/proc/self/fd")) - open_fds) == 1
+    assert sys.getswitchinterval() == pytest.approx(realtime.SWITCH_INTERVAL_S)
     assert calls == [("sched", os.SCHED_FIFO, realtime.REALTIME_PRIORITY), ("affinity", {1})]
     assert libc.calls == ["mlockall 3"]  # MCL_CURRENT | MCL_FUTURE
     # The loop freezes the heap before its first cycle.
@@ -77,6 +92,9 @@ def test_where_permitted_the_cycle_is_fifo_locked_and_pinned_and_all_is_undone(s
     assert calls[-2:] == [("sched", os.SCHED_OTHER, 0), ("affinity", {0, 1})]
     assert libc.calls[-1] == "munlockall" and state["policy"] == os.SCHED_OTHER
     assert gc.get_freeze_count() == 0 and not realtime.active()
+    # The request is withdrawn (its file closed), the switch interval back.
+    assert set(os.listdir("/proc/self/fd")) == open_fds
+    assert sys.getswitchinterval() == pytest.approx(switch)
 
 
 def test_where_not_permitted_each_setting_is_one_line_and_the_run_goes_on(system, monkeypatch) -> None:
@@ -87,11 +105,13 @@ def test_where_not_permitted_each_setting_is_one_line_and_the_run_goes_on(system
 
     monkeypatch.setattr(os, "sched_setscheduler", refused)
     libc.result, libc.err = -1, errno.EPERM
+    monkeypatch.setattr(realtime, "CPU_DMA_LATENCY_PATH", str(system[2]["qos"].parent / "absent" / "qos"))
     notices = realtime.prepare_realtime(None)
-    assert len(notices) == 2 and all("\n" not in n for n in notices)
+    assert len(notices) == 3 and all("\n" not in n for n in notices)
     assert notices[0].startswith("real-time scheduling not permitted (Operation not permitted)")
     assert "cap_sys_nice" in notices[0]
     assert notices[1] == "memory not locked: mlockall failed: Operation not permitted"
+    assert notices[2].startswith("CPU idle states not held off: ") and "udev" in notices[2]
     assert realtime.active()
     realtime.restore_realtime()  # nothing to undo but the frozen heap
     assert "munlockall" not in libc.calls and not realtime.active()
