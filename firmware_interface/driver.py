@@ -460,14 +460,28 @@ class HostDriver:
             raise DriverTimeoutError(
                 f"driver {', '.join(silent)} (timeout {self.node_timeout_ns / 1e6:.0f} ms)")
 
-    def feedback(self) -> Feedback:
-        """The latest feedback of every node, as a frozen snapshot."""
+    def readings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The latest readings alone, for the control cycle (``feedback`` without the node statuses).
+
+        Returns
+        -------
+        tensions_n : (4,) [N]
+        tendon_payouts_m : (4,) [m]
+        tendon_excursions_m : (4,) [m]
+            As in ``Feedback`` (NaN until heard); fresh arrays the caller may keep.
+        elongation_m : float
+        """
         tensions = self._tensions.copy()
         payouts = self._payouts.copy()
         if self._zero_length_m is None or math.isnan(self._elongation):
             excursions = np.full(TENDON_COUNT, np.nan)
         else:
             excursions = payouts - (self._elongation - self._zero_length_m)
+        return tensions, payouts, excursions, self._elongation
+
+    def feedback(self) -> Feedback:
+        """The latest feedback of every node, as a frozen snapshot."""
+        tensions, payouts, excursions, _ = self.readings()
         for a in (tensions, payouts, excursions):
             a.flags.writeable = False
         return Feedback(

@@ -1,18 +1,48 @@
-"""What the control cycle follows: the active trajectory, and splices that start at a stated time.
+"""The control cycle: poll, correct the reading, sample the active trajectory, check the limits, send, heartbeat, queue the records.
 
-The cycle itself (poll, correct the reading, sample the active trajectory,
-check the limits, send, heartbeat, queue the records) is
-``Executor._follow``; what it may not do on time - the estimator, the chart
-monitor, replanning, the scene - is the supervisor's
-(``crhil.execution.supervisor``). This module holds the one piece of state
-the two share: which trajectory is active, since when.
+``ControlCycle`` is the part of a run that must be on time, every period;
+``Executor._follow`` (and the executor's other phases) call it once per
+cycle. What it may not do on time - the estimator, the chart monitor,
+replanning, the scene - is the supervisor's (``crhil.execution.supervisor``).
+``ActiveTrajectory`` is the one piece of state the two share: which
+trajectory is active, since when.
+
+The cycle allocates little: the feedback is read without the per-node
+status snapshot, the limit checks run on plain floats, and the records it
+queues are built from lists the writer thread encodes later. A stop (a
+fault, a silent node, a non-finite reading, a limit) is a ``CycleStop``
+carrying the run's stop reason; the executor ends the run safely on it.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
-from crhil.trajectory import Trajectory
+import numpy as np
+
+from crhil.clock import Clock
+from crhil.errors import DriverFaultError, DriverTimeoutError
+from crhil.model import RobotParameters
+from crhil.trajectory import MotionState, Trajectory
+
+# How far a measured tension may exceed the robot's limit before it is a breach [N]
+# (load-cell noise on a setpoint at the limit).
+MEASURED_TENSION_MARGIN_N = 1.0
+
+
+class CycleStop(Exception):
+    """The cycle cannot go on: ``reason`` is the run's stop reason (a ``StopReason`` value)."""
+
+    def __init__(self, reason: Any, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.message = message
+
+
+def _json_list(values: list[float]) -> list[float | None]:
+    """A JSON-safe copy: non-finite values become null (strict JSON)."""
+    return [v if math.isfinite(v) else None for v in values]
 
 
 class ActiveTrajectory:
@@ -45,3 +75,165 @@ class ActiveTrajectory:
         """Follow ``trajectory`` from ``effect_ns`` on (its t = 0 is then)."""
         self.trajectory = trajectory
         self.start_ns = int(effect_ns)
+
+
+class ControlCycle:
+    """What one control cycle does with the drives, and what it remembers between cycles.
+
+    Parameters
+    ----------
+    driver
+        A ``firmware_interface.HostDriver`` (anything with its methods).
+    robot
+        The limits every setpoint and reading is checked against.
+    clock
+        The loop's clock (record times).
+    log
+        The run log; records are queued, the writer thread encodes them.
+    calibration
+        Optional object with ``setpoints_to_drive`` and ``correct_feedback``.
+    start
+        The setpoint state before anything was sent (a ramp-down starts from it).
+
+    Attributes
+    ----------
+    max_tension_n
+        The highest measured (corrected) tension so far [N].
+    limit_violations
+        Setpoints refused and readings beyond the limits.
+    last_setpoint
+        The last setpoint sent (None: none yet, or the state was held since).
+    """
+
+    def __init__(self, *, driver: Any, robot: RobotParameters, clock: Clock, log: Any,
+                 calibration: Any = None, start: MotionState) -> None:
+        self.driver = driver
+        self.robot = robot
+        self.clock = clock
+        self.log = log
+        self.calibration = calibration
+        self.max_tension_n = 0.0
+        self.limit_violations = 0
+        self.last_setpoint: Any = None
+        self._held = start
+        self._max_tension = float(robot.max_tension_n)
+        self._min_length = float(robot.min_length_m)
+        self._max_length = float(robot.max_length_m)
+
+    # -- the state a ramp-down starts from ---------------------------------------
+    def state(self) -> MotionState:
+        """The setpoint state: the last setpoint sent, or the state held since."""
+        sp = self.last_setpoint
+        if sp is None:
+            return self._held
+        # Built on demand (a ramp-down, an approach), not on every cycle.
+        return MotionState(position=np.array(sp.tau, dtype=float), velocity=np.array(sp.velocity, dtype=float),
+                           acceleration=np.array(sp.acceleration, dtype=float))
+
+    def hold(self, state: MotionState) -> None:
+        """Make ``state`` the setpoint state (the drives hold what they measure)."""
+        self._held = state
+        self.last_setpoint = None
+
+    # -- reading ------------------------------------------------------------------
+    def measured(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The latest feedback, corrected: tensions (4,) [N], excursions (4,) [m], length [m]."""
+        tensions, payouts, excursions, length = self.driver.readings()
+        if self.calibration is not None:
+            tensions, excursions, length = self.calibration.correct_feedback(
+                tensions, excursions, length, payouts_m=payouts)
+        return tensions, excursions, length
+
+    def log_feedback(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Record the latest (corrected) feedback and return it."""
+        tensions, excursions, length = self.measured()
+        self.log.write("/feedback", self.clock.now_ns(), {
+            "tensions_n": _json_list(tensions.tolist()),
+            "excursions_m": _json_list(excursions.tolist()),
+            "elongation_m": length if math.isfinite(length) else None,
+        })
+        return tensions, excursions, length
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Drain the bus and check the reading; faults, silence, non-finite readings and overloads stop.
+
+        Returns the corrected feedback: tensions (4,) [N], excursions (4,) [m], length [m].
+
+        Raises
+        ------
+        CycleStop
+            ``driver_fault``, ``node_silent``, ``bad_feedback`` or ``limit_breach``.
+        """
+        try:
+            self.driver.poll()
+            self.driver.check_liveness()
+        except DriverFaultError as exc:
+            raise CycleStop("driver_fault", str(exc)) from None
+        except DriverTimeoutError as exc:
+            raise CycleStop("node_silent", str(exc)) from None
+        tensions, excursions, length = self.log_feedback()
+        t = tensions.tolist()
+        if not (all(map(math.isfinite, t)) and all(map(math.isfinite, excursions.tolist()))
+                and math.isfinite(length)):
+            raise CycleStop("bad_feedback", f"non-finite feedback: tensions {t} N, "
+                            f"excursions {excursions.tolist()} m, length {length} m")
+        highest = max(t)
+        if highest > self.max_tension_n:
+            self.max_tension_n = highest
+        if highest > self._max_tension + MEASURED_TENSION_MARGIN_N:
+            self.limit_violations += 1
+            raise CycleStop("limit_breach", f"measured tension {highest:.2f} N exceeds "
+                            f"the robot's {self.robot.max_tension_n:g} N")
+        return tensions, excursions, length
+
+    # -- sending ------------------------------------------------------------------
+    def send(self, setpoint: Any, host_state: Any = None) -> None:
+        """Check and send one setpoint (after calibration's pre-compensation), then the heartbeat.
+
+        ``host_state`` is the heartbeat's ``HostState`` (default RUNNING).
+
+        Raises
+        ------
+        CycleStop
+            ``limit_breach``: the setpoint (after calibration) is outside the
+            robot's limits. Nothing is sent then.
+        """
+        length = float(setpoint.elongation_m)
+        if self.calibration is not None:
+            wanted = length
+            tensions_a, length = self.calibration.setpoints_to_drive(np.asarray(setpoint.tensions_n, dtype=float),
+                                                                     length)
+            tensions = [float(v) for v in tensions_a]
+            # The stage's home offset (micrometres) can push a setpoint at a
+            # travel limit just past it: hold the limit instead, a true length
+            # off by at most that offset. Anything further out is a breach.
+            shift = abs(length - wanted) + 1e-9
+            if self._min_length - shift <= length < self._min_length:
+                length = self._min_length
+            elif self._max_length < length <= self._max_length + shift:
+                length = self._max_length
+        else:
+            tensions = setpoint.tensions_n.tolist()
+        top = self._max_tension
+        # NaN fails every comparison: written so that it is refused.
+        if not (all(0.0 <= v <= top for v in tensions) and self._min_length <= length <= self._max_length):
+            self.limit_violations += 1
+            raise CycleStop("limit_breach", f"setpoint outside the robot's limits: tensions "
+                            f"{[round(v, 3) for v in tensions]} N, length {length * 1e3:.3f} mm")
+        self.driver.send_setpoints(np.asarray(tensions, dtype=float) if self.calibration is not None
+                                   else setpoint.tensions_n, length)
+        if host_state is None:
+            self.driver.heartbeat()
+        else:
+            self.driver.heartbeat(host_state)
+        self.last_setpoint = setpoint
+        self.log.write("/setpoints", self.clock.now_ns(), {
+            "t_s": float(setpoint.time_s), "tau": setpoint.tau.tolist(), "tensions_n": tensions,
+            "elongation_m": length,
+        })
+
+    def follow(self, active: ActiveTrajectory, now_ns: int) -> Any:
+        """Sample ``active`` at ``now_ns``, check and send it; returns the setpoint sent."""
+        setpoint = active.setpoint(now_ns)
+        self.send(setpoint)
+        return setpoint

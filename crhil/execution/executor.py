@@ -57,7 +57,7 @@ from crhil.errors import (
     PlanFileError,
     RecordFileError,
 )
-from crhil.execution.control import ActiveTrajectory
+from crhil.execution.control import ActiveTrajectory, ControlCycle, CycleStop
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.preflight import check_waypoints
@@ -122,12 +122,6 @@ _SIGNAL_STOPS = {
     int(signal.SIGTERM): (StopReason.TERMINATED, "terminated (SIGTERM)"),
     int(signal.SIGHUP): (StopReason.HANGUP, "hung up (SIGHUP)"),
 }
-
-
-def _json_number(value: float) -> float | None:
-    """A float for a JSON record; a non-finite one becomes null (strict JSON)."""
-    v = float(value)
-    return v if math.isfinite(v) else None
 
 
 class StopRequest(threading.Event):
@@ -283,13 +277,11 @@ class ExecutionSummary:
         }
 
 
-class _Stop(Exception):
-    """Internal: leave the current phase for the ramp-down."""
+class _Stop(CycleStop):
+    """Internal: leave the current phase for the ramp-down (the cycle's own stops are ``CycleStop``)."""
 
     def __init__(self, reason: StopReason, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-        self.message = message
+        super().__init__(reason, message)
 
 
 class Executor:
@@ -358,10 +350,8 @@ class Executor:
         self.record_truth: Callable[[int], bool | None] | None = None
         self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing)
-        self._last_setpoint: Any = None
-        self._state = MotionState.at_rest(np.asarray(plan.taus[0], dtype=float))
-        self._max_tension = 0.0
-        self._limit_violations = 0
+        self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
+                                   start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)))
         self._replans = 0
         self._estimator: Any = None
         self._estimate_lam: np.ndarray | None = None
@@ -407,85 +397,18 @@ class Executor:
         self.progress(phase, fraction, text)
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray, float]:
-        fb = self.driver.feedback()
-        tensions = np.asarray(fb.tensions_n, dtype=float)
-        excursions = np.asarray(fb.tendon_excursions_m, dtype=float)
-        length = float(fb.elongation_m)
-        if self.calibration is not None:
-            tensions, excursions, length = self.calibration.correct_feedback(
-                tensions, excursions, length, payouts_m=np.asarray(fb.tendon_payouts_m, dtype=float))
-        return tensions, excursions, length
+        return self._cycle.measured()
+
+    @property
+    def _state(self) -> MotionState:
+        """The setpoint state a ramp-down or an approach starts from."""
+        return self._cycle.state()
 
     def _send(self, setpoint: Any, host_state: Any = None) -> None:
-        """Check and send one setpoint (after calibration's pre-compensation), then the heartbeat.
-
-        ``host_state`` is the heartbeat's ``HostState`` (default RUNNING).
-        """
-        tensions = np.asarray(setpoint.tensions_n, dtype=float)
-        length = float(setpoint.elongation_m)
-        robot = self.robot
-        if self.calibration is not None:
-            wanted = length
-            tensions, length = self.calibration.setpoints_to_drive(tensions, length)
-            # The stage's home offset (micrometres) can push a setpoint at a
-            # travel limit just past it: hold the limit instead, a true length
-            # off by at most that offset. Anything further out is a breach.
-            shift = abs(length - wanted) + 1e-9
-            if robot.min_length_m - shift <= length < robot.min_length_m:
-                length = robot.min_length_m
-            elif robot.max_length_m < length <= robot.max_length_m + shift:
-                length = robot.max_length_m
-        if (not np.all(np.isfinite(tensions)) or tensions.min() < 0.0 or tensions.max() > robot.max_tension_n
-                or not robot.min_length_m <= length <= robot.max_length_m):
-            self._limit_violations += 1
-            raise _Stop(StopReason.LIMIT, f"setpoint outside the robot's limits: tensions "
-                        f"{np.round(tensions, 3).tolist()} N, length {length * 1e3:.3f} mm")
-        self.driver.send_setpoints(tensions, length)
-        if host_state is None:
-            self.driver.heartbeat()
-        else:
-            self.driver.heartbeat(host_state)
-        self._last_setpoint = setpoint
-        self._state = MotionState(position=np.asarray(setpoint.tau, dtype=float),
-                                  velocity=np.asarray(setpoint.velocity, dtype=float),
-                                  acceleration=np.asarray(setpoint.acceleration, dtype=float))
-        self.log.write("/setpoints", self.clock.now_ns(), {
-            "t_s": float(setpoint.time_s), "tau": [float(v) for v in setpoint.tau],
-            "tensions_n": [float(v) for v in tensions], "elongation_m": length,
-        })
-
-    def _poll(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """Read the bus; faults, silence and non-finite readings become stops.
-
-        Returns the corrected feedback: tensions (4,) [N], excursions (4,) [m], length [m].
-        """
-        try:
-            self.driver.poll()
-            self.driver.check_liveness()
-        except DriverFaultError as exc:
-            raise _Stop(StopReason.DRIVER_FAULT, str(exc)) from None
-        except DriverTimeoutError as exc:
-            raise _Stop(StopReason.NODE_SILENT, str(exc)) from None
-        tensions, excursions, length = self._log_feedback()
-        if not (np.all(np.isfinite(tensions)) and np.all(np.isfinite(excursions)) and math.isfinite(length)):
-            raise _Stop(StopReason.BAD_FEEDBACK, f"non-finite feedback: tensions {tensions.tolist()} N, "
-                        f"excursions {excursions.tolist()} m, length {length} m")
-        self._max_tension = max(self._max_tension, float(np.max(tensions)))
-        if float(np.max(tensions)) > self.robot.max_tension_n + 1.0:
-            self._limit_violations += 1
-            raise _Stop(StopReason.LIMIT, f"measured tension {np.max(tensions):.2f} N exceeds "
-                        f"the robot's {self.robot.max_tension_n:g} N")
-        return tensions, excursions, length
+        self._cycle.send(setpoint, host_state)
 
     def _log_feedback(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """Record the latest (corrected) feedback and return it."""
-        tensions, excursions, length = self._measured()
-        self.log.write("/feedback", self.clock.now_ns(), {
-            "tensions_n": [_json_number(v) for v in tensions],
-            "excursions_m": [_json_number(v) for v in excursions],
-            "elongation_m": _json_number(length),
-        })
-        return tensions, excursions, length
+        return self._cycle.log_feedback()
 
     def _follow(self, trajectory: Trajectory, phase: str, *, hold_s: float = 0.0,
                 track: bool = False) -> None:
@@ -506,14 +429,15 @@ class Executor:
         # waits for the answers to every sample taken until then.
         finished_ns: list[int | None] = [None]
 
+        cycle = self._cycle
+
         def step(tick: Tick) -> bool:
             self._check_stop()
-            tensions, excursions, length = self._poll()
+            tensions, excursions, length = cycle.read()
             if supervisor is not None:
                 self._adopt(supervisor, tick.now_ns, active, holding)
-            setpoint = active.setpoint(tick.now_ns)
+            setpoint = cycle.follow(active, tick.now_ns)
             t_s = active.elapsed_s(tick.now_ns)
-            self._send(setpoint)
             if supervisor is not None and every > 0 and tick.cycle % every == 0 and finished_ns[0] is None:
                 supervisor.submit(CycleSample(t_ns=tick.now_ns, tensions_n=tensions, excursions_m=excursions,
                                               length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float)))
@@ -648,7 +572,8 @@ class Executor:
 
     def _hold_measured(self) -> None:
         """Make the measured state (at rest) the setpoint state a ramp-down starts from."""
-        self._state = MotionState.at_rest(np.clip(self._measured_tau(), self.robot.tau_lower, self.robot.tau_upper))
+        self._cycle.hold(MotionState.at_rest(np.clip(self._measured_tau(), self.robot.tau_lower,
+                                                      self.robot.tau_upper)))
 
     def _enable(self) -> None:
         # The drives hold what they measure once enabled: a stop from here on
@@ -772,7 +697,7 @@ class Executor:
             setpoint = traj.at_time(min(t_s, traj.duration_s))
             try:
                 self._send(setpoint, HostState.STOPPING)
-            except (_Stop, DriverError, LimitError) as exc:
+            except (CycleStop, DriverError, LimitError) as exc:
                 self._event("ramp_setpoint_refused", str(exc))
                 return False
             return t_s < traj.duration_s + 0.05
@@ -862,8 +787,8 @@ class Executor:
             self._event("goal", f"final tip error {tip_error:.3f} mm ({source})" if tip_error is not None
                         else "final tip unknown")
             reason, message = self._judge_goal(tip_error, source)
-        except _Stop as stop:
-            reason, message = stop.reason, stop.message
+        except CycleStop as stop:
+            reason, message = StopReason(stop.reason), stop.message
             self._event("stop", message, reason=reason.value)
         except (Exception, KeyboardInterrupt) as exc:  # noqa: BLE001 — every end is the safe end
             reason, message = self._classify(exc)
@@ -883,8 +808,8 @@ class Executor:
             cycles=stats.cycles,
             overruns=stats.overruns,
             loop=stats.as_dict(),
-            max_tension_n=self._max_tension,
-            limit_violations=self._limit_violations,
+            max_tension_n=self._cycle.max_tension_n,
+            limit_violations=self._cycle.limit_violations,
             frames_sent=int(counters.frames_sent),
             frames_received=int(counters.frames_received),
             frames_logged=int(self.log.counts.get("/can/frames", 0)),

@@ -248,17 +248,19 @@ def test_a_non_finite_reading_mid_run_ends_safe(tmp_path, monkeypatch, capsys) -
     # A reading that turns NaN (a corrupt calibration, a driver bug) after the
     # feedback was trusted: the run stops (exit 3) through the same safe end.
     from crhil.cli import main
-    from crhil.execution.executor import Executor
+    from crhil.execution.control import ControlCycle
 
-    measured = Executor._measured
+    measured = ControlCycle.measured
+    first_ns: list[int] = []
 
     def corrupted(self):  # type: ignore[no-untyped-def]
         tensions, excursions, length = measured(self)
-        if self.clock.now_ns() - self._t0_ns > 2_000_000_000:
+        first_ns[:] = first_ns or [self.clock.now_ns()]
+        if self.clock.now_ns() - first_ns[0] > 2_000_000_000:
             tensions = np.array([np.nan, *tensions[1:]])
         return tensions, excursions, length
 
-    monkeypatch.setattr(Executor, "_measured", corrupted)
+    monkeypatch.setattr(ControlCycle, "measured", corrupted)
     log_path = tmp_path / "run.mcap"
     code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
     s = json.loads(capsys.readouterr().out)
