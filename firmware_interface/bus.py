@@ -23,7 +23,11 @@ every process its own frames back. ``open_bus`` speaks the same frames
 loopback interface only with a TTL of 0 (nothing leaves the host), drops
 the echo of frames this end sent (on CAN one identifier has one
 transmitter), and enlarges the receive buffer so a reader stalled for tens
-of ms loses nothing. Its channel is ``GROUP`` or ``GROUP:PORT`` (IPv4),
+of ms loses nothing. It sends from a second socket, bound to its own
+loopback port, so the echo of its own frames is told by the datagram's
+source address and dropped before it is unpacked or becomes a
+``can.Message`` (python-can's bus has no way to skip them: it builds every
+frame it receives). Its channel is ``GROUP`` or ``GROUP:PORT`` (IPv4),
 e.g. ``239.74.163.2:43113``.
 """
 
@@ -225,36 +229,60 @@ def _loopback_multicast_socket(group: str, port: int) -> socket.socket:
     return sock
 
 
+def _loopback_sender_socket() -> socket.socket:
+    """A UDP socket that sends to multicast groups on the loopback interface with TTL 0, from its own port."""
+    loopback = socket.inet_aton("127.0.0.1")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        sock.bind(("127.0.0.1", 0))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 def _open_loopback_multicast(channel: str) -> can.BusABC:
     import can
-    from can.interfaces.udp_multicast.utils import is_msgpack_installed, pack_message, unpack_message
+    import msgpack
+    from can.interfaces.udp_multicast.utils import is_msgpack_installed, pack_message
 
     is_msgpack_installed()
     group, port = _multicast_address(channel)
     sock = _loopback_multicast_socket(group, port)
+    try:
+        sender = _loopback_sender_socket()
+    except OSError:
+        sock.close()
+        raise
+    unpackb = msgpack.unpackb
 
     class LoopbackMulticastBus(can.BusABC):  # type: ignore[misc]
         """python-can's udp_multicast frames (msgpack) on loopback, without the echo of its own frames."""
 
         def __init__(self) -> None:
             self._sock = sock
+            self._sender = sender
+            # Datagrams from this address are our own frames, looped back.
+            self._own_address = sender.getsockname()
             self._destination = (group, port)
-            self._sent_ids: set[tuple[int, bool]] = set()
             super().__init__(channel=f"{group}:{port}")
             self.channel_info = f"udp_multicast {group}:{port} on loopback"
 
         def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            self._sent_ids.add((msg.arbitration_id, msg.is_extended_id))
             try:
-                self._sock.sendto(pack_message(msg), self._destination)
+                self._sender.sendto(pack_message(msg), self._destination)
             except OSError as exc:
                 raise can.CanOperationError(f"udp_multicast send failed: {exc}") from None
 
         def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
             end = None if timeout is None else time.monotonic() + timeout
+            recvfrom, own = self._sock.recvfrom, self._own_address
             while True:
                 try:
-                    data = self._sock.recv(65536)
+                    data, source = recvfrom(65536)
                 except BlockingIOError:
                     remaining = None if end is None else end - time.monotonic()
                     if remaining is not None and remaining <= 0.0:
@@ -263,13 +291,16 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
                     continue
                 except OSError as exc:
                     raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from None
+                if source == own:
+                    continue  # the echo of our own frame: read on
                 try:
-                    msg = unpack_message(data, replace={"timestamp": time.time()}, check=True)
+                    # python-can's unpack_message, without its copy of the dict.
+                    fields = unpackb(data, raw=False)
+                    fields["timestamp"] = time.time()
+                    msg = can.Message(check=True, **fields)
                 except Exception as exc:  # noqa: BLE001 — a stray datagram on the group is a bus error
                     raise can.CanOperationError(f"could not unpack a udp_multicast frame: {exc}") from None
-                if (msg.arbitration_id, msg.is_extended_id) not in self._sent_ids:
-                    return msg, False
-                # An echo of our own frame: read on.
+                return msg, False
 
         def fileno(self) -> int:
             return self._sock.fileno()
@@ -277,6 +308,7 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
         def shutdown(self) -> None:
             if not self._is_shutdown:
                 self._sock.close()
+                self._sender.close()
             super().shutdown()
 
     return LoopbackMulticastBus()

@@ -103,6 +103,11 @@ def test_loopback_multicast_drops_its_own_echo_and_stays_on_this_host() -> None:
         b.send(can.Message(arbitration_id=0x456, data=b"\x03", is_extended_id=False))
         got = a.recv(timeout=2.0)
         assert got is not None and got.arbitration_id == 0x456
+        # The echo is told by its source, not its id: another node's frame with an id `a` sent is heard.
+        b.send(can.Message(arbitration_id=0x123, data=b"\x04", is_extended_id=False))
+        got = a.recv(timeout=2.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x04"
+        assert a.recv(timeout=0.2) is None and b.recv(timeout=0.2) is None
     finally:
         a.shutdown()
         b.shutdown()
