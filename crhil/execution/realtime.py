@@ -5,9 +5,10 @@ thread, the control cycle's, and undoes it after:
 
 - ``SCHED_FIFO`` at ``REALTIME_PRIORITY``, below the kernel's threaded
   interrupt handlers (50 on PREEMPT_RT), so the CAN interrupt still
-  preempts the cycle. Threads started later inherit it: the run log's
-  writer must (it holds the interpreter lock the cycle waits for), and it
-  mostly sleeps.
+  preempts the cycle. Threads started later inherit it, and the run's
+  workers (the run log's writer, the supervisor) step one below
+  (``worker_thread``): above every ordinary process (they hold the
+  interpreter lock the cycle waits for), below the cycle.
 - ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault in the cycle. Only
   when the memory-lock limit cannot bite (``CAP_IPC_LOCK`` or an unlimited
   ``RLIMIT_MEMLOCK``): under a finite limit ``MCL_FUTURE`` would make a
@@ -51,6 +52,12 @@ from crhil.errors import ConfigError
 
 REALTIME_PRIORITY = 20
 """SCHED_FIFO priority of the control cycle (1..99; threaded IRQs run at 50)."""
+WORKER_PRIORITY = REALTIME_PRIORITY - 1
+"""SCHED_FIFO priority of the run's worker threads (the run log's writer, the supervisor): above every
+ordinary process, so none preempts them while they hold the interpreter lock the cycle needs, and
+below the cycle, so a cycle that wakes preempts them on its core at once (at one priority, FIFO
+threads do not preempt each other: on two cores a busy writer and a busy supervisor would hold the
+cycle off until one of them blocked)."""
 
 SWITCH_INTERVAL_S = 1e-4
 """The interpreter's switch interval during a real-time run [s]."""
@@ -209,6 +216,17 @@ def prepare_realtime(cpu: int | None) -> list[str]:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     _applied = applied
     return list(applied.notices)
+
+
+def worker_thread() -> None:
+    """Called first thing by a worker thread of a real-time run: ``WORKER_PRIORITY`` (it inherited the cycle's)."""
+    applied = _applied
+    if applied is None or applied.scheduler is None:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WORKER_PRIORITY))
+    except OSError:
+        pass  # it keeps the cycle's priority: as before, only without the preemption
 
 
 def before_loop() -> None:

@@ -23,7 +23,7 @@ from crhil.clock import SimulatedClock, WallClock
 from crhil.errors import ConfigError
 from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
 from crhil.execution.plan_view import ExecutionPlan
-from crhil.execution.realtime import realtime
+from crhil.execution.realtime import realtime, worker_thread
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
 
@@ -319,7 +319,8 @@ def _run_session(
                 "rig": rig.as_dict() if rig is not None else None},
     }
     details: dict[str, Any] = {}
-    with RunLogWriter(log_path, metadata=metadata, version=__version__) as log, ExitStack() as resources:
+    with RunLogWriter(log_path, metadata=metadata, version=__version__,
+                      thread_setup=worker_thread) as log, ExitStack() as resources:
         for sink in sinks:
             log.add_sink(sink)
         control: Any = None

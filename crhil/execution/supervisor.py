@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from crhil.errors import CrhilError
+from crhil.execution.realtime import worker_thread
 from crhil.trajectory import MotionState, Trajectory
 
 SWITCH_INTERVAL_S = 1e-4
@@ -335,6 +336,7 @@ class ThreadedSupervisor:
         self._thread.start()
 
     def _run(self) -> None:
+        worker_thread()
         while True:
             sample = self._inbox.get()
             if sample is None or self._closed.is_set():

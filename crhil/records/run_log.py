@@ -145,7 +145,8 @@ class RunLogWriter:
 
     The queue is unbounded: a disk that stalls costs memory, never a cycle.
     The writer thread keeps the scheduling of the thread that made the log
-    (``SCHED_FIFO`` in a real-time run): it holds the interpreter lock the
+    (``SCHED_FIFO`` in a real-time run, one priority below the cycle through
+    ``thread_setup``): it holds the interpreter lock the
     cycle needs while it encodes, and at normal priority any other process
     could preempt it there and stall the cycle behind it (measured: 500 Hz
     emulated runs on a loaded machine overran 11-13 % with the writer at
@@ -159,9 +160,12 @@ class RunLogWriter:
         JSON-serialisable configuration, stored as the ``config`` metadata record.
     version
         crhil version string.
+    thread_setup
+        Called first thing on the writer thread (a real-time run sets its priority there).
     """
 
-    def __init__(self, path: str | Path, *, metadata: dict[str, Any], version: str) -> None:
+    def __init__(self, path: str | Path, *, metadata: dict[str, Any], version: str,
+                 thread_setup: Callable[[], None] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -199,6 +203,7 @@ class RunLogWriter:
         self._queue: queue.SimpleQueue[list[tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._error: RecordFileError | None = None
         self._error_raised = False
+        self._thread_setup = thread_setup
         self._thread = threading.Thread(target=self._drain, name="crhil-run-log", daemon=True)
         self._thread.start()
 
@@ -314,6 +319,8 @@ class RunLogWriter:
 
     # -- the writer thread -----------------------------------------------------------
     def _drain(self) -> None:
+        if self._thread_setup is not None:
+            self._guarded("setting up the writer thread", self._thread_setup)
         get, get_nowait = self._queue.get, self._queue.get_nowait
         try:
             while True:

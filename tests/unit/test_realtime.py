@@ -173,6 +173,33 @@ def test_a_session_on_the_real_clock_applies_the_settings_and_undoes_them(system
     err = capsys.readouterr().err.splitlines()
     assert "crhil: pinned to CPU 1" in err and "crhil: memory locked (mlockall)" in err
     assert calls[0] == ("sched", os.SCHED_FIFO, realtime.REALTIME_PRIORITY) and ("affinity", {1}) in calls
+    # The run log's writer stepped below the cycle.
+    assert ("sched", os.SCHED_FIFO, realtime.WORKER_PRIORITY) in calls
     # Undone when the session ends.
     assert state["policy"] == os.SCHED_OTHER and state["cpus"] == {0, 1} and libc.calls[-1] == "munlockall"
     assert not realtime.active()
+
+
+def test_the_runs_worker_threads_step_one_priority_below_the_cycle(system) -> None:
+    import threading
+
+    calls, _, _ = system
+    realtime.worker_thread()  # not a real-time run: nothing
+    assert calls == []
+    realtime.prepare_realtime(None)
+    worker = threading.Thread(target=realtime.worker_thread)
+    worker.start()
+    worker.join()
+    assert calls[-1] == ("sched", os.SCHED_FIFO, realtime.WORKER_PRIORITY)
+    assert realtime.WORKER_PRIORITY < realtime.REALTIME_PRIORITY
+
+
+def test_the_log_writer_runs_its_thread_setup_on_its_thread(system, tmp_path) -> None:
+    from crhil.records.run_log import RunLogWriter
+
+    calls, _, _ = system
+    realtime.prepare_realtime(None)
+    with RunLogWriter(tmp_path / "run.mcap", metadata={}, version="test",
+                      thread_setup=realtime.worker_thread) as log:
+        log.sync()
+    assert ("sched", os.SCHED_FIFO, realtime.WORKER_PRIORITY) in calls
