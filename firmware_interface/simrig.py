@@ -268,10 +268,13 @@ class RemoteSimControl:
     Every call is a round trip on one loopback connection (a lock keeps
     callers' lines apart). ``truth_nowait`` returns what a background
     thread fetched at most ``TRUTH_POLL_PERIOD_S`` ago: the control cycle
-    never waits on the other process.
+    never waits on the other process. ``thread_setup`` is called first
+    thing on that thread (a real-time host sets its priority there).
     """
 
-    def __init__(self, port: int, host: str = CONTROL_HOST, *, timeout_s: float = 10.0) -> None:
+    def __init__(self, port: int, host: str = CONTROL_HOST, *, timeout_s: float = 10.0,
+                 thread_setup: Callable[[], None] | None = None) -> None:
+        self._thread_setup = thread_setup
         self._sock = socket.create_connection((host, port), timeout=timeout_s)
         self._stream = self._sock.makefile("rwb")
         self._lock = threading.Lock()
@@ -310,6 +313,8 @@ class RemoteSimControl:
         return self._latest
 
     def _poll(self) -> None:
+        if self._thread_setup is not None:
+            self._thread_setup()
         while not self._closed.wait(TRUTH_POLL_PERIOD_S):
             try:
                 snap = self._call("snapshot")
@@ -532,7 +537,8 @@ class EmulatorProcess:
 
     def __init__(self, rig: RigParameters, *, lambda_guess: np.ndarray | None = None,
                  channel: str | None = None, extra_args: Sequence[str] = (),
-                 ready_timeout_s: float = READY_TIMEOUT_S) -> None:
+                 ready_timeout_s: float = READY_TIMEOUT_S,
+                 thread_setup: Callable[[], None] | None = None) -> None:
         self.interface = "udp_multicast"
         self.channel = channel or private_multicast_channel()
         self._tmp = tempfile.TemporaryDirectory(prefix="crhil-sim-")
@@ -553,7 +559,7 @@ class EmulatorProcess:
             pass
         try:
             port = self._wait_ready(ready_timeout_s)
-            self.control = RemoteSimControl(port)
+            self.control = RemoteSimControl(port, thread_setup=thread_setup)
         except BaseException:
             self.close()
             raise

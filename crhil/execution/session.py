@@ -344,7 +344,8 @@ def _run_session(
             host_bus = open_bus("udp_multicast", channel)
             resources.callback(host_bus.shutdown)
             # Stopped at every end: the ExitStack closes it after the drives are read out (below).
-            process = resources.enter_context(EmulatorProcess(rig, lambda_guess=lambda_guess, channel=channel))
+            process = resources.enter_context(EmulatorProcess(rig, lambda_guess=lambda_guess, channel=channel,
+                                                                    thread_setup=worker_thread))
             control = process.control
             if on_emulator is not None:
                 on_emulator(control)
