@@ -27,18 +27,27 @@ of ms loses nothing. It sends from a second socket, bound to its own
 loopback port, so the echo of its own frames is told by the datagram's
 source address and dropped before it is unpacked or becomes a
 ``can.Message`` (python-can's bus has no way to skip them: it builds every
-frame it receives). Its channel is ``GROUP`` or ``GROUP:PORT`` (IPv4),
-e.g. ``239.74.163.2:43113``.
+frame it receives). A receive that must not wait (``recv(timeout=0)``,
+the control cycle's poll) and every send are single non-blocking system
+calls made without releasing the interpreter lock (libc through
+``ctypes.PyDLL``): a socket call from Python's ``socket`` module releases
+it, and a worker thread that wants it (the supervisor's estimator, the run
+log's writer) takes it and keeps it for up to a switch interval, once per
+frame - the cycle's drain of 5-8 datagrams then waited for it 5-8 times.
+Its channel is ``GROUP`` or ``GROUP:PORT`` (IPv4), e.g. ``239.74.163.2:43113``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
+import errno
 import json
 import os
 import select
 import socket
+import sys
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -229,6 +238,39 @@ def _loopback_multicast_socket(group: str, port: int) -> socket.socket:
     return sock
 
 
+class _HeldLockCalls:
+    """libc's ``recvfrom`` and ``sendto``, called without releasing the interpreter lock.
+
+    Only for non-blocking calls (``MSG_DONTWAIT``): a call that returns at
+    once need not let other threads run, and one that could block must not
+    hold the lock. None where libc or ``MSG_DONTWAIT`` is not to be had.
+    """
+
+    def __init__(self) -> None:
+        libc = ctypes.PyDLL(None, use_errno=True)  # PyDLL: the lock stays held
+        self.recvfrom = libc.recvfrom
+        self.recvfrom.restype = ctypes.c_ssize_t
+        self.recvfrom.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_void_p,
+                                  ctypes.POINTER(ctypes.c_uint32)]
+        self.sendto = libc.sendto
+        self.sendto.restype = ctypes.c_ssize_t
+        self.sendto.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_char_p,
+                                ctypes.c_uint32]
+        self.flags = socket.MSG_DONTWAIT
+
+
+def _held_lock_calls() -> _HeldLockCalls | None:
+    try:
+        return _HeldLockCalls()
+    except (AttributeError, OSError):
+        return None
+
+
+def _sockaddr_in(host: str, port: int) -> bytes:
+    """A ``struct sockaddr_in`` (16 bytes: family in host order, port and address in network order)."""
+    return int(socket.AF_INET).to_bytes(2, sys.byteorder) + port.to_bytes(2, "big") + socket.inet_aton(host) + bytes(8)
+
+
 def _loopback_sender_socket() -> socket.socket:
     """A UDP socket that sends to multicast groups on the loopback interface with TTL 0, from its own port."""
     loopback = socket.inet_aton("127.0.0.1")
@@ -258,6 +300,7 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
         sock.close()
         raise
     unpackb = msgpack.unpackb
+    calls = _held_lock_calls() if sys.platform.startswith("linux") else None
 
     class LoopbackMulticastBus(can.BusABC):  # type: ignore[misc]
         """python-can's udp_multicast frames (msgpack) on loopback, without the echo of its own frames."""
@@ -268,16 +311,51 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
             # Datagrams from this address are our own frames, looped back.
             self._own_address = sender.getsockname()
             self._destination = (group, port)
+            # For the calls made without releasing the interpreter lock.
+            self._calls = calls
+            self._own_sockaddr = _sockaddr_in(*self._own_address)[:8]
+            self._destination_sockaddr = _sockaddr_in(group, port)
+            self._buffer = ctypes.create_string_buffer(65536)
+            self._source = ctypes.create_string_buffer(16)
+            self._source_length = ctypes.c_uint32(16)
             super().__init__(channel=f"{group}:{port}")
             self.channel_info = f"udp_multicast {group}:{port} on loopback"
 
         def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            try:
-                self._sender.sendto(pack_message(msg), self._destination)
-            except OSError as exc:
-                raise can.CanOperationError(f"udp_multicast send failed: {exc}") from None
+            data = pack_message(msg)
+            calls = self._calls
+            if calls is None:
+                try:
+                    self._sender.sendto(data, self._destination)
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast send failed: {exc}") from None
+                return
+            if calls.sendto(self._sender.fileno(), data, len(data), calls.flags, self._destination_sockaddr, 16) < 0:
+                err = ctypes.get_errno()
+                raise can.CanOperationError(f"udp_multicast send failed: {os.strerror(err)}")
+
+        def _recv_now(self) -> tuple[bytes, bytes] | None:
+            """One pending datagram and its source (family, port, address: 8 bytes), without waiting; None if none."""
+            calls = self._calls
+            assert calls is not None
+            self._source_length.value = 16
+            n = calls.recvfrom(self._sock.fileno(), self._buffer, 65536, calls.flags, self._source,
+                               ctypes.byref(self._source_length))
+            if n < 0:
+                err = ctypes.get_errno()
+                if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    return None
+                raise can.CanOperationError(f"udp_multicast receive failed: {os.strerror(err)}")
+            return ctypes.string_at(self._buffer, n), self._source.raw[:8]
 
         def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+            if timeout == 0.0 and self._calls is not None:
+                while True:
+                    got = self._recv_now()
+                    if got is None:
+                        return None, False
+                    if got[1] != self._own_sockaddr:
+                        return self._unpack(got[0]), False
             end = None if timeout is None else time.monotonic() + timeout
             recvfrom, own = self._sock.recvfrom, self._own_address
             while True:
@@ -293,14 +371,16 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
                     raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from None
                 if source == own:
                     continue  # the echo of our own frame: read on
-                try:
-                    # python-can's unpack_message, without its copy of the dict.
-                    fields = unpackb(data, raw=False)
-                    fields["timestamp"] = time.time()
-                    msg = can.Message(check=True, **fields)
-                except Exception as exc:  # noqa: BLE001 — a stray datagram on the group is a bus error
-                    raise can.CanOperationError(f"could not unpack a udp_multicast frame: {exc}") from None
-                return msg, False
+                return self._unpack(data), False
+
+        def _unpack(self, data: bytes) -> can.Message:
+            try:
+                # python-can's unpack_message, without its copy of the dict.
+                fields = unpackb(data, raw=False)
+                fields["timestamp"] = time.time()
+                return can.Message(check=True, **fields)
+            except Exception as exc:  # noqa: BLE001 — a stray datagram on the group is a bus error
+                raise can.CanOperationError(f"could not unpack a udp_multicast frame: {exc}") from None
 
         def fileno(self) -> int:
             return self._sock.fileno()

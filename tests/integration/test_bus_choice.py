@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -108,6 +109,20 @@ def test_loopback_multicast_drops_its_own_echo_and_stays_on_this_host() -> None:
         got = a.recv(timeout=2.0)
         assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x04"
         assert a.recv(timeout=0.2) is None and b.recv(timeout=0.2) is None
+        # The control cycle's non-blocking drain (timeout 0) drops the echo the same way.
+        for k in range(3):
+            a.send(can.Message(arbitration_id=0x200 + k, data=bytes([k]), is_extended_id=False))
+        heard = []
+        for _ in range(2000):
+            got = b.recv(timeout=0.0)
+            if got is not None:
+                heard.append((got.arbitration_id, bytes(got.data)))
+            if len(heard) == 3:
+                break
+            time.sleep(0.001)
+        assert heard == [(0x200 + k, bytes([k])) for k in range(3)]
+        time.sleep(0.05)
+        assert a.recv(timeout=0.0) is None, "the echo of a's frames"
     finally:
         a.shutdown()
         b.shutdown()
