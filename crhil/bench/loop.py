@@ -49,7 +49,7 @@ class LoopReport:
         lines = [
             f"control rate {v['control_rate_hz']:.0f} Hz (estimator every {v['estimator_every']} cycles)",
             f"per-cycle compute, --sim --fast, {v['fast_cycles']} cycles: p50 {v['cycle_us_p50']:.0f} us, "
-            f"p99 {v['cycle_us_p99']:.0f} us (target p99 <= 1000 us)",
+            f"p99 {v['cycle_us_p99']:.0f} us (target p99 <= 300 us)",
             f"real-time two-process --sim run, {v['wall_duration_s']:.1f} s, {v['wall_cycles']} cycles: overruns "
             f"{v['wall_overruns']} ({v['overrun_rate'] * 100:.3f} %, target <= 0.1 %), "
             f"cycle p99 {v['wall_cycle_us_p99']:.0f} us, period jitter p99 {v['period_jitter_us_p99']:.0f} us "
