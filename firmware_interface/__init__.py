@@ -1,7 +1,8 @@
 """The rig's CAN interface: protocol (DBC), host driver, and a firmware emulator.
 
 - ``crhil_drives.dbc``: the protocol, single source of truth (see README.md).
-- ``Codec``: cantools encode (strict) / decode (never raises) of its frames.
+- ``Codec``: strict encode / decode (never raises) of its frames, through layouts
+  derived from the DBC at start (``FrameLayout``; cantools for any other message).
 - ``HostDriver``: the host client over any python-can bus.
 - ``Emulator``: the five drives and the true robot, a second node on the bus.
 - ``SimulatedRig`` / ``InProcessRig`` / ``EmulatorProcess``: the simulated rig in this
