@@ -163,7 +163,8 @@ def test_the_bare_command_without_configuration_opens_can0(clean_can_env, tmp_pa
     # No can0 here: one clear line, the bus-error exit code, no traceback.
     assert out.returncode == 3, out.stderr
     # (The real-time settings' own line may come between: it is not an error.)
-    errors = [line for line in lines[1:] if not line.startswith(("crhil: real-time", "crhil: memory", "crhil: pinned"))]
+    errors = [line for line in lines[1:]
+              if not line.startswith(("crhil: real-time", "crhil: memory", "crhil: pinned", "crhil: CPU idle"))]
     assert len(errors) == 1 and errors[0].startswith("crhil: error: cannot open CAN bus socketcan:can0"), lines
 
 
