@@ -34,6 +34,8 @@ calls made without releasing the interpreter lock (libc through
 it, and a worker thread that wants it (the supervisor's estimator, the run
 log's writer) takes it and keeps it for up to a switch interval, once per
 frame - the cycle's drain of 5-8 datagrams then waited for it 5-8 times.
+Its receive buffer is the bus's own: one thread receives (the cycle, or
+the emulator's tick), as with any python-can bus.
 Its channel is ``GROUP`` or ``GROUP:PORT`` (IPv4), e.g. ``239.74.163.2:43113``.
 """
 
