@@ -119,3 +119,20 @@ def write_plan_file(problem, path, seed=0, planner=None):
 @pytest.fixture(scope="session")
 def scenario2_plan(scenario2, tmp_path_factory):
     return write_plan_file(scenario2, tmp_path_factory.mktemp("plans") / "scenario2.mcap")
+
+
+def signal_while_executing(proc, signum):  # type: ignore[no-untyped-def]
+    """Send ``signum`` to a ``crhil execute`` subprocess while its execute phase runs.
+
+    Waits for the first progress line of the execute phase on its stderr
+    (``text=True`` pipe), so the signal lands mid-motion however slow the
+    machine is; returns the stderr read so far. Raises AssertionError if the
+    process ends first.
+    """
+    seen: list[str] = []
+    for line in proc.stderr:
+        seen.append(line)
+        if line.lstrip().startswith("execute ["):
+            proc.send_signal(signum)
+            return "".join(seen)
+    raise AssertionError("crhil execute ended before its execute phase:\n" + "".join(seen))

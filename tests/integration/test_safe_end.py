@@ -20,7 +20,7 @@ import pytest
 from crhil.execution.executor import EXIT_CODES, StopReason
 from crhil.records.run_log import RunLog, read_run_log
 from firmware_interface.protocol import Codec, Command, HostState
-from tests.conftest import PLANS, _crhil_command
+from tests.conftest import PLANS, _crhil_command, signal_while_executing
 
 _CODEC = Codec()
 
@@ -103,19 +103,6 @@ def assert_safe_end(log: RunLog, exit_code: int, *, enabled: bool = True) -> dic
     return end
 
 
-def _wait_for_event(log_path, kind: str, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        time.sleep(0.1)
-        if log_path.exists():
-            try:
-                if any(e["kind"] == kind for e in read_run_log(log_path).payloads("/events")):
-                    return
-            except Exception:  # noqa: BLE001 — the file is being written
-                pass
-    raise AssertionError(f"no {kind} event within {timeout_s} s")
-
-
 @pytest.mark.parametrize("signum,code,word", [
     (signal.SIGINT, 130, "interrupted"),
     (signal.SIGTERM, 143, "terminated"),
@@ -126,10 +113,9 @@ def test_a_signal_mid_run_ends_safe_with_its_exit_code(tmp_path, signum, code, w
     proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "scenario2.mcap"), "--sim",
                              "--log", str(log_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_event(log_path, "execute")
-        time.sleep(0.5)
-        proc.send_signal(signum)
+        head = signal_while_executing(proc, signum)
         _, err = proc.communicate(timeout=120)
+        err = head + err
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -17,7 +17,7 @@ import pytest
 
 from crhil.records.run_log import read_run_log
 from firmware_interface.simrig import READY_PREFIX, private_multicast_channel
-from tests.conftest import PLANS, _crhil_command
+from tests.conftest import PLANS, _crhil_command, signal_while_executing
 
 SCENARIO2 = PLANS / "scenario2.mcap"
 
@@ -141,9 +141,9 @@ def test_sigterm_to_execute_sim_ramps_down_and_stops_its_emulator_process(tmp_pa
     try:
         pid = _emulator_pid(log_path)
         assert _alive(pid)
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
+        head = signal_while_executing(proc, signal.SIGTERM)
         _, err = proc.communicate(timeout=120)
+        err = head + err
     finally:
         if proc.poll() is None:
             proc.kill()
