@@ -39,6 +39,9 @@ class Layout:
     n_steps: int
     n_obstacles: int
     tip_wrench: bool = False
+    # Split the steps that cross a field boundary (``_boundary_step``);
+    # False is the plain uniform grid, kept to measure against.
+    split_boundaries: bool = True
 
     @property
     def pose_dependent(self) -> bool:
@@ -79,8 +82,15 @@ def actuation_wrench(tau: ca.SX, r_t: ca.SX) -> ca.SX:
     return total
 
 
-def _field_force(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """World-frame force per unit length (3,) [N/m] and clearance d - a [m]."""
+def _field_force(p: ca.SX, obstacle: ca.SX, mode: ca.SX | None = None) -> tuple[ca.SX, ca.SX]:
+    """World-frame force per unit length (3,) [N/m] and clearance d - a [m].
+
+    ``mode`` (2,) = (w_auto, w_inside) weighs the depth as
+    w_auto max(b - d, 0) + w_inside (b - d): (1, 0) is the field itself; a
+    sub-step that ends or starts on this field's boundary (see
+    ``_boundary_step``) forces its side with (0, 1) inside or (0, 0) outside,
+    so no RK4 stage near the boundary sees the other branch.
+    """
     a_pt, b_pt = obstacle[0:3], obstacle[3:6]
     radius, field_radius, k = obstacle[6], obstacle[7], obstacle[8]
     ab = b_pt - a_pt
@@ -89,17 +99,26 @@ def _field_force(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
     t = ca.fmin(ca.fmax(t, 0), 1)
     diff = p - (a_pt + t * ab)
     dist = ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
-    depth = ca.fmax(field_radius - dist, 0)
+    if mode is None:
+        depth = ca.fmax(field_radius - dist, 0)
+    else:
+        depth = mode[0] * ca.fmax(field_radius - dist, 0) + mode[1] * (field_radius - dist)
     return k * depth * diff / dist, dist - radius
 
 
-def _field(p: ca.SX, params: ca.SX, layout: Layout) -> tuple[ca.SX, ca.SX]:
-    """Total world-frame field force (3,) [N/m] and least clearance [m] at p."""
+def _field(
+    p: ca.SX, params: ca.SX, layout: Layout, modes: ca.SX | None = None
+) -> tuple[ca.SX, ca.SX]:
+    """Total world-frame field force (3,) [N/m] and least clearance [m] at p.
+
+    ``modes`` (2 n_obstacles,): each obstacle's ``_field_force`` mode.
+    """
     f_world = ca.SX.zeros(3)
     clearance = ca.SX(1.0)
     for j in range(layout.n_obstacles):
         start = ROBOT_WIDTH + OBSTACLE_WIDTH * j
-        f, c = _field_force(p, params[start : start + OBSTACLE_WIDTH])
+        mode = None if modes is None else modes[2 * j : 2 * j + 2]
+        f, c = _field_force(p, params[start : start + OBSTACLE_WIDTH], mode)
         f_world += f
         clearance = ca.fmin(clearance, c)
     return f_world, clearance
@@ -123,7 +142,8 @@ def _close_clearance(x: ca.SX, x_next: ca.SX, c0: ca.SX, params: ca.SX, layout: 
 
 
 def _rhs(
-    x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool
+    x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool,
+    modes: ca.SX | None = None,
 ) -> tuple[ca.SX, ca.SX]:
     """d/dsigma of the 23-state vector, and the clearance at this point.
 
@@ -133,7 +153,7 @@ def _rhs(
     rot, _, w, v, m, n = _strains(x, tau, params)
     r_t = params[6]
     length = tau[2]
-    f_world, clearance = _field(x[0:3], params, layout)
+    f_world, clearance = _field(x[0:3], params, layout, modes)
     f_body = rot.T @ f_world
 
     dp = rot @ v
@@ -148,36 +168,181 @@ def _rhs(
     return dx, clearance
 
 
-def _rk4(x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool) -> ca.SX:
-    """One RK4 step of the state; the clearance state takes a running min."""
-    h = 1.0 / layout.n_steps
-    k1, c0 = _rhs(x, tau, params, layout, with_tendons)
-    k2, _ = _rhs(x + 0.5 * h * k1, tau, params, layout, with_tendons)
-    k3, _ = _rhs(x + 0.5 * h * k2, tau, params, layout, with_tendons)
-    k4, _ = _rhs(x + h * k3, tau, params, layout, with_tendons)
+def _rk4(
+    x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool, h: ca.SX | float,
+    modes: ca.SX | None = None,
+) -> ca.SX:
+    """One RK4 step of length ``h`` (in sigma) of the state; the clearance
+    state takes a running min."""
+    k1, c0 = _rhs(x, tau, params, layout, with_tendons, modes)
+    k2, _ = _rhs(x + 0.5 * h * k1, tau, params, layout, with_tendons, modes)
+    k3, _ = _rhs(x + 0.5 * h * k2, tau, params, layout, with_tendons, modes)
+    k4, _ = _rhs(x + h * k3, tau, params, layout, with_tendons, modes)
     x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
     _close_clearance(x, x_next, c0, params, layout)
     return x_next
 
 
-def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
+def _crossing_fraction(layout: Layout) -> ca.Function:
+    """(x0[23], x1[23], tau, P) -> theta, modes before, modes after.
+
+    theta is where in the step x0 -> x1 the rod first crosses a field
+    boundary d = b, as a fraction of the step (1 when no node pair straddles
+    one); the modes (2 n_obstacles each, see ``_field_force``) hold that
+    obstacle's field on the side of x0 for the first sub-step and on the
+    side of x1 for the second.
+
+    The field force is continuous at d = b but its derivative jumps, which
+    costs RK4 its order in the step that contains the crossing (uniform
+    steps then need 64 to stay under 1 um at the tip). Splitting that step
+    at the crossing restores 4th order. g(theta) = d - b is modelled by the
+    cubic Hermite through g and its slope n . dp/dsigma at both nodes; its
+    root (three Newton steps from the chord root) is within O(h^4) of the
+    true crossing. A step that enters and leaves a field without either node
+    inside (a graze shallower than one step) is not split; a second crossing
+    in one step stays inside its sub-step.
+    """
+    x0 = ca.SX.sym("x0", N_CORE + 5)
+    x1 = ca.SX.sym("x1", N_CORE + 5)
+    tau = ca.SX.sym("tau", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    step_len = tau[2] / layout.n_steps
+    rot0, _, _, v0, _, _ = _strains(x0, tau, params)
+    rot1, _, _, v1, _, _ = _strains(x1, tau, params)
+    # dp / d(fraction of the step) at both nodes
+    slope_p0, slope_p1 = step_len * (rot0 @ v0), step_len * (rot1 @ v1)
+    thetas, inside0 = [], []
+    for j in range(layout.n_obstacles):
+        ob = params[ROBOT_WIDTH + OBSTACLE_WIDTH * j : ROBOT_WIDTH + OBSTACLE_WIDTH * (j + 1)]
+        g0, n0 = _boundary_gap(x0[0:3], ob)
+        g1, n1 = _boundary_gap(x1[0:3], ob)
+        s0, s1 = ca.dot(n0, slope_p0), ca.dot(n1, slope_p1)
+        # Cubic Hermite g(t) = g0 + s0 t + c2 t^2 + c3 t^3 through both ends.
+        c2 = 3 * (g1 - g0) - 2 * s0 - s1
+        c3 = 2 * (g0 - g1) + s0 + s1
+        th = g0 / (g0 - g1 + 1e-300)
+        for _ in range(3):
+            slope = s0 + th * (2 * c2 + 3 * c3 * th)
+            nxt = th - (g0 + th * (s0 + th * (c2 + c3 * th))) / ca.if_else(ca.fabs(slope) > 0, slope, 1.0)
+            th = ca.if_else(ca.logic_and(nxt > 0, nxt < 1), nxt, th)
+        thetas.append(ca.if_else(g0 * g1 < 0, th, 2.0))
+        inside0.append(g0 < 0)
+    theta = ca.SX(1.0)
+    for th in thetas:
+        theta = ca.fmin(theta, th)
+    before, after = [], []
+    for th, ins in zip(thetas, inside0, strict=True):
+        first = th == theta  # the obstacle whose boundary is crossed at theta
+        before += [1 - first, first * ins]
+        after += [1 - first, first * (1 - ins)]
+    return ca.Function(
+        "crossing", [x0, x1, tau, params], [theta, ca.vertcat(*before), ca.vertcat(*after)]
+    )
+
+
+def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """d - b [m] at p for one obstacle, and the unit direction of grad d (3,)."""
+    a_pt, b_pt = obstacle[0:3], obstacle[3:6]
+    ab = b_pt - a_pt
+    t = ca.fmin(ca.fmax(ca.dot(p - a_pt, ab) / (ca.dot(ab, ab) + 1e-30), 0), 1)
+    diff = p - (a_pt + t * ab)
+    dist = ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
+    return dist - obstacle[7], diff / dist
+
+
+def _boundary_step(
+    layout: Layout, n_aug: int, plain: ca.Function, name: str, split: ca.Function | None = None
+) -> ca.Function:
+    """(aug[n_aug], tau, P) -> aug after one step of 1 / N, split at a field
+    boundary crossing (see ``_crossing_fraction``).
+
+    ``plain(aug, tau, P, h, modes)`` is one RK4 step of length h whose first
+    23 rows are the state. The trial step (the fields as they are) is kept
+    when it crosses nothing; only the (few) steps with a crossing pay for the
+    two sub-steps, by a real branch in the generated code. Each sub-step
+    holds the crossed field on its own side of the boundary, so its stages
+    and their derivatives see one smooth field: the sensitivities of a split
+    step change only by the residual force k (b - d) at the located
+    crossing when theta moves. ``split(aug, trial, theta, modes before,
+    modes after, tau, P)`` replaces the plain two sub-steps (the
+    sensitivities add that motion: see ``_variational_step``).
+    """
+    aug = ca.MX.sym("x", n_aug)
+    tau = ca.MX.sym("tau", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    h = 1.0 / layout.n_steps
+    as_is = ca.DM([1.0, 0.0] * layout.n_obstacles)
+    trial = plain(aug, tau, params, h, as_is)
+    if not (layout.n_obstacles and layout.split_boundaries):
+        return ca.Function(name, [aug, tau, params], [trial])
+    theta, before, after = _crossing_fraction(layout)(
+        aug[0 : N_CORE + 5], trial[0 : N_CORE + 5], tau, params
+    )
+    n_modes = 2 * layout.n_obstacles
+    a_in, t_in, th_in = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug), ca.MX.sym("th")
+    m0_in, m1_in = ca.MX.sym("m0", n_modes), ca.MX.sym("m1", n_modes)
+    tau_in, p_in = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
+    ins = [a_in, t_in, th_in, m0_in, m1_in, tau_in, p_in]
+    keep = ca.Function(f"{name}_keep", ins, [t_in])
+    if split is None:
+        half = plain(a_in, tau_in, p_in, th_in * h, m0_in)
+        split = ca.Function(f"{name}_split", ins, [plain(half, tau_in, p_in, (1 - th_in) * h, m1_in)])
+    switch = ca.Function.conditional(f"{name}_switch", [keep], split)
+    out = switch(theta < 1, aug, trial, theta, before, after, tau, params)
+    near = ca.Function(f"{name}_near", [aug, tau, params], [out])
+    # Far from every field (no stage can reach one) the force and its
+    # Jacobian are exactly zero: a step without them gives the same numbers
+    # at a fraction of the cost (the sparse sensitivities of an untouched
+    # obstacle), and needs no trial.
+    a_sx, tau_sx, p_sx = ca.SX.sym("a", n_aug), ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
+    free = ca.Function(f"{name}_free", [a_sx, tau_sx, p_sx],
+                       [plain(a_sx, tau_sx, p_sx, h, ca.DM.zeros(2 * layout.n_obstacles))])
+    far_switch = ca.Function.conditional(f"{name}_far", [near], free)
+    return ca.Function(name, [aug, tau, params], [far_switch(_far_from_fields(layout)(aug[0 : N_CORE + 5], tau, params), aug, tau, params)])
+
+
+def _far_from_fields(layout: Layout) -> ca.Function:
+    """(x[23], tau, P) -> 1 when every obstacle's field is more than 1.5 step
+    lengths from the node (so no RK4 stage of the step can reach it), else 0."""
     x = ca.SX.sym("x", N_CORE + 5)
     tau = ca.SX.sym("tau", 3)
     params = ca.SX.sym("P", layout.n_params)
-    return ca.Function("rk4", [x, tau, params], [_rk4(x, tau, params, layout, with_tendons)])
+    _, _, _, v, _, _ = _strains(x, tau, params)
+    margin = 1.5 * tau[2] / layout.n_steps * ca.norm_2(v)
+    far = ca.SX(1.0)
+    for j in range(layout.n_obstacles):
+        ob = params[ROBOT_WIDTH + OBSTACLE_WIDTH * j : ROBOT_WIDTH + OBSTACLE_WIDTH * (j + 1)]
+        gap, _ = _boundary_gap(x[0:3], ob)
+        far = ca.logic_and(far, gap > margin)
+    # conditional's index: 0 selects the near branch, anything else the free one
+    return ca.Function("far_from_fields", [x, tau, params], [far])
+
+
+def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
+    """(x[23], tau, P) -> x after one node-to-node step (1 / N of the rod)."""
+    x = ca.SX.sym("x", N_CORE + 5)
+    tau = ca.SX.sym("tau", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    h = ca.SX.sym("h")
+    modes = ca.SX.sym("modes", 2 * layout.n_obstacles)
+    plain = ca.Function(
+        "rk4", [x, tau, params, h, modes], [_rk4(x, tau, params, layout, with_tendons, h, modes)]
+    )
+    return _boundary_step(layout, N_CORE + 5, plain, "rk4_step")
 
 
 def _field_and_jacobian(layout: Layout) -> ca.Function:
-    """(p, P) -> field force f (3,) and its exact Jacobian df/dp (3, 3)."""
+    """(p, P, modes) -> field force f (3,) and its exact Jacobian df/dp (3, 3)."""
     p = ca.SX.sym("p", 3)
     params = ca.SX.sym("P", layout.n_params)
-    f_world, _ = _field(p, params, layout)
-    return ca.Function("field", [p, params], [f_world, ca.jacobian(f_world, p)])
+    modes = ca.SX.sym("modes", 2 * layout.n_obstacles)
+    f_world, _ = _field(p, params, layout, modes)
+    return ca.Function("field", [p, params, modes], [f_world, ca.jacobian(f_world, p)])
 
 
 def _variational_rhs(
     x: ca.SX, sens: ca.SX, tau: ca.SX, dtau: ca.DM | ca.SX, params: ca.SX, layout: Layout,
-    with_tendons: bool,
+    with_tendons: bool, modes: ca.SX,
 ) -> tuple[ca.SX, ca.SX, ca.SX]:
     """State rate, and the rate of the sensitivities in Lie-algebra form.
 
@@ -193,7 +358,7 @@ def _variational_rhs(
     d W = [0; -d theta x f_b + R^T Df R d p_b]. A 3-row rotation variation
     replaces the 9 rows of d R: half the work of differentiating the RK4 map.
     """
-    dx, clearance = _rhs(x, tau, params, layout, with_tendons)
+    dx, clearance = _rhs(x, tau, params, layout, with_tendons, modes)
     rot, lam, w, v, m, n = _strains(x, tau, params)
     c_diag = params[0:6]
     r_t = params[6]
@@ -216,7 +381,7 @@ def _variational_rhs(
     rows = []
     if pose:
         d_th, d_pb = sens[0:3, :], sens[3:6, :]
-        f_world, f_jac = _field_and_jacobian(layout)(x[0:3], params)
+        f_world, f_jac = _field_and_jacobian(layout)(x[0:3], params, modes)
         f_body = rot.T @ f_world
         stiff = rot.T @ f_jac @ rot
         d_fb = _hat(f_body) @ d_th + stiff @ d_pb
@@ -245,6 +410,17 @@ def _variational_step(
     states), which makes them the derivative of the discrete map itself, kinks
     of the field boundary included. Integrating them on a coarser grid was
     tried: 20 % cheaper, but 2 % off near the kinks.
+
+    At a split step (``_boundary_step``) each sub-step holds the crossed
+    field on its side, and the split point theta moves with both nodes and
+    with tau. Its motion enters the sensitivities as (d x_end / d theta)
+    d theta, d theta from the crossing function's gradient and the start
+    and trial sensitivities. Measured on scenario 2 (F_lambda, F_tau against
+    CasADi AD of the residual): without the held sides and without the term
+    F_lambda was 2 % off and Newton converged linearly; with the term alone
+    F_tau's length column was 1 % off (the term cancels a large one); with
+    the sides alone 80 % off (that column is a strong cancellation along
+    the rod and the small motion term still matters).
     """
     n_dirs = dtau.shape[1]
     n_rows = (6 if layout.pose_dependent else 0) + 6 + (4 if with_tendons else 0)
@@ -252,10 +428,11 @@ def _variational_step(
     sens = ca.SX.sym("S", n_rows, n_dirs)
     tau = ca.SX.sym("tau", 3)
     params = ca.SX.sym("P", layout.n_params)
-    h = 1.0 / layout.n_steps
+    h = ca.SX.sym("h")
+    modes = ca.SX.sym("modes", 2 * layout.n_obstacles)
 
     def f(xx: ca.SX, ss: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
-        return _variational_rhs(xx, ss, tau, dtau, params, layout, with_tendons)
+        return _variational_rhs(xx, ss, tau, dtau, params, layout, with_tendons, modes)
 
     k1, s1, c0 = f(x, sens)
     k2, s2, _ = f(x + 0.5 * h * k1, sens + 0.5 * h * s1)
@@ -266,14 +443,59 @@ def _variational_step(
     _close_clearance(x, x_next, c0, params, layout)
     aug = ca.vertcat(x, ca.vec(sens))
     aug_next = ca.vertcat(x_next, ca.vec(s_next))
-    return ca.Function("var_step", [aug, tau, params], [aug_next]), n_rows
+    plain = ca.Function("var_rk4", [aug, tau, params, h, modes], [aug_next])
+    split = _variational_split(layout, plain, aug.shape[0], n_rows, dtau, with_tendons)
+    return _boundary_step(layout, aug.shape[0], plain, "var_step", split), n_rows
 
 
-def _full_sensitivity(x_end: ca.MX, s_rows: ca.MX, layout: Layout, with_tendons: bool) -> ca.MX:
+def _variational_split(
+    layout: Layout, plain: ca.Function, n_aug: int, n_rows: int, dtau: ca.DM, with_tendons: bool
+) -> ca.Function | None:
+    """The split branch of the variational step, the split point's motion included."""
+    if not (layout.n_obstacles and layout.split_boundaries):
+        return None
+    n_state, n_dirs, n_modes = N_CORE + 5, dtau.shape[1], 2 * layout.n_obstacles
+    a_in, t_in = ca.SX.sym("a", n_aug), ca.SX.sym("t", n_aug)
+    th_in, tau, params = ca.SX.sym("th"), ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
+    m0_in, m1_in = ca.SX.sym("m0", n_modes), ca.SX.sym("m1", n_modes)
+    h = 1.0 / layout.n_steps
+    half = plain(a_in, tau, params, th_in * h, m0_in)
+    out = plain(half, tau, params, (1 - th_in) * h, m1_in)
+    x0, x1, x_end = a_in[0:n_state], t_in[0:n_state], out[0:n_state]
+    theta = _crossing_fraction(layout)(x0, x1, tau, params)[0]
+    s0 = ca.reshape(a_in[n_state:], n_rows, n_dirs)
+    s1 = ca.reshape(t_in[n_state:], n_rows, n_dirs)
+    d_theta = (
+        ca.jacobian(theta, x0) @ _full_sensitivity(x0, s0, layout, with_tendons)
+        + ca.jacobian(theta, x1) @ _full_sensitivity(x1, s1, layout, with_tendons)
+        + ca.jacobian(theta, tau) @ dtau
+    )
+    move = _lie_rows(x_end, ca.jacobian(x_end, th_in), with_tendons)  # (n_rows, 1)
+    s_end = ca.reshape(out[n_state:], n_rows, n_dirs) + move @ d_theta
+    return ca.Function(
+        "var_step_split", [a_in, t_in, th_in, m0_in, m1_in, tau, params],
+        [ca.vertcat(x_end, ca.vec(s_end))],
+    )
+
+
+def _lie_rows(x: ca.SX, dx: ca.SX, with_tendons: bool) -> ca.SX:
+    """A variation of the 23 stored states -> the sensitivity rows of a
+    pose-dependent layout: [d theta = vee(R^T d R); d p_b = R^T d p; d Lambda; d lengths]."""
+    rot = ca.reshape(x[3:12], 3, 3)
+    w = rot.T @ ca.reshape(dx[3:12], 3, 3)
+    d_th = 0.5 * ca.vertcat(w[2, 1] - w[1, 2], w[0, 2] - w[2, 0], w[1, 0] - w[0, 1])
+    rows = [d_th, rot.T @ dx[0:3], dx[12:18]]
+    if with_tendons:
+        rows.append(dx[N_CORE + 1 : N_CORE + 5])
+    return ca.vertcat(*rows)
+
+
+def _full_sensitivity(x_end: ca.MX | ca.SX, s_rows: ca.MX | ca.SX, layout: Layout,
+                      with_tendons: bool) -> ca.MX | ca.SX:
     """Lie-algebra sensitivities at the tip -> sensitivities of the 23 stored
     states (d p = R d p_b, d R = R hat(d theta)), for the residual's chain rule."""
     n_dirs = s_rows.shape[1]
-    zeros = ca.MX.zeros(1, n_dirs)
+    zeros = type(s_rows).zeros(1, n_dirs)
     full = [zeros] * (N_CORE + 5)
     k = 0
     if layout.pose_dependent:

@@ -18,11 +18,12 @@ from crhil.model.rod import N_CORE, Layout
 
 _ZERO6 = np.zeros(6)
 
-# RK4 steps. In contact the field boundary is a kink in the force, which
-# costs RK4 its order there; 64 steps keep the tip error well under 1 um
-# (N = 40 reaches 1.5 um on scenario 2's start). Free space is smooth and
-# 4th order holds: 28 steps give <= 0.3 um over the whole actuation range.
-DEFAULT_STEPS = 64
+# RK4 steps. In contact the field boundary is a kink in the force; the
+# steps that cross it are split at the crossing (rod._boundary_step), which
+# keeps 4th order: 24 steps give <= 0.4 um at the tip on every waypoint of
+# the shipped plans (uniform steps needed 64 and still reached 2.5 um).
+# Free space is smooth: 28 steps give <= 0.3 um over the whole actuation range.
+DEFAULT_STEPS = 24
 DEFAULT_STEPS_FREE = 28
 
 
@@ -216,11 +217,15 @@ class Measurement:
 class StaticsModel:
     """The rod statics of ``robot`` in ``world`` (N RK4 steps; default by ``default_steps``)."""
 
-    def __init__(self, robot: RobotParameters, world: World, *, n_steps: int | None = None) -> None:
+    def __init__(
+        self, robot: RobotParameters, world: World, *, n_steps: int | None = None,
+        split_boundaries: bool = True,
+    ) -> None:
         self.robot = robot
         self.world = world
         n_steps = default_steps(world) if n_steps is None else n_steps
-        self.layout = Layout(n_steps, len(world.obstacles), tip_wrench=any(world.tip_wrench_world))
+        self.layout = Layout(n_steps, len(world.obstacles), tip_wrench=any(world.tip_wrench_world),
+                             split_boundaries=split_boundaries)
         self._backend = backend_for(self.layout)
         packed = [*robot.stiffness_diag, robot.tendon_offset_m, *world.tip_wrench_world]
         for obstacle in world.obstacles:
