@@ -333,18 +333,21 @@ class Backend:
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
-        # Fresh buffers every call (thread safety: see ``_call``).
-        n_in = np.empty(14)
-        n_in[0:6] = guess
-        n_in[6:9] = tau
-        n_in[9:14] = (guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
-        n_out = np.zeros(NEWTON_OUT_SIZE)
-        j_guess = None
+        # One fresh buffer per call, inputs after the output block (thread
+        # safety: see ``_call``); every ``.ctypes`` access costs about a
+        # microsecond, a third of this wrapper's time.
+        block = np.zeros(NEWTON_OUT_SIZE + 14)
+        block[NEWTON_OUT_SIZE : NEWTON_OUT_SIZE + 6] = guess
+        block[NEWTON_OUT_SIZE + 6 : NEWTON_OUT_SIZE + 9] = tau
+        block[NEWTON_OUT_SIZE + 9 : NEWTON_OUT_SIZE + 14] = (
+            guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
+        out_ptr = block.ctypes.data
+        j_ptr = None
         if jacobian_guess is not None:
             j_guess = np.asfortranarray(jacobian_guess, dtype=float)
-        self._newton(n_in.ctypes.data, params.ctypes.data, None if j_guess is None else j_guess.ctypes.data,
-                     n_out.ctypes.data)
-        return n_out
+            j_ptr = j_guess.ctypes.data
+        self._newton(out_ptr + 8 * NEWTON_OUT_SIZE, params.ctypes.data, j_ptr, out_ptr)
+        return block[:NEWTON_OUT_SIZE]
 
 
 # Layout of the block crhil_newton writes (newton.c).

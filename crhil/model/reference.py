@@ -16,6 +16,8 @@ from scipy.optimize import root
 from crhil.model.parameters import TENDON_ANGLES_RAD, RobotParameters, World
 
 ETA_M = 1e-6
+# Residual [N m, N] below which an oracle root counts as found.
+_RESIDUAL_FLOOR = 1e-8
 
 
 def _offsets(robot: RobotParameters) -> np.ndarray:
@@ -111,11 +113,14 @@ def solve(robot: RobotParameters, world: World, tau: np.ndarray, lam_guess: np.n
             break
         x = x - np.linalg.solve(jac, f)
         f = residual(x)
-    converged = bool(np.max(np.abs(f)) < 1e-10)
+    # The integration's own noise: rtol 1e-10 on wrenches of a few N leaves
+    # residuals of 1e-10 to 1e-9 wherever the root is (measured: 1.6e-10 at
+    # scenario 1's start, 3e-9 on the bar plan's deepest contact).
+    converged = bool(np.max(np.abs(f)) < _RESIDUAL_FLOOR)
     if not converged:
         result = root(residual, x, method="hybr", tol=1e-13)
         x, f = result.x, residual(result.x)
-        converged = bool(np.max(np.abs(f)) < 1e-10)
+        converged = bool(np.max(np.abs(f)) < _RESIDUAL_FLOOR)
     end = integrate(robot, world, x, tau).y[:, -1]
     return {
         "converged": np.array(converged),
@@ -145,3 +150,50 @@ def free_space_tip(robot: RobotParameters, tau: np.ndarray) -> np.ndarray:
     radial = (1.0 - math.cos(kappa * length)) / kappa
     axial = math.sin(kappa * length) / kappa
     return scale * (radial * bend_dir + axial * np.array([0.0, 0.0, 1.0]))
+
+
+def refine(
+    robot: RobotParameters, world: World, tau: np.ndarray, lam: np.ndarray, jacobian_lambda: np.ndarray,
+    *, max_iterations: int = 10, tip_tolerance_m: float = 1e-9,
+) -> dict[str, np.ndarray]:
+    """The oracle's root near ``lam``, by chord iterations with a given F_lambda.
+
+    ``lam`` (6,) and ``jacobian_lambda`` (6, 6) come from the compiled model
+    at its own solution, which sits within microns of the oracle's: a chord
+    step with that Jacobian contracts by about the Jacobian's relative error,
+    so three or four integrations reach the oracle's root where ``solve``'s
+    finite-difference Jacobian costs seven more. Only the Jacobian is
+    borrowed; the residual and the tip are the oracle's own. Iterates until
+    the tip moves less than ``tip_tolerance_m``.
+
+    The tip settling is the convergence test: a chord step moves the tip by
+    about the distance to the root, while the residual cannot fall below the
+    integration's noise (up to 2e-8 N in the bar plan's deepest contact).
+
+    Returns ``converged`` (tip settled, residual below 1e-6), ``lam``,
+    ``tip_position_m``, ``residual`` and ``integrations``.
+    """
+    tau = np.asarray(tau, dtype=float)
+    lam_ad = actuation_wrench(robot, tau)
+    w_plus = np.array(world.tip_wrench_world, dtype=float)
+    x = np.asarray(lam, dtype=float) + lam_ad
+    jac_inv = np.linalg.inv(np.asarray(jacobian_lambda, dtype=float))
+    tip_prev: np.ndarray | None = None
+    settled, count = False, 0
+    while count < max_iterations:
+        count += 1
+        end = integrate(robot, world, x, tau).y[:, -1]
+        rot = end[3:12].reshape(3, 3)
+        f = end[12:18] - np.concatenate([rot.T @ w_plus[:3], rot.T @ w_plus[3:]])
+        if tip_prev is not None and np.linalg.norm(end[0:3] - tip_prev) < tip_tolerance_m:
+            settled = True
+            break
+        tip_prev = end[0:3]
+        x = x - jac_inv @ f
+    return {
+        "converged": np.array(settled and float(np.max(np.abs(f))) < 1e-6),
+        "lam": x - lam_ad,
+        "tip_position_m": end[0:3],
+        "residual": f,
+        "integrations": np.array(count),
+    }
