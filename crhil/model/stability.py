@@ -80,8 +80,15 @@ def _name_mode(model: StaticsModel, eq: Equilibrium, mode_shape: np.ndarray) -> 
     h = float(eq.tau[2]) / n
     xi = (shape.wrenches - model.lambda_ad(eq.tau)) / c_diag + np.array([0, 0, 0, 0, 0, 1.0])
     w, v = xi[:-1, 0:3], xi[:-1, 3:6]
-    d_th, d_p = mode_shape[:-1, 0:3], mode_shape[:-1, 3:6]
-    ad = np.hstack([np.cross(w, d_th), np.cross(v, d_th) + np.cross(w, d_p)])  # ad_xi dz
+    # ad_xi at both ends of the segment, averaged: the first-order term of
+    # log(exp(-dz_k) exp(h xi) exp(dz_k+1)) / h, which energy.py takes the
+    # Hessian of (BCH). The left end alone is off by O(h) dtheta', which
+    # GA / EI turns into a spurious shear energy: at 24 nodes it named
+    # scenario 1's rolling mode extension/shear.
+    ad = np.zeros((n, 6))
+    for end in (mode_shape[:-1], mode_shape[1:]):
+        d_th, d_p = end[:, 0:3], end[:, 3:6]
+        ad += 0.5 * np.hstack([np.cross(w, d_th), np.cross(v, d_th) + np.cross(w, d_p)])
     du = np.diff(mode_shape, axis=0) / h + ad
     parts = h * c_diag * du**2
     bending = float(parts[:, 0:2].sum())

@@ -21,16 +21,20 @@ _ZERO6 = np.zeros(6)
 # RK4 steps. In contact the field boundary is a kink in the force; the
 # steps that cross it are split at the crossing (rod._boundary_step), which
 # keeps 4th order: 24 steps give <= 0.4 um at the tip on every waypoint of
-# the shipped plans (uniform steps needed 64 and still reached 2.5 um).
-# Free space is smooth: 28 steps give <= 0.3 um over the whole actuation range.
+# the shipped plans (64 uniform steps reached 2.5 um). Free space is smooth:
+# 28 steps give <= 0.3 um over the whole actuation range. A tip wrench
+# without obstacles keeps the 64 it had (not re-measured with fewer).
 DEFAULT_STEPS = 24
 DEFAULT_STEPS_FREE = 28
+DEFAULT_STEPS_TIP_WRENCH = 64
 
 
 def default_steps(world: World) -> int:
     """The RK4 step count that meets 1 um at the tip in ``world``."""
-    if world.obstacles or any(world.tip_wrench_world):
+    if world.obstacles:
         return DEFAULT_STEPS
+    if any(world.tip_wrench_world):
+        return DEFAULT_STEPS_TIP_WRENCH
     return DEFAULT_STEPS_FREE
 # Scaled residual (moments / l, forces) below which a solve has converged [N].
 DEFAULT_TOLERANCE_N = 1e-9
