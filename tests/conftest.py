@@ -14,7 +14,7 @@ PLANS = ROOT / "plans"
 for _name in list(os.environ):
     if _name.startswith("CAN_"):
         del os.environ[_name]
-os.environ["CAN_CONFIG"] = os.devnull
+os.environ["CAN_CONFIG"] = "{}"  # python-can reads it as JSON: an empty configuration
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -75,7 +75,27 @@ def run_crhil():
     return run
 
 
-def write_plan_file(problem, path, seed=0):
+def straight_line_plan(problem, count):  # type: ignore[no-untyped-def]
+    """An ExecutionPlan along the straight tau line from ``problem``'s start to its goal, by continuation."""
+    import numpy as np
+
+    from crhil.execution.plan_view import ExecutionPlan
+    from crhil.model import StaticsModel
+
+    model = StaticsModel(problem.robot, problem.world)
+    taus = np.linspace(problem.start.tau, problem.goal.tau, count)
+    lams, tips, lam = [], [], None
+    for tau in taus:
+        eq = model.solve(tau, lam)
+        assert eq.valid
+        lam = eq.lam
+        lams.append(eq.lam)
+        tips.append(eq.tip_position_m)
+    return ExecutionPlan(source="line", robot=problem.robot, world=problem.world, n_steps=None,
+                         lams=np.array(lams), taus=taus, tips=np.array(tips), chart_ids=-np.ones(count, int))
+
+
+def write_plan_file(problem, path, seed=0, planner=None):
     """Plan ``problem`` with its planner settings and write the plan file (tests' fixture helper)."""
     import time
 
@@ -87,7 +107,7 @@ def write_plan_file(problem, path, seed=0):
     from crhil.records.plan_file import write_plan
 
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-    result = plan(model, problem.start, [problem.goal], config_from_mapping(problem.planner),
+    result = plan(model, problem.start, [problem.goal], config_from_mapping(problem.planner, planner=planner),
                   rng=np.random.default_rng(seed), seed=seed, clock=time.perf_counter)
     assert result.success, result.status
     backbones = [model.shape(w.lam, w.tau).positions_m for w in result.path]

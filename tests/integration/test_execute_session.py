@@ -12,22 +12,13 @@ from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.session import SessionOptions, run_session
 from crhil.model import StaticsModel
 from crhil.records.run_log import read_run_log
+from tests.conftest import straight_line_plan
 
 
 @pytest.fixture(scope="module")
 def line_plan(scenario2) -> ExecutionPlan:
     """Scenario 2's start to goal along a straight tau line, solved by continuation."""
-    model = StaticsModel(scenario2.robot, scenario2.world)
-    taus = np.linspace(scenario2.start.tau, scenario2.goal.tau, 12)
-    lams, tips, lam = [], [], None
-    for tau in taus:
-        eq = model.solve(tau, lam)
-        assert eq.valid
-        lam = eq.lam
-        lams.append(eq.lam)
-        tips.append(eq.tip_position_m)
-    return ExecutionPlan(source="line", robot=scenario2.robot, world=scenario2.world, n_steps=None,
-                         lams=np.array(lams), taus=taus, tips=np.array(tips), chart_ids=-np.ones(12, int))
+    return straight_line_plan(scenario2, 12)
 
 
 def _run(plan, tmp_path, **kwargs):
@@ -111,3 +102,14 @@ def test_the_wrong_branch_is_refused_before_moving(bar, tmp_path) -> None:
                              on_emulator=start_on_the_other_branch)
     assert summary.reason is StopReason.START_MISMATCH and summary.exit_code == 5
     assert "another branch" in summary.message
+
+
+def test_each_phase_reports_its_end_once(line_plan, tmp_path) -> None:
+    # The execute phase's end waits for the supervisor's last answers (its
+    # latency): the 100 % line is still written once, not every cycle.
+    reports: list[tuple[str, float]] = []
+    summary, _ = _run(line_plan, tmp_path, progress=lambda phase, fraction, text: reports.append((phase, fraction)))
+    assert summary.completed, summary.message
+    ends = [phase for phase, fraction in reports if fraction >= 1.0]
+    assert "execute" in ends and "approach" in ends
+    assert len(ends) == len(set(ends)), ends
