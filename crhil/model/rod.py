@@ -19,6 +19,7 @@ with each obstacle ``[start (3), end (3), a, b, k]``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -183,24 +184,22 @@ def _rk4(
     return x_next
 
 
-def _crossing_fraction(layout: Layout) -> ca.Function:
-    """(x0[23], x1[23], tau, P) -> theta, modes before, modes after.
+def _crossings(layout: Layout) -> ca.Function:
+    """(x0[23], x1[23], tau, P) -> theta (n_obstacles,), inside0 (n_obstacles,).
 
-    theta is where in the step x0 -> x1 the rod first crosses a field
-    boundary d = b, as a fraction of the step (1 when no node pair straddles
-    one); the modes (2 n_obstacles each, see ``_field_force``) hold that
-    obstacle's field on the side of x0 for the first sub-step and on the
-    side of x1 for the second.
+    theta_j is where in the step x0 -> x1 the rod crosses obstacle j's field
+    boundary d = b, as a fraction of the step (2 when the two nodes lie on
+    one side of it); inside0_j is 1 when x0 is inside that field.
 
     The field force is continuous at d = b but its derivative jumps, which
     costs RK4 its order in the step that contains the crossing (uniform
     steps then need 64 to stay under 1 um at the tip). Splitting that step
-    at the crossing restores 4th order. g(theta) = d - b is modelled by the
-    cubic Hermite through g and its slope n . dp/dsigma at both nodes; its
-    root (three Newton steps from the chord root) is within O(h^4) of the
-    true crossing. A step that enters and leaves a field without either node
-    inside (a graze shallower than one step) is not split; a second crossing
-    in one step stays inside its sub-step.
+    at every crossing restores 4th order (``_boundary_step``). g(theta) =
+    d - b is modelled by the cubic Hermite through g and its slope
+    n . dp/dsigma at both nodes; its root (three Newton steps from the chord
+    root) is within O(h^4) of the true crossing. A step that enters and
+    leaves one field without either node inside (a graze shallower than one
+    step) is not split.
     """
     x0 = ca.SX.sym("x0", N_CORE + 5)
     x1 = ca.SX.sym("x1", N_CORE + 5)
@@ -227,17 +226,56 @@ def _crossing_fraction(layout: Layout) -> ca.Function:
             th = ca.if_else(ca.logic_and(nxt > 0, nxt < 1), nxt, th)
         thetas.append(ca.if_else(g0 * g1 < 0, th, 2.0))
         inside0.append(g0 < 0)
-    theta = ca.SX(1.0)
-    for th in thetas:
-        theta = ca.fmin(theta, th)
-    before, after = [], []
-    for th, ins in zip(thetas, inside0, strict=True):
-        first = th == theta  # the obstacle whose boundary is crossed at theta
-        before += [1 - first, first * ins]
-        after += [1 - first, first * (1 - ins)]
-    return ca.Function(
-        "crossing", [x0, x1, tau, params], [theta, ca.vertcat(*before), ca.vertcat(*after)]
-    )
+    return ca.Function("crossings", [x0, x1, tau, params], [ca.vertcat(*thetas), ca.vertcat(*inside0)])
+
+
+def _schedule(layout: Layout, n_crossings: int, later_first: bool = False) -> ca.Function:
+    """(theta (n,), inside0 (n,)) -> bounds (k + 2,), modes (2 n, k + 1) for a
+    step with k = ``n_crossings`` crossings (see ``_crossings``).
+
+    The crossings are ordered by rank (ties broken by obstacle index, the
+    higher index first with ``later_first``), and the sub-step between
+    bounds i and i + 1 holds each crossed field on the side it has there:
+    x0's side up to its own crossing, the other side after it (modes of
+    ``_field_force``); fields not crossed in the step keep their own
+    max(b - d, 0). Bound i + 1 is the theta of rank i, so its derivative is
+    that theta's, ties included: when two crossings coincide (the symmetric
+    double crossing of a slot) the zero-length sub-step between them, an
+    exact identity of RK4, still holds the first crossed field on its far
+    side and the second on its near side, so moving either split point
+    changes the end by that field's own jump. The step is continuous when
+    two crossings swap order; its derivative is not quite (see
+    ``_split_motion``).
+    """
+    n = layout.n_obstacles
+    theta = ca.SX.sym("theta", n)
+    inside = ca.SX.sym("inside0", n)
+
+    def ahead(i: int, j: int) -> ca.SX:  # obstacle i's crossing is ordered before j's
+        return theta[i] <= theta[j] if (i < j) != later_first else theta[i] < theta[j]
+
+    rank = [sum((ahead(i, j) for i in range(n) if i != j), ca.SX(0.0)) for j in range(n)]
+    ends = [sum((ca.if_else(rank[j] == r, ca.fmin(theta[j], 1.0), 0.0) for j in range(n)), ca.SX(0.0))
+            for r in range(n_crossings)]
+    bounds = [ca.SX(0.0), *ends, ca.SX(1.0)]
+    columns = []
+    for i in range(n_crossings + 1):
+        col = []
+        for j in range(n):
+            crossed = theta[j] < 1
+            held = ca.if_else(rank[j] >= i, inside[j], 1 - inside[j])
+            col += [1 - crossed, crossed * held]
+        columns.append(ca.vertcat(*col))
+    return ca.Function(f"schedule{n_crossings}{'_later' if later_first else ''}", [theta, inside],
+                       [ca.vertcat(*bounds), ca.horzcat(*columns)])
+
+
+def _sub_steps(plain: ca.Function, aug: ca.SX | ca.MX, tau: ca.SX | ca.MX, params: ca.SX | ca.MX,
+               bounds: ca.SX | ca.MX, modes: ca.SX | ca.MX, h: float) -> ca.SX | ca.MX:
+    """The sub-steps of one split step, from ``_schedule``'s bounds and modes."""
+    for i in range(modes.shape[1]):
+        aug = plain(aug, tau, params, (bounds[i + 1] - bounds[i]) * h, modes[:, i])
+    return aug
 
 
 def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
@@ -251,44 +289,48 @@ def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
 
 
 def _boundary_step(
-    layout: Layout, n_aug: int, plain: ca.Function, name: str, split: ca.Function | None = None
+    layout: Layout, n_aug: int, plain: ca.Function, name: str,
+    motion: Callable[[int], ca.Function] | None = None,
 ) -> ca.Function:
-    """(aug[n_aug], tau, P) -> aug after one step of 1 / N, split at a field
-    boundary crossing (see ``_crossing_fraction``).
+    """(aug[n_aug], tau, P) -> aug after one step of 1 / N, split at every
+    field boundary it crosses (see ``_crossings``).
 
     ``plain(aug, tau, P, h, modes)`` is one RK4 step of length h whose first
     23 rows are the state. The trial step (the fields as they are) is kept
-    when it crosses nothing; only the (few) steps with a crossing pay for the
-    two sub-steps, by a real branch in the generated code. Each sub-step
-    holds the crossed field on its own side of the boundary, so its stages
-    and their derivatives see one smooth field: the sensitivities of a split
-    step change only by the residual force k (b - d) at the located
-    crossing when theta moves. ``split(aug, trial, theta, modes before,
-    modes after, tau, P)`` replaces the plain two sub-steps (the
-    sensitivities add that motion: see ``_variational_step``).
+    when it crosses nothing; a step with k crossings is redone as k + 1
+    sub-steps between the ordered crossings, each holding every crossed
+    field on its own side (``_schedule``), so no RK4 stage sees a kink.
+    Only the (few) steps with a crossing pay for that, by a real branch in
+    the generated code, one per crossing count. ``motion(k)(aug, trial, tau,
+    P)`` adds to the sensitivity rows of a k-crossing step the motion of its
+    split points (see ``_variational_step``).
     """
     aug = ca.MX.sym("x", n_aug)
     tau = ca.MX.sym("tau", 3)
     params = ca.MX.sym("P", layout.n_params)
     h = 1.0 / layout.n_steps
-    as_is = ca.DM([1.0, 0.0] * layout.n_obstacles)
+    n_obs = layout.n_obstacles
+    as_is = ca.DM([1.0, 0.0] * n_obs)
     trial = plain(aug, tau, params, h, as_is)
-    if not (layout.n_obstacles and layout.split_boundaries):
+    if not (n_obs and layout.split_boundaries):
         return ca.Function(name, [aug, tau, params], [trial])
-    theta, before, after = _crossing_fraction(layout)(
-        aug[0 : N_CORE + 5], trial[0 : N_CORE + 5], tau, params
-    )
-    n_modes = 2 * layout.n_obstacles
-    a_in, t_in, th_in = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug), ca.MX.sym("th")
-    m0_in, m1_in = ca.MX.sym("m0", n_modes), ca.MX.sym("m1", n_modes)
+    theta, inside = _crossings(layout)(aug[0 : N_CORE + 5], trial[0 : N_CORE + 5], tau, params)
+    n_crossed = ca.sum1(theta < 1)
+    a_in, t_in = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug)
+    th_in, ins_in = ca.MX.sym("theta", n_obs), ca.MX.sym("inside0", n_obs)
     tau_in, p_in = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
-    ins = [a_in, t_in, th_in, m0_in, m1_in, tau_in, p_in]
-    keep = ca.Function(f"{name}_keep", ins, [t_in])
-    if split is None:
-        half = plain(a_in, tau_in, p_in, th_in * h, m0_in)
-        split = ca.Function(f"{name}_split", ins, [plain(half, tau_in, p_in, (1 - th_in) * h, m1_in)])
-    switch = ca.Function.conditional(f"{name}_switch", [keep], split)
-    out = switch(theta < 1, aug, trial, theta, before, after, tau, params)
+    ins = [a_in, t_in, th_in, ins_in, tau_in, p_in]
+    branches = [ca.Function(f"{name}_keep", ins, [t_in])]
+    for k in range(1, n_obs + 1):
+        bounds, modes = _schedule(layout, k)(th_in, ins_in)
+        out = _sub_steps(plain, a_in, tau_in, p_in, bounds, modes, h)
+        if motion is not None:
+            moved = motion(k)(a_in, t_in, tau_in, p_in)
+            out = ca.vertcat(out[0 : N_CORE + 5], out[N_CORE + 5 :] + moved)
+        branches.append(ca.Function(f"{name}_split{k}", ins, [out]))
+    # conditional's index: the crossing count; the last branch is the default
+    switch = ca.Function.conditional(f"{name}_switch", branches[:-1], branches[-1])
+    out = switch(n_crossed, aug, trial, theta, inside, tau, params)
     near = ca.Function(f"{name}_near", [aug, tau, params], [out])
     # Far from every field (no stage can reach one) the force and its
     # Jacobian are exactly zero: a step without them gives the same numbers
@@ -296,9 +338,10 @@ def _boundary_step(
     # obstacle), and needs no trial.
     a_sx, tau_sx, p_sx = ca.SX.sym("a", n_aug), ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
     free = ca.Function(f"{name}_free", [a_sx, tau_sx, p_sx],
-                       [plain(a_sx, tau_sx, p_sx, h, ca.DM.zeros(2 * layout.n_obstacles))])
+                       [plain(a_sx, tau_sx, p_sx, h, ca.DM.zeros(2 * n_obs))])
     far_switch = ca.Function.conditional(f"{name}_far", [near], free)
-    return ca.Function(name, [aug, tau, params], [far_switch(_far_from_fields(layout)(aug[0 : N_CORE + 5], tau, params), aug, tau, params)])
+    far = _far_from_fields(layout)(aug[0 : N_CORE + 5], tau, params)
+    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params)])
 
 
 def _far_from_fields(layout: Layout) -> ca.Function:
@@ -412,10 +455,10 @@ def _variational_step(
     tried: 20 % cheaper, but 2 % off near the kinks.
 
     At a split step (``_boundary_step``) each sub-step holds the crossed
-    field on its side, and the split point theta moves with both nodes and
-    with tau. Its motion enters the sensitivities as (d x_end / d theta)
-    d theta, d theta from the crossing function's gradient and the start
-    and trial sensitivities. Measured on scenario 2 (F_lambda, F_tau against
+    fields on their sides, and every split point theta_j moves with both
+    nodes and with tau. Their motion enters the sensitivities as
+    (d x_end / d theta) d theta (``_split_motion``), d theta from the
+    crossing function's gradient and the start and trial sensitivities. Measured on scenario 2 (F_lambda, F_tau against
     CasADi AD of the residual): without the held sides and without the term
     F_lambda was 2 % off and Newton converged linearly; with the term alone
     F_tau's length column was 1 % off (the term cancels a large one); with
@@ -444,25 +487,49 @@ def _variational_step(
     aug = ca.vertcat(x, ca.vec(sens))
     aug_next = ca.vertcat(x_next, ca.vec(s_next))
     plain = ca.Function("var_rk4", [aug, tau, params, h, modes], [aug_next])
-    split = _variational_split(layout, plain, aug.shape[0], n_rows, dtau, with_tendons)
-    return _boundary_step(layout, aug.shape[0], plain, "var_step", split), n_rows
+    state_plain = ca.Function(
+        "rk4", [x, tau, params, h, modes], [_rk4(x, tau, params, layout, with_tendons, h, modes)]
+    )
+
+    def motion(n_crossings: int) -> ca.Function:
+        return _split_motion(layout, state_plain, n_crossings, n_rows, dtau, with_tendons)
+
+    return _boundary_step(layout, aug.shape[0], plain, "var_step", motion), n_rows
 
 
-def _variational_split(
-    layout: Layout, plain: ca.Function, n_aug: int, n_rows: int, dtau: ca.DM, with_tendons: bool
-) -> ca.Function | None:
-    """The split branch of the variational step, the split point's motion included."""
-    if not (layout.n_obstacles and layout.split_boundaries):
-        return None
-    n_state, n_dirs, n_modes = N_CORE + 5, dtau.shape[1], 2 * layout.n_obstacles
+def _split_motion(
+    layout: Layout, state_plain: ca.Function, n_crossings: int, n_rows: int, dtau: ca.DM,
+    with_tendons: bool,
+) -> ca.Function:
+    """(aug, trial, tau, P) -> the split points' motion in the sensitivity
+    rows of a step with ``n_crossings`` crossings, vec (n_rows x dirs).
+
+    Every split point theta_j is a function of the step's start, its trial
+    end and tau (``_crossings``); the sub-steps' end moves by
+    (d x_end / d theta) d theta, d theta from those three sensitivities.
+
+    Where two crossings coincide the step has a kink: RK4 sub-steps do not
+    commute, so the end depends on |theta_A - theta_B| at O(h^4) (on the
+    passage's slot, a relative 8e-4 of one entry of a step's Jacobian).
+    There d x_end / d theta is the mean of both orders' (each order's is
+    taken exactly; away from ties they are one and the same): the mean of
+    the one-sided derivatives, which is what central differences see, and
+    the only choice that keeps a mirror-symmetric rod's Jacobian symmetric.
+    """
+    n_state, n_dirs = N_CORE + 5, dtau.shape[1]
+    n_aug = n_state + n_rows * n_dirs
     a_in, t_in = ca.SX.sym("a", n_aug), ca.SX.sym("t", n_aug)
-    th_in, tau, params = ca.SX.sym("th"), ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
-    m0_in, m1_in = ca.SX.sym("m0", n_modes), ca.SX.sym("m1", n_modes)
-    h = 1.0 / layout.n_steps
-    half = plain(a_in, tau, params, th_in * h, m0_in)
-    out = plain(half, tau, params, (1 - th_in) * h, m1_in)
-    x0, x1, x_end = a_in[0:n_state], t_in[0:n_state], out[0:n_state]
-    theta = _crossing_fraction(layout)(x0, x1, tau, params)[0]
+    tau, params = ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
+    x0, x1 = a_in[0:n_state], t_in[0:n_state]
+    theta, inside = _crossings(layout)(x0, x1, tau, params)
+    th, ins = ca.SX.sym("th", layout.n_obstacles), ca.SX.sym("ins", layout.n_obstacles)
+    x_end_theta = ca.SX.zeros(n_state, layout.n_obstacles)
+    for later_first in (False, True):
+        bounds, modes = _schedule(layout, n_crossings, later_first)(th, ins)
+        ends = _sub_steps(state_plain, x0, tau, params, bounds, modes, 1.0 / layout.n_steps)
+        chain = ca.Function("chain", [th, ins, a_in, tau, params], [ends, ca.jacobian(ends, th)])
+        x_end, moved = chain(theta, inside, a_in, tau, params)
+        x_end_theta += 0.5 * moved
     s0 = ca.reshape(a_in[n_state:], n_rows, n_dirs)
     s1 = ca.reshape(t_in[n_state:], n_rows, n_dirs)
     d_theta = (
@@ -470,12 +537,10 @@ def _variational_split(
         + ca.jacobian(theta, x1) @ _full_sensitivity(x1, s1, layout, with_tendons)
         + ca.jacobian(theta, tau) @ dtau
     )
-    move = _lie_rows(x_end, ca.jacobian(x_end, th_in), with_tendons)  # (n_rows, 1)
-    s_end = ca.reshape(out[n_state:], n_rows, n_dirs) + move @ d_theta
-    return ca.Function(
-        "var_step_split", [a_in, t_in, th_in, m0_in, m1_in, tau, params],
-        [ca.vertcat(x_end, ca.vec(s_end))],
-    )
+    move = ca.horzcat(*[_lie_rows(x_end, x_end_theta[:, j], with_tendons)
+                        for j in range(layout.n_obstacles)])  # (n_rows, n_obstacles)
+    return ca.Function(f"var_step_motion{n_crossings}", [a_in, t_in, tau, params],
+                       [ca.vec(move @ d_theta)])
 
 
 def _lie_rows(x: ca.SX, dx: ca.SX, with_tendons: bool) -> ca.SX:

@@ -106,3 +106,48 @@ def test_non_convergence_is_a_value(scenario1) -> None:
     assert not eq.converged
     assert eq.status in {"max_iterations", "stalled", "singular", "non_finite"}
     assert not eq.stable
+
+
+def _field_gaps(problem, positions: np.ndarray) -> np.ndarray:
+    """d - b at each node (rows) for each capsule field (columns) [m], by numpy."""
+    gaps = []
+    for ob in problem.world.obstacles:
+        a, b = np.asarray(ob.start_m), np.asarray(ob.end_m)
+        t = np.clip((positions - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        gaps.append(np.linalg.norm(positions - (a + t[:, None] * (b - a)), axis=1) - ob.field_radius_m)
+    return np.column_stack(gaps)
+
+
+def _double_crossing_steps(problem, model: StaticsModel, eq) -> list[int]:
+    """Steps whose two nodes straddle the boundaries of both fields."""
+    gaps = _field_gaps(problem, model.shape(eq.lam, eq.tau).positions_m)
+    straddles = gaps[:-1] * gaps[1:] < 0
+    return [int(i) for i in np.flatnonzero(straddles.all(axis=1))]
+
+
+def test_the_slot_crosses_both_fields_in_one_step_and_converges() -> None:
+    """Growing straight up the passage's slot, the rod enters and leaves both
+    bars' fields in one step each, symmetrically (the crossings coincide);
+    leaning it a little separates them. Every solve converges along the
+    way, and the Jacobians stay the central differences' at both kinds of
+    double crossing."""
+    from crhil.bench.statics import bundled_problem
+
+    problem = bundled_problem("passage")
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    eq = model.solve(np.array([0.0, 0.0, 0.030]))
+    for length_m in np.arange(0.0305, 0.0601, 0.0005):
+        eq = model.solve(np.array([0.0, 0.0, length_m]), eq.lam)
+        assert eq.converged, f"l = {length_m * 1e3:.1f} mm: {eq.status}"
+        assert eq.residual_n <= 1e-9
+    h = np.array([1e-6] * 3 + [1e-5] * 3 + [1e-5, 1e-5, 1e-8])
+    for tau in ([0.0, 0.0, 0.053], [0.0, 0.0, 0.060], [0.7, 0.2, 0.056]):
+        near = model.solve(np.array(tau), eq.lam)
+        assert near.converged and near.iterations <= 6, f"tau={tau}: {near.status}"
+        assert len(_double_crossing_steps(problem, model, near)) >= (1 if tau[2] < 0.055 else 2)
+        res, f_lam, f_tau = model.residual_jacobian(near.lam, near.tau)
+        fd = _central_differences(lambda z: model.residual(z[:6], z[6:]), near.x, h)
+        scale = np.abs(fd).max()
+        np.testing.assert_allclose(np.hstack([f_lam, f_tau[:, :2]]), fd[:, :8], atol=1e-8 * scale, rtol=0)
+        # The length column: the Lie-algebra pose variations' O(h^4) (above).
+        np.testing.assert_allclose(f_tau[:, 2], fd[:, 8], atol=1e-5 * scale, rtol=0)
