@@ -141,6 +141,7 @@ class Backend:
         self._full_lib: ctypes.CDLL | None = None
         self._full_build: subprocess.Popen[bytes] | None = None
         self._stability_lib: ctypes.CDLL | None = None
+        self._params_address: tuple[np.ndarray | None, int] = (None, 0)
         self._compiler = _compiler()
         if self._compiler is None:
             self._fallback("no C compiler found (or CRHIL_NO_COMPILE set)")
@@ -333,27 +334,37 @@ class Backend:
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
-        # One fresh buffer per call, inputs after the output block (thread
-        # safety: see ``_call``); every ``.ctypes`` access costs about a
-        # microsecond, a third of this wrapper's time.
-        block = np.zeros(NEWTON_OUT_SIZE + 14)
-        block[NEWTON_OUT_SIZE : NEWTON_OUT_SIZE + 6] = guess
-        block[NEWTON_OUT_SIZE + 6 : NEWTON_OUT_SIZE + 9] = tau
-        block[NEWTON_OUT_SIZE + 9 : NEWTON_OUT_SIZE + 14] = (
-            guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
-        out_ptr = block.ctypes.data
+        # One fresh buffer per call, inputs (and the Jacobian guess) after
+        # the output block (thread safety: see ``_call``). It is a ctypes
+        # array seen through numpy: its address costs 0.1 us, where every
+        # ``ndarray.ctypes`` access costs about 2 us (that was a third of a
+        # free solve's Python time). The parameters' address is kept while
+        # the same array comes back (one tuple: threads swap it atomically).
+        buf = _NEWTON_BUFFER()
+        block = np.frombuffer(buf)
+        address = ctypes.addressof(buf)
+        n = NEWTON_OUT_SIZE
+        block[n : n + 6] = guess
+        block[n + 6 : n + 9] = tau
+        block[n + 9 : n + 14] = (guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
         j_ptr = None
         if jacobian_guess is not None:
-            j_guess = np.asfortranarray(jacobian_guess, dtype=float)
-            j_ptr = j_guess.ctypes.data
-        self._newton(out_ptr + 8 * NEWTON_OUT_SIZE, params.ctypes.data, j_ptr, out_ptr)
-        return block[:NEWTON_OUT_SIZE]
+            block[n + 14 : n + 50] = np.asarray(jacobian_guess, dtype=float).T.reshape(36)
+            j_ptr = address + 8 * (n + 14)
+        known = self._params_address
+        if known[0] is not params:
+            known = (params, params.ctypes.data)
+            self._params_address = known
+        self._newton(address + 8 * n, known[1], j_ptr, address)
+        return block[:n]
 
 
 # Layout of the block crhil_newton writes (newton.c).
 NEWTON_OUT = {"L0": slice(0, 6), "lam_ad": slice(6, 12), "F": slice(12, 18), "J": slice(18, 54),
               "tip": slice(54, 66), "clear": slice(66, 67), "info": slice(67, 73), "status": 73}
 NEWTON_OUT_SIZE = 74
+# The output block, the inputs (14) and a Jacobian guess (36, column-major).
+_NEWTON_BUFFER = ctypes.c_double * (NEWTON_OUT_SIZE + 50)
 
 
 def _scaled_norm(res: np.ndarray, length: float) -> float:

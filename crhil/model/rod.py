@@ -30,6 +30,10 @@ ROBOT_WIDTH = 13
 # n-hat regulariser near the obstacle centre/segment (DESIGN: eta <= 1e-5 m).
 FIELD_ETA_M = 1e-6
 # State: p (3), R (9, column-major), Lambda (6), clearance (1), tendon lengths (4).
+# Two crossings of one step closer than this (fraction of the step) are one
+# crossing point for the split points' derivative (``_split_motion``); the
+# kink there is O(h^4) |theta_A - theta_B|, nothing at this distance.
+TIE_THETA = 1e-9
 N_CORE = 18
 
 
@@ -230,8 +234,9 @@ def _crossings(layout: Layout) -> ca.Function:
 
 
 def _schedule(layout: Layout, n_crossings: int, later_first: bool = False) -> ca.Function:
-    """(theta (n,), inside0 (n,)) -> bounds (k + 2,), modes (2 n, k + 1) for a
-    step with k = ``n_crossings`` crossings (see ``_crossings``).
+    """(theta (n,), inside0 (n,)) -> bounds (k + 2,), modes (2 n, k + 1),
+    select (k, n) for a step with k = ``n_crossings`` crossings (see
+    ``_crossings``); select picks each inner bound's theta.
 
     The crossings are ordered by rank (ties broken by obstacle index, the
     higher index first with ``later_first``), and the sub-step between
@@ -266,8 +271,11 @@ def _schedule(layout: Layout, n_crossings: int, later_first: bool = False) -> ca
             held = ca.if_else(rank[j] >= i, inside[j], 1 - inside[j])
             col += [1 - crossed, crossed * held]
         columns.append(ca.vertcat(*col))
+    # select[r, j] = 1 when bound r + 1 is theta_j: d bounds = select d theta
+    select = ca.vertcat(*[ca.horzcat(*[ca.logic_and(rank[j] == r, theta[j] < 1) for j in range(n)])
+                          for r in range(n_crossings)])
     return ca.Function(f"schedule{n_crossings}{'_later' if later_first else ''}", [theta, inside],
-                       [ca.vertcat(*bounds), ca.horzcat(*columns)])
+                       [ca.vertcat(*bounds), ca.horzcat(*columns), select])
 
 
 def _sub_steps(plain: ca.Function, aug: ca.SX | ca.MX, tau: ca.SX | ca.MX, params: ca.SX | ca.MX,
@@ -322,7 +330,7 @@ def _boundary_step(
     ins = [a_in, t_in, th_in, ins_in, tau_in, p_in]
     branches = [ca.Function(f"{name}_keep", ins, [t_in])]
     for k in range(1, n_obs + 1):
-        bounds, modes = _schedule(layout, k)(th_in, ins_in)
+        bounds, modes, _ = _schedule(layout, k)(th_in, ins_in)
         out = _sub_steps(plain, a_in, tau_in, p_in, bounds, modes, h)
         if motion is not None:
             moved = motion(k)(a_in, t_in, tau_in, p_in)
@@ -512,24 +520,18 @@ def _split_motion(
     commute, so the end depends on |theta_A - theta_B| at O(h^4) (on the
     passage's slot, a relative 8e-4 of one entry of a step's Jacobian).
     There d x_end / d theta is the mean of both orders' (each order's is
-    taken exactly; away from ties they are one and the same): the mean of
-    the one-sided derivatives, which is what central differences see, and
-    the only choice that keeps a mirror-symmetric rod's Jacobian symmetric.
+    taken exactly; away from ties they are one and the same, and only one
+    is computed): the mean of the one-sided derivatives, which is what
+    central differences see, and the only choice that keeps a
+    mirror-symmetric rod's Jacobian symmetric. The derivative is taken in
+    the k inner bounds, not in every obstacle's theta (k <= n columns).
     """
-    n_state, n_dirs = N_CORE + 5, dtau.shape[1]
+    n_state, n_dirs, k = N_CORE + 5, dtau.shape[1], n_crossings
     n_aug = n_state + n_rows * n_dirs
     a_in, t_in = ca.SX.sym("a", n_aug), ca.SX.sym("t", n_aug)
     tau, params = ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
     x0, x1 = a_in[0:n_state], t_in[0:n_state]
     theta, inside = _crossings(layout)(x0, x1, tau, params)
-    th, ins = ca.SX.sym("th", layout.n_obstacles), ca.SX.sym("ins", layout.n_obstacles)
-    x_end_theta = ca.SX.zeros(n_state, layout.n_obstacles)
-    for later_first in (False, True):
-        bounds, modes = _schedule(layout, n_crossings, later_first)(th, ins)
-        ends = _sub_steps(state_plain, x0, tau, params, bounds, modes, 1.0 / layout.n_steps)
-        chain = ca.Function("chain", [th, ins, a_in, tau, params], [ends, ca.jacobian(ends, th)])
-        x_end, moved = chain(theta, inside, a_in, tau, params)
-        x_end_theta += 0.5 * moved
     s0 = ca.reshape(a_in[n_state:], n_rows, n_dirs)
     s1 = ca.reshape(t_in[n_state:], n_rows, n_dirs)
     d_theta = (
@@ -537,10 +539,51 @@ def _split_motion(
         + ca.jacobian(theta, x1) @ _full_sensitivity(x1, s1, layout, with_tendons)
         + ca.jacobian(theta, tau) @ dtau
     )
-    move = ca.horzcat(*[_lie_rows(x_end, x_end_theta[:, j], with_tendons)
-                        for j in range(layout.n_obstacles)])  # (n_rows, n_obstacles)
-    return ca.Function(f"var_step_motion{n_crossings}", [a_in, t_in, tau, params],
-                       [ca.vec(move @ d_theta)])
+    # The sub-steps' end as a function of the k inner bounds (the modes fixed).
+    inner = ca.SX.sym("bounds", k)
+    held = ca.SX.sym("modes", 2 * layout.n_obstacles, k + 1)
+    ends = _sub_steps(state_plain, x0, tau, params, ca.vertcat(0, inner, 1), held,
+                      1.0 / layout.n_steps)
+    chain = ca.Function("chain", [inner, held, a_in, tau, params], [ends, ca.jacobian(ends, inner)])
+
+    def motion(orders: tuple[bool, ...]) -> ca.SX:
+        total = ca.SX.zeros(n_rows, n_dirs)
+        for later_first in orders:
+            bounds, modes, select = _schedule(layout, k, later_first)(theta, inside)
+            x_end, x_end_b = chain(bounds[1 : k + 1], modes, a_in, tau, params)
+            move = ca.horzcat(*[_lie_rows(x_end, x_end_b[:, r], with_tendons) for r in range(k)])
+            total += (move @ (select @ d_theta)) / len(orders)
+        return ca.vec(total)
+
+    ins = [a_in, t_in, tau, params]
+    single = ca.Function(f"var_step_motion{k}", ins, [motion((False,))])
+    if k < 2:
+        return single
+    mean = ca.Function(f"var_step_motion{k}_tie", ins, [motion((False, True))])
+    ties = ca.Function(f"var_step_ties{k}", ins, [_any_tie(theta)])
+    a_mx, t_mx = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug)
+    tau_mx, p_mx = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
+    pick = ca.Function.conditional(f"var_step_motion{k}_pick", [single], mean)
+    return ca.Function(
+        f"var_step_motion{k}_any", [a_mx, t_mx, tau_mx, p_mx],
+        [pick(ties(a_mx, t_mx, tau_mx, p_mx), a_mx, t_mx, tau_mx, p_mx)],
+    )
+
+
+def _any_tie(theta: ca.SX) -> ca.SX:
+    """1 when two crossings of one step share a theta (see ``_split_motion``).
+
+    Share within ``TIE_THETA``: the mirror-symmetric crossings of a slot are
+    computed on mirrored coordinates, which the compiled code (fused
+    multiply-adds) may round apart by a few ulps.
+    """
+    n = theta.shape[0]
+    tie = ca.SX(0.0)
+    for i in range(n):
+        for j in range(i + 1, n):
+            close = ca.fabs(theta[i] - theta[j]) <= TIE_THETA
+            tie = ca.logic_or(tie, ca.logic_and(close, theta[i] < 1))
+    return tie
 
 
 def _lie_rows(x: ca.SX, dx: ca.SX, with_tendons: bool) -> ca.SX:

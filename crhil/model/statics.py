@@ -22,10 +22,12 @@ _ZERO6 = np.zeros(6)
 # steps that cross it are split at the crossing (rod._boundary_step), which
 # keeps 4th order: 24 steps give <= 0.4 um at the tip on every waypoint of
 # the shipped plans (64 uniform steps reached 2.5 um). Free space is smooth:
-# 28 steps give <= 0.3 um over the whole actuation range. A tip wrench
+# 24 steps give <= 0.52 um over the whole actuation range (worst at the
+# corner tau = (-70 N, 70 N, 100 mm), 15 x 15 x 7 grid; 28 gave 0.28 um,
+# 20 gave 1.06 um). A tip wrench
 # without obstacles keeps the 64 it had (not re-measured with fewer).
 DEFAULT_STEPS = 24
-DEFAULT_STEPS_FREE = 28
+DEFAULT_STEPS_FREE = 24
 DEFAULT_STEPS_TIP_WRENCH = 64
 
 
