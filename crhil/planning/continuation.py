@@ -50,10 +50,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
+from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, World
 from crhil.planning.atlas import Metric
 
 
@@ -95,18 +96,27 @@ class State:
         return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, positions)
 
 
+@lru_cache(maxsize=32)
+def _solids(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The world's solid cores as arrays: segment starts (k, 3) [m], segments (k, 3) [m], |segment|^2 (k,), radii (k,) [m]."""
+    starts = np.array([ob.start_m for ob in world.obstacles], dtype=float).reshape(-1, 3)
+    segs = np.array([ob.end_m for ob in world.obstacles], dtype=float).reshape(-1, 3) - starts
+    radii = np.array([ob.radius_m for ob in world.obstacles], dtype=float)
+    return starts, segs, np.einsum("ij,ij->i", segs, segs), radii
+
+
 def point_clearances(model: StaticsModel, positions_m: np.ndarray) -> np.ndarray:
     """Distance of each point (n, 3) [m] to the nearest solid core, (n,) [m] (+inf: no obstacles)."""
-    out = np.full(positions_m.shape[0], np.inf)
-    for ob in model.world.obstacles:
-        a = np.asarray(ob.start_m)
-        seg = np.asarray(ob.end_m) - a
-        rel = positions_m - a
-        denom = float(seg @ seg)
-        t = np.clip(rel @ seg / denom, 0.0, 1.0) if denom > 0.0 else np.zeros(len(rel))
-        d = np.linalg.norm(rel - t[:, None] * seg, axis=1) - ob.radius_m
-        np.minimum(out, d, out=out)
-    return out
+    if not model.world.obstacles:
+        return np.full(positions_m.shape[0], np.inf)
+    starts, segs, denom, radii = _solids(model.world)
+    rel = positions_m[:, None, :] - starts  # (n, k, 3)
+    # A sphere is a segment of length zero: its closest point is its start.
+    safe = np.where(denom > 0.0, denom, 1.0)
+    t = np.clip(np.einsum("nkj,kj->nk", rel, segs) / safe, 0.0, 1.0)
+    gap = rel - t[:, :, None] * segs
+    d = np.sqrt(np.einsum("nkj,nkj->nk", gap, gap)) - radii
+    return d.min(axis=1)  # type: ignore[no-any-return]
 
 
 def _resample(positions_m: np.ndarray, length_m: float, s_m: np.ndarray) -> np.ndarray:
@@ -124,11 +134,15 @@ def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
         return True
     la, lb = float(a.tau[2]), float(b.tau[2])
     n = a.positions_m.shape[0] - 1
-    s = np.union1d(np.linspace(0.0, la, n + 1), np.linspace(0.0, lb, n + 1))
+    # Both rods' node arc lengths, sorted (a repeated value only repeats a pair).
+    grid = np.linspace(0.0, 1.0, n + 1)
+    s = np.sort(np.concatenate([grid * la, grid * lb]))
     pa = _resample(a.positions_m, la, s)
     pb = _resample(b.positions_m, lb, s)
-    moved = np.linalg.norm(pb - pa, axis=1)
-    return bool(np.all(moved < point_clearances(model, pa) + point_clearances(model, pb)))
+    d = pb - pa
+    moved = np.sqrt(np.einsum("ij,ij->i", d, d))
+    clear = point_clearances(model, np.vstack([pa, pb]))  # one call for both rods
+    return bool(np.all(moved < clear[: len(s)] + clear[len(s):]))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -288,17 +302,19 @@ def continue_edge(
             predicted = math.sqrt(_lam_norm(metric, guess - prev.lam) ** 2
                                   + metric.tau_norm(tau - prev.tau) ** 2)
             correction = _lam_norm(metric, eq.lam - guess)
-            state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
-                          model.shape(eq.lam, eq.tau).positions_m)
             if correction > settings.max_correction * max(predicted, 1e-9):
                 reason = "branch jump"
-            elif not swept_clear(model, prev, state):
-                reason = "backbone moved farther than its clearance allows"
             else:
-                # Last: the dearest test, run only on a point that passed the rest.
-                verdict = settings.check(model, eq)
-                if not verdict.ok:
-                    return fail(verdict.reason)
+                # The shape only for a step that stayed on its branch.
+                state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
+                              model.shape(eq.lam, eq.tau).positions_m)
+                if not swept_clear(model, prev, state):
+                    reason = "backbone moved farther than its clearance allows"
+                else:
+                    # Last: the dearest test, run only on a point that passed the rest.
+                    verdict = settings.check(model, eq)
+                    if not verdict.ok:
+                        return fail(verdict.reason)
         if reason:
             if halvings >= halvings_allowed:
                 return fail(reason)
