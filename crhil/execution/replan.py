@@ -2,9 +2,11 @@
 
 Every estimator update, the monitor asks which of the plan's charts holds
 the estimate x = (lambda, tau), with the paper's criteria (||Phi_c y||_M <= R,
-||phi_c(y) - x||_M <= epsilon and the neighbour half-spaces; see
-``crhil.planning.atlas.contains``). It first tries the current chart, then
-the charts of the path ahead (in path order). When the estimate is in none
+||phi_c(y) - x||_M <= epsilon and the neighbour half-spaces; the planner's
+own tests, through ``crhil.planning.path_charts.locate``). It first tries
+the current chart, then the charts of the path ahead (in path order).
+Charts are keyed by (generation, id): the plan's are generation 0, the
+n-th local replan's generation n. When the estimate is in none
 of them, it has left the configurations the plan assumed: the monitor plans
 locally with AtlasRRT* from the estimated equilibrium to the remaining path
 (any later path node, or the goal) under a work budget (tree nodes and
@@ -25,7 +27,7 @@ bounds a local plan as well; when the cap ends a replan the event says so
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -33,6 +35,8 @@ import numpy as np
 from crhil.errors import CrhilError
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
+from crhil.planning import path_charts
+from crhil.planning.atlas import Chart, ChartKey
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory
 
 
@@ -111,8 +115,10 @@ class ChartMonitor:
         self._sink = event
         self.robot = plan.robot
         self.metric = plan.metric
-        self._set_path(plan.lams, plan.taus, plan.chart_ids, plan.charts)
-        self.current: int | None = int(plan.chart_ids[0]) if len(plan.chart_ids) else None
+        # The plan's charts are generation 0; the n-th replan's are generation n.
+        self._set_path(plan.lams, plan.taus, [(0, int(c)) for c in plan.chart_ids],
+                       {(0, int(cid)): replace(c, generation=0) for cid, c in plan.charts.items()})
+        self.current: ChartKey | None = self.chart_ids[0] if self.chart_ids else None
         self.replans = 0
         self.failures = 0
         # After a failed replan the robot holds; it resumes the path when the
@@ -128,10 +134,11 @@ class ChartMonitor:
             time_limit_s=self.settings.wall_time_cap_s if realtime else None, stop_at_first_path=True,
         )
 
-    def _set_path(self, lams: np.ndarray, taus: np.ndarray, chart_ids: np.ndarray, charts: dict[int, Any]) -> None:
+    def _set_path(self, lams: np.ndarray, taus: np.ndarray, chart_ids: list[ChartKey],
+                  charts: dict[ChartKey, Chart]) -> None:
         self.lams = np.asarray(lams, dtype=float)
         self.taus = np.asarray(taus, dtype=float)
-        self.chart_ids = [int(c) for c in chart_ids]
+        self.chart_ids = list(chart_ids)
         self.charts = dict(charts)
 
     def events_to(self, sink: Any) -> None:
@@ -147,47 +154,12 @@ class ChartMonitor:
         scale = np.array([1.0, 1.0, 1e3])
         return int(np.argmin(np.linalg.norm((self.taus - tau) * scale, axis=1)))
 
-    def _tests(self, cid: int, x: np.ndarray) -> tuple[bool, bool, float]:
-        """(valid: R and epsilon hold, inside: also every carried half-space, ||Phi y||_M)."""
-        from crhil.planning.atlas import coordinates, violated_neighbours, within_epsilon
-
-        chart = self.charts[cid]
-        y = coordinates(chart, x, self.metric)
-        reach = self.metric.norm(chart.basis @ y)
-        valid = reach <= chart.radius and within_epsilon(chart, y, x, self.metric)
-        inside = valid and not any(n in self.charts for n in violated_neighbours(chart, y, self.metric))
-        return valid, inside, reach
-
-    def locate(self, x: np.ndarray, progress: int) -> int | None:
-        """The chart holding ``x``: the current one, else one ahead on the path.
-
-        Membership is the paper's: ||Phi_c y||_M <= R, ||phi_c(y) - x||_M <= epsilon
-        and the half-spaces 2 y^T y_j <= y_j^T y_j of the neighbours the plan
-        carries. The half-spaces only share overlaps out between charts, and,
-        each drawn in its own chart's tangent plane, two neighbours' bisectors
-        can leave a sliver that neither claims; a point in such a sliver, or
-        past the bisector of a chart off the path, is still where a chart on
-        the path is valid (R and epsilon), so it goes to the nearest such
-        chart. Only a point no chart ahead is valid for has left the plan.
-        """
+    def locate(self, x: np.ndarray, progress: int) -> ChartKey | None:
+        """The chart holding ``x``: the current one, else one ahead on the path (``path_charts.locate``)."""
         if self.metric is None or not self.charts:
             return None
-        order: list[int] = []
-        if self.current is not None:
-            order.append(self.current)
-        order.extend(self.chart_ids[progress:])
-        seen: set[int] = set()
-        fallback: tuple[float, int] | None = None
-        for cid in order:
-            if cid in seen or cid not in self.charts:
-                continue
-            seen.add(cid)
-            valid, inside, reach = self._tests(cid, x)
-            if inside:
-                return cid
-            if valid and (fallback is None or reach < fallback[0]):
-                fallback = (reach, cid)
-        return None if fallback is None else fallback[1]
+        order = ([] if self.current is None else [self.current]) + self.chart_ids[progress:]
+        return path_charts.locate(self.charts, order, x, self.metric)
 
     def on_estimate(self, t_s: float, update: Any, state: MotionState) -> Trajectory | None:
         x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
@@ -195,7 +167,7 @@ class ChartMonitor:
         cid = self.locate(x, progress)
         if cid is not None:
             if cid != self.current:
-                self._event("chart", f"estimate entered chart {cid}", chart=cid)
+                self._event("chart", f"estimate entered chart {_named(cid)}", chart=cid[1], generation=cid[0])
             self.current = cid
             self.failures = 0
             if self.holding:
@@ -209,7 +181,7 @@ class ChartMonitor:
             self._event("left_chart", "estimate left the plan's charts; replan limit reached, continuing")
             self._quiet_until_s = t_s + self.settings.cooldown_s
             return None
-        self._event("left_chart", f"estimate left chart {self.current} and is in none ahead",
+        self._event("left_chart", f"estimate left chart {_named(self.current)} and is in none ahead",
                     lam=x[:6].tolist(), tau=x[6:].tolist())
         return self._replan(t_s, x, progress, state)
 
@@ -251,11 +223,12 @@ class ChartMonitor:
         joined = ahead[result.goal_index]
         new_lams = np.vstack([[w.lam for w in result.path], self.lams[joined + 1:]])
         new_taus = np.vstack([[w.tau for w in result.path], self.taus[joined + 1:]])
-        new_ids = [w.chart_id + 100_000 * self.replans for w in result.path] + self.chart_ids[joined + 1:]
+        generation = self.replans
+        new_ids = [(generation, w.chart_id) for w in result.path] + self.chart_ids[joined + 1:]
         charts = dict(self.charts)
         for chart in result.charts:
-            charts[chart.chart_id + 100_000 * self.replans] = _renumbered(chart, 100_000 * self.replans)
-        self._set_path(new_lams, new_taus, np.array(new_ids), charts)
+            charts[(generation, chart.chart_id)] = replace(chart, generation=generation)
+        self._set_path(new_lams, new_taus, new_ids, charts)
         self.current = new_ids[0]
         self._quiet_until_s = t_s + s.cooldown_s
         self._event("replan", f"local replan in {elapsed_ms:.0f} ms rejoins path node {joined}",
@@ -302,11 +275,12 @@ class ChartMonitor:
         return lam if best is None else best[1]
 
 
-def _renumbered(chart: Any, offset: int) -> Any:
-    from dataclasses import replace
-
-    return replace(chart, chart_id=chart.chart_id + offset,
-                   neighbour_ids=tuple(n + offset for n in chart.neighbour_ids))
+def _named(key: ChartKey | None) -> str:
+    """A chart for a message: its id, and the replan that made it if any."""
+    if key is None:
+        return "none"
+    generation, cid = key
+    return str(cid) if generation == 0 else f"{cid} of replan {generation}"
 
 
 def monitor_factory(plan: ExecutionPlan, event: Any, *, clock: Any = None) -> ChartMonitor | None:

@@ -19,12 +19,15 @@ For the same reason the half-space inequality between neighbours,
 G = Phi_c^T M Phi_c: 2 y^T G y_j <= y_j^T G y_j, the bisector between the
 two origins as seen in the chart's own tangent plane.
 
-Everything here is plain numpy on single points, so the executor's chart
-monitor can run the same tests on one state estimate.
+``membership`` is the one implementation of those tests: the ``Atlas``
+the planner grows calls it with its cached projectors, and the executor's
+chart monitor (through ``crhil.planning.path_charts``) with a plan's
+frozen charts. Everything here is plain numpy on single points.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +81,9 @@ class Metric:
 PAPER_METRIC_DIAGONAL = (1e2, 1e2, 1e2, 0.8, 0.8, 0.8, 1.0, 1.0, 1e4)
 
 
+ChartKey = tuple[int, int]  # (generation, chart_id): a chart across a plan and its replans
+
+
 @dataclass(frozen=True, slots=True)
 class Chart:
     """One tangent-space chart of the atlas.
@@ -99,6 +105,10 @@ class Chart:
     neighbour_y
         (k, 3) y_j: neighbour j's origin in this chart's coordinates, one row
         per entry of ``neighbour_ids``.
+    generation
+        Which atlas the chart belongs to: 0 for the plan's, n for the n-th
+        local replan's during execution. Ids (and neighbour ids) count within
+        one generation; ``key`` names a chart across them.
     """
 
     chart_id: int
@@ -108,6 +118,51 @@ class Chart:
     epsilon: float
     neighbour_ids: tuple[int, ...]
     neighbour_y: np.ndarray
+    generation: int = 0
+
+    @property
+    def key(self) -> ChartKey:
+        """(generation, chart_id)."""
+        return (self.generation, self.chart_id)
+
+    def neighbour_key(self, neighbour_id: int) -> ChartKey:
+        """The key of neighbour ``neighbour_id`` (a neighbour is always of the same generation)."""
+        return (self.generation, neighbour_id)
+
+
+@dataclass(frozen=True, slots=True)
+class Membership:
+    """The paper's chart tests of one point against one chart.
+
+    Attributes
+    ----------
+    y
+        (3,) the point's chart coordinates (M-orthogonal projection).
+    reach
+        ||Phi_c y||_M.
+    within_radius
+        Criterion 1: ``reach`` <= R.
+    within_epsilon
+        Criterion 2: ||phi_c(y) - x||_M <= epsilon.
+    violated
+        Ids of the neighbours whose half-space excludes ``y``.
+    """
+
+    y: np.ndarray
+    reach: float
+    within_radius: bool
+    within_epsilon: bool
+    violated: tuple[int, ...]
+
+    @property
+    def valid(self) -> bool:
+        """Both criteria hold (the tangent plane is a good chart here)."""
+        return self.within_radius and self.within_epsilon
+
+    @property
+    def inside(self) -> bool:
+        """Valid, and inside every neighbour's half-space: the chart owns the point."""
+        return self.valid and not self.violated
 
 
 def projector(basis: np.ndarray, metric: Metric) -> tuple[np.ndarray, np.ndarray]:
@@ -136,8 +191,41 @@ def ambient(chart: Chart, y: np.ndarray) -> np.ndarray:
     return chart.origin + chart.basis @ np.asarray(y, dtype=float)
 
 
+def _violated(neighbour_ids: Sequence[int], neighbour_y: np.ndarray, gram: np.ndarray,
+              y: np.ndarray) -> tuple[int, ...]:
+    """Ids j among ``neighbour_ids`` with 2 y^T G y_j > y_j^T G y_j (``neighbour_y`` (k, 3) the y_j)."""
+    if not len(neighbour_ids):
+        return ()
+    gy = neighbour_y @ gram  # rows y_j^T G, (k, 3)
+    bad = 2.0 * (gy @ y) > np.einsum("ij,ij->i", gy, neighbour_y)
+    return tuple(j for j, b in zip(neighbour_ids, bad.tolist(), strict=True) if b)
+
+
+def _membership(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, gram: np.ndarray,
+                radius: float, epsilon: float, neighbour_ids: Sequence[int], neighbour_y: np.ndarray,
+                x: np.ndarray, metric: Metric) -> Membership:
+    """The tests themselves, on a chart's parts; ``proj``, ``gram`` from ``projector``."""
+    y = proj @ (x - origin)
+    step = basis @ y
+    reach = metric.norm(step)
+    return Membership(
+        y=y,
+        reach=reach,
+        within_radius=reach <= radius,
+        within_epsilon=metric.norm(origin + step - x) <= epsilon,
+        violated=_violated(neighbour_ids, neighbour_y, gram, y),
+    )
+
+
+def membership(chart: Chart, x: np.ndarray, metric: Metric) -> Membership:
+    """The paper's tests of ambient ``x`` (9,) against ``chart``: criteria R and epsilon, and the half-spaces."""
+    proj, gram = projector(chart.basis, metric)
+    return _membership(chart.origin, chart.basis, proj, gram, chart.radius, chart.epsilon,
+                       chart.neighbour_ids, chart.neighbour_y, np.asarray(x, dtype=float), metric)
+
+
 def within_radius(chart: Chart, y: np.ndarray, metric: Metric) -> bool:
-    """Criterion 1: ||Phi_c y||_M <= R."""
+    """Criterion 1 at chart coordinates ``y`` (3,): ||Phi_c y||_M <= R."""
     return metric.norm(chart.basis @ y) <= chart.radius
 
 
@@ -148,43 +236,13 @@ def within_epsilon(chart: Chart, y: np.ndarray, x: np.ndarray, metric: Metric) -
 
 def violated_neighbours(chart: Chart, y: np.ndarray, metric: Metric) -> tuple[int, ...]:
     """Ids of neighbours j whose half-space 2 y^T G y_j <= y_j^T G y_j excludes ``y``."""
-    if not chart.neighbour_ids:
-        return ()
     _, gram = projector(chart.basis, metric)
-    gy = chart.neighbour_y @ gram  # rows y_j^T G, (k, 3)
-    lhs = 2.0 * (gy @ y)
-    rhs = np.einsum("ij,ij->i", gy, chart.neighbour_y)
-    return tuple(cid for cid, bad in zip(chart.neighbour_ids, lhs > rhs, strict=True) if bad)
+    return _violated(chart.neighbour_ids, chart.neighbour_y, gram, np.asarray(y, dtype=float))
 
 
 def contains(chart: Chart, x: np.ndarray, metric: Metric) -> bool:
     """True when ``x`` (9,) lies in the chart: both criteria and every half-space."""
-    y = coordinates(chart, x, metric)
-    return (
-        within_radius(chart, y, metric)
-        and within_epsilon(chart, y, x, metric)
-        and not violated_neighbours(chart, y, metric)
-    )
-
-
-def locate(charts: list[Chart] | tuple[Chart, ...], x: np.ndarray, metric: Metric,
-           hint: int | None = None) -> int | None:
-    """The id of a chart containing ``x``, trying ``hint`` and its neighbours first.
-
-    Returns None when no chart covers ``x``. ``charts[i].chart_id`` must be ``i``.
-    """
-    order: list[int] = []
-    if hint is not None:
-        order.append(hint)
-        order.extend(charts[hint].neighbour_ids)
-    seen = set()
-    for cid in [*order, *range(len(charts))]:
-        if cid in seen:
-            continue
-        seen.add(cid)
-        if contains(charts[cid], x, metric):
-            return cid
-    return None
+    return membership(chart, x, metric).inside
 
 
 class Atlas:
@@ -205,6 +263,7 @@ class Atlas:
         self._grams: list[np.ndarray] = []
         self._whiteners: list[np.ndarray] = []
         self._neighbours: list[dict[int, np.ndarray]] = []
+        self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray]] = {}
         self.samples: list[int] = []  # N_i: times chart i was chosen for sampling
 
     def __len__(self) -> int:
@@ -223,6 +282,7 @@ class Atlas:
             for j in near.tolist():
                 links[j] = proj @ (self._origins[j] - origin)
                 self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
+                self._neighbour_cache.pop(j, None)
         self._origins.append(origin)
         self._bases.append(basis)
         self._projectors.append(proj)
@@ -249,26 +309,25 @@ class Atlas:
     def neighbour_ids(self, cid: int) -> tuple[int, ...]:
         return tuple(self._neighbours[cid])
 
-    def _violated(self, cid: int, y: np.ndarray) -> list[int]:
-        links = self._neighbours[cid]
-        if not links:
-            return []
-        ids = list(links)
-        ys = np.array([links[j] for j in ids])
-        gy = ys @ self._grams[cid]
-        bad = 2.0 * (gy @ y) > np.einsum("ij,ij->i", gy, ys)
-        return [j for j, b in zip(ids, bad, strict=True) if b]
+    def _neighbour_arrays(self, cid: int) -> tuple[tuple[int, ...], np.ndarray]:
+        """Chart ``cid``'s neighbour ids and their y_j (k, 3), cached until a neighbour is added."""
+        cached = self._neighbour_cache.get(cid)
+        if cached is None:
+            links = self._neighbours[cid]
+            ids = tuple(links)
+            ys = np.array([links[j] for j in ids]).reshape(len(ids), CHART_DIMENSION)
+            cached = self._neighbour_cache[cid] = (ids, ys)
+        return cached
 
-    def _fits(self, cid: int, x: np.ndarray, y: np.ndarray) -> bool:
-        m = self.metric
-        step = self._bases[cid] @ y
-        return (m.norm(step) <= self.radius
-                and m.norm(self._origins[cid] + step - x) <= self.epsilon)
+    def membership(self, cid: int, x: np.ndarray) -> Membership:
+        """``membership`` of ``x`` (9,) in chart ``cid``, from the cached projector."""
+        ids, ys = self._neighbour_arrays(cid)
+        return _membership(self._origins[cid], self._bases[cid], self._projectors[cid], self._grams[cid],
+                           self.radius, self.epsilon, ids, ys, np.asarray(x, dtype=float), self.metric)
 
     def contains(self, cid: int, x: np.ndarray) -> bool:
         """Both criteria and all half-spaces of chart ``cid`` hold at ``x``."""
-        y = self.coordinates(cid, x)
-        return self._fits(cid, x, y) and not self._violated(cid, y)
+        return self.membership(cid, x).inside
 
     def assign(self, cid: int, x: np.ndarray) -> int | None:
         """Algorithm 1's chart bookkeeping for a new manifold point ``x`` reached from chart ``cid``.
@@ -277,11 +336,10 @@ class Atlas:
         half-spaces and criteria, else a violated neighbour that covers it.
         None means no chart covers ``x`` and the caller should open one there.
         """
-        y = self.coordinates(cid, x)
-        violated = self._violated(cid, y)
-        if not violated:
-            return cid if self._fits(cid, x, y) else None
-        for j in violated:
+        m = self.membership(cid, x)
+        if not m.violated:
+            return cid if m.valid else None
+        for j in m.violated:
             if self.contains(j, x):
                 return j
         return None

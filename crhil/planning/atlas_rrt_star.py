@@ -99,6 +99,3 @@ class AtlasExtender:
             return None
         return Proposal(near, tau, None, c_near)
 
-
-def make_atlas_extender(model: StaticsModel, root: State, config: PlannerConfig, counters: Counters) -> AtlasExtender:
-    return AtlasExtender(model, root, config, counters)

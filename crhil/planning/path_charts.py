@@ -1,8 +1,11 @@
-"""Which chart of the atlas covers each configuration of a path.
+"""Which chart of a path covers a configuration: when a plan is made, and while it runs.
 
-One implementation for every planner: the one-tree loop, the two-tree loop
-and the baselines (which have no atlas: one is built along the path, so the
-executor can monitor chart membership whatever planned the path).
+``assign``: one implementation for every planner (the one-tree loop, the
+two-tree loop and the baselines, which have no atlas: one is built along
+the path, so the executor can monitor chart membership whatever planned
+the path). ``locate``: the executor's chart monitor asks which of the
+plan's frozen charts holds a state estimate. Both decide with
+``crhil.planning.atlas``'s membership tests, the only implementation.
 
 A path is a sequence of ``PathPoint``: a configuration, the tree node it
 is (or -1 for a continuation point inside an edge), the chart the tree
@@ -12,12 +15,12 @@ node whose edge holds it), used to open a chart where none covers it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from crhil.planning.atlas import Atlas
+from crhil.planning.atlas import Atlas, Chart, ChartKey, Metric, membership
 from crhil.planning.continuation import State
 from crhil.planning.result import Waypoint
 
@@ -92,4 +95,34 @@ def covering(atlas: Atlas, x: np.ndarray, current: int | None, hint: int = -1) -
     return None
 
 
-__all__ = ["PathPoint", "assign", "covering"]
+def locate(charts: Mapping[ChartKey, Chart], order: Iterable[ChartKey], x: np.ndarray,
+           metric: Metric) -> ChartKey | None:
+    """The chart of ``charts`` holding ``x`` (9,), tried in ``order`` (the current chart, then the path's ahead).
+
+    The first chart that owns ``x`` wins: both criteria, and the half-spaces
+    of those of its neighbours that ``charts`` holds. Each half-space is
+    drawn in its own chart's tangent plane, so two neighbours' bisectors can
+    leave a sliver neither claims; a point there, or past the bisector of a
+    chart not in ``charts``, is still where a chart in ``order`` is valid
+    (R and epsilon), and goes to the valid one it is nearest the origin of
+    (least ||Phi_c y||_M). None: no chart in ``order`` is valid at ``x``.
+    """
+    x = np.asarray(x, dtype=float)
+    seen: set[ChartKey] = set()
+    fallback: tuple[float, ChartKey] | None = None
+    for key in order:
+        if key in seen or key not in charts:
+            continue
+        seen.add(key)
+        chart = charts[key]
+        m = membership(chart, x, metric)
+        if not m.valid:
+            continue
+        if not any(chart.neighbour_key(j) in charts for j in m.violated):
+            return key
+        if fallback is None or m.reach < fallback[0]:
+            fallback = (m.reach, key)
+    return None if fallback is None else fallback[1]
+
+
+__all__ = ["PathPoint", "assign", "covering", "locate"]

@@ -67,7 +67,7 @@ _SPECS = (
     PlannerSpec("atlas-birrt-star", "bidirectional AtlasRRT*: start and goal trees on one atlas (the default)",
                 "crhil.planning.registry:_run_bidirectional", paper=_PAPER_ATLAS),
     PlannerSpec("atlas-rrt-star", "the paper's AtlasRRT* (Table I)", "crhil.planning.registry:_run_one_tree",
-                paper=_PAPER_ATLAS, extender="crhil.planning.atlas_rrt_star:make_atlas_extender"),
+                paper=_PAPER_ATLAS, extender="crhil.planning.atlas_rrt_star:AtlasExtender"),
     PlannerSpec("rrt-star-tau", "the paper's RRT*-tau baseline", "crhil.planning.registry:_run_one_tree",
                 defaults={"extension": 7.0}, paper={"extension": 7.0},
                 extender="crhil.planning.baselines:TauExtender"),

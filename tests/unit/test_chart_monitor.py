@@ -28,7 +28,8 @@ def test_estimates_on_the_path_stay_in_its_charts(plan_and_model) -> None:
     monitor = ChartMonitor(plan, model)
     for lam, tau in zip(plan.lams, plan.taus, strict=True):
         assert monitor.on_estimate(0.0, _Update(lam, tau), MotionState.at_rest(tau)) is None
-        assert monitor.current in plan.charts
+        generation, cid = monitor.current
+        assert generation == 0 and cid in plan.charts
     assert monitor.replans == 0
 
 
@@ -55,7 +56,10 @@ def test_an_estimate_off_the_charts_triggers_a_smooth_replan(plan_and_model) -> 
     np.testing.assert_allclose(start.velocity, state.velocity, atol=1e-9)  # smooth: same velocity
     np.testing.assert_allclose(traj.at_time(traj.duration_s).tau, plan.taus[-1], atol=1e-6)
     # The new path is now the monitor's: the far estimate's equilibrium starts it.
-    assert monitor.current in monitor.charts and monitor.current not in plan.charts
+    # Its charts are the replan's generation (1), keyed apart from the plan's (0).
+    assert monitor.current in monitor.charts and monitor.current[0] == 1
+    assert monitor.charts[monitor.current].key == monitor.current
+    assert {k for k in monitor.charts if k[0] == 0} == {(0, c) for c in plan.charts}
 
 
 def test_replanning_gives_up_after_bounded_failures(plan_and_model) -> None:

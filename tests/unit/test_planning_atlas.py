@@ -123,3 +123,52 @@ def test_atlas_links_neighbours_within_2r_and_assigns_points(model1, start1):
     assert set(picks) <= {c0, c1}
     z = np.array([1.0, 2.0, 2.0])
     assert np.isclose(METRIC.norm(atlas.basis(c0) @ atlas.whiten(c0, z)), 3.0)
+
+
+def test_the_growing_atlas_and_its_frozen_charts_give_one_membership():
+    """The planner's Atlas and the executor's frozen charts answer from the same tests."""
+    rng = np.random.default_rng(5)
+    atlas = Atlas(METRIC, radius=6.0, epsilon=5.0)
+    for _ in range(12):
+        basis = np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)])
+        atlas.add(np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-8.0, 8.0, size=2), [0.06]]), basis)
+    charts = atlas.charts()
+    assert any(c.neighbour_ids for c in charts)
+    seen_inside = seen_violated = 0
+    for _ in range(200):
+        x = np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-10.0, 10.0, size=2), [0.06]])
+        for cid, chart in enumerate(charts):
+            live, frozen = atlas.membership(cid, x), at.membership(chart, x, METRIC)
+            np.testing.assert_allclose(live.y, frozen.y, rtol=1e-12, atol=1e-12)
+            assert (live.within_radius, live.within_epsilon) == (frozen.within_radius, frozen.within_epsilon)
+            assert set(live.violated) == set(frozen.violated) <= set(chart.neighbour_ids)
+            assert atlas.contains(cid, x) == at.contains(chart, x, METRIC) == frozen.inside
+            seen_inside += frozen.inside
+            seen_violated += bool(frozen.violated)
+    assert seen_inside and seen_violated  # both outcomes were exercised
+
+
+def test_locating_on_a_path_keys_charts_by_generation_and_falls_back_to_a_valid_chart():
+    from dataclasses import replace
+
+    from crhil.planning import path_charts
+
+    basis = np.vstack([np.zeros((6, 3)), np.eye(3)])
+    # Two charts 4 N apart in tau1, each with the other as neighbour.
+    a = _chart(np.zeros(9), basis, neighbours=[(1, np.array([4.0, 0.0, 0.0]))])
+    b = replace(_chart(np.r_[np.zeros(6), 4.0, 0.0, 0.0], basis, neighbours=[(0, np.array([-4.0, 0.0, 0.0]))]),
+                chart_id=1)
+    plan = {a.key: a, b.key: b}
+    x = np.r_[np.zeros(6), 3.0, 0.0, 0.0]  # past a's bisector with b: b's
+    assert path_charts.locate(plan, [(0, 0), (0, 1)], x, METRIC) == (0, 1)
+    # b not on the path ahead: a is still valid there and keeps it (b's half-space counts only if b is held).
+    assert path_charts.locate({a.key: a}, [(0, 0)], x, METRIC) == (0, 0)
+    # a replan's chart 0 is another chart than the plan's chart 0.
+    moved = replace(_chart(np.r_[np.zeros(6), 20.0, 0.0, 0.0], basis), generation=1)
+    both = {**plan, moved.key: moved}
+    assert moved.key == (1, 0) and len(both) == 3
+    far = np.r_[np.zeros(6), 21.0, 0.0, 0.0]
+    assert path_charts.locate(both, [(0, 0), (0, 1), (1, 0)], far, METRIC) == (1, 0)
+    assert path_charts.locate(both, [(0, 0), (0, 1)], far, METRIC) is None
+    # A key the mapping does not hold is skipped, not an error.
+    assert path_charts.locate(both, [(7, 7), (1, 0)], far, METRIC) == (1, 0)
