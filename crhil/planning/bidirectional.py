@@ -42,27 +42,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crhil.model import Check, StabilityMode, StaticsModel
+from crhil.model import StaticsModel
 from crhil.planning import path_charts
 from crhil.planning.atlas import Metric
 from crhil.planning.atlas_rrt_star import AtlasExtender
-from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
-from crhil.planning.endpoints import resolve_ends
+from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode
-from crhil.planning.rrt_star import (
-    PROGRESS_PERIOD_S,
-    Counters,
-    PlanProgress,
-    Proposal,
-    Tree,
-    _Budget,
-    _is_ancestor,
-    path_points,
-)
+from crhil.planning.rrt_star import PROGRESS_PERIOD_S, PlanProgress, Proposal, Tree, _is_ancestor, path_points
+from crhil.planning.run_context import Clock, open_run
 from crhil.planning.settings import PlannerConfig
 
-Clock = Callable[[], float]
-_ZERO3 = np.zeros(3)
 JOIN_CANDIDATES = 3  # the other tree's nearest nodes within goal_radius a new node tries to join
 INFORMED_DRAWS = 8  # charts drawn per sample before an informed draw gives up and keeps the last
 START, GOAL = 0, 1
@@ -94,34 +83,13 @@ def run_bidirectional(
     ``config.max_nodes`` counts the nodes of both trees. Each goal is a
     root of the goal tree.
     """
-    budget = _Budget(clock, config.time_limit_s)
-    metric = Metric.of(config.metric)
-    counters = Counters()
-    settings = ContinuationSettings(
-        step=config.continuation_step, max_halvings=config.max_halvings,
-        max_iterations=config.max_iterations, keep_det_sign=config.keep_det_sign, check=config.check,
-    )
+    run = open_run(model, start, goals, config, clock, seed)
+    if isinstance(run, PlanResult):
+        return run
+    budget, metric, counters = run.budget, run.metric, run.counters
+    goal_states, goal_ids, root = run.goal_states, run.goal_ids, run.root
+    tangent_at = run.tangent_at
 
-    def empty(status: PlanStatus, message: str) -> PlanResult:
-        stats = PlanStats(0, 0, 0, counters.projections, 0, None, budget.elapsed(), None, 0, 0, 0)
-        return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
-                          config=config.as_dict())
-
-    ends = resolve_ends(model, start, goals, Check(StabilityMode(config.stability)))
-    counters.projections += ends.solves
-    if ends.failed:
-        return empty(PlanStatus.INVALID_START if ends.failed == "start" else PlanStatus.INVALID_GOAL, ends.why)
-    assert ends.start is not None
-    start_eq = ends.start
-    goal_states = [State.of(eq, model) for eq in ends.goals]
-    goal_ids = list(ends.goal_ids)
-
-    def tangent_at(state: State) -> np.ndarray:
-        counters.tangents += 1
-        _, f_lam, f_tau = model.residual_jacobian(state.lam, state.tau)
-        return -np.linalg.solve(f_lam, f_tau)
-
-    root = State.of(start_eq, model)
     trees = (Tree(metric, config.max_nodes + 1, tangent_at), Tree(metric, config.max_nodes + 1, tangent_at))
     extender = AtlasExtender(model, root, config, counters)
     extender.bound([root, *goal_states])
@@ -155,29 +123,11 @@ def run_bidirectional(
     def total_nodes() -> int:
         return len(trees[START]) + len(trees[GOAL])
 
-    def edge(a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None,
-             optional: bool = False) -> Edge:
-        counters.edge_checks += 1
-        if optional:
-            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
-                              max_halvings=config.connect_halvings, max_iterations=config.connect_iterations)
-        else:
-            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
-                              partial=lam_target is None)
-        counters.projections += e.solves
-        return e
+    edge = run.edge
 
-    # As in the one-tree loop: the tangent at ``a`` must predict the far
-    # node's lambda before any solve (a cheap filter of cross-branch joins).
+    # Joins and better parents must arrive at a known node (``RunContext.connect``).
     def connect(tree: Tree, a: int, b_state: State, optional: bool = True) -> Edge | None:
-        sa = tree.states[a]
-        if settings.det_sign_fixed and sa.det_sign != b_state.det_sign:
-            return None  # continuation would refuse it at its first step that lands
-        slope = tree.tangent(a) @ (b_state.tau - sa.tau)
-        mismatch = metric.norm(np.concatenate([b_state.lam - sa.lam - slope, _ZERO3]))
-        if mismatch > config.connect_mismatch * metric.norm(b_state.x - sa.x):
-            return None
-        return edge(sa, b_state.tau, slope, b_state.lam, optional)
+        return run.connect(tree.states[a], tree.tangent(a), b_state, optional)
 
     def best_join() -> tuple[float, _Join | None]:
         best, which = math.inf, None

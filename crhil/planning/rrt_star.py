@@ -22,16 +22,13 @@ from typing import Protocol
 
 import numpy as np
 
-from crhil.model import Check, StabilityMode, StaticsModel
+from crhil.model import StaticsModel
 from crhil.planning import path_charts
 from crhil.planning.atlas import Atlas, Metric
-from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
-from crhil.planning.endpoints import resolve_ends
+from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
+from crhil.planning.run_context import Clock, Counters, open_run
 from crhil.planning.settings import PlannerConfig
-
-Clock = Callable[[], float]
-_ZERO3 = np.zeros(3)
 
 
 @dataclass(frozen=True, slots=True)
@@ -176,35 +173,6 @@ class PlanProgress:
     elapsed_s: float
 
 
-class _Budget:
-    """The wall-time cap: only a safety cap, off unless ``time_limit_s`` is set.
-
-    Work (``max_nodes``, ``sample_budget``) is the budget that decides; a
-    clock without a limit only measures.
-    """
-
-    def __init__(self, clock: Clock | None, time_limit_s: float | None) -> None:
-        self.clock = clock
-        self.t0 = clock() if clock is not None else 0.0
-        self.limit = time_limit_s
-
-    def elapsed(self) -> float:
-        return self.clock() - self.t0 if self.clock is not None else 0.0
-
-    def expired(self) -> bool:
-        return self.limit is not None and self.clock is not None and self.elapsed() >= self.limit
-
-
-@dataclass
-class Counters:
-    samples: int = 0
-    projections: int = 0
-    tangents: int = 0
-    edge_checks: int = 0
-    rewires: int = 0
-    failed: int = 0
-
-
 def run_rrt_star(
     model: StaticsModel,
     start: object,
@@ -224,38 +192,13 @@ def run_rrt_star(
     a ``clock``) is called every ``PROGRESS_PERIOD_S`` while sampling; it
     observes and decides nothing.
     """
-    budget = _Budget(clock, config.time_limit_s)
-    metric = Metric.of(config.metric)
-    counters = Counters()
-    settings = ContinuationSettings(
-        step=config.continuation_step,
-        max_halvings=config.max_halvings,
-        max_iterations=config.max_iterations,
-        keep_det_sign=config.keep_det_sign,
-        check=config.check,
-    )
+    run = open_run(model, start, goals, config, clock, seed)
+    if isinstance(run, PlanResult):
+        return run
+    budget, metric, counters = run.budget, run.metric, run.counters
+    goal_states, goal_ids, root = run.goal_states, run.goal_ids, run.root
 
-    def empty(status: PlanStatus, message: str) -> PlanResult:
-        stats = PlanStats(0, 0, 0, counters.projections, 0, None, budget.elapsed(), None, 0, 0, 0)
-        return PlanResult(status, config.planner, seed, (), math.nan, (), (), stats, message,
-                          config=config.as_dict())
-
-    ends = resolve_ends(model, start, goals, Check(StabilityMode(config.stability)))
-    counters.projections += ends.solves
-    if ends.failed:
-        return empty(PlanStatus.INVALID_START if ends.failed == "start" else PlanStatus.INVALID_GOAL, ends.why)
-    assert ends.start is not None
-    start_eq = ends.start
-    goal_states = [State.of(eq, model) for eq in ends.goals]
-    goal_ids = list(ends.goal_ids)
-
-    def tangent_at(state: State) -> np.ndarray:
-        counters.tangents += 1
-        _, f_lam, f_tau = model.residual_jacobian(state.lam, state.tau)
-        return -np.linalg.solve(f_lam, f_tau)
-
-    tree = Tree(metric, config.max_nodes + len(goal_states) + 1, tangent_at)
-    root = State.of(start_eq, model)
+    tree = Tree(metric, config.max_nodes + len(goal_states) + 1, run.tangent_at)
     tree.add(root, -1, 0.0, ())
     extender = make_extender(model, root, config, counters)
     if hasattr(extender, "bound"):
@@ -264,40 +207,12 @@ def run_rrt_star(
     goal_nodes: dict[int, int] = {}  # goal index -> node
     first_path_nodes: int | None = None
     first_path_time: float | None = None
+    edge = run.edge
 
-    def edge(a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None,
-             optional: bool = False) -> Edge:
-        counters.edge_checks += 1
-        if optional:
-            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
-                              max_halvings=config.connect_halvings, max_iterations=config.connect_iterations)
-        else:
-            e = continue_edge(model, a, tau, slope, metric, settings, lam_target=lam_target,
-                              partial=lam_target is None)
-        counters.projections += e.solves
-        return e
-
-    # Every edge predicts from the tangent at its first node, never from
-    # the far end's lambda: a chord predictor would make a one-step edge
-    # between two known equilibria pass by construction, whatever branch
-    # each end is on.
-    # They are optional (a better parent, a rewire), so they get
-    # ``connect_halvings`` step halvings where an extension gets more.
-    #
-    # Before any solve, the tangent at ``a`` must predict lambda at ``b``
-    # to within ``connect_mismatch`` of their distance: on one branch the
-    # prediction error is second order, across branches it is O(1). On
-    # scenario 1 a ratio of 0.4 dropped 98% of the joins that continuation
-    # would have rejected (at ~11 evaluations each) and kept 88% of the
-    # ones it would have accepted.
-    # Goal links are not optional: they get the extension's step budget.
+    # Optional edges (a better parent, a rewire) get ``connect_halvings``;
+    # goal links are not optional: they get the extension's step budget.
     def connect(a: int, b_state: State, optional: bool = True) -> Edge | None:
-        sa = tree.states[a]
-        slope = tree.tangent(a) @ (b_state.tau - sa.tau)
-        mismatch = metric.norm(np.concatenate([b_state.lam - sa.lam - slope, _ZERO3]))
-        if mismatch > config.connect_mismatch * metric.norm(b_state.x - sa.x):
-            return None
-        return edge(sa, b_state.tau, slope, b_state.lam, optional)
+        return run.connect(tree.states[a], tree.tangent(a), b_state, optional)
 
     # A goal may be reachable from the start directly (a replan's short hop).
     def try_goals(node: int) -> None:
