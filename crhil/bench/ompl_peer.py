@@ -125,9 +125,9 @@ def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = 
     objective = setup.getProblemDefinition().getOptimizationObjective()
     if objective is not None and hasattr(objective, "setCostThreshold"):
         objective.setCostThreshold(ob.Cost(float("inf")))
-    t0 = time.perf_counter()
-    setup.solve(time_limit_s)
-    elapsed = time.perf_counter() - t0
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    setup.solve(time_limit_s)  # OMPL's limit is wall time: on a busy machine it gets less CPU within it
+    elapsed, cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
     success = bool(setup.haveExactSolutionPath())
     cost_mm = None
     states = 0
@@ -151,7 +151,7 @@ def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = 
         nodes = int(data.numVertices())
     return {
         "scenario": scenario, "seed": seed, "planner": planner_name, "stability": config.stability,
-        "success": success, "time_s": elapsed, "cost_mm": cost_mm,
+        "success": success, "time_s": elapsed, "cpu_s": cpu_s, "cost_mm": cost_mm,
         "nodes": nodes, "path_states": states, "charts": int(space.getChartCount()),
         "validity_checks": counters["valid"], "constraint_evaluations": counters["function"] + counters["jacobian"],
     }

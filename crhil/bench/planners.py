@@ -61,8 +61,8 @@ def _median(values: list[Any]) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def summarise(runs: list[Any]) -> dict[str, Any]:
-    """The medians of a list of ``PlanResult`` (one per seed)."""
+def summarise(runs: list[Any], cpu_s: list[float] | None = None) -> dict[str, Any]:
+    """The medians of a list of ``PlanResult`` (one per seed); ``cpu_s``: each run's process CPU time [s]."""
     from crhil.planning import PlanStatus
 
     ok = [r for r in runs if r.success]
@@ -72,6 +72,8 @@ def summarise(runs: list[Any]) -> dict[str, Any]:
         "samples_median": _median([r.stats.samples_to_first_path for r in ok]),
         "cost_mm_median": _median([r.cost_mm for r in ok]),
         "time_s_median": _median([r.stats.time_s for r in runs]),
+        # Wall time on a shared machine counts the other jobs too; CPU time much less so.
+        "cpu_s_median": _median(list(cpu_s)) if cpu_s else None,
         "time_to_first_path_s_median": _median([r.stats.time_to_first_path_s for r in ok]),
         "projections_median": _median([r.stats.projections for r in runs]),
         "nodes_median": _median([r.stats.nodes for r in runs]),
@@ -86,6 +88,7 @@ def _summarise_ompl(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "samples_median": _median([r.get("nodes") for r in ok]),
         "cost_mm_median": _median([r.get("cost_mm") for r in ok]),
         "time_s_median": _median([r.get("time_s") for r in runs]),
+        "cpu_s_median": _median([r.get("cpu_s") for r in runs]),
         "time_to_first_path_s_median": _median([r.get("time_s") for r in ok]),
         "projections_median": None,
         "nodes_median": _median([r.get("nodes") for r in runs]),
@@ -119,13 +122,13 @@ class PlannerBenchReport:
                     f"{f(s['time_s_median'], '7.2f')}")
 
         stat_head = f"{'success':>8} {'nodes1':>7} {'cost mm':>8} {'first s':>7} {'time s':>7}"
-        head = f"{'problem':<10} {'planner':<24} {'mode':<6} {stat_head} {'solves':>7}"
+        head = f"{'problem':<10} {'planner':<24} {'mode':<6} {stat_head} {'cpu s':>7} {'solves':>7}"
         lines = [f"The suite: {self.seeds} seeds, {self.max_nodes} nodes, our settings, medians over successful "
                  "runs (* the default planner)", head, "-" * len(head)]
         for r in self.rows:
             mark = "*" if r.get("default") else " "
             lines.append(f"{r['problem']:<10} {r['planner'] + mark:<24} {r['stability']:<6} {cells(r)} "
-                         f"{f(r.get('projections_median'), '7.0f')}")
+                         f"{f(r.get('cpu_s_median'), '7.2f')} {f(r.get('projections_median'), '7.0f')}")
         if self.table_i:
             head = (f"{'problem':<10} {'planner':<24} | paper settings {stat_head} | ours {stat_head} "
                     f"| {'paper samples':>13} {'cost':>6} {'time s':>7}")
@@ -170,6 +173,10 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
     report = PlannerBenchReport(seeds=seeds, max_nodes=max_nodes, ompl_available=available(), first_path=first_path)
     use_ompl = ompl and report.ompl_available
     cache: dict[tuple[str, str, str, bool], list[Any]] = {}
+    cpu: dict[tuple[str, str, str, bool], list[float]] = {}
+
+    def summary(name: str, problem_name: str, mode: str, paper: bool) -> dict[str, Any]:
+        return summarise(runs(name, problem_name, mode, paper), cpu[(problem_name, name, mode, paper)])
 
     def runs(name: str, problem_name: str, mode: str, paper: bool) -> list[Any]:
         key = (problem_name, name, mode, paper)
@@ -182,11 +189,14 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                                      stop_at_first_path=first_path or None)
         settings = "paper" if paper else "ours"
         out = []
+        cpu[key] = []
         for seed in range(seeds):
             line = (progress_line(f"{problem_name} {name} {mode} {settings} seed {seed + 1}/{seeds}")
                     if progress else None)
+            cpu0 = time.process_time()
             out.append(plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(seed),
                             seed=seed, clock=time.perf_counter, progress=line))
+            cpu[key].append(time.process_time() - cpu0)
         if progress:
             done = sum(r.success for r in out)
             sys.stderr.write(f"\r{problem_name} {name} {mode} {settings}: {done}/{seeds} paths\x1b[K\n")
@@ -198,7 +208,7 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         for name in planners:
             report.rows.append({"problem": problem_name, "planner": name, "default": name == DEFAULT_PLANNER,
                                 "stability": mode, "settings": "ours",
-                                **summarise(runs(name, problem_name, mode, False))})
+                                **summary(name, problem_name, mode, False)})
         for ompl_name in (ompl_planners or (OMPL_BEST,)) if use_ompl else ():
             runs_o = []
             for seed in range(seeds):
@@ -221,8 +231,8 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                 report.table_i.append({
                     "problem": problem_name, "planner": name, "default": name == DEFAULT_PLANNER,
                     "stability": "rank",
-                    "paper_settings": summarise(runs(name, problem_name, "rank", True)),
-                    "ours": summarise(runs(name, problem_name, "rank", False)),
+                    "paper_settings": summary(name, problem_name, "rank", True),
+                    "ours": summary(name, problem_name, "rank", False),
                     "paper": None if paper is None else {"samples": paper[0], "cost_mm": paper[1], "time_s": paper[2]},
                 })
     if not report.ompl_available:
@@ -235,8 +245,9 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                             f"nodes1 and first s are those of the {max_nodes}-node run (nothing before the first "
                             "path depends on what follows), cost is the first path's, time s is first s.")
     else:
-        report.notes.append(f"ours: time s is the whole {max_nodes}-node run; first s the time to the first path; "
-                            "nodes1 the nodes in the tree(s) when it appeared.")
+        report.notes.append(f"ours: time s is the whole {max_nodes}-node run (wall); cpu s its process CPU time; "
+                            "first s the wall time to the first path; nodes1 the nodes in the tree(s) when it "
+                            "appeared.")
     return report
 
 

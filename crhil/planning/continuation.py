@@ -141,8 +141,21 @@ def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
     pb = _resample(b.positions_m, lb, s)
     d = pb - pa
     moved = np.sqrt(np.einsum("ij,ij->i", d, d))
+    # Quick accept, the same verdict: a resampled point lies within half a
+    # chord of a node, the distance to a solid is 1-Lipschitz, and the
+    # state's clearance is the least over its nodes; far from every solid
+    # that bound alone proves the sweep clear.
+    if np.max(moved) < (a.clearance_m - 0.5 * _longest_chord_m(a.positions_m)
+                        + b.clearance_m - 0.5 * _longest_chord_m(b.positions_m)):
+        return True
     clear = point_clearances(model, np.vstack([pa, pb]))  # one call for both rods
     return bool(np.all(moved < clear[: len(s)] + clear[len(s):]))
+
+
+def _longest_chord_m(positions_m: np.ndarray) -> float:
+    """The longest distance between consecutive backbone nodes [m]."""
+    d = np.diff(positions_m, axis=0)
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

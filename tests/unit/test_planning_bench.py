@@ -59,6 +59,7 @@ def test_each_row_is_the_median_of_its_own_runs(report):
     for row in report.as_json()["rows"]:
         _assert_summary_of(row, _runs(row["problem"], row["planner"], row["stability"], paper=False))
         assert 2 <= row["nodes_median"] <= MAX_NODES and row["projections_median"] > 0
+        assert row["cpu_s_median"] > 0.0  # each run's process CPU time, beside its wall time
 
 
 def test_table_one_puts_the_paper_settings_beside_ours(report):
@@ -93,6 +94,7 @@ def test_text_prints_each_row_with_its_numbers(report):
         line = next(t for t in text if t.startswith(f"{row['problem']:<10} {row['planner'] + mark:<24} "))
         assert f"{row['successes']:>3}/{row['runs']:<4}" in line
         assert format(row["projections_median"], "7.0f") in line
+        assert format(row["cpu_s_median"], "7.2f") in line
         if row["cost_mm_median"] is not None:
             assert format(row["cost_mm_median"], "8.1f") in line
     for row in report.as_json()["table_i"]:
