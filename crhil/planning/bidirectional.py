@@ -155,6 +155,13 @@ def run_bidirectional(
         s = trees[side].states[n]
         candidates = other.within(s.x, config.goal_radius)
         if len(candidates):
+            # Once a path exists, only a join whose lower bound beats it (informed).
+            best_mm = best_join()[0]
+            if math.isfinite(best_mm):
+                here = trees[side].costs[n]
+                candidates = np.array([m for m in candidates.tolist()
+                                       if here + other.tip_distance_mm(m, s.tip_position_m) + other.costs[m] < best_mm],
+                                      dtype=int)
             # Nearest first; the tangent test drops cross-branch pairs before any solve.
             for m in candidates[:JOIN_CANDIDATES].tolist():
                 e = connect(trees[side], n, other.states[m], optional=False)
@@ -192,9 +199,15 @@ def run_bidirectional(
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
         neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m
+        # Once a path exists, an optional edge that cannot lead to a shorter
+        # one is not checked (informed): its cost so far plus the straight
+        # tip distance to the tree's far end must beat the best path.
+        best_mm = best_join()[0]
+        informed = math.isfinite(best_mm)
+        h_new = to_go_mm(side, tip) if informed else 0.0
         bounds = sorted((tree.costs[j] + tree.tip_distance_mm(j, tip), j) for j in neighbours.tolist() if j != near)
         for bound, j in bounds[: config.max_rewire_checks]:
-            if bound >= best_cost:
+            if bound >= best_cost or bound + h_new >= best_mm:
                 break
             e = connect(tree, j, new_state)
             if e is not None and e.valid and tree.costs[j] + e.cost_mm < best_cost:
@@ -208,7 +221,7 @@ def run_bidirectional(
             if j == best_parent:
                 continue
             bound = best_cost + tree.tip_distance_mm(j, tip)
-            if bound < tree.costs[j]:
+            if bound < tree.costs[j] and (not informed or bound + to_go_mm(side, tree.tips[j]) < best_mm):
                 gains.append((bound - tree.costs[j], j))
         gains.sort()
         for _, j in gains[: config.max_rewire_checks]:
@@ -217,6 +230,12 @@ def run_bidirectional(
                 tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
                 counters.rewires += 1
         return new
+
+    def to_go_mm(side: int, tip: np.ndarray) -> float:
+        """A lower bound of the tip path [mm] from ``tip`` to the far end of ``trees[side]``'s search (a goal, or the start)."""
+        if side == START:
+            return float(np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3
+        return float(np.linalg.norm(tip - start_tip)) * 1e3
 
     def informed_chart_ok(cid: int, best_mm: float) -> bool:
         tip = chart_tips.get(cid)
