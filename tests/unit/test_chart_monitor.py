@@ -91,7 +91,9 @@ def test_a_wall_time_cap_that_binds_is_reported_and_ignored_off_the_real_clock(p
     plan, model = plan_and_model
     cap = ReplanSettings(wall_time_cap_s=1e-9)
     k = 2
-    tau = plan.taus[k] + np.array([8.0, -8.0, 0.0])  # too far for a direct hop to the path
+    # Too far for a direct hop to the path (a hop would succeed before the
+    # cap is first checked): 14 N off in tau, beyond goal_radius of node k.
+    tau = plan.taus[k] + np.array([10.0, -10.0, 0.0])
     eq = model.solve(tau, plan.lams[k])
     assert eq.valid
     far = _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
