@@ -158,10 +158,9 @@ def run_bidirectional(
             # Once a path exists, only a join whose lower bound beats it (informed).
             best_mm = best_join()[0]
             if math.isfinite(best_mm):
-                here = trees[side].costs[n]
-                candidates = np.array([m for m in candidates.tolist()
-                                       if here + other.tip_distance_mm(m, s.tip_position_m) + other.costs[m] < best_mm],
-                                      dtype=int)
+                bound = (trees[side].costs[n] + other.tip_distances_mm(candidates, s.tip_position_m)
+                         + other.costs_of(candidates))
+                candidates = candidates[bound < best_mm]
             # Nearest first; the tangent test drops cross-branch pairs before any solve.
             for m in candidates[:JOIN_CANDIDATES].tolist():
                 e = connect(trees[side], n, other.states[m], optional=False)
@@ -205,7 +204,9 @@ def run_bidirectional(
         best_mm = best_join()[0]
         informed = math.isfinite(best_mm)
         h_new = to_go_mm(side, tip) if informed else 0.0
-        bounds = sorted((tree.costs[j] + tree.tip_distance_mm(j, tip), j) for j in neighbours.tolist() if j != near)
+        others = neighbours[neighbours != near]
+        bounds = sorted(zip((tree.costs_of(others) + tree.tip_distances_mm(others, tip)).tolist(),
+                            others.tolist(), strict=True))
         for bound, j in bounds[: config.max_rewire_checks]:
             if bound >= best_cost or bound + h_new >= best_mm:
                 break
@@ -216,14 +217,13 @@ def run_bidirectional(
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
         filed(side, new)
-        gains = []
-        for j in neighbours.tolist():
-            if j == best_parent:
-                continue
-            bound = best_cost + tree.tip_distance_mm(j, tip)
-            if bound < tree.costs[j] and (not informed or bound + to_go_mm(side, tree.tips[j]) < best_mm):
-                gains.append((bound - tree.costs[j], j))
-        gains.sort()
+        others = neighbours[neighbours != best_parent]
+        via_new = best_cost + tree.tip_distances_mm(others, tip)
+        gain = via_new - tree.costs_of(others)
+        keep = gain < 0.0
+        if informed:
+            keep &= via_new + to_go_mm_many(side, tree.tips[others]) < best_mm
+        gains = sorted(zip(gain[keep].tolist(), others[keep].tolist(), strict=True))
         for _, j in gains[: config.max_rewire_checks]:
             e = connect(tree, new, tree.states[j])
             if e is not None and e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
@@ -236,6 +236,14 @@ def run_bidirectional(
         if side == START:
             return float(np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3
         return float(np.linalg.norm(tip - start_tip)) * 1e3
+
+    def to_go_mm_many(side: int, tips: np.ndarray) -> np.ndarray:
+        """``to_go_mm`` of each row of ``tips`` (k, 3) [m], (k,) [mm]."""
+        if side == START:
+            d = tips[:, None, :] - goal_tips[None, :, :]
+            return np.sqrt(np.einsum("kgj,kgj->kg", d, d)).min(axis=1) * 1e3  # type: ignore[no-any-return]
+        d = tips - start_tip
+        return np.sqrt(np.einsum("kj,kj->k", d, d)) * 1e3  # type: ignore[no-any-return]
 
     def informed_chart_ok(cid: int, best_mm: float) -> bool:
         tip = chart_tips.get(cid)

@@ -133,8 +133,18 @@ class Tree:
         idx = np.flatnonzero(d2 <= radius * radius)
         return idx[np.argsort(d2[idx])]
 
-    def tip_distance_mm(self, i: int, tip: np.ndarray) -> np.ndarray | float:
+    def tip_distance_mm(self, i: int, tip: np.ndarray) -> float:
+        """Straight distance [mm] from node ``i``'s tip to ``tip`` (3,) [m]: a lower bound of the tip path."""
         return float(np.linalg.norm(self.tips[i] - tip)) * 1e3
+
+    def tip_distances_mm(self, nodes: np.ndarray, tip: np.ndarray) -> np.ndarray:
+        """``tip_distance_mm`` of each of ``nodes`` (k,), (k,) [mm]."""
+        d = self.tips[nodes] - tip
+        return np.sqrt(np.einsum("ij,ij->i", d, d)) * 1e3  # type: ignore[no-any-return]
+
+    def costs_of(self, nodes: np.ndarray) -> np.ndarray:
+        """Costs [mm] of ``nodes`` (k,)."""
+        return np.fromiter((self.costs[j] for j in nodes.tolist()), dtype=float, count=len(nodes))
 
     def reparent(self, node: int, parent: int, cost_mm: float, edge: tuple[State, ...]) -> None:
         old = self.parents[node]
@@ -270,8 +280,9 @@ def run_rrt_star(
         neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m
         # Choose parent: cheapest lower bound first, stop at the first valid edge.
-        bounds = [(tree.costs[j] + tree.tip_distance_mm(j, tip), j) for j in neighbours.tolist() if j != near]
-        bounds.sort()
+        others = neighbours[neighbours != near]
+        bounds = sorted(zip((tree.costs_of(others) + tree.tip_distances_mm(others, tip)).tolist(),
+                            others.tolist(), strict=True))
         for bound, j in bounds[: config.max_rewire_checks]:
             if bound >= best_cost:
                 break
@@ -282,14 +293,9 @@ def run_rrt_star(
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
         # Rewire: neighbours the new node might shorten, most promising first.
-        gains = []
-        for j in neighbours.tolist():
-            if j == best_parent:
-                continue
-            bound = best_cost + tree.tip_distance_mm(j, tip)
-            if bound < tree.costs[j]:
-                gains.append((bound - tree.costs[j], j))
-        gains.sort()
+        others = neighbours[neighbours != best_parent]
+        gain = best_cost + tree.tip_distances_mm(others, tip) - tree.costs_of(others)
+        gains = sorted((g, j) for g, j in zip(gain.tolist(), others.tolist(), strict=True) if g < 0.0)
         for _, j in gains[: config.max_rewire_checks]:
             e = connect(new, tree.states[j])
             if e is not None and e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
