@@ -16,7 +16,7 @@ node whose edge holds it), used to open a chart where none covers it.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -63,6 +63,8 @@ def assign(atlas: Atlas, points: Sequence[PathPoint]) -> tuple[Waypoint, ...]:
     """
     out: list[Waypoint] = []
     current: int | None = points[0].node_chart if points and points[0].node_chart >= 0 else None
+    previous: np.ndarray | None = None
+    previous_basis: Callable[[], np.ndarray] = points[0].owner_basis if points else (lambda: np.empty((9, 3)))
     for p in points:
         x = p.state.x
         cid = covering(atlas, x, current, p.node_chart)
@@ -71,7 +73,16 @@ def assign(atlas: Atlas, points: Sequence[PathPoint]) -> tuple[Waypoint, ...]:
             cid = atlas.add(p.owner_x, basis)
             if not atlas.contains(cid, x):
                 cid = atlas.add(x, basis)
+        elif cid != current and previous is not None and not atlas.contains(cid, previous):
+            # Two charts that each hold one end of a step can leave a gap
+            # between them, where the chart monitor would see an estimate
+            # that follows the path in none. Charts at both ends overlap
+            # over the whole step when it is shorter than 2R.
+            cid = atlas.add(x, p.owner_basis())
+            if not atlas.contains(cid, previous) and not np.array_equal(atlas.origin(out[-1].chart_id), previous):
+                out[-1] = replace(out[-1], chart_id=atlas.add(previous, previous_basis()))
         current = cid
+        previous, previous_basis = x, p.owner_basis
         out.append(Waypoint(p.state.lam, p.state.tau, cid, p.state.tip_position_m, p.node_id))
     return tuple(out)
 

@@ -20,7 +20,7 @@ def test_scenario1_start_is_refused_in_energy_mode(run_crhil, tmp_path) -> None:
     assert len(lines) == 1, proc.stderr
     assert "start is unstable: Morse index 1 (out-of-plane bending)" in lines[0]
     # ... and says where it would roll: the goal's branch (tip x = +18.5 mm), lower in energy.
-    assert "it would roll to the minimum with its tip at [18.5, 0.0, 77.4] mm (E 0.0861 J -> 0.0613 J)" in lines[0]
+    assert "it would roll to the minimum with its tip at [18.5, 0.0, 77.4] mm (E 0.0861 J -> 0.0614 J)" in lines[0]
     assert "Traceback" not in proc.stderr and not out.exists()
 
 

@@ -52,7 +52,7 @@ def test_round_trip(plan_path, result_and_problem):
     assert p.stats["nodes"] == result.stats.nodes
 
 
-def test_backbones_are_foxglove_scene_updates(plan_path):
+def test_backbones_are_foxglove_scene_updates(plan_path, result_and_problem):
     from mcap.reader import make_reader
 
     from crhil.records.foxglove import decode
@@ -63,7 +63,8 @@ def test_backbones_are_foxglove_scene_updates(plan_path):
                   for s, c, m in reader.iter_messages(topics=[TOPIC_BACKBONE])]
     assert scenes and all(name == "foxglove.SceneUpdate" for name, _ in scenes)
     line = scenes[0][1]["entities"][0]["lines"][0]
-    assert line.get("type", "LINE_STRIP") == "LINE_STRIP" and len(line["points"]) == 65
+    _, _, backbones = result_and_problem
+    assert line.get("type", "LINE_STRIP") == "LINE_STRIP" and len(line["points"]) == len(backbones[0])
 
 
 @pytest.mark.parametrize("keep", [0.3, 0.6, 0.95])
