@@ -141,6 +141,8 @@ def test_a_stop_requested_before_motion_never_enables_the_drives(tmp_path, monke
 
     monkeypatch.setattr(Executor, "_prepare", prepare_then_interrupt)
     log_path = tmp_path / "run.mcap"
+    # Whatever held SIGINT before (Python's handler, or SIG_IGN in a shell's background job).
+    before = signal.getsignal(signal.SIGINT)
     code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
     assert code == 130
     s = json.loads(capsys.readouterr().out)
@@ -150,7 +152,7 @@ def test_a_stop_requested_before_motion_never_enables_the_drives(tmp_path, monke
     kinds = [e["kind"] for e in log.payloads("/events")]
     assert "enabled" not in kinds and "ramp_down" not in kinds
     assert not log.payloads("/setpoints")
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # crhil's handler is gone
+    assert signal.getsignal(signal.SIGINT) is before  # crhil's handler is gone, the previous one back
 
 
 def test_a_stop_while_enabling_ramps_down_from_the_measured_state(tmp_path, monkeypatch, capsys) -> None:
