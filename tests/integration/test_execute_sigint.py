@@ -4,31 +4,21 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import time
 
 import numpy as np
 
 from crhil.records.run_log import read_run_log
-from tests.conftest import PLANS, _crhil_command
+from tests.conftest import PLANS, _crhil_command, signal_while_executing
 
 
 def test_sigint_mid_run_ramps_down_and_exits_130(tmp_path) -> None:
     log_path = tmp_path / "run.mcap"
     proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "scenario2.mcap"), "--sim",
                              "--log", str(log_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # Wait until the plan is running (the log shows the execute event), then interrupt.
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        time.sleep(0.2)
-        if log_path.exists():
-            try:
-                if any(e["kind"] == "execute" for e in read_run_log(log_path).payloads("/events")):
-                    break
-            except Exception:  # noqa: BLE001 — the file is being written
-                pass
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    # Interrupt at the execute phase's first progress line, however slow the machine.
+    early = signal_while_executing(proc, signal.SIGINT)
+    _, rest = proc.communicate(timeout=60)
+    err = early + rest
     assert proc.returncode == 130, err
     assert "interrupted" in err.strip().splitlines()[-1]
     log = read_run_log(log_path)
