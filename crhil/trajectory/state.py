@@ -144,4 +144,6 @@ def tau_bounds(robot: RobotParameters, pretension_n: float) -> tuple[np.ndarray,
             f"pretension_n must lie in [0, max_tension_n = {robot.max_tension_n:g}) N, got {pretension_n!r}"
         )
     t = robot.max_tension_n - pretension_n
+    while pretension_n + t > robot.max_tension_n:  # the difference rounded up: p + t must not
+        t = math.nextafter(t, 0.0)
     return np.array([-t, -t, robot.min_length_m]), np.array([t, t, robot.max_length_m])

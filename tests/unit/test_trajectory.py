@@ -6,6 +6,7 @@ property test (test_trajectory_properties.py) reuses it.
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -501,3 +502,19 @@ def test_bench_function_reports_its_figures() -> None:
     assert values["trajectory_duration_s"] <= values["trajectory_duration_stop_all_s"] + 1e-9
     assert values["trajectory_max_deviation"] <= 1.0
     assert "30-waypoint" in report.as_text()
+
+
+def test_tau_bounds_keep_pretension_plus_tension_within_the_maximum_in_floating_point() -> None:
+    # max - p, added back to p, can round one ulp above max (49.184317985870145 N
+    # with p = 2.459 N did): the bound on |τ| must leave p + |τ| <= max exactly.
+    from crhil.trajectory.state import tau_bounds
+
+    rounded_up = 0
+    for max_tension in np.linspace(20.0, 80.0, 61) + 0.184317985870145:
+        robot = dataclasses.replace(ROBOT, max_tension_n=float(max_tension))
+        for pretension in np.linspace(0.0, max_tension, 200, endpoint=False):
+            rounded_up += pretension + (max_tension - pretension) > max_tension
+            _, upper = tau_bounds(robot, float(pretension))
+            tensions = tendon_setpoints(np.array([upper[0], -upper[1], upper[2]]), pretension)
+            assert np.all(tensions <= robot.max_tension_n)
+    assert rounded_up > 0  # the grid holds cases the plain difference gets wrong
