@@ -118,11 +118,45 @@ def _compile_command(compiler: str, source: Path, target: Path) -> list[str]:
     return ["sh", "-c", script]
 
 
-_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+class _CallPlan:
+    """One CasADi function's ctypes call through a single fresh block per call.
 
+    The block holds the argument and result pointer tables, then the inputs
+    and the outputs, dense and column-major as CasADi lays them out. It is a
+    ctypes array seen through numpy: its address costs 0.1 us, where each
+    ``ndarray.ctypes`` pointer costs about 2 us, and the pointer tables are
+    one vector add instead of a ctypes array built from a pointer per
+    argument (that per-call plumbing was 45 us of a 150 us ``measure``).
+    The outputs are views of the block, which nothing else sees: fresh arrays
+    the caller may keep.
+    """
 
-def _ptr(a: np.ndarray) -> ctypes._Pointer:  # type: ignore[type-arg]
-    return a.ctypes.data_as(_DOUBLE_P)
+    def __init__(self, fn: ctypes._CFuncPtr, function: ca.Function, out_shapes: list[tuple[int, ...]]) -> None:
+        self._fn = fn
+        in_sizes = [int(function.numel_in(i)) for i in range(function.n_in())]
+        out_sizes = [int(np.prod(shape)) for shape in out_shapes]
+        n_ptr = len(in_sizes) + len(out_sizes)
+        starts = np.cumsum([n_ptr, *in_sizes, *out_sizes])
+        self._n_in = len(in_sizes)
+        # Byte offsets of each input and output from the block's start.
+        self._offsets = (8 * starts[:-1]).astype(np.uint64)
+        self._inputs = [slice(int(a), int(b)) for a, b in zip(starts[: self._n_in], starts[1 : self._n_in + 1])]
+        self._outputs = [
+            (slice(int(a), int(b)), shape)
+            for a, b, shape in zip(starts[self._n_in : -1], starts[self._n_in + 1 :], out_shapes)
+        ]
+        self._n_ptr = n_ptr
+        self._buffer = ctypes.c_double * int(starts[-1])
+
+    def __call__(self, inputs: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        buf = self._buffer()
+        address = ctypes.addressof(buf)
+        block = np.frombuffer(buf)
+        block[: self._n_ptr].view(np.uint64)[:] = self._offsets + np.uint64(address)
+        for sl, value in zip(self._inputs, inputs, strict=True):
+            block[sl] = value
+        self._fn(address, address + 8 * self._n_in)
+        return [block[sl].reshape(shape, order="F") for sl, shape in self._outputs]
 
 
 class Backend:
@@ -230,7 +264,7 @@ class Backend:
             "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,), (6, n)],
         }
         self._out_shapes = out_shapes
-        self._calls: dict[str, object] = {}
+        self._calls: dict[str, _CallPlan] = {}
         self._setup_calls(self._lib, _LIBRARIES["solve"])
 
     def _setup_calls(self, lib: ctypes.CDLL, names: tuple[str, ...]) -> None:
@@ -238,7 +272,7 @@ class Backend:
             fn = getattr(lib, f"crhil_call_{name}")
             fn.restype = ctypes.c_int
             fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-            self._calls[name] = fn
+            self._calls[name] = _CallPlan(fn, self._function(name), self._out_shapes[name])
 
     def _call(self, name: str, *inputs: np.ndarray) -> list[np.ndarray]:
         if not self.compiled:
@@ -251,19 +285,12 @@ class Backend:
                 self._stability()
             else:
                 self._full()
-        fn = self._calls[name]
-        # Fresh buffers every call: one backend serves every model of its
+        # A fresh buffer every call: one backend serves every model of its
         # layout, ctypes releases the GIL during the call, and the executor,
         # the emulator and calibration's workers call it from their own
         # threads. Shared buffers would let one thread's inputs overwrite
         # another's mid-call. (The C side keeps its work arrays on the stack.)
-        ins = [np.ascontiguousarray(a, dtype=float) for a in inputs]
-        # CasADi outputs are column-major: allocate Fortran order.
-        outs = [np.empty(shape, order="F") for shape in self._out_shapes[name]]
-        arg = (_DOUBLE_P * len(ins))(*[_ptr(a) for a in ins])
-        res = (_DOUBLE_P * len(outs))(*[_ptr(a) for a in outs])
-        fn(arg, res)  # type: ignore[operator]
-        return outs
+        return self._calls[name](inputs)
 
     # -- public evaluation --------------------------------------------------
     def fj(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
