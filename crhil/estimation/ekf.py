@@ -493,12 +493,16 @@ class ManifoldEstimator:
         q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
         x = self._x
         t1_before, t2_before = float(x[6]) * float(scale_tau[0]), float(x[7]) * float(scale_tau[1])
-        # As filterpy's x + B u with a column u: the first update's S (cond ~ 1e9 from the
-        # wide prior) is evaluated here, and must not differ from filterpy's by a bit.
-        self._x = x + (phi_s @ (dtau / scale_tau).reshape(3, 1))[:, 0]
-        self._p = self._p + q
+        self._move(dtau / scale_tau, q)
         self._q = q
         return t1_before, t2_before
+
+    def _move(self, u_s: np.ndarray, q: np.ndarray) -> None:
+        """filterpy's predict with F = I and B = Phi: x += Phi u, P += Q (u (3,) scaled)."""
+        # As filterpy's x + B u with a column u: the first update's S (cond ~ 1e9 from the
+        # wide prior) is evaluated here, and must not differ from filterpy's by a bit.
+        self._x = self._x + (self._tangent @ u_s.reshape(3, 1))[:, 0]
+        self._p = self._p + q
 
     def _correct(self, h_used: np.ndarray, y_used: np.ndarray, pht: np.ndarray, s: np.ndarray) -> None:
         """filterpy's EKF update with the stacked, whitened rows (R = I).
