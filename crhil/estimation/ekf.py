@@ -120,6 +120,7 @@ from crhil.model import Measurement, StaticsModel
 _TAU = slice(6, 9)
 _EYE3 = np.eye(3)
 _EYE9 = np.eye(9)
+_EYE15 = np.eye(N_ROWS)
 _GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
 _ALL_ROWS = np.arange(N_ROWS)
 _SENSOR_SLICES = tuple(GROUP_ROWS[name] for name in SENSOR_GROUPS)
@@ -229,6 +230,10 @@ class ManifoldEstimator:
         self._h_scale = self._scale[None, :] / self._sigma[:, None]
         self._outer_scale = np.outer(self._scale, self._scale)
         self._tangent_scale = self._scale[6:][None, :] / self._scale[:, None]
+        # Phi's scaled rows: lambda's (negated, for -F_lambda^-1 F_tau) and tau's (constant).
+        self._neg_tangent_head = -self._tangent_scale[:6]
+        self._tangent_tail = np.zeros((9, 3))
+        self._tangent_tail[6:] = _EYE3 * self._tangent_scale[6:]
         self._drive_std = walk * np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
         # Entries of the sensors' 9 x 9 innovation covariance inside one group's block.
         self._block_mask = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS), dtype=bool)
@@ -320,10 +325,10 @@ class ManifoldEstimator:
 
     def _tangent_from(self, f_lam_inv_f_tau: np.ndarray) -> np.ndarray:
         """Phi = [-F_lambda^-1 F_tau; I] in scaled units, from F_lambda^-1 F_tau (6, 3)."""
-        phi = np.empty((9, 3))
-        phi[:6] = -f_lam_inv_f_tau
-        phi[6:] = _EYE3
-        return phi * self._tangent_scale  # type: ignore[no-any-return]
+        phi = self._tangent_tail.copy()
+        # -a * d is a * -d, bit for bit.
+        np.multiply(f_lam_inv_f_tau, self._neg_tangent_head, out=phi[:6])
+        return phi
 
     # -- one cycle -----------------------------------------------------------
 
@@ -442,7 +447,7 @@ class ManifoldEstimator:
         p = self._p
         pht = p @ h_s.T
         s_all = h_s @ pht
-        s_all.flat[:: N_ROWS + 1] += 1.0
+        s_all += _EYE15  # + R = I, as filterpy adds it (off the diagonal x + 0.0 is x)
         results, rows = self._gate(y, y_s, s_all, usable)
 
         excursion = results["excursion"].status
@@ -451,7 +456,7 @@ class ManifoldEstimator:
         elif excursion != UNAVAILABLE:
             self._excursion_rejections = 0
 
-        self._accept_references(z_sensor, h_sensor, results)
+        self._accept_references(z_sensor, h_sensor, None if rows is None else results)
         if rows is None:
             self._correct(h_s, y_s, pht, s_all)
         else:
@@ -704,16 +709,20 @@ class ManifoldEstimator:
         self._flagged |= stuck
         return tuple(CHANNELS[i] for i in np.flatnonzero(stuck))
 
-    def _accept_references(self, z: np.ndarray, h: np.ndarray, results: dict[str, GroupResult]) -> None:
+    def _accept_references(
+        self, z: np.ndarray, h: np.ndarray, results: dict[str, GroupResult] | None
+    ) -> None:
         """Channels that passed a stuck test move their reference, unless their
-        group was rejected (a spike must not become the reference)."""
+        group was rejected (a spike must not become the reference); ``results``
+        None: every group was fused whole."""
         due = self._due
         if not _count(due):
             return
-        due = due.copy()
-        for name in SENSOR_GROUPS:
-            if not results[name].fused:
-                due[GROUP_ROWS[name]] = False
+        if results is not None:
+            due = due.copy()
+            for name in SENSOR_GROUPS:
+                if not results[name].fused:
+                    due[GROUP_ROWS[name]] = False
         self._ref_z[due] = z[due]
         self._ref_h[due] = h[due]
         self._still_tests[due] = 0
