@@ -15,15 +15,13 @@ It is not used at run time. See :mod:`crhil.estimation.ekf` for the model.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from crhil.estimation.config import EstimatorConfig
 from crhil.estimation.ekf import ManifoldEstimator
 from crhil.estimation.sensors import N_ROWS
-from crhil.model import StaticsModel
 
 
 class _ManifoldFilter(ExtendedKalmanFilter):  # type: ignore[misc]
@@ -48,20 +46,9 @@ class FilterpyManifoldEstimator(ManifoldEstimator):
     Same parameters as :class:`~crhil.estimation.ManifoldEstimator`.
     """
 
-    def __init__(
-        self,
-        model: StaticsModel,
-        *,
-        lam: np.ndarray,
-        tau: np.ndarray,
-        covariance: np.ndarray | None = None,
-        config: EstimatorConfig | None = None,
-        branch_hints: Sequence[np.ndarray] = (),
-        dt_s: float | None = None,
-    ) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._filter = _ManifoldFilter()
-        super().__init__(model, lam=lam, tau=tau, covariance=covariance, config=config,
-                         branch_hints=branch_hints, dt_s=dt_s)
+        super().__init__(*args, **kwargs)
 
     def _move(self, u_s: np.ndarray, q: np.ndarray) -> None:
         f = self._filter

@@ -1,18 +1,18 @@
 """The lean estimator against its filterpy reference, on the same samples.
 
 ``ManifoldEstimator`` computes filterpy's predict and Joseph-form update
-itself; ``FilterpyManifoldEstimator`` is the implementation on filterpy's
-``ExtendedKalmanFilter`` it replaced. Fed the same readings and commands,
-they must take the same decisions (group statuses, flags, relocalisation)
-and agree on the estimate to rounding.
+itself; ``FilterpyManifoldEstimator`` is the same estimator (a subclass)
+with those two steps done by filterpy's ``ExtendedKalmanFilter``, as it
+was first written. Fed the same readings and commands, they must take the
+same decisions (group statuses, flags, relocalisation) and agree on the
+estimate to rounding.
 
 Tolerances, and what was measured (scenario 2, 300 updates): x within
 1e-9 of its sigma (measured 7e-12), P within 1e-12 of
 sqrt(P_ii P_jj) (measured 4e-15), NIS within 1e-6 relative (measured 2e-8,
 in the first update from the wide prior, where the gate's covariance is
-the difference of two numbers 1e6 times larger than itself). The residue is
-LAPACK's: scipy's ``dgesv`` in place of numpy.linalg's for the corrector
-and the gate (with numpy's, the two agree bit for bit). The gain
+the difference of two numbers 1e6 times larger than itself). Everything but the
+two filter steps is shared, so the residue is the rounding of those. The gain
 K = P H^T S^-1 must be formed with S inverted as filterpy does: with
 cond(S) ~ 1e9 in the first updates, a solve in its place is 1e5 times
 closer to the exact gain but 1.4e-3 sigma away from filterpy's.
