@@ -66,7 +66,8 @@ Arithmetic: filterpy's, without filterpy
     ~1e-3 sigma. One S serves the gate too (its covariances given the
     constraint are S's Schur complement). The filterpy implementation is
     kept as the reference
-    (:class:`crhil.estimation.reference.FilterpyManifoldEstimator`); on the
+    (:class:`crhil.estimation.reference.FilterpyManifoldEstimator`, this
+    class with only ``_move`` and ``_correct`` done by filterpy); on the
     same samples the two take the same decisions and agree to ~1e-11 sigma
     (``tests/unit/test_estimation_reference.py``).
 
@@ -76,10 +77,13 @@ Cost and rate
     and next cycle's Phi) in one call; the rest is 15 x 9 linear algebra.
     A tension crossing zero costs nothing extra; a relocalisation costs a
     few solves, once. ``python -m crhil.bench.estimation`` times it beside
-    the filterpy reference on the same samples; on this (shared, 2-core,
-    busy) machine: ~330 us median per update (filterpy: ~460 us), of which
-    ~220 us is ``measure`` (64 RK4 steps with 9 sensitivity directions; the
-    same in both) and ~105 us the filter itself (filterpy: ~225 us). It runs
+    the filterpy reference on the same samples; on this shared 2-core
+    machine, quiet (load 0.3): ~380 us median per update, of which ~180 us
+    is ``measure`` (24 RK4 steps with 9 sensitivity directions; ~110 us of
+    it the C code, the rest ctypes plumbing before the one-block calls of
+    ``crhil.model.compiled``, which cut it by ~25 us) and ~200 us the filter
+    and gating (filterpy's arithmetic: ~400 us). Under load 9, side by side:
+    ~390 us before those calls, ~360 us after. It runs
     off the control cycle, in the executor's supervisor
     (``crhil.execution.supervisor``), at 50 Hz by default (every 10th cycle
     of the 500 Hz loop, with the commanded tau change summed over the
