@@ -66,7 +66,8 @@ Arithmetic: filterpy's, without filterpy
     ~1e-3 sigma. One S serves the gate too (its covariances given the
     constraint are S's Schur complement). The filterpy implementation is
     kept as the reference
-    (:class:`crhil.estimation.reference.FilterpyManifoldEstimator`); on the
+    (:class:`crhil.estimation.reference.FilterpyManifoldEstimator`, this
+    class with only ``_move`` and ``_correct`` done by filterpy); on the
     same samples the two take the same decisions and agree to ~1e-11 sigma
     (``tests/unit/test_estimation_reference.py``).
 
@@ -76,10 +77,13 @@ Cost and rate
     and next cycle's Phi) in one call; the rest is 15 x 9 linear algebra.
     A tension crossing zero costs nothing extra; a relocalisation costs a
     few solves, once. ``python -m crhil.bench.estimation`` times it beside
-    the filterpy reference on the same samples; on this (shared, 2-core,
-    busy) machine: ~330 us median per update (filterpy: ~460 us), of which
-    ~220 us is ``measure`` (64 RK4 steps with 9 sensitivity directions; the
-    same in both) and ~105 us the filter itself (filterpy: ~225 us). It runs
+    the filterpy reference on the same samples; on this shared 2-core
+    machine, quiet (load 0.3): ~380 us median per update, of which ~180 us
+    is ``measure`` (24 RK4 steps with 9 sensitivity directions; ~110 us of
+    it the C code, the rest ctypes plumbing before the one-block calls of
+    ``crhil.model.compiled``, which cut it by ~25 us) and ~200 us the filter
+    and gating (filterpy's arithmetic: ~400 us). Under load 9, side by side:
+    ~390 us before those calls, ~360 us after. It runs
     off the control cycle, in the executor's supervisor
     (``crhil.execution.supervisor``), at 50 Hz by default (every 10th cycle
     of the 500 Hz loop, with the commanded tau change summed over the
@@ -120,6 +124,7 @@ from crhil.model import Measurement, StaticsModel
 _TAU = slice(6, 9)
 _EYE3 = np.eye(3)
 _EYE9 = np.eye(9)
+_EYE15 = np.eye(N_ROWS)
 _GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
 _ALL_ROWS = np.arange(N_ROWS)
 _SENSOR_SLICES = tuple(GROUP_ROWS[name] for name in SENSOR_GROUPS)
@@ -229,6 +234,10 @@ class ManifoldEstimator:
         self._h_scale = self._scale[None, :] / self._sigma[:, None]
         self._outer_scale = np.outer(self._scale, self._scale)
         self._tangent_scale = self._scale[6:][None, :] / self._scale[:, None]
+        # Phi's scaled rows: lambda's (negated, for -F_lambda^-1 F_tau) and tau's (constant).
+        self._neg_tangent_head = -self._tangent_scale[:6]
+        self._tangent_tail = np.zeros((9, 3))
+        self._tangent_tail[6:] = _EYE3 * self._tangent_scale[6:]
         self._drive_std = walk * np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
         # Entries of the sensors' 9 x 9 innovation covariance inside one group's block.
         self._block_mask = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS), dtype=bool)
@@ -320,10 +329,10 @@ class ManifoldEstimator:
 
     def _tangent_from(self, f_lam_inv_f_tau: np.ndarray) -> np.ndarray:
         """Phi = [-F_lambda^-1 F_tau; I] in scaled units, from F_lambda^-1 F_tau (6, 3)."""
-        phi = np.empty((9, 3))
-        phi[:6] = -f_lam_inv_f_tau
-        phi[6:] = _EYE3
-        return phi * self._tangent_scale  # type: ignore[no-any-return]
+        phi = self._tangent_tail.copy()
+        # -a * d is a * -d, bit for bit.
+        np.multiply(f_lam_inv_f_tau, self._neg_tangent_head, out=phi[:6])
+        return phi
 
     # -- one cycle -----------------------------------------------------------
 
@@ -442,7 +451,7 @@ class ManifoldEstimator:
         p = self._p
         pht = p @ h_s.T
         s_all = h_s @ pht
-        s_all.flat[:: N_ROWS + 1] += 1.0
+        s_all += _EYE15  # + R = I, as filterpy adds it (off the diagonal x + 0.0 is x)
         results, rows = self._gate(y, y_s, s_all, usable)
 
         excursion = results["excursion"].status
@@ -451,7 +460,7 @@ class ManifoldEstimator:
         elif excursion != UNAVAILABLE:
             self._excursion_rejections = 0
 
-        self._accept_references(z_sensor, h_sensor, results)
+        self._accept_references(z_sensor, h_sensor, None if rows is None else results)
         if rows is None:
             self._correct(h_s, y_s, pht, s_all)
         else:
@@ -493,12 +502,16 @@ class ManifoldEstimator:
         q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
         x = self._x
         t1_before, t2_before = float(x[6]) * float(scale_tau[0]), float(x[7]) * float(scale_tau[1])
-        # As filterpy's x + B u with a column u: the first update's S (cond ~ 1e9 from the
-        # wide prior) is evaluated here, and must not differ from filterpy's by a bit.
-        self._x = x + (phi_s @ (dtau / scale_tau).reshape(3, 1))[:, 0]
-        self._p = self._p + q
+        self._move(dtau / scale_tau, q)
         self._q = q
         return t1_before, t2_before
+
+    def _move(self, u_s: np.ndarray, q: np.ndarray) -> None:
+        """filterpy's predict with F = I and B = Phi: x += Phi u, P += Q (u (3,) scaled)."""
+        # As filterpy's x + B u with a column u: the first update's S (cond ~ 1e9 from the
+        # wide prior) is evaluated here, and must not differ from filterpy's by a bit.
+        self._x = self._x + (self._tangent @ u_s.reshape(3, 1))[:, 0]
+        self._p = self._p + q
 
     def _correct(self, h_used: np.ndarray, y_used: np.ndarray, pht: np.ndarray, s: np.ndarray) -> None:
         """filterpy's EKF update with the stacked, whitened rows (R = I).
@@ -700,16 +713,20 @@ class ManifoldEstimator:
         self._flagged |= stuck
         return tuple(CHANNELS[i] for i in np.flatnonzero(stuck))
 
-    def _accept_references(self, z: np.ndarray, h: np.ndarray, results: dict[str, GroupResult]) -> None:
+    def _accept_references(
+        self, z: np.ndarray, h: np.ndarray, results: dict[str, GroupResult] | None
+    ) -> None:
         """Channels that passed a stuck test move their reference, unless their
-        group was rejected (a spike must not become the reference)."""
+        group was rejected (a spike must not become the reference); ``results``
+        None: every group was fused whole."""
         due = self._due
         if not _count(due):
             return
-        due = due.copy()
-        for name in SENSOR_GROUPS:
-            if not results[name].fused:
-                due[GROUP_ROWS[name]] = False
+        if results is not None:
+            due = due.copy()
+            for name in SENSOR_GROUPS:
+                if not results[name].fused:
+                    due[GROUP_ROWS[name]] = False
         self._ref_z[due] = z[due]
         self._ref_h[due] = h[due]
         self._still_tests[due] = 0
