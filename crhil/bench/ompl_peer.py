@@ -1,11 +1,11 @@
 """The OMPL peer: AtlasStateSpace + one of OMPL's planners on crhil's compiled residual and validity check.
 
 Run one seed per process (``python -m crhil.bench.ompl_peer PROBLEM SEED
-TIME_LIMIT_S [PLANNER [STABILITY]]``): OMPL 2.0.1's ``RNG.setSeed`` works
+CPU_LIMIT_S [PLANNER [STABILITY]]``): OMPL 2.0.1's ``RNG.setSeed`` works
 only before its first random number in a process. Prints one JSON object.
-``PLANNER`` is a key of ``OMPL_PLANNERS`` (default ``OMPL_BEST``);
-``STABILITY`` is ``energy`` or ``rank`` (default: the problem's
-``[planner] stability``, else energy).
+``PLANNER`` is a key of ``OMPL_PLANNERS`` (default: the problem's best,
+``best_planner``); ``STABILITY`` is ``energy`` or ``rank`` (default: the
+problem's ``[planner] stability``, else energy).
 
 The ambient coordinates are z = sqrt(M) x, so OMPL's Euclidean distances
 are crhil's metric M; the constraint is F(z / sqrt(M)) with the Jacobian
@@ -13,10 +13,44 @@ are crhil's metric M; the constraint is F(z / sqrt(M)) with the Jacobian
 A state is valid when its tau is within the robot's limits and Newton at
 its tau, started from its lambda, converges to an equilibrium that passes
 crhil's own ``Check`` (energy: a minimum of the energy; rank: the paper's
-full rank), collision-free. Charts use
-crhil's R and epsilon; OMPL's delta (its interpolation step) is 0.5, the
-largest this binding accepts for our extent. Cost is the tip path length
-along OMPL's solution path, as for crhil's planners.
+full rank), collision-free.
+
+The same problem as crhil's planners get (``ambient_box``, ``configure_atlas``):
+
+- the tensions are bounded by the box crhil's atlas planners sample and
+  step in (spanned by the start and goal, widened by ``tension_margin_n``,
+  cut to the robot's limits; the length keeps its whole range); OMPL's
+  atlas walk stops at the ambient bounds;
+- lambda is not bounded by crhil's atlas planners; OMPL needs bounds, so
+  they are the free-space lambda range over the actuation box (the
+  RRT*-(lambda, tau) box) grown to hold the start's and goal's lambda, all
+  widened by ``lambda_margin``. Contact moves lambda outside the free-space
+  range: the branches problem's flanks twist the rod by 0.03 N m against
+  a free-space box of +-0.02 N m, and OMPL refused both ends as out of
+  bounds (it stopped at once with no path in every seed);
+- charts: OMPL's rho = crhil's R, epsilon = crhil's epsilon (both in M,
+  through the scaling). crhil's charts have no angle condition; OMPL's
+  alpha (largest angle between a chart and the manifold) keeps its
+  default pi/16, which only makes OMPL's charts smaller where the manifold
+  curves. Exploration (OMPL: the probability of sampling beyond the
+  charts) and lambda (OMPL's traversal detour ratio) keep OMPL's defaults
+  (0.75, 2); their crhil namesakes mean something else. delta (OMPL's
+  traversal step) is 0.5, the largest the binding accepts for our extent;
+  crhil's continuation step is 8.
+- the range (longest extension) of tree planners is crhil's default
+  planner's ``extension``; the goal is reached within 1 unit of M.
+
+Stopping rule, as for crhil's first-path runs: the first exact path, or
+``cpu_limit_s`` of this process's CPU time (a CPU limit, not OMPL's usual
+wall time, so a busy machine does not cut OMPL short). Cost is the tip
+path length along OMPL's interpolated solution path.
+
+Fairness the other way: OMPL checks validity only at the states it visits
+(delta apart), not along the edge between them as crhil's continuation
+does. Each solution is therefore re-checked with crhil's edge test
+(``crhil.planning.continuation.continue_edge`` between consecutive states
+of the interpolated path, arriving at the next state): ``edges_valid`` /
+``edges`` in the output, ``path_valid`` when all pass.
 """
 
 from __future__ import annotations
@@ -28,11 +62,19 @@ from typing import Any
 
 import numpy as np
 
-# OMPL planners tried on AtlasStateSpace (all take the same space information).
-# OMPL 2.0.1's Python bindings have no BiTRRT (nor TRRT); BKPIECE1 is their other two-tree planner.
-OMPL_PLANNERS = ("RRTstar", "RRTConnect", "BKPIECE1", "PRM", "BITstar")
-# The best of them where measured (plans/README.md): the only one that planned scenario 1 in 10 s.
-OMPL_BEST = "PRM"
+# OMPL's geometric planners the 2.0.1 bindings expose that plan on AtlasStateSpace.
+# They have no BiTRRT, TRRT, LazyPRM, STRIDE, EST or SBL.
+OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "BKPIECE1", "LBKPIECE1",
+                 "BITstar", "AORRTC", "FMT", "BFMT")
+# OMPL's fastest planner to a first path per suite problem, in a 3-seed sweep of every
+# planner above (plans/README.md, "OMPL's planners on the suite").
+OMPL_BEST = {"scenario1": "PRM", "scenario2": "PRM", "bar": "PRM", "passage": "PRM",
+             "branches": "PRM", "excursion": "PRM"}
+
+
+def best_planner(problem: str) -> str:
+    """OMPL's best planner on a suite problem (RRTConnect for a problem not in the sweep)."""
+    return OMPL_BEST.get(problem, "RRTConnect")
 
 
 def available() -> bool:
@@ -43,12 +85,53 @@ def available() -> bool:
     return True
 
 
-def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = OMPL_BEST,
+def ambient_box(model: Any, config: Any, ends_x: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """OMPL's ambient bounds in x = (lambda, tau): (lo (9,), hi (9,)); see the module docstring."""
+    from crhil.planning.baselines import lambda_box
+
+    margin = np.asarray(config.lambda_margin, dtype=float)
+    ends = np.array(ends_x, dtype=float)
+    lam_lo, lam_hi = lambda_box(model, margin)
+    lam_lo = np.minimum(lam_lo, ends[:, :6].min(axis=0) - margin)
+    lam_hi = np.maximum(lam_hi, ends[:, :6].max(axis=0) + margin)
+    robot = model.robot
+    tau_lo, tau_hi = robot.tau_lower.copy(), robot.tau_upper.copy()
+    if config.tension_margin_n is not None:  # crhil's atlas planners' tension box (AtlasExtender.bound)
+        tau_lo[:2] = np.maximum(tau_lo[:2], ends[:, 6:8].min(axis=0) - config.tension_margin_n)
+        tau_hi[:2] = np.minimum(tau_hi[:2], ends[:, 6:8].max(axis=0) + config.tension_margin_n)
+    return np.concatenate([lam_lo, tau_lo]), np.concatenate([lam_hi, tau_hi])
+
+
+def configure_atlas(space: Any, config: Any) -> None:
+    """crhil's chart radius and epsilon on OMPL's AtlasStateSpace (in z = sqrt(M) x, so in M)."""
+    space.setRho(config.chart_radius)
+    space.setEpsilon(config.chart_epsilon)
+    space.setDelta(0.5)
+
+
+def edge_check(model: Any, config: Any, xs: list[np.ndarray]) -> tuple[int, int]:
+    """crhil's continuation edge test between consecutive configurations ``xs``: (valid edges, edges)."""
+    from crhil.planning.atlas import Metric
+    from crhil.planning.continuation import ContinuationSettings, State, continue_edge
+
+    metric = Metric.of(config.metric)
+    settings = ContinuationSettings(step=config.continuation_step, max_halvings=config.max_halvings,
+                                    max_iterations=config.max_iterations, keep_det_sign=config.keep_det_sign,
+                                    check=config.check)
+    states = [State.of(model.solve(x[6:], x[:6]), model) for x in xs]
+    valid = 0
+    for a, b in zip(states, states[1:], strict=False):
+        edge = continue_edge(model, a, b.tau, b.lam - a.lam, metric, settings, lam_target=b.lam)
+        valid += bool(edge.valid)
+    return valid, len(states) - 1
+
+
+def run_peer(scenario: str, seed: int, cpu_limit_s: float, planner_name: str | None = None,
              stability: str | None = None) -> dict[str, Any]:
     from ompl import util as ou
 
     ou.RNG.setSeed(seed + 1)  # before any other OMPL call: see the module docstring
-    ou.setLogLevel(ou.LOG_WARN) if hasattr(ou, "setLogLevel") else None
+    ou.setLogLevel(ou.LOG_ERROR) if hasattr(ou, "setLogLevel") else None
     from ompl import base as ob
     from ompl import geometric as og
 
@@ -56,6 +139,7 @@ def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = 
     from crhil.model import Check, StabilityMode, StaticsModel
     from crhil.planning import config_from_mapping
 
+    planner_name = planner_name or best_planner(scenario)
     problem = bundled_problem(scenario)
     config = config_from_mapping(problem.planner, scenario, stability=stability)
     check = Check(StabilityMode(config.stability), explain=False)
@@ -78,16 +162,14 @@ def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = 
             _, f_lam, f_tau = model.residual_jacobian(x[:6], x[6:])
             out[:, :] = np.hstack([f_lam, f_tau]) / scale
 
+    start_eq = model.solve(np.array(problem.start.tau), problem.start.lambda_guess)
+    goal_eq = model.solve(np.array(problem.goal.tau), problem.goal.lambda_guess)
+    lo, hi = ambient_box(model, config, [start_eq.x, goal_eq.x])
     ambient = ob.RealVectorStateSpace(9)
     bounds = ob.RealVectorBounds(9)
-    from crhil.planning.baselines import lambda_box
-
-    lam_lo, lam_hi = lambda_box(model, np.asarray(config.lambda_margin))
-    lo = np.concatenate([lam_lo, problem.robot.tau_lower]) * scale
-    hi = np.concatenate([lam_hi, problem.robot.tau_upper]) * scale
     for i in range(9):
-        bounds.setLow(i, float(lo[i]))
-        bounds.setHigh(i, float(hi[i]))
+        bounds.setLow(i, float(lo[i] * scale[i]))
+        bounds.setHigh(i, float(hi[i] * scale[i]))
     ambient.setBounds(bounds)
     constraint = Statics()
     space = ob.AtlasStateSpace(ambient, constraint)
@@ -103,8 +185,6 @@ def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = 
         return bool(check(model, eq).ok)  # a plain bool: the binding rejects numpy.bool_
 
     setup.setStateValidityChecker(valid)
-    start_eq = model.solve(np.array(problem.start.tau), problem.start.lambda_guess)
-    goal_eq = model.solve(np.array(problem.goal.tau), problem.goal.lambda_guess)
     start, goal = space.allocState(), space.allocState()
     start.copy([float(v) for v in start_eq.x * scale])
     goal.copy([float(v) for v in goal_eq.x * scale])
@@ -117,49 +197,45 @@ def run_peer(scenario: str, seed: int, time_limit_s: float, planner_name: str = 
     if hasattr(planner, "setKNearest"):
         planner.setKNearest(False)
     setup.setPlanner(planner)
-    space.setRho(config.chart_radius)
-    space.setEpsilon(config.chart_epsilon)
-    space.setDelta(0.5)
+    configure_atlas(space, config)
     setup.setup()
-    # Stop at the first exact solution: compared with crhil's time to its first path.
-    objective = setup.getProblemDefinition().getOptimizationObjective()
+    pdef = setup.getProblemDefinition()
+    objective = pdef.getOptimizationObjective()
     if objective is not None and hasattr(objective, "setCostThreshold"):
-        objective.setCostThreshold(ob.Cost(float("inf")))
+        objective.setCostThreshold(ob.Cost(float("inf")))  # any path satisfies it
     t0, cpu0 = time.perf_counter(), time.process_time()
-    setup.solve(time_limit_s)  # OMPL's limit is wall time: on a busy machine it gets less CPU within it
+    # The first exact path or the CPU limit, whichever comes first.
+    ptc = ob.plannerOrTerminationCondition(
+        ob.PlannerTerminationCondition(lambda: time.process_time() - cpu0 > cpu_limit_s),
+        ob.exactSolnPlannerTerminationCondition(pdef))
+    setup.solve(ptc)
     elapsed, cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
     success = bool(setup.haveExactSolutionPath())
     cost_mm = None
     states = 0
+    edges = edges_valid = None
     if success:
         path = setup.getSolutionPath()
         path.interpolate()
         states = path.getStateCount()
-        tips = []
-        lam = start_eq.lam
-        for k in range(states):
-            s = path.getState(k)
-            x = np.array([s[i] for i in range(9)]) / scale
-            eq = model.solve(x[6:], x[:6])
-            tips.append(eq.tip_position_m)
+        xs = [np.array([path.getState(k)[i] for i in range(9)]) / scale for k in range(states)]
+        tips = [model.solve(x[6:], x[:6]).tip_position_m for x in xs]
         cost_mm = float(np.sum(np.linalg.norm(np.diff(np.array(tips), axis=0), axis=1)) * 1e3)
-        del lam
-    data = ob.PlannerData(info) if hasattr(ob, "PlannerData") else None
-    nodes = None
-    if data is not None:
-        planner.getPlannerData(data)
-        nodes = int(data.numVertices())
+        edges_valid, edges = edge_check(model, config, xs)
+    data = ob.PlannerData(info)
+    planner.getPlannerData(data)
     return {
         "scenario": scenario, "seed": seed, "planner": planner_name, "stability": config.stability,
-        "success": success, "time_s": elapsed, "cpu_s": cpu_s, "cost_mm": cost_mm,
-        "nodes": nodes, "path_states": states, "charts": int(space.getChartCount()),
+        "success": success, "time_s": elapsed, "cpu_s": cpu_s, "cpu_limit_s": cpu_limit_s, "cost_mm": cost_mm,
+        "nodes": int(data.numVertices()), "path_states": states, "charts": int(space.getChartCount()),
+        "edges": edges, "edges_valid": edges_valid, "path_valid": None if edges is None else edges_valid == edges,
         "validity_checks": counters["valid"], "constraint_evaluations": counters["function"] + counters["jacobian"],
     }
 
 
 def main(argv: list[str]) -> int:
     scenario, seed, limit = argv[0], int(argv[1]), float(argv[2])
-    planner = argv[3] if len(argv) > 3 else OMPL_BEST
+    planner = argv[3] if len(argv) > 3 else None
     stability = argv[4] if len(argv) > 4 else None
     result = run_peer(scenario, seed, limit, planner, stability)
     sys.stdout.write(json.dumps(result) + "\n")

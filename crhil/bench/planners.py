@@ -6,17 +6,22 @@ Two tables from one run, the same seeds everywhere (300 nodes each):
   bundled problem (``crhil.bench.statics.BUNDLED_PROBLEMS``) with our
   settings, in energy stability except scenario 1 (rank: its start is a
   saddle of the energy). The row of the planner ``crhil plan`` uses by
-  default carries ``default: true``. OMPL's best planner on AtlasStateSpace
-  (``crhil.bench.ompl_peer.OMPL_BEST``; others with ``--ompl-planners``)
-  runs on the same problems, modes and validity check, one subprocess per
-  seed, stopped at its first path or the time limit.
+  default carries ``default: true``. OMPL's best planner per problem on
+  AtlasStateSpace (``crhil.bench.ompl_peer.best_planner``; any set with
+  ``--ompl-planners``, ``all`` for every one, the best of them flagged
+  ``ompl_best: true``) runs on the same problems, modes, tension box and
+  validity check, one subprocess per seed (``--jobs`` at once: each
+  measures its own CPU time), stopped at its first path or its CPU limit.
+  ``vs_ompl`` puts the default planner's time to its first path beside
+  OMPL's best, per problem (CPU time, and wall).
 - **Table I**: the paper's three planners and our default on scenarios 1
   and 2 in the paper's rank stability, with the paper's settings
   (``--paper-settings``) and with ours side by side, next to the paper's
   published numbers.
 
 Medians over successful runs; ``time_s`` is the whole run, ``first_s`` the
-time to the first path. A progress line per row on stderr on a TTY.
+wall time to the first path, ``first_cpu_s_median`` its CPU time (ours:
+only with ``--first-path``, where a run's CPU time is that to its path). A progress line per row on stderr on a TTY.
 """
 
 from __future__ import annotations
@@ -61,11 +66,16 @@ def _median(values: list[Any]) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def summarise(runs: list[Any], cpu_s: list[float] | None = None) -> dict[str, Any]:
-    """The medians of a list of ``PlanResult`` (one per seed); ``cpu_s``: each run's process CPU time [s]."""
+def summarise(runs: list[Any], cpu_s: list[float] | None = None, first_path: bool = False) -> dict[str, Any]:
+    """The medians of a list of ``PlanResult`` (one per seed); ``cpu_s``: each run's process CPU time [s].
+
+    ``first_path``: the runs stopped at their first path, so a successful
+    run's CPU time is its CPU time to the first path.
+    """
     from crhil.planning import PlanStatus
 
     ok = [r for r in runs if r.success]
+    ok_cpu = [c for r, c in zip(runs, cpu_s or [], strict=False) if r.success]
     invalid = sorted({r.message for r in runs if r.status is PlanStatus.INVALID_START})
     return {
         "runs": len(runs), "successes": len(ok), "success_rate": len(ok) / len(runs) if runs else 0.0,
@@ -75,6 +85,7 @@ def summarise(runs: list[Any], cpu_s: list[float] | None = None) -> dict[str, An
         # Wall time on a shared machine counts the other jobs too; CPU time much less so.
         "cpu_s_median": _median(list(cpu_s)) if cpu_s else None,
         "time_to_first_path_s_median": _median([r.stats.time_to_first_path_s for r in ok]),
+        "first_cpu_s_median": _median(ok_cpu) if first_path else None,
         "projections_median": _median([r.stats.projections for r in runs]),
         "nodes_median": _median([r.stats.nodes for r in runs]),
         "invalid_start": invalid[0] if invalid else "",
@@ -90,10 +101,44 @@ def _summarise_ompl(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "time_s_median": _median([r.get("time_s") for r in runs]),
         "cpu_s_median": _median([r.get("cpu_s") for r in runs]),
         "time_to_first_path_s_median": _median([r.get("time_s") for r in ok]),
+        "first_cpu_s_median": _median([r.get("cpu_s") for r in ok]),
         "projections_median": None,
         "nodes_median": _median([r.get("nodes") for r in runs]),
+        # OMPL checks validity at its states only: its paths re-checked with crhil's continuation edge test.
+        "paths_valid": sum(bool(r.get("path_valid")) for r in ok),
         "errors": sorted({r["error"] for r in runs if "error" in r}),
     }
+
+
+def _ompl_better(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether OMPL row ``a`` beats ``b``: more successes, then less CPU time to the first path."""
+    inf = float("inf")
+    ka = (-a["successes"], a["first_cpu_s_median"] if a["first_cpu_s_median"] is not None else inf)
+    kb = (-b["successes"], b["first_cpu_s_median"] if b["first_cpu_s_median"] is not None else inf)
+    return ka < kb
+
+
+def vs_ompl(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per problem, the default planner's row beside OMPL's best row (when both ran)."""
+    out = []
+    for problem in dict.fromkeys(r["problem"] for r in rows):
+        ours = next((r for r in rows if r["problem"] == problem and r.get("default")), None)
+        best = next((r for r in rows if r["problem"] == problem and r.get("ompl_best")), None)
+        if ours is None or best is None:
+            continue
+
+        def ratio(key: str) -> float | None:
+            a, b = ours.get(key), best.get(key)
+            return None if a is None or b is None or a <= 0.0 else float(b / a)
+
+        out.append({"problem": problem, "ours": ours["planner"], "ompl": best["planner"],
+                    "ours_successes": ours["successes"], "ompl_successes": best["successes"],
+                    "runs": ours["runs"],
+                    "ours_first_cpu_s": ours.get("first_cpu_s_median"), "ompl_first_cpu_s": best["first_cpu_s_median"],
+                    "ours_first_s": ours["time_to_first_path_s_median"], "ompl_first_s": best["time_to_first_path_s_median"],
+                    # OMPL's median over ours: > 1 where ours is faster.
+                    "cpu_ratio": ratio("first_cpu_s_median"), "wall_ratio": ratio("time_to_first_path_s_median")})
+    return out
 
 
 @dataclass
@@ -106,9 +151,13 @@ class PlannerBenchReport:
     first_path: bool = False
     notes: list[str] = field(default_factory=list)
 
+    @property
+    def vs_ompl(self) -> list[dict[str, Any]]:
+        return vs_ompl(self.rows)
+
     def as_json(self) -> dict[str, Any]:
-        return {"rows": self.rows, "table_i": self.table_i, "seeds": self.seeds, "max_nodes": self.max_nodes,
-                "first_path": self.first_path,
+        return {"rows": self.rows, "table_i": self.table_i, "vs_ompl": self.vs_ompl, "seeds": self.seeds,
+                "max_nodes": self.max_nodes, "first_path": self.first_path,
                 "default_planner": DEFAULT_PLANNER, "ompl_available": self.ompl_available, "notes": self.notes}
 
     def as_text(self) -> str:
@@ -122,13 +171,26 @@ class PlannerBenchReport:
                     f"{f(s['time_s_median'], '7.2f')}")
 
         stat_head = f"{'success':>8} {'nodes1':>7} {'cost mm':>8} {'first s':>7} {'time s':>7}"
-        head = f"{'problem':<10} {'planner':<24} {'mode':<6} {stat_head} {'cpu s':>7} {'solves':>7}"
+        head = (f"{'problem':<10} {'planner':<24} {'mode':<6} {stat_head} {'cpu s':>7} {'1st cpu':>7} "
+                f"{'solves':>7} {'valid':>5}")
         lines = [f"The suite: {self.seeds} seeds, {self.max_nodes} nodes, our settings, medians over successful "
-                 "runs (* the default planner)", head, "-" * len(head)]
+                 "runs (* the default planner, + OMPL's best; valid: OMPL's paths that pass crhil's edge test)",
+                 head, "-" * len(head)]
         for r in self.rows:
-            mark = "*" if r.get("default") else " "
+            mark = "*" if r.get("default") else "+" if r.get("ompl_best") else " "
+            valid = f"{r['paths_valid']}/{r['successes']}" if "paths_valid" in r else "-"
             lines.append(f"{r['problem']:<10} {r['planner'] + mark:<24} {r['stability']:<6} {cells(r)} "
-                         f"{f(r.get('cpu_s_median'), '7.2f')} {f(r.get('projections_median'), '7.0f')}")
+                         f"{f(r.get('cpu_s_median'), '7.2f')} {f(r.get('first_cpu_s_median'), '7.2f')} "
+                         f"{f(r.get('projections_median'), '7.0f')} {valid:>5}")
+        if self.vs_ompl:
+            lines += ["", "Time to the first path, the default planner beside OMPL's best (medians over successes; "
+                      "ratio = OMPL / ours)"]
+            for v in self.vs_ompl:
+                lines.append(f"{v['problem']:<10} {v['ours']} {v['ours_successes']}/{v['runs']} "
+                             f"cpu {f(v['ours_first_cpu_s'], '5.2f')} s wall {f(v['ours_first_s'], '5.2f')} s | "
+                             f"{v['ompl']} {v['ompl_successes']}/{v['runs']} cpu {f(v['ompl_first_cpu_s'], '5.2f')} s "
+                             f"wall {f(v['ompl_first_s'], '5.2f')} s | ratio cpu {f(v['cpu_ratio'], '5.1f')} "
+                             f"wall {f(v['wall_ratio'], '5.1f')}")
         if self.table_i:
             head = (f"{'problem':<10} {'planner':<24} | paper settings {stat_head} | ours {stat_head} "
                     f"| {'paper samples':>13} {'cost':>6} {'time s':>7}")
@@ -146,37 +208,81 @@ class PlannerBenchReport:
         return "\n".join(lines)
 
 
-def _ompl_run(problem: str, seed: int, time_limit_s: float, planner: str, stability: str) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "crhil.bench.ompl_peer", problem, str(seed), str(time_limit_s), planner, stability]
+def _ompl_run(problem: str, seed: int, cpu_limit_s: float, planner: str, stability: str) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "crhil.bench.ompl_peer", problem, str(seed), str(cpu_limit_s), planner, stability]
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=time_limit_s * 3 + 60,
+        # The limit is CPU time: a busy machine stretches the wall time, so the timeout is generous.
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=cpu_limit_s * 10 + 300,
                              env={**os.environ, "PYTHONWARNINGS": "ignore"})
     except subprocess.TimeoutExpired:
-        return {"success": False, "time_s": time_limit_s, "error": "timeout"}
+        return {"success": False, "time_s": None, "cpu_s": None, "error": "timeout"}
     for line in reversed(out.stdout.splitlines()):
         if line.startswith("{"):
             return json.loads(line)  # type: ignore[no-any-return]
     tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
-    return {"success": False, "time_s": None, "error": tail}
+    return {"success": False, "time_s": None, "cpu_s": None, "error": tail}
 
 
-def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: float = 60.0,
+def _ompl_rows(problems: Sequence[str], ompl_planners: Sequence[str] | None, seeds: int, cpu_limit_s: float,
+               jobs: int, progress: bool) -> list[dict[str, Any]]:
+    """OMPL's rows: every (problem, planner, seed) a subprocess, ``jobs`` at once; the best per problem flagged."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from crhil.bench.ompl_peer import best_planner
+
+    tasks = [(p, name, suite_stability(p), seed) for p in problems
+             for name in (ompl_planners or (best_planner(p),)) for seed in range(seeds)]
+    done = 0
+
+    def one(task: tuple[str, str, str, int]) -> dict[str, Any]:
+        nonlocal done
+        result = _ompl_run(task[0], task[3], cpu_limit_s, task[1], task[2])
+        done += 1
+        if progress:
+            sys.stderr.write(f"\rOMPL {done}/{len(tasks)} runs ({task[0]} {task[1]} seed {task[3]})\x1b[K")
+            sys.stderr.flush()
+        return result
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        results = list(pool.map(one, tasks))
+    if progress:
+        sys.stderr.write("\n")
+    rows: list[dict[str, Any]] = []
+    for p in problems:
+        mine = []
+        for name in ompl_planners or (best_planner(p),):
+            runs_o = [r for t, r in zip(tasks, results, strict=True) if t[0] == p and t[1] == name]
+            mine.append({"problem": p, "planner": OMPL_PREFIX + name.lower(), "default": False,
+                         "stability": suite_stability(p), "settings": "ompl", "ompl_best": False,
+                         **_summarise_ompl(runs_o)})
+        best = mine[0]
+        for row in mine[1:]:
+            best = row if _ompl_better(row, best) else best
+        best["ompl_best"] = True
+        rows += mine
+    return rows
+
+
+def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: float = 10.0,
                       progress: bool = True, max_nodes: int = 300,
                       problems: Sequence[str] = BUNDLED_PROBLEMS, planners: Sequence[str] = PLANNERS,
                       table_i: bool = True, ompl_planners: Sequence[str] | None = None,
-                      first_path: bool = False) -> PlannerBenchReport:
-    from crhil.bench.ompl_peer import OMPL_BEST, available
+                      first_path: bool = False, ompl_only: bool = False, jobs: int = 1) -> PlannerBenchReport:
+    """Run the bench; ``ompl_only`` runs OMPL's rows alone (no planner of ours, no Table I)."""
+    from crhil.bench.ompl_peer import available
     from crhil.commands.plan import progress_line
     from crhil.model import StaticsModel
     from crhil.planning import config_from_mapping, plan
 
     report = PlannerBenchReport(seeds=seeds, max_nodes=max_nodes, ompl_available=available(), first_path=first_path)
     use_ompl = ompl and report.ompl_available
+    if ompl_only:
+        planners, table_i = (), False
     cache: dict[tuple[str, str, str, bool], list[Any]] = {}
     cpu: dict[tuple[str, str, str, bool], list[float]] = {}
 
     def summary(name: str, problem_name: str, mode: str, paper: bool) -> dict[str, Any]:
-        return summarise(runs(name, problem_name, mode, paper), cpu[(problem_name, name, mode, paper)])
+        return summarise(runs(name, problem_name, mode, paper), cpu[(problem_name, name, mode, paper)], first_path)
 
     def runs(name: str, problem_name: str, mode: str, paper: bool) -> list[Any]:
         key = (problem_name, name, mode, paper)
@@ -203,25 +309,14 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         cache[key] = out
         return out
 
+    ompl_rows = _ompl_rows(problems, ompl_planners, seeds, ompl_time_limit_s, jobs, progress) if use_ompl else []
     for problem_name in problems:
         mode = suite_stability(problem_name)
         for name in planners:
             report.rows.append({"problem": problem_name, "planner": name, "default": name == DEFAULT_PLANNER,
                                 "stability": mode, "settings": "ours",
                                 **summary(name, problem_name, mode, False)})
-        for ompl_name in (ompl_planners or (OMPL_BEST,)) if use_ompl else ():
-            runs_o = []
-            for seed in range(seeds):
-                if progress:
-                    sys.stderr.write(f"\r{problem_name} {OMPL_PREFIX}{ompl_name.lower()} {mode} "
-                                     f"seed {seed + 1}/{seeds}\x1b[K")
-                    sys.stderr.flush()
-                runs_o.append(_ompl_run(problem_name, seed, ompl_time_limit_s, ompl_name, mode))
-            row = {"problem": problem_name, "planner": OMPL_PREFIX + ompl_name.lower(), "default": False,
-                   "stability": mode, "settings": "ompl", **_summarise_ompl(runs_o)}
-            if progress:
-                sys.stderr.write(f"\r{problem_name} {row['planner']} {mode}: {row['successes']}/{seeds} paths\x1b[K\n")
-            report.rows.append(row)
+        report.rows += [r for r in ompl_rows if r["problem"] == problem_name]
     if table_i:
         for problem_name in (p for p in TABLE_I_PROBLEMS if p in problems):
             for name in (*PAPER_PLANNERS, DEFAULT_PLANNER):
@@ -238,12 +333,15 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
     if not report.ompl_available:
         report.notes.append("OMPL: unavailable (pip install 'crhil[peers]' for the OMPL rows)")
     elif use_ompl:
-        report.notes.append(f"OMPL: AtlasStateSpace, crhil's residual and Check at OMPL's states (delta 0.5); stops "
-                            f"at its first path or after {ompl_time_limit_s:g} s; nodes1 is its tree at that moment.")
+        report.notes.append(f"OMPL: AtlasStateSpace, crhil's residual, tension box and Check at OMPL's states (delta "
+                            f"0.5); stops at its first path or after {ompl_time_limit_s:g} s of CPU time ({jobs} "
+                            "at once); nodes1 is its graph at that moment; valid: its paths that pass crhil's "
+                            "continuation edge test.")
     if first_path:
         report.notes.append(f"--first-path: each run stops at its first path (within {max_nodes} nodes): success, "
                             f"nodes1 and first s are those of the {max_nodes}-node run (nothing before the first "
-                            "path depends on what follows), cost is the first path's, time s is first s.")
+                            "path depends on what follows), cost is the first path's, time s is first s, 1st cpu "
+                            "its CPU time.")
     else:
         report.notes.append(f"ours: time s is the whole {max_nodes}-node run (wall); cpu s its process CPU time; "
                             "first s the wall time to the first path; nodes1 the nodes in the tree(s) when it "
@@ -268,10 +366,17 @@ def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
 
     problems = _names(getattr(args, "problems", None), BUNDLED_PROBLEMS, "--problems")
     planners = _names(getattr(args, "planners", None), PLANNERS, "--planners")
-    ompl_planners = _names(getattr(args, "ompl_planners", None), OMPL_PLANNERS, "--ompl-planners") \
-        if getattr(args, "ompl_planners", None) else None
-    return run_planner_bench(seeds=args.seeds, ompl=not getattr(args, "no_ompl", False),
-                             ompl_time_limit_s=getattr(args, "ompl_time_limit", 60.0),
+    from crhil.errors import ConfigError
+
+    text = getattr(args, "ompl_planners", None)
+    ompl_planners = OMPL_PLANNERS if text == "all" else \
+        _names(text, OMPL_PLANNERS, "--ompl-planners") if text else None
+    no_ompl, ompl_only = getattr(args, "no_ompl", False), getattr(args, "ompl_only", False)
+    if no_ompl and ompl_only:
+        raise ConfigError("--no-ompl and --ompl-only exclude each other")
+    return run_planner_bench(seeds=args.seeds, ompl=not no_ompl,
+                             ompl_time_limit_s=getattr(args, "ompl_time_limit", 10.0),
                              progress=not args.json and sys.stderr.isatty(), problems=problems, planners=planners,
                              table_i=not getattr(args, "no_table_i", False), ompl_planners=ompl_planners,
-                             first_path=getattr(args, "first_path", False))
+                             first_path=getattr(args, "first_path", False), ompl_only=ompl_only,
+                             jobs=getattr(args, "jobs", 1))

@@ -45,11 +45,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="planners: stop each run at its first path (reach and time to it, cheaply; the same "
                         "first path as the full run)")
     p.add_argument("--ompl-planners", metavar="LIST",
-                   help="planners: comma-separated OMPL planners on AtlasStateSpace (RRTstar, RRTConnect, BKPIECE1, "
-                        "PRM, BITstar; default the best, PRM)")
-    p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer")
-    p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
-                   metavar="S", help="planners: OMPL's time limit per seed [s], in (0, 86400]")
+                   help="planners: comma-separated OMPL planners on AtlasStateSpace, or 'all' (RRTConnect, RRT, "
+                        "RRTstar, PRM, PRMstar, KPIECE1, BKPIECE1, LBKPIECE1, BITstar, AORRTC, FMT, BFMT); the best "
+                        "per problem is flagged (default: each problem's best measured, ompl_peer.OMPL_BEST)")
+    p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer (our rows alone)")
+    p.add_argument("--ompl-only", action="store_true",
+                   help="planners: OMPL's rows alone (none of our planners, no Table I)")
+    p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=10.0,
+                   metavar="S", help="planners: OMPL's CPU time limit per seed [s], in (0, 86400] (default 10); "
+                                     "each run stops at its first path or this")
+    p.add_argument("--jobs", type=int_in(1, 64), default=1,
+                   help="planners: OMPL runs at once, in [1, 64] (default 1); each reports its own CPU time, "
+                        "wall times grow when jobs exceed the free cores")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 

@@ -60,6 +60,7 @@ def test_each_row_is_the_median_of_its_own_runs(report):
         _assert_summary_of(row, _runs(row["problem"], row["planner"], row["stability"], paper=False))
         assert 2 <= row["nodes_median"] <= MAX_NODES and row["projections_median"] > 0
         assert row["cpu_s_median"] > 0.0  # each run's process CPU time, beside its wall time
+        assert row["first_cpu_s_median"] is None  # a full run's CPU time is not that to its first path
 
 
 def test_table_one_puts_the_paper_settings_beside_ours(report):
@@ -132,3 +133,8 @@ def test_first_path_mode_reports_the_full_runs_reach(report):
         assert (row["successes"], row["samples_median"]) == (whole["successes"], whole["samples_median"])
         if row["successes"]:
             assert row["nodes_median"] <= whole["nodes_median"]
+            # A first-path run's CPU time is its CPU time to the path: the column set beside OMPL's.
+            assert row["first_cpu_s_median"] > 0.0
+        else:
+            assert row["first_cpu_s_median"] is None
+    assert quick["vs_ompl"] == []  # no OMPL rows to face

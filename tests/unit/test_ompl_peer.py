@@ -1,0 +1,92 @@
+"""The OMPL peer's set-up: its bounds hold the problem's ends, its tension box is crhil's, and it plans branches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+def _ends(name: str):
+    from crhil.bench.statics import bundled_problem
+    from crhil.model import StaticsModel
+    from crhil.planning import config_from_mapping
+
+    problem = bundled_problem(name)
+    config = config_from_mapping(problem.planner, name)
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    start = model.solve(np.array(problem.start.tau), problem.start.lambda_guess)
+    goal = model.solve(np.array(problem.goal.tau), problem.goal.lambda_guess)
+    return model, config, start, goal
+
+
+@pytest.mark.parametrize("name", ["branches", "excursion"])
+def test_ompl_bounds_hold_the_start_and_goal_and_use_crhils_tension_box(name):
+    """branches' flanks twist the rod beyond the free-space lambda box; OMPL refused both ends as out of bounds."""
+    from crhil.bench.ompl_peer import ambient_box
+    from crhil.planning.atlas_rrt_star import AtlasExtender
+    from crhil.planning.baselines import lambda_box
+    from crhil.planning.continuation import State
+    from crhil.planning.rrt_star import Counters
+
+    model, config, start, goal = _ends(name)
+    lo, hi = ambient_box(model, config, [start.x, goal.x])
+    for end in (start, goal):
+        assert np.all(lo <= end.x) and np.all(end.x <= hi)  # OMPL's bounds are inclusive
+    if name == "branches":  # the case that was refused: outside the free-space box, inside OMPL's
+        free_lo, free_hi = lambda_box(model, np.asarray(config.lambda_margin))
+        assert not (free_lo[2] <= start.lam[2] <= free_hi[2])
+    # The tensions are bounded as crhil's atlas planners bound them (the length keeps its whole range).
+    a, b = State.of(start, model), State.of(goal, model)
+    extender = AtlasExtender(model, a, config, Counters())
+    extender.bound([a, b])
+    np.testing.assert_array_equal(lo[6:], extender.lo)
+    np.testing.assert_array_equal(hi[6:], extender.hi)
+
+
+def test_ompl_box_without_a_tension_margin_is_the_robots_range():
+    """The paper's settings (no tension margin): the robot's whole range, as for crhil's planners."""
+    import dataclasses
+
+    from crhil.bench.ompl_peer import ambient_box
+
+    model, config, start, goal = _ends("branches")
+    lo, hi = ambient_box(model, dataclasses.replace(config, tension_margin_n=None), [start.x, goal.x])
+    np.testing.assert_array_equal(lo[6:], model.robot.tau_lower)
+    np.testing.assert_array_equal(hi[6:], model.robot.tau_upper)
+
+
+def test_best_ompl_row_has_more_successes_then_less_cpu_and_faces_the_default():
+    from crhil.bench.planners import _ompl_better, vs_ompl
+
+    def row(planner, successes, first_cpu, first_s, **kw):
+        return {"problem": "bar", "planner": planner, "successes": successes, "runs": 4,
+                "first_cpu_s_median": first_cpu, "time_to_first_path_s_median": first_s, **kw}
+
+    fast_rare, slow_sure = row("ompl-atlas-a", 1, 0.1, 0.2), row("ompl-atlas-b", 3, 2.0, 4.0, ompl_best=True)
+    assert _ompl_better(slow_sure, fast_rare) and not _ompl_better(fast_rare, slow_sure)
+    assert _ompl_better(row("c", 3, 1.0, 1.0), slow_sure)
+    assert _ompl_better(row("d", 3, 9.0, 9.0), row("e", 3, None, None))
+    ours = row("atlas-birrt-star", 4, 0.5, 1.0, default=True)
+    [v] = vs_ompl([ours, fast_rare, slow_sure])
+    assert (v["ours"], v["ompl"], v["ours_successes"], v["ompl_successes"]) == ("atlas-birrt-star", "ompl-atlas-b", 4, 3)
+    assert v["cpu_ratio"] == pytest.approx(4.0) and v["wall_ratio"] == pytest.approx(4.0)
+
+
+def test_bench_refuses_no_ompl_with_ompl_only_in_one_line(run_crhil):
+    out = run_crhil("bench", "planners", "--no-ompl", "--ompl-only", "--problems", "scenario2", timeout=120)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--ompl-only" in lines[0] and "Traceback" not in out.stderr
+
+
+def test_ompl_peer_plans_on_branches_past_its_start():
+    """Through the bench's own subprocess runner: OMPL now checks states on branches (it stopped at once before)."""
+    pytest.importorskip("ompl")
+    from crhil.bench.planners import _ompl_run
+
+    result = _ompl_run("branches", 0, 1.0, "RRTConnect", "energy")
+    assert "error" not in result, result
+    assert result["validity_checks"] > 10 and result["nodes"] >= 2 and result["charts"] > 2
+    assert result["cpu_s"] >= 0.5 or result["success"]  # it ran until its CPU limit or a path
+    if result["success"]:
+        assert result["edges"] >= 1 and 0 <= result["edges_valid"] <= result["edges"]
