@@ -47,7 +47,9 @@ path length along OMPL's interpolated solution path.
 
 Fairness the other way: OMPL checks validity only at the states it visits
 (delta apart), not along the edge between them as crhil's continuation
-does. Each solution is therefore re-checked with crhil's edge test
+does, and its interpolated solution path is not checked at all (it can
+leave the robot's limits: ``states_outside_limits``). Each solution is
+therefore re-checked with crhil's edge test
 (``crhil.planning.continuation.continue_edge`` between consecutive states
 of the interpolated path, arriving at the next state): ``edges_valid`` /
 ``edges`` in the output, ``path_valid`` when all pass.
@@ -110,7 +112,11 @@ def configure_atlas(space: Any, config: Any) -> None:
 
 
 def edge_check(model: Any, config: Any, xs: list[np.ndarray]) -> tuple[int, int]:
-    """crhil's continuation edge test between consecutive configurations ``xs``: (valid edges, edges)."""
+    """crhil's continuation edge test between consecutive configurations ``xs``: (valid edges, edges).
+
+    An edge with an end outside the robot's limits is invalid (OMPL's
+    interpolated path can leave its bounds between the states it checked).
+    """
     from crhil.planning.atlas import Metric
     from crhil.planning.continuation import ContinuationSettings, State, continue_edge
 
@@ -118,11 +124,13 @@ def edge_check(model: Any, config: Any, xs: list[np.ndarray]) -> tuple[int, int]
     settings = ContinuationSettings(step=config.continuation_step, max_halvings=config.max_halvings,
                                     max_iterations=config.max_iterations, keep_det_sign=config.keep_det_sign,
                                     check=config.check)
-    states = [State.of(model.solve(x[6:], x[:6]), model) for x in xs]
+    states = [None if model.robot.tau_violation(x[6:]) else State.of(model.solve(x[6:], x[:6]), model)
+              for x in xs]
     valid = 0
     for a, b in zip(states, states[1:], strict=False):
-        edge = continue_edge(model, a, b.tau, b.lam - a.lam, metric, settings, lam_target=b.lam)
-        valid += bool(edge.valid)
+        if a is not None and b is not None:
+            edge = continue_edge(model, a, b.tau, b.lam - a.lam, metric, settings, lam_target=b.lam)
+            valid += bool(edge.valid)
     return valid, len(states) - 1
 
 
@@ -214,12 +222,15 @@ def run_peer(scenario: str, seed: int, cpu_limit_s: float, planner_name: str | N
     cost_mm = None
     states = 0
     edges = edges_valid = None
+    outside = 0
     if success:
         path = setup.getSolutionPath()
         path.interpolate()
         states = path.getStateCount()
         xs = [np.array([path.getState(k)[i] for i in range(9)]) / scale for k in range(states)]
-        tips = [model.solve(x[6:], x[:6]).tip_position_m for x in xs]
+        inside = [x for x in xs if not problem.robot.tau_violation(x[6:])]
+        outside = len(xs) - len(inside)
+        tips = [model.solve(x[6:], x[:6]).tip_position_m for x in inside]  # cost over the states within limits
         cost_mm = float(np.sum(np.linalg.norm(np.diff(np.array(tips), axis=0), axis=1)) * 1e3)
         edges_valid, edges = edge_check(model, config, xs)
     data = ob.PlannerData(info)
@@ -229,6 +240,7 @@ def run_peer(scenario: str, seed: int, cpu_limit_s: float, planner_name: str | N
         "success": success, "time_s": elapsed, "cpu_s": cpu_s, "cpu_limit_s": cpu_limit_s, "cost_mm": cost_mm,
         "nodes": int(data.numVertices()), "path_states": states, "charts": int(space.getChartCount()),
         "edges": edges, "edges_valid": edges_valid, "path_valid": None if edges is None else edges_valid == edges,
+        "states_outside_limits": outside,
         "validity_checks": counters["valid"], "constraint_evaluations": counters["function"] + counters["jacobian"],
     }
 
