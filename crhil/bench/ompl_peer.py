@@ -42,7 +42,9 @@ The same problem as crhil's planners get (``ambient_box``, ``configure_atlas``):
 
 Stopping rule, as for crhil's first-path runs: the first exact path, or
 ``cpu_limit_s`` of this process's CPU time (a CPU limit, not OMPL's usual
-wall time, so a busy machine does not cut OMPL short). Cost is the tip
+wall time, so a busy machine does not cut OMPL short; checked every
+``SLICE_S`` of wall time, so a run may overshoot by that much, and FMT*
+and BFMT* sample their whole batch before they look at any limit). Cost is the tip
 path length along OMPL's interpolated solution path.
 
 Fairness the other way: OMPL checks validity only at the states it visits
@@ -72,6 +74,10 @@ OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "B
 # planner above (plans/README.md, "OMPL's planners on the suite").
 OMPL_BEST = {"scenario1": "PRM", "scenario2": "PRM", "bar": "PRM", "passage": "PRM",
              "branches": "PRM", "excursion": "PRM"}
+
+
+# The wall-time slice OMPL plans in between checks of the CPU limit [s].
+SLICE_S = 0.2
 
 
 def best_planner(problem: str) -> str:
@@ -212,11 +218,14 @@ def run_peer(scenario: str, seed: int, cpu_limit_s: float, planner_name: str | N
     if objective is not None and hasattr(objective, "setCostThreshold"):
         objective.setCostThreshold(ob.Cost(float("inf")))  # any path satisfies it
     t0, cpu0 = time.perf_counter(), time.process_time()
-    # The first exact path or the CPU limit, whichever comes first.
-    ptc = ob.plannerOrTerminationCondition(
-        ob.PlannerTerminationCondition(lambda: time.process_time() - cpu0 > cpu_limit_s),
-        ob.exactSolnPlannerTerminationCondition(pdef))
-    setup.solve(ptc)
+    # The first exact path or the CPU limit, whichever comes first. The termination condition
+    # must be OMPL's own (C++): PRM evaluates it in a second thread, and a Python one there
+    # deadlocks on the GIL when the run ends without a path. So the planner runs in slices of
+    # SLICE_S wall time, each stopped at the first exact path, until the CPU limit is spent;
+    # OMPL's planners keep their graph between solve calls.
+    while not pdef.hasExactSolution() and time.process_time() - cpu0 < cpu_limit_s:
+        setup.solve(ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(SLICE_S),
+                                                     ob.exactSolnPlannerTerminationCondition(pdef)))
     elapsed, cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
     success = bool(setup.haveExactSolutionPath())
     cost_mm = None
