@@ -70,19 +70,25 @@ import numpy as np
 # They have no BiTRRT, TRRT, LazyPRM, STRIDE, EST or SBL.
 OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "BKPIECE1", "LBKPIECE1",
                  "BITstar", "AORRTC", "FMT", "BFMT")
-# OMPL's fastest planner to a first path per suite problem, in a 3-seed sweep of every
-# planner above (plans/README.md, "OMPL's planners on the suite").
-OMPL_BEST = {"scenario1": "PRM", "scenario2": "PRM", "bar": "PRM", "passage": "PRM",
-             "branches": "PRM", "excursion": "PRM"}
+# OMPL's two fastest planners to a first path per suite problem (one where only one planned), from a
+# sweep of every planner above at seed 0 with a 4 s CPU limit (plans/README.md, "OMPL's planners on
+# the suite"); the bench runs both and flags the better.
+OMPL_BEST = {"scenario1": ("KPIECE1", "PRM"), "scenario2": ("PRMstar", "PRM"), "bar": ("BKPIECE1", "PRMstar"),
+             "passage": ("PRMstar", "AORRTC"), "branches": ("BKPIECE1",), "excursion": ("KPIECE1",)}
+
+
+def candidates(problem: str) -> tuple[str, ...]:
+    """OMPL's best planners on a suite problem (RRTConnect for a problem not in the sweep)."""
+    return OMPL_BEST.get(problem, ("RRTConnect",))
+
+
+def best_planner(problem: str) -> str:
+    """OMPL's fastest planner on a suite problem in the sweep."""
+    return candidates(problem)[0]
 
 
 # The wall-time slice OMPL plans in between checks of the CPU limit [s].
 SLICE_S = 0.2
-
-
-def best_planner(problem: str) -> str:
-    """OMPL's best planner on a suite problem (RRTConnect for a problem not in the sweep)."""
-    return OMPL_BEST.get(problem, "RRTConnect")
 
 
 def available() -> bool:

@@ -7,7 +7,8 @@ Two tables from one run, the same seeds everywhere (300 nodes each):
   settings, in energy stability except scenario 1 (rank: its start is a
   saddle of the energy). The row of the planner ``crhil plan`` uses by
   default carries ``default: true``. OMPL's best planner per problem on
-  AtlasStateSpace (``crhil.bench.ompl_peer.best_planner``; any set with
+  AtlasStateSpace (``crhil.bench.ompl_peer.candidates``, its best one or two
+  there; any set with
   ``--ompl-planners``, ``all`` for every one, the best of them flagged
   ``ompl_best: true``) runs on the same problems, modes, tension box and
   validity check, one subprocess per seed (``--jobs`` at once: each
@@ -228,10 +229,10 @@ def _ompl_rows(problems: Sequence[str], ompl_planners: Sequence[str] | None, see
     """OMPL's rows: every (problem, planner, seed) a subprocess, ``jobs`` at once; the best per problem flagged."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from crhil.bench.ompl_peer import best_planner
+    from crhil.bench.ompl_peer import candidates
 
     tasks = [(p, name, suite_stability(p), seed) for p in problems
-             for name in (ompl_planners or (best_planner(p),)) for seed in range(seeds)]
+             for name in (ompl_planners or candidates(p)) for seed in range(seeds)]
     done = 0
 
     def one(task: tuple[str, str, str, int]) -> dict[str, Any]:
@@ -250,7 +251,7 @@ def _ompl_rows(problems: Sequence[str], ompl_planners: Sequence[str] | None, see
     rows: list[dict[str, Any]] = []
     for p in problems:
         mine = []
-        for name in ompl_planners or (best_planner(p),):
+        for name in ompl_planners or candidates(p):
             runs_o = [r for t, r in zip(tasks, results, strict=True) if t[0] == p and t[1] == name]
             mine.append({"problem": p, "planner": OMPL_PREFIX + name.lower(), "default": False,
                          "stability": suite_stability(p), "settings": "ompl", "ompl_best": False,

@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--ompl-planners", metavar="LIST",
                    help="planners: comma-separated OMPL planners on AtlasStateSpace, or 'all' (RRTConnect, RRT, "
                         "RRTstar, PRM, PRMstar, KPIECE1, BKPIECE1, LBKPIECE1, BITstar, AORRTC, FMT, BFMT); the best "
-                        "per problem is flagged (default: each problem's best measured, ompl_peer.OMPL_BEST)")
+                        "per problem is flagged (default: each problem's best one or two measured, ompl_peer.OMPL_BEST)")
     p.add_argument("--no-ompl", action="store_true", help="planners: skip the OMPL peer (our rows alone)")
     p.add_argument("--ompl-only", action="store_true",
                    help="planners: OMPL's rows alone (none of our planners, no Table I)")
