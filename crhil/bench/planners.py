@@ -128,18 +128,20 @@ def vs_ompl(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if ours is None or best is None:
             continue
 
-        def ratio(key: str) -> float | None:
-            a, b = ours.get(key), best.get(key)
-            return None if a is None or b is None or a <= 0.0 else float(b / a)
-
         out.append({"problem": problem, "ours": ours["planner"], "ompl": best["planner"],
                     "ours_successes": ours["successes"], "ompl_successes": best["successes"],
                     "runs": ours["runs"],
                     "ours_first_cpu_s": ours.get("first_cpu_s_median"), "ompl_first_cpu_s": best["first_cpu_s_median"],
                     "ours_first_s": ours["time_to_first_path_s_median"], "ompl_first_s": best["time_to_first_path_s_median"],
                     # OMPL's median over ours: > 1 where ours is faster.
-                    "cpu_ratio": ratio("first_cpu_s_median"), "wall_ratio": ratio("time_to_first_path_s_median")})
+                    "cpu_ratio": _ratio(best.get("first_cpu_s_median"), ours.get("first_cpu_s_median")),
+                    "wall_ratio": _ratio(best.get("time_to_first_path_s_median"),
+                                         ours.get("time_to_first_path_s_median"))})
     return out
+
+
+def _ratio(theirs: float | None, ours: float | None) -> float | None:
+    return None if theirs is None or ours is None or ours <= 0.0 else float(theirs / ours)
 
 
 @dataclass
