@@ -90,3 +90,28 @@ def test_ompl_peer_plans_on_branches_past_its_start():
     assert result["cpu_s"] >= 0.5 or result["success"]  # it ran until its CPU limit or a path
     if result["success"]:
         assert result["edges"] >= 1 and 0 <= result["edges_valid"] <= result["edges"]
+
+
+def test_parallel_ompl_runs_land_in_their_own_rows(monkeypatch):
+    """--jobs: runs finish out of order; each row summarises its own planner's seeds, the better one flagged."""
+    import time
+
+    from crhil.bench import planners as bench
+
+    def fake(problem, seed, limit, planner, stability):
+        time.sleep(0.01 * ((seed * 7 + len(planner)) % 3))  # finish out of submission order
+        ok = planner == "PRM" or seed == 0
+        cpu = {"PRM": 1.0, "KPIECE1": 0.1}[planner] + seed
+        return {"success": ok, "time_s": 2 * cpu, "cpu_s": cpu, "nodes": 10 + seed, "cost_mm": 50.0,
+                "path_valid": ok and seed != 1, "planner": planner, "seed": seed, "stability": stability}
+
+    monkeypatch.setattr(bench, "_ompl_run", fake)
+    rows = bench._ompl_rows(("bar", "scenario1"), ("KPIECE1", "PRM"), 4, 5.0, 3, False)
+    assert [(r["problem"], r["planner"]) for r in rows] == [
+        (p, n) for p in ("bar", "scenario1") for n in ("ompl-atlas-kpiece1", "ompl-atlas-prm")]
+    for r in rows:
+        assert r["stability"] == ("rank" if r["problem"] == "scenario1" else "energy")
+        if r["planner"] == "ompl-atlas-prm":  # seeds 0-3 all plan: CPU 1, 2, 3, 4
+            assert (r["successes"], r["first_cpu_s_median"], r["paths_valid"], r["ompl_best"]) == (4, 2.5, 3, True)
+        else:  # only seed 0 plans, faster: fewer successes lose
+            assert (r["successes"], r["first_cpu_s_median"], r["paths_valid"], r["ompl_best"]) == (1, 0.1, 1, False)
