@@ -6,11 +6,10 @@ Two tables from one run, the same seeds everywhere (300 nodes each):
   bundled problem (``crhil.bench.statics.BUNDLED_PROBLEMS``) with our
   settings, in energy stability except scenario 1 (rank: its start is a
   saddle of the energy). The row of the planner ``crhil plan`` uses by
-  default carries ``default: true``. OMPL's best planner per problem on
-  AtlasStateSpace (``crhil.bench.ompl_peer.candidates``, its best one or two
-  there; any set with
-  ``--ompl-planners``, ``all`` for every one, the best of them flagged
-  ``ompl_best: true``) runs on the same problems, modes, tension box and
+  default carries ``default: true``. OMPL's best planners per problem on
+  AtlasStateSpace (``crhil.bench.ompl_peer.candidates``, the best one or
+  two measured there; any set with ``--ompl-planners``, ``all`` for every
+  one; the best that ran flagged ``ompl_best: true``) run on the same problems, modes, tension box and
   validity check, one subprocess per seed (``--jobs`` at once: each
   measures its own CPU time), stopped at its first path or its CPU limit.
   ``vs_ompl`` puts the default planner's time to its first path beside
@@ -22,7 +21,8 @@ Two tables from one run, the same seeds everywhere (300 nodes each):
 
 Medians over successful runs; ``time_s`` is the whole run, ``first_s`` the
 wall time to the first path, ``first_cpu_s_median`` its CPU time (ours:
-only with ``--first-path``, where a run's CPU time is that to its path). A progress line per row on stderr on a TTY.
+only with ``--first-path``, where a run's CPU time is that to its path).
+A progress line per row on stderr on a TTY.
 """
 
 from __future__ import annotations
@@ -127,7 +127,6 @@ def vs_ompl(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         best = next((r for r in rows if r["problem"] == problem and r.get("ompl_best")), None)
         if ours is None or best is None:
             continue
-
         out.append({"problem": problem, "ours": ours["planner"], "ompl": best["planner"],
                     "ours_successes": ours["successes"], "ompl_successes": best["successes"],
                     "runs": ours["runs"],
