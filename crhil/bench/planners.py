@@ -9,9 +9,10 @@ Two tables from one run, the same seeds everywhere (300 nodes each):
   default carries ``default: true``. OMPL's best planners per problem on
   AtlasStateSpace (``crhil.bench.ompl_peer.candidates``, the best one or
   two measured there; any set with ``--ompl-planners``, ``all`` for every
-  one; the best that ran flagged ``ompl_best: true``) run on the same problems, modes, tension box and
-  validity check, one subprocess per seed (``--jobs`` at once: each
-  measures its own CPU time), stopped at its first path or its CPU limit.
+  one; the best that ran flagged ``ompl_best: true``) run on the same
+  problems, modes, tension box and validity check, one subprocess per seed
+  (``--jobs`` at once: each measures its own CPU time), stopped at its
+  first path or its CPU limit.
   ``vs_ompl`` puts the default planner's time to its first path beside
   OMPL's best, per problem (CPU time, and wall).
 - **Table I**: the paper's three planners and our default on scenarios 1
