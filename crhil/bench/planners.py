@@ -222,7 +222,12 @@ def _ompl_run(problem: str, seed: int, cpu_limit_s: float, planner: str, stabili
     for line in reversed(out.stdout.splitlines()):
         if line.startswith("{"):
             return json.loads(line)  # type: ignore[no-any-return]
-    tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
+    if out.returncode < 0:  # OMPL's AORRTC segfaults on some problems
+        import signal
+
+        return {"success": False, "time_s": None, "cpu_s": None,
+                "error": f"the OMPL process died of {signal.Signals(-out.returncode).name}"}
+    tail = (out.stderr.strip().splitlines() or [f"no output (exit {out.returncode})"])[-1]
     return {"success": False, "time_s": None, "cpu_s": None, "error": tail}
 
 
