@@ -396,6 +396,56 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
     return LoopbackMulticastBus()
 
 
+def _open_virtual(channel: str, **kwargs: Any) -> can.BusABC:
+    """python-can's ``virtual`` bus, sending without ``deepcopy`` and draining without its checks.
+
+    The same channels as python-can's own (any ``can.Bus(interface="virtual")``
+    on the channel hears it and is heard). Its ``send`` deep-copies every
+    frame for every listener; here each listener gets a fresh ``can.Message``
+    with its own payload, as a real receiver would (measured: a third of a
+    simulated control cycle went to the copies). ``recv(timeout=0)`` without
+    filters (the control cycle's drain, the emulator's tick) takes the queued
+    frame directly.
+    """
+    import queue as _queue
+
+    import can
+    from can.interfaces.virtual import VirtualBus
+
+    Message = can.Message
+
+    class LeanVirtualBus(VirtualBus):  # type: ignore[misc]
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            self._check_if_open()
+            timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+            own, channel_id, all_sent = self.queue, self.channel_id, True
+            for bus_queue in self.channel:
+                if bus_queue is own and not self.receive_own_messages:
+                    continue
+                copy = Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
+                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                               is_error_frame=msg.is_error_frame, channel=channel_id, dlc=msg.dlc,
+                               data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not own,
+                               bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
+                try:
+                    bus_queue.put(copy, block=True, timeout=timeout)
+                except _queue.Full:
+                    all_sent = False
+            if not all_sent:
+                raise can.CanOperationError("Could not send message to one or more recipients")
+
+        def recv(self, timeout: float | None = None) -> can.Message | None:
+            if timeout == 0 and self._filters is None:
+                self._check_if_open()
+                try:
+                    return self.queue.get_nowait()
+                except _queue.Empty:
+                    return None
+            return super().recv(timeout)
+
+    return LeanVirtualBus(channel=channel, **kwargs)
+
+
 def open_bus(interface: str, channel: str, bitrate: int = DEFAULT_BITRATE) -> can.BusABC:
     """Open exactly this python-can bus, e.g. ``("socketcan", "can0")`` or ``("virtual", "crhil")``.
 
@@ -424,6 +474,8 @@ def open_bus(interface: str, channel: str, bitrate: int = DEFAULT_BITRATE) -> ca
         if interface != "socketcan":
             # SocketCAN takes its bitrate from `ip link`, not from the opener.
             kwargs["bitrate"] = bitrate
+        if interface == "virtual":
+            return _open_virtual(channel, **kwargs)
         return can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
     except (can.CanError, OSError, ImportError, ValueError) as exc:
         cause = exc.__cause__ if isinstance(exc, can.CanError) and exc.__cause__ is not None else None

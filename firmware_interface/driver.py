@@ -143,6 +143,10 @@ class DriverCounters:
     foreign_frames: int
 
 
+_DRIVE_STATES: dict[int, DriveState] = {int(s): s for s in DriveState}
+"""Raw State signal -> ``DriveState`` (an unknown value is None)."""
+
+
 class _Node:
     __slots__ = ("state", "fault", "reported_fault", "boot_count", "last_seen_ns", "last_feedback_ns", "frames",
                  "missed", "counter")
@@ -436,10 +440,8 @@ class HostDriver:
         node = self._nodes[i]
         node.last_seen_ns = now
         node.frames += 1
-        try:
-            node.state = DriveState(state)
-        except ValueError:
-            node.state = None
+        # A dict lookup, not ``DriveState(state)``: the enum's constructor costs microseconds per frame.
+        node.state = _DRIVE_STATES.get(state)
         if counter is not None:  # a feedback frame (status frames carry no counter)
             node.last_feedback_ns = now
             if node.counter is not None:

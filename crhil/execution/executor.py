@@ -378,7 +378,12 @@ class Executor:
         })
         self.log.flush()
 
-    def _report(self, phase: str, fraction: float, text: str) -> None:
+    def _report(self, phase: str, fraction: float, text: str | Callable[[], str]) -> None:
+        """Report progress at most every ``progress_period_s`` (and 100 % once per phase).
+
+        ``text`` may be a callable, formatted only when a line is reported:
+        the control cycle calls this every period and reports twice a second.
+        """
         if self.progress is None:
             return
         now = time.monotonic()
@@ -394,7 +399,7 @@ class Executor:
             if now - self._last_progress < self.settings.progress_period_s:
                 return
         self._last_progress = now
-        self.progress(phase, fraction, text)
+        self.progress(phase, fraction, text if isinstance(text, str) else text())
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self._cycle.measured()
@@ -450,9 +455,10 @@ class Executor:
                     finished = tick.now_ns if finished_ns[0] is None else finished_ns[0]
                     finished_ns[0] = finished
                     done = supervisor.settled(finished)
-            self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
-                         f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
-                         f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
+            if self.progress is not None:
+                self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
+                             lambda: f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
+                                     f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
             return not done
 
         try:
