@@ -2,7 +2,11 @@
 
 Runs, in one process and one go:
 1. a ``--sim --fast`` execution of scenario 2 (start to goal and back,
-   with the EKF): per-cycle compute p50/p99 at the default control rate;
+   with the EKF): per-cycle compute p50/p99 at the default control rate,
+   on the wall (``cycle_us_*``) and as the cycle thread's CPU time
+   (``cycle_cpu_us_*``: its own work, without the time the scheduler gave
+   other processes, which dominates the wall figure's tail on a shared
+   machine); ``--fast-only`` stops here (seconds, not minutes);
 2. a real-time two-process ``--sim`` execution (the emulator in its own
    process, ``crhil sim``, over udp_multicast on loopback) going back and
    forth for ``--duration`` seconds (default 60): overrun rate, period
@@ -49,7 +53,12 @@ class LoopReport:
         lines = [
             f"control rate {v['control_rate_hz']:.0f} Hz (estimator every {v['estimator_every']} cycles)",
             f"per-cycle compute, --sim --fast, {v['fast_cycles']} cycles: p50 {v['cycle_us_p50']:.0f} us, "
-            f"p99 {v['cycle_us_p99']:.0f} us (target p99 <= 300 us)",
+            f"p99 {v['cycle_us_p99']:.0f} us (target p99 <= 300 us); CPU time p50 {v['cycle_cpu_us_p50']:.0f} us, "
+            f"p99 {v['cycle_cpu_us_p99']:.0f} us",
+        ]
+        if "wall_cycles" not in v:
+            return "\n".join(lines)
+        lines += [
             f"real-time two-process --sim run, {v['wall_duration_s']:.1f} s, {v['wall_cycles']} cycles: overruns "
             f"{v['wall_overruns']} ({v['overrun_rate'] * 100:.3f} %, target <= 0.1 %), "
             f"cycle p99 {v['wall_cycle_us_p99']:.0f} us, period jitter p99 {v['period_jitter_us_p99']:.0f} us "
@@ -76,7 +85,9 @@ def _back_and_forth(problem: Any, repeats: int):  # type: ignore[no-untyped-def]
     return continuation_plan(problem.robot, problem.world, taus, source=f"{problem.name} back and forth")
 
 
-def run_loop_bench(*, duration_s: float = 60.0, replans: int = 10, seed: int = 0) -> LoopReport:
+def run_loop_bench(*, duration_s: float = 60.0, replans: int = 10, seed: int = 0,
+                   fast_only: bool = False) -> LoopReport:
+    """Every figure of the module docstring; with ``fast_only``, the ``--sim --fast`` run's alone."""
     problem = bundled_problem("scenario2")
     settings = ExecutionSettings()
     values: dict[str, Any] = {"control_rate_hz": settings.rate_hz, "estimator_every": settings.estimator_every}
@@ -85,7 +96,10 @@ def run_loop_bench(*, duration_s: float = 60.0, replans: int = 10, seed: int = 0
         summary, _ = run_session(plan, problem.robot, SessionOptions(sim=True, fast=True, settings=settings,
                                  log_path=Path(tmp) / "fast.mcap"), plan_path=Path(tmp) / "plan.mcap")
         values.update(fast_cycles=summary.cycles, cycle_us_p50=summary.loop["cycle_us_p50"],
-                      cycle_us_p99=summary.loop["cycle_us_p99"], fast_completed=summary.completed)
+                      cycle_us_p99=summary.loop["cycle_us_p99"], cycle_cpu_us_p50=summary.loop["cycle_cpu_us_p50"],
+                      cycle_cpu_us_p99=summary.loop["cycle_cpu_us_p99"], fast_completed=summary.completed)
+        if fast_only:
+            return LoopReport(values)
         # Enough back and forth to fill the wall-clock run.
         one_way_s = max(summary.duration_s / 2.0, 0.5)
         plan = _back_and_forth(problem, max(1, int(np.ceil(duration_s / one_way_s))))
@@ -160,4 +174,4 @@ def _replan_bench(count: int, seed: int) -> dict[str, Any]:
 
 
 def run_from_args(args) -> LoopReport:  # type: ignore[no-untyped-def]
-    return run_loop_bench(duration_s=args.duration, seed=args.seed)
+    return run_loop_bench(duration_s=args.duration, seed=args.seed, fast_only=getattr(args, "fast_only", False))

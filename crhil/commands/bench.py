@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="bus: bit rate [bit/s], in [1e4, 8e6] (default 1000000)")
     p.add_argument("--duration", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,
                    help="loop: wall-clock run length [s], in (0, 86400]")
+    p.add_argument("--fast-only", action="store_true",
+                   help="loop: only the --sim --fast run's per-cycle compute (no wall-clock runs, estimator or replans)")
     p.add_argument("--problems", metavar="LIST",
                    help="planners: comma-separated bundled problems (default all: "
                         "scenario1,scenario2,bar,passage,branches,excursion)")

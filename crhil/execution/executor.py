@@ -262,6 +262,7 @@ class ExecutionSummary:
             "overrun_rate": self.loop.get("overrun_rate", 0.0),
             "cycle_us_p50": self.loop.get("cycle_us_p50"),
             "cycle_us_p99": self.loop.get("cycle_us_p99"),
+            "cycle_cpu_us_p99": self.loop.get("cycle_cpu_us_p99"),
             # The period as the drives see it (start to start, on the loop's clock).
             "control_rate_hz": self.loop.get("control_rate_hz"),
             "worst_period_us": self.loop.get("worst_period_us"),
@@ -446,7 +447,6 @@ class Executor:
             if supervisor is not None and every > 0 and tick.cycle % every == 0 and finished_ns[0] is None:
                 supervisor.submit(CycleSample(t_ns=tick.now_ns, tensions_n=tensions, excursions_m=excursions,
                                               length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float)))
-            self._scene(tick.now_ns)
             done = t_s >= active.trajectory.duration_s + hold_s and not holding[0]
             if supervisor is not None:
                 if not done:
@@ -461,8 +461,12 @@ class Executor:
                                      f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
             return not done
 
+        def after(tick: Tick) -> None:
+            # The simulation's ground truth is not the cycle's work: recorded outside its measured compute.
+            self._scene(tick.now_ns)
+
         try:
-            self._loop.run(step)
+            self._loop.run(step, after=after)
         finally:
             if supervisor is not None:
                 supervisor.close()

@@ -5,7 +5,13 @@ runs the step, and counts an overrun when the step ends after the next
 deadline; missed slots are skipped rather than run in a burst, so a stall
 (Python pauses for tens of ms now and then) never makes the loop race to
 catch up. Compute time is measured on the wall (``perf_counter_ns``) even on
-a simulated clock, so ``--fast`` runs still report honest per-cycle costs.
+a simulated clock, so ``--fast`` runs still report honest per-cycle costs;
+beside it the thread's CPU time (``thread_time_ns``): the cycle's own work,
+without the time the scheduler gave other processes or other threads held
+the interpreter lock (on a shared machine the wall figure's tail is mostly
+those). Work that is not the cycle's - recording a simulation's ground
+truth, say - goes in ``after``: it runs before the next deadline (an
+overrun still counts it) but outside the measured compute.
 
 The period is what a drive sees: the time from one step's start to the
 next's, on the loop's clock. Its jitter (how far it strays from the nominal
@@ -39,6 +45,9 @@ class LoopStats:
         Deadlines dropped after overruns.
     compute_us_p50, compute_us_p99, compute_us_max
         Wall time per step [us].
+    compute_cpu_us_p50, compute_cpu_us_p99
+        The step's thread CPU time [us]: its own work, without preemption or
+        waits for the interpreter lock.
     lateness_us_p99
         How late steps started after their deadline (loop clock) [us].
     period_jitter_us_p99
@@ -59,6 +68,8 @@ class LoopStats:
     period_jitter_us_p99: float = 0.0
     worst_period_us: float = 0.0
     rate_hz: float = 0.0
+    compute_cpu_us_p50: float = 0.0
+    compute_cpu_us_p99: float = 0.0
 
     @property
     def overrun_rate(self) -> float:
@@ -73,6 +84,8 @@ class LoopStats:
             "cycle_us_p50": self.compute_us_p50,
             "cycle_us_p99": self.compute_us_p99,
             "cycle_us_max": self.compute_us_max,
+            "cycle_cpu_us_p50": self.compute_cpu_us_p50,
+            "cycle_cpu_us_p99": self.compute_cpu_us_p99,
             "lateness_us_p99": self.lateness_us_p99,
             "period_jitter_us_p99": self.period_jitter_us_p99,
             "worst_period_us": self.worst_period_us,
@@ -116,13 +129,22 @@ class FixedRateLoop:
         self.period_ns = int(round(1e9 / rate_hz))
         self._on_timing = on_timing
         self._compute_us: list[float] = []
+        self._compute_cpu_us: list[float] = []
         self._lateness_us: list[float] = []
         self._periods_ns: list[int] = []
         self.overruns = 0
         self.skipped_slots = 0
 
-    def run(self, step: Callable[[Tick], bool], *, max_cycles: int | None = None) -> LoopStats:
+    def run(self, step: Callable[[Tick], bool], *, max_cycles: int | None = None,
+            after: Callable[[Tick], None] | None = None) -> LoopStats:
+        """Run ``step`` once per period until it returns False (or ``max_cycles``).
+
+        ``after(tick)``, if given, runs after each step, outside its measured
+        compute but before the overrun check (on the wall clock it still
+        delays the next cycle).
+        """
         period = self.period_ns
+        cpu_us = self._compute_cpu_us
         realtime.before_loop()
         deadline = self.clock.now_ns()
         cycle = 0
@@ -135,10 +157,14 @@ class FixedRateLoop:
                 self._periods_ns.append(now - last_start)
             last_start = now
             tick = Tick(cycle, deadline, now)
+            c0 = time.thread_time_ns()
             w0 = time.perf_counter_ns()
             keep_going = step(tick)
             compute_us = (time.perf_counter_ns() - w0) / 1e3
+            cpu_us.append((time.thread_time_ns() - c0) / 1e3)
             self._compute_us.append(compute_us)
+            if after is not None:
+                after(tick)
             cycle += 1
             end = self.clock.now_ns()
             next_deadline = deadline + period
@@ -157,6 +183,7 @@ class FixedRateLoop:
 
     def stats(self) -> LoopStats:
         c = np.array(self._compute_us) if self._compute_us else np.zeros(1)
+        cpu = np.array(self._compute_cpu_us) if self._compute_cpu_us else np.zeros(1)
         lat = np.array(self._lateness_us) if self._lateness_us else np.zeros(1)
         periods = np.array(self._periods_ns, dtype=np.int64) if self._periods_ns else np.array([self.period_ns])
         jitter_us = np.abs(periods - self.period_ns) / 1e3
@@ -171,4 +198,6 @@ class FixedRateLoop:
             period_jitter_us_p99=float(np.percentile(jitter_us, 99)),
             worst_period_us=float(periods.max()) / 1e3 if self._periods_ns else 0.0,
             rate_hz=self.rate_hz,
+            compute_cpu_us_p50=float(np.percentile(cpu, 50)),
+            compute_cpu_us_p99=float(np.percentile(cpu, 99)),
         )

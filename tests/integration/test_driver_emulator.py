@@ -141,3 +141,27 @@ def test_codec_is_shared_so_units_live_only_in_the_dbc():
     frame = codec.encode("TendonFeedback1", {"Tension": 12.34, "Payout": -0.000123, "State": 2, "Counter": 3})
     assert codec.decode(frame).signals == pytest.approx({"Tension": 12.34, "Payout": -0.000123, "State": 2,
                                                          "Counter": 3})
+
+
+def test_the_virtual_bus_delivers_copies_to_python_cans_own_virtual_buses():
+    import can
+
+    ours, theirs = open_bus("virtual", "lean-bus-test"), can.Bus(interface="virtual", channel="lean-bus-test")
+    try:
+        sent = can.Message(arbitration_id=0x123, is_extended_id=False, data=bytearray(b"\x01\x02\x03"))
+        ours.send(sent)
+        sent.data[0] = 0xFF  # the sender's buffer, reused: what was sent stays sent
+        got = theirs.recv(timeout=1.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02\x03"
+        assert got.is_rx and got.dlc == 3 and got.channel == "lean-bus-test"
+        assert ours.recv(timeout=0) is None  # no echo of its own frame
+        theirs.send(can.Message(arbitration_id=0x7FF, data=b"\x09"))
+        back = ours.recv(timeout=0)
+        assert back is not None and back.arbitration_id == 0x7FF and bytes(back.data) == b"\x09"
+        # Filters still apply on the drain (the lean path is only for an unfiltered bus).
+        ours.set_filters([{"can_id": 0x100, "can_mask": 0x7FF}])
+        theirs.send(can.Message(arbitration_id=0x7FF, data=b""))
+        assert ours.recv(timeout=0) is None
+    finally:
+        ours.shutdown()
+        theirs.shutdown()

@@ -76,3 +76,41 @@ def test_an_overrun_shows_in_the_worst_period_and_the_gap_between_runs_does_not(
     assert stats.cycles == 12
     exact = FixedRateLoop(SimulatedClock(), 100.0).run(lambda tick: tick.cycle < 5)
     assert exact.worst_period_us == 10_000.0 and exact.period_jitter_us_p99 == 0.0
+
+
+def test_after_runs_outside_the_measured_compute_but_inside_the_deadline() -> None:
+    import time
+
+    clock = SimulatedClock()
+    loop = FixedRateLoop(clock, 100.0)
+    seen = []
+
+    def after(tick):
+        seen.append(tick.cycle)
+        spin_until = time.perf_counter_ns() + 3_000_000  # 3 ms of work that is not the cycle's
+        while time.perf_counter_ns() < spin_until:
+            pass
+        if tick.cycle == 1:
+            clock.advance(15_000_000)  # and one that makes the next deadline late
+
+    stats = loop.run(lambda tick: tick.cycle < 3, after=after)
+    assert seen == [0, 1, 2, 3]
+    assert stats.overruns == 1
+    # Neither the wall nor the CPU figure of the steps counts the 3 ms.
+    assert stats.compute_us_max < 3000.0
+    assert stats.compute_cpu_us_p99 < 3000.0
+
+
+def test_cpu_time_counts_the_steps_own_work() -> None:
+    import time
+
+    def busy(tick):
+        spin_until = time.perf_counter_ns() + 2_000_000
+        while time.perf_counter_ns() < spin_until:
+            pass
+        return tick.cycle < 4
+
+    stats = FixedRateLoop(SimulatedClock(), 100.0).run(busy)
+    # A spinning step is all CPU (a preempted one would count less CPU than wall; never more).
+    assert 0.0 < stats.compute_cpu_us_p50 <= stats.compute_us_p50 + 50.0
+    assert stats.as_dict()["cycle_cpu_us_p99"] == stats.compute_cpu_us_p99
