@@ -523,10 +523,7 @@ class EmulatorProcess:
     reaches the host only, which ramps down before stopping it) and
     watches its stdin: if this process dies, the pipe closes and the
     emulator exits too. ``close()`` stops it: SIGTERM, then SIGKILL after
-    ``STOP_TIMEOUT_S``. ``thread_setup`` is called first thing on the
-    host's threads that talk to it; ``process_setup(pid)`` on the process
-    as soon as it exists and again once it is ready (a real-time host puts
-    it below its own threads there).
+    ``STOP_TIMEOUT_S``.
 
     Attributes
     ----------
@@ -541,8 +538,7 @@ class EmulatorProcess:
     def __init__(self, rig: RigParameters, *, lambda_guess: np.ndarray | None = None,
                  channel: str | None = None, extra_args: Sequence[str] = (),
                  ready_timeout_s: float = READY_TIMEOUT_S,
-                 thread_setup: Callable[[], None] | None = None,
-                 process_setup: Callable[[int], None] | None = None) -> None:
+                 thread_setup: Callable[[], None] | None = None) -> None:
         self.interface = "udp_multicast"
         self.channel = channel or private_multicast_channel()
         self._tmp = tempfile.TemporaryDirectory(prefix="crhil-sim-")
@@ -551,7 +547,6 @@ class EmulatorProcess:
         cmd = [sys.executable, "-m", "crhil", "sim", "--interface", self.interface, "--channel", self.channel,
                "--setup", str(setup), "--control-port", "0", "--stop-on-stdin-close", *extra_args]
         self._stderr: list[str] = []
-        self._thread_setup = thread_setup
         self.control: RemoteSimControl | None = None
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -562,12 +557,8 @@ class EmulatorProcess:
             os.sched_setaffinity(self.pid, range(os.cpu_count() or 1))
         except (AttributeError, OSError):
             pass
-        if process_setup is not None:
-            process_setup(self.pid)  # before it starts any thread (they inherit its main thread's scheduling)
         try:
             port = self._wait_ready(ready_timeout_s)
-            if process_setup is not None:
-                process_setup(self.pid)  # and any thread it started meanwhile
             self.control = RemoteSimControl(port, thread_setup=thread_setup)
         except BaseException:
             self.close()
@@ -581,8 +572,6 @@ class EmulatorProcess:
 
         def read() -> None:
             assert self.proc.stderr is not None
-            if self._thread_setup is not None:
-                self._thread_setup()
             for line in self.proc.stderr:
                 lines.append(line.rstrip("\n"))
                 if not found and line.startswith(READY_PREFIX) and " control " in line:

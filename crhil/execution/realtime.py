@@ -8,13 +8,7 @@ thread, the control cycle's, and undoes it after:
   preempts the cycle. Threads started later inherit it, and the run's
   workers (the run log's writer, the supervisor) step one below
   (``worker_thread``): above every ordinary process (they hold the
-  interpreter lock the cycle waits for), below the cycle. A process the
-  run starts (the emulator of a ``--sim`` run, ``crhil sim``) would inherit
-  the cycle's class and priority: ``helper_process`` puts it one below the
-  workers (``HELPER_PRIORITY``). The drives are another machine's; at the
-  cycle's priority their plant solve (a snap can take hundreds of ms) and
-  their tick held a core against the cycle and the supervisor (measured:
-  the supervisor starved for 500 ms under load, stalls of 4-110 ms).
+  interpreter lock the cycle waits for), below the cycle.
 - ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault in the cycle. Only
   when the memory-lock limit cannot bite (``CAP_IPC_LOCK`` or an unlimited
   ``RLIMIT_MEMLOCK``): under a finite limit ``MCL_FUTURE`` would make a
@@ -64,10 +58,6 @@ ordinary process, so none preempts them while they hold the interpreter lock the
 below the cycle, so a cycle that wakes preempts them on its core at once (at one priority, FIFO
 threads do not preempt each other: on two cores a busy writer and a busy supervisor would hold the
 cycle off until one of them blocked)."""
-
-HELPER_PRIORITY = WORKER_PRIORITY - 1
-"""SCHED_FIFO priority of a process a real-time run starts (the emulator): above ordinary processes, so a
-loaded machine does not starve the simulated drives, below every thread of the host's run."""
 
 SWITCH_INTERVAL_S = 1e-4
 """The interpreter's switch interval during a real-time run [s]."""
@@ -237,27 +227,6 @@ def worker_thread() -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WORKER_PRIORITY))
     except OSError:
         pass  # it keeps the cycle's priority: as before, only without the preemption
-
-
-def helper_process(pid: int) -> None:
-    """Called on a process a real-time run starts: every thread of it to ``HELPER_PRIORITY`` (it inherited the cycle's).
-
-    Threads the process starts later inherit its main thread's. Nothing
-    when the run is not real-time; a thread that is gone, or a refusal, is
-    left alone (it keeps the inherited priority).
-    """
-    applied = _applied
-    if applied is None or applied.scheduler is None:
-        return
-    try:
-        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    except (OSError, ValueError):
-        tids = [pid]
-    for tid in tids:
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(HELPER_PRIORITY))
-        except OSError:
-            pass
 
 
 def before_loop() -> None:
