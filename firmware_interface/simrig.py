@@ -547,6 +547,7 @@ class EmulatorProcess:
         cmd = [sys.executable, "-m", "crhil", "sim", "--interface", self.interface, "--channel", self.channel,
                "--setup", str(setup), "--control-port", "0", "--stop-on-stdin-close", *extra_args]
         self._stderr: list[str] = []
+        self._thread_setup = thread_setup
         self.control: RemoteSimControl | None = None
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -572,6 +573,8 @@ class EmulatorProcess:
 
         def read() -> None:
             assert self.proc.stderr is not None
+            if self._thread_setup is not None:
+                self._thread_setup()  # a real-time host's worker priority, like its other threads
             for line in self.proc.stderr:
                 lines.append(line.rstrip("\n"))
                 if not found and line.startswith(READY_PREFIX) and " control " in line:

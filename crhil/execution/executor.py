@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from crhil.clock import Clock
+from crhil.clock import Clock, SimulatedClock
 from crhil.errors import (
     ConfigError,
     CrhilError,
@@ -350,7 +350,10 @@ class Executor:
         # Called at the scene period with the log time (the session records the emulator's truth).
         self.record_truth: Callable[[int], bool | None] | None = None
         self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
-        self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing)
+        # On a simulated clock (a shared machine, no real-time class) the wall figure counts other
+        # processes' time slices: the cycle's CPU time is measured beside it.
+        self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing,
+                                   cpu_time=isinstance(clock, SimulatedClock))
         self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
                                    start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)))
         self._replans = 0

@@ -6,10 +6,12 @@ deadline; missed slots are skipped rather than run in a burst, so a stall
 (Python pauses for tens of ms now and then) never makes the loop race to
 catch up. Compute time is measured on the wall (``perf_counter_ns``) even on
 a simulated clock, so ``--fast`` runs still report honest per-cycle costs;
-beside it the thread's CPU time (``thread_time_ns``): the cycle's own work,
+beside it, with ``cpu_time`` (the executor asks for it on a simulated
+clock), the thread's CPU time (``thread_time_ns``): the cycle's own work,
 without the time the scheduler gave other processes or other threads held
 the interpreter lock (on a shared machine the wall figure's tail is mostly
-those). Work that is not the cycle's - recording a simulation's ground
+those; a real-time run at ``SCHED_FIFO`` is not preempted by them, and
+the two system calls, 5 us each on a virtual machine, are not worth it there). Work that is not the cycle's - recording a simulation's ground
 truth, say - goes in ``after``: it runs before the next deadline (an
 overrun still counts it) but outside the measured compute.
 
@@ -47,7 +49,7 @@ class LoopStats:
         Wall time per step [us].
     compute_cpu_us_p50, compute_cpu_us_p99
         The step's thread CPU time [us]: its own work, without preemption or
-        waits for the interpreter lock.
+        waits for the interpreter lock (None: not measured).
     lateness_us_p99
         How late steps started after their deadline (loop clock) [us].
     period_jitter_us_p99
@@ -68,14 +70,14 @@ class LoopStats:
     period_jitter_us_p99: float = 0.0
     worst_period_us: float = 0.0
     rate_hz: float = 0.0
-    compute_cpu_us_p50: float = 0.0
-    compute_cpu_us_p99: float = 0.0
+    compute_cpu_us_p50: float | None = None
+    compute_cpu_us_p99: float | None = None
 
     @property
     def overrun_rate(self) -> float:
         return self.overruns / self.cycles if self.cycles else 0.0
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, float | int | None]:
         return {
             "cycles": self.cycles,
             "overruns": self.overruns,
@@ -113,6 +115,8 @@ class FixedRateLoop:
         Control rate.
     on_timing
         Optional callback ``(tick, compute_us, overrun)`` after every step.
+    cpu_time
+        Also measure each step's thread CPU time.
     """
 
     def __init__(
@@ -121,6 +125,7 @@ class FixedRateLoop:
         rate_hz: float,
         *,
         on_timing: Callable[[Tick, float, bool], None] | None = None,
+        cpu_time: bool = False,
     ) -> None:
         if not rate_hz > 0:
             raise ValueError("rate_hz must be positive")
@@ -128,6 +133,7 @@ class FixedRateLoop:
         self.rate_hz = float(rate_hz)
         self.period_ns = int(round(1e9 / rate_hz))
         self._on_timing = on_timing
+        self._cpu_time = cpu_time
         self._compute_us: list[float] = []
         self._compute_cpu_us: list[float] = []
         self._lateness_us: list[float] = []
@@ -145,6 +151,7 @@ class FixedRateLoop:
         """
         period = self.period_ns
         cpu_us = self._compute_cpu_us
+        thread_time_ns = time.thread_time_ns if self._cpu_time else None
         realtime.before_loop()
         deadline = self.clock.now_ns()
         cycle = 0
@@ -157,11 +164,12 @@ class FixedRateLoop:
                 self._periods_ns.append(now - last_start)
             last_start = now
             tick = Tick(cycle, deadline, now)
-            c0 = time.thread_time_ns()
+            c0 = thread_time_ns() if thread_time_ns is not None else 0
             w0 = time.perf_counter_ns()
             keep_going = step(tick)
             compute_us = (time.perf_counter_ns() - w0) / 1e3
-            cpu_us.append((time.thread_time_ns() - c0) / 1e3)
+            if thread_time_ns is not None:
+                cpu_us.append((thread_time_ns() - c0) / 1e3)
             self._compute_us.append(compute_us)
             if after is not None:
                 after(tick)
@@ -183,7 +191,7 @@ class FixedRateLoop:
 
     def stats(self) -> LoopStats:
         c = np.array(self._compute_us) if self._compute_us else np.zeros(1)
-        cpu = np.array(self._compute_cpu_us) if self._compute_cpu_us else np.zeros(1)
+        cpu = np.array(self._compute_cpu_us) if self._compute_cpu_us else None
         lat = np.array(self._lateness_us) if self._lateness_us else np.zeros(1)
         periods = np.array(self._periods_ns, dtype=np.int64) if self._periods_ns else np.array([self.period_ns])
         jitter_us = np.abs(periods - self.period_ns) / 1e3
@@ -198,6 +206,6 @@ class FixedRateLoop:
             period_jitter_us_p99=float(np.percentile(jitter_us, 99)),
             worst_period_us=float(periods.max()) / 1e3 if self._periods_ns else 0.0,
             rate_hz=self.rate_hz,
-            compute_cpu_us_p50=float(np.percentile(cpu, 50)),
-            compute_cpu_us_p99=float(np.percentile(cpu, 99)),
+            compute_cpu_us_p50=float(np.percentile(cpu, 50)) if cpu is not None else None,
+            compute_cpu_us_p99=float(np.percentile(cpu, 99)) if cpu is not None else None,
         )

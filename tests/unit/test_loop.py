@@ -82,7 +82,7 @@ def test_after_runs_outside_the_measured_compute_but_inside_the_deadline() -> No
     import time
 
     clock = SimulatedClock()
-    loop = FixedRateLoop(clock, 100.0)
+    loop = FixedRateLoop(clock, 100.0, cpu_time=True)
     seen = []
 
     def after(tick):
@@ -110,7 +110,8 @@ def test_cpu_time_counts_the_steps_own_work() -> None:
             pass
         return tick.cycle < 4
 
-    stats = FixedRateLoop(SimulatedClock(), 100.0).run(busy)
+    stats = FixedRateLoop(SimulatedClock(), 100.0, cpu_time=True).run(busy)
     # A spinning step is all CPU (a preempted one would count less CPU than wall; never more).
     assert 0.0 < stats.compute_cpu_us_p50 <= stats.compute_us_p50 + 50.0
     assert stats.as_dict()["cycle_cpu_us_p99"] == stats.compute_cpu_us_p99
+    assert FixedRateLoop(SimulatedClock(), 100.0).run(busy).compute_cpu_us_p99 is None  # not asked for
