@@ -7,6 +7,8 @@ from the documented set and the log's end reason saying the same.
 from __future__ import annotations
 
 import json
+import subprocess
+from typing import Any
 
 import pytest
 
@@ -25,12 +27,42 @@ def _execute(run_crhil, plan, tmp_path, rig_text: str, name: str = "run"):
     return out, log_path
 
 
+def _execute_at_once(plan, tmp_path, rig_texts: dict[str, str]) -> dict[str, tuple[Any, Any]]:
+    """``crhil execute --sim --fast`` for every rig at the same time (separate processes, deterministic
+    each): name -> (completed process, log path). The runs share nothing; run side by side, they take
+    the time of about one on a machine with a core to spare."""
+    from tests.conftest import _crhil_command
+
+    procs = {}
+    for name, text in rig_texts.items():
+        rig = tmp_path / f"{name}.toml"
+        rig.write_text(text)
+        log_path = tmp_path / f"{name}.mcap"
+        args = [*_crhil_command(), "execute", str(plan), "--sim", "--fast", "--rig", str(rig), "--log", str(log_path),
+                "--json"]
+        procs[name] = (subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), log_path)
+    results = {}
+    try:
+        for name, (proc, log_path) in procs.items():
+            stdout, stderr = proc.communicate(timeout=600)
+            results[name] = (subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), log_path)
+    finally:
+        for proc, _ in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    for out, _ in results.values():
+        assert "Traceback" not in out.stderr, out.stderr
+    return results
+
+
 @pytest.mark.parametrize("loss", [0.05, 0.2])
-def test_frame_loss_completes_or_stops_safe(run_crhil, scenario2_plan, tmp_path, loss) -> None:
+def test_frame_loss_completes_or_stops_safe(scenario2_plan, tmp_path, loss) -> None:
     codes = []
+    runs = _execute_at_once(scenario2_plan, tmp_path, {
+        f"seed{seed}": f"[rig]\nseed = {seed}\n\n[faults]\nframe_loss = {loss}\n" for seed in range(4)})
     for seed in range(4):
-        out, log_path = _execute(run_crhil, scenario2_plan, tmp_path,
-                                 f"[rig]\nseed = {seed}\n\n[faults]\nframe_loss = {loss}\n", f"seed{seed}")
+        out, log_path = runs[f"seed{seed}"]
         assert out.returncode in SAFE_CODES, (seed, out.returncode, out.stderr)
         s = json.loads(out.stdout)
         assert s["limit_violations"] == 0, (seed, s["message"])
