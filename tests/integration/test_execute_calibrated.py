@@ -18,22 +18,38 @@ seed = 7
 
 
 def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> None:
-    from tests.conftest import PLANS
+    import subprocess
+
+    from tests.conftest import PLANS, _crhil_command
 
     plan = PLANS / "bar.mcap"
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_TOML)
     cal = tmp_path / "calibration.toml"
-    out = run_crhil("calibrate", "all", "--sim", "--fast", "--rig", rig, "-o", cal, "--json", timeout=300)
-    assert out.returncode == 0, out.stderr
-    runs = {}
-    for name, extra in (("plain", []), ("calibrated", ["--calibration", cal])):
-        out = run_crhil("execute", plan, "--sim", "--fast", "--rig", rig, *extra,
-                        "--log", tmp_path / f"{name}.mcap", "--json")
-        runs[name] = s = json.loads(out.stdout)
-        # Completed means within the goal tolerance (1 mm); a miss exits 7.
-        assert out.returncode == (0 if s["final_tip_error_mm"] <= 1.0 else 7), out.stderr
-        assert s["completed"] == (out.returncode == 0) and s["limit_violations"] == 0
+
+    def execute(name: str, *extra: object) -> subprocess.Popen[str]:
+        return subprocess.Popen([*_crhil_command(), "execute", str(plan), "--sim", "--fast", "--rig", str(rig),
+                                 *map(str, extra), "--log", str(tmp_path / f"{name}.mcap"), "--json"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    # The uncalibrated run needs no calibration: it runs beside the calibration, not after it.
+    procs = {"plain": execute("plain")}
+    try:
+        out = run_crhil("calibrate", "all", "--sim", "--fast", "--rig", rig, "-o", cal, "--json", timeout=300)
+        assert out.returncode == 0, out.stderr
+        procs["calibrated"] = execute("calibrated", "--calibration", cal)
+        runs = {}
+        for name, proc in procs.items():
+            stdout, stderr = proc.communicate(timeout=600)
+            runs[name] = s = json.loads(stdout)
+            # Completed means within the goal tolerance (1 mm); a miss exits 7.
+            assert proc.returncode == (0 if s["final_tip_error_mm"] <= 1.0 else 7), stderr
+            assert s["completed"] == (proc.returncode == 0) and s["limit_violations"] == 0
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     plain, calibrated = runs["plain"]["final_tip_error_mm"], runs["calibrated"]["final_tip_error_mm"]
     print(f"final tip error: {plain:.3f} mm without calibration, {calibrated:.3f} mm with it")  # noqa: T201
     # Measured on the bar problem: 0.427 mm without, 0.006 mm with (the drives
