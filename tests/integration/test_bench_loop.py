@@ -21,6 +21,8 @@ def test_bench_loop_reports_the_two_process_run_quiet_and_loaded(run_crhil) -> N
     for key in OLD_KEYS + TWO_PROCESS_KEYS:
         assert key in v, key
     assert "two processes" in v["wall_topology"]
+    # The fast run's cycle cost as CPU time beside the wall time (its tail is other processes' slices).
+    assert 0.0 < v["cycle_cpu_us_p50"] <= v["cycle_cpu_us_p99"]
     period_us = 1e6 / v["control_rate_hz"]
     for suffix in ("", "_loaded"):
         assert v[f"wall_completed{suffix}"], v[f"wall_message{suffix}"]
@@ -31,3 +33,14 @@ def test_bench_loop_reports_the_two_process_run_quiet_and_loaded(run_crhil) -> N
         assert math.isfinite(jitter) and jitter >= 0.0
         # The worst gap between two wake-ups is at least one period (less than a sample's rounding short).
         assert worst >= period_us - jitter - 1.0
+
+
+def test_the_fast_only_report_says_the_per_cycle_figures_alone() -> None:
+    from crhil.bench.loop import LoopReport
+
+    text = LoopReport({"control_rate_hz": 500.0, "estimator_every": 10, "fast_cycles": 3118, "cycle_us_p50": 190.0,
+                       "cycle_us_p99": 410.0, "cycle_cpu_us_p50": 185.0, "cycle_cpu_us_p99": 380.0,
+                       "fast_completed": True}).as_text()
+    assert text.splitlines()[1] == ("per-cycle compute, --sim --fast, 3118 cycles: p50 190 us, p99 410 us "
+                                    "(target p99 <= 300 us); CPU time p50 185 us, p99 380 us")
+    assert len(text.splitlines()) == 2

@@ -25,9 +25,9 @@ import pytest
 from crhil.records.run_log import read_run_log
 from tests.conftest import PLANS, ROOT
 
-# Wall-clock measurements in `crhil execute --json`; every other field is
+# Wall-clock and CPU-time measurements in `crhil execute --json`; every other field is
 # decided by the inputs alone. (The log path differs by construction.)
-_MEASURED = {"cycle_us_p50", "cycle_us_p99", "log"}
+_MEASURED = {"cycle_us_p50", "cycle_us_p99", "cycle_cpu_us_p99", "log"}
 
 
 @contextlib.contextmanager
