@@ -305,7 +305,8 @@ class HostDriver:
         if tensions.shape != (TENDON_COUNT,):
             raise LimitError(f"tension setpoints must have shape (4,), got {tensions.shape}")
         robot = self.robot
-        for i, value in enumerate(tensions):
+        values = tensions.tolist()  # plain floats: checked and packed without numpy scalars
+        for i, value in enumerate(values):
             if not (math.isfinite(value) and 0.0 <= value <= robot.max_tension_n):
                 raise LimitError(f"tendon {i} tension setpoint {value:g} N is outside [0, {robot.max_tension_n:g}] N")
         length = float(elongation_m)
@@ -313,7 +314,7 @@ class HostDriver:
             raise LimitError(
                 f"elongation setpoint {length:g} m is outside [{robot.min_length_m:g}, {robot.max_length_m:g}] m")
         counter = self._setpoint_counter
-        t0, t1, t2, t3 = tensions.tolist()
+        t0, t1, t2, t3 = values
         # Both frames are packed (and range-checked against the DBC) before either is sent.
         tension_data = self._tension_layout.pack(t0, t1, t2, t3, counter)
         length_data = self._length_layout.pack(length, counter)
