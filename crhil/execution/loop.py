@@ -11,7 +11,8 @@ clock), the thread's CPU time (``thread_time_ns``): the cycle's own work,
 without the time the scheduler gave other processes or other threads held
 the interpreter lock (on a shared machine the wall figure's tail is mostly
 those; a real-time run at ``SCHED_FIFO`` is not preempted by them, and
-the two system calls, 5 us each on a virtual machine, are not worth it there). Work that is not the cycle's - recording a simulation's ground
+the two system calls, 5 us each on a virtual machine, are not worth it
+there). Work that is not the cycle's - recording a simulation's ground
 truth, say - goes in ``after``: it runs before the next deadline (an
 overrun still counts it) but outside the measured compute.
 
