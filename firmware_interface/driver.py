@@ -143,6 +143,10 @@ class DriverCounters:
     foreign_frames: int
 
 
+_DRIVE_STATES: dict[int, DriveState] = {int(s): s for s in DriveState}
+"""Raw State signal -> ``DriveState`` (an unknown value is None)."""
+
+
 class _Node:
     __slots__ = ("state", "fault", "reported_fault", "boot_count", "last_seen_ns", "last_feedback_ns", "frames",
                  "missed", "counter")
@@ -301,7 +305,8 @@ class HostDriver:
         if tensions.shape != (TENDON_COUNT,):
             raise LimitError(f"tension setpoints must have shape (4,), got {tensions.shape}")
         robot = self.robot
-        for i, value in enumerate(tensions):
+        values = tensions.tolist()  # plain floats: checked and packed without numpy scalars
+        for i, value in enumerate(values):
             if not (math.isfinite(value) and 0.0 <= value <= robot.max_tension_n):
                 raise LimitError(f"tendon {i} tension setpoint {value:g} N is outside [0, {robot.max_tension_n:g}] N")
         length = float(elongation_m)
@@ -309,7 +314,7 @@ class HostDriver:
             raise LimitError(
                 f"elongation setpoint {length:g} m is outside [{robot.min_length_m:g}, {robot.max_length_m:g}] m")
         counter = self._setpoint_counter
-        t0, t1, t2, t3 = tensions.tolist()
+        t0, t1, t2, t3 = values
         # Both frames are packed (and range-checked against the DBC) before either is sent.
         tension_data = self._tension_layout.pack(t0, t1, t2, t3, counter)
         length_data = self._length_layout.pack(length, counter)
@@ -436,10 +441,8 @@ class HostDriver:
         node = self._nodes[i]
         node.last_seen_ns = now
         node.frames += 1
-        try:
-            node.state = DriveState(state)
-        except ValueError:
-            node.state = None
+        # A dict lookup, not ``DriveState(state)``: the enum's constructor costs microseconds per frame.
+        node.state = _DRIVE_STATES.get(state)
         if counter is not None:  # a feedback frame (status frames carry no counter)
             node.last_feedback_ns = now
             if node.counter is not None:

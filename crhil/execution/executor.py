@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from crhil.clock import Clock
+from crhil.clock import Clock, SimulatedClock
 from crhil.errors import (
     ConfigError,
     CrhilError,
@@ -262,6 +262,7 @@ class ExecutionSummary:
             "overrun_rate": self.loop.get("overrun_rate", 0.0),
             "cycle_us_p50": self.loop.get("cycle_us_p50"),
             "cycle_us_p99": self.loop.get("cycle_us_p99"),
+            "cycle_cpu_us_p99": self.loop.get("cycle_cpu_us_p99"),
             # The period as the drives see it (start to start, on the loop's clock).
             "control_rate_hz": self.loop.get("control_rate_hz"),
             "worst_period_us": self.loop.get("worst_period_us"),
@@ -349,7 +350,10 @@ class Executor:
         # Called at the scene period with the log time (the session records the emulator's truth).
         self.record_truth: Callable[[int], bool | None] | None = None
         self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
-        self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing)
+        # On a simulated clock (a shared machine, no real-time class) the wall figure counts other
+        # processes' time slices: the cycle's CPU time is measured beside it.
+        self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing,
+                                   cpu_time=isinstance(clock, SimulatedClock))
         self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
                                    start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)))
         self._replans = 0
@@ -378,7 +382,12 @@ class Executor:
         })
         self.log.flush()
 
-    def _report(self, phase: str, fraction: float, text: str) -> None:
+    def _report(self, phase: str, fraction: float, text: str | Callable[[], str]) -> None:
+        """Report progress at most every ``progress_period_s`` (and 100 % once per phase).
+
+        ``text`` may be a callable, formatted only when a line is reported:
+        the control cycle calls this every period and reports twice a second.
+        """
         if self.progress is None:
             return
         now = time.monotonic()
@@ -394,7 +403,7 @@ class Executor:
             if now - self._last_progress < self.settings.progress_period_s:
                 return
         self._last_progress = now
-        self.progress(phase, fraction, text)
+        self.progress(phase, fraction, text if isinstance(text, str) else text())
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self._cycle.measured()
@@ -441,7 +450,6 @@ class Executor:
             if supervisor is not None and every > 0 and tick.cycle % every == 0 and finished_ns[0] is None:
                 supervisor.submit(CycleSample(t_ns=tick.now_ns, tensions_n=tensions, excursions_m=excursions,
                                               length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float)))
-            self._scene(tick.now_ns)
             done = t_s >= active.trajectory.duration_s + hold_s and not holding[0]
             if supervisor is not None:
                 if not done:
@@ -450,13 +458,18 @@ class Executor:
                     finished = tick.now_ns if finished_ns[0] is None else finished_ns[0]
                     finished_ns[0] = finished
                     done = supervisor.settled(finished)
-            self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
-                         f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
-                         f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
+            if self.progress is not None:
+                self._report(phase, min(1.0, t_s / total) if total > 0 else 1.0,
+                             lambda: f"t {t_s:6.2f}/{total:.2f} s  tau ({setpoint.tau[0]:+6.2f} N, "
+                                     f"{setpoint.tau[1]:+6.2f} N, {setpoint.tau[2] * 1e3:6.2f} mm)")
             return not done
 
+        def after(tick: Tick) -> None:
+            # The simulation's ground truth is not the cycle's work: recorded outside its measured compute.
+            self._scene(tick.now_ns)
+
         try:
-            self._loop.run(step)
+            self._loop.run(step, after=after)
         finally:
             if supervisor is not None:
                 supervisor.close()
