@@ -158,6 +158,9 @@ def _longest_chord_m(positions_m: np.ndarray) -> float:
     return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
 
 
+_SWEPT = "backbone moved farther than its clearance allows"
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ContinuationSettings:
     """How finely edges are checked.
@@ -175,6 +178,11 @@ class ContinuationSettings:
         branch moves lambda by O(1) whatever the step.
     max_halvings
         Times a failing step may be halved.
+    sweep_halvings
+        Further halvings for a step whose only fault is the swept backbone
+        moving farther than its clearance proves safe: near a solid the
+        clearance, not the manifold, sets the step, and a shorter step of a
+        collision-free motion passes (0: the paper's planner's budget).
     max_iterations
         Newton iterations per solve. A warm start from the predictor
         converges in 2-4; a solve that needs more is better retried at half
@@ -192,6 +200,7 @@ class ContinuationSettings:
     step: float = 4.0
     max_correction: float = 1.0
     max_halvings: int = 3
+    sweep_halvings: int = 0
     max_iterations: int = 6
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
@@ -286,6 +295,7 @@ def continue_edge(
     solves = 0
     h = base_h
     halvings = 0
+    sweep_halvings = 0  # spent on the swept-backbone test alone
     halvings_allowed = settings.max_halvings if max_halvings is None else max_halvings
     iterations = settings.max_iterations if max_iterations is None else max_iterations
 
@@ -322,16 +332,21 @@ def continue_edge(
                 state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
                               model.shape(eq.lam, eq.tau).positions_m)
                 if not swept_clear(model, prev, state):
-                    reason = "backbone moved farther than its clearance allows"
+                    reason = _SWEPT
                 else:
                     # Last: the dearest test, run only on a point that passed the rest.
                     verdict = settings.check(model, eq)
                     if not verdict.ok:
                         return fail(verdict.reason)
         if reason:
-            if halvings >= halvings_allowed:
+            # The sweep's own halvings count per step: a step that passed
+            # only after them is followed by one twice its size (below).
+            if reason is _SWEPT and sweep_halvings < settings.sweep_halvings:
+                sweep_halvings += 1
+            elif halvings >= halvings_allowed:
                 return fail(reason)
-            halvings += 1
+            else:
+                halvings += 1
             h *= 0.5
             continue
         cost_m += float(np.linalg.norm(eq.tip_position_m - prev.tip_position_m))
@@ -339,7 +354,13 @@ def continue_edge(
             secant = (eq.lam - prev.lam) / (s - prev_s)
         states.append(state)
         prev, prev_s = state, s
-        h = base_h
+        if sweep_halvings:
+            # Near a solid the clearance sets the step: the next one starts
+            # at twice this one, not at the full step that just failed.
+            h = min(base_h, 2.0 * h)
+            sweep_halvings = 0
+        else:
+            h = base_h
     if lam_target is not None and _lam_norm(metric, prev.lam - lam_target) > settings.match_tolerance:
         return Edge(False, (), 0.0, solves, "arrived on another branch")
     return Edge(True, tuple(states), cost_m * 1e3, solves)

@@ -86,7 +86,8 @@ class RunContext:
         c = self.config
         self.metric = Metric.of(c.metric)
         self.settings = ContinuationSettings(
-            step=c.continuation_step, max_halvings=c.max_halvings, max_iterations=c.max_iterations,
+            step=c.continuation_step, max_halvings=c.max_halvings, sweep_halvings=c.sweep_halvings,
+            max_iterations=c.max_iterations,
             keep_det_sign=c.keep_det_sign, check=c.check,
         )
 

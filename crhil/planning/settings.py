@@ -22,6 +22,7 @@ from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
 from crhil.planning.registry import DEFAULT_PLANNER, PLANNERS, REGISTRY
 
 STABILITY_MODES = ("energy", "rank")
+MAX_SWEEP_HALVINGS = 8  # a step cut 2^8 times is far below any clearance the model resolves
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -63,6 +64,10 @@ class PlannerConfig:
         Times a failing extension step may be halved.
     connect_halvings
         The same for optional edges (choose-parent, rewire, goal links).
+    sweep_halvings
+        Further halvings of a step whose only fault is the swept-backbone
+        test (it moved farther than its clearance proves safe), for every
+        edge (0: none, the paper's planner).
     max_iterations
         Newton iterations per continuation step.
     connect_iterations
@@ -113,6 +118,7 @@ class PlannerConfig:
     max_rewire_checks: int = 2
     max_halvings: int = 1
     connect_halvings: int = 0
+    sweep_halvings: int = 0
     max_iterations: int = 6
     connect_iterations: int = 4
     connect_mismatch: float = 0.4
@@ -147,9 +153,11 @@ class PlannerConfig:
             raise ConfigError(f"planner.extension must be a non-negative number, got {self.extension!r}")
         if not 0.0 <= self.goal_bias < 1.0:
             raise ConfigError(f"planner.goal_bias must be in [0, 1), got {self.goal_bias}")
-        for name in ("max_rewire_checks", "max_halvings", "connect_halvings"):
+        for name in ("max_rewire_checks", "max_halvings", "connect_halvings", "sweep_halvings"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"planner.{name} must not be negative")
+        if self.sweep_halvings > MAX_SWEEP_HALVINGS:
+            raise ConfigError(f"planner.sweep_halvings must be at most {MAX_SWEEP_HALVINGS}, got {self.sweep_halvings}")
         if self.max_iterations < 1 or self.connect_iterations < 1:
             raise ConfigError("planner.max_iterations and connect_iterations must be at least 1")
         if self.tension_margin_n is not None and not (
