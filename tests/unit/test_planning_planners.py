@@ -166,3 +166,38 @@ def test_baselines_run_and_keep_the_edge_rule(scenario2, planner):
     if result.success:
         assert result.charts, "baseline paths get charts built along them"
         assert {w.chart_id for w in result.path} <= {c.chart_id for c in result.charts}
+
+
+def test_a_step_cut_short_only_by_the_swept_test_gets_its_own_halvings():
+    """Near the bar the clearance sets the step: with ``sweep_halvings`` the extension arrives, every step proven clear."""
+    from crhil.bench.statics import bundled_problem
+    from crhil.planning.continuation import swept_clear
+
+    bar = bundled_problem("bar")
+    model = _model(bar)
+    # A node of the default planner's bar tree (seed 0), pressed against the bar's field.
+    lam = np.array([-0.12017577225231282, -0.21190878486696738, 0.020138078673629857, -3.39791844470128,
+                    -7.341147526250903e-08, -8.695769177881289])
+    parent = State.of(model.solve(np.array([-0.08252312516905302, 8.0, 0.07649134303985983]), lam), model)
+    tau = np.array([-0.3512438426321065, 5.839855725419579, 0.06354217253997961])
+    slope = np.array([0.029351564419713122, 0.010596412007951188, -0.007189584805406181, 0.23592289826057863,
+                      2.0871738738748907e-07, 1.5248276575751092])
+    metric = Metric.of(default_config().metric)
+    plain = ContinuationSettings(step=8.0, max_halvings=1)
+    cut = continue_edge(model, parent, tau, slope, metric, plain, partial=True)
+    assert cut.truncated and cut.reason == "backbone moved farther than its clearance allows"
+    edge = continue_edge(model, parent, tau, slope, metric, ContinuationSettings(step=8.0, max_halvings=1,
+                                                                                 sweep_halvings=3), partial=True)
+    assert edge.valid and not edge.truncated
+    np.testing.assert_allclose(edge.end.tau, tau, atol=1e-12)
+    assert len(edge.states) > len(cut.states)
+    for a, b in zip((parent, *edge.states[:-1]), edge.states, strict=True):
+        assert model.solve(b.tau, b.lam).valid and swept_clear(model, a, b)
+
+
+@pytest.mark.parametrize("value", [-1, 9])
+def test_sweep_halvings_out_of_range_is_a_config_error(value):
+    from crhil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="sweep_halvings"):
+        default_config(sweep_halvings=value)
