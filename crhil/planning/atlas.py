@@ -373,7 +373,15 @@ class Atlas:
         total = weights.sum()
         # All counts equal gives all-zero weights: the paper's rule is then
         # undefined, and uniform is its limit.
-        k = int(rng.integers(len(counts))) if total <= 0.0 else int(rng.choice(len(counts), p=weights / total))
+        if total <= 0.0:
+            k = int(rng.integers(len(counts)))
+        else:
+            # rng.choice(len(counts), p=weights / total) without its checks of
+            # p (most of its cost): the same cdf and the same one uniform
+            # draw, so the same chart and the same stream afterwards.
+            cdf = np.cumsum(weights / total)
+            cdf /= cdf[-1]
+            k = int(cdf.searchsorted(rng.random(), side="right"))
         cid = int(ids[k])
         self.samples[cid] += 1
         return cid

@@ -172,3 +172,26 @@ def test_locating_on_a_path_keys_charts_by_generation_and_falls_back_to_a_valid_
     assert path_charts.locate(both, [(0, 0), (0, 1)], far, METRIC) is None
     # A key the mapping does not hold is skipped, not an error.
     assert path_charts.locate(both, [(7, 7), (1, 0)], far, METRIC) == (1, 0)
+
+
+def test_chart_choice_is_the_papers_rule_drawn_as_rng_choice_draws_it():
+    """``Atlas.choose``: p_i proportional to (max N - N_i)^2, the same draws (and stream) as ``rng.choice``."""
+    rng = np.random.default_rng(3)
+    atlas = Atlas(METRIC, radius=6.0, epsilon=5.0)
+    for _ in range(30):
+        atlas.add(np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-8.0, 8.0, size=2), [0.06]]),
+                  np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)]))
+    atlas.samples = rng.integers(0, 6, size=30).tolist()
+    among = list(range(0, 30, 2))
+    mine, reference = np.random.default_rng(11), np.random.default_rng(11)
+    for _ in range(200):
+        ids = np.asarray(among)
+        counts = np.asarray(atlas.samples, dtype=float)[ids]
+        weights = (counts.max() - counts) ** 2
+        expected = int(ids[reference.choice(len(ids), p=weights / weights.sum())]) if weights.sum() > 0 else None
+        got = atlas.choose(mine, among)
+        if expected is None:
+            reference.integers(len(ids))
+        else:
+            assert got == expected
+    assert mine.random() == reference.random()
