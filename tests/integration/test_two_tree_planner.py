@@ -11,9 +11,10 @@ import pytest
 from crhil.planning.registry import DEFAULT_PLANNER, REGISTRY
 from tests.conftest import PLANS
 
-# Seed 0 finds its first path at 268 nodes on bar and 180 on passage (the
-# one-tree AtlasRRT* plans passage in 0 of 5 seeds at 300 nodes).
-BUDGET = {"bar": 300, "passage": 200}
+# Seed 0 finds its first path at 47 nodes on bar and 15 on passage (the
+# one-tree AtlasRRT* plans passage in 0 of 5 seeds at 300 nodes); the runs
+# go on past it, so the path's goal-tree part has been rewired.
+BUDGET = {"bar": 120, "passage": 60}
 
 
 @pytest.fixture(scope="module", params=sorted(BUDGET))
@@ -64,7 +65,8 @@ def test_goal_tree_edges_walked_backwards_are_valid_edges(planned):
     config = config_from_mapping(problem.planner)
     metric = Metric.of(config.metric)
     settings = ContinuationSettings(step=config.continuation_step, max_halvings=config.max_halvings,
-                                    max_iterations=config.max_iterations, check=config.check)
+                                    sweep_halvings=config.sweep_halvings, max_iterations=config.max_iterations,
+                                    check=config.check)
     ids = [w.node_id for w in plan.waypoints if w.node_id >= 0]
     backwards = [(u, v) for u, v in zip(ids, ids[1:], strict=False) if plan.tree[u].parent_id == v]
     assert backwards and all(plan.tree[u].tree_id == 1 for u, _ in backwards)
