@@ -180,7 +180,8 @@ class ContinuationSettings:
         Times a failing step may be halved.
     sweep_halvings
         Further halvings for a step whose only fault is the swept backbone
-        moving farther than its clearance proves safe: near a solid the
+        moving farther than its clearance proves safe, down to a step of
+        2^-sweep_halvings of the edge's full step: near a solid the
         clearance, not the manifold, sets the step, and a shorter step of a
         collision-free motion passes (0: the paper's planner's budget).
     max_iterations
@@ -295,7 +296,11 @@ def continue_edge(
     solves = 0
     h = base_h
     halvings = 0
-    sweep_halvings = 0  # spent on the swept-backbone test alone
+    # The swept test's own halvings never take a step below this: near a
+    # solid the allowed step shrinks with the clearance, and an edge that
+    # creeps towards contact must end, not halve for ever.
+    sweep_floor = 1.5 * base_h / 2.0 ** settings.sweep_halvings
+    swept = False  # a step since the last accepted one was halved for the sweep
     halvings_allowed = settings.max_halvings if max_halvings is None else max_halvings
     iterations = settings.max_iterations if max_iterations is None else max_iterations
 
@@ -339,10 +344,10 @@ def continue_edge(
                     if not verdict.ok:
                         return fail(verdict.reason)
         if reason:
-            # The sweep's own halvings count per step: a step that passed
+            # The sweep's own halvings, down to the floor; a step that passed
             # only after them is followed by one twice its size (below).
-            if reason is _SWEPT and sweep_halvings < settings.sweep_halvings:
-                sweep_halvings += 1
+            if reason is _SWEPT and h > sweep_floor:
+                swept = True
             elif halvings >= halvings_allowed:
                 return fail(reason)
             else:
@@ -354,11 +359,11 @@ def continue_edge(
             secant = (eq.lam - prev.lam) / (s - prev_s)
         states.append(state)
         prev, prev_s = state, s
-        if sweep_halvings:
+        if swept:
             # Near a solid the clearance sets the step: the next one starts
             # at twice this one, not at the full step that just failed.
             h = min(base_h, 2.0 * h)
-            sweep_halvings = 0
+            swept = False
         else:
             h = base_h
     if lam_target is not None and _lam_norm(metric, prev.lam - lam_target) > settings.match_tolerance:
