@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -90,6 +90,8 @@ class RunContext:
             max_iterations=c.max_iterations,
             keep_det_sign=c.keep_det_sign, check=c.check,
         )
+        # Optional edges only shorten the tree: they take no sweep halvings.
+        self.optional_settings = replace(self.settings, sweep_halvings=0)
 
     def tangent_at(self, state: State) -> np.ndarray:
         """d lambda / d tau (6, 3) at ``state``: the top block of Phi = [-F_lambda^-1 F_tau; I]."""
@@ -110,7 +112,7 @@ class RunContext:
         c = self.config
         self.counters.edge_checks += 1
         if optional:
-            e = continue_edge(self.model, a, tau, slope, self.metric, self.settings, lam_target=lam_target,
+            e = continue_edge(self.model, a, tau, slope, self.metric, self.optional_settings, lam_target=lam_target,
                               max_halvings=c.connect_halvings, max_iterations=c.connect_iterations)
         else:
             e = continue_edge(self.model, a, tau, slope, self.metric, self.settings, lam_target=lam_target,
