@@ -11,7 +11,7 @@ import pytest
 from crhil.planning.registry import DEFAULT_PLANNER, REGISTRY
 from tests.conftest import PLANS
 
-# Seed 0 finds its first path at 47 nodes on bar and 15 on passage (the
+# Seed 0 finds its first path at 71 nodes on bar and 11 on passage (the
 # one-tree AtlasRRT* plans passage in 0 of 5 seeds at 300 nodes); the runs
 # go on past it, so the path's goal-tree part has been rewired.
 BUDGET = {"bar": 120, "passage": 60}
