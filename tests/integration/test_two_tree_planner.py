@@ -64,7 +64,13 @@ def test_goal_tree_edges_walked_backwards_are_valid_edges(planned):
                            np.array([w.tau for w in plan.waypoints])).ok
     config = config_from_mapping(problem.planner)
     metric = Metric.of(config.metric)
-    settings = ContinuationSettings(step=config.continuation_step, max_halvings=config.max_halvings,
+    # Three halvings, not the planner's one: where a tendon goes slack (bar
+    # seed 0's node 115, tau1 = -0.17 N at the 25 mm length limit) the
+    # tangent at the slack end is one-sided, and predicts the other end to
+    # 9.9 in M over a distance of 6.9 (from the other end: 0.3). The
+    # forward edge passed in one step; walked back it needs a shorter first
+    # step, and then arrives.
+    settings = ContinuationSettings(step=config.continuation_step, max_halvings=3,
                                     sweep_halvings=config.sweep_halvings, max_iterations=config.max_iterations,
                                     check=config.check)
     ids = [w.node_id for w in plan.waypoints if w.node_id >= 0]
