@@ -65,6 +65,7 @@ def _load(target: str) -> Callable[..., Any]:
 
 _SPECS = (
     # Extension 12 (one-tree: 8): bar planned 19/20 seeds against 16/20 at 8, the other problems 19-20/20.
+    # Sweep halvings 3 (one-tree: 0): bar 14/20 -> 20/20 and passage 18/20 -> 20/20 on the split-step model.
     PlannerSpec("atlas-birrt-star", "bidirectional AtlasRRT*: start and goal trees on one atlas (the default)",
                 "crhil.planning.registry:_run_bidirectional", defaults={"extension": 12.0, "sweep_halvings": 3}, paper=_PAPER_ATLAS),
     PlannerSpec("atlas-rrt-star", "the paper's AtlasRRT* (Table I)", "crhil.planning.registry:_run_one_tree",
