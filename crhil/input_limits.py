@@ -65,6 +65,7 @@ PLANNER_INT_RANGES: Mapping[str, tuple[int, int]] = {
     "max_rewire_checks": (0, 1000),
     "max_halvings": (0, 50),
     "connect_halvings": (0, 50),
+    "sweep_halvings": (0, 8),  # a step cut 2^8 times is far below any clearance the model resolves
     "max_iterations": (1, 1000),
     "connect_iterations": (1, 1000),
 }

@@ -17,12 +17,13 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from crhil.errors import ConfigError
+from crhil.input_limits import PLANNER_INT_RANGES
 from crhil.model.stability import Check, StabilityMode
 from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
 from crhil.planning.registry import DEFAULT_PLANNER, PLANNERS, REGISTRY
 
 STABILITY_MODES = ("energy", "rank")
-MAX_SWEEP_HALVINGS = 8  # a step cut 2^8 times is far below any clearance the model resolves
+MAX_SWEEP_HALVINGS = PLANNER_INT_RANGES["sweep_halvings"][1]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
