@@ -263,12 +263,18 @@ class Emulator:
     def _run(self) -> None:
         next_ns = self.clock.now_ns()
         while not self._stop.is_set():
-            self.tick(next_ns)
-            next_ns += self._tick_ns
+            # Resynchronise before the tick, not after it: a tick at a time
+            # long past would read every frame that arrived meanwhile and
+            # stamp it then, and the next tick, at the present, would find
+            # the host silent since (a watchdog fault the host never caused,
+            # after any stall of the emulator itself: a slow plant step, a
+            # descheduled process).
             now = self.clock.now_ns()
             if now - next_ns > MAX_LAG_S * 1e9:
                 log.warning("emulator fell %.1f ms behind real time; resynchronising", (now - next_ns) / 1e6)
                 next_ns = now
+            self.tick(next_ns)
+            next_ns += self._tick_ns
             self.clock.sleep_until(next_ns)
 
     # -- injection and ground truth (thread-safe) ---------------------------

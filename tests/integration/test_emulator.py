@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -171,6 +172,60 @@ def test_real_time_thread_mode_on_the_wall_clock():
             driver.check_liveness()
             assert emulator.truth().tensions_n[0] == pytest.approx(4.0, abs=0.05)
             assert all(n.state is DriveState.ENABLED for n in driver.feedback().nodes)
+            driver.close()
+    finally:
+        host_bus.shutdown()
+        rig_bus.shutdown()
+
+
+class _StallingClock(WallClock):
+    """The wall clock, whose next sleep after ``stall()`` overruns by ``stall_s`` (a descheduled emulator)."""
+
+    def __init__(self, stall_s: float) -> None:
+        super().__init__(spin_ns=0)
+        self.stall_s = stall_s
+        self._stall = threading.Event()
+        self.stalled = threading.Event()
+
+    def stall(self) -> None:
+        self._stall.set()
+
+    def sleep_until(self, t_ns: int) -> None:
+        super().sleep_until(t_ns)
+        if self._stall.is_set() and not self.stalled.is_set():
+            time.sleep(self.stall_s)
+            self.stalled.set()
+
+
+def test_an_emulator_that_stalls_does_not_blame_the_host_for_the_gap():
+    # The host keeps talking while the emulator's thread is held off for
+    # longer than the watchdog timeout; the frames wait in the socket. Read
+    # when the emulator resumes, they are the host's latest word: no drive
+    # may fault for a silence the host never kept.
+    rig = RigParameters(plant_rate_hz=100.0)
+    clock = _StallingClock(stall_s=2 * rig.watchdog_timeout_s)
+    host_bus, rig_bus = open_bus("virtual", "crhil-stall-test"), open_bus("virtual", "crhil-stall-test")
+    try:
+        with Emulator(rig_bus, clock, rig) as emulator:
+            driver = HostDriver(host_bus, RobotParameters(), WallClock(), node_timeout_s=2.0)
+            driver.enable(timeout_s=2.0)
+
+            def talk(seconds: float) -> None:
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    driver.poll()
+                    driver.send_setpoints(np.array([4.0, 0, 0, 0]), 0.08)
+                    driver.heartbeat()
+                    time.sleep(0.005)
+
+            talk(0.1)
+            clock.stall()
+            assert clock.stalled.wait(timeout=5.0)
+            talk(0.2)
+            driver.poll()
+            states = [n.state for n in driver.feedback().nodes]
+            assert all(s is DriveState.ENABLED for s in states), states
+            assert emulator.truth().tensions_n[0] == pytest.approx(4.0, abs=0.05)
             driver.close()
     finally:
         host_bus.shutdown()
