@@ -41,6 +41,7 @@ import numpy as np
 from crhil.clock import Clock, SimulatedClock, WallClock
 from crhil.errors import ConfigError, CrhilError, DriverError
 from crhil.model import RobotParameters, World
+from crhil.model.statics import StaticsModel, backend_for
 from firmware_interface.bus import open_bus
 from firmware_interface.driver import DEFAULT_NODE_TIMEOUT_S, FrameHook, HostDriver
 from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth
@@ -515,6 +516,17 @@ def read_setup(path: str | Path) -> tuple[RigParameters, np.ndarray | None]:
         raise ConfigError(f"--setup {path}: not a setup written by crhil execute --sim ({exc})") from None
 
 
+def prepare_plant_model(rig: RigParameters) -> None:
+    """Compile (where the cache lacks them) every library the plant of ``rig`` loads.
+
+    Done by the process that spawns an emulator, before it waits for the
+    ready line: the child then only loads them. Without it a first run for a
+    world compiled in the child, beside the host's own compile of the same
+    libraries, and on a busy machine outlasted ``READY_TIMEOUT_S``.
+    """
+    backend_for(StaticsModel(rig.robot, rig.world, n_steps=rig.n_steps).layout).load_all()
+
+
 class EmulatorProcess:
     """``python -m crhil sim`` in its own process on a private udp_multicast group, and its control.
 
@@ -541,6 +553,7 @@ class EmulatorProcess:
                  thread_setup: Callable[[], None] | None = None) -> None:
         self.interface = "udp_multicast"
         self.channel = channel or private_multicast_channel()
+        prepare_plant_model(rig)
         self._tmp = tempfile.TemporaryDirectory(prefix="crhil-sim-")
         setup = Path(self._tmp.name) / "setup.pickle"
         write_setup(setup, rig, lambda_guess)

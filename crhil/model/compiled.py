@@ -292,6 +292,17 @@ class Backend:
         # another's mid-call. (The C side keeps its work arrays on the stack.)
         return self._calls[name](inputs)
 
+    def load_all(self) -> None:
+        """Build every library of this layout that the cache lacks, and load it.
+
+        For a process about to start another that models the same layout
+        (``crhil execute --sim`` and its emulator process): the child then
+        finds them cached instead of compiling while its parent waits.
+        """
+        if self.compiled:
+            self._full()
+            self._stability()
+
     # -- public evaluation --------------------------------------------------
     def fj(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """F (6,), dF/dLambda(0) (6,6), tip (12,), clearance (1,)."""

@@ -234,3 +234,20 @@ def test_placing_the_robot_on_another_branch_through_the_control_channel(bar, tm
     assert np.linalg.norm(truths[0] - goal.tip_position_m) < 1e-4
     assert np.linalg.norm(truths[1] - start.tip_position_m) < 1e-4
     assert summary.reason is StopReason.START_MISMATCH and summary.exit_code == 5, summary.message
+
+
+def test_the_host_builds_the_emulator_process_plant_model_before_spawning_it() -> None:
+    # A first run for a world must not compile in the child while the host
+    # waits for its ready line (a busy machine outlasted the wait).
+    from crhil.model import World
+    from crhil.model.statics import StaticsModel, backend_for
+    from firmware_interface.rig import RigParameters
+    from firmware_interface.simrig import prepare_plant_model
+
+    rig = RigParameters(world=World())
+    prepare_plant_model(rig)
+    backend = backend_for(StaticsModel(rig.robot, rig.world, n_steps=rig.n_steps).layout)
+    if not backend.compiled:
+        pytest.skip("no C compiler: the model runs on the CasADi VM, nothing to build")
+    for kind in ("solve", "full", "stability"):
+        assert backend._target(kind).exists(), kind
