@@ -550,7 +550,7 @@ class EmulatorProcess:
     def __init__(self, rig: RigParameters, *, lambda_guess: np.ndarray | None = None,
                  channel: str | None = None, extra_args: Sequence[str] = (),
                  ready_timeout_s: float = READY_TIMEOUT_S,
-                 thread_setup: Callable[[], None] | None = None) -> None:
+                 thread_setup: Callable[[], None] | None = None, fifo_priority: int | None = None) -> None:
         self.interface = "udp_multicast"
         self.channel = channel or private_multicast_channel()
         prepare_plant_model(rig)
@@ -559,6 +559,8 @@ class EmulatorProcess:
         write_setup(setup, rig, lambda_guess)
         cmd = [sys.executable, "-m", "crhil", "sim", "--interface", self.interface, "--channel", self.channel,
                "--setup", str(setup), "--control-port", "0", "--stop-on-stdin-close", *extra_args]
+        if fifo_priority is not None:
+            cmd += ["--fifo-priority", str(fifo_priority)]
         self._stderr: list[str] = []
         self._thread_setup = thread_setup
         self.control: RemoteSimControl | None = None

@@ -52,6 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     # Used by `crhil execute --sim`, which spawns this command: the rig it resolved, and "stop with me".
     p.add_argument("--setup", help=argparse.SUPPRESS)
     p.add_argument("--stop-on-stdin-close", action="store_true", help=argparse.SUPPRESS)
+    # ... and, when that run is real time, the SCHED_FIFO priority below its cycle's.
+    p.add_argument("--fifo-priority", type=int, default=None, help=argparse.SUPPRESS)
     p.set_defaults(handler=run)
 
 
@@ -138,8 +140,15 @@ def run(args: argparse.Namespace) -> int:
     for flag in ("plan", "world", "rig", "setup"):
         if getattr(args, flag):
             check_input_file(getattr(args, flag), f"--{flag}")
+    if args.fifo_priority is not None and not 1 <= args.fifo_priority <= 99:
+        raise ConfigError(f"--fifo-priority must be in [1, 99], got {args.fifo_priority}")
     choice = _sim_bus(args)
     rig, guess = _resolve_rig(args)
+    if args.fifo_priority is not None:
+        from crhil.execution.realtime import set_process_fifo_priority
+
+        # Before any thread starts: they all inherit it.
+        sys.stderr.write(f"crhil sim: {set_process_fifo_priority(args.fifo_priority)}\n")
 
     stop = threading.Event()
     # SIGINT, SIGTERM and SIGHUP (a closed terminal) all stop the emulator

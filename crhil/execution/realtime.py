@@ -59,6 +59,16 @@ below the cycle, so a cycle that wakes preempts them on its core at once (at one
 threads do not preempt each other: on two cores a busy writer and a busy supervisor would hold the
 cycle off until one of them blocked)."""
 
+EMULATOR_PRIORITY = WORKER_PRIORITY - 1
+"""SCHED_FIFO priority of the emulator process a real-time run spawns (``crhil execute --sim``).
+
+The drives are another machine's: on this one they must not hold a core the
+cycle wants. At the cycle's own priority (what the child inherits) two of
+the emulator's threads, one in a compiled plant solve and one answering the
+control channel, can hold both cores, and FIFO threads of one priority do
+not preempt each other: the cycle waits until one blocks. One below the
+workers, they still run before every ordinary process."""
+
 SWITCH_INTERVAL_S = 1e-4
 """The interpreter's switch interval during a real-time run [s]."""
 CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
@@ -227,6 +237,32 @@ def worker_thread() -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WORKER_PRIORITY))
     except OSError:
         pass  # it keeps the cycle's priority: as before, only without the preemption
+
+
+def emulator_priority() -> int | None:
+    """``EMULATOR_PRIORITY`` while this run has real-time scheduling, else None (the child keeps what it inherits)."""
+    applied = _applied
+    return EMULATOR_PRIORITY if applied is not None and applied.scheduler is not None else None
+
+
+def set_process_fifo_priority(priority: int) -> str:
+    """Put every thread of this process (and those started later) at ``SCHED_FIFO`` ``priority``; a one-line notice.
+
+    Every thread, not only the caller: numpy's BLAS pool started at import.
+    """
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]
+    try:
+        for tid in threads:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            except ProcessLookupError:
+                pass  # the thread ended meanwhile
+    except (AttributeError, OSError) as exc:
+        return f"not real-time scheduled (SCHED_FIFO {priority}): {getattr(exc, 'strerror', None) or exc}"
+    return f"real-time scheduling: SCHED_FIFO priority {priority}"
 
 
 def before_loop() -> None:

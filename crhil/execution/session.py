@@ -23,7 +23,7 @@ from crhil.clock import SimulatedClock, WallClock
 from crhil.errors import ConfigError
 from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
 from crhil.execution.plan_view import ExecutionPlan
-from crhil.execution.realtime import realtime, worker_thread
+from crhil.execution.realtime import emulator_priority, realtime, worker_thread
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
 
@@ -345,7 +345,8 @@ def _run_session(
             resources.callback(host_bus.shutdown)
             # Stopped at every end: the ExitStack closes it after the drives are read out (below).
             process = resources.enter_context(EmulatorProcess(rig, lambda_guess=lambda_guess, channel=channel,
-                                                                    thread_setup=worker_thread))
+                                                                    thread_setup=worker_thread,
+                                                                    fifo_priority=emulator_priority()))
             control = process.control
             if on_emulator is not None:
                 on_emulator(control)

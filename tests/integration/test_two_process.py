@@ -251,3 +251,29 @@ def test_the_host_builds_the_emulator_process_plant_model_before_spawning_it() -
         pytest.skip("no C compiler: the model runs on the CasADi VM, nothing to build")
     for kind in ("solve", "full", "stability"):
         assert backend._target(kind).exists(), kind
+
+
+def test_a_real_time_hosts_emulator_process_runs_below_its_cycle() -> None:
+    # The drives are another machine's: at the cycle's priority the emulator's
+    # threads could hold both cores while the cycle waits.
+    from crhil.execution.realtime import EMULATOR_PRIORITY, REALTIME_PRIORITY, WORKER_PRIORITY
+    from firmware_interface.rig import RigParameters
+    from firmware_interface.simrig import EmulatorProcess
+
+    assert EMULATOR_PRIORITY < WORKER_PRIORITY < REALTIME_PRIORITY
+    with EmulatorProcess(RigParameters(), fifo_priority=EMULATOR_PRIORITY) as process:
+        notice = next(line for line in process.stderr_lines if "SCHED_FIFO" in line)
+        if "not real-time scheduled" in notice:
+            pytest.skip(f"no real-time scheduling here: {notice}")
+        assert os.sched_getscheduler(process.pid) == os.SCHED_FIFO
+        assert os.sched_getparam(process.pid).sched_priority == EMULATOR_PRIORITY
+        tasks = Path(f"/proc/{process.pid}/task")
+        for tid in (int(t.name) for t in tasks.iterdir()):
+            assert os.sched_getparam(tid).sched_priority == EMULATOR_PRIORITY, f"thread {tid}"
+
+
+def test_crhil_sim_refuses_an_out_of_range_fifo_priority() -> None:
+    proc = subprocess.run([*_crhil_command(), "sim", "--fifo-priority", "0", "--duration", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == "crhil: error: --fifo-priority must be in [1, 99], got 0"
