@@ -8,19 +8,26 @@ never reuses a stale library. Without a C compiler (or with
 7-11x slower, with a warning.
 
 This module touches the file system and a compiler, but only to build the
-math; it keeps no clocks, threads or CAN.
+math; it keeps no clocks, threads or CAN. One process builds a library at
+a time: every builder, in this process or another, takes the target's lock
+file first (``_build_lock``), so the tests' and a run's many processes that
+want one layout at once compile it once, and the rest wait for it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import fcntl
 import hashlib
 import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import casadi as ca
@@ -118,6 +125,43 @@ def _compile_command(compiler: str, source: Path, target: Path) -> list[str]:
     return ["sh", "-c", script]
 
 
+def _lock_path(target: Path) -> Path:
+    return target.with_suffix(".lock")
+
+
+@contextlib.contextmanager
+def _build_lock(target: Path, *, wait: bool = True) -> Iterator[bool]:
+    """Hold ``target``'s build lock (yields True); without ``wait``, yields False if another builder holds it.
+
+    An advisory ``flock`` on a file beside the target: the kernel drops it
+    when its holder exits, so a killed builder never leaves it stuck.
+    """
+    fd = os.open(_lock_path(target), os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        yield True
+    finally:
+        os.close(fd)
+
+
+# A detached build: under the target's lock, compile unless someone else already has.
+_LOCKED_BUILD = (
+    "import fcntl, os, subprocess, sys\n"
+    "lock, target, *cmd = sys.argv[1:]\n"
+    "fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)\n"
+    "fcntl.flock(fd, fcntl.LOCK_EX)\n"
+    "sys.exit(0 if os.path.exists(target) else subprocess.call(cmd))\n"
+)
+
+
+def _locked_build_command(target: Path, compile_command: list[str]) -> list[str]:
+    return [sys.executable, "-c", _LOCKED_BUILD, str(_lock_path(target)), str(target), *compile_command]
+
+
 class _CallPlan:
     """One CasADi function's ctypes call through a single fresh block per call.
 
@@ -173,7 +217,7 @@ class Backend:
         self.compiled = False
         self.library_path: Path | None = None
         self._full_lib: ctypes.CDLL | None = None
-        self._full_build: subprocess.Popen[bytes] | None = None
+        self._full_build: subprocess.Popen[bytes] | None = None  # its failure shows when the first use builds again
         self._stability_lib: ctypes.CDLL | None = None
         self._params_address: tuple[np.ndarray | None, int] = (None, 0)
         self._compiler = _compiler()
@@ -211,16 +255,24 @@ class Backend:
             target.parent.mkdir(parents=True, exist_ok=True)
             source = target.with_suffix(".c")
             funcs = [self._function(n) for n in _LIBRARIES[kind]]
-            _write_source(funcs, kind, source)
-            cmd = _compile_command(self._compiler, source, target)
             if background:
+                with _build_lock(target, wait=False) as free:
+                    if not free or target.exists():
+                        return None  # another builder has it; the first use waits for its lock
+                    _write_source(funcs, kind, source)
+                # The detached builder takes the lock itself (and finishes even if we exit).
                 self._full_build = subprocess.Popen(
-                    cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+                    _locked_build_command(target, _compile_command(self._compiler, source, target)),
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
                 )
                 return None
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if proc.returncode != 0 or not target.exists():
-                raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
+            with _build_lock(target):
+                if not target.exists():
+                    _write_source(funcs, kind, source)
+                    cmd = _compile_command(self._compiler, source, target)
+                    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+                    if proc.returncode != 0 or not target.exists():
+                        raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
         return ctypes.CDLL(str(target))
 
     def _function(self, name: str) -> ca.Function:

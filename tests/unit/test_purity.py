@@ -29,10 +29,11 @@ FORBIDDEN = ("can", "cantools", "mcap", "firmware_interface", "calibration", "cr
 FORBIDDEN_SOURCE = (*FORBIDDEN, "threading", "concurrent", "multiprocessing", "asyncio", "socket",
                     "time", "datetime", "sched", "queue", "signal")
 # The compiled model builds its C library with a compiler and caches it on
-# disk (documented in crhil/model/compiled.py): that one module may run a
-# subprocess and write temporary files, nothing else may.
-BUILD_ONLY = {"crhil/model/compiled.py": {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib"}}
-BUILD_MODULES = {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib", "io", "open"}
+# disk (documented in crhil/model/compiled.py), one builder at a time under a
+# file lock: that one module may run a subprocess and write temporary files,
+# nothing else may.
+BUILD_ONLY = {"crhil/model/compiled.py": {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib", "fcntl"}}
+BUILD_MODULES = {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib", "fcntl", "io", "open"}
 
 
 def _matches(name: str, prefixes: tuple[str, ...]) -> bool:
