@@ -45,6 +45,7 @@ import argparse
 import contextlib
 import ctypes
 import errno
+import functools
 import json
 import os
 import select
@@ -396,17 +397,9 @@ def _open_loopback_multicast(channel: str) -> can.BusABC:
     return LoopbackMulticastBus()
 
 
-def _open_virtual(channel: str, **kwargs: Any) -> can.BusABC:
-    """python-can's ``virtual`` bus, sending without ``deepcopy`` and draining without its checks.
-
-    The same channels as python-can's own (any ``can.Bus(interface="virtual")``
-    on the channel hears it and is heard). Its ``send`` deep-copies every
-    frame for every listener; here each listener gets a fresh ``can.Message``
-    with its own payload, as a real receiver would (measured: a third of a
-    simulated control cycle went to the copies). ``recv(timeout=0)`` without
-    filters (the control cycle's drain, the emulator's tick) takes the queued
-    frame directly.
-    """
+@functools.cache
+def _lean_virtual_bus() -> type:
+    """The ``LeanVirtualBus`` class (python-can is imported on first use; the class is made once)."""
     import queue as _queue
 
     import can
@@ -443,7 +436,21 @@ def _open_virtual(channel: str, **kwargs: Any) -> can.BusABC:
                     return None
             return super().recv(timeout)
 
-    return LeanVirtualBus(channel=channel, **kwargs)
+    return LeanVirtualBus
+
+
+def _open_virtual(channel: str, **kwargs: Any) -> can.BusABC:
+    """python-can's ``virtual`` bus, sending without ``deepcopy`` and draining without its checks.
+
+    The same channels as python-can's own (any ``can.Bus(interface="virtual")``
+    on the channel hears it and is heard). Its ``send`` deep-copies every
+    frame for every listener; here each listener gets a fresh ``can.Message``
+    with its own payload, as a real receiver would (measured: a third of a
+    simulated control cycle went to the copies). ``recv(timeout=0)`` without
+    filters (the control cycle's drain, the emulator's tick) takes the queued
+    frame directly.
+    """
+    return _lean_virtual_bus()(channel=channel, **kwargs)
 
 
 def open_bus(interface: str, channel: str, bitrate: int = DEFAULT_BITRATE) -> can.BusABC:
