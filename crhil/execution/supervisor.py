@@ -45,7 +45,14 @@ from typing import Any
 import numpy as np
 
 from crhil.errors import CrhilError
+from crhil.estimation import SensorReading
 from crhil.execution.realtime import worker_thread
+# Imported here, not on first use: a first import in the worker holds the
+# interpreter for tens of milliseconds (module code, dataclass creation),
+# and the cycle waits that long (measured: 122 ms for the first sample's
+# work, which made 10 of a run's 11 overruns in its first 0.2 s).
+from crhil.execution.replan import ReplanFailed
+from crhil.records import foxglove
 from crhil.trajectory import MotionState, Trajectory
 
 SWITCH_INTERVAL_S = 1e-4
@@ -191,8 +198,6 @@ class Supervision:
 
     def process(self, sample: CycleSample) -> SupervisorOutput:
         """The work for one sample; faults become a ``failure``, never an exception."""
-        from crhil.execution.replan import ReplanFailed
-
         effect_ns = sample.t_ns + self.latency_ns
         self._events = []
         try:
@@ -213,8 +218,6 @@ class Supervision:
                                 replans=int(getattr(self.monitor, "replans", 0)), **fields)
 
     def _process(self, sample: CycleSample, effect_ns: int) -> SupervisorOutput:
-        from crhil.estimation import SensorReading
-
         finite = (np.all(np.isfinite(sample.tensions_n)) and np.all(np.isfinite(sample.excursions_m))
                   and math.isfinite(sample.length_m))
         if self.estimator is None or not finite:
@@ -242,8 +245,6 @@ class Supervision:
             except CrhilError:
                 backbone = None
             if backbone is not None:
-                from crhil.records import foxglove
-
                 entity = foxglove.backbone_entity(backbone, t_ns=sample.t_ns, entity_id="estimate",
                                                   rgba=(0.1, 0.4, 1.0, 1.0))
         return self._status(sample, effect_ns, update=update, splice=splice, backbone_m=backbone,
