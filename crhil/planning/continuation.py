@@ -49,7 +49,7 @@ step.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -84,6 +84,13 @@ class State:
     clearance_m: float
     det_sign: float
     positions_m: np.ndarray
+    # The longest distance between consecutive backbone nodes [m]: the
+    # swept test's quick accept needs it of both rods, and a tree node is
+    # the first rod of every edge leaving it.
+    chord_m: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "chord_m", _longest_chord_m(self.positions_m))
 
     @property
     def x(self) -> np.ndarray:
@@ -98,21 +105,23 @@ class State:
 
 @lru_cache(maxsize=32)
 def _solids(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The world's solid cores as arrays: segment starts (k, 3) [m], segments (k, 3) [m], |segment|^2 (k,), radii (k,) [m]."""
+    """The world's solid cores as arrays: segment starts (k, 3) [m], segments (k, 3) [m],
+    |segment|^2 with 1 for a sphere (k,), radii (k,) [m]."""
     starts = np.array([ob.start_m for ob in world.obstacles], dtype=float).reshape(-1, 3)
     segs = np.array([ob.end_m for ob in world.obstacles], dtype=float).reshape(-1, 3) - starts
     radii = np.array([ob.radius_m for ob in world.obstacles], dtype=float)
-    return starts, segs, np.einsum("ij,ij->i", segs, segs), radii
+    denom = np.einsum("ij,ij->i", segs, segs)
+    # A sphere is a segment of length zero: its closest point is its start
+    # (any positive divisor gives t = 0 there).
+    return starts, segs, np.where(denom > 0.0, denom, 1.0), radii
 
 
 def point_clearances(model: StaticsModel, positions_m: np.ndarray) -> np.ndarray:
     """Distance of each point (n, 3) [m] to the nearest solid core, (n,) [m] (+inf: no obstacles)."""
     if not model.world.obstacles:
         return np.full(positions_m.shape[0], np.inf)
-    starts, segs, denom, radii = _solids(model.world)
+    starts, segs, safe, radii = _solids(model.world)
     rel = positions_m[:, None, :] - starts  # (n, k, 3)
-    # A sphere is a segment of length zero: its closest point is its start.
-    safe = np.where(denom > 0.0, denom, 1.0)
     t = np.clip(np.einsum("nkj,kj->nk", rel, segs) / safe, 0.0, 1.0)
     gap = rel - t[:, :, None] * segs
     d = np.sqrt(np.einsum("nkj,nkj->nk", gap, gap)) - radii
@@ -128,28 +137,40 @@ def _resample(positions_m: np.ndarray, length_m: float, s_m: np.ndarray) -> np.n
     return positions_m[i] * (1.0 - w) + positions_m[i + 1] * w
 
 
+@lru_cache(maxsize=8)
+def _pairing(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """For rods of n + 1 nodes: the unit node grid (n + 1,) and each rod's row offset in a stack of both, (2, 1)."""
+    return np.linspace(0.0, 1.0, n + 1), np.array([[0], [n + 1]])
+
+
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
     """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid."""
     if not model.world.obstacles:
         return True
     la, lb = float(a.tau[2]), float(b.tau[2])
     n = a.positions_m.shape[0] - 1
-    # Both rods' node arc lengths, sorted (a repeated value only repeats a pair).
-    grid = np.linspace(0.0, 1.0, n + 1)
-    s = np.sort(np.concatenate([grid * la, grid * lb]))
-    pa = _resample(a.positions_m, la, s)
-    pb = _resample(b.positions_m, lb, s)
-    d = pb - pa
+    grid, offset = _pairing(n)
+    # Both rods' node arc lengths: each pair once (order does not matter),
+    # both rods resampled there in one pass (``_resample``'s arithmetic on
+    # a (2, m) array: the same numbers).
+    s = np.concatenate((grid * la, grid * lb))
+    u = np.clip(s / np.array([[la], [lb]]), 0.0, 1.0) * n
+    i = np.minimum(u.astype(int), n - 1)
+    w = (u - i)[:, :, None]
+    stacked = np.concatenate((a.positions_m, b.positions_m))
+    rows = i + offset
+    p = stacked[rows] * (1.0 - w) + stacked[rows + 1] * w  # (2, m, 3)
+    d = p[1] - p[0]
     moved = np.sqrt(np.einsum("ij,ij->i", d, d))
     # Quick accept, the same verdict: a resampled point lies within half a
     # chord of a node, the distance to a solid is 1-Lipschitz, and the
     # state's clearance is the least over its nodes; far from every solid
     # that bound alone proves the sweep clear.
-    if np.max(moved) < (a.clearance_m - 0.5 * _longest_chord_m(a.positions_m)
-                        + b.clearance_m - 0.5 * _longest_chord_m(b.positions_m)):
+    if np.max(moved) < (a.clearance_m - 0.5 * a.chord_m + b.clearance_m - 0.5 * b.chord_m):
         return True
-    clear = point_clearances(model, np.vstack([pa, pb]))  # one call for both rods
-    return bool(np.all(moved < clear[: len(s)] + clear[len(s):]))
+    clear = point_clearances(model, p.reshape(-1, 3))  # one call for both rods
+    m = len(s)
+    return bool(np.all(moved < clear[:m] + clear[m:]))
 
 
 def _longest_chord_m(positions_m: np.ndarray) -> float:
