@@ -295,7 +295,9 @@ def continue_edge(
         (6,) predicted lambda change over the whole edge (e.g. A (tau_t - tau_p)
         with A the top block of a chart basis, or lambda_t - lambda_p).
     lam_target
-        (6,) when given, the edge must end at this lambda (a known node).
+        (6,) when given, the edge must end at this lambda: a known node,
+        one that passed ``settings.check`` (its check is not repeated at the
+        edge's last point, which is that node).
     max_halvings, max_iterations
         Override ``settings`` (optional edges give up sooner).
     partial
@@ -359,6 +361,15 @@ def continue_edge(
                               model.shape(eq.lam, eq.tau).positions_m)
                 if not swept_clear(model, prev, state):
                     reason = _SWEPT
+                elif lam_target is not None and s == 1.0:
+                    # The last step of an edge onto a known node: off the
+                    # node the edge fails whatever the check would say; on
+                    # it, the point is that node (one converged solution at
+                    # its tau, F_lambda of full rank, within
+                    # ``match_tolerance``), whose check passed when it joined
+                    # the tree.
+                    if _lam_norm(metric, eq.lam - lam_target) > settings.match_tolerance:
+                        return Edge(False, (), 0.0, solves, "arrived on another branch")
                 else:
                     # Last: the dearest test, run only on a point that passed the rest.
                     verdict = settings.check(model, eq)
@@ -387,6 +398,4 @@ def continue_edge(
             swept = False
         else:
             h = base_h
-    if lam_target is not None and _lam_norm(metric, prev.lam - lam_target) > settings.match_tolerance:
-        return Edge(False, (), 0.0, solves, "arrived on another branch")
     return Edge(True, tuple(states), cost_m * 1e3, solves)

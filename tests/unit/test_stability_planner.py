@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,36 @@ def test_a_saddle_among_several_goals_is_dropped(scenario1, scenario2) -> None:
     assert result.success and result.goal_index == 1
     only = plan(model, start, [saddle], default_config(), rng=np.random.default_rng(0))
     assert only.status is PlanStatus.INVALID_GOAL and "goal is unstable: Morse index 1" in only.message
+
+
+def test_an_edge_onto_a_known_node_checks_its_inner_points_only(scenario2) -> None:
+    """The last point of an edge onto a known node is that node (its check passed already); off it, the edge fails."""
+    model = _model(scenario2)
+    a = model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess, quasi_newton=False)
+    checked: list[np.ndarray] = []
+
+    @dataclass(frozen=True)
+    class Counting:
+        mode: StabilityMode = StabilityMode.ENERGY
+
+        def __call__(self, model, eq):  # type: ignore[no-untyped-def]
+            checked.append(eq.tau)
+            return Check(explain=False)(model, eq)
+
+    metric = Metric.of(default_config().metric)
+    step = np.array([1.5, -1.0, 0.002])
+    b = model.solve(a.tau + step, a.lam)
+    assert Check()(model, b).ok
+    slope = model.tangent_basis(a.lam, a.tau)[:6] @ step
+    settings = ContinuationSettings(step=1.0, check=Counting())  # several steps on this edge
+    edge = continue_edge(model, State.of(a, model), b.tau, slope, metric, settings, lam_target=b.lam)
+    assert edge.valid and len(edge.states) >= 3
+    np.testing.assert_allclose(edge.end.lam, b.lam, atol=1e-8)
+    # Every point but the last was checked; the last is b itself.
+    assert len(checked) == len(edge.states) - 1
+    assert all(model.solve(s.tau, s.lam).converged and stability(model, model.solve(s.tau, s.lam)).morse_index == 0
+               for s in edge.states)
+    checked.clear()
+    off = continue_edge(model, State.of(a, model), b.tau, slope, metric, settings, lam_target=b.lam + 1e-3)
+    assert not off.valid and off.reason == "arrived on another branch"
+    assert len(checked) == len(edge.states) - 1
