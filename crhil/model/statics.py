@@ -268,6 +268,7 @@ class StaticsModel:
         max_iterations: int = DEFAULT_MAX_ITERATIONS,
         jacobian_guess: np.ndarray | None = None,
         quasi_newton: bool = True,
+        max_halvings: int = DEFAULT_MAX_HALVINGS,
     ) -> Equilibrium:
         """Solve F(lambda, tau) = 0 for lambda by damped Newton (the paper's psi).
 
@@ -287,6 +288,9 @@ class StaticsModel:
         quasi_newton
             Broyden updates between exact Jacobians (cheaper per iteration,
             more iterations) instead of plain damped Newton.
+        max_halvings
+            Times a Newton step that does not reduce the residual is halved
+            before the solve stops as ``stalled`` (0: undamped Newton).
         """
         tau = self.check_tau(tau)
         if guess is None:
@@ -296,7 +300,7 @@ class StaticsModel:
         out = self._backend.newton(
             start, guess_is_lambda0, tau, self.params,
             max_iterations=max_iterations, tolerance_n=tolerance_n,
-            max_halvings=DEFAULT_MAX_HALVINGS, jacobian_guess=jacobian_guess,
+            max_halvings=max_halvings, jacobian_guess=jacobian_guess,
             quasi=quasi_newton,
         )
         return Equilibrium(out, tau)

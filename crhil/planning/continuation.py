@@ -209,6 +209,14 @@ class ContinuationSettings:
         Newton iterations per solve. A warm start from the predictor
         converges in 2-4; a solve that needs more is better retried at half
         the step (a failing solve at 12 iterations costs 10 ms).
+    newton_halvings
+        Times the corrector halves a Newton step that does not reduce the
+        residual (damping) before it gives up. A corrector that needs
+        damping has left its Newton basin, where the continuation's own
+        halving of the step is the remedy. With the solver's default of 10, the
+        damped solves that failed anyway (one in six on scenario 1) took
+        half of its Jacobian evaluations, about 22 each; undamped, a
+        failing solve stops at its first step that does not descend.
     match_tolerance
         Largest ||lambda_end - lambda_target||_M when the edge must arrive
         at a known equilibrium.
@@ -224,6 +232,7 @@ class ContinuationSettings:
     max_halvings: int = 3
     sweep_halvings: int = 0
     max_iterations: int = 6
+    newton_halvings: int = 0
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
     check: Check = Check(StabilityMode.ENERGY, explain=False)
@@ -338,7 +347,8 @@ def continue_edge(
         tau = parent.tau + s * dtau
         # Plain Newton: the step budget (max_iterations) and the branch-jump
         # test are tuned for its quadratic convergence.
-        eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False)
+        eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False,
+                         max_halvings=settings.newton_halvings)
         solves += 1
         reason = ""
         if not eq.converged:

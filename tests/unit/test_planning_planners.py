@@ -201,3 +201,25 @@ def test_sweep_halvings_out_of_range_is_a_config_error(value):
 
     with pytest.raises(ConfigError, match="sweep_halvings"):
         default_config(sweep_halvings=value)
+
+
+def test_the_corrector_is_undamped_and_a_step_it_cannot_descend_is_halved(scenario2):
+    """A Newton step that does not reduce the residual ends the solve (``newton_halvings`` 0): the edge halves its step."""
+    model = _model(scenario2)
+    a = model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess, quasi_newton=False)
+    step = np.array([3.8052235109955177, 12.456623645373021, 0.015])
+    slope = model.tangent_basis(a.lam, a.tau)[:6] @ step
+    metric = Metric.of(default_config().metric)
+    # Damped, the whole step converges in one solve.
+    damped = model.solve(a.tau + step, a.lam + slope, max_iterations=6, quasi_newton=False)
+    assert damped.converged
+    undamped = model.solve(a.tau + step, a.lam + slope, max_iterations=6, quasi_newton=False, max_halvings=0)
+    assert undamped.status == "stalled"
+    assert undamped.jacobian_evaluations < damped.jacobian_evaluations
+    one = dict(step=100.0, max_halvings=3)  # one continuation step for the whole edge
+    edge_damped = continue_edge(model, State.of(a, model), a.tau + step, slope, metric,
+                                ContinuationSettings(**one, newton_halvings=10))
+    edge = continue_edge(model, State.of(a, model), a.tau + step, slope, metric, ContinuationSettings(**one))
+    assert edge_damped.valid and len(edge_damped.states) == edge_damped.solves == 1
+    assert edge.valid and len(edge.states) == 2 and edge.solves == 3  # stalled, then two halves
+    np.testing.assert_allclose(edge.end.lam, edge_damped.end.lam, atol=1e-8)

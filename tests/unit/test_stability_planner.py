@@ -40,11 +40,14 @@ def test_an_edge_onto_the_saddle_is_rejected_in_energy_mode_only(scenario1, rank
     model = _model(scenario1)
     path = rank_plan1.path
     assert rank_plan1.success
-    index = [stability(model, model.solve(w.tau, w.lam)).morse_index for w in path]
+    eqs = [model.solve(w.tau, w.lam) for w in path]
+    index = [stability(model, eq).morse_index for eq in eqs]
     assert index[0] == 1 and index[-1] == 0
-    k = index.index(0)  # the first minimum after the saddle stretch
-    # The planner's own edge from the last saddle waypoint to that minimum:
+    # The planner's own edge where det F_lambda changes sign, leaving the
+    # saddle's side (the index need not change at that very step: the
+    # tendons switch where a tension crosses zero, and F_lambda jumps):
     # rank mode accepts it (the plan used it), energy mode refuses it.
+    k = next(i for i, eq in enumerate(eqs) if eq.det_sign != eqs[0].det_sign)
     a, b = path[k - 1], path[k]
     eq_a = model.solve(a.tau, a.lam)
     slope = model.tangent_basis(eq_a.lam, eq_a.tau)[:6] @ (b.tau - a.tau)
