@@ -27,6 +27,7 @@ frozen charts. Everything here is plain numpy on single points.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -63,7 +64,7 @@ class Metric:
     def norm(self, x: np.ndarray) -> float:
         """||x||_M of one (9,) vector."""
         x = np.asarray(x, dtype=float)
-        return float(np.sqrt(np.dot(x * self.diagonal, x)))
+        return math.sqrt(np.dot(x * self.diagonal, x))  # math.sqrt: the same rounding, no numpy scalar
 
     def norms(self, xs: np.ndarray) -> np.ndarray:
         """||x||_M of each row of (n, 9) ``xs``, (n,)."""
@@ -73,7 +74,7 @@ class Metric:
     def tau_norm(self, dtau: np.ndarray) -> float:
         """||(0, dtau)||_M of a (3,) actuation difference."""
         dtau = np.asarray(dtau, dtype=float)
-        return float(np.sqrt(np.dot(dtau * self.diagonal[6:], dtau)))
+        return math.sqrt(np.dot(dtau * self.diagonal[6:], dtau))
 
 
 # The paper's M for (lambda, tau) in SI: moments weigh 10 per N m, forces
@@ -264,10 +265,21 @@ class Atlas:
         self._whiteners: list[np.ndarray] = []
         self._neighbours: list[dict[int, np.ndarray]] = []
         self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray]] = {}
-        self.samples: list[int] = []  # N_i: times chart i was chosen for sampling
+        self._counts = np.zeros(64)  # N_i: times chart i was chosen for sampling (floats, for ``choose``)
 
     def __len__(self) -> int:
         return len(self._origins)
+
+    @property
+    def samples(self) -> list[int]:
+        """N_i: times chart i was chosen for sampling (a copy)."""
+        return [int(c) for c in self._counts[: len(self)]]
+
+    @samples.setter
+    def samples(self, counts: list[int]) -> None:
+        if len(counts) != len(self):
+            raise ValueError(f"{len(counts)} sample counts for {len(self)} charts")
+        self._counts[: len(self)] = counts
 
     def add(self, origin: np.ndarray, basis: np.ndarray) -> int:
         """Add a chart at ``origin`` (9,) with ``basis`` (9, 3); link neighbours within 2R."""
@@ -289,7 +301,8 @@ class Atlas:
         self._grams.append(gram)
         self._whiteners.append(np.linalg.inv(np.linalg.cholesky(gram)).T)
         self._neighbours.append(links)
-        self.samples.append(0)
+        if cid == len(self._counts):
+            self._counts = np.concatenate([self._counts, np.zeros(len(self._counts))])
         return cid
 
     def origin(self, cid: int) -> np.ndarray:
@@ -367,8 +380,8 @@ class Atlas:
         ``among``: only these chart ids compete (a two-tree planner samples
         each tree's own charts); None: all of them.
         """
-        ids = np.arange(len(self.samples)) if among is None else np.asarray(among, dtype=int)
-        counts = np.asarray(self.samples, dtype=float)[ids]
+        ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=int)
+        counts = self._counts[ids]
         weights = (counts.max() - counts) ** 2
         total = weights.sum()
         # All counts equal gives all-zero weights: the paper's rule is then
@@ -383,5 +396,5 @@ class Atlas:
             cdf /= cdf[-1]
             k = int(cdf.searchsorted(rng.random(), side="right"))
         cid = int(ids[k])
-        self.samples[cid] += 1
+        self._counts[cid] += 1.0
         return cid

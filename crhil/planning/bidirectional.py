@@ -100,13 +100,20 @@ def run_bidirectional(
         n = trees[GOAL].add(g, -1, 0.0, ())
         trees[GOAL].charts[n] = extender.added(trees[GOAL], n, -1)
         goal_root_of[n] = k
-    chart_tips: dict[int, np.ndarray] = {}  # chart -> tip of the node that opened it (informed sampling)
+    # chart -> lower bound [mm] of a path through the tip of the node that
+    # opened it: straight from the start plus to the nearest goal (informed sampling)
+    chart_bounds_mm: dict[int, float] = {}
+    start_tip = root.tip_position_m
+    goal_tips = np.array([g.tip_position_m for g in goal_states])
     side_charts: tuple[list[int], list[int]] = ([], [])  # the charts each tree's nodes are filed in
     side_chart_set: tuple[set[int], set[int]] = (set(), set())
 
     def filed(side: int, node: int) -> None:
         cid = trees[side].charts[node]
-        chart_tips.setdefault(cid, trees[side].states[node].tip_position_m)
+        if cid not in chart_bounds_mm:
+            tip = trees[side].states[node].tip_position_m
+            chart_bounds_mm[cid] = float(
+                (np.linalg.norm(tip - start_tip) + np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3)
         if cid not in side_chart_set[side]:
             side_chart_set[side].add(cid)
             side_charts[side].append(cid)
@@ -114,8 +121,6 @@ def run_bidirectional(
     for side in (START, GOAL):
         for n in range(len(trees[side])):
             filed(side, n)
-    start_tip = root.tip_position_m
-    goal_tips = np.array([g.tip_position_m for g in goal_states])
     joins: list[_Join] = []
     first_path_nodes: int | None = None
     first_path_time: float | None = None
@@ -246,11 +251,10 @@ def run_bidirectional(
         return np.sqrt(np.einsum("kj,kj->k", d, d)) * 1e3  # type: ignore[no-any-return]
 
     def informed_chart_ok(cid: int, best_mm: float) -> bool:
-        tip = chart_tips.get(cid)
-        if tip is None or not math.isfinite(best_mm):
+        bound_mm = chart_bounds_mm.get(cid)
+        if bound_mm is None or not math.isfinite(best_mm):
             return True
-        bound_mm = (np.linalg.norm(tip - start_tip) + np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3
-        return bool(bound_mm < best_mm)
+        return bound_mm < best_mm
 
     for n in range(len(trees[GOAL])):
         e = connect(trees[START], 0, trees[GOAL].states[n], optional=False) \

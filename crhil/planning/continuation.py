@@ -88,14 +88,18 @@ class State:
     # swept test's quick accept needs it of both rods, and a tree node is
     # the first rod of every edge leaving it.
     chord_m: float = field(init=False, repr=False, compare=False)
+    _x: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "chord_m", _longest_chord_m(self.positions_m))
+        x = np.concatenate([self.lam, self.tau])
+        x.flags.writeable = False  # one array for every reader (the planner reads it dozens of times)
+        object.__setattr__(self, "_x", x)
 
     @property
     def x(self) -> np.ndarray:
-        """(9,) (lambda, tau)."""
-        return np.concatenate([self.lam, self.tau])
+        """(9,) (lambda, tau), read-only."""
+        return self._x
 
     @classmethod
     def of(cls, eq: Equilibrium, model: StaticsModel) -> State:
@@ -175,8 +179,8 @@ def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
 
 def _longest_chord_m(positions_m: np.ndarray) -> float:
     """The longest distance between consecutive backbone nodes [m]."""
-    d = np.diff(positions_m, axis=0)
-    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
+    d = positions_m[1:] - positions_m[:-1]
+    return math.sqrt(np.max(np.einsum("ij,ij->i", d, d)))
 
 
 _SWEPT = "backbone moved farther than its clearance allows"
@@ -276,7 +280,7 @@ class Edge:
 
 
 def _lam_norm(metric: Metric, dlam: np.ndarray) -> float:
-    return float(np.sqrt(np.dot(dlam * metric.diagonal[:6], dlam)))
+    return math.sqrt(np.dot(dlam * metric.diagonal[:6], dlam))
 
 
 def continue_edge(
@@ -396,7 +400,8 @@ def continue_edge(
                 halvings += 1
             h *= 0.5
             continue
-        cost_m += float(np.linalg.norm(eq.tip_position_m - prev.tip_position_m))
+        tip_move = eq.tip_position_m - prev.tip_position_m
+        cost_m += math.sqrt(tip_move.dot(tip_move))  # np.linalg.norm's own arithmetic
         if s > prev_s:
             secant = (eq.lam - prev.lam) / (s - prev_s)
         states.append(state)

@@ -79,6 +79,7 @@ class Tree:
         self.scaled = np.empty((capacity, 9))
         self.tau_scaled = self.scaled[:, 6:]
         self.tips = np.empty((capacity, 3))
+        self._costs = np.empty(capacity)  # ``costs`` as an array, for the batch bounds
         self.states: list[State] = []
         self.parents: list[int] = []
         self.costs: list[float] = []
@@ -96,8 +97,10 @@ class Tree:
             self.scaled = np.vstack([self.scaled, np.empty((grow, 9))])
             self.tau_scaled = self.scaled[:, 6:]
             self.tips = np.vstack([self.tips, np.empty((grow, 3))])
+            self._costs = np.concatenate([self._costs, np.empty(grow)])
         self.scaled[i] = state.x * self._scale
         self.tips[i] = state.tip_position_m
+        self._costs[i] = cost_mm
         self.states.append(state)
         self.parents.append(parent)
         self.costs.append(cost_mm)
@@ -144,7 +147,7 @@ class Tree:
 
     def costs_of(self, nodes: np.ndarray) -> np.ndarray:
         """Costs [mm] of ``nodes`` (k,)."""
-        return np.fromiter((self.costs[j] for j in nodes.tolist()), dtype=float, count=len(nodes))
+        return self._costs[nodes]
 
     def reparent(self, node: int, parent: int, cost_mm: float, edge: tuple[State, ...]) -> None:
         old = self.parents[node]
@@ -157,6 +160,7 @@ class Tree:
         while stack:
             k = stack.pop()
             self.costs[k] += delta
+            self._costs[k] = self.costs[k]
             stack.extend(self.children[k])
 
     def path_to(self, node: int) -> list[int]:
