@@ -49,7 +49,7 @@ step.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -84,11 +84,22 @@ class State:
     clearance_m: float
     det_sign: float
     positions_m: np.ndarray
+    # The longest distance between consecutive backbone nodes [m]: the
+    # swept test's quick accept needs it of both rods, and a tree node is
+    # the first rod of every edge leaving it.
+    chord_m: float = field(init=False, repr=False, compare=False)
+    _x: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "chord_m", _longest_chord_m(self.positions_m))
+        x = np.concatenate([self.lam, self.tau])
+        x.flags.writeable = False  # one array for every reader (the planner reads it dozens of times)
+        object.__setattr__(self, "_x", x)
 
     @property
     def x(self) -> np.ndarray:
-        """(9,) (lambda, tau)."""
-        return np.concatenate([self.lam, self.tau])
+        """(9,) (lambda, tau), read-only."""
+        return self._x
 
     @classmethod
     def of(cls, eq: Equilibrium, model: StaticsModel) -> State:
@@ -98,21 +109,23 @@ class State:
 
 @lru_cache(maxsize=32)
 def _solids(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The world's solid cores as arrays: segment starts (k, 3) [m], segments (k, 3) [m], |segment|^2 (k,), radii (k,) [m]."""
+    """The world's solid cores as arrays: segment starts (k, 3) [m], segments (k, 3) [m],
+    |segment|^2 with 1 for a sphere (k,), radii (k,) [m]."""
     starts = np.array([ob.start_m for ob in world.obstacles], dtype=float).reshape(-1, 3)
     segs = np.array([ob.end_m for ob in world.obstacles], dtype=float).reshape(-1, 3) - starts
     radii = np.array([ob.radius_m for ob in world.obstacles], dtype=float)
-    return starts, segs, np.einsum("ij,ij->i", segs, segs), radii
+    denom = np.einsum("ij,ij->i", segs, segs)
+    # A sphere is a segment of length zero: its closest point is its start
+    # (any positive divisor gives t = 0 there).
+    return starts, segs, np.where(denom > 0.0, denom, 1.0), radii
 
 
 def point_clearances(model: StaticsModel, positions_m: np.ndarray) -> np.ndarray:
     """Distance of each point (n, 3) [m] to the nearest solid core, (n,) [m] (+inf: no obstacles)."""
     if not model.world.obstacles:
         return np.full(positions_m.shape[0], np.inf)
-    starts, segs, denom, radii = _solids(model.world)
+    starts, segs, safe, radii = _solids(model.world)
     rel = positions_m[:, None, :] - starts  # (n, k, 3)
-    # A sphere is a segment of length zero: its closest point is its start.
-    safe = np.where(denom > 0.0, denom, 1.0)
     t = np.clip(np.einsum("nkj,kj->nk", rel, segs) / safe, 0.0, 1.0)
     gap = rel - t[:, :, None] * segs
     d = np.sqrt(np.einsum("nkj,nkj->nk", gap, gap)) - radii
@@ -128,34 +141,46 @@ def _resample(positions_m: np.ndarray, length_m: float, s_m: np.ndarray) -> np.n
     return positions_m[i] * (1.0 - w) + positions_m[i + 1] * w
 
 
+@lru_cache(maxsize=8)
+def _pairing(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """For rods of n + 1 nodes: the unit node grid (n + 1,) and each rod's row offset in a stack of both, (2, 1)."""
+    return np.linspace(0.0, 1.0, n + 1), np.array([[0], [n + 1]])
+
+
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
     """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid."""
     if not model.world.obstacles:
         return True
     la, lb = float(a.tau[2]), float(b.tau[2])
     n = a.positions_m.shape[0] - 1
-    # Both rods' node arc lengths, sorted (a repeated value only repeats a pair).
-    grid = np.linspace(0.0, 1.0, n + 1)
-    s = np.sort(np.concatenate([grid * la, grid * lb]))
-    pa = _resample(a.positions_m, la, s)
-    pb = _resample(b.positions_m, lb, s)
-    d = pb - pa
+    grid, offset = _pairing(n)
+    # Both rods' node arc lengths: each pair once (order does not matter),
+    # both rods resampled there in one pass (``_resample``'s arithmetic on
+    # a (2, m) array: the same numbers).
+    s = np.concatenate((grid * la, grid * lb))
+    u = np.clip(s / np.array([[la], [lb]]), 0.0, 1.0) * n
+    i = np.minimum(u.astype(int), n - 1)
+    w = (u - i)[:, :, None]
+    stacked = np.concatenate((a.positions_m, b.positions_m))
+    rows = i + offset
+    p = stacked[rows] * (1.0 - w) + stacked[rows + 1] * w  # (2, m, 3)
+    d = p[1] - p[0]
     moved = np.sqrt(np.einsum("ij,ij->i", d, d))
     # Quick accept, the same verdict: a resampled point lies within half a
     # chord of a node, the distance to a solid is 1-Lipschitz, and the
     # state's clearance is the least over its nodes; far from every solid
     # that bound alone proves the sweep clear.
-    if np.max(moved) < (a.clearance_m - 0.5 * _longest_chord_m(a.positions_m)
-                        + b.clearance_m - 0.5 * _longest_chord_m(b.positions_m)):
+    if np.max(moved) < (a.clearance_m - 0.5 * a.chord_m + b.clearance_m - 0.5 * b.chord_m):
         return True
-    clear = point_clearances(model, np.vstack([pa, pb]))  # one call for both rods
-    return bool(np.all(moved < clear[: len(s)] + clear[len(s):]))
+    clear = point_clearances(model, p.reshape(-1, 3))  # one call for both rods
+    m = len(s)
+    return bool(np.all(moved < clear[:m] + clear[m:]))
 
 
 def _longest_chord_m(positions_m: np.ndarray) -> float:
     """The longest distance between consecutive backbone nodes [m]."""
-    d = np.diff(positions_m, axis=0)
-    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
+    d = positions_m[1:] - positions_m[:-1]
+    return math.sqrt(np.max(np.einsum("ij,ij->i", d, d)))
 
 
 _SWEPT = "backbone moved farther than its clearance allows"
@@ -188,6 +213,14 @@ class ContinuationSettings:
         Newton iterations per solve. A warm start from the predictor
         converges in 2-4; a solve that needs more is better retried at half
         the step (a failing solve at 12 iterations costs 10 ms).
+    newton_halvings
+        Times the corrector halves a Newton step that does not reduce the
+        residual (damping) before it gives up. A corrector that needs
+        damping has left its Newton basin, where the continuation's own
+        halving of the step is the remedy. With the solver's default of 10, the
+        damped solves that failed anyway (one in six on scenario 1) took
+        half of its Jacobian evaluations, about 22 each; undamped, a
+        failing solve stops at its first step that does not descend.
     match_tolerance
         Largest ||lambda_end - lambda_target||_M when the edge must arrive
         at a known equilibrium.
@@ -203,6 +236,7 @@ class ContinuationSettings:
     max_halvings: int = 3
     sweep_halvings: int = 0
     max_iterations: int = 6
+    newton_halvings: int = 0
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
     check: Check = Check(StabilityMode.ENERGY, explain=False)
@@ -246,7 +280,7 @@ class Edge:
 
 
 def _lam_norm(metric: Metric, dlam: np.ndarray) -> float:
-    return float(np.sqrt(np.dot(dlam * metric.diagonal[:6], dlam)))
+    return math.sqrt(np.dot(dlam * metric.diagonal[:6], dlam))
 
 
 def continue_edge(
@@ -274,7 +308,9 @@ def continue_edge(
         (6,) predicted lambda change over the whole edge (e.g. A (tau_t - tau_p)
         with A the top block of a chart basis, or lambda_t - lambda_p).
     lam_target
-        (6,) when given, the edge must end at this lambda (a known node).
+        (6,) when given, the edge must end at this lambda: a known node,
+        one that passed ``settings.check`` (its check is not repeated at the
+        edge's last point, which is that node).
     max_halvings, max_iterations
         Override ``settings`` (optional edges give up sooner).
     partial
@@ -315,7 +351,8 @@ def continue_edge(
         tau = parent.tau + s * dtau
         # Plain Newton: the step budget (max_iterations) and the branch-jump
         # test are tuned for its quadratic convergence.
-        eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False)
+        eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False,
+                         max_halvings=settings.newton_halvings)
         solves += 1
         reason = ""
         if not eq.converged:
@@ -338,6 +375,15 @@ def continue_edge(
                               model.shape(eq.lam, eq.tau).positions_m)
                 if not swept_clear(model, prev, state):
                     reason = _SWEPT
+                elif lam_target is not None and s == 1.0:
+                    # The last step of an edge onto a known node: off the
+                    # node the edge fails whatever the check would say; on
+                    # it, the point is that node (one converged solution at
+                    # its tau, F_lambda of full rank, within
+                    # ``match_tolerance``), whose check passed when it joined
+                    # the tree.
+                    if _lam_norm(metric, eq.lam - lam_target) > settings.match_tolerance:
+                        return Edge(False, (), 0.0, solves, "arrived on another branch")
                 else:
                     # Last: the dearest test, run only on a point that passed the rest.
                     verdict = settings.check(model, eq)
@@ -354,7 +400,8 @@ def continue_edge(
                 halvings += 1
             h *= 0.5
             continue
-        cost_m += float(np.linalg.norm(eq.tip_position_m - prev.tip_position_m))
+        tip_move = eq.tip_position_m - prev.tip_position_m
+        cost_m += math.sqrt(tip_move.dot(tip_move))  # np.linalg.norm's own arithmetic
         if s > prev_s:
             secant = (eq.lam - prev.lam) / (s - prev_s)
         states.append(state)
@@ -366,6 +413,4 @@ def continue_edge(
             swept = False
         else:
             h = base_h
-    if lam_target is not None and _lam_norm(metric, prev.lam - lam_target) > settings.match_tolerance:
-        return Edge(False, (), 0.0, solves, "arrived on another branch")
     return Edge(True, tuple(states), cost_m * 1e3, solves)
