@@ -101,6 +101,7 @@ from scipy.stats import chi2
 
 from crhil.errors import ConfigError
 from crhil.estimation.config import EstimatorConfig
+from crhil.estimation.kernel import TRACE_LIMIT, Kernel, new_kernel
 from crhil.estimation.result import (
     ACCEPTED,
     PARTIAL,
@@ -193,6 +194,11 @@ class ManifoldEstimator:
         Time between updates [s]; the random-walk process noise is scaled to
         it (Q ∝ dt_s). None: ``config.reference_dt_s``, the period the
         config's per-update sigmas are tuned for.
+    compiled
+        Do the common update's arithmetic in C (:mod:`crhil.estimation.kernel`)
+        where a compiler is available; False: numpy only. A subclass that
+        overrides ``_move`` or ``_correct`` (the filterpy reference) always
+        runs on numpy, through its own steps.
 
     Notes
     -----
@@ -212,6 +218,7 @@ class ManifoldEstimator:
         config: EstimatorConfig | None = None,
         branch_hints: Sequence[np.ndarray] = (),
         dt_s: float | None = None,
+        compiled: bool = True,
     ) -> None:
         self.model = model
         self._branch_hints = tuple(_vector(h, (6,), "branch hint") for h in branch_hints)
@@ -266,6 +273,19 @@ class ManifoldEstimator:
         # (6, 4) and of the gate's [S_fs y_f] (6, 10).
         self._corrector_rhs = np.zeros((6, 4), order="F")
         self._gate_rhs = np.zeros((N_ROWS - N_SENSOR_ROWS, N_SENSOR_ROWS + 1), order="F")
+        cls = type(self)
+        own_steps = cls._move is ManifoldEstimator._move and cls._correct is ManifoldEstimator._correct
+        self._kernel = new_kernel() if compiled and own_steps else None
+        if self._kernel is not None:
+            f = self._kernel.fields
+            f["scale"][:] = self._scale
+            f["sigma"][:] = self._sigma
+            f["h_scale"][:] = self._h_scale
+            f["drive_std"][:] = self._drive_std
+            f["rate_fraction"][:] = cfg.drive_rate_fraction
+            f["model_var"][:] = self._model_var_s
+            f["neg_head"][:] = self._neg_tangent_head
+            f["tail"][:] = self._tangent_tail[6:]
         self.reset(lam=lam, tau=tau, covariance=covariance)
 
     # -- state -------------------------------------------------------------
@@ -297,6 +317,8 @@ class ManifoldEstimator:
         if not hasattr(self, "_flagged"):
             self._flagged = np.zeros(N_SENSOR_ROWS, dtype=bool)
         self._last: EstimatorUpdate | None = None
+        # trace(S) of the last update: the kernel's rounding is safe only below TRACE_LIMIT.
+        self._trace = math.inf
 
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""
@@ -354,12 +376,24 @@ class ManifoldEstimator:
         if not isinstance(reading, SensorReading):
             raise EstimationError(f"reading must be a SensorReading, got {type(reading).__name__}")
         dtau = _vector(commanded_delta_tau, (3,), "commanded_delta_tau")
-        cfg = self.config
         scale = self._scale
         self._cycle += 1
+        # The compiled kernel while S is well conditioned (see crhil.estimation.kernel).
+        kernel = self._kernel if self._trace <= TRACE_LIMIT else None
 
-        t1_before, t2_before = self._predict(dtau)
-        x_pred = self._x * scale
+        if kernel is not None:
+            f = kernel.fields
+            f["x"][:] = self._x
+            f["p"][:] = self._p
+            f["tangent"][:] = self._tangent
+            f["expected"][:] = self._expected_residual
+            f["dtau"][:] = dtau
+            kernel.predict()
+            t1_before, t2_before = f["t_before"].tolist()
+            x_pred = f["x_pred"].copy()
+        else:
+            t1_before, t2_before = self._predict(dtau)
+            x_pred = self._x * scale
         lam, tau = x_pred[:6], x_pred[6:]
         t1, t2 = float(tau[0]), float(tau[1])
         # A tension through zero changes which tendon pulls: Phi jumps there.
@@ -367,6 +401,37 @@ class ManifoldEstimator:
 
         # The one model evaluation of the update.
         meas = self.model.measure(lam, tau)
+        if kernel is not None:
+            if not crossed:
+                f["residual"][:] = meas.residual
+                f["jac"][:] = meas.jacobian
+                f["exc"][:] = meas.tendon_excursions_m
+                f["exc_jac"][:] = meas.excursion_jacobian
+                z = f["z"]
+                z[0:4] = reading.tension_n
+                z[4:8] = reading.excursion_m
+                z[8] = reading.length_m
+                status = kernel.prepare()
+                if status == 2:  # S_ff singular (it cannot be, S >= I): the gate on numpy
+                    self._x = f["x"].copy()
+                    self._p = f["p"].copy()
+                if status != 1:
+                    return self._correct_and_finish(
+                        meas, f["x_pred"].copy(), f["h"], f["y"], f["y_s"], f["h_s"], f["s"], None,
+                        f["tangent_new"].copy(), z, kernel if status == 0 else None,
+                    )
+            # A case the kernel leaves to numpy: continue from its prediction.
+            self._x = f["x"].copy()
+            self._p = f["p"].copy()
+            self._q = f["q"].copy()
+        return self._update_from(meas, reading, x_pred, tau, crossed)
+
+    def _update_from(
+        self, meas: Measurement, reading: SensorReading, x_pred: np.ndarray, tau: np.ndarray, crossed: list[int]
+    ) -> EstimatorUpdate:
+        """The update after the prediction and the model call, on numpy."""
+        scale = self._scale
+        t1, t2 = float(tau[0]), float(tau[1])
         jac = meas.jacobian
         exc_jac = meas.excursion_jacobian
         h = self._h
@@ -436,23 +501,48 @@ class ManifoldEstimator:
         z[0:4] = reading.tension_n
         z[4:8] = reading.excursion_m
         z[8] = reading.length_m
-        z_sensor = z[:N_SENSOR_ROWS]
         y = z - h
         y_s = y / self._sigma
         h_s = big_h * self._h_scale
-        h_sensor = h[:N_SENSOR_ROWS]
+        # H P H^T + R of every row: the gate's covariances and, when every row is
+        # fused (the common case), the update's S.
+        pht = self._p @ h_s.T
+        s_all = h_s @ pht
+        s_all += _EYE15  # + R = I, as filterpy adds it (off the diagonal x + 0.0 is x)
+        return self._correct_and_finish(meas, x_pred, h, y, y_s, h_s, s_all, pht, tangent_s, z[:N_SENSOR_ROWS], None)
 
+    def _correct_and_finish(
+        self,
+        meas: Measurement,
+        x_pred: np.ndarray,
+        h: np.ndarray,
+        y: np.ndarray,
+        y_s: np.ndarray,
+        h_s: np.ndarray,
+        s_all: np.ndarray,
+        pht: np.ndarray | None,
+        tangent_s: np.ndarray,
+        z_sensor: np.ndarray,
+        kernel: Kernel | None,
+    ) -> EstimatorUpdate:
+        """Stuck test, gate, correction and result, from the stacked rows of the
+        prediction (``h`` (15,), ``y``, ``y_s``, whitened ``h_s`` (15, 9), ``s_all`` =
+        H_s P H_s^T + I (15, 15), ``pht`` = P H_s^T or None); ``kernel``: the
+        compiled kernel holding these rows and the gate's values, or None (numpy)."""
+        cfg = self.config
+        scale = self._scale
+        h_sensor = h[:N_SENSOR_ROWS]
         finite = np.isfinite(z_sensor)
         newly = self._check_stuck(z_sensor, h_sensor, finite)
         usable = finite & ~self._flagged
+        self._trace = float(s_all.trace())
 
-        # H P H^T + R of every row: the gate's covariances and, when every row is
-        # fused (the common case), the update's S.
-        p = self._p
-        pht = p @ h_s.T
-        s_all = h_s @ pht
-        s_all += _EYE15  # + R = I, as filterpy adds it (off the diagonal x + 0.0 is x)
-        results, rows = self._gate(y, y_s, s_all, usable)
+        if kernel is not None and _count(usable) == N_SENSOR_ROWS:
+            f = kernel.fields
+            gate_values = (f["y_c"], f["s_c"], f["group_nis"].tolist(), float(f["nis_f"][0]))
+        else:
+            gate_values = self._gate_values(y_s, s_all, usable)
+        results, rows = self._gate_decide(y, usable, *gate_values)
 
         excursion = results["excursion"].status
         if excursion == REJECTED:
@@ -461,18 +551,33 @@ class ManifoldEstimator:
             self._excursion_rejections = 0
 
         self._accept_references(z_sensor, h_sensor, None if rows is None else results)
-        if rows is None:
-            self._correct(h_s, y_s, pht, s_all)
+        if kernel is not None and rows is None and kernel.correct() == 0:
+            f = kernel.fields
+            self._x = f["x"].copy()
+            self._p = f["p"].copy()
+            self._tangent = tangent_s
+            self._expected_residual = f["expected"].copy()
+            x_post = f["x_post"].copy()
         else:
-            idx = np.flatnonzero(rows)
-            h_used = h_s[idx]
-            pht = p @ h_used.T
-            s_used = h_used @ pht
-            s_used.flat[:: len(idx) + 1] += 1.0
-            self._correct(h_used, y_s[idx], pht, s_used)
-        self._tangent = tangent_s
-        x_post = self._x * scale
-        self._expected_residual = h[9:15] + jac @ (x_post - x_pred)
+            if kernel is not None:
+                f = kernel.fields
+                self._x = f["x"].copy()
+                self._p = f["p"].copy()
+            if rows is None:
+                if pht is None:
+                    pht = self._p @ h_s.T
+                self._correct(h_s, y_s, pht, s_all)
+            else:
+                p = self._p
+                idx = np.flatnonzero(rows)
+                h_used = h_s[idx]
+                pht = p @ h_used.T
+                s_used = h_used @ pht
+                s_used.flat[:: len(idx) + 1] += 1.0
+                self._correct(h_used, y_s[idx], pht, s_used)
+            self._tangent = tangent_s
+            x_post = self._x * scale
+            self._expected_residual = h[9:15] + meas.jacobian @ (x_post - x_pred)
         groups = tuple(results[name] for name in GROUPS)
         relocalized = False
         if self._excursion_rejections >= cfg.relocalize_after:
@@ -559,6 +664,14 @@ class ManifoldEstimator:
         rows
             (15,) the rows to fuse, or None for all of them.
         """
+        return self._gate_decide(y, usable, *self._gate_values(y_s, s_all, usable))
+
+    def _gate_values(
+        self, y_s: np.ndarray, s_all: np.ndarray, usable: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, list[float], float]:
+        """The gate's arithmetic (see :meth:`_gate`): the sensor rows' innovation
+        y_c (9,) and covariance s_c (9, 9) given the constraint, each sensor
+        group's NIS over its usable channels and the constraint's NIS."""
         n = N_SENSOR_ROWS
         s_sf = s_all[:n, n:]
         rhs = self._gate_rhs
@@ -571,8 +684,7 @@ class ManifoldEstimator:
         # The sensor groups' NIS from one solve: the group blocks of S_c,
         # block-diagonal, unusable rows replaced by identity rows with zero innovation.
         blocks = np.where(self._block_mask, s_c, 0.0)
-        all_usable = _count(usable) == n
-        if all_usable:
+        if _count(usable) == n:
             y_b = y_c
         else:
             y_b = y_c.copy()
@@ -582,6 +694,15 @@ class ManifoldEstimator:
             blocks[bad, bad] = 1.0
             y_b[bad] = 0.0
         group_nis = np.add.reduceat(y_b * _solve(blocks, y_b), _SENSOR_STARTS).tolist()
+        return y_c, s_c, group_nis, nis_f
+
+    def _gate_decide(
+        self, y: np.ndarray, usable: np.ndarray, y_c: np.ndarray, s_c: np.ndarray,
+        group_nis: list[float], nis_f: float,
+    ) -> tuple[dict[str, GroupResult], np.ndarray | None]:
+        """The gate's decisions from :meth:`_gate_values`' values (see :meth:`_gate`)."""
+        n = N_SENSOR_ROWS
+        all_usable = _count(usable) == n
         y_kept = y.copy()
         results: dict[str, GroupResult] = {}
         # None while every row so far is fused (the common case: no index arrays).
@@ -681,6 +802,7 @@ class ManifoldEstimator:
         self._p = tangent_s @ p_tau @ tangent_s.T + np.diag(self._model_var_s)
         self._tangent = tangent_s
         self._expected_residual = meas.residual
+        self._trace = math.inf  # the covariance is new: the next update runs on numpy
         # The jump is no evidence that a sensor stood still.
         self._ref_z[:] = np.nan
         self._still_tests[:] = 0
