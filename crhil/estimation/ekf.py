@@ -286,6 +286,16 @@ class ManifoldEstimator:
             f["model_var"][:] = self._model_var_s
             f["neg_head"][:] = self._neg_tangent_head
             f["tail"][:] = self._tangent_tail[6:]
+            f["stuck_motion"][:] = self._stuck_motion
+            f["stuck_ratio"][:] = cfg.stuck_ratio
+            f["stuck_tests"][:] = cfg.stuck_tests
+            # The stuck test's state lives in the kernel's block, seen here through views.
+            self._ref_z, self._ref_h, self._still_tests = f["ref_z"], f["ref_h"], f["still"]
+        else:
+            self._ref_z = np.empty(N_SENSOR_ROWS)
+            self._ref_h = np.empty(N_SENSOR_ROWS)
+            self._still_tests = np.zeros(N_SENSOR_ROWS, dtype=int)
+        self._flagged = np.zeros(N_SENSOR_ROWS, dtype=bool)
         self.reset(lam=lam, tau=tau, covariance=covariance)
 
     # -- state -------------------------------------------------------------
@@ -311,11 +321,9 @@ class ManifoldEstimator:
         self._expected_residual = residual
         self._cycle = 0
         self._excursion_rejections = 0
-        self._ref_z = np.full(N_SENSOR_ROWS, np.nan)
-        self._ref_h = np.full(N_SENSOR_ROWS, np.nan)
-        self._still_tests = np.zeros(N_SENSOR_ROWS, dtype=int)
-        if not hasattr(self, "_flagged"):
-            self._flagged = np.zeros(N_SENSOR_ROWS, dtype=bool)
+        self._ref_z[:] = np.nan
+        self._ref_h[:] = np.nan
+        self._still_tests[:] = 0
         self._last: EstimatorUpdate | None = None
         # trace(S) of the last update: the kernel's rounding is safe only below TRACE_LIMIT.
         self._trace = math.inf
@@ -533,16 +541,29 @@ class ManifoldEstimator:
         scale = self._scale
         h_sensor = h[:N_SENSOR_ROWS]
         finite = np.isfinite(z_sensor)
-        newly = self._check_stuck(z_sensor, h_sensor, finite)
-        usable = finite & ~self._flagged
-        self._trace = float(s_all.trace())
-
-        if kernel is not None and _count(usable) == N_SENSOR_ROWS:
+        if kernel is not None:
             f = kernel.fields
-            gate_values = (f["y_c"], f["s_c"], f["group_nis"].tolist(), float(f["nis_f"][0]))
+            f["flagged"][:] = self._flagged
+            code = kernel.stuck()
+            newly: tuple[str, ...] = ()
+            if code & 511:
+                newly = tuple(CHANNELS[i] for i in range(N_SENSOR_ROWS) if code >> i & 1)
+                self._flagged |= f["flagged"] != 0.0
+            self._due = f["due"] != 0.0
+            all_usable = bool(code >> 9)
+            self._trace = float(f["trace"][0])
         else:
-            gate_values = self._gate_values(y_s, s_all, usable)
-        results, rows = self._gate_decide(y, usable, *gate_values)
+            newly = self._check_stuck(z_sensor, h_sensor, finite)
+            all_usable = False
+            self._trace = float(s_all.trace())
+        usable = finite & ~self._flagged
+
+        if all_usable:
+            assert kernel is not None
+            results, rows = self._gate_decide(y, usable, f["y_c"], f["s_c"], f["group_nis"].tolist(),
+                                              float(f["nis_f"][0]))
+        else:
+            results, rows = self._gate_decide(y, usable, *self._gate_values(y_s, s_all, usable))
 
         excursion = results["excursion"].status
         if excursion == REJECTED:
@@ -550,8 +571,8 @@ class ManifoldEstimator:
         elif excursion != UNAVAILABLE:
             self._excursion_rejections = 0
 
-        self._accept_references(z_sensor, h_sensor, None if rows is None else results)
         if kernel is not None and rows is None and kernel.correct() == 0:
+            # (the kernel moved the references too, as _accept_references does)
             f = kernel.fields
             self._x = f["x"].copy()
             self._p = f["p"].copy()
@@ -559,8 +580,8 @@ class ManifoldEstimator:
             self._expected_residual = f["expected"].copy()
             x_post = f["x_post"].copy()
         else:
+            self._accept_references(z_sensor, h_sensor, None if rows is None else results)
             if kernel is not None:
-                f = kernel.fields
                 self._x = f["x"].copy()
                 self._p = f["p"].copy()
             if rows is None:

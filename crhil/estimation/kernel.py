@@ -16,8 +16,13 @@ plumbing):
     Phi), the whitened innovations, H_s, S = H_s P H_s^T + I, and the gate
     of every group given the constraint (for the case that every channel
     is usable).
+``stuck``
+    The stuck test of every channel (``ManifoldEstimator._check_stuck``),
+    on the references kept in the block (the estimator's own arrays are
+    views of it, so its numpy path sees the same state).
 ``correct``
-    The Joseph-form update with every row fused (K S = P H^T solved by LU
+    The references of the channels that passed a stuck test move
+    (``_accept_references``, every group fused); then the Joseph-form update with every row fused (K S = P H^T solved by LU
     with partial pivoting), and F at the posterior, linearised.
 
 Everything that decides (crossing a tension's zero, the stuck test, the
@@ -64,6 +69,9 @@ _FIELDS: tuple[tuple[str, tuple[int, ...]], ...] = (
     # constants, set once per estimator
     ("scale", (9,)), ("sigma", (15,)), ("h_scale", (15, 9)), ("drive_std", (3,)), ("rate_fraction", (1,)),
     ("model_var", (9,)), ("neg_head", (6, 3)), ("tail", (3, 3)),
+    ("stuck_motion", (9,)), ("stuck_ratio", (1,)), ("stuck_tests", (1,)),
+    # the stuck test's state: references, consecutive still tests, flags (0/1), due (0/1)
+    ("ref_z", (9,)), ("ref_h", (9,)), ("still", (9,)), ("flagged", (9,)), ("due", (9,)),
     # state, in and out
     ("x", (9,)), ("p", (9, 9)), ("tangent", (9, 3)), ("q", (9, 9)), ("expected", (6,)),
     # one update's inputs
@@ -283,9 +291,39 @@ int crhil_ekf_prepare(double *b) {
     return 0;
 }
 
-/* The Joseph-form update with every row fused (ManifoldEstimator._correct), then F at the
-   posterior, linearised. Returns 1, touching nothing of the state, when S is singular. */
+/* ManifoldEstimator._check_stuck on the block's z and h. Returns the newly flagged channels
+   as bits 0..8, and bit 9 when every channel is usable (reported and not flagged). */
+int crhil_ekf_stuck(double *b) {
+    const double *z = b + O_z, *h = b + O_h;
+    double *rz = b + O_ref_z, *rh = b + O_ref_h, *st = b + O_still, *fl = b + O_flagged, *due = b + O_due;
+    int newly = 0, usable = 1;
+    for (int i = 0; i < 9; ++i) {
+        int finite = isfinite(z[i]);
+        if (finite && isnan(rz[i])) { rz[i] = z[i]; rh[i] = h[i]; }
+        double moved = fabs(h[i] - rh[i]);
+        int d = moved > b[O_stuck_motion + i] && finite && fl[i] == 0.0;
+        int s = d && fabs(z[i] - rz[i]) < b[O_stuck_ratio] * moved;
+        if (s) {
+            st[i] += 1.0;
+            if (st[i] >= b[O_stuck_tests]) { fl[i] = 1.0; newly |= 1 << i; }
+        }
+        due[i] = (d && !s) ? 1.0 : 0.0;
+        if (!finite || fl[i] != 0.0) usable = 0;
+    }
+    return newly | (usable << 9);
+}
+
+/* With every row fused: the references of the channels due move (ManifoldEstimator.
+   _accept_references), then the Joseph-form update (ManifoldEstimator._correct) and F at
+   the posterior, linearised. Returns 1, touching nothing of x and P, when S is singular. */
 int crhil_ekf_correct(double *b) {
+    for (int i = 0; i < 9; ++i) {
+        if (b[O_due + i] != 0.0) {
+            b[O_ref_z + i] = b[O_z + i];
+            b[O_ref_h + i] = b[O_h + i];
+            b[O_still + i] = 0.0;
+        }
+    }
     const double *hs = b + O_h_s, *s = b + O_s, *ys = b + O_y_s, *scale = b + O_scale;
     double *x = b + O_x, *p = b + O_p;
     double st[225], kt[15 * 9];
@@ -390,7 +428,7 @@ def _load() -> ctypes.CDLL | None:
         except (OSError, RuntimeError):
             _failed = True
             return None
-        for name in ("crhil_ekf_predict", "crhil_ekf_prepare", "crhil_ekf_correct"):
+        for name in ("crhil_ekf_predict", "crhil_ekf_prepare", "crhil_ekf_stuck", "crhil_ekf_correct"):
             fn = getattr(lib, name)
             fn.restype = ctypes.c_int
             fn.argtypes = [ctypes.c_void_p]
@@ -421,6 +459,7 @@ class Kernel:
             self.fields[name] = block[start : start + int(np.prod(shape))].reshape(shape)
         self._predict = lib.crhil_ekf_predict
         self._prepare = lib.crhil_ekf_prepare
+        self._stuck = lib.crhil_ekf_stuck
         self._correct = lib.crhil_ekf_correct
 
     def predict(self) -> int:
@@ -428,6 +467,9 @@ class Kernel:
 
     def prepare(self) -> int:
         return int(self._prepare(self._address))
+
+    def stuck(self) -> int:
+        return int(self._stuck(self._address))
 
     def correct(self) -> int:
         return int(self._correct(self._address))
