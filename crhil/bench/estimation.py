@@ -20,7 +20,9 @@ import numpy as np
 
 from crhil.bench.statics import bundled_problem
 from crhil.estimation import GROUPS, EstimatorConfig, ManifoldEstimator, line_path, simulate_motion
+from crhil.estimation.kernel import new_kernel
 from crhil.model import StaticsModel
+from crhil.model.statics import backend_for
 
 
 @dataclass
@@ -43,9 +45,10 @@ class EstimatorBenchReport:
             f"{v['reference_update_us_p99']:8.1f} us",
             f"  median CPU time of the thread  {v['estimator_update_cpu_us_median']:8.1f} us  "
             f"{v['reference_update_cpu_us_median']:8.1f} us",
-            f"  of which StaticsModel.measure  {v['measure_us_median']:8.1f} us  "
-            f"{v['reference_measure_us_median']:8.1f} us   (one call per update; "
-            f"{v['measure_alone_us_median']:.1f} us back to back)",
+            f"  of which the model's measure   {v['measure_us_median']:8.1f} us  "
+            f"{v['reference_measure_us_median']:8.1f} us   (one call per update"
+            f"{', lean: called from its kernel, timed alone' if v['model_called_from_kernel'] else ''}; "
+            f"StaticsModel.measure {v['measure_alone_us_median']:.1f} us back to back)",
             f"  the rest (filter, gating)      {v['overhead_us_median']:8.1f} us  "
             f"{v['reference_overhead_us_median']:8.1f} us   ({v['overhead_speedup']:.2f}x)",
             f"lean vs filterpy on the same samples: max |dx| {v['max_x_difference_sigmas']:.1e} sigma, "
@@ -75,11 +78,14 @@ class _TimedMeasure:
 
 
 def _timed_run(cls: Any, model: StaticsModel, start: Any, steps: list[Any], config: EstimatorConfig,
-               times: dict[str, np.ndarray]) -> list[Any]:
+               times: dict[str, np.ndarray], *, wrap: bool = True) -> list[Any]:
     """One pass of ``cls`` over ``steps``: per update the wall time, the thread's CPU time and the wall
-    time of its ``measure`` call [ns] into ``times["wall"]``, ``["cpu"]``, ``["measure"]``."""
+    time of its ``measure`` call [ns] into ``times["wall"]``, ``["cpu"]``, ``["measure"]``.
+
+    ``wrap`` False: the bare model, which the estimator's kernel calls from C (not timed here:
+    ``times["measure"]`` stays as it is)."""
     timed = _TimedMeasure(model)
-    estimator = cls(timed, lam=start.lam, tau=start.tau, config=config)
+    estimator = cls(timed if wrap else model, lam=start.lam, tau=start.tau, config=config)
     results = []
     for k, step in enumerate(steps[1:]):
         calls = len(timed.times_ns)
@@ -88,7 +94,8 @@ def _timed_run(cls: Any, model: StaticsModel, start: Any, steps: list[Any], conf
         result = estimator.update(step.reading, step.commanded_delta_tau)
         times["wall"][k] = time.perf_counter_ns() - t0
         times["cpu"][k] = time.thread_time_ns() - c0
-        times["measure"][k] = sum(timed.times_ns[calls:])
+        if wrap:
+            times["measure"][k] = sum(timed.times_ns[calls:])
         results.append(result)
     return results
 
@@ -103,11 +110,16 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0, rounds: int = 5) -
     The motion (truth by continuation, noisy readings) is simulated first;
     only the updates are timed. Each round runs the lean path and the
     filterpy reference over the same samples, in alternating order (the
-    machine's load falls on both alike). Each update's one ``measure``
-    call is timed inside it, so the model's cost and the filter's (the
-    rest of the same update) are told apart; ``measure`` alone, back to
-    back at the same states, is the model's floor (warm caches). Medians
-    over every update of every round.
+    machine's load falls on both alike). The reference's one ``measure``
+    call per update is timed inside it, so the model's cost and the
+    filter's (the rest of the same update) are told apart. The lean path
+    calls the model's compiled measure from its C kernel
+    (``crhil.estimation.kernel``), where no Python wrapper sees it: its
+    model time is that same call timed alone at each update's state, and
+    "the rest" is the update's time less it (per update, the same round).
+    ``StaticsModel.measure`` alone, back to back at the same states, is
+    the Python call's floor (warm caches). Medians over every update of
+    every round.
     """
     from crhil.estimation.reference import FilterpyManifoldEstimator
 
@@ -121,20 +133,35 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0, rounds: int = 5) -
         model, line_path(problem.start.tau, problem.goal.tau, updates), start.lam, rng, config=config
     )
     variants = {"lean": ManifoldEstimator, "reference": FilterpyManifoldEstimator}
+    # The lean path calls the model's compiled measure from its C kernel (no Python call to
+    # time inside the update): it runs on the bare model, as in the supervisor, and its
+    # model time is that same C call's, timed alone at the same states below.
+    kernel = new_kernel() if model.compiled else None
+    address = backend_for(model.layout).entry_address("measure") if kernel is not None else None
+    fused = kernel is not None and address is not None
     times = {name: {kind: np.empty((rounds, updates)) for kind in ("wall", "cpu", "measure")} for name in variants}
     last: dict[str, list[Any]] = {}
     for r in range(rounds):
         for name in (variants if r % 2 == 0 else reversed(list(variants))):
             last[name] = _timed_run(variants[name], model, start, steps, config,
-                                    {kind: t[r] for kind, t in times[name].items()})
+                                    {kind: t[r] for kind, t in times[name].items()},
+                                    wrap=not (fused and name == "lean"))
     results, reference = last["lean"], last["reference"]
-    # The model's measure alone, back to back at the same states (warm caches: a floor).
+    # The model's measure alone, back to back at the same states (warm caches: a floor):
+    # through StaticsModel.measure, and (fused) through the kernel as the lean update calls it.
     measure_alone = np.empty((rounds, updates))
     for r in range(rounds):
         for k, result in enumerate(results):
             t0 = time.perf_counter_ns()
             model.measure(result.lam, result.tau)
             measure_alone[r, k] = time.perf_counter_ns() - t0
+            if fused:
+                assert kernel is not None and address is not None
+                if r == 0 and k == 0:
+                    kernel.use_model(address, model.params)
+                t0 = time.perf_counter_ns()
+                kernel.measure(result.lam, result.tau)
+                times["lean"]["measure"][r, k] = time.perf_counter_ns() - t0
 
     errors = np.array([r.x - np.concatenate([s.lam, s.tau]) for r, s in zip(results, steps[1:], strict=True)])
     sigma = [np.sqrt(np.diag(b.covariance)) for b in reference]
@@ -150,6 +177,7 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0, rounds: int = 5) -
         "rounds": rounds,
         "n_steps": model.layout.n_steps,
         "compiled": model.compiled,
+        "model_called_from_kernel": fused,
         "estimator_update_us_median": median_us(lean["wall"]),
         "estimator_update_us_p99": float(np.percentile(lean["wall"], 99) / 1e3),
         "estimator_update_cpu_us_median": median_us(lean["cpu"]),

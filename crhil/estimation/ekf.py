@@ -71,6 +71,23 @@ Arithmetic: filterpy's, without filterpy
     same samples the two take the same decisions and agree to ~1e-11 sigma
     (``tests/unit/test_estimation_reference.py``).
 
+The compiled kernel
+    That numpy path (``compiled=False``; the reference's, always) is the
+    definition. By default the common update runs in C instead
+    (:mod:`crhil.estimation.kernel`): the prediction, the model's compiled
+    ``measure`` called from C (no Python plumbing), the corrector, S, the
+    gate's values, the stuck test and the all-rows Joseph update, each one
+    ctypes call on one block of doubles. Python keeps every decision and
+    falls back to numpy for what the kernel does not cover: a tension
+    crossing zero, a partial or rejected group, a missing or flagged
+    channel (the gate and the correction), non-finite model values, and
+    any update whose previous trace(S) exceeded ``kernel.TRACE_LIMIT``
+    (cond(S) <= trace(S) since S >= I: the kernel's different rounding is
+    only safe on a well-conditioned S, so the first update from the wide
+    prior and the next (decided on the first's S) are numpy's, bit for bit). On the same samples the kernel and the
+    numpy path take the same decisions and agree to ~1e-11 sigma
+    (``tests/unit/test_estimation_kernel.py``).
+
 Cost and rate
     One ``StaticsModel.measure`` per update, at the predicted state, gives
     the excursions, F, [F_lambda F_tau] (the constraint row, the corrector
@@ -121,6 +138,7 @@ from crhil.estimation.sensors import (
     SensorReading,
 )
 from crhil.model import Measurement, StaticsModel
+from crhil.model.statics import backend_for
 
 _TAU = slice(6, 9)
 _EYE3 = np.eye(3)
@@ -260,6 +278,11 @@ class ManifoldEstimator:
         ])
         self._model_q_s = np.diag(self._model_var_s)
         self._gates = {k: float(chi2.ppf(cfg.gate_probability, k)) for k in range(1, 7)}
+        # Each sensor group with every channel: name, rows, dof, gate.
+        self._whole_groups = tuple(
+            (name, sl, sl.stop - sl.start, self._gates[sl.stop - sl.start])
+            for name, sl in zip(SENSOR_GROUPS, _SENSOR_SLICES, strict=True)
+        )
         self._stuck_motion = cfg.stuck_motion_sigmas * self._sensor_sigma
         # Work rows of one update, reused: the stacked prediction h (15,), its
         # Jacobian H (15, 9) (the length row and the tension rows' zeros are
@@ -289,6 +312,12 @@ class ManifoldEstimator:
             f["stuck_motion"][:] = self._stuck_motion
             f["stuck_ratio"][:] = cfg.stuck_ratio
             f["stuck_tests"][:] = cfg.stuck_tests
+            # The model's own compiled measure, called from the kernel (not through a
+            # wrapper or a subclass's measure, which stay Python calls).
+            if type(model) is StaticsModel and model.compiled:
+                address = backend_for(model.layout).entry_address("measure")
+                if address is not None:
+                    self._kernel.use_model(address, model.params)
             # The stuck test's state lives in the kernel's block, seen here through views.
             self._ref_z, self._ref_h, self._still_tests = f["ref_z"], f["ref_h"], f["still"]
         else:
@@ -408,26 +437,34 @@ class ManifoldEstimator:
         crossed = [i for i, prior, now in ((0, t1_before, t1), (1, t2_before, t2)) if prior * now < 0.0]
 
         # The one model evaluation of the update.
-        meas = self.model.measure(lam, tau)
-        if kernel is not None:
-            if not crossed:
+        if kernel is not None and not crossed:
+            z = f["z"]
+            z[0:4] = reading.tension_n
+            z[4:8] = reading.excursion_m
+            z[8] = reading.length_m
+            if kernel.calls_model:
+                # The model called from the kernel: its outputs land in the block (views:
+                # read only during this update, which copies what it keeps).
+                status = kernel.measure_prepare()
+                meas = Measurement(f["residual"], f["jac"], f["exc"], f["exc_jac"], f["tip"][0:3])
+            else:
+                meas = self.model.measure(lam, tau)
                 f["residual"][:] = meas.residual
                 f["jac"][:] = meas.jacobian
                 f["exc"][:] = meas.tendon_excursions_m
                 f["exc_jac"][:] = meas.excursion_jacobian
-                z = f["z"]
-                z[0:4] = reading.tension_n
-                z[4:8] = reading.excursion_m
-                z[8] = reading.length_m
                 status = kernel.prepare()
-                if status == 2:  # S_ff singular (it cannot be, S >= I): the gate on numpy
-                    self._x = f["x"].copy()
-                    self._p = f["p"].copy()
-                if status != 1:
-                    return self._correct_and_finish(
-                        meas, f["x_pred"].copy(), f["h"], f["y"], f["y_s"], f["h_s"], f["s"], None,
-                        f["tangent_new"].copy(), z, kernel if status == 0 else None,
-                    )
+            if status == 2:  # S_ff singular (it cannot be, S >= I): the gate on numpy
+                self._x = f["x"].copy()
+                self._p = f["p"].copy()
+            if status in (0, 2):
+                return self._correct_and_finish(
+                    meas, f["x_pred"].copy(), f["h"], f["y"], f["y_s"], f["h_s"], f["s"], None,
+                    f["tangent_new"].copy(), z, kernel if status == 0 else None,
+                )
+        else:
+            meas = self.model.measure(lam, tau)
+        if kernel is not None:
             # A case the kernel leaves to numpy: continue from its prediction.
             self._x = f["x"].copy()
             self._p = f["p"].copy()
@@ -725,6 +762,12 @@ class ManifoldEstimator:
         n = N_SENSOR_ROWS
         all_usable = _count(usable) == n
         y_kept = y.copy()
+        if all_usable and all(nis <= gate for nis, (_, _, _, gate) in zip(group_nis, self._whole_groups, strict=True)):
+            # The common case, every group accepted whole: what the loop below returns for it.
+            whole = {name: GroupResult(name, ACCEPTED, nis, dof, gate, y_kept[sl], ())
+                     for nis, (name, sl, dof, gate) in zip(group_nis, self._whole_groups, strict=True)}
+            whole["constraint"] = GroupResult("constraint", ACCEPTED, nis_f, N_ROWS - n, np.inf, y_kept[n:], ())
+            return whole, None
         results: dict[str, GroupResult] = {}
         # None while every row so far is fused (the common case: no index arrays).
         rows: np.ndarray | None = None if all_usable else np.zeros(N_ROWS, dtype=bool)

@@ -38,8 +38,8 @@ Why the numpy path stays for ill-conditioned S
     trace(S) is at most ``TRACE_LIMIT`` (rounding amplified by at most
     1e5). From the wide default prior the first update has trace(S) ~ 3e9,
     where a different rounding moves the estimate by ~1e-3 sigma; that
-    update (and the first after a reset or a relocalisation) runs on the
-    numpy path, as before.
+    update and the next (decided on the first's S), and the first after a
+    reset or a relocalisation, run on the numpy path, as before.
 
 Built once per machine into the compiled-model cache (``crhil.model.compiled.cache_dir``),
 keyed by a hash of the source, the compiler and its flags; without a C
@@ -56,7 +56,6 @@ import os
 import shutil
 import subprocess
 import threading
-from pathlib import Path
 
 import numpy as np
 
@@ -76,6 +75,8 @@ _FIELDS: tuple[tuple[str, tuple[int, ...]], ...] = (
     ("x", (9,)), ("p", (9, 9)), ("tangent", (9, 3)), ("q", (9, 9)), ("expected", (6,)),
     # one update's inputs
     ("dtau", (3,)), ("residual", (6,)), ("jac", (6, 9)), ("exc", (4,)), ("exc_jac", (4, 9)), ("z", (9,)),
+    # the model's measure outputs as it writes them (column-major), and its tip
+    ("jac_cm", (9, 6)), ("exc_jac_cm", (9, 4)), ("tip", (12,)),
     # one update's outputs
     ("x_pred", (9,)), ("t_before", (2,)), ("h", (15,)), ("big_h", (15, 9)), ("y", (15,)), ("y_s", (15,)),
     ("h_s", (15, 9)), ("s", (15, 15)), ("tangent_new", (9, 3)), ("s_c", (9, 9)), ("y_c", (9,)),
@@ -291,6 +292,29 @@ int crhil_ekf_prepare(double *b) {
     return 0;
 }
 
+typedef int (*measure_fn)(const double **arg, double **res);
+
+/* The model's measure at the predicted state (StaticsModel.measure: the compiled
+   crhil_call_measure of the model's library, called here instead of through ctypes), its
+   Jacobians turned row-major (returns its status); crhil_ekf_measure_prepare then runs
+   crhil_ekf_prepare (returns measure's status * 16 if it failed, else prepare's). */
+int crhil_ekf_measure(double *b, measure_fn measure, const double *params) {
+    const double *arg[3] = {b + O_x_pred, b + O_x_pred + 6, params};
+    double *res[5] = {b + O_residual, b + O_jac_cm, b + O_exc, b + O_exc_jac_cm, b + O_tip};
+    int status = measure(arg, res);
+    for (int i = 0; i < 6; ++i)
+        for (int j = 0; j < 9; ++j) b[O_jac + i * 9 + j] = b[O_jac_cm + j * 6 + i];
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 9; ++j) b[O_exc_jac + i * 9 + j] = b[O_exc_jac_cm + j * 4 + i];
+    return status;
+}
+
+int crhil_ekf_measure_prepare(double *b, measure_fn measure, const double *params) {
+    int status = crhil_ekf_measure(b, measure, params);
+    if (status != 0) return 16 * status;
+    return crhil_ekf_prepare(b);
+}
+
 /* ManifoldEstimator._check_stuck on the block's z and h. Returns the newly flagged channels
    as bits 0..8, and bit 9 when every channel is usable (reported and not flagged). */
 int crhil_ekf_stuck(double *b) {
@@ -432,6 +456,10 @@ def _load() -> ctypes.CDLL | None:
             fn = getattr(lib, name)
             fn.restype = ctypes.c_int
             fn.argtypes = [ctypes.c_void_p]
+        for name in ("crhil_ekf_measure", "crhil_ekf_measure_prepare"):
+            fn = getattr(lib, name)
+            fn.restype = ctypes.c_int
+            fn.argtypes = [ctypes.c_void_p] * 3
         _library = lib
         return lib
 
@@ -451,8 +479,11 @@ class Kernel:
 
     def __init__(self, lib: ctypes.CDLL) -> None:
         self._buffer = (ctypes.c_double * BLOCK_SIZE)()
+        self._measure_prepare = lib.crhil_ekf_measure_prepare
+        self._measure = lib.crhil_ekf_measure
+        self._model: tuple[int, int, np.ndarray] | None = None
         self._address = ctypes.addressof(self._buffer)
-        block = np.frombuffer(self._buffer)
+        block = np.frombuffer(self._buffer)  # type: ignore[call-overload]
         self.fields: dict[str, np.ndarray] = {}
         for name, shape in _FIELDS:
             start = _OFFSETS[name]
@@ -467,6 +498,31 @@ class Kernel:
 
     def prepare(self) -> int:
         return int(self._prepare(self._address))
+
+    def use_model(self, measure_address: int, params: np.ndarray) -> None:
+        """Call the model's compiled ``crhil_call_measure`` at ``measure_address`` with
+        ``params`` (kept alive here) from :meth:`measure_prepare`."""
+        params = np.ascontiguousarray(params, dtype=float)
+        self._model = (measure_address, params.ctypes.data, params)
+
+    @property
+    def calls_model(self) -> bool:
+        return self._model is not None
+
+    def measure_prepare(self) -> int:
+        """The model's measure at ``x_pred`` into the block, then :meth:`prepare`."""
+        assert self._model is not None
+        return int(self._measure_prepare(self._address, self._model[0], self._model[1]))
+
+    def measure(self, lam: np.ndarray, tau: np.ndarray) -> int:
+        """Only the model's measure at (``lam``, ``tau``), into the block's ``residual``,
+        ``jac``, ``exc``, ``exc_jac`` and ``tip`` (what :meth:`measure_prepare` pays for
+        the model; the bench times it)."""
+        assert self._model is not None
+        x_pred = self.fields["x_pred"]
+        x_pred[:6] = lam
+        x_pred[6:] = tau
+        return int(self._measure(self._address, self._model[0], self._model[1]))
 
     def stuck(self) -> int:
         return int(self._stuck(self._address))

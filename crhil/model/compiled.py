@@ -333,6 +333,16 @@ class Backend:
                 out[2].reshape(6, 6 * max(n - 1, 0), order="F"), out[3].reshape(1), out[4].reshape(1),
                 out[5].reshape(6, n, order="F")]
 
+    def entry_address(self, name: str) -> int | None:
+        """The address of the compiled ``int crhil_call_<name>(const double **arg, double **res)``
+        (calls.h: inputs and outputs dense and column-major, in the function's order), for a
+        caller that calls it from its own C (the estimator's kernel); None on the CasADi VM."""
+        if not self.compiled:
+            return None
+        if name not in self._calls:
+            self._stability() if name == "stability" else self._full()
+        return ctypes.cast(self._calls[name]._fn, ctypes.c_void_p).value
+
     def lambda_ad(self, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Actuation wrench, (6,) [N m, N]."""
         return self._call("lambda_ad", tau, params)[0].reshape(6)
