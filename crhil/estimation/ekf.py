@@ -146,6 +146,8 @@ _EYE9 = np.eye(9)
 _EYE15 = np.eye(N_ROWS)
 _GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
 _ALL_ROWS = np.arange(N_ROWS)
+_ALL_USABLE = np.ones(N_SENSOR_ROWS, dtype=bool)
+_ALL_USABLE.flags.writeable = False
 _SENSOR_SLICES = tuple(GROUP_ROWS[name] for name in SENSOR_GROUPS)
 _SENSOR_STARTS = np.array([sl.start for sl in _SENSOR_SLICES])
 _dgesv = lapack.dgesv
@@ -356,6 +358,8 @@ class ManifoldEstimator:
         self._last: EstimatorUpdate | None = None
         # trace(S) of the last update: the kernel's rounding is safe only below TRACE_LIMIT.
         self._trace = math.inf
+        # The state arrays whose values the kernel's block holds (set when it wrote them).
+        self._in_block: tuple[np.ndarray | None, ...] = (None,) * 4
 
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""
@@ -420,10 +424,13 @@ class ManifoldEstimator:
 
         if kernel is not None:
             f = kernel.fields
-            f["x"][:] = self._x
-            f["p"][:] = self._p
-            f["tangent"][:] = self._tangent
-            f["expected"][:] = self._expected_residual
+            state = (self._x, self._p, self._tangent, self._expected_residual)
+            if not all(a is b for a, b in zip(state, self._in_block, strict=True)):
+                # The state moved on numpy since the kernel last wrote it: copy it in.
+                f["x"][:] = self._x
+                f["p"][:] = self._p
+                f["tangent"][:] = self._tangent
+                f["expected"][:] = self._expected_residual
             f["dtau"][:] = dtau
             kernel.predict()
             t1_before, t2_before = f["t_before"].tolist()
@@ -577,7 +584,6 @@ class ManifoldEstimator:
         cfg = self.config
         scale = self._scale
         h_sensor = h[:N_SENSOR_ROWS]
-        finite = np.isfinite(z_sensor)
         if kernel is not None:
             f = kernel.fields
             f["flagged"][:] = self._flagged
@@ -589,11 +595,13 @@ class ManifoldEstimator:
             self._due = f["due"] != 0.0
             all_usable = bool(code >> 9)
             self._trace = float(f["trace"][0])
+            usable = _ALL_USABLE if all_usable else np.isfinite(z_sensor) & ~self._flagged
         else:
+            finite = np.isfinite(z_sensor)
             newly = self._check_stuck(z_sensor, h_sensor, finite)
             all_usable = False
             self._trace = float(s_all.trace())
-        usable = finite & ~self._flagged
+            usable = finite & ~self._flagged
 
         if all_usable:
             assert kernel is not None
@@ -615,6 +623,7 @@ class ManifoldEstimator:
             self._p = f["p"].copy()
             self._tangent = tangent_s
             self._expected_residual = f["expected"].copy()
+            self._in_block = (self._x, self._p, self._tangent, self._expected_residual)
             x_post = f["x_post"].copy()
         else:
             self._accept_references(z_sensor, h_sensor, None if rows is None else results)
