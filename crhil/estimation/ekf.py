@@ -424,65 +424,70 @@ class ManifoldEstimator:
 
         if kernel is not None:
             f = kernel.fields
-            state = (self._x, self._p, self._tangent, self._expected_residual)
-            if not all(a is b for a, b in zip(state, self._in_block, strict=True)):
+            if not (self._x is self._in_block[0] and self._p is self._in_block[1]
+                    and self._tangent is self._in_block[2] and self._expected_residual is self._in_block[3]):
                 # The state moved on numpy since the kernel last wrote it: copy it in.
                 f["x"][:] = self._x
                 f["p"][:] = self._p
                 f["tangent"][:] = self._tangent
                 f["expected"][:] = self._expected_residual
             f["dtau"][:] = dtau
-            kernel.predict()
-            t1_before, t2_before = f["t_before"].tolist()
+            # Bit i: tension i crossed zero in the prediction (Phi jumps there: numpy's case).
+            crossing = kernel.predict()
+            meas: Measurement | None = None
+            if not crossing:
+                z = f["z"]
+                z[0:4] = reading.tension_n
+                z[4:8] = reading.excursion_m
+                z[8] = reading.length_m
+                # The one model evaluation of the update.
+                if kernel.calls_model:
+                    # Called from the kernel: its outputs land in the block.
+                    status = kernel.measure_prepare()
+                else:
+                    meas = self.model.measure(f["x_pred"][:6].copy(), f["x_pred"][6:].copy())
+                    f["residual"][:] = meas.residual
+                    f["jac"][:] = meas.jacobian
+                    f["exc"][:] = meas.tendon_excursions_m
+                    f["exc_jac"][:] = meas.excursion_jacobian
+                    status = kernel.prepare()
+                if status == 2:  # S_ff singular (it cannot be, S >= I): the gate on numpy
+                    self._x = f["x"].copy()
+                    self._p = f["p"].copy()
+                if status == 0 or status == 2:
+                    # (views of the block: read only during this update, which copies what it keeps)
+                    return self._correct_and_finish(
+                        f["residual"], f["jac"], f["x_pred"], f["h"], f["y"], f["y_s"], f["h_s"], f["s"],
+                        None, f["tangent_new"].copy(), z, kernel if status == 0 else None,
+                    )
+                if meas is None:
+                    meas = Measurement(f["residual"].copy(), f["jac"].copy(), f["exc"].copy(),
+                                       f["exc_jac"].copy(), f["tip"][0:3].copy())
+            # A case the kernel leaves to numpy: continue from its prediction.
             x_pred = f["x_pred"].copy()
-        else:
-            t1_before, t2_before = self._predict(dtau)
-            x_pred = self._x * scale
+            self._x = f["x"].copy()
+            self._p = f["p"].copy()
+            self._q = f["q"].copy()
+            if meas is None:
+                meas = self.model.measure(x_pred[:6], x_pred[6:])
+            return self._update_from(meas, reading, x_pred, [i for i in (0, 1) if crossing >> i & 1])
+
+        t1_before, t2_before = self._predict(dtau)
+        x_pred = self._x * scale
         lam, tau = x_pred[:6], x_pred[6:]
         t1, t2 = float(tau[0]), float(tau[1])
         # A tension through zero changes which tendon pulls: Phi jumps there.
         crossed = [i for i, prior, now in ((0, t1_before, t1), (1, t2_before, t2)) if prior * now < 0.0]
-
         # The one model evaluation of the update.
-        if kernel is not None and not crossed:
-            z = f["z"]
-            z[0:4] = reading.tension_n
-            z[4:8] = reading.excursion_m
-            z[8] = reading.length_m
-            if kernel.calls_model:
-                # The model called from the kernel: its outputs land in the block (views:
-                # read only during this update, which copies what it keeps).
-                status = kernel.measure_prepare()
-                meas = Measurement(f["residual"], f["jac"], f["exc"], f["exc_jac"], f["tip"][0:3])
-            else:
-                meas = self.model.measure(lam, tau)
-                f["residual"][:] = meas.residual
-                f["jac"][:] = meas.jacobian
-                f["exc"][:] = meas.tendon_excursions_m
-                f["exc_jac"][:] = meas.excursion_jacobian
-                status = kernel.prepare()
-            if status == 2:  # S_ff singular (it cannot be, S >= I): the gate on numpy
-                self._x = f["x"].copy()
-                self._p = f["p"].copy()
-            if status in (0, 2):
-                return self._correct_and_finish(
-                    meas, f["x_pred"].copy(), f["h"], f["y"], f["y_s"], f["h_s"], f["s"], None,
-                    f["tangent_new"].copy(), z, kernel if status == 0 else None,
-                )
-        else:
-            meas = self.model.measure(lam, tau)
-        if kernel is not None:
-            # A case the kernel leaves to numpy: continue from its prediction.
-            self._x = f["x"].copy()
-            self._p = f["p"].copy()
-            self._q = f["q"].copy()
-        return self._update_from(meas, reading, x_pred, tau, crossed)
+        meas = self.model.measure(lam, tau)
+        return self._update_from(meas, reading, x_pred, crossed)
 
     def _update_from(
-        self, meas: Measurement, reading: SensorReading, x_pred: np.ndarray, tau: np.ndarray, crossed: list[int]
+        self, meas: Measurement, reading: SensorReading, x_pred: np.ndarray, crossed: list[int]
     ) -> EstimatorUpdate:
         """The update after the prediction and the model call, on numpy."""
         scale = self._scale
+        tau = x_pred[6:]
         t1, t2 = float(tau[0]), float(tau[1])
         jac = meas.jacobian
         exc_jac = meas.excursion_jacobian
@@ -561,11 +566,13 @@ class ManifoldEstimator:
         pht = self._p @ h_s.T
         s_all = h_s @ pht
         s_all += _EYE15  # + R = I, as filterpy adds it (off the diagonal x + 0.0 is x)
-        return self._correct_and_finish(meas, x_pred, h, y, y_s, h_s, s_all, pht, tangent_s, z[:N_SENSOR_ROWS], None)
+        return self._correct_and_finish(meas.residual, jac, x_pred, h, y, y_s, h_s, s_all, pht, tangent_s,
+                                        z[:N_SENSOR_ROWS], None)
 
     def _correct_and_finish(
         self,
-        meas: Measurement,
+        residual: np.ndarray,
+        jacobian: np.ndarray,
         x_pred: np.ndarray,
         h: np.ndarray,
         y: np.ndarray,
@@ -577,10 +584,11 @@ class ManifoldEstimator:
         z_sensor: np.ndarray,
         kernel: Kernel | None,
     ) -> EstimatorUpdate:
-        """Stuck test, gate, correction and result, from the stacked rows of the
-        prediction (``h`` (15,), ``y``, ``y_s``, whitened ``h_s`` (15, 9), ``s_all`` =
-        H_s P H_s^T + I (15, 15), ``pht`` = P H_s^T or None); ``kernel``: the
-        compiled kernel holding these rows and the gate's values, or None (numpy)."""
+        """Stuck test, gate, correction and result, from the model's F (6,) and [F_lambda
+        F_tau] (6, 9) at the prediction ``x_pred`` (9,, after the corrector) and the stacked
+        rows (``h`` (15,), ``y``, ``y_s``, whitened ``h_s`` (15, 9), ``s_all`` = H_s P H_s^T
+        + I (15, 15), ``pht`` = P H_s^T or None); ``kernel``: the compiled kernel holding
+        these rows and the gate's values, or None (numpy)."""
         cfg = self.config
         scale = self._scale
         h_sensor = h[:N_SENSOR_ROWS]
@@ -592,7 +600,6 @@ class ManifoldEstimator:
             if code & 511:
                 newly = tuple(CHANNELS[i] for i in range(N_SENSOR_ROWS) if code >> i & 1)
                 self._flagged |= f["flagged"] != 0.0
-            self._due = f["due"] != 0.0
             all_usable = bool(code >> 9)
             self._trace = float(f["trace"][0])
             usable = _ALL_USABLE if all_usable else np.isfinite(z_sensor) & ~self._flagged
@@ -626,6 +633,8 @@ class ManifoldEstimator:
             self._in_block = (self._x, self._p, self._tangent, self._expected_residual)
             x_post = f["x_post"].copy()
         else:
+            if kernel is not None:
+                self._due = kernel.fields["due"] != 0.0
             self._accept_references(z_sensor, h_sensor, None if rows is None else results)
             if kernel is not None:
                 self._x = f["x"].copy()
@@ -644,14 +653,14 @@ class ManifoldEstimator:
                 self._correct(h_used, y_s[idx], pht, s_used)
             self._tangent = tangent_s
             x_post = self._x * scale
-            self._expected_residual = h[9:15] + meas.jacobian @ (x_post - x_pred)
+            self._expected_residual = h[9:15] + jacobian @ (x_post - x_pred)
         groups = tuple(results[name] for name in GROUPS)
         relocalized = False
         if self._excursion_rejections >= cfg.relocalize_after:
             self._excursion_rejections = 0
             relocalized = self._relocalize(z_sensor[4:8].copy(), usable[4:8])
             x_post = self._x * scale
-        return self._finish(x_post, meas.residual, groups, newly, relocalized)
+        return self._finish(x_post, residual, groups, newly, relocalized)
 
     def predict(self, commanded_delta_tau: np.ndarray) -> None:
         """Only the prediction of an update: move along the tangent by the

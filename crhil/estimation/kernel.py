@@ -131,7 +131,8 @@ static int lu_solve(int n, double *a, int m, double *b) {
     return 0;
 }
 
-/* Tangent prediction (ManifoldEstimator._predict and _move). */
+/* Tangent prediction (ManifoldEstimator._predict and _move). Returns bit i set when tension i
+   changed sign (prior * predicted < 0, as ManifoldEstimator.update tests it). */
 int crhil_ekf_predict(double *b) {
     const double *scale = b + O_scale, *phi = b + O_tangent, *dtau = b + O_dtau;
     double *x = b + O_x, *p = b + O_p, *q = b + O_q;
@@ -158,7 +159,7 @@ int crhil_ekf_predict(double *b) {
         x[i] += v;
         b[O_x_pred + i] = x[i] * scale[i];
     }
-    return 0;
+    return (b[O_t_before] * b[O_x_pred + 6] < 0.0) | ((b[O_t_before + 1] * b[O_x_pred + 7] < 0.0) << 1);
 }
 
 /* From the model call to the gate (ManifoldEstimator.update up to _gate, no tension crossing).
