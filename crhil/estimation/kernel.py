@@ -55,7 +55,7 @@ import hashlib
 import os
 import shutil
 import subprocess
-import threading
+import warnings
 
 import numpy as np
 
@@ -419,50 +419,55 @@ def _compiler() -> str | None:
     return None
 
 
-_lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _failed = False
 
 
 def _load() -> ctypes.CDLL | None:
-    """The kernel library, built into the cache on first use; None without a compiler."""
+    """The kernel library, built into the cache on first use; None without a compiler.
+
+    Threads that meet here first may both build it: each compiles to a private
+    name and renames, so the cache only ever holds a whole library, and both load it.
+    """
     global _library, _failed
-    with _lock:
-        if _library is not None or _failed:
-            return _library
-        compiler = _compiler()
-        if compiler is None:
-            _failed = True
-            return None
-        source = _source()
-        key = hashlib.sha256(repr((source, compiler, _CFLAGS)).encode()).hexdigest()[:20]
-        target = cache_dir() / f"crhil_ekf_{key}.so"
-        try:
-            if not target.exists():
-                target.parent.mkdir(parents=True, exist_ok=True)
-                src = target.with_suffix(f".{os.getpid()}.c")
-                tmp = target.with_suffix(f".{os.getpid()}.tmp")
-                src.write_text(source)
-                proc = subprocess.run([compiler, *_CFLAGS, "-o", str(tmp), str(src), "-lm"],
-                                      capture_output=True, text=True, check=False)
-                src.unlink(missing_ok=True)
-                if proc.returncode != 0 or not tmp.exists():
-                    raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
-                os.replace(tmp, target)
-            lib = ctypes.CDLL(str(target))
-        except (OSError, RuntimeError):
-            _failed = True
-            return None
-        for name in ("crhil_ekf_predict", "crhil_ekf_prepare", "crhil_ekf_stuck", "crhil_ekf_correct"):
-            fn = getattr(lib, name)
-            fn.restype = ctypes.c_int
-            fn.argtypes = [ctypes.c_void_p]
-        for name in ("crhil_ekf_measure", "crhil_ekf_measure_prepare"):
-            fn = getattr(lib, name)
-            fn.restype = ctypes.c_int
-            fn.argtypes = [ctypes.c_void_p] * 3
-        _library = lib
-        return lib
+    if _library is not None or _failed:
+        return _library
+    compiler = _compiler()
+    if compiler is None:
+        _failed = True
+        return None
+    source = _source()
+    key = hashlib.sha256(repr((source, compiler, _CFLAGS)).encode()).hexdigest()[:20]
+    target = cache_dir() / f"crhil_ekf_{key}.so"
+    try:
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            private = f"{os.getpid()}.{os.urandom(4).hex()}"
+            src = target.with_suffix(f".{private}.c")
+            tmp = target.with_suffix(f".{private}.tmp")
+            src.write_text(source)
+            proc = subprocess.run([compiler, *_CFLAGS, "-o", str(tmp), str(src), "-lm"],
+                                  capture_output=True, text=True, check=False)
+            src.unlink(missing_ok=True)
+            if proc.returncode != 0 or not tmp.exists():
+                raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
+            os.replace(tmp, target)
+        lib = ctypes.CDLL(str(target))
+    except (OSError, RuntimeError) as exc:
+        warnings.warn(f"building the estimator kernel failed ({exc}): the estimator runs on numpy",
+                      RuntimeWarning, stacklevel=3)
+        _failed = True
+        return None
+    for name in ("crhil_ekf_predict", "crhil_ekf_prepare", "crhil_ekf_stuck", "crhil_ekf_correct"):
+        fn = getattr(lib, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p]
+    for name in ("crhil_ekf_measure", "crhil_ekf_measure_prepare"):
+        fn = getattr(lib, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p] * 3
+    _library = lib
+    return lib
 
 
 def available() -> bool:

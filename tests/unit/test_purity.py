@@ -29,9 +29,11 @@ FORBIDDEN = ("can", "cantools", "mcap", "firmware_interface", "calibration", "cr
 FORBIDDEN_SOURCE = (*FORBIDDEN, "threading", "concurrent", "multiprocessing", "asyncio", "socket",
                     "time", "datetime", "sched", "queue", "signal")
 # The compiled model builds its C library with a compiler and caches it on
-# disk (documented in crhil/model/compiled.py): that one module may run a
-# subprocess and write temporary files, nothing else may.
-BUILD_ONLY = {"crhil/model/compiled.py": {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib"}}
+# disk (documented in crhil/model/compiled.py), and so does the estimator's
+# kernel (crhil/estimation/kernel.py): those modules may run a subprocess
+# and write temporary files, nothing else may.
+BUILD_ONLY = {"crhil/model/compiled.py": {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib"},
+              "crhil/estimation/kernel.py": {"subprocess", "shutil", "ctypes", "hashlib"}}
 BUILD_MODULES = {"subprocess", "tempfile", "shutil", "ctypes", "platform", "hashlib", "io", "open"}
 
 
