@@ -46,9 +46,9 @@ class EstimatorBenchReport:
             f"  median CPU time of the thread  {v['estimator_update_cpu_us_median']:8.1f} us  "
             f"{v['reference_update_cpu_us_median']:8.1f} us",
             f"  of which the model's measure   {v['measure_us_median']:8.1f} us  "
-            f"{v['reference_measure_us_median']:8.1f} us   (one call per update"
-            f"{', lean: called from its kernel, timed alone' if v['model_called_from_kernel'] else ''}; "
-            f"StaticsModel.measure {v['measure_alone_us_median']:.1f} us back to back)",
+            f"{v['reference_measure_us_median']:8.1f} us   ("
+            f"{'lean: from its kernel, timed alone; ' if v['model_called_from_kernel'] else ''}"
+            f"StaticsModel.measure alone {v['measure_alone_us_median']:.1f} us)",
             f"  the rest (filter, gating)      {v['overhead_us_median']:8.1f} us  "
             f"{v['reference_overhead_us_median']:8.1f} us   ({v['overhead_speedup']:.2f}x)",
             f"lean vs filterpy on the same samples: max |dx| {v['max_x_difference_sigmas']:.1e} sigma, "

@@ -84,23 +84,23 @@ The compiled kernel
     any update whose previous trace(S) exceeded ``kernel.TRACE_LIMIT``
     (cond(S) <= trace(S) since S >= I: the kernel's different rounding is
     only safe on a well-conditioned S, so the first update from the wide
-    prior and the next (decided on the first's S) are numpy's, bit for bit). On the same samples the kernel and the
-    numpy path take the same decisions and agree to ~1e-11 sigma
+    prior and the next, decided on the first's S, are numpy's, bit for
+    bit). On the same samples the kernel and the numpy path take the same
+    decisions and agree to ~1e-11 sigma
     (``tests/unit/test_estimation_kernel.py``).
 
 Cost and rate
-    One ``StaticsModel.measure`` per update, at the predicted state, gives
-    the excursions, F, [F_lambda F_tau] (the constraint row, the corrector
-    and next cycle's Phi) in one call; the rest is 15 x 9 linear algebra.
-    A tension crossing zero costs nothing extra; a relocalisation costs a
+    One model evaluation per update, at the predicted state, gives the
+    excursions, F, [F_lambda F_tau] (the constraint row, the corrector and
+    next cycle's Phi) in one call; the rest is 15 x 9 linear algebra. A
+    tension crossing zero costs a numpy update; a relocalisation costs a
     few solves, once. ``python -m crhil.bench.estimation`` times it beside
     the filterpy reference on the same samples; on this shared 2-core
-    machine, quiet (load 0.3): ~380 us median per update, of which ~180 us
-    is ``measure`` (24 RK4 steps with 9 sensitivity directions; ~110 us of
-    it the C code, the rest ctypes plumbing before the one-block calls of
-    ``crhil.model.compiled``, which cut it by ~25 us) and ~200 us the filter
-    and gating (filterpy's arithmetic: ~400 us). Under load 9, side by side:
-    ~390 us before those calls, ~360 us after. It runs
+    machine, load 3.5-4.5, side by side: ~190 us median per update (numpy
+    path: ~400 us), of which ~120 us is the model's compiled ``measure``
+    called from the kernel (24 RK4 steps with 9 sensitivity directions;
+    ~150 us through ``StaticsModel.measure``'s Python call) and ~65 us the
+    filter, gating and result (numpy: ~230 us; filterpy's: ~320 us). It runs
     off the control cycle, in the executor's supervisor
     (``crhil.execution.supervisor``), at 50 Hz by default (every 10th cycle
     of the 500 Hz loop, with the commanded tau change summed over the
