@@ -152,3 +152,23 @@ def test_a_wrapped_model_is_called_through_its_own_measure_with_the_same_result(
     for a, b in zip(through_python, from_c, strict=True):
         np.testing.assert_array_equal(a.x, b.x)
         np.testing.assert_array_equal(a.covariance, b.covariance)
+
+
+def test_the_model_called_from_the_kernel_is_statics_model_measure_bit_for_bit(s2) -> None:
+    from crhil.model.statics import backend_for
+
+    model, _, steps = s2
+    address = backend_for(model.layout).entry_address("measure")
+    assert address is not None
+    kernel = kernel_module.new_kernel()
+    assert kernel is not None
+    kernel.use_model(address, model.params)
+    f = kernel.fields
+    for s in steps[::30]:
+        assert kernel.measure(s.lam, s.tau) == 0
+        meas = model.measure(s.lam, s.tau)
+        np.testing.assert_array_equal(f["residual"], meas.residual)
+        np.testing.assert_array_equal(f["jac"], meas.jacobian)
+        np.testing.assert_array_equal(f["exc"], meas.tendon_excursions_m)
+        np.testing.assert_array_equal(f["exc_jac"], meas.excursion_jacobian)
+        np.testing.assert_array_equal(f["tip"][0:3], meas.tip_position_m)
