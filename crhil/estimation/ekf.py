@@ -71,19 +71,36 @@ Arithmetic: filterpy's, without filterpy
     same samples the two take the same decisions and agree to ~1e-11 sigma
     (``tests/unit/test_estimation_reference.py``).
 
+The compiled kernel
+    That numpy path (``compiled=False``; the reference's, always) is the
+    definition. By default the common update runs in C instead
+    (:mod:`crhil.estimation.kernel`): the prediction, the model's compiled
+    ``measure`` called from C (no Python plumbing), the corrector, S, the
+    gate's values, the stuck test and the all-rows Joseph update, each one
+    ctypes call on one block of doubles. Python keeps every decision and
+    falls back to numpy for what the kernel does not cover: a tension
+    crossing zero, a partial or rejected group, a missing or flagged
+    channel (the gate and the correction), non-finite model values, and
+    any update whose previous trace(S) exceeded ``kernel.TRACE_LIMIT``
+    (cond(S) <= trace(S) since S >= I: the kernel's different rounding is
+    only safe on a well-conditioned S, so the first update from the wide
+    prior and the next, decided on the first's S, are numpy's, bit for
+    bit). On the same samples the kernel and the numpy path take the same
+    decisions and agree to ~1e-11 sigma
+    (``tests/unit/test_estimation_kernel.py``).
+
 Cost and rate
-    One ``StaticsModel.measure`` per update, at the predicted state, gives
-    the excursions, F, [F_lambda F_tau] (the constraint row, the corrector
-    and next cycle's Phi) in one call; the rest is 15 x 9 linear algebra.
-    A tension crossing zero costs nothing extra; a relocalisation costs a
+    One model evaluation per update, at the predicted state, gives the
+    excursions, F, [F_lambda F_tau] (the constraint row, the corrector and
+    next cycle's Phi) in one call; the rest is 15 x 9 linear algebra. A
+    tension crossing zero costs a numpy update; a relocalisation costs a
     few solves, once. ``python -m crhil.bench.estimation`` times it beside
     the filterpy reference on the same samples; on this shared 2-core
-    machine, quiet (load 0.3): ~380 us median per update, of which ~180 us
-    is ``measure`` (24 RK4 steps with 9 sensitivity directions; ~110 us of
-    it the C code, the rest ctypes plumbing before the one-block calls of
-    ``crhil.model.compiled``, which cut it by ~25 us) and ~200 us the filter
-    and gating (filterpy's arithmetic: ~400 us). Under load 9, side by side:
-    ~390 us before those calls, ~360 us after. It runs
+    machine, load 3.5-4.5, side by side: ~190 us median per update (numpy
+    path: ~400 us), of which ~120 us is the model's compiled ``measure``
+    called from the kernel (24 RK4 steps with 9 sensitivity directions;
+    ~150 us through ``StaticsModel.measure``'s Python call) and ~65 us the
+    filter, gating and result (numpy: ~230 us; filterpy's: ~320 us). It runs
     off the control cycle, in the executor's supervisor
     (``crhil.execution.supervisor``), at 50 Hz by default (every 10th cycle
     of the 500 Hz loop, with the commanded tau change summed over the
@@ -101,6 +118,7 @@ from scipy.stats import chi2
 
 from crhil.errors import ConfigError
 from crhil.estimation.config import EstimatorConfig
+from crhil.estimation.kernel import TRACE_LIMIT, Kernel, new_kernel
 from crhil.estimation.result import (
     ACCEPTED,
     PARTIAL,
@@ -120,6 +138,7 @@ from crhil.estimation.sensors import (
     SensorReading,
 )
 from crhil.model import Measurement, StaticsModel
+from crhil.model.statics import backend_for
 
 _TAU = slice(6, 9)
 _EYE3 = np.eye(3)
@@ -127,6 +146,8 @@ _EYE9 = np.eye(9)
 _EYE15 = np.eye(N_ROWS)
 _GROUP_INDEX = {name: np.arange(sl.start, sl.stop) for name, sl in GROUP_ROWS.items()}
 _ALL_ROWS = np.arange(N_ROWS)
+_ALL_USABLE = np.ones(N_SENSOR_ROWS, dtype=bool)
+_ALL_USABLE.flags.writeable = False
 _SENSOR_SLICES = tuple(GROUP_ROWS[name] for name in SENSOR_GROUPS)
 _SENSOR_STARTS = np.array([sl.start for sl in _SENSOR_SLICES])
 _dgesv = lapack.dgesv
@@ -193,6 +214,11 @@ class ManifoldEstimator:
         Time between updates [s]; the random-walk process noise is scaled to
         it (Q ∝ dt_s). None: ``config.reference_dt_s``, the period the
         config's per-update sigmas are tuned for.
+    compiled
+        Do the common update's arithmetic in C (:mod:`crhil.estimation.kernel`)
+        where a compiler is available; False: numpy only. A subclass that
+        overrides ``_move`` or ``_correct`` (the filterpy reference) always
+        runs on numpy, through its own steps.
 
     Notes
     -----
@@ -212,6 +238,7 @@ class ManifoldEstimator:
         config: EstimatorConfig | None = None,
         branch_hints: Sequence[np.ndarray] = (),
         dt_s: float | None = None,
+        compiled: bool = True,
     ) -> None:
         self.model = model
         self._branch_hints = tuple(_vector(h, (6,), "branch hint") for h in branch_hints)
@@ -253,6 +280,11 @@ class ManifoldEstimator:
         ])
         self._model_q_s = np.diag(self._model_var_s)
         self._gates = {k: float(chi2.ppf(cfg.gate_probability, k)) for k in range(1, 7)}
+        # Each sensor group with every channel: name, rows, dof, gate.
+        self._whole_groups = tuple(
+            (name, sl, sl.stop - sl.start, self._gates[sl.stop - sl.start])
+            for name, sl in zip(SENSOR_GROUPS, _SENSOR_SLICES, strict=True)
+        )
         self._stuck_motion = cfg.stuck_motion_sigmas * self._sensor_sigma
         # Work rows of one update, reused: the stacked prediction h (15,), its
         # Jacobian H (15, 9) (the length row and the tension rows' zeros are
@@ -266,6 +298,35 @@ class ManifoldEstimator:
         # (6, 4) and of the gate's [S_fs y_f] (6, 10).
         self._corrector_rhs = np.zeros((6, 4), order="F")
         self._gate_rhs = np.zeros((N_ROWS - N_SENSOR_ROWS, N_SENSOR_ROWS + 1), order="F")
+        cls = type(self)
+        own_steps = cls._move is ManifoldEstimator._move and cls._correct is ManifoldEstimator._correct
+        self._kernel = new_kernel() if compiled and own_steps else None
+        if self._kernel is not None:
+            f = self._kernel.fields
+            f["scale"][:] = self._scale
+            f["sigma"][:] = self._sigma
+            f["h_scale"][:] = self._h_scale
+            f["drive_std"][:] = self._drive_std
+            f["rate_fraction"][:] = cfg.drive_rate_fraction
+            f["model_var"][:] = self._model_var_s
+            f["neg_head"][:] = self._neg_tangent_head
+            f["tail"][:] = self._tangent_tail[6:]
+            f["stuck_motion"][:] = self._stuck_motion
+            f["stuck_ratio"][:] = cfg.stuck_ratio
+            f["stuck_tests"][:] = cfg.stuck_tests
+            # The model's own compiled measure, called from the kernel (not through a
+            # wrapper or a subclass's measure, which stay Python calls).
+            if type(model) is StaticsModel and model.compiled:
+                address = backend_for(model.layout).entry_address("measure")
+                if address is not None:
+                    self._kernel.use_model(address, model.params)
+            # The stuck test's state lives in the kernel's block, seen here through views.
+            self._ref_z, self._ref_h, self._still_tests = f["ref_z"], f["ref_h"], f["still"]
+        else:
+            self._ref_z = np.empty(N_SENSOR_ROWS)
+            self._ref_h = np.empty(N_SENSOR_ROWS)
+            self._still_tests = np.zeros(N_SENSOR_ROWS, dtype=int)
+        self._flagged = np.zeros(N_SENSOR_ROWS, dtype=bool)
         self.reset(lam=lam, tau=tau, covariance=covariance)
 
     # -- state -------------------------------------------------------------
@@ -291,12 +352,14 @@ class ManifoldEstimator:
         self._expected_residual = residual
         self._cycle = 0
         self._excursion_rejections = 0
-        self._ref_z = np.full(N_SENSOR_ROWS, np.nan)
-        self._ref_h = np.full(N_SENSOR_ROWS, np.nan)
-        self._still_tests = np.zeros(N_SENSOR_ROWS, dtype=int)
-        if not hasattr(self, "_flagged"):
-            self._flagged = np.zeros(N_SENSOR_ROWS, dtype=bool)
+        self._ref_z[:] = np.nan
+        self._ref_h[:] = np.nan
+        self._still_tests[:] = 0
         self._last: EstimatorUpdate | None = None
+        # trace(S) of the last update: the kernel's rounding is safe only below TRACE_LIMIT.
+        self._trace = math.inf
+        # The state arrays whose values the kernel's block holds (set when it wrote them).
+        self._in_block: tuple[np.ndarray | None, ...] = (None,) * 4
 
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""
@@ -354,9 +417,60 @@ class ManifoldEstimator:
         if not isinstance(reading, SensorReading):
             raise EstimationError(f"reading must be a SensorReading, got {type(reading).__name__}")
         dtau = _vector(commanded_delta_tau, (3,), "commanded_delta_tau")
-        cfg = self.config
         scale = self._scale
         self._cycle += 1
+        # The compiled kernel while S is well conditioned (see crhil.estimation.kernel).
+        kernel = self._kernel if self._trace <= TRACE_LIMIT else None
+
+        if kernel is not None:
+            f = kernel.fields
+            if not (self._x is self._in_block[0] and self._p is self._in_block[1]
+                    and self._tangent is self._in_block[2] and self._expected_residual is self._in_block[3]):
+                # The state moved on numpy since the kernel last wrote it: copy it in.
+                f["x"][:] = self._x
+                f["p"][:] = self._p
+                f["tangent"][:] = self._tangent
+                f["expected"][:] = self._expected_residual
+            f["dtau"][:] = dtau
+            # Bit i: tension i crossed zero in the prediction (Phi jumps there: numpy's case).
+            crossing = kernel.predict()
+            meas: Measurement | None = None
+            if not crossing:
+                z = f["z"]
+                z[0:4] = reading.tension_n
+                z[4:8] = reading.excursion_m
+                z[8] = reading.length_m
+                # The one model evaluation of the update.
+                if kernel.calls_model:
+                    # Called from the kernel: its outputs land in the block.
+                    status = kernel.measure_prepare()
+                else:
+                    meas = self.model.measure(f["x_pred"][:6].copy(), f["x_pred"][6:].copy())
+                    f["residual"][:] = meas.residual
+                    f["jac"][:] = meas.jacobian
+                    f["exc"][:] = meas.tendon_excursions_m
+                    f["exc_jac"][:] = meas.excursion_jacobian
+                    status = kernel.prepare()
+                if status == 2:  # S_ff singular (it cannot be, S >= I): the gate on numpy
+                    self._x = f["x"].copy()
+                    self._p = f["p"].copy()
+                if status == 0 or status == 2:
+                    # (views of the block: read only during this update, which copies what it keeps)
+                    return self._correct_and_finish(
+                        f["residual"], f["jac"], f["x_pred"], f["h"], f["y"], f["y_s"], f["h_s"], f["s"],
+                        None, f["tangent_new"].copy(), z, kernel if status == 0 else None,
+                    )
+                if meas is None:
+                    meas = Measurement(f["residual"].copy(), f["jac"].copy(), f["exc"].copy(),
+                                       f["exc_jac"].copy(), f["tip"][0:3].copy())
+            # A case the kernel leaves to numpy: continue from its prediction.
+            x_pred = f["x_pred"].copy()
+            self._x = f["x"].copy()
+            self._p = f["p"].copy()
+            self._q = f["q"].copy()
+            if meas is None:
+                meas = self.model.measure(x_pred[:6], x_pred[6:])
+            return self._update_from(meas, reading, x_pred, [i for i in (0, 1) if crossing >> i & 1])
 
         t1_before, t2_before = self._predict(dtau)
         x_pred = self._x * scale
@@ -364,9 +478,17 @@ class ManifoldEstimator:
         t1, t2 = float(tau[0]), float(tau[1])
         # A tension through zero changes which tendon pulls: Phi jumps there.
         crossed = [i for i, prior, now in ((0, t1_before, t1), (1, t2_before, t2)) if prior * now < 0.0]
-
         # The one model evaluation of the update.
         meas = self.model.measure(lam, tau)
+        return self._update_from(meas, reading, x_pred, crossed)
+
+    def _update_from(
+        self, meas: Measurement, reading: SensorReading, x_pred: np.ndarray, crossed: list[int]
+    ) -> EstimatorUpdate:
+        """The update after the prediction and the model call, on numpy."""
+        scale = self._scale
+        tau = x_pred[6:]
+        t1, t2 = float(tau[0]), float(tau[1])
         jac = meas.jacobian
         exc_jac = meas.excursion_jacobian
         h = self._h
@@ -436,23 +558,64 @@ class ManifoldEstimator:
         z[0:4] = reading.tension_n
         z[4:8] = reading.excursion_m
         z[8] = reading.length_m
-        z_sensor = z[:N_SENSOR_ROWS]
         y = z - h
         y_s = y / self._sigma
         h_s = big_h * self._h_scale
-        h_sensor = h[:N_SENSOR_ROWS]
-
-        finite = np.isfinite(z_sensor)
-        newly = self._check_stuck(z_sensor, h_sensor, finite)
-        usable = finite & ~self._flagged
-
         # H P H^T + R of every row: the gate's covariances and, when every row is
         # fused (the common case), the update's S.
-        p = self._p
-        pht = p @ h_s.T
+        pht = self._p @ h_s.T
         s_all = h_s @ pht
         s_all += _EYE15  # + R = I, as filterpy adds it (off the diagonal x + 0.0 is x)
-        results, rows = self._gate(y, y_s, s_all, usable)
+        return self._correct_and_finish(meas.residual, jac, x_pred, h, y, y_s, h_s, s_all, pht, tangent_s,
+                                        z[:N_SENSOR_ROWS], None)
+
+    def _correct_and_finish(
+        self,
+        residual: np.ndarray,
+        jacobian: np.ndarray,
+        x_pred: np.ndarray,
+        h: np.ndarray,
+        y: np.ndarray,
+        y_s: np.ndarray,
+        h_s: np.ndarray,
+        s_all: np.ndarray,
+        pht: np.ndarray | None,
+        tangent_s: np.ndarray,
+        z_sensor: np.ndarray,
+        kernel: Kernel | None,
+    ) -> EstimatorUpdate:
+        """Stuck test, gate, correction and result, from the model's F (6,) and [F_lambda
+        F_tau] (6, 9) at the prediction ``x_pred`` (9,, after the corrector) and the stacked
+        rows (``h`` (15,), ``y``, ``y_s``, whitened ``h_s`` (15, 9), ``s_all`` = H_s P H_s^T
+        + I (15, 15), ``pht`` = P H_s^T or None); ``kernel``: the compiled kernel holding
+        these rows and the gate's values, or None (numpy)."""
+        cfg = self.config
+        scale = self._scale
+        h_sensor = h[:N_SENSOR_ROWS]
+        if kernel is not None:
+            f = kernel.fields
+            f["flagged"][:] = self._flagged
+            code = kernel.stuck()
+            newly: tuple[str, ...] = ()
+            if code & 511:
+                newly = tuple(CHANNELS[i] for i in range(N_SENSOR_ROWS) if code >> i & 1)
+                self._flagged |= f["flagged"] != 0.0
+            all_usable = bool(code >> 9)
+            self._trace = float(f["trace"][0])
+            usable = _ALL_USABLE if all_usable else np.isfinite(z_sensor) & ~self._flagged
+        else:
+            finite = np.isfinite(z_sensor)
+            newly = self._check_stuck(z_sensor, h_sensor, finite)
+            all_usable = False
+            self._trace = float(s_all.trace())
+            usable = finite & ~self._flagged
+
+        if all_usable:
+            assert kernel is not None
+            results, rows = self._gate_decide(y, usable, f["y_c"], f["s_c"], f["group_nis"].tolist(),
+                                              float(f["nis_f"][0]))
+        else:
+            results, rows = self._gate_decide(y, usable, *self._gate_values(y_s, s_all, usable))
 
         excursion = results["excursion"].status
         if excursion == REJECTED:
@@ -460,26 +623,44 @@ class ManifoldEstimator:
         elif excursion != UNAVAILABLE:
             self._excursion_rejections = 0
 
-        self._accept_references(z_sensor, h_sensor, None if rows is None else results)
-        if rows is None:
-            self._correct(h_s, y_s, pht, s_all)
+        if kernel is not None and rows is None and kernel.correct() == 0:
+            # (the kernel moved the references too, as _accept_references does)
+            f = kernel.fields
+            self._x = f["x"].copy()
+            self._p = f["p"].copy()
+            self._tangent = tangent_s
+            self._expected_residual = f["expected"].copy()
+            self._in_block = (self._x, self._p, self._tangent, self._expected_residual)
+            x_post = f["x_post"].copy()
         else:
-            idx = np.flatnonzero(rows)
-            h_used = h_s[idx]
-            pht = p @ h_used.T
-            s_used = h_used @ pht
-            s_used.flat[:: len(idx) + 1] += 1.0
-            self._correct(h_used, y_s[idx], pht, s_used)
-        self._tangent = tangent_s
-        x_post = self._x * scale
-        self._expected_residual = h[9:15] + jac @ (x_post - x_pred)
+            if kernel is not None:
+                self._due = kernel.fields["due"] != 0.0
+            self._accept_references(z_sensor, h_sensor, None if rows is None else results)
+            if kernel is not None:
+                self._x = f["x"].copy()
+                self._p = f["p"].copy()
+            if rows is None:
+                if pht is None:
+                    pht = self._p @ h_s.T
+                self._correct(h_s, y_s, pht, s_all)
+            else:
+                p = self._p
+                idx = np.flatnonzero(rows)
+                h_used = h_s[idx]
+                pht = p @ h_used.T
+                s_used = h_used @ pht
+                s_used.flat[:: len(idx) + 1] += 1.0
+                self._correct(h_used, y_s[idx], pht, s_used)
+            self._tangent = tangent_s
+            x_post = self._x * scale
+            self._expected_residual = h[9:15] + jacobian @ (x_post - x_pred)
         groups = tuple(results[name] for name in GROUPS)
         relocalized = False
         if self._excursion_rejections >= cfg.relocalize_after:
             self._excursion_rejections = 0
             relocalized = self._relocalize(z_sensor[4:8].copy(), usable[4:8])
             x_post = self._x * scale
-        return self._finish(x_post, meas.residual, groups, newly, relocalized)
+        return self._finish(x_post, residual, groups, newly, relocalized)
 
     def predict(self, commanded_delta_tau: np.ndarray) -> None:
         """Only the prediction of an update: move along the tangent by the
@@ -559,6 +740,14 @@ class ManifoldEstimator:
         rows
             (15,) the rows to fuse, or None for all of them.
         """
+        return self._gate_decide(y, usable, *self._gate_values(y_s, s_all, usable))
+
+    def _gate_values(
+        self, y_s: np.ndarray, s_all: np.ndarray, usable: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, list[float], float]:
+        """The gate's arithmetic (see :meth:`_gate`): the sensor rows' innovation
+        y_c (9,) and covariance s_c (9, 9) given the constraint, each sensor
+        group's NIS over its usable channels and the constraint's NIS."""
         n = N_SENSOR_ROWS
         s_sf = s_all[:n, n:]
         rhs = self._gate_rhs
@@ -571,8 +760,7 @@ class ManifoldEstimator:
         # The sensor groups' NIS from one solve: the group blocks of S_c,
         # block-diagonal, unusable rows replaced by identity rows with zero innovation.
         blocks = np.where(self._block_mask, s_c, 0.0)
-        all_usable = _count(usable) == n
-        if all_usable:
+        if _count(usable) == n:
             y_b = y_c
         else:
             y_b = y_c.copy()
@@ -582,7 +770,22 @@ class ManifoldEstimator:
             blocks[bad, bad] = 1.0
             y_b[bad] = 0.0
         group_nis = np.add.reduceat(y_b * _solve(blocks, y_b), _SENSOR_STARTS).tolist()
+        return y_c, s_c, group_nis, nis_f
+
+    def _gate_decide(
+        self, y: np.ndarray, usable: np.ndarray, y_c: np.ndarray, s_c: np.ndarray,
+        group_nis: list[float], nis_f: float,
+    ) -> tuple[dict[str, GroupResult], np.ndarray | None]:
+        """The gate's decisions from :meth:`_gate_values`' values (see :meth:`_gate`)."""
+        n = N_SENSOR_ROWS
+        all_usable = _count(usable) == n
         y_kept = y.copy()
+        if all_usable and all(nis <= gate for nis, (_, _, _, gate) in zip(group_nis, self._whole_groups, strict=True)):
+            # The common case, every group accepted whole: what the loop below returns for it.
+            whole = {name: GroupResult(name, ACCEPTED, nis, dof, gate, y_kept[sl], ())
+                     for nis, (name, sl, dof, gate) in zip(group_nis, self._whole_groups, strict=True)}
+            whole["constraint"] = GroupResult("constraint", ACCEPTED, nis_f, N_ROWS - n, np.inf, y_kept[n:], ())
+            return whole, None
         results: dict[str, GroupResult] = {}
         # None while every row so far is fused (the common case: no index arrays).
         rows: np.ndarray | None = None if all_usable else np.zeros(N_ROWS, dtype=bool)
@@ -681,6 +884,7 @@ class ManifoldEstimator:
         self._p = tangent_s @ p_tau @ tangent_s.T + np.diag(self._model_var_s)
         self._tangent = tangent_s
         self._expected_residual = meas.residual
+        self._trace = math.inf  # the covariance is new: the next update runs on numpy
         # The jump is no evidence that a sensor stood still.
         self._ref_z[:] = np.nan
         self._still_tests[:] = 0

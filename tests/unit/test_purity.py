@@ -63,6 +63,11 @@ def test_the_check_sees_a_forbidden_import() -> None:
     assert {"firmware_interface", "mcap", "crhil.records", "crhil.clock"} <= {m for m in loaded if _matches(m, FORBIDDEN)}
 
 
+# The estimator's compiled kernel builds and caches its C library the same way
+# (documented in crhil/estimation/kernel.py).
+BUILD_ONLY["crhil/estimation/kernel.py"] = {"subprocess", "shutil", "ctypes", "hashlib"}
+
+
 def _imported_names(path: Path) -> set[str]:
     names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
