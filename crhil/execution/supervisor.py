@@ -47,6 +47,7 @@ import numpy as np
 from crhil.errors import CrhilError
 from crhil.estimation import SensorReading
 from crhil.execution.realtime import worker_thread
+
 # Imported here, not on first use: a first import in the worker holds the
 # interpreter for tens of milliseconds (module code, dataclass creation),
 # and the cycle waits that long (measured: 122 ms for the first sample's
