@@ -34,7 +34,12 @@ _HERE = Path(__file__).resolve().parent
 # the Newton driver uses them to reject diverging steps. It is a compile
 # flag only: linking with it pulls in crtfastmath.o, which switches the
 # whole process to flush-to-zero when the library loads (numpy included).
-_CFLAGS = ["-O2", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fPIC"]
+# -O3 and -fno-semantic-interposition (CasADi's helpers, casadi_sq, _copy,
+# _fmax, are global functions, which a shared library may not inline
+# otherwise): a warm scenario 2 solve 1.18 M -> 0.76 M instructions
+# (callgrind), about 195 -> 120 us of C; the free-space fj 20 % faster.
+_CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fno-semantic-interposition",
+           "-fPIC"]
 _LDFLAGS = ["-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
 _LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure"),
@@ -98,6 +103,9 @@ def _write_source(functions: list[ca.Function], kind: str, path: Path) -> None:
         text = (Path(tmp) / "crhil_model.c").read_text()
     text += "\n" + (_HERE / "calls.h").read_text() + "\n"
     if kind == "solve":
+        # A layout without load solves Lambda(0) = 0 in closed form (rod._fj_at_rest).
+        if any(f.name() == "fj_rest" for f in functions):
+            text += "#define CRHIL_FJ_REST 1\n"
         text += (_HERE / "newton.c").read_text()
     else:
         text += "".join(f"CRHIL_CALL({f.name()})\n" for f in functions)
@@ -211,6 +219,8 @@ class Backend:
             target.parent.mkdir(parents=True, exist_ok=True)
             source = target.with_suffix(".c")
             funcs = [self._function(n) for n in _LIBRARIES[kind]]
+            if kind == "solve" and "fj_rest" in self._by_name:
+                funcs.append(self._by_name["fj_rest"])
             _write_source(funcs, kind, source)
             cmd = _compile_command(self._compiler, source, target)
             if background:
@@ -256,6 +266,7 @@ class Backend:
         self._newton.argtypes = [ctypes.c_void_p] * 4
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
+            "fj_rest": [(6,), (6, 6), (12,), (1,)],
             "fe": [(6,), (12,), (1,)],
             "fjt": [(6,), (6, 6), (6, 3), (12,), (1,)],
             "measure": [(6,), (6, 9), (4,), (4, 9), (12,)],
@@ -265,7 +276,7 @@ class Backend:
         }
         self._out_shapes = out_shapes
         self._calls: dict[str, _CallPlan] = {}
-        self._setup_calls(self._lib, _LIBRARIES["solve"])
+        self._setup_calls(self._lib, _LIBRARIES["solve"] + (("fj_rest",) if self.at_rest_closed_form else ()))
 
     def _setup_calls(self, lib: ctypes.CDLL, names: tuple[str, ...]) -> None:
         for name in names:
@@ -301,6 +312,17 @@ class Backend:
         out[2] = out[2].reshape(12)
         out[3] = out[3].reshape(1)
         return out
+
+    @property
+    def at_rest_closed_form(self) -> bool:
+        """Whether ``fj_rest`` exists: the layout carries no load (no obstacles, no tip wrench)."""
+        return "fj_rest" in self._by_name
+
+    def fj_rest(self, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """``fj`` at Lambda(0) = 0 in closed form (layouts without load, ``rod._fj_at_rest``)."""
+        out = self._call("fj_rest", tau, params)
+        return [out[0].reshape(6), out[1].reshape(6, 6, order="F") if out[1].ndim == 1 else out[1],
+                out[2].reshape(12), out[3].reshape(1)]
 
     def fe(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """F (6,), tip (12,), clearance (1,): the residual without sensitivities."""
@@ -418,9 +440,12 @@ def _newton_python(
     lam0 = np.array(guess, dtype=float) + (0.0 if guess_is_lambda0 else lam_ad)
     counts = {"jac": 0, "res": 0}
 
-    def exact_at(point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def exact_at(point: np.ndarray, start: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         counts["jac"] += 1
-        res, jac, tip, clear = backend.fj(point, tau, params)
+        if start and backend.at_rest_closed_form and not np.any(point):
+            res, jac, tip, clear = backend.fj_rest(tau, params)  # as newton.c's eval_fj_at
+        else:
+            res, jac, tip, clear = backend.fj(point, tau, params)
         return res, jac, tip, clear
 
     if jacobian_guess is not None:
@@ -428,7 +453,7 @@ def _newton_python(
         counts["res"] += 1
         jac, exact = np.array(jacobian_guess, dtype=float), False
     else:
-        res, jac, tip, clear = exact_at(lam0)
+        res, jac, tip, clear = exact_at(lam0, start=True)
         exact = True
     a = jac * d[:, None] / d[None, :]
     r = _scaled_norm(res, length)

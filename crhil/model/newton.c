@@ -12,6 +12,9 @@ CRHIL_CALL(fj)
 CRHIL_CALL(fe)
 CRHIL_CALL(lambda_ad)
 CRHIL_CALL(shape)
+#ifdef CRHIL_FJ_REST
+CRHIL_CALL(fj_rest)
+#endif
 
 /* Scaled residual norm: moments over the length, so both parts are in N. */
 static double scaled_norm(const double *F, double length) {
@@ -113,6 +116,21 @@ static int eval_fj(const double *L0, const double *tau, const double *P, double 
   return crhil_call_fj(arg, res);
 }
 
+/* fj at L0; at L0 = 0 of a layout without load, its closed form (fj_rest). */
+static int eval_fj_at(const double *L0, const double *tau, const double *P, double *F, double *J,
+                      double *tip, double *clear) {
+#ifdef CRHIL_FJ_REST
+  int i, rest = 1;
+  for (i = 0; i < 6; ++i) rest = rest && L0[i] == 0.0;
+  if (rest) {
+    const double *arg[2] = {tau, P};
+    double *res[4] = {F, J, tip, clear};
+    return crhil_call_fj_rest(arg, res);
+  }
+#endif
+  return eval_fj(L0, tau, P, F, J, tip, clear);
+}
+
 static int eval_fe(const double *L0, const double *tau, const double *P, double *F, double *tip,
                    double *clear) {
   const double *arg[3] = {L0, tau, P};
@@ -157,7 +175,7 @@ static int newton(const double *guess, int guess_is_L0, const double *tau, const
     eval_fe(L0, tau, P, F, tip, clear);
     ++res_evals;
   } else {
-    eval_fj(L0, tau, P, F, J, tip, clear);
+    eval_fj_at(L0, tau, P, F, J, tip, clear);
     ++jac_evals;
     exact = 1;
   }

@@ -762,7 +762,59 @@ def build_functions(layout: Layout) -> list[ca.Function]:
         "shape", [lam0, tau, params], [ca.horzcat(x0, traj)], ["L0", "tau", "P"], ["X"]
     )
     lam_ad = ca.Function("lambda_ad", [tau, params], [lambda_ad_mx(tau)], ["tau", "P"], ["L_ad"])
-    return [_dense(f) for f in (fj, fe, fjt, measure, shape, lam_ad)]
+    functions = [fj, fe, fjt, measure, shape, lam_ad]
+    if not layout.pose_dependent:
+        functions.append(_fj_at_rest(layout))
+    return [_dense(f) for f in functions]
+
+
+def _matrix_power(m: ca.SX, n: int) -> ca.SX:
+    """m^n (n >= 1) by repeated squaring."""
+    result = None
+    while True:
+        if n & 1:
+            result = m if result is None else result @ m
+        n >>= 1
+        if not n:
+            return result
+        m = m @ m
+
+
+def _fj_at_rest(layout: Layout) -> ca.Function:
+    """``fj`` at Lambda(0) = 0 of a layout without obstacles or tip wrench:
+    ``fj_rest(tau[3], P) -> F[6], J_L[6x6], tip[12], clear[1]``, the same
+    discrete map in closed form.
+
+    With no load, Lambda(0) = 0 is the equilibrium: Lambda stays 0 at every
+    RK4 stage, the strains xi = xi0 - C^-1 Lambda_ad(tau) are constant, and
+    both the pose g' = g (l xi^) and the sensitivities
+    d Lambda' = l [[-w^, -v^], [0, -w^]] d Lambda (``_variational_rhs`` at
+    m = n = 0) are linear with constant coefficients. One RK4 step of
+    y' = Z y of length h is exactly y -> T(h Z) y with T the degree-4
+    Taylor polynomial of exp, so N steps are T(h Z)^N: a few 6x6 and 4x4
+    products instead of N variational steps (equal to ``fj`` to rounding).
+    """
+    assert not layout.pose_dependent
+    tau = ca.SX.sym("tau", 3)
+    params = ca.SX.sym("P", layout.n_params)
+    u = -actuation_wrench(tau, params[6]) / params[0:6]
+    w, v = u[0:3], ca.DM([0, 0, 1]) + u[3:6]
+    hl = tau[2] / layout.n_steps
+
+    def taylor4(z: ca.SX) -> ca.SX:
+        eye = ca.SX.eye(z.shape[0])
+        return eye + z @ (eye + z @ (eye + z @ (eye + z / 4) / 3) / 2)
+
+    zeros3 = ca.SX.zeros(3, 3)
+    a = ca.vertcat(ca.horzcat(-_hat(w), -_hat(v)), ca.horzcat(zeros3, -_hat(w)))
+    sens = _matrix_power(taylor4(hl * a), layout.n_steps)
+    twist = ca.vertcat(ca.horzcat(_hat(w), v), ca.SX.zeros(1, 4))
+    pose = _matrix_power(taylor4(hl * twist), layout.n_steps)
+    x_end = ca.vertcat(pose[0:3, 3], ca.reshape(pose[0:3, 0:3], 9, 1), ca.SX.zeros(6), 1.0,
+                       ca.SX.zeros(4))
+    res, dres = _tip_residual(layout)(x_end, params)
+    jac = dres @ _full_sensitivity(x_end, sens, layout, False)
+    return ca.Function("fj_rest", [tau, params], [res, jac, x_end[0:12], x_end[N_CORE]])
 
 
 def _dense(f: ca.Function) -> ca.Function:

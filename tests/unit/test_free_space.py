@@ -57,3 +57,36 @@ def test_excursions_of_a_circular_arc() -> None:
     ])
     # At 90/270 degrees the tendon also rides the arc at zero offset in the bending plane.
     np.testing.assert_allclose(shape.tendon_excursions_m, expected, atol=1e-9)
+
+
+def test_solve_at_rest_is_the_rk4_map_in_closed_form() -> None:
+    # A free-space solve from Lambda(0) = 0 evaluates F_lambda by the closed
+    # form of the RK4 map at rest (rod._fj_at_rest); it must agree with the
+    # N variational steps of fj to rounding, on the compiled solver and on
+    # its Python twin.
+    from crhil.model import compiled
+
+    robot = RobotParameters()
+    model = StaticsModel(robot, World())
+    backend = model._backend
+    assert backend.at_rest_closed_form
+    if backend.compiled:
+        assert hasattr(backend._lib, "crhil_call_fj_rest")  # newton.c takes the closed form
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        tau = np.array([rng.uniform(-70, 70), rng.uniform(-70, 70), rng.uniform(0.025, 0.1)])
+        eq = model.solve(tau)
+        res, jac, tip, clear = backend.fj(np.zeros(6), tau, model.params)
+        assert eq.converged and eq.iterations == 0 and eq.jacobian_evaluations == 1
+        scale = np.max(np.abs(jac))
+        np.testing.assert_allclose(eq.jacobian_lambda, jac, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(eq.tip_position_m, tip[0:3], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(eq.tip_rotation, tip[3:12].reshape(3, 3, order="F"), rtol=0, atol=1e-13)
+        assert eq.clearance_m == clear[0] == 1.0
+        twin = compiled._newton_python(backend, np.zeros(6), True, tau, model.params, 30, 1e-9, 10,
+                                       None, True)
+        np.testing.assert_allclose(twin, eq.block, rtol=1e-12, atol=1e-12 * scale)
+    # Away from rest the solve takes the general path and still converges to 0.
+    eq = model.solve(np.array([10.0, 5.0, 0.06]), guess_is_lambda0=True, guess=np.full(6, 1e-4))
+    assert eq.converged and eq.jacobian_evaluations >= 1
+    np.testing.assert_allclose(eq.lambda0, 0.0, atol=1e-9)
