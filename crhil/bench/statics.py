@@ -49,6 +49,8 @@ class StaticsReport:
             f"rod model: {v['n_steps']} RK4 steps, {'compiled C' if v['compiled'] else 'CasADi VM'}",
             f"free-space solve (Lambda(0) = 0, random tau):   median {v['free_solve_us_median']:8.1f} us"
             f"   ({v['free_iterations_median']:.0f} Newton iterations)",
+            f"free-space solve (warm, a neighbour 1 N / 1 mm away): median {v['free_warm_solve_us_median']:8.1f} us"
+            f"   ({v['free_warm_iterations_median']:.0f} iterations)",
             f"scenario 2 solve (warm: tangent prediction 1 N / 1 mm away, neighbour's Jacobian):\n                                                  median {v['scenario2_solve_us_median']:8.1f} us"
             f"   ({v['scenario2_iterations_median']:.0f} iterations)",
             f"scenario 2 solve (cold, Lambda(0) = 0):         median {v['scenario2_cold_solve_us_median']:8.1f} us"
@@ -177,6 +179,22 @@ def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True
         iters.append(free.solve(taus[i]).iterations)
 
     free_us = _median_us(free_solve, samples)
+    # The same from a neighbour's equilibrium 1 N / 1 mm away (its lambda and
+    # Jacobian): Lambda(0) != 0, so the general quasi-Newton path, not the
+    # closed form at rest (rod._fj_at_rest) the solve above takes.
+    neighbours, rng_near = [], np.random.default_rng(seed + 1)  # keeps rng's stream for the rest
+    for tau in taus:
+        step = rng_near.normal(size=3)
+        near = np.clip(tau + step / np.linalg.norm(step) * np.array([1.0, 1.0, 1e-3]), lo, hi)
+        eq = free.solve(near)
+        neighbours.append((eq.lam, eq.jacobian_lambda))
+    free_warm_iters: list[int] = []
+
+    def free_warm_solve(i: int) -> None:
+        lam, jac = neighbours[i]
+        free_warm_iters.append(free.solve(taus[i], lam, jacobian_guess=jac).iterations)
+
+    free_warm_us = _median_us(free_warm_solve, samples)
     contact = _contact_timings(model2, s2, rng, samples)
     base = contact.pop("_base")
 
@@ -198,6 +216,8 @@ def run_statics_bench(*, samples: int = 2000, seed: int = 0, oracle: bool = True
         "compiled": model2.compiled,
         "free_solve_us_median": free_us,
         "free_iterations_median": float(np.median(iters)),
+        "free_warm_solve_us_median": free_warm_us,
+        "free_warm_iterations_median": float(np.median(free_warm_iters)),
         **contact,
         "eval_free_us_median": eval_free_us,
         "eval_full_us_median": eval_full_us,
