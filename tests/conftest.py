@@ -30,6 +30,34 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_models() -> None:
+    """Every bundled problem's compiled model, and free space's, built before the first test.
+
+    A cold cache (a fresh machine) compiles them here, two at a time. Inside
+    the tests the first compile of a layout ran under whichever test needed
+    it first, often in a subprocess with a timeout, and on a slow machine
+    the compile alone outlasted it. Each library is built once, whoever asks
+    (the build lock in crhil.model.compiled); the tests only load them.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from crhil.bench.statics import BUNDLED_PROBLEMS, bundled_problem
+    from crhil.model import RobotParameters, World
+    from crhil.model.statics import StaticsModel, backend_for
+
+    worlds = {0: (RobotParameters(), World(), None)}
+    for problem in map(bundled_problem, BUNDLED_PROBLEMS):
+        worlds.setdefault(len(problem.world.obstacles), (problem.robot, problem.world, problem.n_steps))
+
+    def build(robot, world, n_steps) -> None:  # type: ignore[no-untyped-def]
+        backend_for(StaticsModel(robot, world, n_steps=n_steps).layout).load_all()
+
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the largest layouts first
+        for future in [pool.submit(build, *worlds[n]) for n in sorted(worlds, reverse=True)]:
+            future.result()
+
+
 @pytest.fixture(scope="session")
 def scenario1():
     from crhil.config import load_problem
