@@ -53,12 +53,12 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
-import shutil
 import subprocess
 import warnings
 
 import numpy as np
 
+from crhil.model.compiled import _compiler as find_compiler  # the model's lookup: CC, cc, gcc, clang
 from crhil.model.compiled import cache_dir
 
 TRACE_LIMIT = 1.0e5
@@ -410,15 +410,6 @@ def _source() -> str:
     return _C_SOURCE.replace("@OFFSETS@", offsets)
 
 
-def _compiler() -> str | None:
-    if os.environ.get("CRHIL_NO_COMPILE"):
-        return None
-    for cand in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if cand and shutil.which(cand):
-            return shutil.which(cand)
-    return None
-
-
 _library: ctypes.CDLL | None = None
 _failed = False
 
@@ -432,7 +423,7 @@ def _load() -> ctypes.CDLL | None:
     global _library, _failed
     if _library is not None or _failed:
         return _library
-    compiler = _compiler()
+    compiler = find_compiler()
     if compiler is None:
         _failed = True
         return None
