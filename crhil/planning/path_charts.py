@@ -84,6 +84,21 @@ def assign(atlas: Atlas, points: Sequence[PathPoint]) -> tuple[Waypoint, ...]:
         current = cid
         previous, previous_basis = x, p.owner_basis
         out.append(Waypoint(p.state.lam, p.state.tau, cid, p.state.tip_position_m, p.node_id))
+    # A chart opened for a later point puts a half-space into its neighbours,
+    # which can cut an earlier point out of the chart it was given: give
+    # such a point a chart that covers it in the final atlas (opening one
+    # at it where none does, which can cut again: a few passes settle it).
+    for _ in range(4):
+        moved = False
+        for i, (w, p) in enumerate(zip(out, points, strict=True)):
+            x = p.state.x
+            if atlas.contains(w.chart_id, x):
+                continue
+            cid = covering(atlas, x, w.chart_id)
+            out[i] = replace(w, chart_id=atlas.add(x, p.owner_basis()) if cid is None else cid)
+            moved = True
+        if not moved:
+            break
     return tuple(out)
 
 

@@ -68,7 +68,8 @@ def _assert_same(lean, reference) -> None:  # type: ignore[no-untyped-def]
         for g, h in zip(a.groups, b.groups, strict=True):
             np.testing.assert_allclose(g.nis, h.nis, rtol=NIS_RTOL, atol=1e-12, err_msg=f"{a.cycle} {g.name}")
             scale = float(np.max(np.abs(np.nan_to_num(h.innovation))))
-            np.testing.assert_allclose(g.innovation, h.innovation, rtol=1e-9, atol=1e-12 * scale)
+            # The innovation inherits x's differences (X_TOL_SIGMAS) through the model: 1e-10 of its scale.
+            np.testing.assert_allclose(g.innovation, h.innovation, rtol=1e-9, atol=1e-10 * scale)
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ The examples are kept to commands that end quickly whatever the input:
 and ``plot`` with broken plan files; ``bench bus``. Valid mutations keep
 the obstacle count at 0 or 1 (or far above the maximum), so no example
 waits for a new compiled model: the fixture builds those first. The
-per-example deadline is generous and is there to catch a hang (a blocking
+per-example deadline is generous (a busy 2-core machine ran one example past
+60 s) and is there to catch a hang (a blocking
 read, a huge allocation), not to time anything.
 """
 
@@ -37,7 +38,7 @@ from crhil.cli import main
 from tests.conftest import PLANS
 
 SCENARIO1 = tomllib.loads((PLANS / "scenario1.toml").read_text())
-FUZZ = settings(max_examples=120, deadline=timedelta(seconds=60), derandomize=True,
+FUZZ = settings(max_examples=120, deadline=timedelta(seconds=240), derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
