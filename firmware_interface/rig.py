@@ -30,6 +30,10 @@ _TENDON_NAMES = _NODE_NAMES[:4]
 MAX_FAULT_DELAY_S = 1.0
 
 
+SPOOL_RADIUS_RANGE_M = (1e-4, 1.0)
+"""Spool radii a rig file may give [m]."""
+
+
 @dataclass(frozen=True, slots=True)
 class ScheduledFault:
     """One fault that happens to one drive ``at_s`` seconds after the emulated rig powers up."""
@@ -177,8 +181,13 @@ class RigParameters:
                 raise ConfigError(f"rig.{name} must be 4 finite numbers, got {value!r}")
         if not all(g > 0 for g in self.load_cell_gain):
             raise ConfigError("rig.load_cell_gain must be positive")
-        if not all(r > 0 for r in self.spool_radius_m):
-            raise ConfigError("rig.spool_radius_m must be positive")
+        # A spool from 0.1 mm to 1 m: outside that no drive is built, and a
+        # radius near zero turns a payout into an encoder count past any integer.
+        for name, radii in (("spool_radius_m", self.spool_radius_m),
+                            ("nominal_spool_radius_m", (self.nominal_spool_radius_m,))):
+            if not all(SPOOL_RADIUS_RANGE_M[0] <= r <= SPOOL_RADIUS_RANGE_M[1] for r in radii):
+                raise ConfigError(f"rig.{name} must be in [{SPOOL_RADIUS_RANGE_M[0]:g}, "
+                                  f"{SPOOL_RADIUS_RANGE_M[1]:g}] m, got {radii[0] if len(radii) == 1 else list(radii)!r}")
         if not all(s >= 0 for s in self.tendon_slack_m):
             raise ConfigError("rig.tendon_slack_m must not be negative")
         for name in ("nominal_spool_radius_m", "slack_taut_tension_n", "tension_time_constant_s",

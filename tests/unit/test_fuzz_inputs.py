@@ -267,6 +267,7 @@ RIG_BASE = {"rig": {"seed": 3, "load_cell_noise_n": 0.01, "load_cell_gain": [1.0
 @example(doc={"rig": {"encoder_counts_per_rev": 10**30}})
 @example(doc={"rig": {"load_cell_noise_n": 10**400}})
 @example(doc={"rig": {"robot": {"backbone_radius_m": 1e200}}})
+@example(doc={"rig": {"spool_radius_m": [5e-324, 0.005, 0.005, 0.005]}})
 @given(doc=mutated(RIG_BASE))
 def test_mutated_rig_files_give_a_documented_exit(doc):
     with tempfile.TemporaryDirectory() as folder:
