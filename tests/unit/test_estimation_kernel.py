@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crhil.estimation import CHANNELS, ManifoldEstimator, SensorReading, line_path, simulate_motion
+from crhil.estimation import CHANNELS, ManifoldEstimator, SensorReading
 from crhil.estimation import kernel as kernel_module
 from crhil.model import StaticsModel
 
@@ -25,15 +25,6 @@ pytestmark = pytest.mark.skipif(not kernel_module.available(), reason="no C comp
 
 X_TOL_SIGMAS = 1e-9
 P_TOL = 1e-12
-
-
-@pytest.fixture(scope="module")
-def s2(scenario2):  # type: ignore[no-untyped-def]
-    model = StaticsModel(scenario2.robot, scenario2.world, n_steps=scenario2.n_steps)
-    start = model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess)
-    steps = simulate_motion(model, line_path(scenario2.start.tau, scenario2.goal.tau, 120), start.lam,
-                            np.random.default_rng(0))
-    return model, start, steps
 
 
 class _Counting:

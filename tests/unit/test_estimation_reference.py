@@ -26,7 +26,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from crhil.estimation import (
     CHANNELS,
@@ -70,15 +69,6 @@ def _assert_same(lean, reference) -> None:  # type: ignore[no-untyped-def]
             scale = float(np.max(np.abs(np.nan_to_num(h.innovation))))
             # The innovation inherits x's differences (X_TOL_SIGMAS) through the model: 1e-10 of its scale.
             np.testing.assert_allclose(g.innovation, h.innovation, rtol=1e-9, atol=1e-10 * scale)
-
-
-@pytest.fixture(scope="module")
-def s2(scenario2):  # type: ignore[no-untyped-def]
-    model = StaticsModel(scenario2.robot, scenario2.world, n_steps=scenario2.n_steps)
-    start = model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess)
-    steps = simulate_motion(model, line_path(scenario2.start.tau, scenario2.goal.tau, 120), start.lam,
-                            np.random.default_rng(0))
-    return model, start, steps
 
 
 def test_the_lean_path_matches_filterpy_along_scenario2_through_a_tension_crossing_zero(s2) -> None:
