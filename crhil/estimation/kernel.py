@@ -41,25 +41,21 @@ Why the numpy path stays for ill-conditioned S
     update and the next (decided on the first's S), and the first after a
     reset or a relocalisation, run on the numpy path, as before.
 
-Built once per machine into the compiled-model cache (``crhil.model.compiled.cache_dir``),
-keyed by a hash of the source, the compiler and its flags; without a C
-compiler (or with ``CRHIL_NO_COMPILE``) the estimator runs on numpy only.
-The flags are strict IEEE (no ``-ffast-math``, no FMA contraction), so the
-results do not depend on the CPU's instruction set.
+Built once per machine into the compiled-model cache by
+:func:`crhil.model.native.build` (strict IEEE flags, keyed by the source);
+without a C compiler (or with ``CRHIL_NO_COMPILE``) the estimator runs on
+numpy only.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
 import warnings
 
 import numpy as np
 
+from crhil.model import native
 from crhil.model.compiled import _compiler as find_compiler  # the model's lookup: CC, cc, gcc, clang
-from crhil.model.compiled import cache_dir
 
 TRACE_LIMIT = 1.0e5
 
@@ -402,8 +398,6 @@ int crhil_ekf_correct(double *b) {
 }
 """
 
-_CFLAGS = ["-O2", "-fPIC", "-ffp-contract=off", "-shared"]
-
 
 def _source() -> str:
     offsets = "\n".join(f"#define O_{name} {offset}" for name, offset in _OFFSETS.items())
@@ -415,35 +409,16 @@ _failed = False
 
 
 def _load() -> ctypes.CDLL | None:
-    """The kernel library, built into the cache on first use; None without a compiler.
-
-    Threads that meet here first may both build it: each compiles to a private
-    name and renames, so the cache only ever holds a whole library, and both load it.
-    """
+    """The kernel library, built into the cache on first use (:func:`crhil.model.native.build`);
+    None without a compiler."""
     global _library, _failed
     if _library is not None or _failed:
         return _library
-    compiler = find_compiler()
-    if compiler is None:
+    if find_compiler() is None:
         _failed = True
         return None
-    source = _source()
-    key = hashlib.sha256(repr((source, compiler, _CFLAGS)).encode()).hexdigest()[:20]
-    target = cache_dir() / f"crhil_ekf_{key}.so"
     try:
-        if not target.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            private = f"{os.getpid()}.{os.urandom(4).hex()}"
-            src = target.with_suffix(f".{private}.c")
-            tmp = target.with_suffix(f".{private}.tmp")
-            src.write_text(source)
-            proc = subprocess.run([compiler, *_CFLAGS, "-o", str(tmp), str(src), "-lm"],
-                                  capture_output=True, text=True, check=False)
-            src.unlink(missing_ok=True)
-            if proc.returncode != 0 or not tmp.exists():
-                raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
-            os.replace(tmp, target)
-        lib = ctypes.CDLL(str(target))
+        lib = native.build("crhil_ekf", _source())
     except (OSError, RuntimeError) as exc:
         warnings.warn(f"building the estimator kernel failed ({exc}): the estimator runs on numpy",
                       RuntimeWarning, stacklevel=3)

@@ -328,6 +328,12 @@ class StaticsModel:
         )
         return Measurement(res, jac, exc, jac_exc, tip[0:3])
 
+    def backbone_m(self, eq: Equilibrium) -> np.ndarray:
+        """The backbone nodes (N+1, 3) [m] of a solved equilibrium: ``shape(eq.lam, eq.tau).positions_m``
+        from the solver's own Lambda(0), without the frames, the wrenches or Lambda_ad(tau) again
+        (the planner's continuation reads it at every step)."""
+        return self._backend.shape(eq.lambda0, eq.tau, self.params)[0:3].T.copy()
+
     def shape(self, lam: np.ndarray, tau: np.ndarray) -> Shape:
         """Backbone shape, internal wrench and tendon excursions of (lambda, tau)."""
         tau = np.asarray(tau, dtype=float)

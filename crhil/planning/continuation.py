@@ -29,13 +29,13 @@ The checks between consecutive configurations k-1 and k:
 - the corrector moved lambda by at most ``max_correction`` times the
   predicted step (in M): a larger correction means Newton left the branch
   it was following;
-- the backbone swept between the two samples stays clear of every solid.
-  Points are paired by arc length from the base (a longer rod's extra
-  piece pairs with the shorter rod's tip) and each pair moves on a
-  straight line: a point moving delta between two points at clearances
-  c1, c2 stays at least (c1 + c2 - delta) / 2 outside a convex solid, so
-  delta < c1 + c2 at every pair proves the swept backbone collision-free.
-  Pairing by arc length rather than by node index matters: a length change
+- the backbone swept between the two samples stays clear of every solid
+  (:mod:`crhil.planning.sweep`). Points are paired by arc length from the
+  base (a longer rod's extra piece pairs with the shorter rod's tip) and
+  each pair moves on a straight line: a point moving delta between two
+  points at clearances c1, c2 stays at least (c1 + c2 - delta) / 2 outside
+  a convex solid, so delta < c1 + c2 at every pair proves the swept
+  backbone collision-free. Pairing by arc length rather than by node index matters: a length change
   slides nodes along the backbone by up to the change, while the curve
   near a contact barely moves. The tip alone bounds nothing: in scenario 1
   it swings 5 mm while the node next to the ball moves 1 mm.
@@ -50,11 +50,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import numpy as np
 
-from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, World
+from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
+from crhil.planning import sweep
 from crhil.planning.atlas import Metric
 
 
@@ -84,14 +84,14 @@ class State:
     clearance_m: float
     det_sign: float
     positions_m: np.ndarray
-    # The longest distance between consecutive backbone nodes [m]: the
-    # swept test's quick accept needs it of both rods, and a tree node is
-    # the first rod of every edge leaving it.
-    chord_m: float = field(init=False, repr=False, compare=False)
+    # The backbone as the swept test reads it (its longest chord, and its
+    # nodes' address for the C routine), made once: a tree node is the
+    # first rod of every edge leaving it.
+    backbone: sweep.Backbone = field(init=False, repr=False, compare=False)
     _x: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "chord_m", _longest_chord_m(self.positions_m))
+        object.__setattr__(self, "backbone", sweep.Backbone(self.positions_m, float(self.tau[2]), self.clearance_m))
         x = np.concatenate([self.lam, self.tau])
         x.flags.writeable = False  # one array for every reader (the planner reads it dozens of times)
         object.__setattr__(self, "_x", x)
@@ -101,86 +101,20 @@ class State:
         """(9,) (lambda, tau), read-only."""
         return self._x
 
+    @property
+    def chord_m(self) -> float:
+        """The longest distance between consecutive backbone nodes [m]."""
+        return self.backbone.chord_m
+
     @classmethod
     def of(cls, eq: Equilibrium, model: StaticsModel) -> State:
-        positions = model.shape(eq.lam, eq.tau).positions_m
-        return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, positions)
-
-
-@lru_cache(maxsize=32)
-def _solids(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The world's solid cores as arrays: segment starts (k, 3) [m], segments (k, 3) [m],
-    |segment|^2 with 1 for a sphere (k,), radii (k,) [m]."""
-    starts = np.array([ob.start_m for ob in world.obstacles], dtype=float).reshape(-1, 3)
-    segs = np.array([ob.end_m for ob in world.obstacles], dtype=float).reshape(-1, 3) - starts
-    radii = np.array([ob.radius_m for ob in world.obstacles], dtype=float)
-    denom = np.einsum("ij,ij->i", segs, segs)
-    # A sphere is a segment of length zero: its closest point is its start
-    # (any positive divisor gives t = 0 there).
-    return starts, segs, np.where(denom > 0.0, denom, 1.0), radii
-
-
-def point_clearances(model: StaticsModel, positions_m: np.ndarray) -> np.ndarray:
-    """Distance of each point (n, 3) [m] to the nearest solid core, (n,) [m] (+inf: no obstacles)."""
-    if not model.world.obstacles:
-        return np.full(positions_m.shape[0], np.inf)
-    starts, segs, safe, radii = _solids(model.world)
-    rel = positions_m[:, None, :] - starts  # (n, k, 3)
-    t = np.clip(np.einsum("nkj,kj->nk", rel, segs) / safe, 0.0, 1.0)
-    gap = rel - t[:, :, None] * segs
-    d = np.sqrt(np.einsum("nkj,nkj->nk", gap, gap)) - radii
-    return d.min(axis=1)  # type: ignore[no-any-return]
-
-
-def _resample(positions_m: np.ndarray, length_m: float, s_m: np.ndarray) -> np.ndarray:
-    """Backbone points at arc lengths ``s_m`` (clamped to the tip), by linear interpolation."""
-    n = positions_m.shape[0] - 1
-    u = np.clip(s_m / length_m, 0.0, 1.0) * n
-    i = np.minimum(u.astype(int), n - 1)
-    w = (u - i)[:, None]
-    return positions_m[i] * (1.0 - w) + positions_m[i + 1] * w
-
-
-@lru_cache(maxsize=8)
-def _pairing(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """For rods of n + 1 nodes: the unit node grid (n + 1,) and each rod's row offset in a stack of both, (2, 1)."""
-    return np.linspace(0.0, 1.0, n + 1), np.array([[0], [n + 1]])
+        return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq))
 
 
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
-    """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid."""
-    if not model.world.obstacles:
-        return True
-    la, lb = float(a.tau[2]), float(b.tau[2])
-    n = a.positions_m.shape[0] - 1
-    grid, offset = _pairing(n)
-    # Both rods' node arc lengths: each pair once (order does not matter),
-    # both rods resampled there in one pass (``_resample``'s arithmetic on
-    # a (2, m) array: the same numbers).
-    s = np.concatenate((grid * la, grid * lb))
-    u = np.clip(s / np.array([[la], [lb]]), 0.0, 1.0) * n
-    i = np.minimum(u.astype(int), n - 1)
-    w = (u - i)[:, :, None]
-    stacked = np.concatenate((a.positions_m, b.positions_m))
-    rows = i + offset
-    p = stacked[rows] * (1.0 - w) + stacked[rows + 1] * w  # (2, m, 3)
-    d = p[1] - p[0]
-    moved = np.sqrt(np.einsum("ij,ij->i", d, d))
-    # Quick accept, the same verdict: a resampled point lies within half a
-    # chord of a node, the distance to a solid is 1-Lipschitz, and the
-    # state's clearance is the least over its nodes; far from every solid
-    # that bound alone proves the sweep clear.
-    if np.max(moved) < (a.clearance_m - 0.5 * a.chord_m + b.clearance_m - 0.5 * b.chord_m):
-        return True
-    clear = point_clearances(model, p.reshape(-1, 3))  # one call for both rods
-    m = len(s)
-    return bool(np.all(moved < clear[:m] + clear[m:]))
-
-
-def _longest_chord_m(positions_m: np.ndarray) -> float:
-    """The longest distance between consecutive backbone nodes [m]."""
-    d = positions_m[1:] - positions_m[:-1]
-    return math.sqrt(np.max(np.einsum("ij,ij->i", d, d)))
+    """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid
+    (:mod:`crhil.planning.sweep`)."""
+    return sweep.swept_clear(model.world, a.backbone, b.backbone)
 
 
 _SWEPT = "backbone moved farther than its clearance allows"
@@ -372,7 +306,7 @@ def continue_edge(
             else:
                 # The shape only for a step that stayed on its branch.
                 state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
-                              model.shape(eq.lam, eq.tau).positions_m)
+                              model.backbone_m(eq))
                 if not swept_clear(model, prev, state):
                     reason = _SWEPT
                 elif lam_target is not None and s == 1.0:

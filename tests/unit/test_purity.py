@@ -63,9 +63,12 @@ def test_the_check_sees_a_forbidden_import() -> None:
     assert {"firmware_interface", "mcap", "crhil.records", "crhil.clock"} <= {m for m in loaded if _matches(m, FORBIDDEN)}
 
 
-# The estimator's compiled kernel builds and caches its C library the same way
-# (documented in crhil/estimation/kernel.py).
-BUILD_ONLY["crhil/estimation/kernel.py"] = {"subprocess", "shutil", "ctypes", "hashlib"}
+# The small hand-written C libraries (the estimator's kernel, the planner's
+# swept test) are built and cached the same way, by one module
+# (documented in crhil/model/native.py); their users only load them.
+BUILD_ONLY["crhil/model/native.py"] = {"subprocess", "ctypes", "hashlib"}
+BUILD_ONLY["crhil/estimation/kernel.py"] = {"ctypes"}
+BUILD_ONLY["crhil/planning/sweep.py"] = {"ctypes"}
 
 
 def _imported_names(path: Path) -> set[str]:

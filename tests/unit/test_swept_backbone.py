@@ -1,4 +1,5 @@
-"""The swept-backbone test: its quick accept never changes a verdict of the pointwise test."""
+"""The swept-backbone test: its quick accept never changes a verdict of the pointwise test, and the
+compiled routine gives its numpy twin's verdicts."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import pytest
 
 from crhil.model import StaticsModel
 from crhil.planning import continuation as cont
+from crhil.planning import sweep
 
 
 def _pointwise(model, a, b) -> bool:  # type: ignore[no-untyped-def]
@@ -14,8 +16,8 @@ def _pointwise(model, a, b) -> bool:  # type: ignore[no-untyped-def]
     la, lb = float(a.tau[2]), float(b.tau[2])
     n = a.positions_m.shape[0] - 1
     s = np.union1d(np.linspace(0.0, la, n + 1), np.linspace(0.0, lb, n + 1))
-    pa, pb = cont._resample(a.positions_m, la, s), cont._resample(b.positions_m, lb, s)
-    c_a, c_b = cont.point_clearances(model, pa), cont.point_clearances(model, pb)
+    pa, pb = sweep.resample(a.positions_m, la, s), sweep.resample(b.positions_m, lb, s)
+    c_a, c_b = sweep.point_clearances(model.world, pa), sweep.point_clearances(model.world, pb)
     return bool(np.all(np.linalg.norm(pb - pa, axis=1) < c_a + c_b))
 
 
@@ -35,16 +37,50 @@ def states(scenario2):
     return model, out
 
 
+def _pairs(ss, count=600):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(0)
+    return [(ss[i], ss[j]) for i, j in rng.integers(len(ss), size=(count, 2))]
+
+
 def test_quick_accept_gives_the_pointwise_verdict(states):
     model, ss = states
-    rng = np.random.default_rng(0)
     verdicts = []
-    for _ in range(600):
-        i, j = rng.integers(len(ss), size=2)
-        verdict = cont.swept_clear(model, ss[i], ss[j])
-        assert verdict == _pointwise(model, ss[i], ss[j])
+    for a, b in _pairs(ss):
+        verdict = cont.swept_clear(model, a, b)
+        assert verdict == _pointwise(model, a, b)
+        assert sweep.swept_clear_numpy(model.world, a.backbone, b.backbone) == verdict
         verdicts.append(verdict)
     assert any(verdicts) and not all(verdicts)  # both outcomes exercised
+
+
+def test_the_compiled_routine_serves_the_planner_with_its_twins_verdicts(states):
+    """On a machine with a compiler the C routine answers (every state has its address), with the
+    numpy twin's verdict and chord, including the cases its quick accept does not decide."""
+    model, ss = states
+    assert sweep.compiled()
+    assert all(s.backbone._address for s in ss)
+    undecided = 0
+    for a, b in _pairs(ss):
+        quick = a.clearance_m - 0.5 * a.chord_m + b.clearance_m - 0.5 * b.chord_m
+        d = b.positions_m - a.positions_m
+        undecided += bool(np.max(np.linalg.norm(d, axis=1)) >= quick)
+        assert sweep.swept_clear(model.world, a.backbone, b.backbone) == \
+            sweep.swept_clear_numpy(model.world, a.backbone, b.backbone)
+    assert undecided > 100
+    for s in ss:
+        d = np.diff(s.positions_m, axis=0)
+        assert s.chord_m == pytest.approx(float(np.max(np.linalg.norm(d, axis=1))), rel=1e-15, abs=0.0)
+
+
+def test_a_backbone_too_long_for_the_routine_takes_the_numpy_twin(states):
+    model, ss = states
+    a, b = ss[0], ss[1]
+    n = sweep.MAX_STEPS + 1
+    s = np.linspace(0.0, 1.0, n + 1)
+    fine = [sweep.Backbone(sweep.resample(x.positions_m, 1.0, s), x.backbone.length_m, x.clearance_m)
+            for x in (a, b)]
+    assert not fine[0]._address and fine[0].positions_m.shape == (n + 1, 3)
+    assert sweep.swept_clear(model.world, *fine) == sweep.swept_clear_numpy(model.world, *fine)
 
 
 def test_point_clearances_match_each_solid_alone(states):
@@ -57,4 +93,11 @@ def test_point_clearances_match_each_solid_alone(states):
         for k, p in enumerate(pts):
             t = 0.0 if seg @ seg == 0.0 else float(np.clip((p - a) @ seg / (seg @ seg), 0.0, 1.0))
             expected[k] = min(expected[k], np.linalg.norm(p - (a + t * seg)) - ob.radius_m)
-    np.testing.assert_allclose(cont.point_clearances(model, pts), expected, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(sweep.point_clearances(model.world, pts), expected, rtol=0, atol=1e-15)
+
+
+def test_the_backbone_is_the_shapes_nodes(states):
+    """``StaticsModel.backbone_m`` (the solver's own Lambda(0)) is ``shape``'s positions to rounding."""
+    model, _ = states
+    eq = model.solve(np.array([3.0, -2.0, 0.06]), None)
+    np.testing.assert_allclose(model.backbone_m(eq), model.shape(eq.lam, eq.tau).positions_m, rtol=0, atol=1e-15)

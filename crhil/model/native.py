@@ -1,0 +1,63 @@
+"""Small hand-written C libraries, built once per machine into the compiled-model cache.
+
+The estimator's update kernel (:mod:`crhil.estimation.kernel`) and the
+planner's swept-backbone test (:mod:`crhil.planning.sweep`) each do a few
+hundred flops on arrays of a few dozen doubles, where numpy's per-call
+dispatch costs more than the arithmetic. Each keeps its numpy twin for a
+machine without a C compiler (or with ``CRHIL_NO_COMPILE``), and a test that
+the two agree.
+
+A library is keyed by a hash of its source, the compiler and the flags, so a
+changed source builds afresh and never loads a stale one. The flags are
+strict IEEE (no ``-ffast-math``, no FMA contraction): the results do not
+depend on the CPU's instruction set.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+from collections.abc import Sequence
+
+from crhil.model.compiled import _compiler as find_compiler  # the model's lookup: CC, cc, gcc, clang
+from crhil.model.compiled import cache_dir
+
+STRICT_CFLAGS = ("-O2", "-fPIC", "-ffp-contract=off", "-shared")
+
+
+def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ctypes.CDLL:
+    """The library ``source`` compiles to, built into the cache on first use.
+
+    Raises ``RuntimeError`` without a compiler or when the build fails, and
+    ``OSError`` when the cache cannot be written or the library not loaded.
+    Processes and threads that meet here first may both build it: each
+    compiles to a private name and renames, so the cache only ever holds a
+    whole library, and both load it.
+    """
+    compiler = find_compiler()
+    if compiler is None:
+        raise RuntimeError("no C compiler found (or CRHIL_NO_COMPILE set)")
+    flags = list(cflags)
+    key = hashlib.sha256(repr((source, compiler, flags)).encode()).hexdigest()[:20]
+    target = cache_dir() / f"{prefix}_{key}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        private = f"{os.getpid()}.{os.urandom(4).hex()}"
+        src = target.with_suffix(f".{private}.c")
+        tmp = target.with_suffix(f".{private}.tmp")
+        src.write_text(source)
+        try:
+            proc = subprocess.run([compiler, *flags, "-o", str(tmp), str(src), "-lm"],
+                                  capture_output=True, text=True, check=False)
+        finally:
+            src.unlink(missing_ok=True)
+        if proc.returncode != 0 or not tmp.exists():
+            tmp.unlink(missing_ok=True)
+            raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
+        os.replace(tmp, target)
+    return ctypes.CDLL(str(target))
+
+
+__all__ = ["STRICT_CFLAGS", "build"]
