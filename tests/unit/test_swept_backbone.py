@@ -101,3 +101,45 @@ def test_the_backbone_is_the_shapes_nodes(states):
     model, _ = states
     eq = model.solve(np.array([3.0, -2.0, 0.06]), None)
     np.testing.assert_allclose(model.backbone_m(eq), model.shape(eq.lam, eq.tau).positions_m, rtol=0, atol=1e-15)
+
+
+def test_without_a_compiler_the_planners_edges_are_the_same(monkeypatch):
+    """A machine without a C compiler checks every step with the numpy twin, and gets the same edges:
+    near the bar, where the swept test cuts steps short."""
+    from crhil.bench.statics import bundled_problem
+    from crhil.planning.atlas import Metric
+    from crhil.planning.settings import default_config
+
+    bar = bundled_problem("bar")
+    model = StaticsModel(bar.robot, bar.world, n_steps=bar.n_steps)
+    # A node of the default planner's bar tree (seed 0), pressed against the bar's field.
+    lam = np.array([-0.12017577225231282, -0.21190878486696738, 0.020138078673629857, -3.39791844470128,
+                    -7.341147526250903e-08, -8.695769177881289])
+    eq = model.solve(np.array([-0.08252312516905302, 8.0, 0.07649134303985983]), lam)
+    tau = np.array([-0.3512438426321065, 5.839855725419579, 0.06354217253997961])
+    slope = np.array([0.029351564419713122, 0.010596412007951188, -0.007189584805406181, 0.23592289826057863,
+                      2.0871738738748907e-07, 1.5248276575751092])
+    metric = Metric.of(default_config().metric)
+    verdicts: list[bool] = []
+    test = sweep.swept_clear
+
+    def counted(world, a, b):  # type: ignore[no-untyped-def]
+        verdicts.append(test(world, a, b))
+        return verdicts[-1]
+
+    monkeypatch.setattr(sweep, "swept_clear", counted)
+
+    def edges() -> list[tuple[bool, str, bool, list[float]]]:
+        out = []
+        for halvings in (0, 3):
+            settings = cont.ContinuationSettings(step=8.0, max_halvings=1, sweep_halvings=halvings)
+            e = cont.continue_edge(model, cont.State.of(eq, model), tau, slope, metric, settings, partial=True)
+            out.append((e.valid, e.reason, e.truncated, [float(x.tau[2]) for x in e.states]))
+        return out
+
+    compiled, compiled_verdicts = edges(), list(verdicts)
+    verdicts.clear()
+    monkeypatch.setattr(sweep, "_library", lambda: None)
+    assert not cont.State.of(eq, model).backbone._address
+    assert edges() == compiled and verdicts == compiled_verdicts
+    assert compiled[0][1] == cont._SWEPT and compiled[1][0] and True in verdicts and False in verdicts
