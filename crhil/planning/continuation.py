@@ -76,6 +76,10 @@ class State:
         Sign of det F_lambda (constant on a branch).
     positions_m
         (N+1, 3) [m] backbone nodes, evenly spaced in arc length.
+    jacobian_lambda
+        (6, 6) F_lambda at this equilibrium (exact), or None: the first
+        Newton step of a continuation step leaving it (see
+        ``ContinuationSettings.reuse_jacobian``).
     """
 
     lam: np.ndarray
@@ -84,6 +88,7 @@ class State:
     clearance_m: float
     det_sign: float
     positions_m: np.ndarray
+    jacobian_lambda: np.ndarray | None = field(default=None, repr=False, compare=False)
     # The backbone as the swept test reads it (its longest chord, and its
     # nodes' address for the C routine), made once: a tree node is the
     # first rod of every edge leaving it.
@@ -108,7 +113,8 @@ class State:
 
     @classmethod
     def of(cls, eq: Equilibrium, model: StaticsModel) -> State:
-        return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq))
+        return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq),
+                   eq.jacobian_lambda)
 
 
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
@@ -155,6 +161,16 @@ class ContinuationSettings:
         damped solves that failed anyway (one in six on scenario 1) took
         half of its Jacobian evaluations, about 22 each; undamped, a
         failing solve stops at its first step that does not descend.
+    reuse_jacobian
+        The corrector's first Newton step uses the previous point's exact
+        F_lambda instead of evaluating it at the predictor (a residual alone
+        there, a fifth of the cost); every later step, and the point it
+        accepts, has the exact Jacobian at its own iterate. A first step
+        that does not reduce the residual is taken again with the exact
+        Jacobian. Consecutive points are a step apart in M, so the reused
+        Jacobian is close: on scenario 1 a 300-node plan takes 13 % less
+        CPU time, and the 20-seed suite's success is unchanged
+        (plans/README.md).
     match_tolerance
         Largest ||lambda_end - lambda_target||_M when the edge must arrive
         at a known equilibrium.
@@ -171,6 +187,7 @@ class ContinuationSettings:
     sweep_halvings: int = 0
     max_iterations: int = 6
     newton_halvings: int = 0
+    reuse_jacobian: bool = True
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
     check: Check = Check(StabilityMode.ENERGY, explain=False)
@@ -284,9 +301,11 @@ def continue_edge(
         guess = prev.lam + (s - prev_s) * rate
         tau = parent.tau + s * dtau
         # Plain Newton: the step budget (max_iterations) and the branch-jump
-        # test are tuned for its quadratic convergence.
+        # test are tuned for its quadratic convergence. Its first step may
+        # take the previous point's exact F_lambda (``reuse_jacobian``).
         eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False,
-                         max_halvings=settings.newton_halvings)
+                         max_halvings=settings.newton_halvings,
+                         jacobian_guess=prev.jacobian_lambda if settings.reuse_jacobian else None)
         solves += 1
         reason = ""
         if not eq.converged:
@@ -306,7 +325,7 @@ def continue_edge(
             else:
                 # The shape only for a step that stayed on its branch.
                 state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
-                              model.backbone_m(eq))
+                              model.backbone_m(eq), eq.jacobian_lambda)
                 if not swept_clear(model, prev, state):
                     reason = _SWEPT
                 elif lam_target is not None and s == 1.0:

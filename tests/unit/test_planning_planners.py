@@ -216,10 +216,50 @@ def test_the_corrector_is_undamped_and_a_step_it_cannot_descend_is_halved(scenar
     undamped = model.solve(a.tau + step, a.lam + slope, max_iterations=6, quasi_newton=False, max_halvings=0)
     assert undamped.status == "stalled"
     assert undamped.jacobian_evaluations < damped.jacobian_evaluations
-    one = dict(step=100.0, max_halvings=3)  # one continuation step for the whole edge
+    # One continuation step for the whole edge; each solve from the exact Jacobian at its predictor.
+    one = dict(step=100.0, max_halvings=3, reuse_jacobian=False)
     edge_damped = continue_edge(model, State.of(a, model), a.tau + step, slope, metric,
                                 ContinuationSettings(**one, newton_halvings=10))
     edge = continue_edge(model, State.of(a, model), a.tau + step, slope, metric, ContinuationSettings(**one))
     assert edge_damped.valid and len(edge_damped.states) == edge_damped.solves == 1
     assert edge.valid and len(edge.states) == 2 and edge.solves == 3  # stalled, then two halves
     np.testing.assert_allclose(edge.end.lam, edge_damped.end.lam, atol=1e-8)
+
+
+def test_the_corrector_first_steps_on_the_previous_points_jacobian(scenario2):
+    """``reuse_jacobian``: each solve's first Newton step takes the previous point's exact F_lambda (one
+    residual evaluation, no Jacobian, at the predictor), and the edge reaches the same branch."""
+    model = _model(scenario2)
+    a = State.of(model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess), model)
+    assert a.jacobian_lambda is not None
+    step = np.array([1.5, -2.0, 0.004])
+    slope = model.tangent_basis(a.lam, a.tau)[:6] @ step
+    metric = Metric.of(default_config().metric)
+    calls: list[dict] = []
+    solve = model.solve
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        eq = solve(*args, **kwargs)
+        calls.append({"guess": kwargs.get("jacobian_guess"), "jac": eq.jacobian_evaluations,
+                      "res": eq.evaluations - eq.jacobian_evaluations, "ok": eq.converged})
+        return eq
+
+    model.solve = counted  # type: ignore[method-assign]
+    try:
+        edges = {}
+        for reuse in (False, True):
+            calls.clear()
+            edges[reuse] = continue_edge(model, a, a.tau + step, slope, metric,
+                                         ContinuationSettings(step=1.0, reuse_jacobian=reuse))
+            edges[reuse, "calls"] = list(calls)
+    finally:
+        del model.solve
+    plain, reused = edges[False, "calls"], edges[True, "calls"]
+    assert all(c["guess"] is None and c["res"] == 0 for c in plain)
+    assert all(c["guess"] is not None and c["res"] >= 1 for c in reused) and all(c["ok"] for c in reused)
+    assert sum(c["jac"] for c in reused) < sum(c["jac"] for c in plain)
+    assert edges[True].valid and edges[False].valid and len(edges[True].states) >= 3
+    # Each point's Jacobian is the exact one at that point.
+    for s in edges[True].states:
+        np.testing.assert_allclose(s.jacobian_lambda, model.residual_jacobian(s.lam, s.tau)[1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(edges[True].end.lam, edges[False].end.lam, atol=1e-8)
