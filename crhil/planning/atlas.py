@@ -197,25 +197,44 @@ def _violated(neighbour_ids: Sequence[int], neighbour_y: np.ndarray, gram: np.nd
     """Ids j among ``neighbour_ids`` with 2 y^T G y_j > y_j^T G y_j (``neighbour_y`` (k, 3) the y_j)."""
     if not len(neighbour_ids):
         return ()
+    return _violated_of(neighbour_ids, *_half_spaces(neighbour_y, gram), y)
+
+
+def _half_spaces(neighbour_y: np.ndarray, gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbours' half-spaces 2 y^T g_j <= b_j: rows g_j = G y_j (k, 3) and b_j = y_j^T G y_j (k,)."""
     gy = neighbour_y @ gram  # rows y_j^T G, (k, 3)
-    bad = 2.0 * (gy @ y) > np.einsum("ij,ij->i", gy, neighbour_y)
-    return tuple(j for j, b in zip(neighbour_ids, bad.tolist(), strict=True) if b)
+    return gy, np.einsum("ij,ij->i", gy, neighbour_y)
+
+
+def _criteria(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, radius: float, epsilon: float,
+              x: np.ndarray, metric: Metric, *, lazy: bool = False) -> tuple[np.ndarray, float, bool, bool]:
+    """Criteria 1 and 2 at ambient ``x`` (9,): (y (3,), ||Phi y||_M, reach <= R, ||phi(y) - x||_M <= epsilon).
+
+    ``lazy``: criterion 2 is not evaluated (False) where criterion 1 fails,
+    for a caller that needs only both.
+    """
+    y = proj @ (x - origin)
+    step = basis @ y
+    reach = metric.norm(step)
+    within_radius = reach <= radius
+    within_epsilon = (within_radius or not lazy) and metric.norm(origin + step - x) <= epsilon
+    return y, reach, within_radius, within_epsilon
+
+
+def _violated_of(neighbour_ids: Sequence[int], gy: np.ndarray, bound: np.ndarray, y: np.ndarray) -> tuple[int, ...]:
+    """``_violated`` from the half-spaces ``_half_spaces`` gives."""
+    if not len(neighbour_ids):
+        return ()
+    return tuple(j for j, b in zip(neighbour_ids, (2.0 * (gy @ y) > bound).tolist(), strict=True) if b)
 
 
 def _membership(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, gram: np.ndarray,
                 radius: float, epsilon: float, neighbour_ids: Sequence[int], neighbour_y: np.ndarray,
                 x: np.ndarray, metric: Metric) -> Membership:
     """The tests themselves, on a chart's parts; ``proj``, ``gram`` from ``projector``."""
-    y = proj @ (x - origin)
-    step = basis @ y
-    reach = metric.norm(step)
-    return Membership(
-        y=y,
-        reach=reach,
-        within_radius=reach <= radius,
-        within_epsilon=metric.norm(origin + step - x) <= epsilon,
-        violated=_violated(neighbour_ids, neighbour_y, gram, y),
-    )
+    y, reach, within_radius, within_epsilon = _criteria(origin, basis, proj, radius, epsilon, x, metric)
+    return Membership(y=y, reach=reach, within_radius=within_radius, within_epsilon=within_epsilon,
+                      violated=_violated(neighbour_ids, neighbour_y, gram, y))
 
 
 def membership(chart: Chart, x: np.ndarray, metric: Metric) -> Membership:
@@ -259,12 +278,14 @@ class Atlas:
         self.radius = float(radius)
         self.epsilon = float(epsilon)
         self._origins: list[np.ndarray] = []
+        self._origin_rows = np.empty((64, DIMENSION))  # the origins as one array, for the neighbour search
         self._bases: list[np.ndarray] = []
         self._projectors: list[np.ndarray] = []
         self._grams: list[np.ndarray] = []
         self._whiteners: list[np.ndarray] = []
         self._neighbours: list[dict[int, np.ndarray]] = []
-        self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray]] = {}
+        # chart -> its neighbour ids, y_j and half-spaces (``_half_spaces``), until a neighbour is added
+        self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray]] = {}
         self._counts = np.zeros(64)  # N_i: times chart i was chosen for sampling (floats, for ``choose``)
 
     def __len__(self) -> int:
@@ -289,12 +310,14 @@ class Atlas:
         cid = len(self._origins)
         links: dict[int, np.ndarray] = {}
         if cid:
-            others = np.array(self._origins)
-            near = np.flatnonzero(self.metric.norms(others - origin) <= 2.0 * self.radius)
+            near = np.flatnonzero(self.metric.norms(self._origin_rows[:cid] - origin) <= 2.0 * self.radius)
             for j in near.tolist():
                 links[j] = proj @ (self._origins[j] - origin)
                 self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
                 self._neighbour_cache.pop(j, None)
+        if cid == len(self._origin_rows):
+            self._origin_rows = np.concatenate([self._origin_rows, np.empty_like(self._origin_rows)])
+        self._origin_rows[cid] = origin
         self._origins.append(origin)
         self._bases.append(basis)
         self._projectors.append(proj)
@@ -322,25 +345,37 @@ class Atlas:
     def neighbour_ids(self, cid: int) -> tuple[int, ...]:
         return tuple(self._neighbours[cid])
 
-    def _neighbour_arrays(self, cid: int) -> tuple[tuple[int, ...], np.ndarray]:
-        """Chart ``cid``'s neighbour ids and their y_j (k, 3), cached until a neighbour is added."""
+    def _neighbour_arrays(self, cid: int) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """Chart ``cid``'s neighbour ids, their y_j (k, 3) and half-spaces, cached until a neighbour is added."""
         cached = self._neighbour_cache.get(cid)
         if cached is None:
             links = self._neighbours[cid]
             ids = tuple(links)
             ys = np.array([links[j] for j in ids]).reshape(len(ids), CHART_DIMENSION)
-            cached = self._neighbour_cache[cid] = (ids, ys)
+            cached = self._neighbour_cache[cid] = (ids, ys, *_half_spaces(ys, self._grams[cid]))
         return cached
 
     def membership(self, cid: int, x: np.ndarray) -> Membership:
-        """``membership`` of ``x`` (9,) in chart ``cid``, from the cached projector."""
-        ids, ys = self._neighbour_arrays(cid)
-        return _membership(self._origins[cid], self._bases[cid], self._projectors[cid], self._grams[cid],
-                           self.radius, self.epsilon, ids, ys, np.asarray(x, dtype=float), self.metric)
+        """``membership`` of ``x`` (9,) in chart ``cid``, from the cached projector and half-spaces."""
+        ids, _, gy, bound = self._neighbour_arrays(cid)
+        y, reach, within_radius, within_epsilon = _criteria(
+            self._origins[cid], self._bases[cid], self._projectors[cid], self.radius, self.epsilon,
+            np.asarray(x, dtype=float), self.metric)
+        return Membership(y=y, reach=reach, within_radius=within_radius, within_epsilon=within_epsilon,
+                          violated=_violated_of(ids, gy, bound, y))
 
     def contains(self, cid: int, x: np.ndarray) -> bool:
-        """Both criteria and all half-spaces of chart ``cid`` hold at ``x``."""
-        return self.membership(cid, x).inside
+        """Both criteria and all half-spaces of chart ``cid`` hold at ``x`` (``membership(cid, x).inside``).
+
+        The planner asks this of most charts it files a node in: the tests
+        stop at the first that fails.
+        """
+        y, _, _, valid = _criteria(self._origins[cid], self._bases[cid], self._projectors[cid], self.radius,
+                                   self.epsilon, np.asarray(x, dtype=float), self.metric, lazy=True)
+        if not valid:
+            return False
+        ids, _, gy, bound = self._neighbour_arrays(cid)
+        return not ids or not bool((2.0 * (gy @ y) > bound).any())
 
     def assign(self, cid: int, x: np.ndarray) -> int | None:
         """Algorithm 1's chart bookkeeping for a new manifold point ``x`` reached from chart ``cid``.
@@ -380,7 +415,7 @@ class Atlas:
         ``among``: only these chart ids compete (a two-tree planner samples
         each tree's own charts); None: all of them.
         """
-        ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=int)
+        ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=np.intp)
         counts = self._counts[ids]
         weights = (counts.max() - counts) ** 2
         total = weights.sum()

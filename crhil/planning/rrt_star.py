@@ -63,6 +63,9 @@ class Extender(Protocol):
         ...
 
 
+_EYE3 = np.eye(3)
+
+
 class Tree:
     """Nodes, parents, costs, lazily computed tangents and metric-scaled coordinates.
 
@@ -75,6 +78,7 @@ class Tree:
         self.metric = metric
         self._tangent_at = tangent_at
         self._tangents: dict[int, np.ndarray] = {}
+        self._bases: dict[int, np.ndarray] = {}
         self._scale = metric.sqrt
         self.scaled = np.empty((capacity, 9))
         self.tau_scaled = self.scaled[:, 6:]
@@ -118,8 +122,15 @@ class Tree:
         return top
 
     def basis(self, i: int) -> np.ndarray:
-        """Phi (9, 3) at node i."""
-        return np.vstack([self.tangent(i), np.eye(3)])
+        """Phi (9, 3) at node i, read-only (one array for every chart opened at the node)."""
+        phi = self._bases.get(i)
+        if phi is None:
+            phi = np.empty((9, 3))
+            phi[:6] = self.tangent(i)
+            phi[6:] = _EYE3
+            phi.flags.writeable = False
+            self._bases[i] = phi
+        return phi
 
     def nearest(self, x: np.ndarray) -> int:
         d = self.scaled[: len(self)] - x * self._scale
