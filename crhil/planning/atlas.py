@@ -33,6 +33,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# np.einsum with optimize=False is this call behind a Python wrapper that
+# costs a third of it on the planner's (n, 9) searches, thousands per plan.
+try:
+    from numpy._core.multiarray import c_einsum as einsum
+except ImportError:  # pragma: no cover - a numpy that moved it
+    einsum = np.einsum
+
 DIMENSION = 9
 CHART_DIMENSION = 3
 
@@ -69,7 +76,7 @@ class Metric:
     def norms(self, xs: np.ndarray) -> np.ndarray:
         """||x||_M of each row of (n, 9) ``xs``, (n,)."""
         xs = np.asarray(xs, dtype=float)
-        return np.sqrt(np.einsum("ij,j,ij->i", xs, self.diagonal, xs))
+        return np.sqrt(einsum("ij,j,ij->i", xs, self.diagonal, xs))
 
     def tau_norm(self, dtau: np.ndarray) -> float:
         """||(0, dtau)||_M of a (3,) actuation difference."""
@@ -203,7 +210,7 @@ def _violated(neighbour_ids: Sequence[int], neighbour_y: np.ndarray, gram: np.nd
 def _half_spaces(neighbour_y: np.ndarray, gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The neighbours' half-spaces 2 y^T g_j <= b_j: rows g_j = G y_j (k, 3) and b_j = y_j^T G y_j (k,)."""
     gy = neighbour_y @ gram  # rows y_j^T G, (k, 3)
-    return gy, np.einsum("ij,ij->i", gy, neighbour_y)
+    return gy, einsum("ij,ij->i", gy, neighbour_y)
 
 
 def _criteria(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, radius: float, epsilon: float,

@@ -15,6 +15,8 @@ The new node is then filed into an existing chart or opens a new one.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from crhil.model import StaticsModel
@@ -22,6 +24,11 @@ from crhil.planning.atlas import Atlas, Metric
 from crhil.planning.continuation import State
 from crhil.planning.rrt_star import Counters, Proposal, Tree
 from crhil.planning.settings import PlannerConfig
+
+
+def clip(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``np.clip(tau, lo, hi)`` on (3,) tensions: its min(max(tau, lo), hi), without its dispatch."""
+    return np.minimum(np.maximum(tau, lo), hi)
 
 
 class AtlasExtender:
@@ -54,6 +61,13 @@ class AtlasExtender:
         cid = self.atlas.assign(proposal_chart, x) if proposal_chart >= 0 else None
         return self.atlas.add(x, tree.basis(node)) if cid is None else cid
 
+    def node_coordinates(self, tree: Tree, node: int) -> np.ndarray:
+        """y (3,) of ``tree``'s node in the chart it is filed in (computed once: neither ever changes)."""
+        y = tree.chart_y.get(node)
+        if y is None:
+            y = tree.chart_y[node] = self.atlas.coordinates(tree.charts[node], tree.states[node].x)
+        return y
+
     def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None,
                 among: list[int] | None = None) -> Proposal | None:
         """SAMPLE (a chart, ``among`` these ids when given; or ``goal``) and STEER from the nearest node."""
@@ -72,7 +86,7 @@ class AtlasExtender:
         # ||Phi y||_M = |z|. A plain normal y would point almost only
         # along the length, which M weighs 100 per metre-unit.
         z = rng.normal(size=3)
-        z *= delta * self.config.exploration * self.config.chart_radius / np.linalg.norm(z)
+        z *= delta * self.config.exploration * self.config.chart_radius / math.sqrt(z.dot(z))  # np.linalg.norm(z), its very sum
         y = atlas.whiten(c, z)
         return c, atlas.origin(c) + atlas.basis(c) @ y
 
@@ -82,7 +96,7 @@ class AtlasExtender:
         near = tree.nearest(x_rand)
         near_state = tree.states[near]
         c_near = tree.charts[near]
-        dy = atlas.coordinates(c_near, x_rand) - atlas.coordinates(c_near, near_state.x)
+        dy = atlas.coordinates(c_near, x_rand) - self.node_coordinates(tree, near)
         basis = atlas.basis(c_near)
         span = metric.norm(basis @ dy)
         if span < 1e-9:
@@ -93,7 +107,7 @@ class AtlasExtender:
             # The paper: solve at the sample when it came from the nearest
             # node's chart, else step delta beta R towards its projection.
             reach = span if c == c_near else min(span, delta * self.config.exploration * self.config.chart_radius)
-        tau = np.clip(near_state.tau + dy * (reach / span), self.lo, self.hi)
+        tau = clip(near_state.tau + dy * (reach / span), self.lo, self.hi)
         dtau = tau - near_state.tau
         if metric.tau_norm(dtau) < 1e-9:
             return None

@@ -44,8 +44,8 @@ import numpy as np
 
 from crhil.model import StaticsModel
 from crhil.planning import path_charts
-from crhil.planning.atlas import Metric
-from crhil.planning.atlas_rrt_star import AtlasExtender
+from crhil.planning.atlas import Metric, einsum
+from crhil.planning.atlas_rrt_star import AtlasExtender, clip
 from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode
 from crhil.planning.rrt_star import PROGRESS_PERIOD_S, PlanProgress, Proposal, Tree, _is_ancestor, path_points
@@ -246,9 +246,9 @@ def run_bidirectional(
         """``to_go_mm`` of each row of ``tips`` (k, 3) [m], (k,) [mm]."""
         if side == START:
             d = tips[:, None, :] - goal_tips[None, :, :]
-            return np.sqrt(np.einsum("kgj,kgj->kg", d, d)).min(axis=1) * 1e3  # type: ignore[no-any-return]
+            return np.sqrt(einsum("kgj,kgj->kg", d, d)).min(axis=1) * 1e3  # type: ignore[no-any-return]
         d = tips - start_tip
-        return np.sqrt(np.einsum("kj,kj->k", d, d)) * 1e3  # type: ignore[no-any-return]
+        return np.sqrt(einsum("kj,kj->k", d, d)) * 1e3  # type: ignore[no-any-return]
 
     def informed_chart_ok(cid: int, best_mm: float) -> bool:
         bound_mm = chart_bounds_mm.get(cid)
@@ -334,12 +334,12 @@ def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: 
     atlas = extender.atlas
     c_near = tree.charts[near]
     near_state = tree.states[near]
-    dy = atlas.coordinates(c_near, target.x) - atlas.coordinates(c_near, near_state.x)
+    dy = atlas.coordinates(c_near, target.x) - extender.node_coordinates(tree, near)
     span = metric.norm(atlas.basis(c_near) @ dy)
     if span < 1e-9:
         return None
     reach = min(config.extension or config.exploration * config.chart_radius, span)
-    tau = np.clip(near_state.tau + dy * (reach / span), extender.lo, extender.hi)
+    tau = clip(near_state.tau + dy * (reach / span), extender.lo, extender.hi)
     if metric.tau_norm(tau - near_state.tau) < 1e-9:
         return None
     return Proposal(near, tau, None, c_near)

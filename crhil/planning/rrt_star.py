@@ -24,7 +24,7 @@ import numpy as np
 
 from crhil.model import StaticsModel
 from crhil.planning import path_charts
-from crhil.planning.atlas import Atlas, Metric
+from crhil.planning.atlas import Atlas, Metric, einsum
 from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
 from crhil.planning.run_context import Clock, Counters, open_run
@@ -80,6 +80,7 @@ class Tree:
         self._tangents: dict[int, np.ndarray] = {}
         self._bases: dict[int, np.ndarray] = {}
         self._scale = metric.sqrt
+        self._tau_scale = self._scale[6:]
         self.scaled = np.empty((capacity, 9))
         self.tau_scaled = self.scaled[:, 6:]
         self.tips = np.empty((capacity, 3))
@@ -90,6 +91,8 @@ class Tree:
         self.edges: list[tuple[State, ...]] = []  # continuation points from the parent, end excluded
         self.children: list[set[int]] = []
         self.charts: list[int] = []
+        # node -> y (3,): its coordinates in chart ``charts[node]``, kept by the extender that steers there
+        self.chart_y: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.states)
@@ -134,18 +137,18 @@ class Tree:
 
     def nearest(self, x: np.ndarray) -> int:
         d = self.scaled[: len(self)] - x * self._scale
-        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        return int(einsum("ij,ij->i", d, d).argmin())
 
     def nearest_tau(self, tau: np.ndarray) -> int:
-        d = self.tau_scaled[: len(self)] - tau * self._scale[6:]
-        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        d = self.tau_scaled[: len(self)] - tau * self._tau_scale
+        return int(einsum("ij,ij->i", d, d).argmin())
 
     def within(self, x: np.ndarray, radius: float) -> np.ndarray:
         """Indices of nodes within ``radius`` (M) of ``x``, nearest first."""
         d = self.scaled[: len(self)] - x * self._scale
-        d2 = np.einsum("ij,ij->i", d, d)
-        idx = np.flatnonzero(d2 <= radius * radius)
-        return idx[np.argsort(d2[idx])]
+        d2 = einsum("ij,ij->i", d, d)
+        idx = (d2 <= radius * radius).nonzero()[0]
+        return idx[d2[idx].argsort()]
 
     def tip_distance_mm(self, i: int, tip: np.ndarray) -> float:
         """Straight distance [mm] from node ``i``'s tip to ``tip`` (3,) [m]: a lower bound of the tip path."""
@@ -154,7 +157,7 @@ class Tree:
     def tip_distances_mm(self, nodes: np.ndarray, tip: np.ndarray) -> np.ndarray:
         """``tip_distance_mm`` of each of ``nodes`` (k,), (k,) [mm]."""
         d = self.tips[nodes] - tip
-        return np.sqrt(np.einsum("ij,ij->i", d, d)) * 1e3  # type: ignore[no-any-return]
+        return np.sqrt(einsum("ij,ij->i", d, d)) * 1e3  # type: ignore[no-any-return]
 
     def costs_of(self, nodes: np.ndarray) -> np.ndarray:
         """Costs [mm] of ``nodes`` (k,)."""
