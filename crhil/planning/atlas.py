@@ -416,7 +416,7 @@ class Atlas:
     def charts(self) -> tuple[Chart, ...]:
         return tuple(self.chart(i) for i in range(len(self)))
 
-    def choose(self, rng: np.random.Generator, among: list[int] | None = None) -> int:
+    def choose(self, rng: np.random.Generator, among: Sequence[int] | np.ndarray | None = None) -> int:
         """Pick a chart with the paper's p_i proportional to (max N - N_i)^2 and count it.
 
         ``among``: only these chart ids compete (a two-tree planner samples
@@ -434,7 +434,7 @@ class Atlas:
             # rng.choice(len(counts), p=weights / total) without its checks of
             # p (most of its cost): the same cdf and the same one uniform
             # draw, so the same chart and the same stream afterwards.
-            cdf = np.cumsum(weights / total)
+            cdf = (weights / total).cumsum()
             cdf /= cdf[-1]
             k = int(cdf.searchsorted(rng.random(), side="right"))
         cid = int(ids[k])

@@ -16,6 +16,7 @@ The new node is then filed into an existing chart or opens a new one.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -69,7 +70,7 @@ class AtlasExtender:
         return y
 
     def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None,
-                among: list[int] | None = None) -> Proposal | None:
+                among: Sequence[int] | np.ndarray | None = None) -> Proposal | None:
         """SAMPLE (a chart, ``among`` these ids when given; or ``goal``) and STEER from the nearest node."""
         delta = rng.uniform(0.5, 1.0)
         if goal is None:
@@ -78,7 +79,8 @@ class AtlasExtender:
             c, x_rand = -1, goal.x
         return self.steer(tree, x_rand, c, delta)
 
-    def sample(self, rng: np.random.Generator, delta: float, among: list[int] | None = None) -> tuple[int, np.ndarray]:
+    def sample(self, rng: np.random.Generator, delta: float,
+               among: Sequence[int] | np.ndarray | None = None) -> tuple[int, np.ndarray]:
         """A chart by the paper's rule and a point at delta beta R from its origin: (chart id, x (9,))."""
         atlas = self.atlas
         c = atlas.choose(rng, among)

@@ -105,7 +105,10 @@ def run_bidirectional(
     chart_bounds_mm: dict[int, float] = {}
     start_tip = root.tip_position_m
     goal_tips = np.array([g.tip_position_m for g in goal_states])
-    side_charts: tuple[list[int], list[int]] = ([], [])  # the charts each tree's nodes are filed in
+    # the charts each tree's nodes are filed in, in filing order: ids in an array each
+    # (``Atlas.choose`` takes them as they are), its first side_count[side] entries
+    side_charts = [np.empty(64, dtype=np.intp) for _ in (START, GOAL)]
+    side_count = [0, 0]
     side_chart_set: tuple[set[int], set[int]] = (set(), set())
 
     def filed(side: int, node: int) -> None:
@@ -116,7 +119,10 @@ def run_bidirectional(
                 (np.linalg.norm(tip - start_tip) + np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3)
         if cid not in side_chart_set[side]:
             side_chart_set[side].add(cid)
-            side_charts[side].append(cid)
+            if side_count[side] == len(side_charts[side]):
+                side_charts[side] = np.concatenate([side_charts[side], np.empty_like(side_charts[side])])
+            side_charts[side][side_count[side]] = cid
+            side_count[side] += 1
 
     for side in (START, GOAL):
         for n in range(len(trees[side])):
@@ -196,12 +202,11 @@ def run_bidirectional(
             counters.failed += 1
             return None
         new_state = ext.end
-        closest = tree.nearest(new_state.x)
+        closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
             return None
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
-        neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m
         # Once a path exists, an optional edge that cannot lead to a shorter
         # one is not checked (informed): its cost so far plus the straight
@@ -281,7 +286,8 @@ def run_bidirectional(
         if config.goal_bias > 0.0 and rng.random() < config.goal_bias:
             target = other.states[len(other) - 1]
         best_mm = best_join()[0]
-        proposal = _informed_propose(extender, tree, rng, target, side_charts[side], best_mm, informed_chart_ok)
+        proposal = _informed_propose(extender, tree, rng, target, side_charts[side][: side_count[side]], best_mm,
+                                     informed_chart_ok)
         new = grow(side, proposal)
         if new is not None:
             try_join(side, new)
@@ -346,7 +352,7 @@ def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: 
 
 
 def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Generator, target: State | None,
-                      among: list[int], best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
+                      among: np.ndarray, best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
     """AtlasRRT*'s SAMPLE among this tree's charts and STEER; once a path exists, charts that cannot shorten it are redrawn.
 
     Each tree samples its own charts: on the shared atlas the other tree's

@@ -146,9 +146,13 @@ class Tree:
     def within(self, x: np.ndarray, radius: float) -> np.ndarray:
         """Indices of nodes within ``radius`` (M) of ``x``, nearest first."""
         d = self.scaled[: len(self)] - x * self._scale
+        return _within(einsum("ij,ij->i", d, d), radius)
+
+    def nearest_within(self, x: np.ndarray, radius: float) -> tuple[int, np.ndarray]:
+        """``nearest(x)`` and ``within(x, radius)`` from one pass over the nodes."""
+        d = self.scaled[: len(self)] - x * self._scale
         d2 = einsum("ij,ij->i", d, d)
-        idx = (d2 <= radius * radius).nonzero()[0]
-        return idx[d2[idx].argsort()]
+        return int(d2.argmin()), _within(d2, radius)
 
     def tip_distance_mm(self, i: int, tip: np.ndarray) -> float:
         """Straight distance [mm] from node ``i``'s tip to ``tip`` (3,) [m]: a lower bound of the tip path."""
@@ -290,12 +294,11 @@ def run_rrt_star(
         new_state = ext.end
         # A goal-biased sample steers the same nearest node the same way
         # every time; without this the tree fills with copies of one node.
-        closest = tree.nearest(new_state.x)
+        closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
             continue
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
-        neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m
         # Choose parent: cheapest lower bound first, stop at the first valid edge.
         others = neighbours[neighbours != near]
@@ -355,6 +358,12 @@ def run_rrt_star(
     )
     return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
                       goal_index=goal_ids[best_goal] if best_goal >= 0 else -1, config=config.as_dict())
+
+
+def _within(d2: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the squared distances ``d2`` (n,) within ``radius``, nearest first."""
+    idx = (d2 <= radius * radius).nonzero()[0]
+    return idx[d2[idx].argsort()]
 
 
 def _is_ancestor(tree: Tree, a: int, b: int) -> bool:

@@ -26,7 +26,6 @@ from crhil.planning.result import PlanResult, PlanStats, PlanStatus
 from crhil.planning.settings import PlannerConfig
 
 Clock = Callable[[], float]
-_ZERO3 = np.zeros(3)
 
 
 class Budget:
@@ -92,6 +91,7 @@ class RunContext:
         )
         # Optional edges only shorten the tree: they take no sweep halvings.
         self.optional_settings = replace(self.settings, sweep_halvings=0)
+        self._mismatch = np.zeros(9)
 
     def tangent_at(self, state: State) -> np.ndarray:
         """d lambda / d tau (6, 3) at ``state``: the top block of Phi = [-F_lambda^-1 F_tau; I]."""
@@ -138,7 +138,9 @@ class RunContext:
         if self.settings.det_sign_fixed and a.det_sign != b.det_sign:
             return None
         slope = tangent @ (b.tau - a.tau)
-        mismatch = self.metric.norm(np.concatenate([b.lam - a.lam - slope, _ZERO3]))
+        miss = self._mismatch  # (lambda error, 0): a buffer, its tau part stays zero
+        np.subtract(b.lam - a.lam, slope, out=miss[:6])
+        mismatch = self.metric.norm(miss)
         if mismatch > self.config.connect_mismatch * self.metric.norm(b.x - a.x):
             return None
         return self.edge(a, b.tau, slope, b.lam, optional)
