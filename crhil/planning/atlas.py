@@ -338,6 +338,12 @@ class Atlas:
     def origin(self, cid: int) -> np.ndarray:
         return self._origins[cid]
 
+    def origins(self) -> np.ndarray:
+        """(n, 9) every chart's origin, row ``cid`` chart ``cid``'s (a read-only view)."""
+        rows = self._origin_rows[: len(self)]
+        rows.flags.writeable = False
+        return rows
+
     def basis(self, cid: int) -> np.ndarray:
         return self._bases[cid]
 

@@ -164,7 +164,7 @@ def run_bidirectional(
         """Join node ``n`` of ``trees[side]`` to the other tree, or step the other tree towards it."""
         other = trees[1 - side]
         s = trees[side].states[n]
-        candidates = other.within(s.x, config.goal_radius)
+        nearest, candidates = other.nearest_within(s.x, config.goal_radius)
         if len(candidates):
             # Once a path exists, only a join whose lower bound beats it (informed).
             best_mm = best_join()[0]
@@ -179,9 +179,8 @@ def run_bidirectional(
                     record_join(side, n, m, e)
                     return
             return
-        m = other.nearest(s.x)
         # One greedy step of the other tree towards n (RRTConnect's connect).
-        grown = grow(1 - side, _steer(other, m, s, config, metric, extender))
+        grown = grow(1 - side, _steer(other, nearest, s, config, metric, extender))
         if grown is not None and metric.norm(other.states[grown].x - s.x) <= config.goal_radius:
             e = connect(other, grown, s, optional=False)
             if e is not None and e.valid:

@@ -113,8 +113,7 @@ def covering(atlas: Atlas, x: np.ndarray, current: int | None, hint: int = -1) -
             return j
     if not len(atlas):
         return None
-    origins = np.array([atlas.origin(i) for i in range(len(atlas))])
-    order = np.argsort(atlas.metric.norms(origins - x))
+    order = np.argsort(atlas.metric.norms(atlas.origins() - x))
     for i in order[:NEAREST_ORIGINS_TRIED].tolist():
         if atlas.contains(i, x):
             return i
