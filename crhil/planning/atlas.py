@@ -291,6 +291,8 @@ class Atlas:
         self._grams: list[np.ndarray] = []
         self._whiteners: list[np.ndarray] = []
         self._neighbours: list[dict[int, np.ndarray]] = []
+        # chart -> its neighbours' y_j, one row each in ``_neighbours``' order (room to grow after them)
+        self._neighbour_rows: list[np.ndarray] = []
         # chart -> its neighbour ids, y_j and half-spaces (``_half_spaces``), until a neighbour is added
         self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray]] = {}
         self._counts = np.zeros(64)  # N_i: times chart i was chosen for sampling (floats, for ``choose``)
@@ -320,7 +322,11 @@ class Atlas:
             near = np.flatnonzero(self.metric.norms(self._origin_rows[:cid] - origin) <= 2.0 * self.radius)
             for j in near.tolist():
                 links[j] = proj @ (self._origins[j] - origin)
-                self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
+                y_new = self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
+                rows, k = self._neighbour_rows[j], len(self._neighbours[j]) - 1
+                if k == len(rows):
+                    rows = self._neighbour_rows[j] = np.concatenate([rows, np.empty_like(rows)])
+                rows[k] = y_new
                 self._neighbour_cache.pop(j, None)
         if cid == len(self._origin_rows):
             self._origin_rows = np.concatenate([self._origin_rows, np.empty_like(self._origin_rows)])
@@ -331,6 +337,10 @@ class Atlas:
         self._grams.append(gram)
         self._whiteners.append(np.linalg.inv(np.linalg.cholesky(gram)).T)
         self._neighbours.append(links)
+        rows = np.empty((max(8, 2 * len(links)), CHART_DIMENSION))
+        for k, y_j in enumerate(links.values()):
+            rows[k] = y_j
+        self._neighbour_rows.append(rows)
         if cid == len(self._counts):
             self._counts = np.concatenate([self._counts, np.zeros(len(self._counts))])
         return cid
@@ -362,9 +372,8 @@ class Atlas:
         """Chart ``cid``'s neighbour ids, their y_j (k, 3) and half-spaces, cached until a neighbour is added."""
         cached = self._neighbour_cache.get(cid)
         if cached is None:
-            links = self._neighbours[cid]
-            ids = tuple(links)
-            ys = np.array([links[j] for j in ids]).reshape(len(ids), CHART_DIMENSION)
+            ids = tuple(self._neighbours[cid])
+            ys = self._neighbour_rows[cid][: len(ids)]
             cached = self._neighbour_cache[cid] = (ids, ys, *_half_spaces(ys, self._grams[cid]))
         return cached
 
