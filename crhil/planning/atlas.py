@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -55,6 +55,10 @@ class Metric:
     """
 
     diagonal: np.ndarray
+    _tau_diagonal: np.ndarray = field(init=False, repr=False, compare=False)  # diagonal[6:], sliced once
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_tau_diagonal", self.diagonal[6:])
 
     @classmethod
     def of(cls, diagonal: np.ndarray | list[float] | tuple[float, ...]) -> Metric:
@@ -71,7 +75,8 @@ class Metric:
     def norm(self, x: np.ndarray) -> float:
         """||x||_M of one (9,) vector."""
         x = np.asarray(x, dtype=float)
-        return math.sqrt(np.dot(x * self.diagonal, x))  # math.sqrt: the same rounding, no numpy scalar
+        # ndarray.dot is np.dot without its dispatch; math.sqrt: the same rounding, no numpy scalar
+        return math.sqrt((x * self.diagonal).dot(x))
 
     def norms(self, xs: np.ndarray) -> np.ndarray:
         """||x||_M of each row of (n, 9) ``xs``, (n,)."""
@@ -81,7 +86,7 @@ class Metric:
     def tau_norm(self, dtau: np.ndarray) -> float:
         """||(0, dtau)||_M of a (3,) actuation difference."""
         dtau = np.asarray(dtau, dtype=float)
-        return math.sqrt(np.dot(dtau * self.diagonal[6:], dtau))
+        return math.sqrt((dtau * self._tau_diagonal).dot(dtau))
 
 
 # The paper's M for (lambda, tau) in SI: moments weigh 10 per N m, forces

@@ -88,7 +88,7 @@ class AtlasExtender:
         # ||Phi y||_M = |z|. A plain normal y would point almost only
         # along the length, which M weighs 100 per metre-unit.
         z = rng.normal(size=3)
-        z *= delta * self.config.exploration * self.config.chart_radius / math.sqrt(z.dot(z))  # np.linalg.norm(z), its very sum
+        z *= delta * self.config.exploration * self.config.chart_radius / math.sqrt(z.dot(z))  # np.linalg.norm(z)
         y = atlas.whiten(c, z)
         return c, atlas.origin(c) + atlas.basis(c) @ y
 

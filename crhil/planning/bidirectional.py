@@ -243,8 +243,10 @@ def run_bidirectional(
     def to_go_mm(side: int, tip: np.ndarray) -> float:
         """A lower bound of the tip path [mm] from ``tip`` to the far end of ``trees[side]``'s search (a goal, or the start)."""
         if side == START:
-            return float(np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3
-        return float(np.linalg.norm(tip - start_tip)) * 1e3
+            d = goal_tips - tip
+            return float(np.sqrt(np.add.reduce(d * d, axis=1)).min()) * 1e3  # np.linalg.norm(d, axis=1)'s sums
+        d = tip - start_tip
+        return math.sqrt(d.dot(d)) * 1e3  # np.linalg.norm(d)'s sum
 
     def to_go_mm_many(side: int, tips: np.ndarray) -> np.ndarray:
         """``to_go_mm`` of each row of ``tips`` (k, 3) [m], (k,) [mm]."""

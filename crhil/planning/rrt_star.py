@@ -156,7 +156,8 @@ class Tree:
 
     def tip_distance_mm(self, i: int, tip: np.ndarray) -> float:
         """Straight distance [mm] from node ``i``'s tip to ``tip`` (3,) [m]: a lower bound of the tip path."""
-        return float(np.linalg.norm(self.tips[i] - tip)) * 1e3
+        d = self.tips[i] - tip
+        return math.sqrt(d.dot(d)) * 1e3  # np.linalg.norm(d)'s sum
 
     def tip_distances_mm(self, nodes: np.ndarray, tip: np.ndarray) -> np.ndarray:
         """``tip_distance_mm`` of each of ``nodes`` (k,), (k,) [mm]."""
