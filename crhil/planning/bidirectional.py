@@ -214,8 +214,8 @@ def run_bidirectional(
         informed = math.isfinite(best_mm)
         h_new = to_go_mm(side, tip) if informed else 0.0
         others = neighbours[neighbours != near]
-        bounds = sorted(zip((tree.costs_of(others) + tree.tip_distances_mm(others, tip)).tolist(),
-                            others.tolist(), strict=True))
+        costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        bounds = sorted(zip((costs + tips_mm).tolist(), others.tolist(), strict=True))
         for bound, j in bounds[: config.max_rewire_checks]:
             if bound >= best_cost or bound + h_new >= best_mm:
                 break
@@ -226,9 +226,11 @@ def run_bidirectional(
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
         filed(side, new)
-        others = neighbours[neighbours != best_parent]
-        via_new = best_cost + tree.tip_distances_mm(others, tip)
-        gain = via_new - tree.costs_of(others)
+        if best_parent != near:  # else the same nodes, whose costs and tips have not changed
+            others = neighbours[neighbours != best_parent]
+            costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        via_new = best_cost + tips_mm
+        gain = via_new - costs
         keep = gain < 0.0
         if informed:
             keep &= via_new + to_go_mm_many(side, tree.tips[others]) < best_mm

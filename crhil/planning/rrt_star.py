@@ -303,8 +303,8 @@ def run_rrt_star(
         tip = new_state.tip_position_m
         # Choose parent: cheapest lower bound first, stop at the first valid edge.
         others = neighbours[neighbours != near]
-        bounds = sorted(zip((tree.costs_of(others) + tree.tip_distances_mm(others, tip)).tolist(),
-                            others.tolist(), strict=True))
+        costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        bounds = sorted(zip((costs + tips_mm).tolist(), others.tolist(), strict=True))
         for bound, j in bounds[: config.max_rewire_checks]:
             if bound >= best_cost:
                 break
@@ -315,8 +315,10 @@ def run_rrt_star(
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
         # Rewire: neighbours the new node might shorten, most promising first.
-        others = neighbours[neighbours != best_parent]
-        gain = best_cost + tree.tip_distances_mm(others, tip) - tree.costs_of(others)
+        if best_parent != near:  # else the same nodes, whose costs and tips have not changed
+            others = neighbours[neighbours != best_parent]
+            costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        gain = best_cost + tips_mm - costs
         gains = sorted((g, j) for g, j in zip(gain.tolist(), others.tolist(), strict=True) if g < 0.0)
         for _, j in gains[: config.max_rewire_checks]:
             e = connect(new, tree.states[j])
