@@ -148,6 +148,37 @@ def test_the_growing_atlas_and_its_frozen_charts_give_one_membership():
     assert seen_inside and seen_violated  # both outcomes were exercised
 
 
+def test_membership_stays_one_answer_while_the_atlas_grows():
+    """Charts added between queries (each one a new neighbour, past the rows first kept) change no answer.
+
+    The atlas keeps each chart's neighbour rows and half-spaces between
+    queries; a frozen chart built afresh after each addition is the reference.
+    """
+    rng = np.random.default_rng(8)
+    atlas = Atlas(METRIC, radius=9.0, epsilon=5.0)
+    points = [np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-10.0, 10.0, size=2), [0.06]])
+              for _ in range(60)]
+    answers = {True: 0, False: 0}
+    for k in range(24):
+        atlas.add(np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-6.0, 6.0, size=2), [0.06]]),
+                  np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)]))
+        np.testing.assert_array_equal(atlas.origins(), [atlas.origin(i) for i in range(len(atlas))])
+        for x in points[k::6]:
+            for cid in range(len(atlas)):
+                chart = atlas.chart(cid)
+                live, frozen = atlas.membership(cid, x), at.membership(chart, x, METRIC)
+                np.testing.assert_array_equal(live.y, frozen.y)
+                assert (live.reach, live.within_radius, live.within_epsilon) == \
+                    (frozen.reach, frozen.within_radius, frozen.within_epsilon)
+                assert set(live.violated) == set(frozen.violated)
+                assert atlas.contains(cid, x) == frozen.inside
+                answers[frozen.inside] += 1
+    assert max(len(c.neighbour_ids) for c in atlas.charts()) > 8  # rows grew past their first room
+    assert answers[True] and answers[False]
+    with pytest.raises(ValueError):
+        atlas.origins()[0, 0] = 1.0  # a view of the atlas's own array, not to be written
+
+
 def test_locating_on_a_path_keys_charts_by_generation_and_falls_back_to_a_valid_chart():
     from dataclasses import replace
 
