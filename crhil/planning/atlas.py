@@ -411,10 +411,14 @@ class Atlas:
         half-spaces and criteria, else a violated neighbour that covers it.
         None means no chart covers ``x`` and the caller should open one there.
         """
-        m = self.membership(cid, x)
-        if not m.violated:
-            return cid if m.valid else None
-        for j in m.violated:
+        x = np.asarray(x, dtype=float)
+        y, _, _, valid = _criteria(self._origins[cid], self._bases[cid], self._projectors[cid], self.radius,
+                                   self.epsilon, x, self.metric, lazy=True)
+        ids, _, gy, bound = self._neighbour_arrays(cid)
+        violated = _violated_of(ids, gy, bound, y)  # ``membership(cid, x)``'s, without building it
+        if not violated:
+            return cid if valid else None
+        for j in violated:
             if self.contains(j, x):
                 return j
         return None

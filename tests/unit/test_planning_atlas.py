@@ -173,6 +173,10 @@ def test_membership_stays_one_answer_while_the_atlas_grows():
                 assert set(live.violated) == set(frozen.violated)
                 assert atlas.contains(cid, x) == frozen.inside
                 answers[frozen.inside] += 1
+                # assign: the chart itself when no half-space excludes x, else the first violated one that holds it
+                held = [j for j in live.violated if at.membership(atlas.chart(j), x, METRIC).inside]
+                expected = (cid if live.valid else None) if not live.violated else (held[0] if held else None)
+                assert atlas.assign(cid, x) == expected
     assert max(len(c.neighbour_ids) for c in atlas.charts()) > 8  # rows grew past their first room
     assert answers[True] and answers[False]
     with pytest.raises(ValueError):
