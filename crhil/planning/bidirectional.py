@@ -140,12 +140,19 @@ def run_bidirectional(
     def connect(tree: Tree, a: int, b_state: State, optional: bool = True) -> Edge | None:
         return run.connect(tree.states[a], tree.tangent(a), b_state, optional)
 
+    # The best join changes only with a new join or a rewire (which moves
+    # costs); the loop asks for it several times an iteration.
+    best_known: list[tuple[float, _Join | None]] = []
+
     def best_join() -> tuple[float, _Join | None]:
+        if best_known:
+            return best_known[0]
         best, which = math.inf, None
         for j in joins:
             c = trees[START].costs[j.a] + j.cost_mm + trees[GOAL].costs[j.b]
             if c < best:
                 best, which = c, j
+        best_known.append((best, which))
         return best, which
 
     def record_join(side: int, n: int, m: int, e: Edge) -> None:
@@ -156,6 +163,7 @@ def run_bidirectional(
             joins.append(_Join(n, m, inner, e.cost_mm))
         else:
             joins.append(_Join(m, n, tuple(reversed(inner)), e.cost_mm))
+        best_known.clear()
         if first_path_nodes is None:
             first_path_nodes = total_nodes()
             first_path_time = budget.elapsed()
@@ -239,6 +247,7 @@ def run_bidirectional(
             e = connect(tree, new, tree.states[j])
             if e is not None and e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
                 tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
+                best_known.clear()
                 counters.rewires += 1
         return new
 
