@@ -74,7 +74,8 @@ class Metric:
 
     def norm(self, x: np.ndarray) -> float:
         """||x||_M of one (9,) vector."""
-        x = np.asarray(x, dtype=float)
+        if type(x) is not np.ndarray:  # the planner's calls: float arrays already
+            x = np.asarray(x, dtype=float)
         # ndarray.dot is np.dot without its dispatch; math.sqrt: the same rounding, no numpy scalar
         return math.sqrt((x * self.diagonal).dot(x))
 
@@ -85,7 +86,8 @@ class Metric:
 
     def tau_norm(self, dtau: np.ndarray) -> float:
         """||(0, dtau)||_M of a (3,) actuation difference."""
-        dtau = np.asarray(dtau, dtype=float)
+        if type(dtau) is not np.ndarray:
+            dtau = np.asarray(dtau, dtype=float)
         return math.sqrt((dtau * self._tau_diagonal).dot(dtau))
 
 
@@ -237,7 +239,10 @@ def _violated_of(neighbour_ids: Sequence[int], gy: np.ndarray, bound: np.ndarray
     """``_violated`` from the half-spaces ``_half_spaces`` gives."""
     if not len(neighbour_ids):
         return ()
-    return tuple(j for j, b in zip(neighbour_ids, (2.0 * (gy @ y) > bound).tolist(), strict=True) if b)
+    bad = (2.0 * (gy @ y) > bound).tolist()
+    if True not in bad:  # the usual answer
+        return ()
+    return tuple(j for j, b in zip(neighbour_ids, bad, strict=True) if b)
 
 
 def _membership(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, gram: np.ndarray,
