@@ -82,15 +82,27 @@ class AtlasExtender:
     def sample(self, rng: np.random.Generator, delta: float,
                among: Sequence[int] | np.ndarray | None = None) -> tuple[int, np.ndarray]:
         """A chart by the paper's rule and a point at delta beta R from its origin: (chart id, x (9,))."""
-        atlas = self.atlas
-        c = atlas.choose(rng, among)
+        c, z = self.sample_direction(rng, delta, among)
+        return c, self.sample_point(c, z)
+
+    def sample_direction(self, rng: np.random.Generator, delta: float,
+                         among: Sequence[int] | np.ndarray | None = None) -> tuple[int, np.ndarray]:
+        """``sample``'s draws: (chart id, z (3,) with |z| = delta beta R); ``sample_point`` makes the point.
+
+        A caller that may refuse the chart draws the same stream without the point.
+        """
+        c = self.atlas.choose(rng, among)
         # Uniform direction in the metric: y = L^-T z with G = L L^T, so
         # ||Phi y||_M = |z|. A plain normal y would point almost only
         # along the length, which M weighs 100 per metre-unit.
         z = rng.normal(size=3)
         z *= delta * self.config.exploration * self.config.chart_radius / math.sqrt(z.dot(z))  # np.linalg.norm(z)
-        y = atlas.whiten(c, z)
-        return c, atlas.origin(c) + atlas.basis(c) @ y
+        return c, z
+
+    def sample_point(self, c: int, z: np.ndarray) -> np.ndarray:
+        """x (9,): the point of chart ``c`` in direction ``z`` (``sample_direction``'s), y = L^-T z."""
+        atlas = self.atlas
+        return atlas.origin(c) + atlas.basis(c) @ atlas.whiten(c, z)
 
     def steer(self, tree: Tree, x_rand: np.ndarray, c: int, delta: float) -> Proposal | None:
         """Algorithm 1's step from ``x_rand``'s nearest node, in that node's chart (``c``: the sample's chart)."""

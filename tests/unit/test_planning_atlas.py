@@ -230,3 +230,34 @@ def test_chart_choice_is_the_papers_rule_drawn_as_rng_choice_draws_it():
         else:
             assert got == expected
     assert mine.random() == reference.random()
+
+
+def test_a_sample_is_its_direction_then_its_point_on_one_stream(model1, scenario1, start1):
+    """``sample`` = ``sample_direction`` + ``sample_point``: the same charts, points and random stream."""
+    from crhil.planning import config_from_mapping
+    from crhil.planning.atlas_rrt_star import AtlasExtender
+    from crhil.planning.continuation import State
+    from crhil.planning.rrt_star import Counters
+
+    config = config_from_mapping(scenario1.planner, "scenario1")
+    root = State.of(start1, model1)
+    mine, theirs = AtlasExtender(model1, root, config, Counters()), AtlasExtender(model1, root, config, Counters())
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        origin = np.concatenate([root.x[:6] + 0.01 * rng.normal(size=6), root.x[6:8] + rng.normal(size=2),
+                                 root.x[8:]])
+        basis = np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)])
+        mine.atlas.add(origin, basis)
+        theirs.atlas.add(origin, basis)
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    among = np.array([0, 2, 3, 5])
+    for _ in range(40):
+        c, x = mine.sample(a, 0.75, among)
+        d, z = theirs.sample_direction(b, 0.75, among)
+        assert c == d and c in among
+        np.testing.assert_array_equal(x, theirs.sample_point(d, z))
+        y = theirs.atlas.coordinates(c, x)
+        reach = theirs.metric.norm(theirs.atlas.basis(c) @ y)
+        assert reach == pytest.approx(0.75 * config.exploration * config.chart_radius, rel=1e-9)
+    assert mine.atlas.samples == theirs.atlas.samples
+    assert a.random() == b.random()
