@@ -29,9 +29,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+
+# np.einsum with optimize=False is this call behind a Python wrapper that
+# costs a third of it on the planner's (n, 9) searches, thousands per plan.
+try:
+    from numpy._core.multiarray import c_einsum as einsum
+except ImportError:  # pragma: no cover - a numpy that moved it
+    einsum = np.einsum
 
 DIMENSION = 9
 CHART_DIMENSION = 3
@@ -48,6 +55,10 @@ class Metric:
     """
 
     diagonal: np.ndarray
+    _tau_diagonal: np.ndarray = field(init=False, repr=False, compare=False)  # diagonal[6:], sliced once
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_tau_diagonal", self.diagonal[6:])
 
     @classmethod
     def of(cls, diagonal: np.ndarray | list[float] | tuple[float, ...]) -> Metric:
@@ -63,18 +74,21 @@ class Metric:
 
     def norm(self, x: np.ndarray) -> float:
         """||x||_M of one (9,) vector."""
-        x = np.asarray(x, dtype=float)
-        return math.sqrt(np.dot(x * self.diagonal, x))  # math.sqrt: the same rounding, no numpy scalar
+        if type(x) is not np.ndarray:  # the planner's calls: float arrays already
+            x = np.asarray(x, dtype=float)
+        # ndarray.dot is np.dot without its dispatch; math.sqrt: the same rounding, no numpy scalar
+        return math.sqrt((x * self.diagonal).dot(x))
 
     def norms(self, xs: np.ndarray) -> np.ndarray:
         """||x||_M of each row of (n, 9) ``xs``, (n,)."""
         xs = np.asarray(xs, dtype=float)
-        return np.sqrt(np.einsum("ij,j,ij->i", xs, self.diagonal, xs))
+        return np.sqrt(einsum("ij,j,ij->i", xs, self.diagonal, xs))
 
     def tau_norm(self, dtau: np.ndarray) -> float:
         """||(0, dtau)||_M of a (3,) actuation difference."""
-        dtau = np.asarray(dtau, dtype=float)
-        return math.sqrt(np.dot(dtau * self.diagonal[6:], dtau))
+        if type(dtau) is not np.ndarray:
+            dtau = np.asarray(dtau, dtype=float)
+        return math.sqrt((dtau * self._tau_diagonal).dot(dtau))
 
 
 # The paper's M for (lambda, tau) in SI: moments weigh 10 per N m, forces
@@ -197,25 +211,47 @@ def _violated(neighbour_ids: Sequence[int], neighbour_y: np.ndarray, gram: np.nd
     """Ids j among ``neighbour_ids`` with 2 y^T G y_j > y_j^T G y_j (``neighbour_y`` (k, 3) the y_j)."""
     if not len(neighbour_ids):
         return ()
+    return _violated_of(neighbour_ids, *_half_spaces(neighbour_y, gram), y)
+
+
+def _half_spaces(neighbour_y: np.ndarray, gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbours' half-spaces 2 y^T g_j <= b_j: rows g_j = G y_j (k, 3) and b_j = y_j^T G y_j (k,)."""
     gy = neighbour_y @ gram  # rows y_j^T G, (k, 3)
-    bad = 2.0 * (gy @ y) > np.einsum("ij,ij->i", gy, neighbour_y)
-    return tuple(j for j, b in zip(neighbour_ids, bad.tolist(), strict=True) if b)
+    return gy, einsum("ij,ij->i", gy, neighbour_y)
+
+
+def _criteria(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, radius: float, epsilon: float,
+              x: np.ndarray, metric: Metric, *, lazy: bool = False) -> tuple[np.ndarray, float, bool, bool]:
+    """Criteria 1 and 2 at ambient ``x`` (9,): (y (3,), ||Phi y||_M, reach <= R, ||phi(y) - x||_M <= epsilon).
+
+    ``lazy``: criterion 2 is not evaluated (False) where criterion 1 fails,
+    for a caller that needs only both.
+    """
+    y = proj @ (x - origin)
+    step = basis @ y
+    reach = metric.norm(step)
+    within_radius = reach <= radius
+    within_epsilon = (within_radius or not lazy) and metric.norm(origin + step - x) <= epsilon
+    return y, reach, within_radius, within_epsilon
+
+
+def _violated_of(neighbour_ids: Sequence[int], gy: np.ndarray, bound: np.ndarray, y: np.ndarray) -> tuple[int, ...]:
+    """``_violated`` from the half-spaces ``_half_spaces`` gives."""
+    if not len(neighbour_ids):
+        return ()
+    bad = (2.0 * (gy @ y) > bound).tolist()
+    if True not in bad:  # the usual answer
+        return ()
+    return tuple(j for j, b in zip(neighbour_ids, bad, strict=True) if b)
 
 
 def _membership(origin: np.ndarray, basis: np.ndarray, proj: np.ndarray, gram: np.ndarray,
                 radius: float, epsilon: float, neighbour_ids: Sequence[int], neighbour_y: np.ndarray,
                 x: np.ndarray, metric: Metric) -> Membership:
     """The tests themselves, on a chart's parts; ``proj``, ``gram`` from ``projector``."""
-    y = proj @ (x - origin)
-    step = basis @ y
-    reach = metric.norm(step)
-    return Membership(
-        y=y,
-        reach=reach,
-        within_radius=reach <= radius,
-        within_epsilon=metric.norm(origin + step - x) <= epsilon,
-        violated=_violated(neighbour_ids, neighbour_y, gram, y),
-    )
+    y, reach, within_radius, within_epsilon = _criteria(origin, basis, proj, radius, epsilon, x, metric)
+    return Membership(y=y, reach=reach, within_radius=within_radius, within_epsilon=within_epsilon,
+                      violated=_violated(neighbour_ids, neighbour_y, gram, y))
 
 
 def membership(chart: Chart, x: np.ndarray, metric: Metric) -> Membership:
@@ -259,12 +295,16 @@ class Atlas:
         self.radius = float(radius)
         self.epsilon = float(epsilon)
         self._origins: list[np.ndarray] = []
+        self._origin_rows = np.empty((64, DIMENSION))  # the origins as one array, for the neighbour search
         self._bases: list[np.ndarray] = []
         self._projectors: list[np.ndarray] = []
         self._grams: list[np.ndarray] = []
         self._whiteners: list[np.ndarray] = []
         self._neighbours: list[dict[int, np.ndarray]] = []
-        self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray]] = {}
+        # chart -> its neighbours' y_j, one row each in ``_neighbours``' order (room to grow after them)
+        self._neighbour_rows: list[np.ndarray] = []
+        # chart -> its neighbour ids, y_j and half-spaces (``_half_spaces``), until a neighbour is added
+        self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray]] = {}
         self._counts = np.zeros(64)  # N_i: times chart i was chosen for sampling (floats, for ``choose``)
 
     def __len__(self) -> int:
@@ -289,24 +329,40 @@ class Atlas:
         cid = len(self._origins)
         links: dict[int, np.ndarray] = {}
         if cid:
-            others = np.array(self._origins)
-            near = np.flatnonzero(self.metric.norms(others - origin) <= 2.0 * self.radius)
+            near = np.flatnonzero(self.metric.norms(self._origin_rows[:cid] - origin) <= 2.0 * self.radius)
             for j in near.tolist():
                 links[j] = proj @ (self._origins[j] - origin)
-                self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
+                y_new = self._neighbours[j][cid] = self._projectors[j] @ (origin - self._origins[j])
+                rows, k = self._neighbour_rows[j], len(self._neighbours[j]) - 1
+                if k == len(rows):
+                    rows = self._neighbour_rows[j] = np.concatenate([rows, np.empty_like(rows)])
+                rows[k] = y_new
                 self._neighbour_cache.pop(j, None)
+        if cid == len(self._origin_rows):
+            self._origin_rows = np.concatenate([self._origin_rows, np.empty_like(self._origin_rows)])
+        self._origin_rows[cid] = origin
         self._origins.append(origin)
         self._bases.append(basis)
         self._projectors.append(proj)
         self._grams.append(gram)
         self._whiteners.append(np.linalg.inv(np.linalg.cholesky(gram)).T)
         self._neighbours.append(links)
+        rows = np.empty((max(8, 2 * len(links)), CHART_DIMENSION))
+        for k, y_j in enumerate(links.values()):
+            rows[k] = y_j
+        self._neighbour_rows.append(rows)
         if cid == len(self._counts):
             self._counts = np.concatenate([self._counts, np.zeros(len(self._counts))])
         return cid
 
     def origin(self, cid: int) -> np.ndarray:
         return self._origins[cid]
+
+    def origins(self) -> np.ndarray:
+        """(n, 9) every chart's origin, row ``cid`` chart ``cid``'s (a read-only view)."""
+        rows = self._origin_rows[: len(self)]
+        rows.flags.writeable = False
+        return rows
 
     def basis(self, cid: int) -> np.ndarray:
         return self._bases[cid]
@@ -322,25 +378,36 @@ class Atlas:
     def neighbour_ids(self, cid: int) -> tuple[int, ...]:
         return tuple(self._neighbours[cid])
 
-    def _neighbour_arrays(self, cid: int) -> tuple[tuple[int, ...], np.ndarray]:
-        """Chart ``cid``'s neighbour ids and their y_j (k, 3), cached until a neighbour is added."""
+    def _neighbour_arrays(self, cid: int) -> tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """Chart ``cid``'s neighbour ids, their y_j (k, 3) and half-spaces, cached until a neighbour is added."""
         cached = self._neighbour_cache.get(cid)
         if cached is None:
-            links = self._neighbours[cid]
-            ids = tuple(links)
-            ys = np.array([links[j] for j in ids]).reshape(len(ids), CHART_DIMENSION)
-            cached = self._neighbour_cache[cid] = (ids, ys)
+            ids = tuple(self._neighbours[cid])
+            ys = self._neighbour_rows[cid][: len(ids)]
+            cached = self._neighbour_cache[cid] = (ids, ys, *_half_spaces(ys, self._grams[cid]))
         return cached
 
     def membership(self, cid: int, x: np.ndarray) -> Membership:
-        """``membership`` of ``x`` (9,) in chart ``cid``, from the cached projector."""
-        ids, ys = self._neighbour_arrays(cid)
-        return _membership(self._origins[cid], self._bases[cid], self._projectors[cid], self._grams[cid],
-                           self.radius, self.epsilon, ids, ys, np.asarray(x, dtype=float), self.metric)
+        """``membership`` of ``x`` (9,) in chart ``cid``, from the cached projector and half-spaces."""
+        ids, _, gy, bound = self._neighbour_arrays(cid)
+        y, reach, within_radius, within_epsilon = _criteria(
+            self._origins[cid], self._bases[cid], self._projectors[cid], self.radius, self.epsilon,
+            np.asarray(x, dtype=float), self.metric)
+        return Membership(y=y, reach=reach, within_radius=within_radius, within_epsilon=within_epsilon,
+                          violated=_violated_of(ids, gy, bound, y))
 
     def contains(self, cid: int, x: np.ndarray) -> bool:
-        """Both criteria and all half-spaces of chart ``cid`` hold at ``x``."""
-        return self.membership(cid, x).inside
+        """Both criteria and all half-spaces of chart ``cid`` hold at ``x`` (``membership(cid, x).inside``).
+
+        The planner asks this of most charts it files a node in: the tests
+        stop at the first that fails.
+        """
+        y, _, _, valid = _criteria(self._origins[cid], self._bases[cid], self._projectors[cid], self.radius,
+                                   self.epsilon, np.asarray(x, dtype=float), self.metric, lazy=True)
+        if not valid:
+            return False
+        ids, _, gy, bound = self._neighbour_arrays(cid)
+        return not ids or not bool((2.0 * (gy @ y) > bound).any())
 
     def assign(self, cid: int, x: np.ndarray) -> int | None:
         """Algorithm 1's chart bookkeeping for a new manifold point ``x`` reached from chart ``cid``.
@@ -349,10 +416,14 @@ class Atlas:
         half-spaces and criteria, else a violated neighbour that covers it.
         None means no chart covers ``x`` and the caller should open one there.
         """
-        m = self.membership(cid, x)
-        if not m.violated:
-            return cid if m.valid else None
-        for j in m.violated:
+        x = np.asarray(x, dtype=float)
+        y, _, _, valid = _criteria(self._origins[cid], self._bases[cid], self._projectors[cid], self.radius,
+                                   self.epsilon, x, self.metric, lazy=True)
+        ids, _, gy, bound = self._neighbour_arrays(cid)
+        violated = _violated_of(ids, gy, bound, y)  # ``membership(cid, x)``'s, without building it
+        if not violated:
+            return cid if valid else None
+        for j in violated:
             if self.contains(j, x):
                 return j
         return None
@@ -374,13 +445,13 @@ class Atlas:
     def charts(self) -> tuple[Chart, ...]:
         return tuple(self.chart(i) for i in range(len(self)))
 
-    def choose(self, rng: np.random.Generator, among: list[int] | None = None) -> int:
+    def choose(self, rng: np.random.Generator, among: Sequence[int] | np.ndarray | None = None) -> int:
         """Pick a chart with the paper's p_i proportional to (max N - N_i)^2 and count it.
 
         ``among``: only these chart ids compete (a two-tree planner samples
         each tree's own charts); None: all of them.
         """
-        ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=int)
+        ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=np.intp)
         counts = self._counts[ids]
         weights = (counts.max() - counts) ** 2
         total = weights.sum()
@@ -392,7 +463,7 @@ class Atlas:
             # rng.choice(len(counts), p=weights / total) without its checks of
             # p (most of its cost): the same cdf and the same one uniform
             # draw, so the same chart and the same stream afterwards.
-            cdf = np.cumsum(weights / total)
+            cdf = (weights / total).cumsum()
             cdf /= cdf[-1]
             k = int(cdf.searchsorted(rng.random(), side="right"))
         cid = int(ids[k])

@@ -15,6 +15,9 @@ The new node is then filed into an existing chart or opens a new one.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 
 from crhil.model import StaticsModel
@@ -22,6 +25,11 @@ from crhil.planning.atlas import Atlas, Metric
 from crhil.planning.continuation import State
 from crhil.planning.rrt_star import Counters, Proposal, Tree
 from crhil.planning.settings import PlannerConfig
+
+
+def clip(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``np.clip(tau, lo, hi)`` on (3,) tensions: its min(max(tau, lo), hi), without its dispatch."""
+    return np.minimum(np.maximum(tau, lo), hi)
 
 
 class AtlasExtender:
@@ -54,8 +62,15 @@ class AtlasExtender:
         cid = self.atlas.assign(proposal_chart, x) if proposal_chart >= 0 else None
         return self.atlas.add(x, tree.basis(node)) if cid is None else cid
 
+    def node_coordinates(self, tree: Tree, node: int) -> np.ndarray:
+        """y (3,) of ``tree``'s node in the chart it is filed in (computed once: neither ever changes)."""
+        y = tree.chart_y.get(node)
+        if y is None:
+            y = tree.chart_y[node] = self.atlas.coordinates(tree.charts[node], tree.states[node].x)
+        return y
+
     def propose(self, tree: Tree, rng: np.random.Generator, goal: State | None,
-                among: list[int] | None = None) -> Proposal | None:
+                among: Sequence[int] | np.ndarray | None = None) -> Proposal | None:
         """SAMPLE (a chart, ``among`` these ids when given; or ``goal``) and STEER from the nearest node."""
         delta = rng.uniform(0.5, 1.0)
         if goal is None:
@@ -64,17 +79,30 @@ class AtlasExtender:
             c, x_rand = -1, goal.x
         return self.steer(tree, x_rand, c, delta)
 
-    def sample(self, rng: np.random.Generator, delta: float, among: list[int] | None = None) -> tuple[int, np.ndarray]:
+    def sample(self, rng: np.random.Generator, delta: float,
+               among: Sequence[int] | np.ndarray | None = None) -> tuple[int, np.ndarray]:
         """A chart by the paper's rule and a point at delta beta R from its origin: (chart id, x (9,))."""
-        atlas = self.atlas
-        c = atlas.choose(rng, among)
+        c, z = self.sample_direction(rng, delta, among)
+        return c, self.sample_point(c, z)
+
+    def sample_direction(self, rng: np.random.Generator, delta: float,
+                         among: Sequence[int] | np.ndarray | None = None) -> tuple[int, np.ndarray]:
+        """``sample``'s draws: (chart id, z (3,) with |z| = delta beta R); ``sample_point`` makes the point.
+
+        A caller that may refuse the chart draws the same stream without the point.
+        """
+        c = self.atlas.choose(rng, among)
         # Uniform direction in the metric: y = L^-T z with G = L L^T, so
         # ||Phi y||_M = |z|. A plain normal y would point almost only
         # along the length, which M weighs 100 per metre-unit.
         z = rng.normal(size=3)
-        z *= delta * self.config.exploration * self.config.chart_radius / np.linalg.norm(z)
-        y = atlas.whiten(c, z)
-        return c, atlas.origin(c) + atlas.basis(c) @ y
+        z *= delta * self.config.exploration * self.config.chart_radius / math.sqrt(z.dot(z))  # np.linalg.norm(z)
+        return c, z
+
+    def sample_point(self, c: int, z: np.ndarray) -> np.ndarray:
+        """x (9,): the point of chart ``c`` in direction ``z`` (``sample_direction``'s), y = L^-T z."""
+        atlas = self.atlas
+        return atlas.origin(c) + atlas.basis(c) @ atlas.whiten(c, z)
 
     def steer(self, tree: Tree, x_rand: np.ndarray, c: int, delta: float) -> Proposal | None:
         """Algorithm 1's step from ``x_rand``'s nearest node, in that node's chart (``c``: the sample's chart)."""
@@ -82,7 +110,7 @@ class AtlasExtender:
         near = tree.nearest(x_rand)
         near_state = tree.states[near]
         c_near = tree.charts[near]
-        dy = atlas.coordinates(c_near, x_rand) - atlas.coordinates(c_near, near_state.x)
+        dy = atlas.coordinates(c_near, x_rand) - self.node_coordinates(tree, near)
         basis = atlas.basis(c_near)
         span = metric.norm(basis @ dy)
         if span < 1e-9:
@@ -93,7 +121,7 @@ class AtlasExtender:
             # The paper: solve at the sample when it came from the nearest
             # node's chart, else step delta beta R towards its projection.
             reach = span if c == c_near else min(span, delta * self.config.exploration * self.config.chart_radius)
-        tau = np.clip(near_state.tau + dy * (reach / span), self.lo, self.hi)
+        tau = clip(near_state.tau + dy * (reach / span), self.lo, self.hi)
         dtau = tau - near_state.tau
         if metric.tau_norm(dtau) < 1e-9:
             return None

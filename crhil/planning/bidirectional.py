@@ -44,8 +44,8 @@ import numpy as np
 
 from crhil.model import StaticsModel
 from crhil.planning import path_charts
-from crhil.planning.atlas import Metric
-from crhil.planning.atlas_rrt_star import AtlasExtender
+from crhil.planning.atlas import Metric, einsum
+from crhil.planning.atlas_rrt_star import AtlasExtender, clip
 from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode
 from crhil.planning.rrt_star import PROGRESS_PERIOD_S, PlanProgress, Proposal, Tree, _is_ancestor, path_points
@@ -105,7 +105,10 @@ def run_bidirectional(
     chart_bounds_mm: dict[int, float] = {}
     start_tip = root.tip_position_m
     goal_tips = np.array([g.tip_position_m for g in goal_states])
-    side_charts: tuple[list[int], list[int]] = ([], [])  # the charts each tree's nodes are filed in
+    # the charts each tree's nodes are filed in, in filing order: ids in an array each
+    # (``Atlas.choose`` takes them as they are), its first side_count[side] entries
+    side_charts = [np.empty(64, dtype=np.intp) for _ in (START, GOAL)]
+    side_count = [0, 0]
     side_chart_set: tuple[set[int], set[int]] = (set(), set())
 
     def filed(side: int, node: int) -> None:
@@ -116,7 +119,10 @@ def run_bidirectional(
                 (np.linalg.norm(tip - start_tip) + np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3)
         if cid not in side_chart_set[side]:
             side_chart_set[side].add(cid)
-            side_charts[side].append(cid)
+            if side_count[side] == len(side_charts[side]):
+                side_charts[side] = np.concatenate([side_charts[side], np.empty_like(side_charts[side])])
+            side_charts[side][side_count[side]] = cid
+            side_count[side] += 1
 
     for side in (START, GOAL):
         for n in range(len(trees[side])):
@@ -134,12 +140,19 @@ def run_bidirectional(
     def connect(tree: Tree, a: int, b_state: State, optional: bool = True) -> Edge | None:
         return run.connect(tree.states[a], tree.tangent(a), b_state, optional)
 
+    # The best join changes only with a new join or a rewire (which moves
+    # costs); the loop asks for it several times an iteration.
+    best_known: list[tuple[float, _Join | None]] = []
+
     def best_join() -> tuple[float, _Join | None]:
+        if best_known:
+            return best_known[0]
         best, which = math.inf, None
         for j in joins:
             c = trees[START].costs[j.a] + j.cost_mm + trees[GOAL].costs[j.b]
             if c < best:
                 best, which = c, j
+        best_known.append((best, which))
         return best, which
 
     def record_join(side: int, n: int, m: int, e: Edge) -> None:
@@ -150,6 +163,7 @@ def run_bidirectional(
             joins.append(_Join(n, m, inner, e.cost_mm))
         else:
             joins.append(_Join(m, n, tuple(reversed(inner)), e.cost_mm))
+        best_known.clear()
         if first_path_nodes is None:
             first_path_nodes = total_nodes()
             first_path_time = budget.elapsed()
@@ -158,7 +172,7 @@ def run_bidirectional(
         """Join node ``n`` of ``trees[side]`` to the other tree, or step the other tree towards it."""
         other = trees[1 - side]
         s = trees[side].states[n]
-        candidates = other.within(s.x, config.goal_radius)
+        nearest, candidates = other.nearest_within(s.x, config.goal_radius)
         if len(candidates):
             # Once a path exists, only a join whose lower bound beats it (informed).
             best_mm = best_join()[0]
@@ -173,9 +187,8 @@ def run_bidirectional(
                     record_join(side, n, m, e)
                     return
             return
-        m = other.nearest(s.x)
         # One greedy step of the other tree towards n (RRTConnect's connect).
-        grown = grow(1 - side, _steer(other, m, s, config, metric, extender))
+        grown = grow(1 - side, _steer(other, nearest, s, config, metric, extender))
         if grown is not None and metric.norm(other.states[grown].x - s.x) <= config.goal_radius:
             e = connect(other, grown, s, optional=False)
             if e is not None and e.valid:
@@ -196,12 +209,11 @@ def run_bidirectional(
             counters.failed += 1
             return None
         new_state = ext.end
-        closest = tree.nearest(new_state.x)
+        closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
             return None
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
-        neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m
         # Once a path exists, an optional edge that cannot lead to a shorter
         # one is not checked (informed): its cost so far plus the straight
@@ -210,8 +222,8 @@ def run_bidirectional(
         informed = math.isfinite(best_mm)
         h_new = to_go_mm(side, tip) if informed else 0.0
         others = neighbours[neighbours != near]
-        bounds = sorted(zip((tree.costs_of(others) + tree.tip_distances_mm(others, tip)).tolist(),
-                            others.tolist(), strict=True))
+        costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        bounds = sorted(zip((costs + tips_mm).tolist(), others.tolist(), strict=True))
         for bound, j in bounds[: config.max_rewire_checks]:
             if bound >= best_cost or bound + h_new >= best_mm:
                 break
@@ -222,9 +234,11 @@ def run_bidirectional(
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
         filed(side, new)
-        others = neighbours[neighbours != best_parent]
-        via_new = best_cost + tree.tip_distances_mm(others, tip)
-        gain = via_new - tree.costs_of(others)
+        if best_parent != near:  # else the same nodes, whose costs and tips have not changed
+            others = neighbours[neighbours != best_parent]
+            costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        via_new = best_cost + tips_mm
+        gain = via_new - costs
         keep = gain < 0.0
         if informed:
             keep &= via_new + to_go_mm_many(side, tree.tips[others]) < best_mm
@@ -233,22 +247,25 @@ def run_bidirectional(
             e = connect(tree, new, tree.states[j])
             if e is not None and e.valid and best_cost + e.cost_mm < tree.costs[j] and not _is_ancestor(tree, j, new):
                 tree.reparent(j, new, best_cost + e.cost_mm, e.states[:-1])
+                best_known.clear()
                 counters.rewires += 1
         return new
 
     def to_go_mm(side: int, tip: np.ndarray) -> float:
         """A lower bound of the tip path [mm] from ``tip`` to the far end of ``trees[side]``'s search (a goal, or the start)."""
         if side == START:
-            return float(np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3
-        return float(np.linalg.norm(tip - start_tip)) * 1e3
+            d = goal_tips - tip
+            return float(np.sqrt(np.add.reduce(d * d, axis=1)).min()) * 1e3  # np.linalg.norm(d, axis=1)'s sums
+        d = tip - start_tip
+        return math.sqrt(d.dot(d)) * 1e3  # np.linalg.norm(d)'s sum
 
     def to_go_mm_many(side: int, tips: np.ndarray) -> np.ndarray:
         """``to_go_mm`` of each row of ``tips`` (k, 3) [m], (k,) [mm]."""
         if side == START:
             d = tips[:, None, :] - goal_tips[None, :, :]
-            return np.sqrt(np.einsum("kgj,kgj->kg", d, d)).min(axis=1) * 1e3  # type: ignore[no-any-return]
+            return np.sqrt(einsum("kgj,kgj->kg", d, d)).min(axis=1) * 1e3  # type: ignore[no-any-return]
         d = tips - start_tip
-        return np.sqrt(np.einsum("kj,kj->k", d, d)) * 1e3  # type: ignore[no-any-return]
+        return np.sqrt(einsum("kj,kj->k", d, d)) * 1e3  # type: ignore[no-any-return]
 
     def informed_chart_ok(cid: int, best_mm: float) -> bool:
         bound_mm = chart_bounds_mm.get(cid)
@@ -281,7 +298,8 @@ def run_bidirectional(
         if config.goal_bias > 0.0 and rng.random() < config.goal_bias:
             target = other.states[len(other) - 1]
         best_mm = best_join()[0]
-        proposal = _informed_propose(extender, tree, rng, target, side_charts[side], best_mm, informed_chart_ok)
+        proposal = _informed_propose(extender, tree, rng, target, side_charts[side][: side_count[side]], best_mm,
+                                     informed_chart_ok)
         new = grow(side, proposal)
         if new is not None:
             try_join(side, new)
@@ -334,19 +352,19 @@ def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: 
     atlas = extender.atlas
     c_near = tree.charts[near]
     near_state = tree.states[near]
-    dy = atlas.coordinates(c_near, target.x) - atlas.coordinates(c_near, near_state.x)
+    dy = atlas.coordinates(c_near, target.x) - extender.node_coordinates(tree, near)
     span = metric.norm(atlas.basis(c_near) @ dy)
     if span < 1e-9:
         return None
     reach = min(config.extension or config.exploration * config.chart_radius, span)
-    tau = np.clip(near_state.tau + dy * (reach / span), extender.lo, extender.hi)
+    tau = clip(near_state.tau + dy * (reach / span), extender.lo, extender.hi)
     if metric.tau_norm(tau - near_state.tau) < 1e-9:
         return None
     return Proposal(near, tau, None, c_near)
 
 
 def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Generator, target: State | None,
-                      among: list[int], best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
+                      among: np.ndarray, best_mm: float, chart_ok: Callable[[int, float], bool]) -> Proposal | None:
     """AtlasRRT*'s SAMPLE among this tree's charts and STEER; once a path exists, charts that cannot shorten it are redrawn.
 
     Each tree samples its own charts: on the shared atlas the other tree's
@@ -356,14 +374,14 @@ def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Genera
     if target is not None:
         return extender.propose(tree, rng, target)
     delta = rng.uniform(0.5, 1.0)
-    cid, x_rand = extender.sample(rng, delta, among)
+    cid, z = extender.sample_direction(rng, delta, among)
     if math.isfinite(best_mm):
         for _ in range(INFORMED_DRAWS - 1):
             if chart_ok(cid, best_mm):
                 break
             # A refused chart keeps its count, so the paper's rule draws it less.
-            cid, x_rand = extender.sample(rng, delta, among)
-    return extender.steer(tree, x_rand, cid, delta)
+            cid, z = extender.sample_direction(rng, delta, among)
+    return extender.steer(tree, extender.sample_point(cid, z), cid, delta)
 
 
 __all__ = ["run_bidirectional"]

@@ -24,7 +24,7 @@ import numpy as np
 
 from crhil.model import StaticsModel
 from crhil.planning import path_charts
-from crhil.planning.atlas import Atlas, Metric
+from crhil.planning.atlas import Atlas, Metric, einsum
 from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
 from crhil.planning.run_context import Clock, Counters, open_run
@@ -63,6 +63,9 @@ class Extender(Protocol):
         ...
 
 
+_EYE3 = np.eye(3)
+
+
 class Tree:
     """Nodes, parents, costs, lazily computed tangents and metric-scaled coordinates.
 
@@ -75,7 +78,9 @@ class Tree:
         self.metric = metric
         self._tangent_at = tangent_at
         self._tangents: dict[int, np.ndarray] = {}
+        self._bases: dict[int, np.ndarray] = {}
         self._scale = metric.sqrt
+        self._tau_scale = self._scale[6:]
         self.scaled = np.empty((capacity, 9))
         self.tau_scaled = self.scaled[:, 6:]
         self.tips = np.empty((capacity, 3))
@@ -86,6 +91,8 @@ class Tree:
         self.edges: list[tuple[State, ...]] = []  # continuation points from the parent, end excluded
         self.children: list[set[int]] = []
         self.charts: list[int] = []
+        # node -> y (3,): its coordinates in chart ``charts[node]``, kept by the extender that steers there
+        self.chart_y: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.states)
@@ -118,32 +125,44 @@ class Tree:
         return top
 
     def basis(self, i: int) -> np.ndarray:
-        """Phi (9, 3) at node i."""
-        return np.vstack([self.tangent(i), np.eye(3)])
+        """Phi (9, 3) at node i, read-only (one array for every chart opened at the node)."""
+        phi = self._bases.get(i)
+        if phi is None:
+            phi = np.empty((9, 3))
+            phi[:6] = self.tangent(i)
+            phi[6:] = _EYE3
+            phi.flags.writeable = False
+            self._bases[i] = phi
+        return phi
 
     def nearest(self, x: np.ndarray) -> int:
         d = self.scaled[: len(self)] - x * self._scale
-        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        return int(einsum("ij,ij->i", d, d).argmin())
 
     def nearest_tau(self, tau: np.ndarray) -> int:
-        d = self.tau_scaled[: len(self)] - tau * self._scale[6:]
-        return int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        d = self.tau_scaled[: len(self)] - tau * self._tau_scale
+        return int(einsum("ij,ij->i", d, d).argmin())
 
     def within(self, x: np.ndarray, radius: float) -> np.ndarray:
         """Indices of nodes within ``radius`` (M) of ``x``, nearest first."""
         d = self.scaled[: len(self)] - x * self._scale
-        d2 = np.einsum("ij,ij->i", d, d)
-        idx = np.flatnonzero(d2 <= radius * radius)
-        return idx[np.argsort(d2[idx])]
+        return _within(einsum("ij,ij->i", d, d), radius)
+
+    def nearest_within(self, x: np.ndarray, radius: float) -> tuple[int, np.ndarray]:
+        """``nearest(x)`` and ``within(x, radius)`` from one pass over the nodes."""
+        d = self.scaled[: len(self)] - x * self._scale
+        d2 = einsum("ij,ij->i", d, d)
+        return int(d2.argmin()), _within(d2, radius)
 
     def tip_distance_mm(self, i: int, tip: np.ndarray) -> float:
         """Straight distance [mm] from node ``i``'s tip to ``tip`` (3,) [m]: a lower bound of the tip path."""
-        return float(np.linalg.norm(self.tips[i] - tip)) * 1e3
+        d = self.tips[i] - tip
+        return math.sqrt(d.dot(d)) * 1e3  # np.linalg.norm(d)'s sum
 
     def tip_distances_mm(self, nodes: np.ndarray, tip: np.ndarray) -> np.ndarray:
         """``tip_distance_mm`` of each of ``nodes`` (k,), (k,) [mm]."""
         d = self.tips[nodes] - tip
-        return np.sqrt(np.einsum("ij,ij->i", d, d)) * 1e3  # type: ignore[no-any-return]
+        return np.sqrt(einsum("ij,ij->i", d, d)) * 1e3  # type: ignore[no-any-return]
 
     def costs_of(self, nodes: np.ndarray) -> np.ndarray:
         """Costs [mm] of ``nodes`` (k,)."""
@@ -276,17 +295,16 @@ def run_rrt_star(
         new_state = ext.end
         # A goal-biased sample steers the same nearest node the same way
         # every time; without this the tree fills with copies of one node.
-        closest = tree.nearest(new_state.x)
+        closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
             continue
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
-        neighbours = tree.within(new_state.x, config.neighbour_radius)
         tip = new_state.tip_position_m
         # Choose parent: cheapest lower bound first, stop at the first valid edge.
         others = neighbours[neighbours != near]
-        bounds = sorted(zip((tree.costs_of(others) + tree.tip_distances_mm(others, tip)).tolist(),
-                            others.tolist(), strict=True))
+        costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        bounds = sorted(zip((costs + tips_mm).tolist(), others.tolist(), strict=True))
         for bound, j in bounds[: config.max_rewire_checks]:
             if bound >= best_cost:
                 break
@@ -297,8 +315,10 @@ def run_rrt_star(
         new = tree.add(new_state, best_parent, best_cost, best_edge)
         tree.charts[new] = extender.added(tree, new, proposal.chart)
         # Rewire: neighbours the new node might shorten, most promising first.
-        others = neighbours[neighbours != best_parent]
-        gain = best_cost + tree.tip_distances_mm(others, tip) - tree.costs_of(others)
+        if best_parent != near:  # else the same nodes, whose costs and tips have not changed
+            others = neighbours[neighbours != best_parent]
+            costs, tips_mm = tree.costs_of(others), tree.tip_distances_mm(others, tip)
+        gain = best_cost + tips_mm - costs
         gains = sorted((g, j) for g, j in zip(gain.tolist(), others.tolist(), strict=True) if g < 0.0)
         for _, j in gains[: config.max_rewire_checks]:
             e = connect(new, tree.states[j])
@@ -341,6 +361,12 @@ def run_rrt_star(
     )
     return PlanResult(status, config.planner, seed, path, cost, charts, nodes, stats,
                       goal_index=goal_ids[best_goal] if best_goal >= 0 else -1, config=config.as_dict())
+
+
+def _within(d2: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the squared distances ``d2`` (n,) within ``radius``, nearest first."""
+    idx = (d2 <= radius * radius).nonzero()[0]
+    return idx[d2[idx].argsort()]
 
 
 def _is_ancestor(tree: Tree, a: int, b: int) -> bool:

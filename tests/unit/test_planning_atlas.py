@@ -148,6 +148,41 @@ def test_the_growing_atlas_and_its_frozen_charts_give_one_membership():
     assert seen_inside and seen_violated  # both outcomes were exercised
 
 
+def test_membership_stays_one_answer_while_the_atlas_grows():
+    """Charts added between queries (each one a new neighbour, past the rows first kept) change no answer.
+
+    The atlas keeps each chart's neighbour rows and half-spaces between
+    queries; a frozen chart built afresh after each addition is the reference.
+    """
+    rng = np.random.default_rng(8)
+    atlas = Atlas(METRIC, radius=9.0, epsilon=5.0)
+    points = [np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-10.0, 10.0, size=2), [0.06]])
+              for _ in range(60)]
+    answers = {True: 0, False: 0}
+    for k in range(24):
+        atlas.add(np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-6.0, 6.0, size=2), [0.06]]),
+                  np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)]))
+        np.testing.assert_array_equal(atlas.origins(), [atlas.origin(i) for i in range(len(atlas))])
+        for x in points[k::6]:
+            for cid in range(len(atlas)):
+                chart = atlas.chart(cid)
+                live, frozen = atlas.membership(cid, x), at.membership(chart, x, METRIC)
+                np.testing.assert_array_equal(live.y, frozen.y)
+                assert (live.reach, live.within_radius, live.within_epsilon) == \
+                    (frozen.reach, frozen.within_radius, frozen.within_epsilon)
+                assert set(live.violated) == set(frozen.violated)
+                assert atlas.contains(cid, x) == frozen.inside
+                answers[frozen.inside] += 1
+                # assign: the chart itself when no half-space excludes x, else the first violated one that holds it
+                held = [j for j in live.violated if at.membership(atlas.chart(j), x, METRIC).inside]
+                expected = (cid if live.valid else None) if not live.violated else (held[0] if held else None)
+                assert atlas.assign(cid, x) == expected
+    assert max(len(c.neighbour_ids) for c in atlas.charts()) > 8  # rows grew past their first room
+    assert answers[True] and answers[False]
+    with pytest.raises(ValueError):
+        atlas.origins()[0, 0] = 1.0  # a view of the atlas's own array, not to be written
+
+
 def test_locating_on_a_path_keys_charts_by_generation_and_falls_back_to_a_valid_chart():
     from dataclasses import replace
 
@@ -195,3 +230,34 @@ def test_chart_choice_is_the_papers_rule_drawn_as_rng_choice_draws_it():
         else:
             assert got == expected
     assert mine.random() == reference.random()
+
+
+def test_a_sample_is_its_direction_then_its_point_on_one_stream(model1, scenario1, start1):
+    """``sample`` = ``sample_direction`` + ``sample_point``: the same charts, points and random stream."""
+    from crhil.planning import config_from_mapping
+    from crhil.planning.atlas_rrt_star import AtlasExtender
+    from crhil.planning.continuation import State
+    from crhil.planning.rrt_star import Counters
+
+    config = config_from_mapping(scenario1.planner, "scenario1")
+    root = State.of(start1, model1)
+    mine, theirs = AtlasExtender(model1, root, config, Counters()), AtlasExtender(model1, root, config, Counters())
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        origin = np.concatenate([root.x[:6] + 0.01 * rng.normal(size=6), root.x[6:8] + rng.normal(size=2),
+                                 root.x[8:]])
+        basis = np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)])
+        mine.atlas.add(origin, basis)
+        theirs.atlas.add(origin, basis)
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    among = np.array([0, 2, 3, 5])
+    for _ in range(40):
+        c, x = mine.sample(a, 0.75, among)
+        d, z = theirs.sample_direction(b, 0.75, among)
+        assert c == d and c in among
+        np.testing.assert_array_equal(x, theirs.sample_point(d, z))
+        y = theirs.atlas.coordinates(c, x)
+        reach = theirs.metric.norm(theirs.atlas.basis(c) @ y)
+        assert reach == pytest.approx(0.75 * config.exploration * config.chart_radius, rel=1e-9)
+    assert mine.atlas.samples == theirs.atlas.samples
+    assert a.random() == b.random()
