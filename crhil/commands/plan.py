@@ -16,6 +16,8 @@ file records no wall-clock time.
 
 from __future__ import annotations
 
+import math
+
 import argparse
 import sys
 import time
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     from crhil.errors import ConfigError
     from crhil.io_paths import check_output
     from crhil.model import StaticsModel
-    from crhil.planning import PlanStatus, config_from_mapping, plan
+    from crhil.planning import PlanProgress, PlanStatus, config_from_mapping, plan
     from crhil.records.plan_file import write_plan
 
     out = check_output(Path(args.output), "-o", [args.problem, args.calibration])
@@ -94,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
     result = plan(model, problem.start, [problem.goal], config, rng=np.random.default_rng(args.seed),
                   seed=args.seed, clock=time.perf_counter, progress=line)
     if line is not None:
+        # The last redraw shows where planning ended: a fast plan may finish
+        # before the first periodic update after its start.
+        st = result.stats
+        line(PlanProgress(st.nodes, st.charts, result.cost_mm if result.success else math.nan, st.time_s))
         sys.stderr.write("\n")
     if result.status in (PlanStatus.INVALID_START, PlanStatus.INVALID_GOAL):
         raise ConfigError(f"{problem.source}: {result.message}")

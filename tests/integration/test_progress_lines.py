@@ -43,9 +43,12 @@ def test_plan_shows_a_progress_line_on_a_tty(tmp_path) -> None:
                          "--max-nodes", "150"], tty=True)
     assert code == 0, err
     lines = LINE.findall(err)
+    # One at the start, one every 0.2 s, and the last where planning ended
+    # (however fast the machine plans): the whole 150 nodes and the path.
     assert len(lines) >= 2, err
     nodes = [int(n) for n, *_ in lines]
-    assert nodes == sorted(nodes) and nodes[-1] <= 150
+    assert nodes == sorted(nodes) and nodes[-1] == 150
+    assert lines[-1][2].startswith("best ")
     assert all(int(c) >= 1 for _, c, _, _ in lines)
     elapsed = [float(t) for *_, t in lines]
     assert elapsed == sorted(elapsed)
