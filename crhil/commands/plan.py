@@ -16,9 +16,8 @@ file records no wall-clock time.
 
 from __future__ import annotations
 
-import math
-
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
