@@ -29,16 +29,9 @@ The checks between consecutive configurations k-1 and k:
 - the corrector moved lambda by at most ``max_correction`` times the
   predicted step (in M): a larger correction means Newton left the branch
   it was following;
-- the backbone swept between the two samples stays clear of every solid
-  (:mod:`crhil.planning.sweep`). Points are paired by arc length from the
-  base (a longer rod's extra piece pairs with the shorter rod's tip) and
-  each pair moves on a straight line: a point moving delta between two
-  points at clearances c1, c2 stays at least (c1 + c2 - delta) / 2 outside
-  a convex solid, so delta < c1 + c2 at every pair proves the swept
-  backbone collision-free. Pairing by arc length rather than by node index matters: a length change
-  slides nodes along the backbone by up to the change, while the curve
-  near a contact barely moves. The tip alone bounds nothing: in scenario 1
-  it swings 5 mm while the node next to the ball moves 1 mm.
+- the backbone swept between the two samples stays clear of every solid:
+  every pair of points at one arc length moves less than the sum of its
+  clearances (:mod:`crhil.planning.sweep` says why that proves it).
 
 A step that fails a check other than collision or a fold is halved, up to
 ``max_halvings`` times, before the edge is declared invalid. The step size
@@ -164,12 +157,13 @@ class ContinuationSettings:
     reuse_jacobian
         The corrector's first Newton step uses the previous point's exact
         F_lambda instead of evaluating it at the predictor (a residual alone
-        there, a fifth of the cost); every later step, and the point it
-        accepts, has the exact Jacobian at its own iterate. A first step
-        that does not reduce the residual is taken again with the exact
-        Jacobian. Consecutive points are a step apart in M, so the reused
-        Jacobian is close: on scenario 1 a 300-node plan takes 13 % less
-        CPU time, and the 20-seed suite's success is unchanged
+        there: 16-21 us against 46 us with the Jacobian on scenario 2);
+        every later step, and the point it accepts, has the exact Jacobian
+        at its own iterate. A first step that does not reduce the residual
+        is taken again with the exact Jacobian. Consecutive points are a
+        step apart in M, so the reused Jacobian is close: a 300-node
+        scenario 1 plan takes about 9 % less CPU time (scenario 2 the
+        same), and the 20-seed suite's success is unchanged
         (plans/README.md).
     match_tolerance
         Largest ||lambda_end - lambda_target||_M when the edge must arrive

@@ -7,6 +7,10 @@ line: a point moving delta between two points at clearances c1, c2 stays at
 least (c1 + c2 - delta) / 2 outside a convex solid, so delta < c1 + c2 at
 every pair proves the swept backbone collision-free. The pairs are taken
 at both rods' node arc lengths (each rod resampled linearly at the other's).
+Pairing by arc length rather than by node index matters: a length change
+slides nodes along the backbone by up to the change, while the curve near
+a contact barely moves. The tip alone bounds nothing: in scenario 1 it
+swings 5 mm while the node next to the ball moves 1 mm.
 
 Quick accept, the same verdict: a resampled point lies within half a chord
 of a node, the distance to a solid is 1-Lipschitz, and a state's clearance
