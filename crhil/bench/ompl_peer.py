@@ -17,10 +17,10 @@ full rank), collision-free.
 
 The same problem as crhil's planners get (``ambient_box``, ``configure_atlas``):
 
-- the tensions are bounded by the box crhil's atlas planners sample and
-  step in (spanned by the start and goal, widened by ``tension_margin_n``,
-  cut to the robot's limits; the length keeps its whole range); OMPL's
-  atlas walk stops at the ambient bounds;
+- the tensions are bounded by the robot's limits, the box crhil's growing
+  tension box grows into (``crhil.planning.tension_box``; a user's fixed
+  ``"margin"`` box when the problem asks for one); OMPL's atlas walk stops
+  at the ambient bounds;
 - lambda is not bounded by crhil's atlas planners; OMPL needs bounds, so
   they are the free-space lambda range over the actuation box (the
   RRT*-(lambda, tau) box) grown to hold the start's and goal's lambda, all
@@ -102,18 +102,18 @@ def available() -> bool:
 def ambient_box(model: Any, config: Any, ends_x: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """OMPL's ambient bounds in x = (lambda, tau): (lo (9,), hi (9,)); see the module docstring."""
     from crhil.planning.baselines import lambda_box
+    from crhil.planning.tension_box import TensionBox
 
     margin = np.asarray(config.lambda_margin, dtype=float)
     ends = np.array(ends_x, dtype=float)
     lam_lo, lam_hi = lambda_box(model, margin)
     lam_lo = np.minimum(lam_lo, ends[:, :6].min(axis=0) - margin)
     lam_hi = np.maximum(lam_hi, ends[:, :6].max(axis=0) + margin)
-    robot = model.robot
-    tau_lo, tau_hi = robot.tau_lower.copy(), robot.tau_upper.copy()
-    if config.tension_margin_n is not None:  # crhil's atlas planners' tension box (AtlasExtender.bound)
-        tau_lo[:2] = np.maximum(tau_lo[:2], ends[:, 6:8].min(axis=0) - config.tension_margin_n)
-        tau_hi[:2] = np.minimum(tau_hi[:2], ends[:, 6:8].max(axis=0) + config.tension_margin_n)
-    return np.concatenate([lam_lo, tau_lo]), np.concatenate([lam_hi, tau_hi])
+    # A fixed box is crhil's; OMPL cannot grow one, so crhil's growing box
+    # is the box it grows into: the robot's limits.
+    kind = "margin" if config.tension_box == "margin" else "limits"
+    box = TensionBox(model.robot, kind, ends[:, 6:], config.tension_margin_n)
+    return np.concatenate([lam_lo, box.lo]), np.concatenate([lam_hi, box.hi])
 
 
 def configure_atlas(space: Any, config: Any) -> None:

@@ -25,11 +25,7 @@ from crhil.planning.atlas import Atlas, Metric
 from crhil.planning.continuation import State
 from crhil.planning.rrt_star import Counters, Proposal, Tree
 from crhil.planning.settings import PlannerConfig
-
-
-def clip(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """``np.clip(tau, lo, hi)`` on (3,) tensions: its min(max(tau, lo), hi), without its dispatch."""
-    return np.minimum(np.maximum(tau, lo), hi)
+from crhil.planning.tension_box import TensionBox
 
 
 class AtlasExtender:
@@ -41,21 +37,26 @@ class AtlasExtender:
         self.counters = counters
         self.metric = Metric.of(config.metric)
         self.atlas = Atlas(self.metric, radius=config.chart_radius, epsilon=config.chart_epsilon)
-        self.lo = model.robot.tau_lower
-        self.hi = model.robot.tau_upper
         self._last_delta = 1.0
         self.bound([root])
 
     def bound(self, ends: list[State]) -> None:
-        """Limit tensions to the box spanned by ``ends`` plus the configured margin."""
-        robot = self.model.robot
-        self.lo, self.hi = robot.tau_lower.copy(), robot.tau_upper.copy()
-        margin = self.config.tension_margin_n
-        if margin is None:
-            return
-        taus = np.array([e.tau for e in ends])
-        self.lo[:2] = np.maximum(self.lo[:2], taus[:, :2].min(axis=0) - margin)
-        self.hi[:2] = np.minimum(self.hi[:2], taus[:, :2].max(axis=0) + margin)
+        """The tension box of ``config.tension_box`` for these ends (``crhil.planning.tension_box``)."""
+        self.box = TensionBox(self.model.robot, self.config.tension_box, [e.tau for e in ends],
+                              self.config.tension_margin_n)
+
+    @property
+    def lo(self) -> np.ndarray:
+        return self.box.lo
+
+    @property
+    def hi(self) -> np.ndarray:
+        return self.box.hi
+
+    def failed(self, proposal: Proposal | None) -> None:
+        """An extension by ``proposal`` failed or came to nothing new: the box may grow."""
+        if proposal is not None:
+            self.box.failed(proposal.wanted)
 
     def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
         x = tree.states[node].x
@@ -121,9 +122,10 @@ class AtlasExtender:
             # The paper: solve at the sample when it came from the nearest
             # node's chart, else step delta beta R towards its projection.
             reach = span if c == c_near else min(span, delta * self.config.exploration * self.config.chart_radius)
-        tau = clip(near_state.tau + dy * (reach / span), self.lo, self.hi)
+        wanted = near_state.tau + dy * (reach / span)
+        tau = self.box.clip(wanted)
         dtau = tau - near_state.tau
         if metric.tau_norm(dtau) < 1e-9:
             return None
-        return Proposal(near, tau, None, c_near)
+        return Proposal(near, tau, None, c_near, wanted if self.box.cut(wanted, tau) else None)
 

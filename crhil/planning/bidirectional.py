@@ -45,7 +45,7 @@ import numpy as np
 from crhil.model import StaticsModel
 from crhil.planning import path_charts
 from crhil.planning.atlas import Metric, einsum
-from crhil.planning.atlas_rrt_star import AtlasExtender, clip
+from crhil.planning.atlas_rrt_star import AtlasExtender
 from crhil.planning.continuation import Edge, State
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode
 from crhil.planning.rrt_star import PROGRESS_PERIOD_S, PlanProgress, Proposal, Tree, _is_ancestor, path_points
@@ -207,11 +207,13 @@ def run_bidirectional(
         ext = edge(near_state, proposal.tau, tree.tangent(near) @ (proposal.tau - near_state.tau), None)
         if not ext.valid:
             counters.failed += 1
+            extender.failed(proposal)
             return None
         new_state = ext.end
         closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
+            extender.failed(proposal)
             return None
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
         tip = new_state.tip_position_m
@@ -357,10 +359,11 @@ def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: 
     if span < 1e-9:
         return None
     reach = min(config.extension or config.exploration * config.chart_radius, span)
-    tau = clip(near_state.tau + dy * (reach / span), extender.lo, extender.hi)
+    wanted = near_state.tau + dy * (reach / span)
+    tau = extender.box.clip(wanted)
     if metric.tau_norm(tau - near_state.tau) < 1e-9:
         return None
-    return Proposal(near, tau, None, c_near)
+    return Proposal(near, tau, None, c_near, wanted if extender.box.cut(wanted, tau) else None)
 
 
 def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Generator, target: State | None,

@@ -22,7 +22,8 @@ from typing import Any
 
 # The paper's AtlasRRT* settings (the two-tree planner's paper settings are its charts').
 _PAPER_ATLAS: Mapping[str, Any] = MappingProxyType({
-    "chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0, "tension_margin_n": None,
+    "chart_radius": 10.0, "chart_epsilon": 5.0, "exploration": 5.0, "extension": 0.0, "tension_box": "limits",
+    "tension_margin_n": None,
 })
 
 

@@ -21,6 +21,7 @@ from crhil.input_limits import PLANNER_INT_RANGES
 from crhil.model.stability import Check, StabilityMode
 from crhil.planning.atlas import PAPER_METRIC_DIAGONAL
 from crhil.planning.registry import DEFAULT_PLANNER, PLANNERS, REGISTRY
+from crhil.planning.tension_box import TENSION_BOXES
 
 STABILITY_MODES = ("energy", "rank")
 MAX_SWEEP_HALVINGS = PLANNER_INT_RANGES["sweep_halvings"][1]
@@ -91,14 +92,16 @@ class PlannerConfig:
         paper; see ``crhil.planning.continuation``). Energy mode always does.
     min_node_distance
         A new node closer than this to an existing one is dropped.
+    tension_box
+        Where the atlas planners may steer the tensions
+        (``crhil.planning.tension_box``): ``"grow"`` (a box that starts as
+        the ends' tensions and grows, up to the robot's limits, where
+        extensions cut by it fail), ``"limits"`` (the robot's whole range,
+        the paper's) or ``"margin"`` (the ends' tensions widened by
+        ``tension_margin_n``, fixed: a user's explicit choice). The length
+        always keeps its whole range.
     tension_margin_n
-        AtlasRRT* samples and steps only inside the box of tensions spanned
-        by the start and the goals, widened by this margin on each side [N]
-        and cut to the robot's limits; the length keeps its whole range.
-        None: the robot's whole tension range (the paper). Paths between
-        contact branches live within a few newtons of their ends, while the
-        robot's range is +-70 N: sampling all of it spreads the tree where no
-        path goes (the bar problem plans in 0 of 5 seeds without the box).
+        The ``"margin"`` box's widening on each side [N]; only with it.
     lambda_margin
         RRT*-(lambda,tau): half-widths (6,) [N m, N] added around the free-space
         lambda range to make the sampling box.
@@ -128,7 +131,8 @@ class PlannerConfig:
     min_node_distance: float = 0.5
     stability: str = "energy"
     keep_det_sign: bool = False
-    tension_margin_n: float | None = 8.0
+    tension_box: str = "grow"
+    tension_margin_n: float | None = None
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 
     def __post_init__(self) -> None:
@@ -161,6 +165,12 @@ class PlannerConfig:
             raise ConfigError(f"planner.sweep_halvings must be at most {MAX_SWEEP_HALVINGS}, got {self.sweep_halvings}")
         if self.max_iterations < 1 or self.connect_iterations < 1:
             raise ConfigError("planner.max_iterations and connect_iterations must be at least 1")
+        if self.tension_box not in TENSION_BOXES:
+            raise ConfigError(f"planner.tension_box must be one of {', '.join(TENSION_BOXES)}, "
+                              f"got {self.tension_box!r}")
+        if (self.tension_box == "margin") != (self.tension_margin_n is not None):
+            raise ConfigError('planner.tension_margin_n goes with tension_box = "margin", and only with it '
+                              f'(tension_box {self.tension_box!r}, tension_margin_n {self.tension_margin_n!r})')
         if self.tension_margin_n is not None and not (
                 self.tension_margin_n > 0 and math.isfinite(self.tension_margin_n)):
             raise ConfigError(f"planner.tension_margin_n must be a positive number, got {self.tension_margin_n!r}")
