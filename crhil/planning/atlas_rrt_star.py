@@ -53,11 +53,6 @@ class AtlasExtender:
     def hi(self) -> np.ndarray:
         return self.box.hi
 
-    def failed(self, proposal: Proposal | None) -> None:
-        """An extension by ``proposal`` failed or came to nothing new: the box may grow."""
-        if proposal is not None:
-            self.box.failed(proposal.wanted)
-
     def added(self, tree: Tree, node: int, proposal_chart: int) -> int:
         x = tree.states[node].x
         cid = self.atlas.assign(proposal_chart, x) if proposal_chart >= 0 else None
@@ -122,10 +117,9 @@ class AtlasExtender:
             # The paper: solve at the sample when it came from the nearest
             # node's chart, else step delta beta R towards its projection.
             reach = span if c == c_near else min(span, delta * self.config.exploration * self.config.chart_radius)
-        wanted = near_state.tau + dy * (reach / span)
-        tau = self.box.clip(wanted)
+        tau = self.box.clip(near_state.tau + dy * (reach / span))
         dtau = tau - near_state.tau
         if metric.tau_norm(dtau) < 1e-9:
             return None
-        return Proposal(near, tau, None, c_near, wanted if self.box.cut(wanted, tau) else None)
+        return Proposal(near, tau, None, c_near)
 

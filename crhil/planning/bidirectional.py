@@ -207,13 +207,11 @@ def run_bidirectional(
         ext = edge(near_state, proposal.tau, tree.tangent(near) @ (proposal.tau - near_state.tau), None)
         if not ext.valid:
             counters.failed += 1
-            extender.failed(proposal)
             return None
         new_state = ext.end
         closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
-            extender.failed(proposal)
             return None
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
         tip = new_state.tip_position_m
@@ -359,11 +357,10 @@ def _steer(tree: Tree, near: int, target: State, config: PlannerConfig, metric: 
     if span < 1e-9:
         return None
     reach = min(config.extension or config.exploration * config.chart_radius, span)
-    wanted = near_state.tau + dy * (reach / span)
-    tau = extender.box.clip(wanted)
+    tau = extender.box.clip(near_state.tau + dy * (reach / span))
     if metric.tau_norm(tau - near_state.tau) < 1e-9:
         return None
-    return Proposal(near, tau, None, c_near, wanted if extender.box.cut(wanted, tau) else None)
+    return Proposal(near, tau, None, c_near)
 
 
 def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Generator, target: State | None,

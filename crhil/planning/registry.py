@@ -65,10 +65,14 @@ def _load(target: str) -> Callable[..., Any]:
 
 
 _SPECS = (
-    # Extension 12 (one-tree: 8): bar planned 19/20 seeds against 16/20 at 8, the other problems 19-20/20.
+    # The paper's charts and steps over the robot's whole tension range: on the eight bundled problems
+    # (20 seeds, first path) as fast as or faster than the charts tuned for the one-tree planner within
+    # the ends' tensions +-8 N (R 6, beta 2, extension 12), and those planned none of swing, wall or
+    # excursion; every smaller or larger R or beta measured lost on scenario 1 (plans/README.md).
     # Sweep halvings 3 (one-tree: 0): bar 14/20 -> 20/20 and passage 18/20 -> 20/20 on the split-step model.
     PlannerSpec("atlas-birrt-star", "bidirectional AtlasRRT*: start and goal trees on one atlas (the default)",
-                "crhil.planning.registry:_run_bidirectional", defaults={"extension": 12.0, "sweep_halvings": 3}, paper=_PAPER_ATLAS),
+                "crhil.planning.registry:_run_bidirectional",
+                defaults={**_PAPER_ATLAS, "sweep_halvings": 3}, paper=_PAPER_ATLAS),
     PlannerSpec("atlas-rrt-star", "the paper's AtlasRRT* (Table I)", "crhil.planning.registry:_run_one_tree",
                 paper=_PAPER_ATLAS, extender="crhil.planning.atlas_rrt_star:AtlasExtender"),
     PlannerSpec("rrt-star-tau", "the paper's RRT*-tau baseline", "crhil.planning.registry:_run_one_tree",

@@ -45,15 +45,12 @@ class Proposal:
         (6,) when the target equilibrium is already solved (baselines), else None.
     chart
         Chart the extension was planned in (AtlasRRT*), else -1.
-    wanted
-        (3,) the target before the tension box cut it, or None when the box did not.
     """
 
     near: int
     tau: np.ndarray
     lam_target: np.ndarray | None = None
     chart: int = -1
-    wanted: np.ndarray | None = None
 
 
 class Extender(Protocol):
@@ -239,7 +236,6 @@ def run_rrt_star(
     extender = make_extender(model, root, config, counters)
     if hasattr(extender, "bound"):
         extender.bound([root, *goal_states])
-    failed = getattr(extender, "failed", None)  # the atlas planner's growing tension box
     tree.charts[0] = extender.added(tree, 0, -1)
     goal_nodes: dict[int, int] = {}  # goal index -> node
     first_path_nodes: int | None = None
@@ -295,8 +291,6 @@ def run_rrt_star(
                    proposal.lam_target)
         if not ext.valid:
             counters.failed += 1
-            if failed is not None:
-                failed(proposal)
             continue
         new_state = ext.end
         # A goal-biased sample steers the same nearest node the same way
@@ -304,8 +298,6 @@ def run_rrt_star(
         closest, neighbours = tree.nearest_within(new_state.x, config.neighbour_radius)
         if metric.norm(tree.states[closest].x - new_state.x) < config.min_node_distance:
             counters.failed += 1
-            if failed is not None:
-                failed(proposal)
             continue
         best_parent, best_cost, best_edge = near, tree.costs[near] + ext.cost_mm, ext.states[:-1]
         tip = new_state.tip_position_m

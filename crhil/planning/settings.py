@@ -94,12 +94,10 @@ class PlannerConfig:
         A new node closer than this to an existing one is dropped.
     tension_box
         Where the atlas planners may steer the tensions
-        (``crhil.planning.tension_box``): ``"grow"`` (a box that starts as
-        the ends' tensions and grows, up to the robot's limits, where
-        extensions cut by it fail), ``"limits"`` (the robot's whole range,
-        the paper's) or ``"margin"`` (the ends' tensions widened by
-        ``tension_margin_n``, fixed: a user's explicit choice). The length
-        always keeps its whole range.
+        (``crhil.planning.tension_box``): ``"limits"`` (the robot's whole
+        range, +-max_tension_n: the default and the paper's) or
+        ``"margin"`` (the ends' tensions widened by ``tension_margin_n``: a
+        user's explicit choice). The length always keeps its whole range.
     tension_margin_n
         The ``"margin"`` box's widening on each side [N]; only with it.
     lambda_margin
@@ -131,7 +129,7 @@ class PlannerConfig:
     min_node_distance: float = 0.5
     stability: str = "energy"
     keep_det_sign: bool = False
-    tension_box: str = "grow"
+    tension_box: str = "limits"
     tension_margin_n: float | None = None
     lambda_margin: tuple[float, ...] = (0.3, 0.3, 0.02, 10.0, 10.0, 10.0)
 

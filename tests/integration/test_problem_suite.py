@@ -66,8 +66,28 @@ CASES = {
     "excursion": Case(
         detour=((0.0, 0.0, 0.025), (28.0, 0.0, 0.025), (28.0, 0.0, 0.090), (10.0, 0.0, 0.090)),
         direct=(((0.0, 0.0, 0.025), (10.0, 0.0, 0.090)),
-                # the default tension box's edge: the ends' largest tau1 plus 8 N
+                # the old default tension box's edge: the ends' largest tau1 plus 8 N
                 ((0.0, 0.0, 0.025), (18.0, 0.0, 0.025), (18.0, 0.0, 0.090), (10.0, 0.0, 0.090))),
+    ),
+    # Release, swing out of the bending plane past the short bar's end, bend to +x there, swing back.
+    "swing": Case(
+        detour=((3.0, 0.0, 0.085), (-3.0, 0.0, 0.085), (-3.0, 25.0, 0.085), (6.0, 25.0, 0.085), (3.0, 0.0, 0.085)),
+        direct=(((3.0, 0.0, 0.085), (3.0, 40.0, 0.085), (3.0, 0.0, 0.085)),   # swinging at the start's bend folds
+                ((3.0, 0.0, 0.085), (3.0, -40.0, 0.085), (3.0, 0.0, 0.085)),
+                # retracting as far as min_length_m allows, then releasing and extending
+                ((3.0, 0.0, 0.085), (3.0, 0.0, 0.075), (-3.0, 0.0, 0.075), (-3.0, 0.0, 0.085), (3.0, 0.0, 0.085)),
+                # the same swing past the bar's end at |tau2| 20 N: too close to it
+                ((3.0, 0.0, 0.085), (-3.0, 0.0, 0.085), (-3.0, 20.0, 0.085), (6.0, 20.0, 0.085), (3.0, 0.0, 0.085))),
+    ),
+    # The same past the wall's one end, at tau2 = 30 N.
+    "wall": Case(
+        detour=((3.0, 0.0, 0.085), (-3.0, 0.0, 0.085), (-3.0, 30.0, 0.085), (6.0, 30.0, 0.085), (3.0, 0.0, 0.085)),
+        direct=(((3.0, 0.0, 0.085), (3.0, 40.0, 0.085), (3.0, 0.0, 0.085)),
+                ((3.0, 0.0, 0.085), (3.0, -40.0, 0.085), (3.0, 0.0, 0.085)),
+                ((3.0, 0.0, 0.085), (3.0, 0.0, 0.075), (-3.0, 0.0, 0.075), (-3.0, 0.0, 0.085), (3.0, 0.0, 0.085)),
+                ((3.0, 0.0, 0.085), (-3.0, 0.0, 0.085), (-3.0, 25.0, 0.085), (6.0, 25.0, 0.085), (3.0, 0.0, 0.085)),
+                # round the far end: the wall reaches beyond the robot's reach
+                ((3.0, 0.0, 0.085), (-3.0, 0.0, 0.085), (-3.0, -40.0, 0.085), (6.0, -40.0, 0.085), (3.0, 0.0, 0.085))),
     ),
 }
 NAMES = tuple(CASES)
@@ -187,6 +207,50 @@ def test_excursion_needs_tens_of_newtons() -> None:
     for t1, t2 in ((6.0, 0.0), (12.0, 0.0), (18.0, 0.0), (18.0, 8.0), (20.0, 0.0)):
         _, why = _follow(model, start.lam, [(0.0, 0.0, 0.025), (t1, t2, 0.025), (t1, t2, 0.090)])
         assert "collision" in why, (t1, t2)
-    # The planner's tension box (the ends' plus the problem's margin) holds the detour.
+    # The detour lies within the robot's limits, the default planner's tension box.
     peak = max(tau[0] for tau in CASES["excursion"].detour)
-    assert max(problem.start.tau[0], problem.goal.tau[0]) + problem.planner["tension_margin_n"] >= peak
+    assert peak > max(problem.start.tau[0], problem.goal.tau[0]) + 8.0
+    assert peak <= problem.robot.max_tension_n
+
+
+@pytest.mark.parametrize("name", ["swing", "wall"])
+def test_swing_and_wall_are_two_branches_at_one_tau_joined_far_out_of_the_plane(name) -> None:
+    problem = bundled_problem(name)
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    start, goal = _ends(problem, model)
+    np.testing.assert_array_equal(start.tau, goal.tau)
+    assert start.tip_position_m[0] < -3e-3 and goal.tip_position_m[0] > 3e-3
+    # Retracting is blocked: the bar problem's way (beneath the bar at 62 mm) needs less than min_length_m.
+    assert problem.robot.min_length_m == 0.075
+    need = max(abs(tau[1]) for tau in CASES[name].detour)
+    assert need >= 25.0 and need <= problem.robot.max_tension_n
+
+
+def test_no_bundled_problem_carries_planner_settings() -> None:
+    """A problem is solved with the planner's defaults: none ships a [planner] table (scenario 1's rank
+    stability is the bench's choice, ``crhil.bench.planners.SUITE_STABILITY``)."""
+    for name in BUNDLED_PROBLEMS:
+        assert bundled_problem(name).planner == {}, name
+        assert "[planner]" not in (PLANS / f"{name}.toml").read_text(), name
+
+
+@pytest.mark.parametrize("name", ["swing", "wall", "excursion"])
+def test_crhil_plan_solves_the_excursion_problems_with_its_defaults(name, tmp_path, capsys) -> None:
+    """Through ``crhil plan``: the default planner finds the path far from the ends' tensions; the old
+    default box (the ends' tensions +-8 N, now an explicit user option) cannot hold it."""
+    from crhil.records.plan_file import read_plan
+
+    out = tmp_path / f"{name}.mcap"
+    assert main(["plan", str(PLANS / f"{name}.toml"), "-o", str(out), "--seed", "0", "--max-nodes", "150",
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["status"] == "exact"
+    taus = np.array([w.tau for w in read_plan(out).waypoints])
+    ends = np.array([bundled_problem(name).start.tau, bundled_problem(name).goal.tau])
+    assert np.abs(taus[:, :2]).max() > np.abs(ends[:, :2]).max() + 8.0
+    boxed = tmp_path / f"{name}-margin.toml"
+    boxed.write_text((PLANS / f"{name}.toml").read_text()
+                     + '\n[planner]\ntension_box = "margin"\ntension_margin_n = 8.0\n')
+    assert main(["plan", str(boxed), "-o", str(tmp_path / "boxed.mcap"), "--seed", "0", "--max-nodes", "150",
+                 "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["status"] == "no_path"

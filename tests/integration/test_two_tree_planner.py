@@ -151,11 +151,10 @@ def test_paper_settings_change_the_settings_recorded_in_the_plan_file(run_crhil,
     for key, value in PAPER[planner].items():
         assert paper[key] == value
     if planner == "atlas-rrt-star":
-        # The paper's R, epsilon, beta and delta beta R step over the whole tension range,
-        # over excursion's own [planner] tension_margin_n = 25.
+        # The paper's R, epsilon, beta and delta beta R step over the whole tension range.
         assert (paper["chart_radius"], paper["chart_epsilon"], paper["exploration"]) == (10.0, 5.0, 5.0)
-        assert paper["extension"] == 0.0 and paper["tension_margin_n"] is None
-        assert (ours["chart_radius"], ours["extension"], ours["tension_margin_n"]) == (6.0, 8.0, 25.0)
+        assert paper["extension"] == 0.0 and paper["tension_box"] == "limits" and paper["tension_margin_n"] is None
+        assert (ours["chart_radius"], ours["extension"], ours["tension_box"]) == (6.0, 8.0, "limits")
     else:
         assert paper["extension"] == ours["extension"] == 20.0
     # Flags still win over the paper's values.
