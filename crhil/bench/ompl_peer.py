@@ -1,8 +1,9 @@
 """The OMPL peer: AtlasStateSpace + one of OMPL's planners on crhil's compiled residual and validity check.
 
 Run one seed per process (``python -m crhil.bench.ompl_peer PROBLEM SEED
-CPU_LIMIT_S [PLANNER [STABILITY]]``): OMPL 2.0.1's ``RNG.setSeed`` works
-only before its first random number in a process. Prints one JSON object.
+CPU_LIMIT_S [PLANNER [STABILITY]]``, PROBLEM a bundled name or a problem
+file): OMPL 2.0.1's ``RNG.setSeed`` works only before its first random
+number in a process. Prints one JSON object.
 ``PLANNER`` is a key of ``OMPL_PLANNERS`` (default: the problem's best,
 ``best_planner``); ``STABILITY`` is ``energy`` or ``rank`` (default: the
 problem's ``[planner] stability``, else energy).
@@ -74,12 +75,17 @@ OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "B
 # sweep of every planner above at seed 0 with a 4 s CPU limit (plans/README.md, "OMPL's planners on
 # the suite"); the bench runs both and flags the better.
 OMPL_BEST = {"scenario1": ("KPIECE1", "PRM"), "scenario2": ("PRMstar", "PRM"), "bar": ("BKPIECE1", "PRMstar"),
-             "passage": ("PRMstar", "AORRTC"), "branches": ("BKPIECE1",), "excursion": ("KPIECE1",)}
+             "passage": ("PRMstar", "AORRTC"), "branches": ("BKPIECE1",), "excursion": ("KPIECE1",),
+             "swing": ("KPIECE1", "BKPIECE1"), "wall": ("BKPIECE1",)}
+
+
+# A problem not in the sweep (a user's file) gets the planners that were the fastest on some suite problem.
+OMPL_UNSWEPT = ("KPIECE1", "BKPIECE1", "PRMstar")
 
 
 def candidates(problem: str) -> tuple[str, ...]:
-    """OMPL's best planners on a suite problem (RRTConnect for a problem not in the sweep)."""
-    return OMPL_BEST.get(problem, ("RRTConnect",))
+    """OMPL's best planners on a suite problem (``OMPL_UNSWEPT`` for a problem not in the sweep)."""
+    return OMPL_BEST.get(problem, OMPL_UNSWEPT)
 
 
 def best_planner(problem: str) -> str:
@@ -155,12 +161,12 @@ def run_peer(scenario: str, seed: int, cpu_limit_s: float, planner_name: str | N
     from ompl import base as ob
     from ompl import geometric as og
 
-    from crhil.bench.statics import bundled_problem
+    from crhil.bench.planners import load_bench_problem
     from crhil.model import Check, StabilityMode, StaticsModel
     from crhil.planning import config_from_mapping
 
     planner_name = planner_name or best_planner(scenario)
-    problem = bundled_problem(scenario)
+    problem = load_bench_problem(scenario)
     config = config_from_mapping(problem.planner, scenario, stability=stability)
     check = Check(StabilityMode(config.stability), explain=False)
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)

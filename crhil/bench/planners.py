@@ -59,8 +59,20 @@ PAPER_TABLE = {
 
 
 def suite_stability(problem: str) -> str:
-    """The stability a suite problem is benchmarked in."""
-    return SUITE_STABILITY.get(problem, "energy")
+    """The stability a problem is benchmarked in: a bundled problem's suite mode; a file's ``[planner]``
+    ``stability`` (default energy)."""
+    if problem in BUNDLED_PROBLEMS:
+        return SUITE_STABILITY.get(problem, "energy")
+    return str(load_bench_problem(problem).planner.get("stability", "energy"))
+
+
+def load_bench_problem(problem: str):  # type: ignore[no-untyped-def]
+    """A bundled problem by name, else the problem file at that path (``crhil.config.load_problem``)."""
+    if problem in BUNDLED_PROBLEMS:
+        return bundled_problem(problem)
+    from crhil.config import load_problem
+
+    return load_problem(problem)
 
 
 def _median(values: list[Any]) -> float | None:
@@ -296,9 +308,10 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         key = (problem_name, name, mode, paper)
         if key in cache:
             return cache[key]
-        problem = bundled_problem(problem_name)
+        problem = load_bench_problem(problem_name)
         model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-        config = config_from_mapping(problem.planner, f"<bundled {problem_name}.toml>", paper=paper,
+        source = f"<bundled {problem_name}.toml>" if problem_name in BUNDLED_PROBLEMS else problem.source
+        config = config_from_mapping(problem.planner, source, paper=paper,
                                      planner=name, max_nodes=max_nodes, stability=mode,
                                      stop_at_first_path=first_path or None)
         settings = "paper" if paper else "ours"
@@ -369,10 +382,29 @@ def _names(text: str | None, known: Sequence[str], flag: str) -> tuple[str, ...]
     return names
 
 
+def problem_names(text: str | None) -> tuple[str, ...]:
+    """``--problems``: bundled names and problem files (each file read and checked here, one line if it fails)."""
+    from crhil.errors import ConfigError
+
+    if not text:
+        return BUNDLED_PROBLEMS
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise ConfigError("--problems: empty list")
+    for name in names:
+        if name in BUNDLED_PROBLEMS:
+            continue
+        if not name.endswith(".toml") and "/" not in name:
+            raise ConfigError(f"--problems: {name} is neither a bundled problem ({', '.join(BUNDLED_PROBLEMS)}) "
+                              "nor a problem file (a path ending in .toml)")
+        load_bench_problem(name)  # a ConfigError names the file and key
+    return names
+
+
 def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
     from crhil.bench.ompl_peer import OMPL_PLANNERS
 
-    problems = _names(getattr(args, "problems", None), BUNDLED_PROBLEMS, "--problems")
+    problems = problem_names(getattr(args, "problems", None))
     planners = _names(getattr(args, "planners", None), PLANNERS, "--planners")
     from crhil.errors import ConfigError
 

@@ -39,8 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--fast-only", action="store_true",
                    help="loop: only the --sim --fast run's per-cycle compute (no wall-clock runs, estimator or replans)")
     p.add_argument("--problems", metavar="LIST",
-                   help="planners: comma-separated bundled problems (default all: "
-                        "scenario1,scenario2,bar,passage,branches,excursion)")
+                   help="planners: comma-separated bundled problems and problem files (PATH.toml; "
+                        "default every bundled problem: scenario1,scenario2,bar,passage,branches,excursion,swing,wall)")
     p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
     p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
     p.add_argument("--first-path", action="store_true",

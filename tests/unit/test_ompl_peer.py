@@ -43,16 +43,21 @@ def test_ompl_bounds_hold_the_start_and_goal_and_use_crhils_tension_box(name):
     np.testing.assert_array_equal(hi[6:], extender.hi)
 
 
-def test_ompl_box_without_a_tension_margin_is_the_robots_range():
-    """The paper's settings (no tension margin): the robot's whole range, as for crhil's planners."""
+def test_ompl_box_is_the_robots_range_or_a_users_margin_box():
+    """The default (crhil's whole-limits box): the robot's range; a user's margin box: the ends +- margin."""
     import dataclasses
 
     from crhil.bench.ompl_peer import ambient_box
 
     model, config, start, goal = _ends("branches")
-    lo, hi = ambient_box(model, dataclasses.replace(config, tension_margin_n=None), [start.x, goal.x])
+    assert config.tension_box == "limits"
+    lo, hi = ambient_box(model, config, [start.x, goal.x])
     np.testing.assert_array_equal(lo[6:], model.robot.tau_lower)
     np.testing.assert_array_equal(hi[6:], model.robot.tau_upper)
+    boxed = dataclasses.replace(config, tension_box="margin", tension_margin_n=8.0)
+    lo, hi = ambient_box(model, boxed, [start.x, goal.x])
+    np.testing.assert_array_equal(lo[6:], [12.0, -8.0, model.robot.min_length_m])  # branches' ends: (20 N, 0)
+    np.testing.assert_array_equal(hi[6:], [28.0, 8.0, model.robot.max_length_m])
 
 
 def test_best_ompl_row_has_more_successes_then_less_cpu_and_faces_the_default():

@@ -138,3 +138,37 @@ def test_first_path_mode_reports_the_full_runs_reach(report):
         else:
             assert row["first_cpu_s_median"] is None
     assert quick["vs_ompl"] == []  # no OMPL rows to face
+
+
+def test_bench_planners_takes_a_users_problem_file_beside_a_bundled_name(tmp_path, capsys):
+    """``--problems`` mixes bundled names and files; the file's own [planner] table is used, and the OMPL
+    rows run on the file too (their subprocess reads it)."""
+    import json
+    from pathlib import Path
+
+    from crhil.cli import main
+
+    text = (Path(__file__).resolve().parents[2] / "plans" / "swing.toml").read_text()
+    lab = tmp_path / "lab.toml"  # a name no bundled problem has
+    lab.write_text(text.replace('name = "swing"', 'name = "lab"') + '\n[planner]\nmax_samples = 4000\n')
+    argv = ["bench", "planners", "--problems", f"scenario2,{lab}", "--planners", "atlas-birrt-star", "--seeds", "1",
+            "--first-path", "--no-table-i", "--json", "--ompl-planners", "KPIECE1", "--ompl-time-limit", "0.5"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {(r["problem"], r["planner"]): r for r in out["rows"]}
+    ours = rows[(str(lab), "atlas-birrt-star")]
+    assert ours["runs"] == 1 and ours["successes"] == 1 and ours["stability"] == "energy"
+    assert ("scenario2", "atlas-birrt-star") in rows
+    if out["ompl_available"]:
+        ompl = rows[(str(lab), "ompl-atlas-kpiece1")]
+        assert ompl["runs"] == 1 and ompl["errors"] == [], ompl
+        assert ompl["nodes_median"] is not None and ompl["nodes_median"] > 1  # it planned on the file's problem
+
+
+def test_bench_planners_refuses_a_bad_problem_file_in_one_line(run_crhil, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[start]\ntau = [0.0, 0.0, 0.05]\n[goal]\ntau = [1.0, 0.0, 0.05]\n[planner]\nwobble = 1\n')
+    out = run_crhil("bench", "planners", "--problems", str(bad), "--no-ompl", timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.toml" in lines[0]
