@@ -72,15 +72,13 @@ import numpy as np
 OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "BKPIECE1", "LBKPIECE1",
                  "BITstar", "AORRTC", "FMT", "BFMT")
 # OMPL's two fastest planners to a first path per suite problem (one where only one planned), from a
-# sweep of every planner above at seed 0 with a 4 s CPU limit (plans/README.md, "OMPL's planners on
-# the suite"); the bench runs both and flags the better.
+# sweep of every planner above at seed 0 with a 4 s CPU limit, in the robot's whole tension range
+# (plans/README.md, "OMPL's planners on the suite"); the bench runs both and flags the better.
 OMPL_BEST = {"scenario1": ("KPIECE1", "PRM"), "scenario2": ("PRMstar", "PRM"), "bar": ("BKPIECE1", "PRMstar"),
-             "passage": ("PRMstar", "AORRTC"), "branches": ("BKPIECE1",), "excursion": ("KPIECE1",),
-             "swing": ("KPIECE1", "BKPIECE1"), "wall": ("BKPIECE1",)}
-
-
+             "passage": ("RRTConnect", "PRMstar"), "branches": ("AORRTC", "RRTConnect"),
+             "excursion": ("RRTConnect", "KPIECE1"), "swing": ("KPIECE1", "BKPIECE1"), "wall": ("BKPIECE1",)}
 # A problem not in the sweep (a user's file) gets the planners that were the fastest on some suite problem.
-OMPL_UNSWEPT = ("KPIECE1", "BKPIECE1", "PRMstar")
+OMPL_UNSWEPT = ("RRTConnect", "KPIECE1", "BKPIECE1")
 
 
 def candidates(problem: str) -> tuple[str, ...]:

@@ -188,7 +188,8 @@ class PlannerBenchReport:
         stat_head = f"{'success':>8} {'nodes1':>7} {'cost mm':>8} {'first s':>7} {'time s':>7}"
         head = (f"{'problem':<10} {'planner':<24} {'mode':<6} {stat_head} {'cpu s':>7} {'1st cpu':>7} "
                 f"{'solves':>7} {'valid':>5}")
-        lines = [f"The suite: {self.seeds} seeds, {self.max_nodes} nodes, our settings, medians over successful "
+        settings = "the paper's settings" if any(r.get("settings") == "paper" for r in self.rows) else "our settings"
+        lines = [f"The suite: {self.seeds} seeds, {self.max_nodes} nodes, {settings}, medians over successful "
                  "runs (* the default planner, + OMPL's best; valid: OMPL's paths that pass crhil's edge test)",
                  head, "-" * len(head)]
         for r in self.rows:
@@ -287,8 +288,10 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
                       progress: bool = True, max_nodes: int = 300,
                       problems: Sequence[str] = BUNDLED_PROBLEMS, planners: Sequence[str] = PLANNERS,
                       table_i: bool = True, ompl_planners: Sequence[str] | None = None,
-                      first_path: bool = False, ompl_only: bool = False, jobs: int = 1) -> PlannerBenchReport:
-    """Run the bench; ``ompl_only`` runs OMPL's rows alone (no planner of ours, no Table I)."""
+                      first_path: bool = False, ompl_only: bool = False, jobs: int = 1,
+                      paper_settings: bool = False) -> PlannerBenchReport:
+    """Run the bench; ``ompl_only`` runs OMPL's rows alone (no planner of ours, no Table I);
+    ``paper_settings``: the suite's rows with each planner's paper settings (``crhil plan --paper-settings``)."""
     from crhil.bench.ompl_peer import available
     from crhil.commands.plan import progress_line
     from crhil.model import StaticsModel
@@ -335,8 +338,8 @@ def run_planner_bench(*, seeds: int = 10, ompl: bool = True, ompl_time_limit_s: 
         mode = suite_stability(problem_name)
         for name in planners:
             report.rows.append({"problem": problem_name, "planner": name, "default": name == DEFAULT_PLANNER,
-                                "stability": mode, "settings": "ours",
-                                **summary(name, problem_name, mode, False)})
+                                "stability": mode, "settings": "paper" if paper_settings else "ours",
+                                **summary(name, problem_name, mode, paper_settings)})
         report.rows += [r for r in ompl_rows if r["problem"] == problem_name]
     if table_i:
         for problem_name in (p for p in TABLE_I_PROBLEMS if p in problems):
@@ -419,4 +422,5 @@ def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
                              progress=not args.json and sys.stderr.isatty(), problems=problems, planners=planners,
                              table_i=not getattr(args, "no_table_i", False), ompl_planners=ompl_planners,
                              first_path=getattr(args, "first_path", False), ompl_only=ompl_only,
-                             jobs=getattr(args, "jobs", 1))
+                             jobs=getattr(args, "jobs", 1), paper_settings=getattr(args, "paper_settings", False),
+                             max_nodes=getattr(args, "max_nodes", 300))

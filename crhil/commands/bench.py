@@ -43,6 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "default every bundled problem: scenario1,scenario2,bar,passage,branches,excursion,swing,wall)")
     p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
     p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
+    p.add_argument("--max-nodes", type=int_in(2, 100_000), default=300,
+                   help="planners: node budget of each run, in [2, 1e5] (default 300, the paper's)")
+    p.add_argument("--paper-settings", action="store_true",
+                   help="planners: the suite's rows with each planner's paper settings (as crhil plan --paper-settings)")
     p.add_argument("--first-path", action="store_true",
                    help="planners: stop each run at its first path (reach and time to it, cheaply; the same "
                         "first path as the full run)")

@@ -172,3 +172,20 @@ def test_bench_planners_refuses_a_bad_problem_file_in_one_line(run_crhil, tmp_pa
     assert out.returncode == 2 and "Traceback" not in out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "bad.toml" in lines[0]
+
+
+def test_bench_planners_paper_settings_plan_the_suite_as_crhil_plan_paper_settings_does(capsys):
+    import json
+
+    from crhil.cli import main
+
+    argv = ["bench", "planners", "--problems", "scenario2", "--planners", "atlas-rrt-star", "--seeds", "2",
+            "--max-nodes", "25", "--no-table-i", "--no-ompl", "--json"]
+    rows = {}
+    for flag in ((), ("--paper-settings",)):
+        assert main([*argv, *flag]) == 0
+        (row,) = json.loads(capsys.readouterr().out)["rows"]
+        rows[bool(flag)] = row
+    assert rows[False]["settings"] == "ours" and rows[True]["settings"] == "paper"
+    _assert_summary_of(rows[True], _runs("scenario2", "atlas-rrt-star", "energy", True))
+    _assert_summary_of(rows[False], _runs("scenario2", "atlas-rrt-star", "energy", False))
