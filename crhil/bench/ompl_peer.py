@@ -73,9 +73,10 @@ OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "B
                  "BITstar", "AORRTC", "FMT", "BFMT")
 # OMPL's two fastest planners to a first path per suite problem (one where only one planned), from a
 # sweep of every planner above at seed 0 with a 4 s CPU limit, in the robot's whole tension range
-# (plans/README.md, "OMPL's planners on the suite"); the bench runs both and flags the better.
+# (plans/README.md, "OMPL's planners on the suite"; branches: its seed-0 best, AORRTC and RRTConnect,
+# planned 0 and 2 of 10 seeds, PRM and BKPIECE1 8 of 10); the bench runs both and flags the better.
 OMPL_BEST = {"scenario1": ("KPIECE1", "PRM"), "scenario2": ("PRMstar", "PRM"), "bar": ("BKPIECE1", "PRMstar"),
-             "passage": ("RRTConnect", "PRMstar"), "branches": ("AORRTC", "RRTConnect"),
+             "passage": ("RRTConnect", "PRMstar"), "branches": ("PRM", "BKPIECE1"),
              "excursion": ("RRTConnect", "KPIECE1"), "swing": ("KPIECE1", "BKPIECE1"), "wall": ("BKPIECE1",)}
 # A problem not in the sweep (a user's file) gets the planners that were the fastest on some suite problem.
 OMPL_UNSWEPT = ("RRTConnect", "KPIECE1", "BKPIECE1")
