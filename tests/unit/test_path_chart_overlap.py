@@ -34,7 +34,9 @@ def test_the_charts_of_each_consecutive_pair_of_a_shipped_plan_cover_its_step(na
     assert _unshared_pairs(load_execution_plan(PLANS / f"{name}.mcap")) == []
 
 
-@pytest.mark.parametrize("problem,planner", [("bar", "atlas-birrt-star"), ("bar", "atlas-rrt-star"),
+# The one-tree AtlasRRT* over the robot's whole tension range plans bar in none of seeds 0-4 at 300
+# nodes (plans/README.md): its path here is scenario 2's.
+@pytest.mark.parametrize("problem,planner", [("bar", "atlas-birrt-star"), ("scenario2", "atlas-rrt-star"),
                                               ("scenario2", "rrt-star-tau")])
 def test_every_planner_writes_paths_whose_charts_cover_every_step(request, tmp_path, problem,
                                                                            planner) -> None:
