@@ -41,7 +41,7 @@ from __future__ import annotations
 import casadi as ca
 
 from crhil.model.parameters import OBSTACLE_WIDTH
-from crhil.model.rod import FIELD_ETA_M, N_CORE, ROBOT_WIDTH, Layout, _hat, _rk4_step, actuation_wrench
+from crhil.model.rod import N_CORE, ROBOT_WIDTH, Layout, _closest, _hat, _rk4_step, actuation_wrench
 
 # Below this squared angle [rad^2] the SO(3)/SE(3) log uses its series.
 _SERIES_T = 0.25
@@ -114,46 +114,68 @@ def _segment_hessian() -> ca.Function:
     )
 
 
-def _field_energy(p: ca.SX, params: ca.SX, layout: Layout) -> tuple[ca.SX, ca.SX]:
-    """Field energy density U(p) [J/m] and the least |d - b| over obstacles [m].
+def _obstacle_energy() -> ca.Function:
+    """(p[3], obstacle[9]) -> one obstacle's field energy density U [J/m], its
+    gradient (3,) and Hessian (3, 3) in p, and |d - b| [m].
 
-    Mirrors ``rod._field_force`` (the same regularised distance), with the
+    Mirrors ``rod._obstacle_force`` (the same regularised distance), with the
     boundary rule of the module docstring: strictly inside takes the inside
     branch, d = b takes the outside (zero) one.
     """
-    energy = ca.SX(0.0)
-    boundary = ca.SX(1.0)
-    for j in range(layout.n_obstacles):
-        ob = params[ROBOT_WIDTH + OBSTACLE_WIDTH * j : ROBOT_WIDTH + OBSTACLE_WIDTH * (j + 1)]
-        a_pt, b_pt, field_radius, k = ob[0:3], ob[3:6], ob[7], ob[8]
-        ab = b_pt - a_pt
-        t = ca.dot(p - a_pt, ab) / (ca.dot(ab, ab) + 1e-30)
-        t = ca.fmin(ca.fmax(t, 0), 1)
-        diff = p - (a_pt + t * ab)
-        dist = ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
-        energy += ca.if_else(dist < field_radius, 0.5 * k * (field_radius - dist) ** 2, 0.0)
-        boundary = ca.fmin(boundary, ca.fabs(dist - field_radius))
-    return energy, boundary
+    p = ca.SX.sym("p", 3)
+    ob = ca.SX.sym("ob", OBSTACLE_WIDTH)
+    field_radius, k = ob[7], ob[8]
+    diff, dist = _closest(p, ob)
+    energy = ca.if_else(dist < field_radius, 0.5 * k * (field_radius - dist) ** 2, 0.0)
+    hess, grad = ca.hessian(energy, p)
+    return ca.Function("obstacle_energy", [p, ob], [energy, grad, hess, ca.fabs(dist - field_radius)])
+
+
+def _field_energy(layout: Layout) -> ca.Function:
+    """(p[3], P) -> the field energy density U [J/m] summed over the obstacles,
+    its gradient (3,) and Hessian (3, 3) in p, and the least |d - b| [m] (at most 1)."""
+    n = layout.n_obstacles
+    p = ca.MX.sym("p", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    if n == 0:
+        return ca.Function("field_energy", [p, params], [0.0, ca.MX.zeros(3), ca.MX.zeros(3, 3), 1.0])
+    obstacles = ca.reshape(params[ROBOT_WIDTH:], OBSTACLE_WIDTH, n)
+    energy, grad, hess, boundary = _obstacle_energy().map(n)(p, obstacles)
+    return ca.Function("field_energy", [p, params], [
+        ca.sum2(energy), ca.sum2(grad), hess @ ca.repmat(ca.DM.eye(3), n, 1),
+        ca.fmin(1.0, ca.mmin(boundary))])
 
 
 def _node_hessian(layout: Layout) -> ca.Function:
-    """(x[23], weight [m], tip flag, P, l) -> H (6x6, scaled), node energy [J], |d - b| [m]."""
+    """(x[23], weight [m], tip flag, P, l) -> H (6x6, scaled), node energy [J], |d - b| [m].
+
+    The field enters through its value, gradient and Hessian at the node
+    (``_field_energy``): the Hessian of U(p(z)) at z = 0 needs no more, so
+    the quadratic model of U about the node gives it exactly.
+    """
     x = ca.SX.sym("x", N_CORE + 5)
     weight = ca.SX.sym("w")
     tip = ca.SX.sym("tip")
-    params = ca.SX.sym("P", layout.n_params)
+    robot = ca.SX.sym("robot", ROBOT_WIDTH)
     length = ca.SX.sym("l")
+    u0, grad, hess_p = ca.SX.sym("U"), ca.SX.sym("g", 3), ca.SX.sym("Hp", 3, 3)
     z = ca.SX.sym("z", 6)
     scale = ca.vertcat(1, 1, 1, length, length, length)
     rot = ca.reshape(x[3:12], 3, 3)
     _, dp = _exp2(z * scale)
-    p = x[0:3] + rot @ dp
-    u_field, boundary = _field_energy(p, params, layout)
-    e = weight * u_field - tip * ca.dot(params[10:13], p)
+    dp_world = rot @ dp
+    u_field = u0 + ca.dot(grad, dp_world) + 0.5 * ca.dot(dp_world, hess_p @ dp_world)
+    e = weight * u_field - tip * ca.dot(robot[10:13], x[0:3] + dp_world)
     hess = ca.substitute(ca.hessian(e, z)[0], z, ca.DM.zeros(6))
     e0 = ca.substitute(e, z, ca.DM.zeros(6))
-    b0 = ca.substitute(boundary, z, ca.DM.zeros(6))
-    return ca.Function("node_hessian", [x, weight, tip, params, length], [hess, e0, b0])
+    kernel = ca.Function("node_terms", [x, weight, tip, robot, length, u0, grad, hess_p], [hess, e0])
+
+    xm = ca.MX.sym("x", N_CORE + 5)
+    wm, tm, lm = ca.MX.sym("w"), ca.MX.sym("tip"), ca.MX.sym("l")
+    params = ca.MX.sym("P", layout.n_params)
+    u_m, g_m, h_m, boundary = _field_energy(layout)(xm[0:3], params)
+    hess_m, e_m = kernel(xm, wm, tm, params[0:ROBOT_WIDTH], lm, u_m, g_m, h_m)
+    return ca.Function("node_hessian", [xm, wm, tm, params, lm], [hess_m, e_m, boundary])
 
 
 def _relative_transform() -> ca.Function:

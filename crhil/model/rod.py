@@ -31,7 +31,7 @@ ROBOT_WIDTH = 13
 FIELD_ETA_M = 1e-6
 # State: p (3), R (9, column-major), Lambda (6), clearance (1), tendon lengths (4).
 # Two crossings of one step closer than this (fraction of the step) are one
-# crossing point for the split points' derivative (``_split_motion``); the
+# crossing point for the split points' derivative (``_boundary_step``); the
 # kink there is O(h^4) |theta_A - theta_B|, nothing at this distance.
 TIE_THETA = 1e-9
 N_CORE = 18
@@ -87,46 +87,95 @@ def actuation_wrench(tau: ca.SX, r_t: ca.SX) -> ca.SX:
     return total
 
 
-def _field_force(p: ca.SX, obstacle: ca.SX, mode: ca.SX | None = None) -> tuple[ca.SX, ca.SX]:
-    """World-frame force per unit length (3,) [N/m] and clearance d - a [m].
+# -- one obstacle ------------------------------------------------------------
+# Every per-obstacle term is an SX kernel of one obstacle, called through
+# ``map`` over the obstacles (a loop in the generated C). The code therefore
+# holds each term once, whatever the obstacle count; only the loop bounds
+# change with it.
 
-    ``mode`` (2,) = (w_auto, w_inside) weighs the depth as
-    w_auto max(b - d, 0) + w_inside (b - d): (1, 0) is the field itself; a
-    sub-step that ends or starts on this field's boundary (see
-    ``_boundary_step``) forces its side with (0, 1) inside or (0, 0) outside,
-    so no RK4 stage near the boundary sees the other branch.
-    """
+
+def _closest(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """p - q (3,) [m] from the closest point q of the obstacle's centre or
+    segment, and the regularised distance d = sqrt(|p - q|^2 + eta^2) [m]."""
     a_pt, b_pt = obstacle[0:3], obstacle[3:6]
-    radius, field_radius, k = obstacle[6], obstacle[7], obstacle[8]
     ab = b_pt - a_pt
     # A sphere has ab = 0: the tiny denominator term then gives t = 0, q = a.
     t = ca.dot(p - a_pt, ab) / (ca.dot(ab, ab) + 1e-30)
     t = ca.fmin(ca.fmax(t, 0), 1)
     diff = p - (a_pt + t * ab)
-    dist = ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
-    if mode is None:
-        depth = ca.fmax(field_radius - dist, 0)
-    else:
-        depth = mode[0] * ca.fmax(field_radius - dist, 0) + mode[1] * (field_radius - dist)
-    return k * depth * diff / dist, dist - radius
+    return diff, ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
 
 
-def _field(
-    p: ca.SX, params: ca.SX, layout: Layout, modes: ca.SX | None = None
-) -> tuple[ca.SX, ca.SX]:
-    """Total world-frame field force (3,) [N/m] and least clearance [m] at p.
+def _obstacle_force(with_jacobian: bool) -> ca.Function:
+    """(p[3], obstacle[9], mode[2]) -> world-frame force per unit length f
+    (3,) [N/m], (with the Jacobian) df/dp (3, 3), and the clearance d - a [m].
 
-    ``modes`` (2 n_obstacles,): each obstacle's ``_field_force`` mode.
+    ``mode`` = (w_auto, w_inside) weighs the depth as
+    w_auto max(b - d, 0) + w_inside (b - d): (1, 0) is the field itself; a
+    sub-step that ends or starts on this field's boundary (see
+    ``_boundary_step``) forces its side with (0, 1) inside or (0, 0) outside,
+    so no RK4 stage near the boundary sees the other branch.
     """
-    f_world = ca.SX.zeros(3)
-    clearance = ca.SX(1.0)
-    for j in range(layout.n_obstacles):
-        start = ROBOT_WIDTH + OBSTACLE_WIDTH * j
-        mode = None if modes is None else modes[2 * j : 2 * j + 2]
-        f, c = _field_force(p, params[start : start + OBSTACLE_WIDTH], mode)
-        f_world += f
-        clearance = ca.fmin(clearance, c)
-    return f_world, clearance
+    p = ca.SX.sym("p", 3)
+    obstacle = ca.SX.sym("ob", OBSTACLE_WIDTH)
+    mode = ca.SX.sym("mode", 2)
+    radius, field_radius, k = obstacle[6], obstacle[7], obstacle[8]
+    diff, dist = _closest(p, obstacle)
+    depth = mode[0] * ca.fmax(field_radius - dist, 0) + mode[1] * (field_radius - dist)
+    force = k * depth * diff / dist
+    outs = [force, ca.jacobian(force, p)] if with_jacobian else [force]
+    name = "obstacle_force_jac" if with_jacobian else "obstacle_force"
+    return ca.Function(name, [p, obstacle, mode], [*outs, dist - radius])
+
+
+def _obstacle_distances() -> ca.Function:
+    """(p[3], obstacle[9]) -> clearance d - a [m], gap to the field boundary d - b [m]."""
+    p = ca.SX.sym("p", 3)
+    obstacle = ca.SX.sym("ob", OBSTACLE_WIDTH)
+    _, dist = _closest(p, obstacle)
+    return ca.Function("obstacle_distances", [p, obstacle], [dist - obstacle[6], dist - obstacle[7]])
+
+
+def _obstacles(params: ca.MX, layout: Layout) -> ca.MX:
+    """The packed obstacles as a matrix (9, n_obstacles), one column each."""
+    return ca.reshape(params[ROBOT_WIDTH:], OBSTACLE_WIDTH, layout.n_obstacles)
+
+
+def _field(layout: Layout, with_jacobian: bool) -> ca.Function:
+    """(p[3], P, modes[2 n]) -> total world-frame field force (3,) [N/m],
+    (with the Jacobian) its df/dp (3, 3), and the least clearance [m] (at most 1).
+
+    ``modes`` holds each obstacle's ``_obstacle_force`` mode in turn. One
+    kernel adds one obstacle's terms to the running sums, folded over the
+    obstacles.
+    """
+    n = layout.n_obstacles
+    width = 13 if with_jacobian else 4
+    acc, p_s = ca.SX.sym("acc", width), ca.SX.sym("p", 3)
+    ob_s, mode_s = ca.SX.sym("ob", OBSTACLE_WIDTH), ca.SX.sym("mode", 2)
+    terms = _obstacle_force(with_jacobian)(p_s, ob_s, mode_s)
+    sums = ca.vertcat(acc[0:3] + terms[0], *([acc[3:12] + ca.vec(terms[1])] if with_jacobian else []),
+                      ca.fmin(acc[-1], terms[-1]))
+    add = ca.Function("add_obstacle_jac" if with_jacobian else "add_obstacle", [acc, p_s, ob_s, mode_s], [sums])
+    p = ca.MX.sym("p", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    modes = ca.MX.sym("modes", 2 * n)
+    start = ca.DM([0.0] * (width - 1) + [1.0])
+    total = add.fold(n)(start, ca.repmat(p, 1, n), _obstacles(params, layout), ca.reshape(modes, 2, n))
+    result = [total[0:3]] + ([ca.reshape(total[3:12], 3, 3)] if with_jacobian else [])
+    name = "field_jac" if with_jacobian else "field"
+    return ca.Function(name, [p, params, modes], [*result, total[-1]])
+
+
+def _clearance(layout: Layout) -> ca.Function:
+    """(p[3], P) -> least clearance d - a over the obstacles [m] (at most 1)."""
+    p = ca.MX.sym("p", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    clearance, _ = _obstacle_distances().map(layout.n_obstacles)(p, _obstacles(params, layout))
+    return ca.Function("clearance", [p, params], [ca.fmin(1.0, ca.mmin(clearance))])
+
+
+# -- the rod between fields ----------------------------------------------------
 
 
 def _strains(x: ca.SX, tau: ca.SX, params: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
@@ -137,28 +186,16 @@ def _strains(x: ca.SX, tau: ca.SX, params: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, 
     return rot, lam, u[0:3], ca.DM([0, 0, 1]) + u[3:6], lam[0:3], lam[3:6]
 
 
-def _close_clearance(x: ca.SX, x_next: ca.SX, c0: ca.SX, params: ca.SX, layout: Layout) -> None:
-    """Running minimum of the clearance over every node; the last step adds the tip."""
-    if layout.n_obstacles:
-        _, c1 = _field(x_next[0:3], params, layout)
-        x_next[N_CORE] = ca.fmin(ca.fmin(x[N_CORE], c0), c1)
-    else:
-        x_next[N_CORE] = x[N_CORE]
-
-
-def _rhs(
-    x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool,
-    modes: ca.SX | None = None,
-) -> tuple[ca.SX, ca.SX]:
-    """d/dsigma of the 23-state vector, and the clearance at this point.
+def _state_rate(x: ca.SX, tau: ca.SX, robot: ca.SX, f_world: ca.SX, with_tendons: bool) -> ca.SX:
+    """d/dsigma of the 23-state vector under the world-frame field force
+    ``f_world`` (3,) [N/m] at the node's position.
 
     Without ``with_tendons`` the tendon-length rates are left at zero: the
     residual never needs them, and they cost four square roots per stage.
     """
-    rot, _, w, v, m, n = _strains(x, tau, params)
-    r_t = params[6]
+    rot, _, w, v, m, n = _strains(x, tau, robot)
+    r_t = robot[6]
     length = tau[2]
-    f_world, clearance = _field(x[0:3], params, layout, modes)
     f_body = rot.T @ f_world
 
     dp = rot @ v
@@ -169,233 +206,15 @@ def _rhs(
         dell = ca.vertcat(*[ca.norm_2(v + ca.cross(w, r)) for r in tendon_offsets(r_t)])
     else:
         dell = ca.SX.zeros(4)
-    dx = length * ca.vertcat(dp, ca.reshape(drot, 9, 1), dm, dn, 0, dell)
-    return dx, clearance
+    return length * ca.vertcat(dp, ca.reshape(drot, 9, 1), dm, dn, 0, dell)
 
 
-def _rk4(
-    x: ca.SX, tau: ca.SX, params: ca.SX, layout: Layout, with_tendons: bool, h: ca.SX | float,
-    modes: ca.SX | None = None,
-) -> ca.SX:
-    """One RK4 step of length ``h`` (in sigma) of the state; the clearance
-    state takes a running min."""
-    k1, c0 = _rhs(x, tau, params, layout, with_tendons, modes)
-    k2, _ = _rhs(x + 0.5 * h * k1, tau, params, layout, with_tendons, modes)
-    k3, _ = _rhs(x + 0.5 * h * k2, tau, params, layout, with_tendons, modes)
-    k4, _ = _rhs(x + h * k3, tau, params, layout, with_tendons, modes)
-    x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    _close_clearance(x, x_next, c0, params, layout)
-    return x_next
-
-
-def _crossings(layout: Layout) -> ca.Function:
-    """(x0[23], x1[23], tau, P) -> theta (n_obstacles,), inside0 (n_obstacles,).
-
-    theta_j is where in the step x0 -> x1 the rod crosses obstacle j's field
-    boundary d = b, as a fraction of the step (2 when the two nodes lie on
-    one side of it); inside0_j is 1 when x0 is inside that field.
-
-    The field force is continuous at d = b but its derivative jumps, which
-    costs RK4 its order in the step that contains the crossing (uniform
-    steps then need 64 to stay under 1 um at the tip). Splitting that step
-    at every crossing restores 4th order (``_boundary_step``). g(theta) =
-    d - b is modelled by the cubic Hermite through g and its slope
-    n . dp/dsigma at both nodes; its root (three Newton steps from the chord
-    root) is within O(h^4) of the true crossing. A step that enters and
-    leaves one field without either node inside (a graze shallower than one
-    step) is not split.
-    """
-    x0 = ca.SX.sym("x0", N_CORE + 5)
-    x1 = ca.SX.sym("x1", N_CORE + 5)
-    tau = ca.SX.sym("tau", 3)
-    params = ca.SX.sym("P", layout.n_params)
-    step_len = tau[2] / layout.n_steps
-    rot0, _, _, v0, _, _ = _strains(x0, tau, params)
-    rot1, _, _, v1, _, _ = _strains(x1, tau, params)
-    # dp / d(fraction of the step) at both nodes
-    slope_p0, slope_p1 = step_len * (rot0 @ v0), step_len * (rot1 @ v1)
-    thetas, inside0 = [], []
-    for j in range(layout.n_obstacles):
-        ob = params[ROBOT_WIDTH + OBSTACLE_WIDTH * j : ROBOT_WIDTH + OBSTACLE_WIDTH * (j + 1)]
-        g0, n0 = _boundary_gap(x0[0:3], ob)
-        g1, n1 = _boundary_gap(x1[0:3], ob)
-        s0, s1 = ca.dot(n0, slope_p0), ca.dot(n1, slope_p1)
-        # Cubic Hermite g(t) = g0 + s0 t + c2 t^2 + c3 t^3 through both ends.
-        c2 = 3 * (g1 - g0) - 2 * s0 - s1
-        c3 = 2 * (g0 - g1) + s0 + s1
-        th = g0 / (g0 - g1 + 1e-300)
-        for _ in range(3):
-            slope = s0 + th * (2 * c2 + 3 * c3 * th)
-            nxt = th - (g0 + th * (s0 + th * (c2 + c3 * th))) / ca.if_else(ca.fabs(slope) > 0, slope, 1.0)
-            th = ca.if_else(ca.logic_and(nxt > 0, nxt < 1), nxt, th)
-        thetas.append(ca.if_else(g0 * g1 < 0, th, 2.0))
-        inside0.append(g0 < 0)
-    return ca.Function("crossings", [x0, x1, tau, params], [ca.vertcat(*thetas), ca.vertcat(*inside0)])
-
-
-def _schedule(layout: Layout, n_crossings: int, later_first: bool = False) -> ca.Function:
-    """(theta (n,), inside0 (n,)) -> bounds (k + 2,), modes (2 n, k + 1),
-    select (k, n) for a step with k = ``n_crossings`` crossings (see
-    ``_crossings``); select picks each inner bound's theta.
-
-    The crossings are ordered by rank (ties broken by obstacle index, the
-    higher index first with ``later_first``), and the sub-step between
-    bounds i and i + 1 holds each crossed field on the side it has there:
-    x0's side up to its own crossing, the other side after it (modes of
-    ``_field_force``); fields not crossed in the step keep their own
-    max(b - d, 0). Bound i + 1 is the theta of rank i, so its derivative is
-    that theta's, ties included: when two crossings coincide (the symmetric
-    double crossing of a slot) the zero-length sub-step between them, an
-    exact identity of RK4, still holds the first crossed field on its far
-    side and the second on its near side, so moving either split point
-    changes the end by that field's own jump. The step is continuous when
-    two crossings swap order; its derivative is not quite (see
-    ``_split_motion``).
-    """
-    n = layout.n_obstacles
-    theta = ca.SX.sym("theta", n)
-    inside = ca.SX.sym("inside0", n)
-
-    def ahead(i: int, j: int) -> ca.SX:  # obstacle i's crossing is ordered before j's
-        return theta[i] <= theta[j] if (i < j) != later_first else theta[i] < theta[j]
-
-    rank = [sum((ahead(i, j) for i in range(n) if i != j), ca.SX(0.0)) for j in range(n)]
-    ends = [sum((ca.if_else(rank[j] == r, ca.fmin(theta[j], 1.0), 0.0) for j in range(n)), ca.SX(0.0))
-            for r in range(n_crossings)]
-    bounds = [ca.SX(0.0), *ends, ca.SX(1.0)]
-    columns = []
-    for i in range(n_crossings + 1):
-        col = []
-        for j in range(n):
-            crossed = theta[j] < 1
-            held = ca.if_else(rank[j] >= i, inside[j], 1 - inside[j])
-            col += [1 - crossed, crossed * held]
-        columns.append(ca.vertcat(*col))
-    # select[r, j] = 1 when bound r + 1 is theta_j: d bounds = select d theta
-    select = ca.vertcat(*[ca.horzcat(*[ca.logic_and(rank[j] == r, theta[j] < 1) for j in range(n)])
-                          for r in range(n_crossings)])
-    return ca.Function(f"schedule{n_crossings}{'_later' if later_first else ''}", [theta, inside],
-                       [ca.vertcat(*bounds), ca.horzcat(*columns), select])
-
-
-def _sub_steps(plain: ca.Function, aug: ca.SX | ca.MX, tau: ca.SX | ca.MX, params: ca.SX | ca.MX,
-               bounds: ca.SX | ca.MX, modes: ca.SX | ca.MX, h: float) -> ca.SX | ca.MX:
-    """The sub-steps of one split step, from ``_schedule``'s bounds and modes."""
-    for i in range(modes.shape[1]):
-        aug = plain(aug, tau, params, (bounds[i + 1] - bounds[i]) * h, modes[:, i])
-    return aug
-
-
-def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """d - b [m] at p for one obstacle, and the unit direction of grad d (3,)."""
-    a_pt, b_pt = obstacle[0:3], obstacle[3:6]
-    ab = b_pt - a_pt
-    t = ca.fmin(ca.fmax(ca.dot(p - a_pt, ab) / (ca.dot(ab, ab) + 1e-30), 0), 1)
-    diff = p - (a_pt + t * ab)
-    dist = ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
-    return dist - obstacle[7], diff / dist
-
-
-def _boundary_step(
-    layout: Layout, n_aug: int, plain: ca.Function, name: str,
-    motion: Callable[[int], ca.Function] | None = None,
-) -> ca.Function:
-    """(aug[n_aug], tau, P) -> aug after one step of 1 / N, split at every
-    field boundary it crosses (see ``_crossings``).
-
-    ``plain(aug, tau, P, h, modes)`` is one RK4 step of length h whose first
-    23 rows are the state. The trial step (the fields as they are) is kept
-    when it crosses nothing; a step with k crossings is redone as k + 1
-    sub-steps between the ordered crossings, each holding every crossed
-    field on its own side (``_schedule``), so no RK4 stage sees a kink.
-    Only the (few) steps with a crossing pay for that, by a real branch in
-    the generated code, one per crossing count. ``motion(k)(aug, trial, tau,
-    P)`` adds to the sensitivity rows of a k-crossing step the motion of its
-    split points (see ``_variational_step``).
-    """
-    aug = ca.MX.sym("x", n_aug)
-    tau = ca.MX.sym("tau", 3)
-    params = ca.MX.sym("P", layout.n_params)
-    h = 1.0 / layout.n_steps
-    n_obs = layout.n_obstacles
-    as_is = ca.DM([1.0, 0.0] * n_obs)
-    trial = plain(aug, tau, params, h, as_is)
-    if not (n_obs and layout.split_boundaries):
-        return ca.Function(name, [aug, tau, params], [trial])
-    theta, inside = _crossings(layout)(aug[0 : N_CORE + 5], trial[0 : N_CORE + 5], tau, params)
-    n_crossed = ca.sum1(theta < 1)
-    a_in, t_in = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug)
-    th_in, ins_in = ca.MX.sym("theta", n_obs), ca.MX.sym("inside0", n_obs)
-    tau_in, p_in = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
-    ins = [a_in, t_in, th_in, ins_in, tau_in, p_in]
-    branches = [ca.Function(f"{name}_keep", ins, [t_in])]
-    for k in range(1, n_obs + 1):
-        bounds, modes, _ = _schedule(layout, k)(th_in, ins_in)
-        out = _sub_steps(plain, a_in, tau_in, p_in, bounds, modes, h)
-        if motion is not None:
-            moved = motion(k)(a_in, t_in, tau_in, p_in)
-            out = ca.vertcat(out[0 : N_CORE + 5], out[N_CORE + 5 :] + moved)
-        branches.append(ca.Function(f"{name}_split{k}", ins, [out]))
-    # conditional's index: the crossing count; the last branch is the default
-    switch = ca.Function.conditional(f"{name}_switch", branches[:-1], branches[-1])
-    out = switch(n_crossed, aug, trial, theta, inside, tau, params)
-    near = ca.Function(f"{name}_near", [aug, tau, params], [out])
-    # Far from every field (no stage can reach one) the force and its
-    # Jacobian are exactly zero: a step without them gives the same numbers
-    # at a fraction of the cost (the sparse sensitivities of an untouched
-    # obstacle), and needs no trial.
-    a_sx, tau_sx, p_sx = ca.SX.sym("a", n_aug), ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
-    free = ca.Function(f"{name}_free", [a_sx, tau_sx, p_sx],
-                       [plain(a_sx, tau_sx, p_sx, h, ca.DM.zeros(2 * n_obs))])
-    far_switch = ca.Function.conditional(f"{name}_far", [near], free)
-    far = _far_from_fields(layout)(aug[0 : N_CORE + 5], tau, params)
-    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params)])
-
-
-def _far_from_fields(layout: Layout) -> ca.Function:
-    """(x[23], tau, P) -> 1 when every obstacle's field is more than 1.5 step
-    lengths from the node (so no RK4 stage of the step can reach it), else 0."""
-    x = ca.SX.sym("x", N_CORE + 5)
-    tau = ca.SX.sym("tau", 3)
-    params = ca.SX.sym("P", layout.n_params)
-    _, _, _, v, _, _ = _strains(x, tau, params)
-    margin = 1.5 * tau[2] / layout.n_steps * ca.norm_2(v)
-    far = ca.SX(1.0)
-    for j in range(layout.n_obstacles):
-        ob = params[ROBOT_WIDTH + OBSTACLE_WIDTH * j : ROBOT_WIDTH + OBSTACLE_WIDTH * (j + 1)]
-        gap, _ = _boundary_gap(x[0:3], ob)
-        far = ca.logic_and(far, gap > margin)
-    # conditional's index: 0 selects the near branch, anything else the free one
-    return ca.Function("far_from_fields", [x, tau, params], [far])
-
-
-def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
-    """(x[23], tau, P) -> x after one node-to-node step (1 / N of the rod)."""
-    x = ca.SX.sym("x", N_CORE + 5)
-    tau = ca.SX.sym("tau", 3)
-    params = ca.SX.sym("P", layout.n_params)
-    h = ca.SX.sym("h")
-    modes = ca.SX.sym("modes", 2 * layout.n_obstacles)
-    plain = ca.Function(
-        "rk4", [x, tau, params, h, modes], [_rk4(x, tau, params, layout, with_tendons, h, modes)]
-    )
-    return _boundary_step(layout, N_CORE + 5, plain, "rk4_step")
-
-
-def _field_and_jacobian(layout: Layout) -> ca.Function:
-    """(p, P, modes) -> field force f (3,) and its exact Jacobian df/dp (3, 3)."""
-    p = ca.SX.sym("p", 3)
-    params = ca.SX.sym("P", layout.n_params)
-    modes = ca.SX.sym("modes", 2 * layout.n_obstacles)
-    f_world, _ = _field(p, params, layout, modes)
-    return ca.Function("field", [p, params, modes], [f_world, ca.jacobian(f_world, p)])
-
-
-def _variational_rhs(
-    x: ca.SX, sens: ca.SX, tau: ca.SX, dtau: ca.DM | ca.SX, params: ca.SX, layout: Layout,
-    with_tendons: bool, modes: ca.SX,
-) -> tuple[ca.SX, ca.SX, ca.SX]:
-    """State rate, and the rate of the sensitivities in Lie-algebra form.
+def _variational_rate(
+    x: ca.SX, sens: ca.SX, tau: ca.SX, dtau: ca.DM | ca.SX, robot: ca.SX, f_world: ca.SX,
+    f_jac: ca.SX, layout: Layout, with_tendons: bool,
+) -> tuple[ca.SX, ca.SX]:
+    """State rate, and the rate of the sensitivities in Lie-algebra form,
+    under the field force ``f_world`` (3,) and its Jacobian ``f_jac`` (3, 3).
 
     Rows of ``sens`` (pose-dependent layouts): the body-frame pose variation
     delta zeta = g^-1 delta g = [d theta (3); d p_b (3)], then d Lambda (6),
@@ -409,10 +228,10 @@ def _variational_rhs(
     d W = [0; -d theta x f_b + R^T Df R d p_b]. A 3-row rotation variation
     replaces the 9 rows of d R: half the work of differentiating the RK4 map.
     """
-    dx, clearance = _rhs(x, tau, params, layout, with_tendons, modes)
-    rot, lam, w, v, m, n = _strains(x, tau, params)
-    c_diag = params[0:6]
-    r_t = params[6]
+    dx = _state_rate(x, tau, robot, f_world, with_tendons)
+    rot, lam, w, v, m, n = _strains(x, tau, robot)
+    c_diag = robot[0:6]
+    r_t = robot[6]
     length = tau[2]
     n_dirs = sens.shape[1]
     pose = layout.pose_dependent
@@ -432,7 +251,6 @@ def _variational_rhs(
     rows = []
     if pose:
         d_th, d_pb = sens[0:3, :], sens[3:6, :]
-        f_world, f_jac = _field_and_jacobian(layout)(x[0:3], params, modes)
         f_body = rot.T @ f_world
         stiff = rot.T @ f_jac @ rot
         d_fb = _hat(f_body) @ d_th + stiff @ d_pb
@@ -448,142 +266,366 @@ def _variational_rhs(
             speed = ca.norm_2(t_vec)
             d_t = d_v - _hat(r) @ d_w  # d(w x r) = dw x r = -r x dw
             rows.append(length * (t_vec.T / speed) @ d_t + speed * dl)
-    return dx, ca.vertcat(*rows), clearance
+    return dx, ca.vertcat(*rows)
+
+
+def _sensitivity_rows(layout: Layout, with_tendons: bool) -> int:
+    return (6 if layout.pose_dependent else 0) + 6 + (4 if with_tendons else 0)
+
+
+def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool = True) -> ca.Function:
+    """One RK4 step of length ``h`` (in sigma): ``(aug, tau, P, h, modes) -> aug``.
+
+    ``aug`` is the 23-state, followed (with ``dtau``, shape (3, dirs)) by the
+    Lie-algebra sensitivities of ``_variational_rate``, advanced with the
+    same stages (the same stage states), which makes them the derivative of
+    the discrete map itself, kinks of the field boundary included.
+    Integrating them on a coarser grid was tried: 20 % cheaper, but 2 % off
+    near the kinks. Without ``fields`` the step feels no field (exactly
+    what it feels far from every field, ``_boundary_step``). The clearance
+    state takes a running min over both nodes.
+    """
+    n_state = N_CORE + 5
+    n_rows = _sensitivity_rows(layout, with_tendons) if dtau is not None else 0
+    n_dirs = dtau.shape[1] if dtau is not None else 0
+    n_obs = layout.n_obstacles
+    fields = fields and n_obs > 0
+
+    # The rate at one stage, an SX kernel fed the field at the stage's node.
+    xs, ss = ca.SX.sym("x", n_state), ca.SX.sym("S", n_rows, n_dirs)
+    taus, robot = ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
+    f_s, j_s = ca.SX.sym("f", 3), ca.SX.sym("Df", 3, 3)
+    if dtau is None:
+        rate = ca.Function("state_rate", [xs, taus, robot, f_s],
+                           [_state_rate(xs, taus, robot, f_s, with_tendons)])
+    else:
+        dx, ds = _variational_rate(xs, ss, taus, dtau, robot, f_s, j_s, layout, with_tendons)
+        rate = ca.Function("var_rate", [xs, ss, taus, robot, f_s, j_s], [dx, ca.vec(ds)])
+
+    # Without obstacles the step is one flat SX expression (nothing repeats);
+    # with them it calls the kernels (``_field``), so its code stays one step.
+    sym = ca.MX if n_obs else ca.SX
+    aug = sym.sym("aug", n_state + n_rows * n_dirs)
+    tau, params = sym.sym("tau", 3), sym.sym("P", layout.n_params)
+    h, modes = sym.sym("h"), sym.sym("modes", 2 * n_obs)
+    head = params[0:ROBOT_WIDTH]
+    field = _field(layout, dtau is not None) if fields else None
+    first_clearance: list[ca.MX] = []
+
+    def stage(y: ca.MX) -> ca.MX:
+        x = y[0:n_state]
+        if field is not None:
+            out = field(x[0:3], params, modes)
+            if not first_clearance:
+                first_clearance.append(out[-1])
+            f, f_jac = out[0], (out[1] if dtau is not None else None)
+        else:
+            f, f_jac = sym.zeros(3), sym.zeros(3, 3)
+        if dtau is None:
+            return rate(x, tau, head, f)
+        dx, ds = rate(x, ca.reshape(y[n_state:], n_rows, n_dirs), tau, head, f, f_jac)
+        return ca.vertcat(dx, ds)
+
+    k1 = stage(aug)
+    k2 = stage(aug + 0.5 * h * k1)
+    k3 = stage(aug + 0.5 * h * k2)
+    k4 = stage(aug + h * k3)
+    nxt = aug + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    if n_obs:
+        clearance = _clearance(layout)
+        c0 = first_clearance[0] if first_clearance else clearance(aug[0:3], params)
+        c1 = clearance(nxt[0:3], params)
+        running = ca.fmin(ca.fmin(aug[N_CORE], c0), c1)
+        nxt = ca.vertcat(nxt[0:N_CORE], running, nxt[N_CORE + 1 :])
+    name = ("var_rk4" if dtau is not None else "rk4") + ("" if fields else "_free")
+    return ca.Function(name, [aug, tau, params, h, modes], [nxt])
+
+
+# -- field boundaries: where a step crosses them, and the split step ----------
+
+
+def _crossing_nodes(with_gradient: bool) -> ca.Function:
+    """(x0[23], x1[23], tau, robot[13], N) -> q = [p0, p1, dp0, dp1] (12,)
+    and (with the gradient) dq/d(x0, x1, tau) (12, 49): both nodes'
+    positions and dp / d(fraction of the step), the inputs of every
+    obstacle's crossing."""
+    n_state = N_CORE + 5
+    x0, x1 = ca.SX.sym("x0", n_state), ca.SX.sym("x1", n_state)
+    tau, robot = ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
+    steps = ca.SX.sym("n_steps")
+    step_len = tau[2] / steps
+    rot0, _, _, v0, _, _ = _strains(x0, tau, robot)
+    rot1, _, _, v1, _, _ = _strains(x1, tau, robot)
+    q = ca.vertcat(x0[0:3], x1[0:3], step_len * (rot0 @ v0), step_len * (rot1 @ v1))
+    if not with_gradient:
+        return ca.Function("crossing_nodes", [x0, x1, tau, robot, steps], [q])
+    return ca.Function("crossing_nodes_grad", [x0, x1, tau, robot, steps],
+                       [q, ca.jacobian(q, ca.vertcat(x0, x1, tau))])
+
+
+def _obstacle_crossing(with_gradient: bool) -> ca.Function:
+    """(q[12], obstacle[9]) -> theta, inside0 (and with the gradient dtheta/dq (1, 12)).
+
+    theta is where in the step the rod crosses the obstacle's field boundary
+    d = b, as a fraction of the step (2 when the two nodes lie on one side
+    of it); inside0 is 1 when the step's start is inside that field.
+
+    The field force is continuous at d = b but its derivative jumps, which
+    costs RK4 its order in the step that contains the crossing (uniform
+    steps then need 64 to stay under 1 um at the tip). Splitting that step
+    at every crossing restores 4th order (``_boundary_step``). g(theta) =
+    d - b is modelled by the cubic Hermite through g and its slope
+    n . dp/dsigma at both nodes; its root (three Newton steps from the chord
+    root) is within O(h^4) of the true crossing. A step that enters and
+    leaves one field without either node inside (a graze shallower than one
+    step) is not split.
+    """
+    q = ca.SX.sym("q", 12)
+    obstacle = ca.SX.sym("ob", OBSTACLE_WIDTH)
+    g0, n0 = _boundary_gap(q[0:3], obstacle)
+    g1, n1 = _boundary_gap(q[3:6], obstacle)
+    s0, s1 = ca.dot(n0, q[6:9]), ca.dot(n1, q[9:12])
+    # Cubic Hermite g(t) = g0 + s0 t + c2 t^2 + c3 t^3 through both ends.
+    c2 = 3 * (g1 - g0) - 2 * s0 - s1
+    c3 = 2 * (g0 - g1) + s0 + s1
+    th = g0 / (g0 - g1 + 1e-300)
+    for _ in range(3):
+        slope = s0 + th * (2 * c2 + 3 * c3 * th)
+        nxt = th - (g0 + th * (s0 + th * (c2 + c3 * th))) / ca.if_else(ca.fabs(slope) > 0, slope, 1.0)
+        th = ca.if_else(ca.logic_and(nxt > 0, nxt < 1), nxt, th)
+    theta = ca.if_else(g0 * g1 < 0, th, 2.0)
+    if not with_gradient:
+        return ca.Function("obstacle_crossing", [q, obstacle], [theta, g0 < 0])
+    return ca.Function("obstacle_crossing_grad", [q, obstacle], [theta, g0 < 0, ca.jacobian(theta, q)])
+
+
+def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """d - b [m] at p for one obstacle, and the unit direction of grad d (3,)."""
+    diff, dist = _closest(p, obstacle)
+    return dist - obstacle[7], diff / dist
+
+
+def _crossings(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """Each obstacle's crossing of the step x0 -> x1 (``_obstacle_crossing``):
+    theta (n,), inside0 (n,)."""
+    q = _crossing_nodes(False)(x0, x1, tau, params[0:ROBOT_WIDTH], layout.n_steps)
+    theta, inside = _obstacle_crossing(False).map(layout.n_obstacles)(q, _obstacles(params, layout))
+    return theta.T, inside.T
+
+
+def _crossing_gradient(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX) -> ca.MX:
+    """d theta / d(x0, x1, tau) (n, 49) of every obstacle's crossing."""
+    n = layout.n_obstacles
+    q, dq = _crossing_nodes(True)(x0, x1, tau, params[0:ROBOT_WIDTH], layout.n_steps)
+    _, _, grad = _obstacle_crossing(True).map(n)(q, _obstacles(params, layout))
+    return ca.reshape(grad, 12, n).T @ dq
+
+
+def _ranks(theta: ca.MX, n: int, later_first: bool) -> ca.MX:
+    """Each crossing's place (n,) in the order of the step: rank_j = the
+    number of crossings ordered before obstacle j's.
+
+    Ties are broken by obstacle index, the higher index first with
+    ``later_first``. Obstacles the step does not cross (theta = 2) rank
+    after every crossing.
+    """
+    before = ca.repmat(theta, 1, n)  # [i, j] = theta_i
+    after = ca.repmat(theta.T, n, 1)  # [i, j] = theta_j
+    order = ca.DM([[float((i < j) != later_first) for j in range(n)] for i in range(n)])
+    others = ca.DM.ones(n, n) - ca.DM.eye(n)
+    ahead = order * (before <= after) + (1 - order) * (before < after)
+    return ca.sum1(ahead * others).T
+
+
+def _any_tie(theta: ca.MX, n: int) -> ca.MX:
+    """1 when two crossings of one step share a theta (see ``_boundary_step``).
+
+    Share within ``TIE_THETA``: the mirror-symmetric crossings of a slot are
+    computed on mirrored coordinates, which the compiled code (fused
+    multiply-adds) may round apart by a few ulps.
+    """
+    before = ca.repmat(theta, 1, n)
+    after = ca.repmat(theta.T, n, 1)
+    upper = ca.DM([[float(i < j) for j in range(n)] for i in range(n)])
+    close = ca.fabs(before - after) <= TIE_THETA
+    return ca.sum1(ca.sum2(upper * close * (before < 1))) > 0
+
+
+def _sub_step(layout: Layout, plain: ca.Function, n_rows: int, n_dirs: int,
+              length_rate: ca.Function | None, with_tendons: bool) -> ca.Function:
+    """Sub-step i of a split step: ``(aug, i, theta, inside0, rank, k,
+    dtheta, tau, P) -> aug`` (``dtheta`` (n, dirs) as a column).
+
+    The step's k crossings, in rank order, bound k + 1 sub-steps; sub-step i
+    runs from bound i to bound i + 1 (bound 0 is the step's start, bound
+    k + 1 its end, bound r the crossing of rank r - 1) and holds each
+    crossed field on the side it has there: the start's side up to its own
+    crossing, the other side after it (modes of ``_obstacle_force``);
+    fields not crossed in the step keep their own max(b - d, 0). A
+    zero-length sub-step (two crossings at one theta) is an exact identity.
+
+    With ``length_rate`` (the variational step) every split point also moves
+    with both nodes and with tau: d theta. The sub-step's end then moves by
+    (d x_end / d length) (d bound_{i+1} - d bound_i) h, which is added to its
+    sensitivity rows and carried through the later sub-steps like any other
+    variation, so the step's sensitivities are the derivative of the split
+    map, split points included. Measured on scenario 2 (F_lambda, F_tau
+    against CasADi AD of the residual): without the held sides and without
+    this term F_lambda was 2 % off and Newton converged linearly; with the
+    term alone F_tau's length column was 1 % off (the term cancels a large
+    one); with the sides alone 80 % off (that column is a strong
+    cancellation along the rod and the small motion term still matters).
+    """
+    n = layout.n_obstacles
+    n_state = N_CORE + 5
+    aug = ca.MX.sym("aug", n_state + n_rows * n_dirs)
+    index = ca.MX.sym("i")
+    theta, inside, rank = ca.MX.sym("theta", n), ca.MX.sym("inside0", n), ca.MX.sym("rank", n)
+    k = ca.MX.sym("k")
+    d_theta = ca.MX.sym("dtheta", n * n_dirs)
+    tau, params = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
+    h = 1.0 / layout.n_steps
+    crossed = theta < 1
+    kept = rank >= index
+    held = kept * inside + (1 - kept) * (1 - inside)
+    modes = ca.vec(ca.horzcat(1 - crossed, crossed * held).T)
+    at_lo = (rank == index - 1) * crossed
+    at_hi = (rank == index) * crossed
+    lo = ca.dot(at_lo, theta)
+    hi = ca.dot(at_hi, theta) + (index >= k)
+    out = plain(aug, tau, params, (hi - lo) * h, modes)
+    if length_rate is not None:
+        dth = ca.reshape(d_theta, n, n_dirs)
+        d_len = (at_hi.T @ dth - at_lo.T @ dth) * h  # (1, dirs)
+        x0 = aug[0:n_state]
+        rate = length_rate(x0, tau, params, (hi - lo) * h, modes)
+        moved = _lie_rows(out[0:n_state], rate, with_tendons) @ d_len
+        out = ca.vertcat(out[0:n_state], out[n_state:] + ca.vec(moved))
+    name = "var_sub_step" if length_rate is not None else "sub_step"
+    return ca.Function(name, [aug, index, theta, inside, rank, k, d_theta, tau, params], [out])
+
+
+def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None, with_tendons: bool,
+                   name: str) -> ca.Function:
+    """(aug, tau, P) -> aug after one step of 1 / N, split at every field
+    boundary it crosses (see ``_obstacle_crossing``).
+
+    The trial step (the fields as they are) is kept when it crosses nothing;
+    a step with k crossings is redone as k + 1 sub-steps between the ordered
+    crossings (``_sub_step``), so no RK4 stage sees a kink. Only the (few)
+    steps with a crossing pay for that, by a real branch in the generated
+    code, one per crossing count; each is one loop over one sub-step.
+
+    Where two crossings coincide the step has a kink: RK4 sub-steps do not
+    commute, so the end depends on |theta_A - theta_B| at O(h^4) (on the
+    passage's slot, a relative 8e-4 of one entry of a step's Jacobian).
+    There the sensitivities are the mean of both orders' (each order's is
+    taken exactly; away from ties they are one and the same, and only one
+    is computed): the mean of the one-sided derivatives, which is what
+    central differences see, and the only choice that keeps a
+    mirror-symmetric rod's Jacobian symmetric.
+    """
+    n_state = N_CORE + 5
+    n_aug = n_state + n_rows * n_dirs
+    plain = _rk4(layout, dtau, with_tendons)
+    aug = ca.MX.sym("x", n_aug)
+    tau = ca.MX.sym("tau", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    h = 1.0 / layout.n_steps
+    n_obs = layout.n_obstacles
+    trial = plain(aug, tau, params, h, ca.DM([1.0, 0.0] * n_obs))
+    if not (n_obs and layout.split_boundaries):
+        return ca.Function(name, [aug, tau, params], [trial])
+
+    length_rate = None
+    if dtau is not None:
+        xs, hs, ms = ca.MX.sym("x", n_state), ca.MX.sym("h"), ca.MX.sym("modes", 2 * n_obs)
+        state_plain = _rk4(layout, None, with_tendons)
+        end = state_plain(xs, tau, params, hs, ms)
+        length_rate = ca.Function("rk4_length_rate", [xs, tau, params, hs, ms], [ca.jacobian(end, hs)])
+    sub = _sub_step(layout, plain, n_rows, n_dirs, length_rate, with_tendons)
+
+    a_in, t_in = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug)
+    th_in, ins_in = ca.MX.sym("theta", n_obs), ca.MX.sym("inside0", n_obs)
+    tau_in, p_in = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
+    ins = [a_in, t_in, th_in, ins_in, tau_in, p_in]
+    if dtau is not None:
+        s0 = ca.reshape(a_in[n_state:], n_rows, n_dirs)
+        s1 = ca.reshape(t_in[n_state:], n_rows, n_dirs)
+        seeds = ca.vertcat(_full_sensitivity(a_in[0:n_state], s0, layout, with_tendons),
+                           _full_sensitivity(t_in[0:n_state], s1, layout, with_tendons), dtau)
+        gradient = _crossing_gradient(layout, a_in[0:n_state], t_in[0:n_state], tau_in, p_in)
+        d_theta = ca.vec(gradient @ seeds)
+    else:
+        d_theta = ca.MX.zeros(0, 1)
+
+    # One loop over n + 1 sub-steps; those past the step's k + 1 are skipped.
+    skip_ins = [ca.MX.sym(f"in{i}", *sub.size_in(i)) for i in range(sub.n_in())]
+    skip = ca.Function(f"{name}_skip", skip_ins, [skip_ins[0]])
+    # conditional's index: i > k skips; otherwise the sub-step runs
+    guarded = ca.Function.conditional(f"{name}_guarded", [sub], skip)
+    g_ins = [ca.MX.sym(f"in{i}", *sub.size_in(i)) for i in range(sub.n_in())]
+    body = ca.Function(f"{name}_sub_step_or_skip", g_ins, [guarded(g_ins[1] > g_ins[5], *g_ins)])
+    loop = body.mapaccum(f"{name}_sub_steps", n_obs + 1)
+    n_crossed = ca.sum1(th_in < 1)
+
+    def split(later_first: bool) -> ca.MX:
+        const = [th_in, ins_in, _ranks(th_in, n_obs, later_first), n_crossed, d_theta, tau_in, p_in]
+        out = loop(a_in, ca.DM(list(range(n_obs + 1))).T, *[ca.repmat(c, 1, n_obs + 1) for c in const])
+        return out[:, -1]
+
+    first = split(False)
+    if dtau is not None and n_obs > 1:
+        f_in = ca.MX.sym("first", n_aug)
+        second = split(True)
+        mean = ca.vertcat(f_in[0:n_state], 0.5 * (f_in[n_state:] + second[n_state:]))
+        one = ca.Function(f"{name}_one_order", [f_in, *ins], [f_in])
+        both = ca.Function(f"{name}_both_orders", [f_in, *ins], [mean])
+        pick = ca.Function.conditional(f"{name}_tie", [one], both)
+        first = pick(_any_tie(th_in, n_obs), first, *ins)
+    branches = [ca.Function(f"{name}_keep", ins, [t_in]), ca.Function(f"{name}_split", ins, [first])]
+    # conditional's index: 0 crossings keeps the trial, any other count splits
+    switch = ca.Function.conditional(f"{name}_switch", branches[:-1], branches[-1])
+    theta, inside = _crossings(layout, aug[0:n_state], trial[0:n_state], tau, params)
+    out = switch(ca.sum1(theta < 1), aug, trial, theta, inside, tau, params)
+    near = ca.Function(f"{name}_near", [aug, tau, params], [out])
+    # Far from every field (no stage can reach one) the force and its
+    # Jacobian are exactly zero: a step without them gives the same numbers
+    # at a fraction of the cost, and needs no trial.
+    free_plain = _rk4(layout, dtau, with_tendons, fields=False)
+    free = ca.Function(f"{name}_free", [aug, tau, params],
+                       [free_plain(aug, tau, params, h, ca.DM.zeros(2 * n_obs))])
+    far_switch = ca.Function.conditional(f"{name}_far", [near], free)
+    far = _far_from_fields(layout)(aug[0:n_state], tau, params)
+    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params)])
+
+
+def _far_from_fields(layout: Layout) -> ca.Function:
+    """(x[23], tau, P) -> 1 when every obstacle's field is more than 1.5 step
+    lengths from the node (so no RK4 stage of the step can reach it), else 0."""
+    xs, taus, robot = ca.SX.sym("x", N_CORE + 5), ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
+    _, _, _, v, _, _ = _strains(xs, taus, robot)
+    margin = ca.Function("far_margin", [xs, taus, robot], [1.5 * taus[2] / layout.n_steps * ca.norm_2(v)])
+    x, tau, params = ca.MX.sym("x", N_CORE + 5), ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
+    _, gap = _obstacle_distances().map(layout.n_obstacles)(x[0:3], _obstacles(params, layout))
+    far = ca.mmin(gap) > margin(x, tau, params[0:ROBOT_WIDTH])
+    # conditional's index: 0 selects the near branch, anything else the free one
+    return ca.Function("far_from_fields", [x, tau, params], [far])
+
+
+def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
+    """(x[23], tau, P) -> x after one node-to-node step (1 / N of the rod)."""
+    return _boundary_step(layout, 0, 0, None, with_tendons, "rk4_step")
 
 
 def _variational_step(
     layout: Layout, dtau: ca.DM, with_tendons: bool
 ) -> tuple[ca.Function, int]:
     """One RK4 step of the state and its Lie-algebra sensitivities (see
-    ``_variational_rhs``); returns the step and the number of sensitivity rows.
-
-    The sensitivities are advanced with the same RK4 stages (the same stage
-    states), which makes them the derivative of the discrete map itself, kinks
-    of the field boundary included. Integrating them on a coarser grid was
-    tried: 20 % cheaper, but 2 % off near the kinks.
-
-    At a split step (``_boundary_step``) each sub-step holds the crossed
-    fields on their sides, and every split point theta_j moves with both
-    nodes and with tau. Their motion enters the sensitivities as
-    (d x_end / d theta) d theta (``_split_motion``), d theta from the
-    crossing function's gradient and the start and trial sensitivities. Measured on scenario 2 (F_lambda, F_tau against
-    CasADi AD of the residual): without the held sides and without the term
-    F_lambda was 2 % off and Newton converged linearly; with the term alone
-    F_tau's length column was 1 % off (the term cancels a large one); with
-    the sides alone 80 % off (that column is a strong cancellation along
-    the rod and the small motion term still matters).
-    """
-    n_dirs = dtau.shape[1]
-    n_rows = (6 if layout.pose_dependent else 0) + 6 + (4 if with_tendons else 0)
-    x = ca.SX.sym("x", N_CORE + 5)
-    sens = ca.SX.sym("S", n_rows, n_dirs)
-    tau = ca.SX.sym("tau", 3)
-    params = ca.SX.sym("P", layout.n_params)
-    h = ca.SX.sym("h")
-    modes = ca.SX.sym("modes", 2 * layout.n_obstacles)
-
-    def f(xx: ca.SX, ss: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
-        return _variational_rhs(xx, ss, tau, dtau, params, layout, with_tendons, modes)
-
-    k1, s1, c0 = f(x, sens)
-    k2, s2, _ = f(x + 0.5 * h * k1, sens + 0.5 * h * s1)
-    k3, s3, _ = f(x + 0.5 * h * k2, sens + 0.5 * h * s2)
-    k4, s4, _ = f(x + h * k3, sens + h * s3)
-    x_next = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    s_next = sens + (h / 6.0) * (s1 + 2 * s2 + 2 * s3 + s4)
-    _close_clearance(x, x_next, c0, params, layout)
-    aug = ca.vertcat(x, ca.vec(sens))
-    aug_next = ca.vertcat(x_next, ca.vec(s_next))
-    plain = ca.Function("var_rk4", [aug, tau, params, h, modes], [aug_next])
-    state_plain = ca.Function(
-        "rk4", [x, tau, params, h, modes], [_rk4(x, tau, params, layout, with_tendons, h, modes)]
-    )
-
-    def motion(n_crossings: int) -> ca.Function:
-        return _split_motion(layout, state_plain, n_crossings, n_rows, dtau, with_tendons)
-
-    return _boundary_step(layout, aug.shape[0], plain, "var_step", motion), n_rows
-
-
-def _split_motion(
-    layout: Layout, state_plain: ca.Function, n_crossings: int, n_rows: int, dtau: ca.DM,
-    with_tendons: bool,
-) -> ca.Function:
-    """(aug, trial, tau, P) -> the split points' motion in the sensitivity
-    rows of a step with ``n_crossings`` crossings, vec (n_rows x dirs).
-
-    Every split point theta_j is a function of the step's start, its trial
-    end and tau (``_crossings``); the sub-steps' end moves by
-    (d x_end / d theta) d theta, d theta from those three sensitivities.
-
-    Where two crossings coincide the step has a kink: RK4 sub-steps do not
-    commute, so the end depends on |theta_A - theta_B| at O(h^4) (on the
-    passage's slot, a relative 8e-4 of one entry of a step's Jacobian).
-    There d x_end / d theta is the mean of both orders' (each order's is
-    taken exactly; away from ties they are one and the same, and only one
-    is computed): the mean of the one-sided derivatives, which is what
-    central differences see, and the only choice that keeps a
-    mirror-symmetric rod's Jacobian symmetric. The derivative is taken in
-    the k inner bounds, not in every obstacle's theta (k <= n columns).
-    """
-    n_state, n_dirs, k = N_CORE + 5, dtau.shape[1], n_crossings
-    n_aug = n_state + n_rows * n_dirs
-    a_in, t_in = ca.SX.sym("a", n_aug), ca.SX.sym("t", n_aug)
-    tau, params = ca.SX.sym("tau", 3), ca.SX.sym("P", layout.n_params)
-    x0, x1 = a_in[0:n_state], t_in[0:n_state]
-    theta, inside = _crossings(layout)(x0, x1, tau, params)
-    s0 = ca.reshape(a_in[n_state:], n_rows, n_dirs)
-    s1 = ca.reshape(t_in[n_state:], n_rows, n_dirs)
-    d_theta = (
-        ca.jacobian(theta, x0) @ _full_sensitivity(x0, s0, layout, with_tendons)
-        + ca.jacobian(theta, x1) @ _full_sensitivity(x1, s1, layout, with_tendons)
-        + ca.jacobian(theta, tau) @ dtau
-    )
-    # The sub-steps' end as a function of the k inner bounds (the modes fixed).
-    inner = ca.SX.sym("bounds", k)
-    held = ca.SX.sym("modes", 2 * layout.n_obstacles, k + 1)
-    ends = _sub_steps(state_plain, x0, tau, params, ca.vertcat(0, inner, 1), held,
-                      1.0 / layout.n_steps)
-    chain = ca.Function("chain", [inner, held, a_in, tau, params], [ends, ca.jacobian(ends, inner)])
-
-    def motion(orders: tuple[bool, ...]) -> ca.SX:
-        total = ca.SX.zeros(n_rows, n_dirs)
-        for later_first in orders:
-            bounds, modes, select = _schedule(layout, k, later_first)(theta, inside)
-            x_end, x_end_b = chain(bounds[1 : k + 1], modes, a_in, tau, params)
-            move = ca.horzcat(*[_lie_rows(x_end, x_end_b[:, r], with_tendons) for r in range(k)])
-            total += (move @ (select @ d_theta)) / len(orders)
-        return ca.vec(total)
-
-    ins = [a_in, t_in, tau, params]
-    single = ca.Function(f"var_step_motion{k}", ins, [motion((False,))])
-    if k < 2:
-        return single
-    mean = ca.Function(f"var_step_motion{k}_tie", ins, [motion((False, True))])
-    ties = ca.Function(f"var_step_ties{k}", ins, [_any_tie(theta)])
-    a_mx, t_mx = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug)
-    tau_mx, p_mx = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
-    pick = ca.Function.conditional(f"var_step_motion{k}_pick", [single], mean)
-    return ca.Function(
-        f"var_step_motion{k}_any", [a_mx, t_mx, tau_mx, p_mx],
-        [pick(ties(a_mx, t_mx, tau_mx, p_mx), a_mx, t_mx, tau_mx, p_mx)],
-    )
-
-
-def _any_tie(theta: ca.SX) -> ca.SX:
-    """1 when two crossings of one step share a theta (see ``_split_motion``).
-
-    Share within ``TIE_THETA``: the mirror-symmetric crossings of a slot are
-    computed on mirrored coordinates, which the compiled code (fused
-    multiply-adds) may round apart by a few ulps.
-    """
-    n = theta.shape[0]
-    tie = ca.SX(0.0)
-    for i in range(n):
-        for j in range(i + 1, n):
-            close = ca.fabs(theta[i] - theta[j]) <= TIE_THETA
-            tie = ca.logic_or(tie, ca.logic_and(close, theta[i] < 1))
-    return tie
+    ``_variational_rate``), split at the field boundaries it crosses;
+    returns the step and the number of sensitivity rows."""
+    n_rows = _sensitivity_rows(layout, with_tendons)
+    return _boundary_step(layout, n_rows, dtau.shape[1], dtau, with_tendons, "var_step"), n_rows
 
 
 def _lie_rows(x: ca.SX, dx: ca.SX, with_tendons: bool) -> ca.SX:
@@ -788,7 +830,7 @@ def _fj_at_rest(layout: Layout) -> ca.Function:
     With no load, Lambda(0) = 0 is the equilibrium: Lambda stays 0 at every
     RK4 stage, the strains xi = xi0 - C^-1 Lambda_ad(tau) are constant, and
     both the pose g' = g (l xi^) and the sensitivities
-    d Lambda' = l [[-w^, -v^], [0, -w^]] d Lambda (``_variational_rhs`` at
+    d Lambda' = l [[-w^, -v^], [0, -w^]] d Lambda (``_variational_rate`` at
     m = n = 0) are linear with constant coefficients. One RK4 step of
     y' = Z y of length h is exactly y -> T(h Z) y with T the degree-4
     Taylor polynomial of exp, so N steps are T(h Z)^N: a few 6x6 and 4x4
