@@ -13,7 +13,7 @@ import re
 import sys
 from collections.abc import Callable, Sequence
 
-from crhil.commands import COMMANDS
+from crhil.commands import COMMANDS, show_compile_progress
 from crhil.errors import CrhilError
 
 Handler = Callable[[argparse.Namespace], int]
@@ -53,6 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Handler = args.handler
+    remove = show_compile_progress()
     try:
         return handler(args)
     except CrhilError as exc:
@@ -61,6 +62,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("crhil: interrupted\n")
         return 130
+    finally:
+        remove()
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from crhil.config import load_problem, problem_from_dict
 from crhil.model import StaticsModel, stability
 from crhil.model import reference as ref
 
-BUNDLED_PROBLEMS = ("scenario1", "scenario2", "bar", "passage", "branches", "excursion")
+BUNDLED_PROBLEMS = ("scenario1", "scenario2", "bar", "passage", "branches", "excursion", "cluttered")
 # The contact discretisation before the field-boundary split, measured beside
 # the default in the same run: 64 uniform RK4 steps.
 UNIFORM_STEPS = 64

@@ -14,7 +14,12 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from typing import TYPE_CHECKING
+
 from crhil.input_limits import SEED_MAX
+
+if TYPE_CHECKING:
+    from crhil.model.compiled import BuildEvent
 
 COMMANDS = (
     "crhil.commands.statics",
@@ -132,3 +137,85 @@ def refuse_bus_options_with_sim(args: argparse.Namespace) -> None:
     if given:
         raise ConfigError(f"{given[0]} selects a CAN bus, but --sim runs on its own private bus; "
                           f"drop {', '.join(given)} or --sim")
+
+
+class CompileProgress:
+    """One stderr line while the rod model compiles for a new layout.
+
+    On a terminal the line is redrawn every half second with the elapsed
+    time; elsewhere (a log, a pipe) each library gets one line when its
+    compile starts. Nothing is shown when the cache already holds the model.
+    """
+
+    def __init__(self, stream: Any = None) -> None:
+        import sys
+        import threading
+
+        self._stream = stream if stream is not None else sys.stderr
+        self._tty = bool(getattr(self._stream, "isatty", lambda: False)())
+        self._lock = threading.Lock()
+        self._current: BuildEvent | None = None
+        self._started = 0.0
+        self._shown: set[tuple[Any, str]] = set()
+        self._ticker: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def _text(self, event: BuildEvent, elapsed_s: float) -> str:
+        layout = event.layout
+        where = f"{layout.n_obstacles} obstacle{'s' if layout.n_obstacles != 1 else ''}, {layout.n_steps} steps"
+        size = f", {event.source_bytes / 1e6:.1f} MB of C" if event.source_bytes else ""
+        return (f"crhil: compiling the rod model ({where}; first use, cached afterwards): "
+                f"{event.kind} library {event.index}/{event.count}{size}, {elapsed_s:.0f} s")
+
+    def __call__(self, event: BuildEvent) -> None:
+        import threading
+        import time
+
+        with self._lock:
+            if event.state == "start":
+                if self._current is None or self._current.kind != event.kind:
+                    self._started = time.monotonic()
+                self._current = event
+                if not self._tty:
+                    key = (event.layout, event.kind)
+                    if key not in self._shown:
+                        self._shown.add(key)
+                        self._stream.write(self._text(event, 0.0).rsplit(", ", 1)[0] + " ...\n")
+                        self._stream.flush()
+                    return
+                self._draw()
+                if self._ticker is None:
+                    self._stop.clear()
+                    self._ticker = threading.Thread(target=self._tick, name="compile-progress", daemon=True)
+                    self._ticker.start()
+                return
+            if self._current is not None and self._current.kind == event.kind:
+                if self._tty:
+                    self._draw(final=True)
+                self._current = None
+                self._stop.set()
+                self._ticker = None
+
+    def _draw(self, final: bool = False) -> None:
+        import time
+
+        if self._current is None:
+            return
+        text = self._text(self._current, time.monotonic() - self._started)
+        self._stream.write(f"\r{text}\x1b[K" + ("\n" if final else ""))
+        self._stream.flush()
+
+    def _tick(self) -> None:
+        while not self._stop.wait(0.5):
+            with self._lock:
+                self._draw()
+
+
+def show_compile_progress() -> Callable[[], None]:
+    """Report every compile of this process on stderr; returns the removal.
+
+    The model module is imported here, not at the top: a command that never
+    builds a model keeps its start-up free of CasADi."""
+    from crhil.model.compiled import add_build_listener
+
+    return add_build_listener(CompileProgress())

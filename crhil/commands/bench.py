@@ -18,6 +18,8 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "loop": ("crhil.bench.loop", "run_from_args", "control-cycle cost, wall-clock overruns, estimator and replan cost"),
     "planners": ("crhil.bench.planners", "run_from_args",
                  "every planner and OMPL's best on the bundled problems; Table I, the paper's settings beside ours"),
+    "compile": ("crhil.bench.compile", "run_from_args",
+                "cold-cache time to a first solve and the generated code's size, per obstacle count"),
 }
 
 
@@ -59,6 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--jobs", type=int_in(1, 64), default=1,
                    help="planners: OMPL runs at once, in [1, 64] (default 1); each reports its own CPU time, "
                         "wall times grow when jobs exceed the free cores")
+    p.add_argument("--obstacles", metavar="LIST",
+                   help="compile: comma-separated obstacle counts in [0, 16] (default 0,1,3,8,16)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run)
 

@@ -27,7 +27,8 @@ import subprocess
 import sys
 import tempfile
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -57,6 +58,39 @@ STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finit
 
 class CompiledModelWarning(UserWarning):
     """The compiled model is unavailable; crhil runs on the CasADi VM."""
+
+
+@dataclass(frozen=True, slots=True)
+class BuildEvent:
+    """A library this process waits for: ``state`` is "start", "done" or "failed".
+
+    ``index`` / ``count`` place it among the layout's libraries (solve, full,
+    stability); ``source_bytes`` is the size of its generated C.
+    """
+
+    layout: Layout
+    kind: str
+    state: str
+    index: int
+    count: int
+    source_bytes: int = 0
+
+
+_build_listeners: list[Callable[[BuildEvent], None]] = []
+
+
+def add_build_listener(listener: Callable[[BuildEvent], None]) -> Callable[[], None]:
+    """Call ``listener`` whenever this process starts or ends waiting for a
+    compile (the CLI shows it on one line); returns its removal."""
+    _build_listeners.append(listener)
+    return lambda: _build_listeners.remove(listener) if listener in _build_listeners else None
+
+
+def _notify(layout: Layout, kind: str, state: str, source: Path | None = None) -> None:
+    size = source.stat().st_size if source is not None and source.exists() else 0
+    event = BuildEvent(layout, kind, state, list(_LIBRARIES).index(kind) + 1, len(_LIBRARIES), size)
+    for listener in list(_build_listeners):
+        listener(event)
 
 
 def cache_dir() -> Path:
@@ -276,13 +310,17 @@ class Backend:
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
                 )
                 return None
+            _notify(self.layout, kind, "start")
             with _build_lock(target):
                 if not target.exists():
                     _write_source(funcs, kind, source)
+                    _notify(self.layout, kind, "start", source)
                     cmd = _compile_command(self._compiler, source, target)
                     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
                     if proc.returncode != 0 or not target.exists():
+                        _notify(self.layout, kind, "failed", source)
                         raise RuntimeError(proc.stderr.strip()[:500] or "no library produced")
+            _notify(self.layout, kind, "done", source)
         return ctypes.CDLL(str(target))
 
     def _function(self, name: str) -> ca.Function:
@@ -302,7 +340,10 @@ class Backend:
     def _full(self) -> ctypes.CDLL:
         if self._full_lib is None:
             if self._full_build is not None:
-                self._full_build.wait()
+                if self._full_build.poll() is None:
+                    _notify(self.layout, "full", "start", self._target("full").with_suffix(".c"))
+                    self._full_build.wait()
+                    _notify(self.layout, "full", "done", self._target("full").with_suffix(".c"))
                 self._full_build = None
             lib = self._library("full", background=False)
             assert lib is not None

@@ -161,7 +161,7 @@ def _field(layout: Layout, with_jacobian: bool) -> ca.Function:
     params = ca.MX.sym("P", layout.n_params)
     modes = ca.MX.sym("modes", 2 * n)
     start = ca.DM([0.0] * (width - 1) + [1.0])
-    total = add.fold(n)(start, ca.repmat(p, 1, n), _obstacles(params, layout), ca.reshape(modes, 2, n))
+    total = add.fold(n)(start, p, _obstacles(params, layout), ca.reshape(modes, 2, n))
     result = [total[0:3]] + ([ca.reshape(total[3:12], 3, 3)] if with_jacobian else [])
     name = "field_jac" if with_jacobian else "field"
     return ca.Function(name, [p, params, modes], [*result, total[-1]])
@@ -273,7 +273,8 @@ def _sensitivity_rows(layout: Layout, with_tendons: bool) -> int:
     return (6 if layout.pose_dependent else 0) + 6 + (4 if with_tendons else 0)
 
 
-def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool = True) -> ca.Function:
+def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool = True,
+         end_clearance: bool = False) -> ca.Function:
     """One RK4 step of length ``h`` (in sigma): ``(aug, tau, P, h, modes) -> aug``.
 
     ``aug`` is the 23-state, followed (with ``dtau``, shape (3, dirs)) by the
@@ -282,8 +283,11 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
     the discrete map itself, kinks of the field boundary included.
     Integrating them on a coarser grid was tried: 20 % cheaper, but 2 % off
     near the kinks. Without ``fields`` the step feels no field (exactly
-    what it feels far from every field, ``_boundary_step``). The clearance
-    state takes a running min over both nodes.
+    what it feels far from every field, ``_boundary_step``) and leaves the
+    clearance state to its caller. With fields the clearance state takes a
+    running min with the step's start; with ``end_clearance`` with its end
+    too (the next step's start, so only the shape, which reports it at
+    every node, needs it).
     """
     n_state = N_CORE + 5
     n_rows = _sensitivity_rows(layout, with_tendons) if dtau is not None else 0
@@ -295,12 +299,17 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
     xs, ss = ca.SX.sym("x", n_state), ca.SX.sym("S", n_rows, n_dirs)
     taus, robot = ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
     f_s, j_s = ca.SX.sym("f", 3), ca.SX.sym("Df", 3, 3)
+    # Without a field the rate is built with a zero force, so its code drops
+    # every field term (the far steps' whole saving).
+    f_in, j_in = (f_s, j_s) if fields else (ca.SX.zeros(3), ca.SX.zeros(3, 3))
+    field_ins = [f_s, j_s] if fields else []
+    suffix = "" if fields else "_free"
     if dtau is None:
-        rate = ca.Function("state_rate", [xs, taus, robot, f_s],
-                           [_state_rate(xs, taus, robot, f_s, with_tendons)])
+        rate = ca.Function(f"state_rate{suffix}", [xs, taus, robot, *field_ins[:1]],
+                           [_state_rate(xs, taus, robot, f_in, with_tendons)])
     else:
-        dx, ds = _variational_rate(xs, ss, taus, dtau, robot, f_s, j_s, layout, with_tendons)
-        rate = ca.Function("var_rate", [xs, ss, taus, robot, f_s, j_s], [dx, ca.vec(ds)])
+        dx, ds = _variational_rate(xs, ss, taus, dtau, robot, f_in, j_in, layout, with_tendons)
+        rate = ca.Function(f"var_rate{suffix}", [xs, ss, taus, robot, *field_ins], [dx, ca.vec(ds)])
 
     # Without obstacles the step is one flat SX expression (nothing repeats);
     # with them it calls the kernels (``_field``), so its code stays one step.
@@ -319,11 +328,12 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
             if not first_clearance:
                 first_clearance.append(out[-1])
             f, f_jac = out[0], (out[1] if dtau is not None else None)
+            ins = [f] if dtau is None else [f, f_jac]
         else:
-            f, f_jac = sym.zeros(3), sym.zeros(3, 3)
+            ins = []
         if dtau is None:
-            return rate(x, tau, head, f)
-        dx, ds = rate(x, ca.reshape(y[n_state:], n_rows, n_dirs), tau, head, f, f_jac)
+            return rate(x, tau, head, *ins)
+        dx, ds = rate(x, ca.reshape(y[n_state:], n_rows, n_dirs), tau, head, *ins)
         return ca.vertcat(dx, ds)
 
     k1 = stage(aug)
@@ -331,11 +341,10 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
     k3 = stage(aug + 0.5 * h * k2)
     k4 = stage(aug + h * k3)
     nxt = aug + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    if n_obs:
-        clearance = _clearance(layout)
-        c0 = first_clearance[0] if first_clearance else clearance(aug[0:3], params)
-        c1 = clearance(nxt[0:3], params)
-        running = ca.fmin(ca.fmin(aug[N_CORE], c0), c1)
+    if fields:
+        running = ca.fmin(aug[N_CORE], first_clearance[0])
+        if end_clearance:
+            running = ca.fmin(running, _clearance(layout)(nxt[0:3], params))
         nxt = ca.vertcat(nxt[0:N_CORE], running, nxt[N_CORE + 1 :])
     name = ("var_rk4" if dtau is not None else "rk4") + ("" if fields else "_free")
     return ca.Function(name, [aug, tau, params, h, modes], [nxt])
@@ -344,23 +353,30 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
 # -- field boundaries: where a step crosses them, and the split step ----------
 
 
-def _crossing_nodes(with_gradient: bool) -> ca.Function:
-    """(x0[23], x1[23], tau, robot[13], N) -> q = [p0, p1, dp0, dp1] (12,)
-    and (with the gradient) dq/d(x0, x1, tau) (12, 49): both nodes'
-    positions and dp / d(fraction of the step), the inputs of every
-    obstacle's crossing."""
+def _crossing_nodes(layout: Layout, dtau: ca.DM | None = None, with_tendons: bool = False) -> ca.Function:
+    """(x0[aug], x1[aug], tau, robot[13]) -> q = [p0, p1, dp0, dp1] (12,):
+    both nodes' positions and dp / d(fraction of the step), the inputs of
+    every obstacle's crossing. With ``dtau`` the nodes carry their
+    Lie-algebra sensitivities, and the kernel also gives dq along them
+    (12, dirs): dq/d(x0, x1, tau) applied to both nodes' sensitivities and
+    to ``dtau``."""
     n_state = N_CORE + 5
-    x0, x1 = ca.SX.sym("x0", n_state), ca.SX.sym("x1", n_state)
+    n_rows = _sensitivity_rows(layout, with_tendons) if dtau is not None else 0
+    n_dirs = dtau.shape[1] if dtau is not None else 0
+    a0, a1 = ca.SX.sym("x0", n_state + n_rows * n_dirs), ca.SX.sym("x1", n_state + n_rows * n_dirs)
     tau, robot = ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
-    steps = ca.SX.sym("n_steps")
-    step_len = tau[2] / steps
+    x0, x1 = a0[0:n_state], a1[0:n_state]
+    step_len = tau[2] / layout.n_steps
     rot0, _, _, v0, _, _ = _strains(x0, tau, robot)
     rot1, _, _, v1, _, _ = _strains(x1, tau, robot)
     q = ca.vertcat(x0[0:3], x1[0:3], step_len * (rot0 @ v0), step_len * (rot1 @ v1))
-    if not with_gradient:
-        return ca.Function("crossing_nodes", [x0, x1, tau, robot, steps], [q])
-    return ca.Function("crossing_nodes_grad", [x0, x1, tau, robot, steps],
-                       [q, ca.jacobian(q, ca.vertcat(x0, x1, tau))])
+    if dtau is None:
+        return ca.Function("crossing_nodes", [a0, a1, tau, robot], [q])
+    seeds = ca.vertcat(
+        _full_sensitivity(x0, ca.reshape(a0[n_state:], n_rows, n_dirs), layout, with_tendons),
+        _full_sensitivity(x1, ca.reshape(a1[n_state:], n_rows, n_dirs), layout, with_tendons), dtau)
+    return ca.Function("crossing_nodes_seeded", [a0, a1, tau, robot],
+                       [q, ca.jacobian(q, ca.vertcat(x0, x1, tau)) @ seeds])
 
 
 def _obstacle_crossing(with_gradient: bool) -> ca.Function:
@@ -408,15 +424,17 @@ def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
 def _crossings(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX) -> tuple[ca.MX, ca.MX]:
     """Each obstacle's crossing of the step x0 -> x1 (``_obstacle_crossing``):
     theta (n,), inside0 (n,)."""
-    q = _crossing_nodes(False)(x0, x1, tau, params[0:ROBOT_WIDTH], layout.n_steps)
+    q = _crossing_nodes(layout)(x0, x1, tau, params[0:ROBOT_WIDTH])
     theta, inside = _obstacle_crossing(False).map(layout.n_obstacles)(q, _obstacles(params, layout))
     return theta.T, inside.T
 
 
-def _crossing_gradient(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX) -> ca.MX:
-    """d theta / d(x0, x1, tau) (n, 49) of every obstacle's crossing."""
+def _crossing_motion(layout: Layout, a0: ca.MX, a1: ca.MX, tau: ca.MX, params: ca.MX, dtau: ca.DM,
+                     with_tendons: bool) -> ca.MX:
+    """d theta (n, dirs) of every obstacle's crossing along the sensitivity
+    directions that the step's start ``a0`` and trial end ``a1`` carry."""
     n = layout.n_obstacles
-    q, dq = _crossing_nodes(True)(x0, x1, tau, params[0:ROBOT_WIDTH], layout.n_steps)
+    q, dq = _crossing_nodes(layout, dtau, with_tendons)(a0, a1, tau, params[0:ROBOT_WIDTH])
     _, _, grad = _obstacle_crossing(True).map(n)(q, _obstacles(params, layout))
     return ca.reshape(grad, 12, n).T @ dq
 
@@ -495,18 +513,25 @@ def _sub_step(layout: Layout, plain: ca.Function, n_rows: int, n_dirs: int,
     hi = ca.dot(at_hi, theta) + (index >= k)
     out = plain(aug, tau, params, (hi - lo) * h, modes)
     if length_rate is not None:
-        dth = ca.reshape(d_theta, n, n_dirs)
-        d_len = (at_hi.T @ dth - at_lo.T @ dth) * h  # (1, dirs)
-        x0 = aug[0:n_state]
-        rate = length_rate(x0, tau, params, (hi - lo) * h, modes)
-        moved = _lie_rows(out[0:n_state], rate, with_tendons) @ d_len
-        out = ca.vertcat(out[0:n_state], out[n_state:] + ca.vec(moved))
+        d_len = ((at_hi - at_lo).T @ ca.reshape(d_theta, n, n_dirs)) * h  # (1, dirs)
+        rate = length_rate(aug[0:n_state], tau, params, (hi - lo) * h, modes)
+        out = _moved(n_state, n_rows, n_dirs, with_tendons)(out, rate, d_len)
     name = "var_sub_step" if length_rate is not None else "sub_step"
     return ca.Function(name, [aug, index, theta, inside, rank, k, d_theta, tau, params], [out])
 
 
+def _moved(n_state: int, n_rows: int, n_dirs: int, with_tendons: bool) -> ca.Function:
+    """(aug, dx_end/d length (23,), d length (1, dirs)) -> aug with the
+    sub-step end's motion added to its sensitivity rows."""
+    aug = ca.SX.sym("aug", n_state + n_rows * n_dirs)
+    rate, d_len = ca.SX.sym("rate", n_state), ca.SX.sym("dlen", 1, n_dirs)
+    moved = _lie_rows(aug[0:n_state], rate, with_tendons) @ d_len
+    return ca.Function("move_split_point", [aug, rate, d_len],
+                       [ca.vertcat(aug[0:n_state], aug[n_state:] + ca.vec(moved))])
+
+
 def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None, with_tendons: bool,
-                   name: str) -> ca.Function:
+                   name: str, end_clearance: bool = False) -> ca.Function:
     """(aug, tau, P) -> aug after one step of 1 / N, split at every field
     boundary it crosses (see ``_obstacle_crossing``).
 
@@ -527,7 +552,7 @@ def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None,
     """
     n_state = N_CORE + 5
     n_aug = n_state + n_rows * n_dirs
-    plain = _rk4(layout, dtau, with_tendons)
+    plain = _rk4(layout, dtau, with_tendons, end_clearance=end_clearance)
     aug = ca.MX.sym("x", n_aug)
     tau = ca.MX.sym("tau", 3)
     params = ca.MX.sym("P", layout.n_params)
@@ -550,12 +575,7 @@ def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None,
     tau_in, p_in = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
     ins = [a_in, t_in, th_in, ins_in, tau_in, p_in]
     if dtau is not None:
-        s0 = ca.reshape(a_in[n_state:], n_rows, n_dirs)
-        s1 = ca.reshape(t_in[n_state:], n_rows, n_dirs)
-        seeds = ca.vertcat(_full_sensitivity(a_in[0:n_state], s0, layout, with_tendons),
-                           _full_sensitivity(t_in[0:n_state], s1, layout, with_tendons), dtau)
-        gradient = _crossing_gradient(layout, a_in[0:n_state], t_in[0:n_state], tau_in, p_in)
-        d_theta = ca.vec(gradient @ seeds)
+        d_theta = ca.vec(_crossing_motion(layout, a_in, t_in, tau_in, p_in, dtau, with_tendons))
     else:
         d_theta = ca.MX.zeros(0, 1)
 
@@ -592,30 +612,39 @@ def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None,
     # Far from every field (no stage can reach one) the force and its
     # Jacobian are exactly zero: a step without them gives the same numbers
     # at a fraction of the cost, and needs no trial.
-    free_plain = _rk4(layout, dtau, with_tendons, fields=False)
-    free = ca.Function(f"{name}_free", [aug, tau, params],
-                       [free_plain(aug, tau, params, h, ca.DM.zeros(2 * n_obs))])
-    far_switch = ca.Function.conditional(f"{name}_far", [near], free)
-    far = _far_from_fields(layout)(aug[0:n_state], tau, params)
-    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params)])
+    # The far test's clearance at the node is the free step's start clearance.
+    c0 = ca.MX.sym("c0")
+    free_end = _rk4(layout, dtau, with_tendons, fields=False)(aug, tau, params, h, ca.DM.zeros(2 * n_obs))
+    running = ca.fmin(aug[N_CORE], c0)
+    if end_clearance:
+        running = ca.fmin(running, _clearance(layout)(free_end[0:3], params))
+    free = ca.Function(f"{name}_free", [aug, tau, params, c0],
+                       [ca.vertcat(free_end[0:N_CORE], running, free_end[N_CORE + 1 :])])
+    near_c = ca.Function(f"{name}_near_c", [aug, tau, params, c0], [near(aug, tau, params)])
+    far_switch = ca.Function.conditional(f"{name}_far", [near_c], free)
+    far, clearance = _far_from_fields(layout)(aug[0:n_state], tau, params)
+    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params, clearance)])
 
 
 def _far_from_fields(layout: Layout) -> ca.Function:
     """(x[23], tau, P) -> 1 when every obstacle's field is more than 1.5 step
-    lengths from the node (so no RK4 stage of the step can reach it), else 0."""
+    lengths from the node (so no RK4 stage of the step can reach it), else 0;
+    and the node's least clearance [m] (at most 1)."""
     xs, taus, robot = ca.SX.sym("x", N_CORE + 5), ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
     _, _, _, v, _, _ = _strains(xs, taus, robot)
     margin = ca.Function("far_margin", [xs, taus, robot], [1.5 * taus[2] / layout.n_steps * ca.norm_2(v)])
     x, tau, params = ca.MX.sym("x", N_CORE + 5), ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
-    _, gap = _obstacle_distances().map(layout.n_obstacles)(x[0:3], _obstacles(params, layout))
+    clearance, gap = _obstacle_distances().map(layout.n_obstacles)(x[0:3], _obstacles(params, layout))
     far = ca.mmin(gap) > margin(x, tau, params[0:ROBOT_WIDTH])
     # conditional's index: 0 selects the near branch, anything else the free one
-    return ca.Function("far_from_fields", [x, tau, params], [far])
+    return ca.Function("far_from_fields", [x, tau, params], [far, ca.fmin(1.0, ca.mmin(clearance))])
 
 
-def _rk4_step(layout: Layout, with_tendons: bool = True) -> ca.Function:
-    """(x[23], tau, P) -> x after one node-to-node step (1 / N of the rod)."""
-    return _boundary_step(layout, 0, 0, None, with_tendons, "rk4_step")
+def _rk4_step(layout: Layout, with_tendons: bool = True, end_clearance: bool = False) -> ca.Function:
+    """(x[23], tau, P) -> x after one node-to-node step (1 / N of the rod);
+    the clearance state holds the least clearance up to the step's start
+    (with ``end_clearance``, up to its end)."""
+    return _boundary_step(layout, 0, 0, None, with_tendons, "rk4_step", end_clearance)
 
 
 def _variational_step(
@@ -730,6 +759,12 @@ def build_functions(layout: Layout) -> list[ca.Function]:
 
     residual = _tip_residual(layout)
 
+    def least_clearance(x_end: ca.MX) -> ca.MX:
+        """The running clearance of the steps with the tip's own."""
+        if not layout.n_obstacles:
+            return x_end[N_CORE]
+        return ca.fmin(x_end[N_CORE], _clearance(layout)(x_end[0:3], params))
+
     def propagate(
         x0: ca.MX, seed_lam: ca.MX | ca.DM, dtau: ca.DM, with_tendons: bool
     ) -> tuple[ca.MX, ca.MX]:
@@ -754,7 +789,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     fj = ca.Function(
         "fj",
         [lam0, tau, params],
-        [res, dres @ s_end, x_end[0:12], x_end[N_CORE]],
+        [res, dres @ s_end, x_end[0:12], least_clearance(x_end)],
         ["L0", "tau", "P"],
         ["F", "J", "tip", "clear"],
     )
@@ -764,7 +799,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     x_end = _integrate(layout, step, _initial_state(lam0), tau, params)
     res, _ = residual(x_end, params)
     fe = ca.Function(
-        "fe", [lam0, tau, params], [res, x_end[0:12], x_end[N_CORE]],
+        "fe", [lam0, tau, params], [res, x_end[0:12], least_clearance(x_end)],
         ["L0", "tau", "P"], ["F", "tip", "clear"],
     )
 
@@ -779,7 +814,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     fjt = ca.Function(
         "fjt",
         [lam, tau, params],
-        [res, jac_res[:, 0:6], jac_res[:, 6:9], x_end[0:12], x_end[N_CORE]],
+        [res, jac_res[:, 0:6], jac_res[:, 6:9], x_end[0:12], least_clearance(x_end)],
         ["lam", "tau", "P"],
         ["F", "F_lam", "F_tau", "tip", "clear"],
     )
@@ -796,7 +831,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     )
 
     # shape: every node along the backbone.
-    step = _rk4_step(layout)
+    step = _rk4_step(layout, end_clearance=True)
     loop = step.mapaccum("shape_steps", layout.n_steps)
     x0 = _initial_state(lam0)
     traj = loop(x0, ca.repmat(tau, 1, layout.n_steps), ca.repmat(params, 1, layout.n_steps))
