@@ -69,6 +69,12 @@ CASES = {
                 # the default tension box's edge: the ends' largest tau1 plus 8 N
                 ((0.0, 0.0, 0.025), (18.0, 0.0, 0.025), (18.0, 0.0, 0.090), (10.0, 0.0, 0.090))),
     ),
+    # Sixteen objects: sweep the corridor between the four inner balls, from
+    # leaning on the -x pair to leaning on the +x pair.
+    "cluttered": Case(
+        detour=((-8.0, 0.0, 0.090), (8.0, 0.0, 0.090)),
+        direct=(),
+    ),
 }
 NAMES = tuple(CASES)
 
