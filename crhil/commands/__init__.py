@@ -12,9 +12,7 @@ import argparse
 import json
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from crhil.input_limits import SEED_MAX
 

@@ -5,7 +5,7 @@ CasADi-generated functions and the Newton driver of ``newton.c``. It is
 keyed by a hash of everything that shapes the code, so a changed model
 never reuses a stale library. Without a C compiler (or with
 ``CRHIL_NO_COMPILE=1``) the same CasADi functions run on the CasADi VM,
-7-11x slower, with a warning.
+15-25x slower, with a warning.
 
 This module touches the file system and a compiler, but only to build the
 math; it keeps no clocks, threads or CAN. One process builds a library at
@@ -280,7 +280,7 @@ class Backend:
     @staticmethod
     def _fallback(reason: str) -> None:
         warnings.warn(
-            f"{reason}: the rod model runs on the CasADi VM, about 10x slower",
+            f"{reason}: the rod model runs on the CasADi VM, 15-25x slower",
             CompiledModelWarning,
             stacklevel=4,
         )

@@ -14,12 +14,22 @@ here builds CasADi functions; compiling and calling them lives in
 Packed parameter vector ``P`` (length 13 + 9 * n_obstacles):
 ``[C diag (6), tendon offset r_t (1), tip wrench world (6), obstacles...]``
 with each obstacle ``[start (3), end (3), a, b, k]``.
+
+Structure, so that the generated code does not grow with the obstacle
+count: every per-obstacle term (the field force and its Jacobian, the
+distances, the boundary crossing, the field energy) is an SX kernel of one
+obstacle, mapped or folded over the obstacles (a loop in the C); the RK4
+stage rate is one SX kernel fed the summed field; a step split at its k
+field crossings is one loop over one sub-step (``_sub_step``), run n + 1
+times with the sub-steps past k + 1 skipped. Flattening all of this into
+one SX expression, as an earlier version did, doubled the code with each
+obstacle (22 MB of C for four); this keeps 1.5 MB for sixteen, at a cost of
+about 15 % on a contact solve (the kernels' calls).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
