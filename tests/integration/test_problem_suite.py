@@ -89,6 +89,12 @@ CASES = {
                 # round the far end: the wall reaches beyond the robot's reach
                 ((3.0, 0.0, 0.085), (-3.0, 0.0, 0.085), (-3.0, -40.0, 0.085), (6.0, -40.0, 0.085), (3.0, 0.0, 0.085))),
     ),
+    # Sixteen objects: sweep the corridor between the four inner balls, from
+    # leaning on the -x pair to leaning on the +x pair.
+    "cluttered": Case(
+        detour=((-8.0, 0.0, 0.090), (8.0, 0.0, 0.090)),
+        direct=(),
+    ),
 }
 NAMES = tuple(CASES)
 
