@@ -77,7 +77,8 @@ OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "PRMstar", "KPIECE1", "B
 # planned 0 and 2 of 10 seeds, PRM and BKPIECE1 8 of 10); the bench runs both and flags the better.
 OMPL_BEST = {"scenario1": ("KPIECE1", "PRM"), "scenario2": ("PRMstar", "PRM"), "bar": ("BKPIECE1", "PRMstar"),
              "passage": ("RRTConnect", "PRMstar"), "branches": ("PRM", "BKPIECE1"),
-             "excursion": ("RRTConnect", "KPIECE1"), "swing": ("KPIECE1", "BKPIECE1"), "wall": ("BKPIECE1",)}
+             "excursion": ("RRTConnect", "KPIECE1"), "swing": ("KPIECE1", "BKPIECE1"), "wall": ("BKPIECE1",),
+             "cluttered": ("PRM", "RRTConnect")}
 # A problem not in the sweep (a user's file) gets the planners that were the fastest on some suite problem.
 OMPL_UNSWEPT = ("RRTConnect", "KPIECE1", "BKPIECE1")
 
