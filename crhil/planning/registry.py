@@ -65,10 +65,11 @@ def _load(target: str) -> Callable[..., Any]:
 
 
 _SPECS = (
-    # The paper's charts and steps over the robot's whole tension range: on the eight bundled problems
-    # (20 seeds, first path) as fast as or faster than the charts tuned for the one-tree planner within
-    # the ends' tensions +-8 N (R 6, beta 2, extension 12), and those planned none of swing, wall or
-    # excursion; every smaller or larger R or beta measured lost on scenario 1 (plans/README.md).
+    # The paper's charts and steps over the robot's whole tension range (20 seeds, first path): every
+    # bundled problem 20/20, where the old default (R 6, beta 2, extension 12 within the ends' tensions
+    # +-8 N) planned none of swing, wall or excursion; faster than it on scenario 1, bar and branches,
+    # even on scenario 2, slower on passage; every other R or beta measured lost on scenario 1
+    # (plans/README.md, "The sampler's box and the charts").
     # Sweep halvings 3 (one-tree: 0): bar 14/20 -> 20/20 and passage 18/20 -> 20/20 on the split-step model.
     PlannerSpec("atlas-birrt-star", "bidirectional AtlasRRT*: start and goal trees on one atlas (the default)",
                 "crhil.planning.registry:_run_bidirectional",
