@@ -118,7 +118,7 @@ def _closest(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
 
 def _obstacle_force(with_jacobian: bool) -> ca.Function:
     """(p[3], obstacle[9], mode[2]) -> world-frame force per unit length f
-    (3,) [N/m], (with the Jacobian) df/dp (3, 3), and the clearance d - a [m].
+    (3,) [N/m] and (with the Jacobian) df/dp (3, 3).
 
     ``mode`` = (w_auto, w_inside) weighs the depth as
     w_auto max(b - d, 0) + w_inside (b - d): (1, 0) is the field itself; a
@@ -129,13 +129,13 @@ def _obstacle_force(with_jacobian: bool) -> ca.Function:
     p = ca.SX.sym("p", 3)
     obstacle = ca.SX.sym("ob", OBSTACLE_WIDTH)
     mode = ca.SX.sym("mode", 2)
-    radius, field_radius, k = obstacle[6], obstacle[7], obstacle[8]
+    field_radius, k = obstacle[7], obstacle[8]
     diff, dist = _closest(p, obstacle)
     depth = mode[0] * ca.fmax(field_radius - dist, 0) + mode[1] * (field_radius - dist)
     force = k * depth * diff / dist
     outs = [force, ca.jacobian(force, p)] if with_jacobian else [force]
     name = "obstacle_force_jac" if with_jacobian else "obstacle_force"
-    return ca.Function(name, [p, obstacle, mode], [*outs, dist - radius])
+    return ca.Function(name, [p, obstacle, mode], outs)
 
 
 def _obstacle_distances() -> ca.Function:
@@ -152,29 +152,37 @@ def _obstacles(params: ca.MX, layout: Layout) -> ca.MX:
 
 
 def _field(layout: Layout, with_jacobian: bool) -> ca.Function:
-    """(p[3], P, modes[2 n]) -> total world-frame field force (3,) [N/m],
-    (with the Jacobian) its df/dp (3, 3), and the least clearance [m] (at most 1).
+    """(p[3], P, modes[2 n], active[n]) -> total world-frame field force (3,)
+    [N/m] and (with the Jacobian) its df/dp (3, 3).
 
     ``modes`` holds each obstacle's ``_obstacle_force`` mode in turn. One
     kernel adds one obstacle's terms to the running sums, folded over the
-    obstacles.
+    obstacles; an obstacle that is not ``active`` (its field out of the
+    step's reach, ``_far_from_fields``, so its force and Jacobian are
+    exactly zero) is skipped.
     """
     n = layout.n_obstacles
-    width = 13 if with_jacobian else 4
+    width = 12 if with_jacobian else 3
     acc, p_s = ca.SX.sym("acc", width), ca.SX.sym("p", 3)
     ob_s, mode_s = ca.SX.sym("ob", OBSTACLE_WIDTH), ca.SX.sym("mode", 2)
     terms = _obstacle_force(with_jacobian)(p_s, ob_s, mode_s)
-    sums = ca.vertcat(acc[0:3] + terms[0], *([acc[3:12] + ca.vec(terms[1])] if with_jacobian else []),
-                      ca.fmin(acc[-1], terms[-1]))
-    add = ca.Function("add_obstacle_jac" if with_jacobian else "add_obstacle", [acc, p_s, ob_s, mode_s], [sums])
+    terms = list(terms) if with_jacobian else [terms]
+    sums = ca.vertcat(acc[0:3] + terms[0], *([acc[3:12] + ca.vec(terms[1])] if with_jacobian else []))
+    name = "add_obstacle_jac" if with_jacobian else "add_obstacle"
+    add = ca.Function(name, [acc, p_s, ob_s, mode_s], [sums])
+    skip = ca.Function(f"{name}_skip", [acc, p_s, ob_s, mode_s], [acc])
+    # conditional's index: 0 (the obstacle is out of reach) skips it
+    maybe = ca.Function.conditional(f"{name}_if_active", [skip], add)
+    acc_m, on_m, p_m = ca.MX.sym("acc", width), ca.MX.sym("active"), ca.MX.sym("p", 3)
+    ob_m, mode_m = ca.MX.sym("ob", OBSTACLE_WIDTH), ca.MX.sym("mode", 2)
+    body = ca.Function(f"{name}_masked", [acc_m, on_m, p_m, ob_m, mode_m],
+                       [maybe(on_m, acc_m, p_m, ob_m, mode_m)])
     p = ca.MX.sym("p", 3)
     params = ca.MX.sym("P", layout.n_params)
-    modes = ca.MX.sym("modes", 2 * n)
-    start = ca.DM([0.0] * (width - 1) + [1.0])
-    total = add.fold(n)(start, p, _obstacles(params, layout), ca.reshape(modes, 2, n))
+    modes, active = ca.MX.sym("modes", 2 * n), ca.MX.sym("active", n)
+    total = body.fold(n)(ca.DM.zeros(width), active.T, p, _obstacles(params, layout), ca.reshape(modes, 2, n))
     result = [total[0:3]] + ([ca.reshape(total[3:12], 3, 3)] if with_jacobian else [])
-    name = "field_jac" if with_jacobian else "field"
-    return ca.Function(name, [p, params, modes], [*result, total[-1]])
+    return ca.Function("field_jac" if with_jacobian else "field", [p, params, modes, active], result)
 
 
 def _clearance(layout: Layout) -> ca.Function:
@@ -285,7 +293,9 @@ def _sensitivity_rows(layout: Layout, with_tendons: bool) -> int:
 
 def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool = True,
          end_clearance: bool = False) -> ca.Function:
-    """One RK4 step of length ``h`` (in sigma): ``(aug, tau, P, h, modes) -> aug``.
+    """One RK4 step of length ``h`` (in sigma): ``(aug, tau, P, h, modes) -> aug``;
+    with fields also ``active`` (n,) (``_field``) and ``c0``, the least
+    clearance at the step's start, after ``modes``.
 
     ``aug`` is the 23-state, followed (with ``dtau``, shape (3, dirs)) by the
     Lie-algebra sensitivities of ``_variational_rate``, advanced with the
@@ -295,7 +305,7 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
     near the kinks. Without ``fields`` the step feels no field (exactly
     what it feels far from every field, ``_boundary_step``) and leaves the
     clearance state to its caller. With fields the clearance state takes a
-    running min with the step's start; with ``end_clearance`` with its end
+    running min with ``c0``; with ``end_clearance`` with the step's end
     too (the next step's start, so only the shape, which reports it at
     every node, needs it).
     """
@@ -327,18 +337,15 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
     aug = sym.sym("aug", n_state + n_rows * n_dirs)
     tau, params = sym.sym("tau", 3), sym.sym("P", layout.n_params)
     h, modes = sym.sym("h"), sym.sym("modes", 2 * n_obs)
+    active, c0 = sym.sym("active", n_obs), sym.sym("c0")
     head = params[0:ROBOT_WIDTH]
     field = _field(layout, dtau is not None) if fields else None
-    first_clearance: list[ca.MX] = []
 
     def stage(y: ca.MX) -> ca.MX:
         x = y[0:n_state]
         if field is not None:
-            out = field(x[0:3], params, modes)
-            if not first_clearance:
-                first_clearance.append(out[-1])
-            f, f_jac = out[0], (out[1] if dtau is not None else None)
-            ins = [f] if dtau is None else [f, f_jac]
+            ins = field(x[0:3], params, modes, active)
+            ins = list(ins) if isinstance(ins, (list, tuple)) else [ins]
         else:
             ins = []
         if dtau is None:
@@ -351,13 +358,14 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
     k3 = stage(aug + 0.5 * h * k2)
     k4 = stage(aug + h * k3)
     nxt = aug + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-    if fields:
-        running = ca.fmin(aug[N_CORE], first_clearance[0])
-        if end_clearance:
-            running = ca.fmin(running, _clearance(layout)(nxt[0:3], params))
-        nxt = ca.vertcat(nxt[0:N_CORE], running, nxt[N_CORE + 1 :])
     name = ("var_rk4" if dtau is not None else "rk4") + ("" if fields else "_free")
-    return ca.Function(name, [aug, tau, params, h, modes], [nxt])
+    if not fields:
+        return ca.Function(name, [aug, tau, params, h, modes], [nxt])
+    running = ca.fmin(aug[N_CORE], c0)
+    if end_clearance:
+        running = ca.fmin(running, _clearance(layout)(nxt[0:3], params))
+    nxt = ca.vertcat(nxt[0:N_CORE], running, nxt[N_CORE + 1 :])
+    return ca.Function(name, [aug, tau, params, h, modes, active, c0], [nxt])
 
 
 # -- field boundaries: where a step crosses them, and the split step ----------
@@ -431,11 +439,20 @@ def _boundary_gap(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
     return dist - obstacle[7], diff / dist
 
 
-def _crossings(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX) -> tuple[ca.MX, ca.MX]:
+def _crossings(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX,
+               active: ca.MX) -> tuple[ca.MX, ca.MX]:
     """Each obstacle's crossing of the step x0 -> x1 (``_obstacle_crossing``):
-    theta (n,), inside0 (n,)."""
+    theta (n,), inside0 (n,). An obstacle out of the step's reach (not
+    ``active``) is not crossed and not entered: theta 2, inside0 0."""
     q = _crossing_nodes(layout)(x0, x1, tau, params[0:ROBOT_WIDTH])
-    theta, inside = _obstacle_crossing(False).map(layout.n_obstacles)(q, _obstacles(params, layout))
+    kernel = _obstacle_crossing(False)
+    q_s, ob_s = ca.SX.sym("q", 12), ca.SX.sym("ob", OBSTACLE_WIDTH)
+    none = ca.Function("obstacle_not_crossed", [q_s, ob_s], [2.0, 0.0])
+    # conditional's index: 0 (out of reach) is not crossed
+    maybe = ca.Function.conditional("obstacle_crossing_if_active", [none], kernel)
+    q_m, ob_m, on_m = ca.MX.sym("q", 12), ca.MX.sym("ob", OBSTACLE_WIDTH), ca.MX.sym("active")
+    body = ca.Function("obstacle_crossing_masked", [q_m, ob_m, on_m], maybe(on_m, q_m, ob_m))
+    theta, inside = body.map(layout.n_obstacles)(q, _obstacles(params, layout), active.T)
     return theta.T, inside.T
 
 
@@ -482,7 +499,7 @@ def _any_tie(theta: ca.MX, n: int) -> ca.MX:
 def _sub_step(layout: Layout, plain: ca.Function, n_rows: int, n_dirs: int,
               length_rate: ca.Function | None, with_tendons: bool) -> ca.Function:
     """Sub-step i of a split step: ``(aug, i, theta, inside0, rank, k,
-    dtheta, tau, P) -> aug`` (``dtheta`` (n, dirs) as a column).
+    dtheta, tau, P, active) -> aug`` (``dtheta`` (n, dirs) as a column).
 
     The step's k crossings, in rank order, bound k + 1 sub-steps; sub-step i
     runs from bound i to bound i + 1 (bound 0 is the step's start, bound
@@ -512,6 +529,7 @@ def _sub_step(layout: Layout, plain: ca.Function, n_rows: int, n_dirs: int,
     k = ca.MX.sym("k")
     d_theta = ca.MX.sym("dtheta", n * n_dirs)
     tau, params = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
+    active = ca.MX.sym("active", n)
     h = 1.0 / layout.n_steps
     crossed = theta < 1
     kept = rank >= index
@@ -521,13 +539,13 @@ def _sub_step(layout: Layout, plain: ca.Function, n_rows: int, n_dirs: int,
     at_hi = (rank == index) * crossed
     lo = ca.dot(at_lo, theta)
     hi = ca.dot(at_hi, theta) + (index >= k)
-    out = plain(aug, tau, params, (hi - lo) * h, modes)
+    out = plain(aug, tau, params, (hi - lo) * h, modes, active, _clearance(layout)(aug[0:3], params))
     if length_rate is not None:
         d_len = ((at_hi - at_lo).T @ ca.reshape(d_theta, n, n_dirs)) * h  # (1, dirs)
-        rate = length_rate(aug[0:n_state], tau, params, (hi - lo) * h, modes)
+        rate = length_rate(aug[0:n_state], tau, params, (hi - lo) * h, modes, active)
         out = _moved(n_state, n_rows, n_dirs, with_tendons)(out, rate, d_len)
     name = "var_sub_step" if length_rate is not None else "sub_step"
-    return ca.Function(name, [aug, index, theta, inside, rank, k, d_theta, tau, params], [out])
+    return ca.Function(name, [aug, index, theta, inside, rank, k, d_theta, tau, params, active], [out])
 
 
 def _moved(n_state: int, n_rows: int, n_dirs: int, with_tendons: bool) -> ca.Function:
@@ -568,22 +586,28 @@ def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None,
     params = ca.MX.sym("P", layout.n_params)
     h = 1.0 / layout.n_steps
     n_obs = layout.n_obstacles
-    trial = plain(aug, tau, params, h, ca.DM([1.0, 0.0] * n_obs))
-    if not (n_obs and layout.split_boundaries):
-        return ca.Function(name, [aug, tau, params], [trial])
+    as_is = ca.DM([1.0, 0.0] * n_obs)
+    if not n_obs:
+        return ca.Function(name, [aug, tau, params], [plain(aug, tau, params, h, as_is)])
+    if not layout.split_boundaries:
+        c_all = _clearance(layout)(aug[0:3], params)
+        return ca.Function(name, [aug, tau, params], [plain(aug, tau, params, h, as_is, ca.DM.ones(n_obs), c_all)])
+    active, c0 = ca.MX.sym("active", n_obs), ca.MX.sym("c0")
+    trial = plain(aug, tau, params, h, as_is, active, c0)
 
     length_rate = None
     if dtau is not None:
         xs, hs, ms = ca.MX.sym("x", n_state), ca.MX.sym("h"), ca.MX.sym("modes", 2 * n_obs)
-        state_plain = _rk4(layout, None, with_tendons)
-        end = state_plain(xs, tau, params, hs, ms)
-        length_rate = ca.Function("rk4_length_rate", [xs, tau, params, hs, ms], [ca.jacobian(end, hs)])
+        on = ca.MX.sym("active", n_obs)
+        end = _rk4(layout, None, with_tendons)(xs, tau, params, hs, ms, on, 1.0)
+        length_rate = ca.Function("rk4_length_rate", [xs, tau, params, hs, ms, on], [ca.jacobian(end, hs)])
     sub = _sub_step(layout, plain, n_rows, n_dirs, length_rate, with_tendons)
 
     a_in, t_in = ca.MX.sym("a", n_aug), ca.MX.sym("t", n_aug)
     th_in, ins_in = ca.MX.sym("theta", n_obs), ca.MX.sym("inside0", n_obs)
     tau_in, p_in = ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
-    ins = [a_in, t_in, th_in, ins_in, tau_in, p_in]
+    on_in = ca.MX.sym("active", n_obs)
+    ins = [a_in, t_in, th_in, ins_in, tau_in, p_in, on_in]
     if dtau is not None:
         d_theta = ca.vec(_crossing_motion(layout, a_in, t_in, tau_in, p_in, dtau, with_tendons))
     else:
@@ -600,7 +624,7 @@ def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None,
     n_crossed = ca.sum1(th_in < 1)
 
     def split(later_first: bool) -> ca.MX:
-        const = [th_in, ins_in, _ranks(th_in, n_obs, later_first), n_crossed, d_theta, tau_in, p_in]
+        const = [th_in, ins_in, _ranks(th_in, n_obs, later_first), n_crossed, d_theta, tau_in, p_in, on_in]
         out = loop(a_in, ca.DM(list(range(n_obs + 1))).T, *[ca.repmat(c, 1, n_obs + 1) for c in const])
         return out[:, -1]
 
@@ -616,38 +640,39 @@ def _boundary_step(layout: Layout, n_rows: int, n_dirs: int, dtau: ca.DM | None,
     branches = [ca.Function(f"{name}_keep", ins, [t_in]), ca.Function(f"{name}_split", ins, [first])]
     # conditional's index: 0 crossings keeps the trial, any other count splits
     switch = ca.Function.conditional(f"{name}_switch", branches[:-1], branches[-1])
-    theta, inside = _crossings(layout, aug[0:n_state], trial[0:n_state], tau, params)
-    out = switch(ca.sum1(theta < 1), aug, trial, theta, inside, tau, params)
-    near = ca.Function(f"{name}_near", [aug, tau, params], [out])
+    theta, inside = _crossings(layout, aug[0:n_state], trial[0:n_state], tau, params, active)
+    out = switch(ca.sum1(theta < 1), aug, trial, theta, inside, tau, params, active)
+    near = ca.Function(f"{name}_near", [aug, tau, params, c0, active], [out])
     # Far from every field (no stage can reach one) the force and its
     # Jacobian are exactly zero: a step without them gives the same numbers
     # at a fraction of the cost, and needs no trial.
-    # The far test's clearance at the node is the free step's start clearance.
-    c0 = ca.MX.sym("c0")
+    # The far test's clearance at the node is every step's start clearance.
     free_end = _rk4(layout, dtau, with_tendons, fields=False)(aug, tau, params, h, ca.DM.zeros(2 * n_obs))
     running = ca.fmin(aug[N_CORE], c0)
     if end_clearance:
         running = ca.fmin(running, _clearance(layout)(free_end[0:3], params))
-    free = ca.Function(f"{name}_free", [aug, tau, params, c0],
+    free = ca.Function(f"{name}_free", [aug, tau, params, c0, active],
                        [ca.vertcat(free_end[0:N_CORE], running, free_end[N_CORE + 1 :])])
-    near_c = ca.Function(f"{name}_near_c", [aug, tau, params, c0], [near(aug, tau, params)])
-    far_switch = ca.Function.conditional(f"{name}_far", [near_c], free)
-    far, clearance = _far_from_fields(layout)(aug[0:n_state], tau, params)
-    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params, clearance)])
+    far_switch = ca.Function.conditional(f"{name}_far", [near], free)
+    far, clearance, reach = _far_from_fields(layout)(aug[0:n_state], tau, params)
+    return ca.Function(name, [aug, tau, params], [far_switch(far, aug, tau, params, clearance, reach)])
 
 
 def _far_from_fields(layout: Layout) -> ca.Function:
     """(x[23], tau, P) -> 1 when every obstacle's field is more than 1.5 step
     lengths from the node (so no RK4 stage of the step can reach it), else 0;
-    and the node's least clearance [m] (at most 1)."""
+    the node's least clearance [m] (at most 1); and (n,) 1 for each
+    obstacle whose field the step may reach (the others add nothing)."""
     xs, taus, robot = ca.SX.sym("x", N_CORE + 5), ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH)
     _, _, _, v, _, _ = _strains(xs, taus, robot)
     margin = ca.Function("far_margin", [xs, taus, robot], [1.5 * taus[2] / layout.n_steps * ca.norm_2(v)])
     x, tau, params = ca.MX.sym("x", N_CORE + 5), ca.MX.sym("tau", 3), ca.MX.sym("P", layout.n_params)
     clearance, gap = _obstacle_distances().map(layout.n_obstacles)(x[0:3], _obstacles(params, layout))
-    far = ca.mmin(gap) > margin(x, tau, params[0:ROBOT_WIDTH])
+    reach = margin(x, tau, params[0:ROBOT_WIDTH])
+    far = ca.mmin(gap) > reach
     # conditional's index: 0 selects the near branch, anything else the free one
-    return ca.Function("far_from_fields", [x, tau, params], [far, ca.fmin(1.0, ca.mmin(clearance))])
+    return ca.Function("far_from_fields", [x, tau, params],
+                       [far, ca.fmin(1.0, ca.mmin(clearance)), (gap <= reach).T])
 
 
 def _rk4_step(layout: Layout, with_tendons: bool = True, end_clearance: bool = False) -> ca.Function:
