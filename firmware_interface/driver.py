@@ -262,6 +262,43 @@ class HostDriver:
         if timeout_s is not None:
             self.wait_for_state(DriveState.DISABLED, mask, timeout_s=timeout_s, resend=Command.DISABLE)
 
+    def confirm_disabled(self, timeout_s: float) -> list[str]:
+        """Send DISABLE, resend it until no drive reports ENABLED, and return what is left.
+
+        A drive is confirmed once it reports DISABLED, FAULT or ESTOP (each
+        holds zero tension and a stopped stage). Faults reported meanwhile
+        are recorded in ``faults`` and do not interrupt the wait. Heartbeats
+        IDLE while waiting, on the injected clock.
+
+        Returns
+        -------
+        list[str]
+            ``"NODE is STATE"`` for every drive not confirmed within
+            ``timeout_s`` (empty: all disabled).
+        """
+        start = self.clock.now_ns()
+        deadline = start + round(timeout_s * 1e9)
+        period_ns = max(round(DEFAULT_POLL_PERIOD_S * 1e9), 1)
+        retry_ns = round(COMMAND_RETRY_S * 1e9)
+        safe = (DriveState.DISABLED, DriveState.FAULT, DriveState.ESTOP)
+        self._command(Command.DISABLE, ALL_NODES_MASK)
+        self._enabled_sent = False
+        last_command = start
+        while True:
+            try:
+                self.poll()
+            except DriverFaultError:
+                pass  # a faulted drive holds its safe state: that is what is asked here
+            left = [i for i in range(len(NODE_NAMES)) if self._nodes[i].state not in safe]
+            now = self.clock.now_ns()
+            if not left or now >= deadline:
+                return [f"{NODE_NAMES[i]} is {self._state_name(i)}" for i in left]
+            if now - last_command >= retry_ns:
+                self._command(Command.DISABLE, ALL_NODES_MASK)
+                last_command = now
+            self.heartbeat(HostState.IDLE)
+            self.clock.sleep_until(min(now + period_ns, deadline))
+
     def estop(self) -> None:
         """Emergency stop of every drive, repeated in case a frame is lost. Never waits."""
         self._estop_sent = True

@@ -12,8 +12,10 @@ from crhil.commands import print_json
 from crhil.errors import ConfigError
 
 EXIT_CODES_HELP = (
-    "exit codes: 0 completed (final tip within the goal tolerance); 1 internal error; 2 bad input (plan, "
-    "config, calibration); 3 driver fault, silent node or non-finite feedback; 4 limit breach; 5 measured "
+    "exit codes: 0 completed (final tip within the goal tolerance, every drive confirmed disabled); 1 internal "
+    "error; 2 bad input (plan, config, calibration); 3 driver fault, silent node, non-finite feedback, "
+    "following error, a foreign frame on the bus, a failed ramp-down or a drive not confirmed disabled; "
+    "4 limit breach; 5 measured "
     "state does not match the plan's start; 6 replanning failed; 7 plan executed but the goal missed; "
     "129 SIGHUP, 130 SIGINT, 143 SIGTERM. Every end after enabling ramps to zero tension, disables the "
     "drives and closes the log"

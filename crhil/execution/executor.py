@@ -70,11 +70,13 @@ from crhil.execution.supervisor import (
 )
 from crhil.model import RobotParameters, StaticsModel
 from crhil.records.run_log import RunLogWriter
-from crhil.trajectory import MotionState, Trajectory, plan_trajectory, ramp_down
+from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
 
 DEFAULT_RATE_HZ = 500.0
-# How long the safe end resends DISABLE until every drive reports DISABLED.
-DISABLE_TIMEOUT_S = 0.5
+# How long the safe end resends DISABLE until no drive reports ENABLED: a
+# drive answers within a cycle, and the emulator's transport delay (at most
+# 1 s each way, RIG.toml's cap) makes a round trip of up to 2 s.
+DISABLE_TIMEOUT_S = 2.5
 
 
 class StopReason(enum.Enum):
@@ -89,6 +91,10 @@ class StopReason(enum.Enum):
     NODE_SILENT = "node_silent"
     BAD_FEEDBACK = "bad_feedback"
     LIMIT = "limit_breach"
+    FOLLOWING_ERROR = "following_error"
+    FOREIGN_FRAME = "foreign_frame"
+    RAMP_FAILED = "ramp_failed"
+    DISABLE_FAILED = "disable_failed"
     START_MISMATCH = "start_mismatch"
     UNSTABLE_PLAN = "unstable_plan"
     REPLAN_FAILED = "replan_failed"
@@ -106,6 +112,14 @@ EXIT_CODES = {
     StopReason.DRIVER_FAULT: 3,
     StopReason.NODE_SILENT: 3,
     StopReason.BAD_FEEDBACK: 3,
+    # Measured tension or length left its window around the command.
+    StopReason.FOLLOWING_ERROR: 3,
+    # A frame with an id only the host sends, or from a node the DBC does not have.
+    StopReason.FOREIGN_FRAME: 3,
+    # The end itself went wrong: the ramp-down failed (a fallback ramp ran), or
+    # a drive never reported it was disabled.
+    StopReason.RAMP_FAILED: 3,
+    StopReason.DISABLE_FAILED: 3,
     StopReason.LIMIT: 4,
     StopReason.START_MISMATCH: 5,
     StopReason.UNSTABLE_PLAN: 5,
@@ -139,6 +153,9 @@ class StopRequest(threading.Event):
         if not self.is_set():
             self.signum = signum
         self.set()
+
+
+_SIGNAL_REASONS = frozenset(reason for reason, _ in _SIGNAL_STOPS.values())
 
 
 def _requested_stop(event: threading.Event) -> tuple[StopReason, str]:
@@ -367,10 +384,14 @@ class Executor:
         self._enabled = False
         self._enable_ns: int | None = None
         self._trusted = False
+        self._events_seen: set[str] = set()
+        # What went wrong in the safe end (the summary's fields of the same names).
+        self.end_failures: dict[str, Any] = {"ramp_failed": None, "drives_not_disabled": []}
 
     # -- helpers ---------------------------------------------------------------
     def event(self, kind: str, message: str, **extra: Any) -> None:
         """Record an event in the run log at the loop clock's time."""
+        self._events_seen.add(kind)
         self.log.event(self.clock.now_ns(), kind, message, **extra)
 
     _event = event
@@ -684,21 +705,41 @@ class Executor:
                 return float(eq.tip_position_m[0])
         return None
 
-    def _ramp_down(self) -> None:
+    def _ramp_down(self) -> str | None:
         """Bring the robot to zero tension from the current setpoint state; never raises.
 
         Heartbeat STOPPING on every cycle, feedback logged; faults and silent
-        nodes do not stop it (the drives that still listen are ramped).
+        nodes do not stop it (the drives that still listen are ramped). If
+        ruckig gives no ramp, or the ramp aborts, a straight ramp at the
+        robot's tension rate limit takes over from the last setpoint sent
+        (``linear_ramp``). Returns why the planned ramp failed, or None.
         """
+        try:
+            traj: Any = ramp_down(self._state, self.robot)
+        except Exception as exc:  # noqa: BLE001 — the drives must still reach zero tension
+            failure = f"no ramp-down trajectory: {exc}"
+        else:
+            self._event("ramp_down", f"ramping to a safe state, {traj.duration_s:.2f} s")
+            failure = self._run_ramp(traj)
+            if failure is None:
+                return None
+            failure = f"ramp-down aborted: {failure}"
+        fallback = linear_ramp(self._state, self.robot)
+        self._event("ramp_failed", f"{failure}; a straight ramp to zero tension at "
+                    f"{self.robot.max_tension_rate_n_per_s:g} N/s instead, {fallback.duration_s:.2f} s")
+        if "ramp_down" not in self._events_seen:
+            self._event("ramp_down", f"ramping to a safe state (straight ramp), {fallback.duration_s:.2f} s")
+        again = self._run_ramp(fallback)
+        if again is not None:
+            self._event("ramp_failed", f"the straight ramp aborted too: {again}; disabling the drives")
+        return failure
+
+    def _run_ramp(self, traj: Any) -> str | None:
+        """Send ``traj`` with heartbeat STOPPING at the control rate; why it stopped early, or None."""
         from firmware_interface.protocol import HostState
 
-        try:
-            traj = ramp_down(self._state, self.robot)
-        except CrhilError as exc:
-            self._event("ramp_failed", f"no ramp-down trajectory: {exc}; disabling the drives")
-            return
-        self._event("ramp_down", f"ramping to a safe state, {traj.duration_s:.2f} s")
         start_ns = self.clock.now_ns()
+        refused: list[str] = []
 
         def step(tick: Tick) -> bool:
             try:
@@ -712,13 +753,15 @@ class Executor:
                 self._send(setpoint, HostState.STOPPING)
             except (CycleStop, DriverError, LimitError) as exc:
                 self._event("ramp_setpoint_refused", str(exc))
+                refused.append(f"setpoint refused: {exc}")
                 return False
             return t_s < traj.duration_s + 0.05
 
         try:
             self._loop.run(step)
         except Exception as exc:  # noqa: BLE001 — the drives must still be disabled
-            self._event("ramp_failed", f"ramp-down aborted: {type(exc).__name__}: {exc}; disabling the drives")
+            return f"{type(exc).__name__}: {exc}"
+        return refused[0] if refused else None
 
     def _final_tip_error_mm(self) -> tuple[float | None, str]:
         goal_tip = np.asarray(self.plan.tips[-1], dtype=float)
@@ -760,20 +803,50 @@ class Executor:
             return StopReason.ERROR, f"{where}{exc}"
         return StopReason.ERROR, f"{where}internal error: {type(exc).__name__}: {exc} (traceback in the run log)"
 
-    def _safe_end(self, reason: StopReason, message: str) -> None:
-        """The one way a run ends: ramp down (if enabled), DISABLE, the end event; never raises."""
+    def _safe_end(self, reason: StopReason, message: str) -> tuple[StopReason, str]:
+        """The one way a run ends: ramp down (if enabled), DISABLE, the end event; never raises.
+
+        Returns the run's final reason and message: what happened during the
+        end can change them. A signal that arrives while a run that reached
+        its goal ramps down (or disables) keeps the ramp and gives the
+        signal's reason; a failed ramp or a drive that never reports it is
+        disabled gives ``ramp_failed`` / ``disable_failed`` (exit 3) over
+        any other reason, whose message is kept after theirs.
+        """
+        ramp_failure: str | None = None
         if self._enabled:
-            self._ramp_down()
+            ramp_failure = self._ramp_down()
+        not_disabled: list[str] = []
         try:
-            # Repeated until the drives report DISABLED: a lost frame must not
-            # leave them enabled until their watchdog fires.
-            self.driver.disable(timeout_s=DISABLE_TIMEOUT_S if self._enabled else None)
-        except DriverError as exc:
-            self._event("disable_failed", f"{exc}; the drives' watchdog disables the rest")
+            # Repeated until no drive reports ENABLED: a lost or late frame must
+            # not leave one enabled until its watchdog fires.
+            if self._enabled:
+                not_disabled = self.driver.confirm_disabled(DISABLE_TIMEOUT_S)
+            else:
+                self.driver.disable()
         except Exception as exc:  # noqa: BLE001 — the end event must still be written
-            self._event("disable_failed", f"{type(exc).__name__}: {exc}")
+            not_disabled = [f"the drives (DISABLE could not be sent: {type(exc).__name__}: {exc})"]
+        if not_disabled:
+            self._event("disable_failed", f"drives not confirmed disabled within {DISABLE_TIMEOUT_S:g} s: "
+                        f"{', '.join(not_disabled)}", nodes=not_disabled)
+        elif self._enabled:
+            self._event("disabled", "every drive reports it is disabled")
+        self.end_failures = {"ramp_failed": ramp_failure, "drives_not_disabled": not_disabled}
+        if reason in (StopReason.COMPLETED, StopReason.GOAL_MISSED) and self.stop_event.is_set():
+            # The run had reached its end: the stop request came while it was stopping.
+            reason, why = _requested_stop(self.stop_event)
+            message = f"{why} while ramping down after the goal (the ramp went on); {message}"
+            self._event("stop", message, reason=reason.value)
+        if ramp_failure is not None:
+            message = f"the ramp-down failed ({ramp_failure}); a straight ramp brought the tensions down; " \
+                      f"the run had ended: {message}"
+            reason = StopReason.RAMP_FAILED
+        if not_disabled:
+            message = f"drives not confirmed disabled: {', '.join(not_disabled)}; the run had ended: {message}"
+            reason = StopReason.DISABLE_FAILED
         self._event("end", message, reason=reason.value, exit_code=EXIT_CODES[reason])
         self.log.flush()
+        return reason, message
 
     # -- entry point ----------------------------------------------------------------
     def run(self) -> ExecutionSummary:
@@ -808,7 +881,7 @@ class Executor:
             self._event("stop", message, reason=reason.value,
                         traceback="".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
         finally:
-            self._safe_end(reason, message)
+            reason, message = self._safe_end(reason, message)
         stats = self._loop.stats()
         counters = self.driver.counters
         return ExecutionSummary(
@@ -828,4 +901,5 @@ class Executor:
             frames_logged=int(self.log.counts.get("/can/frames", 0)),
             replans=self._replans,
             log_path=str(self.log.path),
+            extra=dict(self.end_failures),
         )

@@ -7,12 +7,14 @@ plan's τ path (optionally from a moving state, for replanning),
 """
 
 from crhil.trajectory.chain import TrajectoryOptions, plan_trajectory, validate_waypoints
+from crhil.trajectory.linear import LinearRamp, linear_ramp
 from crhil.trajectory.ramp import ramp_down
 from crhil.trajectory.setpoints import Setpoint, SetpointArrays, tendon_setpoints
 from crhil.trajectory.state import MotionLimits, MotionState, tau_bounds
 from crhil.trajectory.trajectory import Segment, Trajectory, line_deviation
 
 __all__ = [
+    "LinearRamp",
     "MotionLimits",
     "MotionState",
     "Segment",
@@ -21,6 +23,7 @@ __all__ = [
     "Trajectory",
     "TrajectoryOptions",
     "line_deviation",
+    "linear_ramp",
     "plan_trajectory",
     "ramp_down",
     "tau_bounds",
