@@ -56,6 +56,10 @@ class DriverFaultError(DriverError):
         super().__init__(f"{text}: {reason}" if reason else text)
 
 
+class ForeignFrameError(DriverError):
+    """A frame on the bus that no one but this host may send, or from a node the DBC does not have."""
+
+
 class RecordFileError(CrhilError):
     """A run log or other record file cannot be written or read."""
 

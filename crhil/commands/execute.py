@@ -81,12 +81,18 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
         if args.fast:
             raise ConfigError("--cpu needs the real clock: not with --fast")
         check_cpu(args.cpu)
+    following = None
     if args.robot:
+        from crhil.execution.following import following_from_table
+
         data = read_toml(args.robot)
-        unknown = [k for k in data if k != "robot"]
+        unknown = [k for k in data if k not in ("robot", "following_error")]
         if unknown:
-            raise ConfigError(f"{args.robot}: {unknown[0]} is not a known key (a robot file has one [robot] table)")
+            raise ConfigError(f"{args.robot}: {unknown[0]} is not a known key (a robot file has a [robot] table "
+                              "and an optional [following_error] table)")
         robot = robot_from_table(data.get("robot", {}), args.robot)
+        if "following_error" in data:
+            following = following_from_table(data["following_error"], args.robot)
     else:
         from crhil.model import RobotParameters
 
@@ -103,6 +109,10 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
 
         calibration = load_calibration(args.calibration, robot)
     settings = ExecutionSettings()
+    if following is not None:
+        settings = replace(settings, following_tension_window_n=following.tension_window_n,
+                           following_length_window_m=following.length_window_m,
+                           following_time_s=following.time_s)
     if args.rate is not None:
         if not 10.0 <= args.rate <= 1000.0:
             raise ConfigError(f"--rate must lie in [10, 1000] Hz, got {args.rate:g}")

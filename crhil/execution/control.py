@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from crhil.clock import Clock
-from crhil.errors import DriverFaultError, DriverTimeoutError
+from crhil.errors import DriverFaultError, DriverTimeoutError, ForeignFrameError
+from crhil.execution.following import FollowingErrorLimits
 from crhil.model import RobotParameters
 from crhil.trajectory import MotionState, Trajectory
 
@@ -94,6 +95,8 @@ class ControlCycle:
         Optional object with ``setpoints_to_drive`` and ``correct_feedback``.
     start
         The setpoint state before anything was sent (a ramp-down starts from it).
+    following
+        The following-error window (``crhil.execution.following``).
 
     Attributes
     ----------
@@ -106,7 +109,8 @@ class ControlCycle:
     """
 
     def __init__(self, *, driver: Any, robot: RobotParameters, clock: Clock, log: Any,
-                 calibration: Any = None, start: MotionState) -> None:
+                 calibration: Any = None, start: MotionState,
+                 following: FollowingErrorLimits | None = None) -> None:
         self.driver = driver
         self.robot = robot
         self.clock = clock
@@ -119,6 +123,10 @@ class ControlCycle:
         self._max_tension = float(robot.max_tension_n)
         self._min_length = float(robot.min_length_m)
         self._max_length = float(robot.max_length_m)
+        self.following = following or FollowingErrorLimits()
+        self._following_ns = round(self.following.time_s * 1e9)
+        # Since when (loop time) a measurement is outside its window; None: inside.
+        self._outside_since_ns: int | None = None
 
     # -- the state a ramp-down starts from ---------------------------------------
     def state(self) -> MotionState:
@@ -134,6 +142,7 @@ class ControlCycle:
         """Make ``state`` the setpoint state (the drives hold what they measure)."""
         self._held = state
         self.last_setpoint = None
+        self._outside_since_ns = None
 
     # -- reading ------------------------------------------------------------------
     def measured(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -171,6 +180,8 @@ class ControlCycle:
             raise CycleStop("driver_fault", str(exc)) from None
         except DriverTimeoutError as exc:
             raise CycleStop("node_silent", str(exc)) from None
+        except ForeignFrameError as exc:
+            raise CycleStop("foreign_frame", str(exc)) from None
         tensions, excursions, length = self.log_feedback()
         t = tensions.tolist()
         if not (all(map(math.isfinite, t)) and all(map(math.isfinite, excursions.tolist()))
@@ -184,7 +195,36 @@ class ControlCycle:
             self.limit_violations += 1
             raise CycleStop("limit_breach", f"measured tension {highest:.2f} N exceeds "
                             f"the robot's {self.robot.max_tension_n:g} N")
+        self._check_following(t, length)
         return tensions, excursions, length
+
+    def _check_following(self, tensions: list[float], length: float) -> None:
+        """Measured against the last command: outside the window for longer than its time is a fault."""
+        sp = self.last_setpoint
+        if sp is None:  # nothing commanded since the drives were told to hold what they measure
+            self._outside_since_ns = None
+            return
+        limits = self.following
+        commanded = sp.tensions_n.tolist()
+        worst_i = max(range(len(tensions)), key=lambda i: abs(tensions[i] - commanded[i]))
+        tension_error = abs(tensions[worst_i] - commanded[worst_i])
+        length_error = abs(length - float(sp.elongation_m))
+        if tension_error <= limits.tension_window_n and length_error <= limits.length_window_m:
+            self._outside_since_ns = None
+            return
+        now = self.clock.now_ns()
+        if self._outside_since_ns is None:
+            self._outside_since_ns = now
+        if now - self._outside_since_ns < self._following_ns:
+            return
+        if tension_error > limits.tension_window_n:
+            what = (f"tendon {worst_i} measured {tensions[worst_i]:.2f} N against {commanded[worst_i]:.2f} N "
+                    f"commanded (window {limits.tension_window_n:g} N)")
+        else:
+            what = (f"length measured {length * 1e3:.3f} mm against {float(sp.elongation_m) * 1e3:.3f} mm "
+                    f"commanded (window {limits.length_window_m * 1e3:g} mm)")
+        raise CycleStop("following_error", f"following error: {what} for "
+                        f"{(now - self._outside_since_ns) / 1e6:.0f} ms (limit {limits.time_s:g} s)")
 
     # -- sending ------------------------------------------------------------------
     def send(self, setpoint: Any, host_state: Any = None) -> None:

@@ -58,6 +58,7 @@ from crhil.errors import (
     RecordFileError,
 )
 from crhil.execution.control import ActiveTrajectory, ControlCycle, CycleStop
+from crhil.execution.following import DEFAULT_FOLLOWING, FollowingErrorLimits
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.preflight import check_waypoints
@@ -206,6 +207,11 @@ class ExecutionSettings:
         supervisor [s] (25 estimator periods at 50 Hz) before it stops the
         run (``supervisor_failed``). An estimate may come late; a splice
         may not (it must arrive before the cycle reaches its effect time).
+    following_tension_window_n, following_length_window_m, following_time_s
+        The following-error window: a measured tension or length outside
+        its window around the command for longer than the time stops the
+        run (``following_error``, exit 3). Defaults and their reasons in
+        ``crhil.execution.following``.
     """
 
     rate_hz: float = DEFAULT_RATE_HZ
@@ -220,6 +226,16 @@ class ExecutionSettings:
     estimator_rate_hz: float = 50.0
     supervisor_latency_s: float = 0.15
     supervisor_timeout_s: float = 0.5
+    following_tension_window_n: float = DEFAULT_FOLLOWING.tension_window_n
+    following_length_window_m: float = DEFAULT_FOLLOWING.length_window_m
+    following_time_s: float = DEFAULT_FOLLOWING.time_s
+
+    @property
+    def following(self) -> FollowingErrorLimits:
+        """The following-error window (a robot file's ``[following_error]`` table sets it)."""
+        return FollowingErrorLimits(tension_window_n=self.following_tension_window_n,
+                                    length_window_m=self.following_length_window_m,
+                                    time_s=self.following_time_s)
 
     @property
     def estimator_every(self) -> int:
@@ -372,7 +388,8 @@ class Executor:
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing,
                                    cpu_time=isinstance(clock, SimulatedClock))
         self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
-                                   start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)))
+                                   start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)),
+                                   following=self.settings.following)
         self._replans = 0
         self._estimator: Any = None
         self._estimate_lam: np.ndarray | None = None
@@ -811,7 +828,8 @@ class Executor:
         its goal ramps down (or disables) keeps the ramp and gives the
         signal's reason; a failed ramp or a drive that never reports it is
         disabled gives ``ramp_failed`` / ``disable_failed`` (exit 3) over
-        any other reason, whose message is kept after theirs.
+        any reason but a drive-level fault (already exit 3, which keeps its
+        reason); the earlier message is kept beside theirs.
         """
         ramp_failure: str | None = None
         if self._enabled:
@@ -837,13 +855,17 @@ class Executor:
             reason, why = _requested_stop(self.stop_event)
             message = f"{why} while ramping down after the goal (the ramp went on); {message}"
             self._event("stop", message, reason=reason.value)
+        # A run already stopped by a drive-level fault (exit 3) keeps that reason, the
+        # end's failure added to its message; any other reason gives way to it.
+        drive_fault = EXIT_CODES[reason] == 3
         if ramp_failure is not None:
-            message = f"the ramp-down failed ({ramp_failure}); a straight ramp brought the tensions down; " \
-                      f"the run had ended: {message}"
-            reason = StopReason.RAMP_FAILED
+            what = f"the ramp-down failed ({ramp_failure}); a straight ramp brought the tensions down"
+            message = f"{message}; {what}" if drive_fault else f"{what}; the run had ended: {message}"
+            reason = reason if drive_fault else StopReason.RAMP_FAILED
         if not_disabled:
-            message = f"drives not confirmed disabled: {', '.join(not_disabled)}; the run had ended: {message}"
-            reason = StopReason.DISABLE_FAILED
+            what = f"drives not confirmed disabled: {', '.join(not_disabled)}"
+            message = f"{message}; {what}" if drive_fault else f"{what}; the run had ended: {message}"
+            reason = reason if drive_fault else StopReason.DISABLE_FAILED
         self._event("end", message, reason=reason.value, exit_code=EXIT_CODES[reason])
         self.log.flush()
         return reason, message
