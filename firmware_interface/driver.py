@@ -19,7 +19,14 @@ import can
 import numpy as np
 
 from crhil.clock import Clock
-from crhil.errors import ConfigError, DriverError, DriverFaultError, DriverTimeoutError, LimitError
+from crhil.errors import (
+    ConfigError,
+    DriverError,
+    DriverFaultError,
+    DriverTimeoutError,
+    ForeignFrameError,
+    LimitError,
+)
 from crhil.model import RobotParameters
 from firmware_interface.protocol import (
     ALL_NODES_MASK,
@@ -41,6 +48,8 @@ TX = "tx"
 RX = "rx"
 FrameHook = Callable[[int, str, can.Message], None]
 """``hook(time_ns, direction, frame)``: direction is ``"tx"`` or ``"rx"``."""
+AnomalyHook = Callable[..., None]
+"""``hook(time_ns, kind, message, **extra)``: what the driver saw that does not add up (the run log's ``event``)."""
 
 # Silence longer than this is a dead node. It must outlast the tens-of-ms
 # stalls a Python process sees (DESIGN.md) and several lost frames.
@@ -54,6 +63,11 @@ ESTOP_REPEATS = 3
 # Frames drained by one poll() at most, so a flooded bus cannot starve the loop.
 MAX_FRAMES_PER_POLL = 10_000
 _HOST_MESSAGES = {"HostCommand", "TensionSetpoint", "ElongationSetpoint", "HostHeartbeat"}
+# The id blocks the drives' messages live in (feedback 0x180 + node, status
+# 0x700 + node): an id there that the DBC lacks comes from a node it does not have.
+_NODE_ID_BLOCKS = ((0x180, 0x200), (0x700, 0x780))
+# Counter gaps logged as events per node, and foreign frames, at most (every one is counted).
+MAX_GAP_EVENTS = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,11 +192,21 @@ class HostDriver:
         A node silent for longer than this fails ``check_liveness``.
     frame_hook
         Called with ``(time_ns, "tx" | "rx", frame)`` for every frame sent and received.
+    anomaly_hook
+        Called with ``(time_ns, kind, message, **extra)`` for each foreign
+        frame (``foreign_frame``) and feedback counter gap (``counter_gap``).
+
+    A received frame with an id only the host sends (``HostCommand``, the
+    setpoints, the heartbeat), or with an id in the drives' blocks that the
+    DBC lacks (a node it does not have), is a stranger: ``poll`` raises
+    ``ForeignFrameError`` for it (after any drive fault of the same batch,
+    which is raised first; the stranger follows on the next ``poll``).
+    SocketCAN's own-message rule: no node accepts its own id from another sender.
     """
 
     def __init__(self, bus: can.BusABC, robot: RobotParameters, clock: Clock, *,
                  node_timeout_s: float = DEFAULT_NODE_TIMEOUT_S, frame_hook: FrameHook | None = None,
-                 codec: Codec | None = None) -> None:
+                 codec: Codec | None = None, anomaly_hook: AnomalyHook | None = None) -> None:
         if not (math.isfinite(node_timeout_s) and node_timeout_s > 0):
             raise ConfigError(f"node_timeout_s must be positive, got {node_timeout_s}")
         self.bus = bus
@@ -196,6 +220,10 @@ class HostDriver:
         self._receivers = self._receive_table()
         self.node_timeout_ns = round(node_timeout_s * 1e9)
         self.frame_hook = frame_hook
+        self.anomaly_hook = anomaly_hook
+        self._strangers: list[str] = []
+        self._stranger_events = 0
+        self._gap_events = [0] * len(NODE_NAMES)
         self._nodes = [_Node() for _ in NODE_NAMES]
         self._tensions = np.full(TENDON_COUNT, np.nan)
         self._payouts = np.full(TENDON_COUNT, np.nan)
@@ -287,7 +315,7 @@ class HostDriver:
         while True:
             try:
                 self.poll()
-            except DriverFaultError:
+            except (DriverFaultError, ForeignFrameError):
                 pass  # a faulted drive holds its safe state: that is what is asked here
             left = [i for i in range(len(NODE_NAMES)) if self._nodes[i].state not in safe]
             now = self.clock.now_ns()
@@ -395,6 +423,10 @@ class HostDriver:
             if self.frame_hook is not None:
                 self.frame_hook(now, RX, frame)
             self._handle(frame, now, pending)
+        if not pending and self._strangers:
+            strangers, self._strangers = self._strangers, []
+            more = f" (and {len(strangers) - 1} more)" if len(strangers) > 1 else ""
+            raise ForeignFrameError(f"foreign frame on the bus: {strangers[0]}{more}")
         if pending:
             self.faults.extend(pending)
             first = pending[0]
@@ -434,13 +466,23 @@ class HostDriver:
         entry = self._receivers.get(frame.arbitration_id)
         if entry is None or frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
             self._counts["unknown_frames"] += 1
+            fid = frame.arbitration_id
+            if not frame.is_extended_id and any(lo <= fid < hi for lo, hi in _NODE_ID_BLOCKS):
+                node_id = fid - (0x180 if fid < 0x200 else 0x700)
+                self._stranger(now, f"id 0x{fid:03X} from node {node_id}, which the DBC does not have",
+                               arbitration_id=fid, node_id=node_id, data=frame.data.hex())
             return
         kind, i, layout = entry
         if len(frame.data) != layout.length:
             self._counts["malformed_frames"] += 1
+            if kind == "host":
+                self._stranger(now, f"id 0x{frame.arbitration_id:03X} ({layout.name}, {len(frame.data)} bytes), "
+                               "which only this host sends", arbitration_id=frame.arbitration_id,
+                               data=frame.data.hex())
             return
         if kind == "host":
-            self._counts["foreign_frames"] += 1  # another host on the bus
+            self._counts["foreign_frames"] += 1  # another host, or someone forging its frames
+            self._foreign_host_frame(frame, layout, now)
             return
         values = layout.unpack(frame.data)  # in the DBC's signal order
         if kind == "tendon":
@@ -474,6 +516,28 @@ class HostDriver:
                 if not (fault == FaultCode.ESTOP and self._estop_sent):
                     pending.append(DriverFaultError(NODE_NAMES[i], fault, fault_reason(fault)))
 
+    def _stranger(self, now: int, what: str, **extra: object) -> None:
+        self._strangers.append(what)
+        self._stranger_events += 1
+        if self.anomaly_hook is not None and self._stranger_events <= MAX_GAP_EVENTS:
+            self.anomaly_hook(now, "foreign_frame", f"foreign frame: {what}", **extra)
+
+    def _foreign_host_frame(self, frame: can.Message, layout: FrameLayout, now: int) -> None:
+        """A frame with one of this host's own ids: say whose counter it carries."""
+        signals = dict(zip(layout.signal_names, layout.unpack(frame.data), strict=True))
+        ours = {"TensionSetpoint": self._setpoint_counter, "ElongationSetpoint": self._setpoint_counter,
+                "HostHeartbeat": self._heartbeat_counter}.get(layout.name)
+        counter = signals.get("Counter")
+        if counter is None or ours is None:
+            note = ""
+        else:
+            last = (ours - 1) % 256
+            note = (f", counter {int(counter)} (this host's last: {last}: "
+                    f"{'the same, a replay of this host' if int(counter) == last else 'not this host'})")
+        self._stranger(now, f"id 0x{frame.arbitration_id:03X} ({layout.name}), which only this host sends{note}",
+                       arbitration_id=frame.arbitration_id, data=frame.data.hex(),
+                       signals={k: float(v) for k, v in signals.items()})
+
     def _seen(self, i: int, now: int, state: int, counter: int | None) -> None:
         node = self._nodes[i]
         node.last_seen_ns = now
@@ -483,7 +547,13 @@ class HostDriver:
         if counter is not None:  # a feedback frame (status frames carry no counter)
             node.last_feedback_ns = now
             if node.counter is not None:
-                node.missed += (counter - node.counter - 1) % 16
+                gap = (counter - node.counter - 1) % 16
+                if gap:
+                    node.missed += gap
+                    if self.anomaly_hook is not None and self._gap_events[i] < MAX_GAP_EVENTS:
+                        self._gap_events[i] += 1
+                        self.anomaly_hook(now, "counter_gap", f"{NODE_NAMES[i]} feedback counter {counter} after "
+                                          f"{node.counter}: {gap} frame(s) missing", node=NODE_NAMES[i], gap=gap)
             node.counter = counter
 
     def check_liveness(self, nodes: Iterable[str] | None = None) -> None:

@@ -53,6 +53,7 @@ from crhil.errors import (
     DriverError,
     DriverFaultError,
     DriverTimeoutError,
+    ForeignFrameError,
     LimitError,
     PlanFileError,
     RecordFileError,
@@ -636,6 +637,8 @@ class Executor:
             self.driver.enable()
         except DriverTimeoutError as exc:
             raise _Stop(StopReason.NODE_SILENT, f"enabling the drives failed: {exc}") from None
+        except ForeignFrameError as exc:
+            raise _Stop(StopReason.FOREIGN_FRAME, f"enabling the drives failed: {exc}") from None
         except DriverError as exc:
             raise _Stop(StopReason.DRIVER_FAULT, f"enabling the drives failed: {exc}") from None
         self._event("enabled", "drives enabled")
@@ -810,6 +813,8 @@ class Executor:
             return StopReason.INTERRUPTED, "interrupted (SIGINT)"
         if isinstance(exc, DriverTimeoutError):
             return StopReason.NODE_SILENT, f"{where}{exc}"
+        if isinstance(exc, ForeignFrameError):
+            return StopReason.FOREIGN_FRAME, f"{where}{exc}"
         if isinstance(exc, DriverError):
             return StopReason.DRIVER_FAULT, f"{where}{exc}"
         if isinstance(exc, LimitError):
@@ -867,6 +872,8 @@ class Executor:
             message = f"{message}; {what}" if drive_fault else f"{what}; the run had ended: {message}"
             reason = reason if drive_fault else StopReason.DISABLE_FAILED
         self._event("end", message, reason=reason.value, exit_code=EXIT_CODES[reason])
+        if getattr(self.driver, "anomaly_hook", None) is not None:
+            self.driver.anomaly_hook = None  # the end event is the log's last word on the run
         self.log.flush()
         return reason, message
 

@@ -361,7 +361,7 @@ def _run_session(
         truth: Callable[[], np.ndarray] | None = None
         if control is not None:
             truth = lambda: np.asarray(control.truth().tip_position_m)  # noqa: E731
-        driver = HostDriver(host_bus, robot, clock, frame_hook=log.frame)
+        driver = HostDriver(host_bus, robot, clock, frame_hook=log.frame, anomaly_hook=log.event)
         executor = Executor(
             plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
             stop_event=stop, calibration=options.calibration,

@@ -6,7 +6,7 @@ import can
 import numpy as np
 import pytest
 
-from crhil.errors import DriverFaultError, DriverTimeoutError, LimitError
+from crhil.errors import DriverFaultError, DriverTimeoutError, ForeignFrameError, LimitError
 from firmware_interface import Codec, DriveState, FaultCode, RigParameters, SimulatedRig, open_bus
 from firmware_interface.driver import TX
 
@@ -189,15 +189,26 @@ def test_unknown_and_wrong_length_frames_are_counted_and_ignored(sim):
     try:
         bus.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
         bus.send(can.Message(arbitration_id=0x1ABCDE, data=b"\x00" * 8, is_extended_id=True))
-        bus.send(can.Message(arbitration_id=0x100, data=b"\xff\xff\xff", is_extended_id=False))  # short setpoint
         bus.send(can.Message(arbitration_id=0x180, data=b"\xff" * 8, is_extended_id=False))  # long feedback
         bus.send(can.Message(arbitration_id=0x700, data=b"", is_extended_id=False))  # empty status
     finally:
         bus.shutdown()
     sim.run(0.1, hold)
     host, emu = sim.driver.counters, sim.emulator.counters
-    assert host.unknown_frames == 2 and host.malformed_frames == 3
-    assert emu.unknown_frames == 2 and emu.malformed_frames == 3
+    assert host.unknown_frames == 2 and host.malformed_frames == 2
+    assert emu.unknown_frames == 2 and emu.malformed_frames == 2
+
+
+def test_a_frame_with_the_hosts_own_id_is_a_stranger_even_when_malformed(sim):
+    # Only the host sends 0x100: a short one from someone else is counted and raised, not ignored.
+    bus = open_bus("virtual", sim.channel)
+    try:
+        bus.send(can.Message(arbitration_id=0x100, data=b"\xff\xff\xff", is_extended_id=False))
+    finally:
+        bus.shutdown()
+    with pytest.raises(ForeignFrameError, match="0x100 \\(TensionSetpoint, 3 bytes\\), which only this host sends"):
+        sim.run(0.1, hold)
+    assert sim.driver.counters.malformed_frames == 1
     # Nothing else changed: still enabled, still tracking, no fault.
     assert sim.emulator.truth().faults == (0,) * 5
     np.testing.assert_allclose(sim.emulator.truth().tensions_n, HOLD[0], atol=1e-3)
