@@ -13,27 +13,34 @@ Both hand the host a ``SimControl``: fault injection, the reference mass,
 ground truth and the emulator's counters. In-process it calls the emulator
 directly (``LocalSimControl``); out of process it speaks JSON lines over a
 loopback TCP socket to the emulator process (``RemoteSimControl`` and
-``ControlServer``). ``rig_at_start`` sets a rig up at a plan's start, the
+``ControlServer``). Any local process can reach that port, so every request
+carries a random token: ``EmulatorProcess`` hands it to its child through
+the child's stdin pipe, with the rig (no file, no temporary folder), and
+the server refuses a request without it, and any value outside RIG.toml's
+ranges. ``rig_at_start`` sets a rig up at a plan's start, the
 same way for both forms.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hmac
+import io
 import itertools
 import json
+import math
 import os
 import pickle
 import random
+import secrets
 import socket
+import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -47,7 +54,7 @@ from firmware_interface.driver import DEFAULT_NODE_TIMEOUT_S, FrameHook, HostDri
 from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth
 from firmware_interface.plant import PlantEvent
 from firmware_interface.protocol import DEFAULT_CONTROL_RATE_HZ, DriveState, FaultCode
-from firmware_interface.rig import RigParameters
+from firmware_interface.rig import MAX_FAULT_DELAY_S, RigParameters
 
 _channels = itertools.count()
 Setpoints = Callable[[int], tuple[np.ndarray, float]]
@@ -64,6 +71,37 @@ STOP_TIMEOUT_S = 5.0
 """Grace after SIGTERM before an emulator process is killed."""
 INJECTIONS = ("set_drop_rate", "set_delay", "stick_sensor", "silence", "reset", "hang_reference_mass", "place")
 """The emulator's injection (and placing) methods a ``SimControl`` forwards."""
+STANDARD_GRAVITY = 9.80665
+
+
+def new_control_token() -> str:
+    """A random token for one emulator's control channel (256 bits)."""
+    return secrets.token_hex(32)
+
+
+def check_injection(op: str, args: list[Any], rig: RigParameters) -> None:
+    """Refuse an injection whose values lie outside what a RIG.toml may ask (one line, ``ConfigError``).
+
+    The same ranges as the file's: a probability in [0, 1], a delay in
+    [0, ``MAX_FAULT_DELAY_S``] s; a reference mass whose weight stays below
+    the rig's overload tension; an existing tendon or node.
+    """
+    def number(i: int, name: str) -> float:
+        if len(args) <= i or isinstance(args[i], bool) or not isinstance(args[i], (int, float)) \
+                or not math.isfinite(args[i]):
+            raise ConfigError(f"{op}: {name} must be a finite number, got {args[i] if len(args) > i else None!r}")
+        return float(args[i])
+
+    if op == "set_drop_rate" and not 0.0 <= number(0, "probability") <= 1.0:
+        raise ConfigError(f"set_drop_rate: probability must lie in [0, 1], got {args[0]!r}")
+    if op == "set_delay" and not 0.0 <= number(0, "delay_s") <= MAX_FAULT_DELAY_S:
+        raise ConfigError(f"set_delay: delay_s must lie in [0, {MAX_FAULT_DELAY_S:g}] s (RIG.toml's "
+                          f"faults.delay_s range), got {args[0]!r}")
+    if op == "hang_reference_mass" and len(args) > 1 and args[1] is not None:
+        top = rig.overload_tension_n / STANDARD_GRAVITY
+        if not 0.0 <= number(1, "mass_kg") <= top:
+            raise ConfigError(f"hang_reference_mass: mass_kg must lie in [0, {top:.3g}] kg (its weight below the "
+                              f"rig's {rig.overload_tension_n:g} N overload), got {args[1]!r}")
 
 
 def rig_at_start(rig: RigParameters | None, *, robot: RobotParameters, world: World, start_tau: np.ndarray,
@@ -195,13 +233,21 @@ def _event_from_json(d: dict[str, Any]) -> PlantEvent:
 class ControlServer:
     """The emulator process's control channel: JSON lines on a loopback TCP port.
 
-    A request is ``{"op": NAME, "args": [...]}``; the answer ``{"ok": true,
-    "value": ...}`` or ``{"ok": false, "error": "one line"}``. Operations:
-    the ``INJECTIONS``, ``truth``, ``snapshot`` (truth and plant events),
-    ``counters``, ``injected``, ``stop`` and ``ping``.
+    A request is ``{"op": NAME, "args": [...], "token": TOKEN}``; the answer
+    ``{"ok": true, "value": ...}`` or ``{"ok": false, "error": "one line"}``.
+    Operations: the ``INJECTIONS``, ``truth``, ``snapshot`` (truth and plant
+    events), ``counters``, ``injected``, ``stop`` and ``ping``. A request
+    without the right ``token`` is answered ``unauthorized`` and its
+    connection closed; an injection outside RIG.toml's ranges is refused
+    (``check_injection``). ``refused`` counts both.
     """
 
-    def __init__(self, emulator: Emulator, port: int = 0) -> None:
+    def __init__(self, emulator: Emulator, port: int = 0, *, token: str) -> None:
+        if len(token) < 32:
+            raise ConfigError("the control channel's token must have at least 32 characters")
+        self.token = token
+        self._token = token.encode()
+        self.refused = 0
         self.emulator = emulator
         self._local = LocalSimControl(emulator)
         self._listener = socket.create_server((CONTROL_HOST, port))
@@ -223,6 +269,16 @@ class ControlServer:
             for line in stream:
                 try:
                     request = json.loads(line)
+                    token = request.get("token") if isinstance(request, dict) else None
+                    if not (isinstance(token, str) and hmac.compare_digest(token.encode(), self._token)):
+                        self.refused += 1
+                        stream.write(json.dumps({"ok": False, "error": "unauthorized"}).encode() + b"\n")
+                        stream.flush()
+                        return
+                except ValueError:
+                    self.refused += 1
+                    return
+                try:
                     value = self._dispatch(str(request["op"]), list(request.get("args", [])))
                     answer: dict[str, Any] = {"ok": True, "value": value}
                 except CrhilError as exc:
@@ -235,6 +291,11 @@ class ControlServer:
     def _dispatch(self, op: str, args: list[Any]) -> Any:
         local = self._local
         if op in INJECTIONS:
+            try:
+                check_injection(op, args, self.emulator.rig)
+            except ConfigError:
+                self.refused += 1
+                raise
             getattr(local, op)(*args)  # JSON lists are fine where arrays are expected
             return None
         if op == "truth":
@@ -273,8 +334,9 @@ class RemoteSimControl:
     thing on that thread (a real-time host sets its priority there).
     """
 
-    def __init__(self, port: int, host: str = CONTROL_HOST, *, timeout_s: float = 10.0,
+    def __init__(self, port: int, host: str = CONTROL_HOST, *, token: str, timeout_s: float = 10.0,
                  thread_setup: Callable[[], None] | None = None) -> None:
+        self._token = token
         self._thread_setup = thread_setup
         self._sock = socket.create_connection((host, port), timeout=timeout_s)
         self._stream = self._sock.makefile("rwb")
@@ -286,7 +348,8 @@ class RemoteSimControl:
     def _call(self, op: str, *args: Any) -> Any:
         with self._lock:
             try:
-                self._stream.write(json.dumps({"op": op, "args": list(args)}).encode() + b"\n")
+                self._stream.write(json.dumps({"op": op, "args": list(args), "token": self._token}).encode()
+                                   + b"\n")
                 self._stream.flush()
                 line = self._stream.readline()
             except OSError as exc:
@@ -476,18 +539,22 @@ def private_multicast_channel() -> str:
 
 
 def serve_emulator(bus: Any, rig: RigParameters, *, lambda_guess: np.ndarray | None, stop: threading.Event,
-                   control_port: int | None = 0, duration_s: float | None = None,
+                   control_port: int | None = 0, control_token: str | None = None, duration_s: float | None = None,
                    on_ready: Callable[[Emulator, ControlServer | None], None] | None = None) -> Emulator:
     """Run the drives on ``bus`` in real time until ``stop`` is set (or ``duration_s``).
 
     The body of ``crhil sim``: the emulator ticks on the wall clock in its
     thread, a ``ControlServer`` (unless ``control_port`` is None) serves
-    its ``SimControl``, and ``on_ready`` is called once both run. Returns
-    the stopped emulator (its counters final).
+    its ``SimControl`` to requests carrying ``control_token`` (default: a
+    new random one, ``server.token``), and
+    ``on_ready`` is called once both run. Returns the stopped emulator (its
+    counters final).
     """
     # No spinning: the host's loop, not the emulator, needs the core's attention.
     emulator = Emulator(bus, WallClock(spin_ns=0), rig, lambda_guess=lambda_guess)
-    server = ControlServer(emulator, control_port) if control_port is not None else None
+    server = None
+    if control_port is not None:
+        server = ControlServer(emulator, control_port, token=control_token or new_control_token())
     try:
         emulator.start()
         if on_ready is not None:
@@ -500,20 +567,40 @@ def serve_emulator(bus: Any, rig: RigParameters, *, lambda_guess: np.ndarray | N
     return emulator
 
 
-def write_setup(path: Path, rig: RigParameters, lambda_guess: np.ndarray | None) -> None:
-    """The resolved rig for an emulator process this one spawns (a private file; see ``read_setup``)."""
-    with open(path, "wb") as f:
-        pickle.dump({"rig": rig, "lambda_guess": None if lambda_guess is None else np.asarray(lambda_guess)}, f)
+def write_setup(stream: Any, rig: RigParameters, lambda_guess: np.ndarray | None, token: str) -> None:
+    """The resolved rig, branch hint and control token for an emulator process this one spawns.
+
+    Written to the child's stdin (a pipe only the two share): a length, then
+    one pickle. See ``read_setup``.
+    """
+    data = pickle.dumps({"rig": rig, "lambda_guess": None if lambda_guess is None else np.asarray(lambda_guess),
+                         "token": token})
+    stream.write(struct.pack("<Q", len(data)) + data)
+    stream.flush()
 
 
-def read_setup(path: str | Path) -> tuple[RigParameters, np.ndarray | None]:
-    """``write_setup``'s rig and branch hint. Only for files this package wrote for its own child."""
+SETUP_MAX_BYTES = 64 << 20
+
+
+def read_setup(stream: Any) -> tuple[RigParameters, np.ndarray | None, str]:
+    """``write_setup``'s rig, branch hint and token, read from ``stream`` (the child's stdin).
+
+    Only for what this package's parent process wrote into its child's pipe.
+    """
     try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)  # noqa: S301 — written by our parent process in its private directory
-        return data["rig"], data["lambda_guess"]
-    except (OSError, pickle.UnpicklingError, KeyError, EOFError) as exc:
-        raise ConfigError(f"--setup {path}: not a setup written by crhil execute --sim ({exc})") from None
+        head = stream.read(8)
+        if len(head) != 8:
+            raise EOFError("no setup on stdin")
+        (size,) = struct.unpack("<Q", head)
+        if size > SETUP_MAX_BYTES:
+            raise ValueError(f"a setup of {size} bytes")
+        body = stream.read(size)
+        if len(body) != size:
+            raise EOFError("the setup on stdin was cut short")
+        data = pickle.loads(body)  # noqa: S301 — written by our parent into the pipe it spawned us with
+        return data["rig"], data["lambda_guess"], str(data["token"])
+    except (OSError, pickle.UnpicklingError, KeyError, EOFError, ValueError, TypeError) as exc:
+        raise ConfigError(f"--setup-stdin: not a setup written by crhil execute --sim ({exc})") from None
 
 
 def prepare_plant_model(rig: RigParameters) -> None:
@@ -554,19 +641,20 @@ class EmulatorProcess:
         self.interface = "udp_multicast"
         self.channel = channel or private_multicast_channel()
         prepare_plant_model(rig)
-        self._tmp = tempfile.TemporaryDirectory(prefix="crhil-sim-")
-        setup = Path(self._tmp.name) / "setup.pickle"
-        write_setup(setup, rig, lambda_guess)
+        # The token and the rig go through the child's stdin, never a file or its command line.
+        self.token = new_control_token()
         cmd = [sys.executable, "-m", "crhil", "sim", "--interface", self.interface, "--channel", self.channel,
-               "--setup", str(setup), "--control-port", "0", "--stop-on-stdin-close", *extra_args]
+               "--setup-stdin", "--control-port", "0", "--stop-on-stdin-close", *extra_args]
         if fifo_priority is not None:
             cmd += ["--fifo-priority", str(fifo_priority)]
         self._stderr: list[str] = []
         self._thread_setup = thread_setup
         self.control: RemoteSimControl | None = None
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, text=True, start_new_session=True)
+                                     stderr=subprocess.PIPE, start_new_session=True)
         self.pid = self.proc.pid
+        assert self.proc.stdin is not None and self.proc.stderr is not None
+        self._stderr_text = io.TextIOWrapper(self.proc.stderr, encoding="utf-8", errors="replace")
         # The drives are another machine's: a host pinned with --cpu must not
         # pin its emulator to the same core (the child inherits the mask).
         try:
@@ -574,23 +662,23 @@ class EmulatorProcess:
         except (AttributeError, OSError):
             pass
         try:
+            with contextlib.suppress(BrokenPipeError):
+                write_setup(self.proc.stdin, rig, lambda_guess, self.token)
             port = self._wait_ready(ready_timeout_s)
-            self.control = RemoteSimControl(port, thread_setup=thread_setup)
+            self.control = RemoteSimControl(port, token=self.token, thread_setup=thread_setup)
         except BaseException:
             self.close()
             raise
 
     def _wait_ready(self, timeout_s: float) -> int:
-        assert self.proc.stderr is not None
         lines: list[str] = []
         found: list[int] = []
         done = threading.Event()
 
         def read() -> None:
-            assert self.proc.stderr is not None
             if self._thread_setup is not None:
                 self._thread_setup()  # a real-time host's worker priority, like its other threads
-            for line in self.proc.stderr:
+            for line in self._stderr_text:
                 lines.append(line.rstrip("\n"))
                 if not found and line.startswith(READY_PREFIX) and " control " in line:
                     found.append(int(line.rsplit(":", 1)[1].split()[0]))
@@ -629,7 +717,6 @@ class EmulatorProcess:
         if self.proc.stdin is not None:
             with contextlib.suppress(OSError):
                 self.proc.stdin.close()
-        self._tmp.cleanup()
 
     def __enter__(self) -> EmulatorProcess:
         return self

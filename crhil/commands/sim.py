@@ -48,9 +48,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="stop after S seconds, in (0, 1e6], instead of waiting for Ctrl-C")
     p.add_argument("--control-port", type=int, default=None, metavar="PORT",
                    help="serve the simulated rig's control channel (faults, ground truth) on 127.0.0.1:PORT "
-                        "(0: any free port, printed on the ready line)")
-    # Used by `crhil execute --sim`, which spawns this command: the rig it resolved, and "stop with me".
-    p.add_argument("--setup", help=argparse.SUPPRESS)
+                        "(0: any free port); the port and the token every request must carry are printed on "
+                        "the ready line")
+    # Used by `crhil execute --sim`, which spawns this command: the rig it resolved and the control
+    # channel's token, through stdin, and "stop with me".
+    p.add_argument("--setup-stdin", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--stop-on-stdin-close", action="store_true", help=argparse.SUPPRESS)
     # ... and, when that run is real time, the SCHED_FIFO priority below its cycle's.
     p.add_argument("--fifo-priority", type=int, default=None, help=argparse.SUPPRESS)
@@ -65,10 +67,12 @@ def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from firmware_interface.rig import load_rig, rig_from_dict
     from firmware_interface.simrig import read_setup, rig_at_start
 
-    if args.setup:
+    if args.setup_stdin:
         if args.plan or args.world or args.rig or args.rate is not None:
-            raise ConfigError("--setup already holds the rig: drop --plan, --world, --rig and --rate")
-        return read_setup(args.setup)
+            raise ConfigError("--setup-stdin already holds the rig: drop --plan, --world, --rig and --rate")
+        rig, guess, token = read_setup(sys.stdin.buffer)
+        args.control_token = token
+        return rig, guess
     problem = load_problem(args.world) if args.world else None
     if args.plan:
         from crhil.execution.executor import ExecutionSettings
@@ -137,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if args.control_port is not None and not 0 <= args.control_port <= 65535:
         raise ConfigError(f"--control-port must be in [0, 65535], got {args.control_port}")
-    for flag in ("plan", "world", "rig", "setup"):
+    for flag in ("plan", "world", "rig"):
         if getattr(args, flag):
             check_input_file(getattr(args, flag), f"--{flag}")
     if args.fifo_priority is not None and not 1 <= args.fifo_priority <= 99:
@@ -159,7 +163,11 @@ def run(args: argparse.Namespace) -> int:
         _stop_when_stdin_closes(stop)
 
     def ready(_emulator, server) -> None:  # type: ignore[no-untyped-def]
-        control = f"; control 127.0.0.1:{server.port}" if server is not None else ""
+        control = ""
+        if server is not None:
+            # A spawning host already holds the token; an operator's terminal is shown it.
+            token = "" if args.setup_stdin else f" token {server.token}"
+            control = f"; control 127.0.0.1:{server.port}{token}"
         sys.stderr.write(
             f"{READY_PREFIX}: emulating 5 drives on {choice.describe()}, "
             f"{len(rig.world.obstacles)} obstacles, watchdog {rig.watchdog_timeout_s * 1e3:.0f} ms, "
@@ -170,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
         bus = open_bus(choice.interface, choice.channel, choice.bitrate)
         try:
             emulator = serve_emulator(bus, rig, lambda_guess=guess, stop=stop, control_port=args.control_port,
+                                      control_token=getattr(args, "control_token", None),
                                       duration_s=args.duration, on_ready=ready)
         finally:
             bus.shutdown()
