@@ -54,6 +54,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     handler: Handler = args.handler
     try:
+        from crhil.io_paths import check_cache_dir
+        from crhil.model.compiled import cache_dir
+
+        check_cache_dir(cache_dir())
         return handler(args)
     except CrhilError as exc:
         sys.stderr.write(f"crhil: error: {exc}\n")

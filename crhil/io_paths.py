@@ -9,10 +9,16 @@ check creates and removes a probe file there, which also catches read-only
 mounts such as ``/proc`` when running as root). A refusal is a one-line
 ``ConfigError`` naming the flag (exit code 2).
 
-Output files are then written with :func:`atomic_write`: to a temporary
-name in the same folder, flushed and synced, and renamed over the final
-name only on success, so a crash or a full disk never leaves a half-written
-file (an old file of that name stays until it is replaced).
+Every output is created exclusively: an existing file, or a symbolic link
+(even a dangling one), of the output's name is refused, never replaced or
+followed. :func:`check_output` refuses it before anything runs, and the
+writers check again when they create the file (another process may plant
+one meanwhile). Output files are written with :func:`atomic_write`: to a
+temporary name in the same folder, flushed and synced, then hard-linked
+to the final name (``link`` fails on any existing name, a symlink
+included) and the temporary removed, so a crash or a full disk never
+leaves a half-written file. Streams (the run log) are opened with
+:func:`create_exclusive` (``O_CREAT | O_EXCL | O_NOFOLLOW``).
 
 Input files are checked with :func:`check_input_file`: a FIFO, a device or
 a socket is refused instead of blocking the reader forever.
@@ -21,7 +27,9 @@ a socket is refused instead of blocking the reader forever.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import shutil
 import stat
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -30,7 +38,21 @@ from typing import IO
 
 from crhil.errors import ConfigError
 
-__all__ = ["atomic_write", "atomic_write_text", "check_input_file", "check_output"]
+__all__ = ["atomic_write", "atomic_write_text", "check_cache_dir", "check_input_file", "check_output",
+           "create_exclusive"]
+
+EXISTS_TEXT = "exists; crhil never replaces a file (name a new one, or remove it)"
+SYMLINK_TEXT = "is a symbolic link; crhil never writes through one (name a new file)"
+
+
+def create_exclusive(path: str | Path) -> IO[bytes]:
+    """A new file at ``path``, opened for binary writing; never an existing one, never through a symlink.
+
+    Raises ``FileExistsError`` if anything (a symlink included) has that name.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(path, flags, 0o666)
+    return os.fdopen(fd, "wb")
 
 
 def _flag_text(flag: str, path: Path) -> str:
@@ -107,16 +129,19 @@ def check_output(path: str | Path, flag: str, inputs: Iterable[str | Path | None
         if source is not None and _same_file(p, Path(source)):
             raise ConfigError(f"{where}: is also an input ({source}); refusing to overwrite an input file")
     try:
-        st = p.stat()
+        st = p.lstat()
     except FileNotFoundError:
         st = None
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{where}: cannot use this path: {getattr(exc, 'strerror', None) or exc}") from None
     if st is not None:
+        if stat.S_ISLNK(st.st_mode):
+            raise ConfigError(f"{where}: {SYMLINK_TEXT}")
         if stat.S_ISDIR(st.st_mode):
             raise ConfigError(f"{where}: is a directory; name the output file")
         if not stat.S_ISREG(st.st_mode):
             raise ConfigError(f"{where}: exists and is not a regular file (a FIFO, device or socket)")
+        raise ConfigError(f"{where}: {EXISTS_TEXT}")
     if suffix is not None and p.suffix.lower() != suffix.lower():
         raise ConfigError(f"{where}: the output is written as {suffix.lstrip('.').upper()}; name it *{suffix}")
     folder = p.parent if str(p.parent) else Path(".")
@@ -144,12 +169,14 @@ def _probe(folder: Path, where: str) -> None:
 
 @contextlib.contextmanager
 def atomic_write(path: str | Path, flag: str = "", *, text: bool = False) -> Iterator[IO]:  # type: ignore[type-arg]
-    """Open a temporary file beside ``path``; rename it to ``path`` if the block succeeds.
+    """Open a temporary file beside ``path``; link it to ``path`` if the block succeeds.
 
-    The file gets the permissions an ordinary ``open`` would give (0666
-    less the umask). If the block raises, the temporary file is removed and
-    ``path`` is untouched. An OSError while creating, writing or renaming
-    becomes a one-line ``ConfigError`` naming ``flag`` and the path.
+    ``path`` must not exist (a symlink of that name counts): the link
+    fails then, and nothing is replaced. The file gets the permissions an
+    ordinary ``open`` would give (0666 less the umask). If the block
+    raises, the temporary file is removed and ``path`` is untouched. An
+    OSError while creating, writing or linking becomes a one-line
+    ``ConfigError`` naming ``flag`` and the path.
 
     Parameters
     ----------
@@ -172,13 +199,58 @@ def atomic_write(path: str | Path, flag: str = "", *, text: bool = False) -> Ite
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output is an ordinary file
-        os.replace(tmp, p)
+        _publish(Path(tmp), p)
+    except FileExistsError:
+        Path(tmp).unlink(missing_ok=True)
+        what = SYMLINK_TEXT if p.is_symlink() else EXISTS_TEXT
+        raise ConfigError(f"{where}: {what}") from None
     except OSError as exc:
         Path(tmp).unlink(missing_ok=True)
         raise ConfigError(f"{where}: cannot write: {exc.strerror or exc}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _publish(tmp: Path, path: Path) -> None:
+    """Give the finished ``tmp`` the name ``path``, which must not exist; ``tmp`` is gone after."""
+    try:
+        os.link(tmp, path)  # fails on any existing name, and never follows a symlink
+    except FileExistsError:
+        raise
+    except OSError as exc:
+        if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+            raise
+        # No hard links here (FAT, some FUSE mounts): copy into an exclusively created file.
+        with create_exclusive(path) as out, open(tmp, "rb") as src:
+            shutil.copyfileobj(src, out)
+            out.flush()
+            os.fsync(out.fileno())
+    tmp.unlink()
+
+
+def check_cache_dir(path: Path) -> None:
+    """Refuse a compiled-model cache that another user could write (they could plant a library crhil loads).
+
+    A missing cache is created, readable and writable by its owner only.
+
+    Raises
+    ------
+    ConfigError
+        One line: the folder is writable by its group or by anyone, or
+        belongs to another user, or is not a folder.
+    """
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = path.stat()
+    except OSError as exc:
+        raise ConfigError(f"cache {path}: cannot use it: {exc.strerror or exc} (CRHIL_CACHE_DIR overrides)") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise ConfigError(f"cache {path}: is not a directory; CRHIL_CACHE_DIR names another")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) or st.st_uid != os.getuid():
+        who = "another user's" if st.st_uid != os.getuid() else f"writable by others (mode {st.st_mode & 0o777:o})"
+        raise ConfigError(f"cache {path}: is {who}, and crhil loads the compiled libraries it holds: refusing it "
+                          f"(chmod go-w {path}, or set CRHIL_CACHE_DIR to a private folder)")
 
 
 def atomic_write_text(path: str | Path, content: str, flag: str = "") -> Path:

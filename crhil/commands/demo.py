@@ -50,11 +50,15 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ConfigError(f"--out {out}: cannot make the output folder: {exc.strerror or exc}") from None
     plan_path = out / f"{problem.name}.mcap"
-    if args.log is not None:
-        from crhil.io_paths import check_output
+    from crhil.io_paths import check_output
 
+    # Never replaced: a second demo into the same folder is refused before it plans.
+    check_output(plan_path, "--out", [None if args.problem in BUNDLED_PROBLEMS else args.problem])
+    if args.log is not None:
         check_output(args.log, "--log", [plan_path, None if args.problem in BUNDLED_PROBLEMS else args.problem],
                      make_parents=True)
+    else:
+        check_output(out / f"{problem.name}-run.mcap", "--out")
     model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
     config = config_from_mapping(problem.planner, problem.source)
     # A sampling planner can miss on a seed; the demo tries the next seed,

@@ -7,6 +7,8 @@ together; ``run_session`` is what the CLI calls and what tests drive.
 from __future__ import annotations
 
 import datetime as _dt
+import os
+import secrets
 import signal
 import sys
 import threading
@@ -20,7 +22,7 @@ import numpy as np
 
 from crhil import __version__
 from crhil.clock import SimulatedClock, WallClock
-from crhil.errors import ConfigError
+from crhil.errors import ConfigError, RecordFileError
 from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.realtime import emulator_priority, realtime, worker_thread
@@ -77,8 +79,28 @@ class SessionOptions:
 
 
 def default_log_path(plan_path: Path) -> Path:
+    """``PLAN-run-DATE-TIME-XXXXXXXX.mcap`` beside the plan: the suffix is random (32 bits), so a
+    name cannot be guessed ahead and planted; the log is created exclusively, and a collision draws again."""
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return plan_path.with_name(f"{plan_path.stem}-run-{stamp}.mcap")
+    return plan_path.with_name(f"{plan_path.stem}-run-{stamp}-{secrets.token_hex(4)}.mcap")
+
+
+DEFAULT_LOG_ATTEMPTS = 16
+
+
+def _open_log(options: SessionOptions, plan_path: Path, metadata: dict[str, Any]) -> RunLogWriter:
+    """The run log, created exclusively: the user's ``--log``, or a fresh default name."""
+    if options.log_path is not None:
+        return RunLogWriter(options.log_path, metadata=metadata, version=__version__, thread_setup=worker_thread)
+    for _ in range(DEFAULT_LOG_ATTEMPTS - 1):
+        path = default_log_path(plan_path)
+        try:
+            return RunLogWriter(path, metadata=metadata, version=__version__, thread_setup=worker_thread)
+        except RecordFileError:
+            if not os.path.lexists(path):
+                raise
+    return RunLogWriter(default_log_path(plan_path), metadata=metadata, version=__version__,
+                        thread_setup=worker_thread)
 
 
 def check_robot(plan: ExecutionPlan, robot: RobotParameters, calibration: Any = None) -> None:
@@ -299,7 +321,6 @@ def _run_session(
     from firmware_interface.driver import HostDriver
 
     check_robot(plan, robot, options.calibration)
-    log_path = options.log_path or default_log_path(plan_path)
     rig: Any = None
     if options.sim:
         from firmware_interface.simrig import rig_at_start
@@ -319,8 +340,7 @@ def _run_session(
                 "rig": rig.as_dict() if rig is not None else None},
     }
     details: dict[str, Any] = {}
-    with RunLogWriter(log_path, metadata=metadata, version=__version__,
-                      thread_setup=worker_thread) as log, ExitStack() as resources:
+    with _open_log(options, plan_path, metadata) as log, ExitStack() as resources:
         for sink in sinks:
             log.add_sink(sink)
         control: Any = None

@@ -36,6 +36,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from crhil.errors import RecordFileError
+from crhil.io_paths import create_exclusive
 from crhil.records import foxglove
 
 RUN_LOG_SCHEMA_VERSION = 1
@@ -169,9 +170,12 @@ class RunLogWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self._file: IO[bytes] = self.path.open("wb")
+            self._file: IO[bytes] = create_exclusive(self.path)
+        except FileExistsError:
+            raise RecordFileError(f"{self.path}: exists; a run log never replaces a file or follows a symbolic "
+                                  "link (name a new one)") from None
         except OSError as exc:
-            raise RecordFileError(f"{self.path}: cannot write run log: {exc}") from None
+            raise RecordFileError(f"{self.path}: cannot write run log: {exc.strerror or exc}") from None
         self._writer = Writer(
             self._file, use_chunking=False, compression=CompressionType.NONE,
         )

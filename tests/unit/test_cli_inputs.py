@@ -147,30 +147,34 @@ def test_refused_output_runs_nothing(crhil, problem, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.toml"]
 
 
-def test_plan_file_is_replaced_whole_and_leaves_no_temporary(crhil, problem, tmp_path):
+def test_plan_file_is_written_whole_and_leaves_no_temporary(crhil, problem, tmp_path):
     out = tmp_path / "p.mcap"
-    out.write_bytes(b"old contents")
     code, _, err = crhil("plan", problem, "-o", out, "--max-nodes", 2)
     assert code in (0, 1), err
     assert out.read_bytes().startswith(b"\x89MCAP")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.mcap", "p.toml"]
 
 
-def test_failed_plan_keeps_the_old_output(crhil, tmp_path):
-    # An unstable start: refused after the model is built, before anything is written.
-    problem = _toml(tmp_path, "[start]\ntau = [3, 0, 0.08]\nlambda_guess = [50, -50, 20, 4000, -4000, 10000]\n"
-                              "[goal]\ntau = [3, 0, 0.09]\n", "p.toml")
+def test_an_existing_output_is_refused_never_replaced(crhil, problem, tmp_path):
     out = tmp_path / "p.mcap"
     out.write_bytes(b"old contents")
-    code, _, err = crhil("plan", problem, "-o", out, "--max-nodes", 2)
-    assert code == 2, err
+    one_line(crhil("plan", problem, "-o", out, "--max-nodes", 2), "-o", "exists; crhil never replaces a file")
     assert out.read_bytes() == b"old contents"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.mcap", "p.toml"]
 
 
+def test_failed_plan_writes_nothing(crhil, tmp_path):
+    # An unstable start: refused after the model is built, before anything is written.
+    problem = _toml(tmp_path, "[start]\ntau = [3, 0, 0.08]\nlambda_guess = [50, -50, 20, 4000, -4000, 10000]\n"
+                              "[goal]\ntau = [3, 0, 0.09]\n", "p.toml")
+    out = tmp_path / "p.mcap"
+    code, _, err = crhil("plan", problem, "-o", out, "--max-nodes", 2)
+    assert code == 2, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.toml"]
+
+
 def test_plot_writes_the_figure_atomically(crhil, plan_file, tmp_path):
     out = tmp_path / "fig.png"
-    out.write_bytes(b"old")
     code, _, err = crhil("plot", plan_file, "-o", out, "--max-samples", 5)
     assert code == 0, err
     assert out.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
@@ -386,16 +390,31 @@ def test_sim_refuses_bus_options_instead_of_ignoring_them(crhil, plan_file, tmp_
 # ------------------------------------------------------------ the path helper
 
 
-def test_atomic_write_keeps_the_old_file_when_the_writer_fails(tmp_path):
+def test_atomic_write_leaves_nothing_when_the_writer_fails(tmp_path):
     from crhil.io_paths import atomic_write
 
     out = tmp_path / "out.bin"
-    out.write_bytes(b"old")
     with pytest.raises(RuntimeError), atomic_write(out, "-o") as fh:
         fh.write(b"half a fi")
         raise RuntimeError("crash mid-write")
-    assert out.read_bytes() == b"old"
-    assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_atomic_write_never_replaces_a_file_or_follows_a_link_planted_meanwhile(tmp_path):
+    from crhil.errors import ConfigError
+    from crhil.io_paths import atomic_write
+
+    target = tmp_path / "target"
+    target.write_bytes(b"precious")
+    for name, plant in (("file.bin", lambda p: p.write_bytes(b"old")), ("link.bin", lambda p: p.symlink_to(target)),
+                        ("dangling.bin", lambda p: p.symlink_to(tmp_path / "nowhere"))):
+        out = tmp_path / name
+        with pytest.raises(ConfigError, match=r"^-o .*(exists|symbolic link)"), atomic_write(out, "-o") as fh:
+            plant(out)  # after the checks, before the file is published
+            fh.write(b"new")
+    assert target.read_bytes() == b"precious" and (tmp_path / "file.bin").read_bytes() == b"old"
+    assert not (tmp_path / "nowhere").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling.bin", "file.bin", "link.bin", "target"]
 
 
 def test_atomic_write_error_names_the_flag(tmp_path):
