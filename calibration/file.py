@@ -512,6 +512,8 @@ def calibration_from_dict(data: Mapping[str, Any], source: str, robot: RobotPara
     if listed is not None and set(listed) != set(records):
         raise ConfigError(f"{source}: routines = {listed} does not match the routine tables present "
                           f"({', '.join(records) or 'none'})")
+    for record in records.values():
+        _check_physical(record, source, robot)
     return Calibration(robot={k: float(v) for k, v in stored_robot.items()}, nominal_spool_radius_m=spool_radius,
                        records=records, schema_version=SCHEMA_VERSION, created_utc=str(data.get("created", "")),
                        crhil_version=str(data.get("crhil_version", "")), source=source)
@@ -542,6 +544,47 @@ def _record(name: str, table: Any, source: str) -> RoutineRecord:
             continue
         values[key] = _check(table[key], kind, source, f"{name}.{key}")
     return RoutineRecord(name=name, version=version, date_utc=date, values=values)
+
+
+# Values that must be positive, and the uncertainties that must not be negative, by routine.
+_POSITIVE = {
+    "gain": ("gain",),
+    "slack": ("take_up_tension_n",),
+    "spool": ("encoder_scale", "spool_radius_m"),
+    "stiffness": ("bending_stiffness_n_m2", "nominal_bending_stiffness_n_m2", "youngs_modulus_pa",
+                  "tendon_offset_m"),
+}
+MAX_LOAD_CELL_OFFSET_FRACTION = 0.1
+"""The largest plausible load-cell offset, as a fraction of the robot's maximum tension.
+
+The drives tare their own load cells; what calibration finds is the
+residual, tenths of a newton (the bundled rehearsals use up to 0.4 N). An
+offset of a tenth of the range (7 N of 70 N) is a cell mis-mounted,
+overloaded or wired to the wrong drive: applied, it would make a drive
+that reads zero pull (or slacken) its tendon by seven times the start
+check's 1 N tolerance. Such a file is refused, not applied.
+"""
+
+
+def _check_physical(record: RoutineRecord, source: str, robot: RobotParameters) -> None:
+    """One line naming the file and the key as written when a value is not physical."""
+    name = record.name
+    for key, value in record.values.items():
+        values = value if isinstance(value, list) else [value]
+        flat = [v for v in values if isinstance(v, float)]
+        if key in _POSITIVE.get(name, ()) and not all(v > 0 for v in flat):
+            raise ConfigError(f"{source}: {name}.{key} must be positive, got {value!r}")
+        if "_std" in key and not all(v >= 0 for v in flat):
+            raise ConfigError(f"{source}: {name}.{key} must not be negative (a standard deviation), got {value!r}")
+    if name == "tare":
+        top = MAX_LOAD_CELL_OFFSET_FRACTION * robot.max_tension_n
+        offsets = record.values["offset_n"]
+        worst = max(range(4), key=lambda i: abs(offsets[i]))
+        if abs(offsets[worst]) > top:
+            raise ConfigError(
+                f"{source}: tare.offset_n[{worst}] = {offsets[worst]:g} N is not a plausible load-cell offset "
+                f"(at most {top:g} N, {MAX_LOAD_CELL_OFFSET_FRACTION:.0%} of the robot's {robot.max_tension_n:g} N "
+                "maximum tension): check the load cell and calibrate again")
 
 
 def _is_number(v: Any) -> bool:

@@ -312,5 +312,15 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def load_problem(path: str | Path) -> Problem:
-    """Read and validate a problem file."""
-    return problem_from_dict(read_toml(path), str(path))
+    """Read and validate a problem file.
+
+    An empty file (nothing but whitespace and comments) is refused by every
+    command that reads one: free space is a file that says so, e.g. an
+    empty ``[world]`` table, not a file that says nothing (a truncated copy,
+    the wrong path).
+    """
+    data = read_toml(path)
+    if not data:
+        raise ConfigError(f"{path}: the problem file is empty (no [robot], [[obstacle]], [world], [start] or "
+                          "[goal]); for free space write an empty [world] table")
+    return problem_from_dict(data, str(path))

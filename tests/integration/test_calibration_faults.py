@@ -90,20 +90,24 @@ def test_a_sweep_beyond_the_limits_is_refused_before_anything_moves():
         assert truth.tensions_n.max() == 0.0 and DriveState.ENABLED not in truth.states
 
 
-def test_cli_drive_fault_mid_run_writes_no_file_and_keeps_an_old_one(run_crhil, tmp_path):
+def test_cli_drive_fault_mid_run_writes_no_file_and_an_old_one_is_never_replaced(run_crhil, tmp_path):
     # The drives' own tension limit is 15 N, below the nominal robot's 70 N:
     # the stiffness sweep's 17 N setpoint trips SETPOINT_LIMIT.
     rig = tmp_path / "rig.toml"
     rig.write_text("[rig]\nload_cell_noise_n = 0.02\n[rig.robot]\nmax_tension_n = 15.0\n")
     fresh, old = tmp_path / "fresh.toml", tmp_path / "old.toml"
     old.write_text("# an earlier calibration\n")
-    for routine, out in (("all", fresh), ("stiffness", old)):
-        proc = run_crhil("calibrate", routine, "--sim", "--fast", "--rig", rig, "-o", out, timeout=300)
-        assert proc.returncode == 3, proc.stderr
-        lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("crhil: error: calibration failed in routine stiffness")
-        assert "SETPOINT_LIMIT" in lines[0] or "setpoint" in lines[0].lower()
-        assert "no calibration written" in lines[0] and proc.stdout == ""
+    proc = run_crhil("calibrate", "all", "--sim", "--fast", "--rig", rig, "-o", fresh, timeout=300)
+    assert proc.returncode == 3, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("crhil: error: calibration failed in routine stiffness")
+    assert "SETPOINT_LIMIT" in lines[0] or "setpoint" in lines[0].lower()
+    assert "no calibration written" in lines[0] and proc.stdout == ""
+    # An existing output is refused before the rig moves, never replaced.
+    proc = run_crhil("calibrate", "stiffness", "--sim", "--fast", "--rig", rig, "-o", old, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert "-o" in line and "exists; crhil never replaces a file" in line
     assert not fresh.exists()
     assert old.read_text() == "# an earlier calibration\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old.toml", "rig.toml"]  # no temporary left
