@@ -15,9 +15,12 @@ Defaults, from the robot's limits (``RobotParameters``) and the loop:
   start check's 1 N, and 4 % of the 70 N range: a tendon pulled by
   someone else, a stuck load cell or a slipping spool leaves it, load-cell
   noise (5 mN) and lag do not.
-- ``length_window_m = 1e-3``: the stage moves at most 20 mm/s
-  (``max_length_rate_m_per_s``); 1 mm is 50 ms of lag at that rate,
-  3 times the start check's 0.3 mm.
+- ``length_window_m = 3e-3``: the stage moves at most 20 mm/s
+  (``max_length_rate_m_per_s``); 3 mm is the same 150 ms of lag at that
+  rate. Both windows allow a round trip of about 100 ms (a transport delay
+  of 50 ms each way, which no CAN bus has and a loaded host can see) plus
+  the drives' own lag; a jammed stage or a tendon held by someone else
+  leaves them within a few tenths of a second.
 - ``time_s = 0.1``: as long as the host waits for a silent node: longer
   than Python's tens-of-ms stalls and a few lost frames.
 """
@@ -47,7 +50,7 @@ class FollowingErrorLimits:
     """
 
     tension_window_n: float = 3.0
-    length_window_m: float = 1e-3
+    length_window_m: float = 3e-3
     time_s: float = 0.1
 
 
