@@ -740,10 +740,10 @@ class Executor:
             failure = f"no ramp-down trajectory: {exc}"
         else:
             self._event("ramp_down", f"ramping to a safe state, {traj.duration_s:.2f} s")
-            failure = self._run_ramp(traj)
-            if failure is None:
+            aborted = self._run_ramp(traj)
+            if aborted is None:
                 return None
-            failure = f"ramp-down aborted: {failure}"
+            failure = f"ramp-down aborted: {aborted}"
         fallback = linear_ramp(self._state, self.robot)
         self._event("ramp_failed", f"{failure}; a straight ramp to zero tension at "
                     f"{self.robot.max_tension_rate_n_per_s:g} N/s instead, {fallback.duration_s:.2f} s")

@@ -126,12 +126,14 @@ def test_a_neighbour_gets_nothing_from_the_control_channel_and_its_forged_frames
 
 
 def test_a_killed_host_takes_its_emulator_down_and_leaves_no_folder(tmp_path) -> None:
-    before = set(Path("/tmp").glob("crhil-sim-*"))
     proc = subprocess.Popen([*_crhil_command(), "execute", str(SCENARIO2), "--sim", "--log",
                              str(tmp_path / "run.mcap")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         signal_while_executing(proc, signal.SIGCONT)  # harmless: only to wait for motion
         emulator = _emulator_of(proc)
+        argv = cmdline(emulator)
+        # Any file handed to the emulator by name (a setup in a temporary folder) must be gone after the kill.
+        handed = [Path(a) for a in argv if a.startswith("/") and "crhil-sim-" in a]
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         for _ in range(200):
@@ -143,5 +145,5 @@ def test_a_killed_host_takes_its_emulator_down_and_leaves_no_folder(tmp_path) ->
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert not any(p for p in set(Path("/tmp").glob("crhil-sim-*")) - before
-                   if p.stat().st_uid == os.getuid() and "crhil" in p.name)
+    assert not [p for p in handed if p.parent.exists()], handed
+    assert "--setup-stdin" in argv
