@@ -67,7 +67,7 @@ _HOST_MESSAGES = {"HostCommand", "TensionSetpoint", "ElongationSetpoint", "HostH
 # 0x700 + node): an id there that the DBC lacks comes from a node it does not have.
 _NODE_ID_BLOCKS = ((0x180, 0x200), (0x700, 0x780))
 # Counter gaps logged as events per node, and foreign frames, at most (every one is counted).
-MAX_GAP_EVENTS = 20
+MAX_ANOMALY_EVENTS = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -467,7 +467,7 @@ class HostDriver:
         if entry is None or frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
             self._counts["unknown_frames"] += 1
             fid = frame.arbitration_id
-            if not frame.is_extended_id and any(lo <= fid < hi for lo, hi in _NODE_ID_BLOCKS):
+            if entry is None and not frame.is_extended_id and any(lo <= fid < hi for lo, hi in _NODE_ID_BLOCKS):
                 node_id = fid - (0x180 if fid < 0x200 else 0x700)
                 self._stranger(now, f"id 0x{fid:03X} from node {node_id}, which the DBC does not have",
                                arbitration_id=fid, node_id=node_id, data=frame.data.hex())
@@ -519,7 +519,7 @@ class HostDriver:
     def _stranger(self, now: int, what: str, **extra: object) -> None:
         self._strangers.append(what)
         self._stranger_events += 1
-        if self.anomaly_hook is not None and self._stranger_events <= MAX_GAP_EVENTS:
+        if self.anomaly_hook is not None and self._stranger_events <= MAX_ANOMALY_EVENTS:
             self.anomaly_hook(now, "foreign_frame", f"foreign frame: {what}", **extra)
 
     def _foreign_host_frame(self, frame: can.Message, layout: FrameLayout, now: int) -> None:
@@ -550,7 +550,7 @@ class HostDriver:
                 gap = (counter - node.counter - 1) % 16
                 if gap:
                     node.missed += gap
-                    if self.anomaly_hook is not None and self._gap_events[i] < MAX_GAP_EVENTS:
+                    if self.anomaly_hook is not None and self._gap_events[i] < MAX_ANOMALY_EVENTS:
                         self._gap_events[i] += 1
                         self.anomaly_hook(now, "counter_gap", f"{NODE_NAMES[i]} feedback counter {counter} after "
                                           f"{node.counter}: {gap} frame(s) missing", node=NODE_NAMES[i], gap=gap)
