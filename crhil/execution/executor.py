@@ -157,9 +157,6 @@ class StopRequest(threading.Event):
         self.set()
 
 
-_SIGNAL_REASONS = frozenset(reason for reason, _ in _SIGNAL_STOPS.values())
-
-
 def _requested_stop(event: threading.Event) -> tuple[StopReason, str]:
     signum = getattr(event, "signum", None)
     if signum is None:
@@ -732,7 +729,8 @@ class Executor:
         nodes do not stop it (the drives that still listen are ramped). If
         ruckig gives no ramp, or the ramp aborts, a straight ramp at the
         robot's tension rate limit takes over from the last setpoint sent
-        (``linear_ramp``). Returns why the planned ramp failed, or None.
+        (``linear_ramp``). Returns why the planned ramp failed and how the
+        straight one went, or None.
         """
         try:
             traj: Any = ramp_down(self._state, self.robot)
@@ -752,7 +750,8 @@ class Executor:
         again = self._run_ramp(fallback)
         if again is not None:
             self._event("ramp_failed", f"the straight ramp aborted too: {again}; disabling the drives")
-        return failure
+            return f"{failure}; the straight ramp aborted too: {again}"
+        return f"{failure}; a straight ramp at {self.robot.max_tension_rate_n_per_s:g} N/s brought the tensions to zero"
 
     def _run_ramp(self, traj: Any) -> str | None:
         """Send ``traj`` with heartbeat STOPPING at the control rate; why it stopped early, or None."""
@@ -848,7 +847,10 @@ class Executor:
             else:
                 self.driver.disable()
         except Exception as exc:  # noqa: BLE001 — the end event must still be written
-            not_disabled = [f"the drives (DISABLE could not be sent: {type(exc).__name__}: {exc})"]
+            if self._enabled:
+                not_disabled = [f"the drives (DISABLE could not be sent: {type(exc).__name__}: {exc})"]
+            else:
+                self._event("disable_failed", f"{type(exc).__name__}: {exc} (the drives were never enabled)")
         if not_disabled:
             self._event("disable_failed", f"drives not confirmed disabled within {DISABLE_TIMEOUT_S:g} s: "
                         f"{', '.join(not_disabled)}", nodes=not_disabled)
@@ -864,7 +866,7 @@ class Executor:
         # end's failure added to its message; any other reason gives way to it.
         drive_fault = EXIT_CODES[reason] == 3
         if ramp_failure is not None:
-            what = f"the ramp-down failed ({ramp_failure}); a straight ramp brought the tensions down"
+            what = f"the ramp-down failed ({ramp_failure})"
             message = f"{message}; {what}" if drive_fault else f"{what}; the run had ended: {message}"
             reason = reason if drive_fault else StopReason.RAMP_FAILED
         if not_disabled:
