@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    """(rig, lambda_guess) from --setup, or --plan/--world/--rig/--rate."""
+    """(rig, lambda_guess) from --setup-stdin (which also sets ``args.control_token``), or --plan/--world/--rig/--rate."""
     import numpy as np
 
     from crhil.config import load_problem
