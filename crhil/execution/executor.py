@@ -53,11 +53,13 @@ from crhil.errors import (
     DriverError,
     DriverFaultError,
     DriverTimeoutError,
+    ForeignFrameError,
     LimitError,
     PlanFileError,
     RecordFileError,
 )
 from crhil.execution.control import ActiveTrajectory, ControlCycle, CycleStop
+from crhil.execution.following import DEFAULT_FOLLOWING, FollowingErrorLimits
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.preflight import check_waypoints
@@ -70,11 +72,13 @@ from crhil.execution.supervisor import (
 )
 from crhil.model import RobotParameters, StaticsModel
 from crhil.records.run_log import RunLogWriter
-from crhil.trajectory import MotionState, Trajectory, plan_trajectory, ramp_down
+from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
 
 DEFAULT_RATE_HZ = 500.0
-# How long the safe end resends DISABLE until every drive reports DISABLED.
-DISABLE_TIMEOUT_S = 0.5
+# How long the safe end resends DISABLE until no drive reports ENABLED: a
+# drive answers within a cycle, and the emulator's transport delay (at most
+# 1 s each way, RIG.toml's cap) makes a round trip of up to 2 s.
+DISABLE_TIMEOUT_S = 2.5
 
 
 class StopReason(enum.Enum):
@@ -89,6 +93,10 @@ class StopReason(enum.Enum):
     NODE_SILENT = "node_silent"
     BAD_FEEDBACK = "bad_feedback"
     LIMIT = "limit_breach"
+    FOLLOWING_ERROR = "following_error"
+    FOREIGN_FRAME = "foreign_frame"
+    RAMP_FAILED = "ramp_failed"
+    DISABLE_FAILED = "disable_failed"
     START_MISMATCH = "start_mismatch"
     UNSTABLE_PLAN = "unstable_plan"
     REPLAN_FAILED = "replan_failed"
@@ -106,6 +114,14 @@ EXIT_CODES = {
     StopReason.DRIVER_FAULT: 3,
     StopReason.NODE_SILENT: 3,
     StopReason.BAD_FEEDBACK: 3,
+    # Measured tension or length left its window around the command.
+    StopReason.FOLLOWING_ERROR: 3,
+    # A frame with an id only the host sends, or from a node the DBC does not have.
+    StopReason.FOREIGN_FRAME: 3,
+    # The end itself went wrong: the ramp-down failed (a fallback ramp ran), or
+    # a drive never reported it was disabled.
+    StopReason.RAMP_FAILED: 3,
+    StopReason.DISABLE_FAILED: 3,
     StopReason.LIMIT: 4,
     StopReason.START_MISMATCH: 5,
     StopReason.UNSTABLE_PLAN: 5,
@@ -189,6 +205,11 @@ class ExecutionSettings:
         supervisor [s] (25 estimator periods at 50 Hz) before it stops the
         run (``supervisor_failed``). An estimate may come late; a splice
         may not (it must arrive before the cycle reaches its effect time).
+    following_tension_window_n, following_length_window_m, following_time_s
+        The following-error window: a measured tension or length outside
+        its window around the command for longer than the time stops the
+        run (``following_error``, exit 3). Defaults and their reasons in
+        ``crhil.execution.following``.
     """
 
     rate_hz: float = DEFAULT_RATE_HZ
@@ -203,6 +224,16 @@ class ExecutionSettings:
     estimator_rate_hz: float = 50.0
     supervisor_latency_s: float = 0.15
     supervisor_timeout_s: float = 0.5
+    following_tension_window_n: float = DEFAULT_FOLLOWING.tension_window_n
+    following_length_window_m: float = DEFAULT_FOLLOWING.length_window_m
+    following_time_s: float = DEFAULT_FOLLOWING.time_s
+
+    @property
+    def following(self) -> FollowingErrorLimits:
+        """The following-error window (a robot file's ``[following_error]`` table sets it)."""
+        return FollowingErrorLimits(tension_window_n=self.following_tension_window_n,
+                                    length_window_m=self.following_length_window_m,
+                                    time_s=self.following_time_s)
 
     @property
     def estimator_every(self) -> int:
@@ -355,7 +386,8 @@ class Executor:
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing,
                                    cpu_time=isinstance(clock, SimulatedClock))
         self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
-                                   start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)))
+                                   start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)),
+                                   following=self.settings.following)
         self._replans = 0
         self._estimator: Any = None
         self._estimate_lam: np.ndarray | None = None
@@ -367,10 +399,14 @@ class Executor:
         self._enabled = False
         self._enable_ns: int | None = None
         self._trusted = False
+        self._events_seen: set[str] = set()
+        # What went wrong in the safe end (the summary's fields of the same names).
+        self.end_failures: dict[str, Any] = {"ramp_failed": None, "drives_not_disabled": []}
 
     # -- helpers ---------------------------------------------------------------
     def event(self, kind: str, message: str, **extra: Any) -> None:
         """Record an event in the run log at the loop clock's time."""
+        self._events_seen.add(kind)
         self.log.event(self.clock.now_ns(), kind, message, **extra)
 
     _event = event
@@ -598,6 +634,8 @@ class Executor:
             self.driver.enable()
         except DriverTimeoutError as exc:
             raise _Stop(StopReason.NODE_SILENT, f"enabling the drives failed: {exc}") from None
+        except ForeignFrameError as exc:
+            raise _Stop(StopReason.FOREIGN_FRAME, f"enabling the drives failed: {exc}") from None
         except DriverError as exc:
             raise _Stop(StopReason.DRIVER_FAULT, f"enabling the drives failed: {exc}") from None
         self._event("enabled", "drives enabled")
@@ -684,21 +722,43 @@ class Executor:
                 return float(eq.tip_position_m[0])
         return None
 
-    def _ramp_down(self) -> None:
+    def _ramp_down(self) -> str | None:
         """Bring the robot to zero tension from the current setpoint state; never raises.
 
         Heartbeat STOPPING on every cycle, feedback logged; faults and silent
-        nodes do not stop it (the drives that still listen are ramped).
+        nodes do not stop it (the drives that still listen are ramped). If
+        ruckig gives no ramp, or the ramp aborts, a straight ramp at the
+        robot's tension rate limit takes over from the last setpoint sent
+        (``linear_ramp``). Returns why the planned ramp failed and how the
+        straight one went, or None.
         """
+        try:
+            traj: Any = ramp_down(self._state, self.robot)
+        except Exception as exc:  # noqa: BLE001 — the drives must still reach zero tension
+            failure = f"no ramp-down trajectory: {exc}"
+        else:
+            self._event("ramp_down", f"ramping to a safe state, {traj.duration_s:.2f} s")
+            aborted = self._run_ramp(traj)
+            if aborted is None:
+                return None
+            failure = f"ramp-down aborted: {aborted}"
+        fallback = linear_ramp(self._state, self.robot)
+        self._event("ramp_failed", f"{failure}; a straight ramp to zero tension at "
+                    f"{self.robot.max_tension_rate_n_per_s:g} N/s instead, {fallback.duration_s:.2f} s")
+        if "ramp_down" not in self._events_seen:
+            self._event("ramp_down", f"ramping to a safe state (straight ramp), {fallback.duration_s:.2f} s")
+        again = self._run_ramp(fallback)
+        if again is not None:
+            self._event("ramp_failed", f"the straight ramp aborted too: {again}; disabling the drives")
+            return f"{failure}; the straight ramp aborted too: {again}"
+        return f"{failure}; a straight ramp at {self.robot.max_tension_rate_n_per_s:g} N/s brought the tensions to zero"
+
+    def _run_ramp(self, traj: Any) -> str | None:
+        """Send ``traj`` with heartbeat STOPPING at the control rate; why it stopped early, or None."""
         from firmware_interface.protocol import HostState
 
-        try:
-            traj = ramp_down(self._state, self.robot)
-        except CrhilError as exc:
-            self._event("ramp_failed", f"no ramp-down trajectory: {exc}; disabling the drives")
-            return
-        self._event("ramp_down", f"ramping to a safe state, {traj.duration_s:.2f} s")
         start_ns = self.clock.now_ns()
+        refused: list[str] = []
 
         def step(tick: Tick) -> bool:
             try:
@@ -712,13 +772,15 @@ class Executor:
                 self._send(setpoint, HostState.STOPPING)
             except (CycleStop, DriverError, LimitError) as exc:
                 self._event("ramp_setpoint_refused", str(exc))
+                refused.append(f"setpoint refused: {exc}")
                 return False
             return t_s < traj.duration_s + 0.05
 
         try:
             self._loop.run(step)
         except Exception as exc:  # noqa: BLE001 — the drives must still be disabled
-            self._event("ramp_failed", f"ramp-down aborted: {type(exc).__name__}: {exc}; disabling the drives")
+            return f"{type(exc).__name__}: {exc}"
+        return refused[0] if refused else None
 
     def _final_tip_error_mm(self) -> tuple[float | None, str]:
         goal_tip = np.asarray(self.plan.tips[-1], dtype=float)
@@ -750,6 +812,8 @@ class Executor:
             return StopReason.INTERRUPTED, "interrupted (SIGINT)"
         if isinstance(exc, DriverTimeoutError):
             return StopReason.NODE_SILENT, f"{where}{exc}"
+        if isinstance(exc, ForeignFrameError):
+            return StopReason.FOREIGN_FRAME, f"{where}{exc}"
         if isinstance(exc, DriverError):
             return StopReason.DRIVER_FAULT, f"{where}{exc}"
         if isinstance(exc, LimitError):
@@ -760,20 +824,60 @@ class Executor:
             return StopReason.ERROR, f"{where}{exc}"
         return StopReason.ERROR, f"{where}internal error: {type(exc).__name__}: {exc} (traceback in the run log)"
 
-    def _safe_end(self, reason: StopReason, message: str) -> None:
-        """The one way a run ends: ramp down (if enabled), DISABLE, the end event; never raises."""
+    def _safe_end(self, reason: StopReason, message: str) -> tuple[StopReason, str]:
+        """The one way a run ends: ramp down (if enabled), DISABLE, the end event; never raises.
+
+        Returns the run's final reason and message: what happened during the
+        end can change them. A signal that arrives while a run that reached
+        its goal ramps down (or disables) keeps the ramp and gives the
+        signal's reason; a failed ramp or a drive that never reports it is
+        disabled gives ``ramp_failed`` / ``disable_failed`` (exit 3) over
+        any reason but a drive-level fault (already exit 3, which keeps its
+        reason); the earlier message is kept beside theirs.
+        """
+        ramp_failure: str | None = None
         if self._enabled:
-            self._ramp_down()
+            ramp_failure = self._ramp_down()
+        not_disabled: list[str] = []
         try:
-            # Repeated until the drives report DISABLED: a lost frame must not
-            # leave them enabled until their watchdog fires.
-            self.driver.disable(timeout_s=DISABLE_TIMEOUT_S if self._enabled else None)
-        except DriverError as exc:
-            self._event("disable_failed", f"{exc}; the drives' watchdog disables the rest")
+            # Repeated until no drive reports ENABLED: a lost or late frame must
+            # not leave one enabled until its watchdog fires.
+            if self._enabled:
+                not_disabled = self.driver.confirm_disabled(DISABLE_TIMEOUT_S)
+            else:
+                self.driver.disable()
         except Exception as exc:  # noqa: BLE001 — the end event must still be written
-            self._event("disable_failed", f"{type(exc).__name__}: {exc}")
+            if self._enabled:
+                not_disabled = [f"the drives (DISABLE could not be sent: {type(exc).__name__}: {exc})"]
+            else:
+                self._event("disable_failed", f"{type(exc).__name__}: {exc} (the drives were never enabled)")
+        if not_disabled:
+            self._event("disable_failed", f"drives not confirmed disabled within {DISABLE_TIMEOUT_S:g} s: "
+                        f"{', '.join(not_disabled)}", nodes=not_disabled)
+        elif self._enabled:
+            self._event("disabled", "every drive reports it is disabled")
+        self.end_failures = {"ramp_failed": ramp_failure, "drives_not_disabled": not_disabled}
+        if reason in (StopReason.COMPLETED, StopReason.GOAL_MISSED) and self.stop_event.is_set():
+            # The run had reached its end: the stop request came while it was stopping.
+            reason, why = _requested_stop(self.stop_event)
+            message = f"{why} while ramping down after the goal (the ramp went on); {message}"
+            self._event("stop", message, reason=reason.value)
+        # A run already stopped by a drive-level fault (exit 3) keeps that reason, the
+        # end's failure added to its message; any other reason gives way to it.
+        drive_fault = EXIT_CODES[reason] == 3
+        if ramp_failure is not None:
+            what = f"the ramp-down failed ({ramp_failure})"
+            message = f"{message}; {what}" if drive_fault else f"{what}; the run had ended: {message}"
+            reason = reason if drive_fault else StopReason.RAMP_FAILED
+        if not_disabled:
+            what = f"drives not confirmed disabled: {', '.join(not_disabled)}"
+            message = f"{message}; {what}" if drive_fault else f"{what}; the run had ended: {message}"
+            reason = reason if drive_fault else StopReason.DISABLE_FAILED
         self._event("end", message, reason=reason.value, exit_code=EXIT_CODES[reason])
+        if getattr(self.driver, "anomaly_hook", None) is not None:
+            self.driver.anomaly_hook = None  # the end event is the log's last word on the run
         self.log.flush()
+        return reason, message
 
     # -- entry point ----------------------------------------------------------------
     def run(self) -> ExecutionSummary:
@@ -808,7 +912,7 @@ class Executor:
             self._event("stop", message, reason=reason.value,
                         traceback="".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
         finally:
-            self._safe_end(reason, message)
+            reason, message = self._safe_end(reason, message)
         stats = self._loop.stats()
         counters = self.driver.counters
         return ExecutionSummary(
@@ -828,4 +932,5 @@ class Executor:
             frames_logged=int(self.log.counts.get("/can/frames", 0)),
             replans=self._replans,
             log_path=str(self.log.path),
+            extra=dict(self.end_failures),
         )
