@@ -12,8 +12,10 @@ from crhil.commands import print_json
 from crhil.errors import ConfigError
 
 EXIT_CODES_HELP = (
-    "exit codes: 0 completed (final tip within the goal tolerance); 1 internal error; 2 bad input (plan, "
-    "config, calibration); 3 driver fault, silent node or non-finite feedback; 4 limit breach; 5 measured "
+    "exit codes: 0 completed (final tip within the goal tolerance, every drive confirmed disabled); 1 internal "
+    "error; 2 bad input (plan, config, calibration); 3 driver fault, silent node, non-finite feedback, "
+    "following error, a foreign frame on the bus, a failed ramp-down or a drive not confirmed disabled; "
+    "4 limit breach; 5 measured "
     "state does not match the plan's start; 6 replanning failed; 7 plan executed but the goal missed; "
     "129 SIGHUP, 130 SIGINT, 143 SIGTERM. Every end after enabling ramps to zero tension, disables the "
     "drives and closes the log"
@@ -79,12 +81,18 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
         if args.fast:
             raise ConfigError("--cpu needs the real clock: not with --fast")
         check_cpu(args.cpu)
+    following = None
     if args.robot:
+        from crhil.execution.following import following_from_table
+
         data = read_toml(args.robot)
-        unknown = [k for k in data if k != "robot"]
+        unknown = [k for k in data if k not in ("robot", "following_error")]
         if unknown:
-            raise ConfigError(f"{args.robot}: {unknown[0]} is not a known key (a robot file has one [robot] table)")
+            raise ConfigError(f"{args.robot}: {unknown[0]} is not a known key (a robot file has a [robot] table "
+                              "and an optional [following_error] table)")
         robot = robot_from_table(data.get("robot", {}), args.robot)
+        if "following_error" in data:
+            following = following_from_table(data["following_error"], args.robot)
     else:
         from crhil.model import RobotParameters
 
@@ -101,6 +109,10 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
 
         calibration = load_calibration(args.calibration, robot)
     settings = ExecutionSettings()
+    if following is not None:
+        settings = replace(settings, following_tension_window_n=following.tension_window_n,
+                           following_length_window_m=following.length_window_m,
+                           following_time_s=following.time_s)
     if args.rate is not None:
         if not 10.0 <= args.rate <= 1000.0:
             raise ConfigError(f"--rate must lie in [10, 1000] Hz, got {args.rate:g}")
