@@ -153,5 +153,6 @@ def test_a_wall_time_cap_that_binds_is_reported(run_crhil, tmp_path) -> None:
     assert result.returncode == 1, result.stderr
     summary = json.loads(result.stdout)
     assert summary["deadline_hit"] is True and summary["status"] == "timeout" and summary["nodes"] < 300
-    text = run_crhil("plan", PLANS / "bar.toml", "-o", out, "--time-limit", "0.001")
+    # crhil never replaces a file: the second run writes a new one.
+    text = run_crhil("plan", PLANS / "bar.toml", "-o", tmp_path / "capped-text.mcap", "--time-limit", "0.001")
     assert "wall-time cap" in text.stdout
