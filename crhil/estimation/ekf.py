@@ -138,6 +138,7 @@ from crhil.estimation.sensors import (
     SensorReading,
 )
 from crhil.model import Measurement, StaticsModel
+from crhil.model.stability import Check
 from crhil.model.statics import backend_for
 
 _TAU = slice(6, 9)
@@ -219,6 +220,10 @@ class ManifoldEstimator:
         where a compiler is available; False: numpy only. A subclass that
         overrides ``_move`` or ``_correct`` (the filterpy reference) always
         runs on numpy, through its own steps.
+    check
+        Which equilibria :meth:`_relocalize` may move to; None: the energy
+        check (a minimum: a rod does not stay on a saddle, so readings that
+        fit one are no evidence the robot is there).
 
     Notes
     -----
@@ -239,8 +244,10 @@ class ManifoldEstimator:
         branch_hints: Sequence[np.ndarray] = (),
         dt_s: float | None = None,
         compiled: bool = True,
+        check: Check | None = None,
     ) -> None:
         self.model = model
+        self.check = Check(explain=False) if check is None else check
         self._branch_hints = tuple(_vector(h, (6,), "branch hint") for h in branch_hints)
         self.config = cfg = config if config is not None else EstimatorConfig()
         self.dt_s = float(cfg.reference_dt_s if dt_s is None else dt_s)
@@ -847,7 +854,7 @@ class ManifoldEstimator:
         apart and separated by a fold or the obstacle), so this solves the
         statics at the estimated tau from each seed - the current lambda, the
         free-space start Lambda(0) = 0 and the caller's ``branch_hints`` -
-        and keeps the stable, collision-free equilibrium whose predicted
+        and keeps the equilibrium ``check`` accepts whose predicted
         excursions fit the readings best. A few solves, once; not a per-cycle cost.
         """
         if not np.any(usable):
@@ -862,8 +869,9 @@ class ManifoldEstimator:
         seen: list[np.ndarray] = []
         for k, seed in enumerate([x[:6], None, *self._branch_hints]):
             eq = model.solve(tau, seed)
-            # A shape through an obstacle's solid is no place the rod can be.
-            if not eq.valid or any(np.allclose(eq.lam, other, rtol=0.0, atol=1e-6) for other in seen):
+            # A shape through an obstacle's solid, or a saddle of the energy,
+            # is no place the rod can be.
+            if not self.check(model, eq).ok or any(np.allclose(eq.lam, other, rtol=0.0, atol=1e-6) for other in seen):
                 continue
             seen.append(eq.lam)
             meas = model.measure(eq.lam, tau)
