@@ -71,6 +71,7 @@ from crhil.execution.supervisor import (
     make_supervisor,
 )
 from crhil.model import RobotParameters, StaticsModel
+from crhil.model.stability import Check, StabilityMode
 from crhil.records.run_log import RunLogWriter
 from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
 
@@ -348,6 +349,12 @@ class Executor:
         final tip error in simulation.
     progress
         Optional ``(phase, fraction, text) -> None``.
+    check
+        Where the robot can be: every waypoint must pass it before the drives
+        are enabled, and only an equilibrium it accepts can be "another
+        branch" the robot is on at the start. None: the energy check (a
+        minimum of the energy; a rod does not stay on a saddle, whatever
+        the plan's stability mode).
     """
 
     def __init__(
@@ -365,8 +372,10 @@ class Executor:
         monitor: Any = None,
         truth: Callable[[], np.ndarray] | None = None,
         progress: Callable[[str, float, str], None] | None = None,
+        check: Check | None = None,
     ) -> None:
         self.plan = plan
+        self.check = Check() if check is None else check
         self.robot = robot
         self.driver = driver
         self.clock = clock
@@ -576,14 +585,17 @@ class Executor:
         self.model.measure(np.asarray(self.plan.lams[0]), start_tau)  # compiled library loaded
         if self.estimator_factory is not None:
             self.estimator_factory(self.model, np.asarray(self.plan.lams[0]), start_tau)  # imports, warm-up
-        # Every waypoint must be a minimum of the energy in the configured
-        # world: a rod does not stay on a saddle (a rank-mode plan can pass one).
-        verdict = check_waypoints(self.model, self.plan.lams, self.plan.taus)
+        # Every waypoint must pass the check in the configured world: by
+        # default a minimum of the energy, since a rod does not stay on a
+        # saddle (a rank-mode plan can pass one).
+        verdict = check_waypoints(self.model, self.plan.lams, self.plan.taus, self.check)
         if not verdict.ok:
             raise _Stop(StopReason.UNSTABLE_PLAN, f"plan refused before enabling: {verdict.describe()}")
         traj = plan_trajectory(np.asarray(self.plan.taus), self.robot)
-        self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, every one a minimum of the "
-                                f"energy, {traj.duration_s:.2f} s")
+        passed = ("a minimum of the energy" if self.check.mode is StabilityMode.ENERGY
+                  else "of full rank (rank mode)")
+        self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, every one {passed}, "
+                                f"{traj.duration_s:.2f} s")
         return traj
 
     def _check_stop(self) -> None:
@@ -708,14 +720,19 @@ class Executor:
 
     def _better_branch(self, tau: np.ndarray, excursions: np.ndarray, fit_m: float) -> float | None:
         """Tip x [m] of an equilibrium at ``tau`` other than the plan's start that
-        explains the measured excursions better, or None."""
+        explains the measured excursions better, or None.
+
+        Only an equilibrium ``check`` accepts counts: readings that happen
+        to fit a saddle do not put the robot on it.
+        """
+        usable = Check(self.check.mode, explain=False)
         start_lam = np.asarray(self.plan.lams[0], dtype=float)
         lams = np.asarray(self.plan.lams, dtype=float)
         # A few seeds, not every waypoint: this runs while the drives hold.
         picks = sorted({len(lams) // 3, (2 * len(lams)) // 3, len(lams) - 1} - {0})
         for guess in (None, *lams[picks]):
             eq = self.model.solve(tau, guess)
-            if not eq.valid or np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
+            if not usable(self.model, eq).ok or np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
                 continue
             e = self.model.measure(eq.lam, tau).tendon_excursions_m
             if np.linalg.norm(excursions - e) < fit_m:
