@@ -35,6 +35,7 @@ import numpy as np
 from crhil.errors import CrhilError
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
+from crhil.model.stability import Check
 from crhil.planning import path_charts
 from crhil.planning.atlas import Chart, ChartKey
 from crhil.trajectory import MotionState, Trajectory, plan_trajectory
@@ -104,10 +105,15 @@ class ChartMonitor:
         The loop runs on a real clock: apply ``settings.wall_time_cap_s``.
         Otherwise (simulated clock, benchmarks, tests) only the work budget
         bounds a replan, and its outcome depends on nothing but its inputs.
+    check
+        Which equilibria a local plan may start from and pass through (its
+        mode is the local planner's stability); None: the energy check, since
+        the robot cannot rest on a saddle whatever the plan's mode.
     """
 
     def __init__(self, plan: ExecutionPlan, model: StaticsModel, event: Any = None,
-                 settings: ReplanSettings | None = None, *, realtime: bool = False) -> None:
+                 settings: ReplanSettings | None = None, *, realtime: bool = False,
+                 check: Check | None = None) -> None:
         from crhil.planning import default_config
 
         self.settings = settings or ReplanSettings()
@@ -132,7 +138,10 @@ class ChartMonitor:
         self._config = default_config(
             "atlas-rrt-star", max_nodes=self.settings.max_nodes, max_samples=self.settings.max_samples,
             time_limit_s=self.settings.wall_time_cap_s if realtime else None, stop_at_first_path=True,
+            stability=(Check() if check is None else check).mode.value,
         )
+        # The start search decides as the local planner will (in its inner-loop form).
+        self.check = self._config.check
 
     def _set_path(self, lams: np.ndarray, taus: np.ndarray, chart_ids: list[ChartKey],
                   charts: dict[ChartKey, Chart]) -> None:
@@ -254,10 +263,12 @@ class ChartMonitor:
         Newton from the estimate itself can fall onto a shape through an
         obstacle (near zero tension, with the field nearly axisymmetric, the
         deflection's azimuth is barely determined); the estimate turned about
-        the axis is tried too, and the valid equilibrium nearest the estimate wins.
+        the axis is tried too, and the usable equilibrium nearest the estimate
+        wins. Usable is ``check``'s verdict: a saddle is refused (the local
+        planner would refuse to start there, and the robot is not on one).
         """
         eq = self.model.solve(tau, lam)
-        if eq.valid:
+        if self.check(self.model, eq).ok:
             return eq.lam
         seeds = []
         for angle in np.linspace(np.pi / 6.0, 2.0 * np.pi, 11, endpoint=False):
@@ -268,7 +279,7 @@ class ChartMonitor:
         best: tuple[float, np.ndarray] | None = None
         for seed in seeds:
             eq = self.model.solve(tau, seed)
-            if eq.valid:
+            if self.check(self.model, eq).ok:
                 d = float(np.linalg.norm(eq.lam - lam))
                 if best is None or d < best[0]:
                     best = (d, eq.lam)
