@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from crhil.model import RobotParameters, World
+from crhil.model.stability import Check
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,21 +48,27 @@ class ExecutionPlan:
 
 
 def continuation_plan(robot: RobotParameters, world: World, taus: np.ndarray, *, lambda_guess: np.ndarray | None = None,
-                      source: str = "continuation", n_steps: int | None = None) -> ExecutionPlan:
+                      source: str = "continuation", n_steps: int | None = None,
+                      check: Check | None = None) -> ExecutionPlan:
     """An ExecutionPlan through ``taus`` (K, 3), each equilibrium continued from the last.
 
     For benchmarks and tests that need a known-valid path without a planner;
-    raises ValueError if a configuration on the way is not valid.
+    raises ValueError if ``check`` refuses a configuration on the way.
+    ``check`` defaults to the energy check: the path is one the executor's
+    pre-flight accepts, with no saddle on it.
     """
     from crhil.model import StaticsModel
+
+    check = Check(explain=False) if check is None else check
 
     model = StaticsModel(robot, world, n_steps=n_steps)
     lams, tips = [], []
     lam = lambda_guess
     for tau in np.asarray(taus, dtype=float):
         eq = model.solve(tau, lam)
-        if not eq.valid:
-            raise ValueError(f"configuration at tau {tau.tolist()} is not valid ({eq.status})")
+        verdict = check(model, eq)
+        if not verdict.ok:
+            raise ValueError(f"configuration at tau {tau.tolist()} is not valid ({verdict.reason}; {eq.status})")
         lam = eq.lam
         lams.append(eq.lam)
         tips.append(eq.tip_position_m)
