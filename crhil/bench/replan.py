@@ -37,8 +37,13 @@ def replan_times_ms(count: int = 10, seed: int = 0) -> tuple[list[float], int]:
 
     Each starts from an equilibrium near a path waypoint whose tau is
     perturbed by ~1 N / 1 mm (an estimate that left the plan), and rejoins
-    the rest of the path.
+    the rest of the path. An estimate counts only where the check of the
+    plan's stability mode accepts it (the robot is never found on a
+    saddle), and the replanner decides with the same check.
     """
+    from crhil.planning import config_from_mapping
+
+    check = config_from_mapping(bundled_problem("scenario2").planner).check
     plan, model = _scenario_plan("scenario2", seed)
     if plan is None:
         return [], 0
@@ -51,9 +56,9 @@ def replan_times_ms(count: int = 10, seed: int = 0) -> tuple[list[float], int]:
         tau = plan.taus[k] + rng.normal(size=3) * np.array([1.0, 1.0, 1e-3])
         tau = np.clip(tau, plan.robot.tau_lower, plan.robot.tau_upper)
         eq = model.solve(tau, plan.lams[k])
-        if not eq.valid:
+        if not check(model, eq).ok:
             continue
-        monitor = ChartMonitor(plan, model)
+        monitor = ChartMonitor(plan, model, check=check)
         monitor._rng = np.random.default_rng(seed + i)
         x = eq.x
         try:
