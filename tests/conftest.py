@@ -115,7 +115,7 @@ def straight_line_plan(problem, count):  # type: ignore[no-untyped-def]
     lams, tips, lam = [], [], None
     for tau in taus:
         eq = model.solve(tau, lam)
-        assert eq.valid
+        assert eq.rank_valid
         lam = eq.lam
         lams.append(eq.lam)
         tips.append(eq.tip_position_m)

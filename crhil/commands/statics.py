@@ -45,8 +45,8 @@ def run(args: argparse.Namespace) -> int:
         "lambda": floats(eq.lam),
         "tau": floats(eq.tau),
         "tip_position_m": floats(eq.tip_position_m),
-        "stable": bool(eq.stable and st is not None and st.morse_index == 0),
-        "rank_stable": bool(eq.stable),
+        "stable": bool(eq.rank_stable and st is not None and st.morse_index == 0),
+        "rank_stable": bool(eq.rank_stable),
         "morse_index": None if st is None else st.morse_index,
         "mode": "" if st is None else st.mode,
         "lowest_eigenvalue": None if st is None else st.lowest_eigenvalue,
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         verdict = f"NO: a saddle, Morse index {st.morse_index} ({st.mode})"
     print(f"stable: {verdict}")
-    print(f"rank test (paper): {'full rank' if eq.stable else 'rank deficient'} (rcond {eq.rcond:.3g}); "
+    print(f"rank test (paper): {'full rank' if eq.rank_stable else 'rank deficient'} (rcond {eq.rcond:.3g}); "
           f"collision-free: {'yes' if eq.collision_free else 'NO'}")
     if st.at_field_boundary:
         print("note: a node lies on a field boundary d = b; its field curvature is taken as zero")

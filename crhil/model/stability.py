@@ -245,7 +245,7 @@ class Check:
     def __call__(self, model: StaticsModel, eq: Equilibrium) -> Verdict:
         if not eq.converged:
             return Verdict(False, "not converged")
-        if not eq.stable:
+        if not eq.rank_stable:
             return Verdict(False, "rank deficient")
         if not eq.collision_free:
             return Verdict(False, "collision")

@@ -155,14 +155,22 @@ class Equilibrium:
         return self.block[66] > 0.0
 
     @property
-    def stable(self) -> bool:
-        """Converged with F_lambda of full rank (the paper's set A-bar)."""
+    def rank_stable(self) -> bool:
+        """Converged with F_lambda of full rank: the paper's set A-bar, not stability.
+
+        A saddle of the energy passes it; whether a rod can rest here is
+        ``crhil.model.stability.Check``'s answer.
+        """
         return self.block[73] == 0.0 and self.block[69] > RCOND_MIN
 
     @property
-    def valid(self) -> bool:
-        """A configuration a planner may use: converged, stable, collision-free."""
-        return self.stable and self.collision_free
+    def rank_valid(self) -> bool:
+        """Rank-stable and collision-free: the paper's validity, which a saddle passes.
+
+        Callers that decide whether an equilibrium is usable are handed a
+        ``crhil.model.stability.Check`` instead.
+        """
+        return self.rank_stable and self.collision_free
 
     @property
     def x(self) -> np.ndarray:

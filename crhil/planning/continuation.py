@@ -306,7 +306,7 @@ def continue_edge(
             reason = f"no convergence ({eq.status})"
         elif eq.clearance_m <= 0.0:
             return fail("collision")
-        elif not eq.stable:
+        elif not eq.rank_stable:
             return fail("rank-deficient F_lambda")
         elif settings.det_sign_fixed and eq.det_sign != parent.det_sign:
             return fail("det F_lambda changed sign")

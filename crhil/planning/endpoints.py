@@ -59,7 +59,7 @@ def resolve(model: StaticsModel, endpoint: Endpoint, role: str,
                       f"{eq.residual_n:.3g} N after {eq.iterations} iterations); try another lambda_guess")
     if not eq.collision_free:
         return None, f"{where}: the backbone is in collision (clearance {eq.clearance_m * 1e3:.3f} mm)"
-    if not eq.stable:
+    if not eq.rank_stable:
         return None, f"{where}: the equilibrium is marginally stable (rcond {eq.rcond:.3g})"
     if check.mode is StabilityMode.ENERGY:
         st = stability(model, eq)

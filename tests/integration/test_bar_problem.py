@@ -32,7 +32,7 @@ def _follow(model: StaticsModel, lam: np.ndarray, via: np.ndarray) -> list:  # t
     for a, b in zip(via[:-1], via[1:], strict=True):
         for t in np.linspace(0.0, 1.0, STEPS_PER_LEG + 1)[1:]:
             eq = model.solve(a + t * (b - a), states[-1].lam)
-            assert eq.valid, f"not valid at tau {eq.tau.tolist()}: {eq.status}, clearance {eq.clearance_m}"
+            assert eq.rank_valid, f"not valid at tau {eq.tau.tolist()}: {eq.status}, clearance {eq.clearance_m}"
             assert np.linalg.norm(eq.lambda0 - states[-1].lambda0) < JUMP_LAMBDA0, f"jump at {eq.tau.tolist()}"
             states.append(eq)
     return states
@@ -42,7 +42,7 @@ def test_start_and_goal_are_two_branches_at_one_tau(bar) -> None:  # type: ignor
     problem, model = bar
     start = model.solve(problem.start.tau, problem.start.lambda_guess)
     goal = model.solve(problem.goal.tau, problem.goal.lambda_guess)
-    assert start.valid and goal.valid
+    assert start.rank_valid and goal.rank_valid
     np.testing.assert_array_equal(start.tau, goal.tau)
     # On either side of the bar (its axis is x = 0), clear of its solid.
     assert start.tip_position_m[0] < -3e-3 and goal.tip_position_m[0] > 3e-3

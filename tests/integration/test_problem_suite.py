@@ -123,7 +123,7 @@ def test_the_suite_is_bundled_and_the_copies_are_equal() -> None:
 def test_both_ends_are_collision_free_minima(suite) -> None:  # type: ignore[no-untyped-def]
     name, problem, model = suite
     for which, eq in zip(("start", "goal"), _ends(problem, model), strict=True):
-        assert eq.converged and eq.stable and eq.collision_free, f"{name} {which}: {eq.status}"
+        assert eq.converged and eq.rank_stable and eq.collision_free, f"{name} {which}: {eq.status}"
         assert stability(model, eq).morse_index == 0, f"{name} {which}"
         assert CHECK(model, eq).ok
         # The guess is on the branch: the solve barely moves it.

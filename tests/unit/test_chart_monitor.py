@@ -42,7 +42,7 @@ def test_an_estimate_off_the_charts_triggers_a_smooth_replan(plan_and_model) -> 
     # two-tree planner's atlas reaches 1x this offset; 1.5x is off it.)
     tau = plan.taus[k] + np.array([3.0, -3.0, 0.0])
     eq = model.solve(tau, plan.lams[k])
-    assert eq.valid
+    assert eq.rank_valid
     far = _Update(eq.lam + 1.5 * np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
     assert monitor.locate(np.concatenate([far.lam, far.tau]), k) is None
     state = MotionState(position=tau, velocity=np.array([1.0, 0.5, 0.0]), acceleration=np.zeros(3))
@@ -95,7 +95,7 @@ def test_a_wall_time_cap_that_binds_is_reported_and_ignored_off_the_real_clock(p
     # cap is first checked): 14 N off in tau, beyond goal_radius of node k.
     tau = plan.taus[k] + np.array([10.0, -10.0, 0.0])
     eq = model.solve(tau, plan.lams[k])
-    assert eq.valid
+    assert eq.rank_valid
     far = _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
     outcomes = {}
     for realtime in (True, False):
@@ -123,7 +123,7 @@ def test_a_replan_starts_from_the_estimate_clamped_into_the_limits(plan_and_mode
     start = monitor._valid_start(np.concatenate([plan.lams[0], tau]))
     assert robot.tau_violation(start.tau) is None
     np.testing.assert_allclose(start.tau, [tau[0], tau[1], robot.max_length_m])
-    assert model.solve(start.tau, start.lam).valid
+    assert model.solve(start.tau, start.lam).rank_valid
     # Through the monitor: the replan from there is planned, not refused as an invalid start.
     events = []
     monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append((kind, msg, kw)))

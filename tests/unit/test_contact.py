@@ -81,7 +81,7 @@ def test_scenario1_branches_share_tau_and_differ(scenario1) -> None:
     start = model.solve(np.array(scenario1.start.tau), scenario1.start.lambda_guess)
     goal = model.solve(np.array(scenario1.goal.tau), scenario1.goal.lambda_guess)
     for eq in (start, goal):
-        assert eq.converged and eq.stable and eq.collision_free
+        assert eq.converged and eq.rank_stable and eq.collision_free
     np.testing.assert_array_equal(start.tau, goal.tau)
     assert start.tip_position_m[0] < -0.010
     assert goal.tip_position_m[0] > 0.015
@@ -92,7 +92,7 @@ def test_scenario2_endpoints_touch_their_objects(scenario2) -> None:
     model = StaticsModel(scenario2.robot, scenario2.world)
     start = model.solve(np.array(scenario2.start.tau))
     goal = model.solve(np.array(scenario2.goal.tau))
-    assert start.valid and goal.valid
+    assert start.rank_valid and goal.rank_valid
     free = StaticsModel(scenario2.robot, type(scenario2.world)())
     # Both are deflected: the contact moves the tip by millimetres.
     for eq in (start, goal):
@@ -105,7 +105,7 @@ def test_non_convergence_is_a_value(scenario1) -> None:
     eq = model.solve(np.array([3.0, 0.0, 0.08]), np.array([50.0, -50.0, 20.0, 4e3, -4e3, 1e4]), max_iterations=5)
     assert not eq.converged
     assert eq.status in {"max_iterations", "stalled", "singular", "non_finite"}
-    assert not eq.stable
+    assert not eq.rank_stable
 
 
 def _field_gaps(problem, positions: np.ndarray) -> np.ndarray:

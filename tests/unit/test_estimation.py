@@ -90,7 +90,7 @@ def branches(scenario1, s1_model):  # type: ignore[no-untyped-def]
     tau = np.array(scenario1.start.tau)
     start = s1_model.solve(tau, scenario1.start.lambda_guess)
     goal = s1_model.solve(tau, scenario1.goal.lambda_guess)
-    assert start.valid and goal.valid
+    assert start.rank_valid and goal.rank_valid
     return start, goal
 
 

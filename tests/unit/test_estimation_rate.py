@@ -14,7 +14,7 @@ from crhil.model import StaticsModel
 def start(scenario2):  # type: ignore[no-untyped-def]
     model = StaticsModel(scenario2.robot, scenario2.world)
     eq = model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess)
-    assert eq.valid
+    assert eq.rank_valid
     return model, eq
 
 

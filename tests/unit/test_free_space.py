@@ -20,7 +20,7 @@ def test_free_space_matches_closed_form_over_the_grid() -> None:
         tau = np.array([t1, t2, length])
         eq = model.solve(tau)  # from Lambda(0) = 0, no continuation
         assert eq.converged, tau
-        assert eq.stable, tau
+        assert eq.rank_stable, tau
         worst = max(worst, float(np.linalg.norm(eq.tip_position_m - free_space_tip(robot, tau))))
     assert worst <= 1e-6, f"worst tip error {worst * 1e6:.3f} um"
 

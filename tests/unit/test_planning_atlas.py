@@ -19,7 +19,7 @@ def model1(scenario1):
 @pytest.fixture(scope="module")
 def start1(model1, scenario1):
     eq = model1.solve(np.array(scenario1.start.tau), np.array(scenario1.start.lambda_guess))
-    assert eq.valid
+    assert eq.rank_valid
     return eq
 
 
@@ -106,7 +106,7 @@ def test_atlas_links_neighbours_within_2r_and_assigns_points(model1, start1):
     c0 = atlas.add(start1.x, phi)
     step = np.array([5.0, 0.0, 0.0])
     eq = model1.solve(start1.tau - step, start1.lam - phi[:6] @ step)
-    assert eq.valid
+    assert eq.rank_valid
     c1 = atlas.add(eq.x, model1.tangent_basis(eq.lam, eq.tau))
     assert atlas.neighbour_ids(c0) == (c1,) and atlas.neighbour_ids(c1) == (c0,)
     chart0 = atlas.chart(c0)

@@ -46,7 +46,7 @@ def _check_path(problem, result):  # type: ignore[no-untyped-def]
     assert len(result.path) >= 2
     for w in result.path:
         eq = model.solve(w.tau, w.lam)
-        assert eq.converged and eq.stable and eq.collision_free, w
+        assert eq.converged and eq.rank_stable and eq.collision_free, w
         assert eq.iterations <= 1  # the stored lambda already solves F = 0
         np.testing.assert_allclose(eq.lam, w.lam, atol=1e-9)
         assert problem.robot.tau_violation(w.tau) is None
@@ -152,7 +152,7 @@ def test_continuation_will_not_join_two_branches_at_one_tau(scenario1):
     slope = model.tangent_basis(start.lam, start.tau)[:6] @ step
     edge = continue_edge(model, State.of(start, model), start.tau + step, slope, metric, rank)
     assert edge.valid and edge.cost_mm > 0.0
-    assert all(model.solve(s.tau, s.lam).valid for s in edge.states)
+    assert all(model.solve(s.tau, s.lam).rank_valid for s in edge.states)
 
 
 @pytest.mark.parametrize("planner", ["rrt-star-tau", "rrt-star-lambda-tau"])
@@ -162,7 +162,7 @@ def test_baselines_run_and_keep_the_edge_rule(scenario2, planner):
     assert result.planner == planner
     model = _model(scenario2)
     for node in result.tree:
-        assert model.solve(node.tau, node.lam).valid
+        assert model.solve(node.tau, node.lam).rank_valid
     if result.success:
         assert result.charts, "baseline paths get charts built along them"
         assert {w.chart_id for w in result.path} <= {c.chart_id for c in result.charts}
@@ -192,7 +192,7 @@ def test_a_step_cut_short_only_by_the_swept_test_gets_its_own_halvings():
     np.testing.assert_allclose(edge.end.tau, tau, atol=1e-12)
     assert len(edge.states) > len(cut.states)
     for a, b in zip((parent, *edge.states[:-1]), edge.states, strict=True):
-        assert model.solve(b.tau, b.lam).valid and swept_clear(model, a, b)
+        assert model.solve(b.tau, b.lam).rank_valid and swept_clear(model, a, b)
 
 
 @pytest.mark.parametrize("value", [-1, 9])

@@ -33,7 +33,7 @@ def _column(factor: float, n_steps: int | None = None):
     model = StaticsModel(ROBOT, World(tip_wrench_world=(0, 0, 0, 0, 0, -force)), n_steps=n_steps)
     # Lambda(0) = (0, 0, 0, 0, 0, -F) is the straight column exactly.
     eq = model.solve(np.array([0.0, 0.0, LENGTH_M]), np.array([0, 0, 0, 0, 0, -force]), guess_is_lambda0=True)
-    assert eq.converged and eq.stable  # the paper's rank test calls it stable at any load
+    assert eq.converged and eq.rank_stable  # the paper's rank test calls it stable at any load
     assert np.allclose(eq.tip_position_m[0:2], 0.0, atol=1e-12)
     return model, eq
 
@@ -42,7 +42,7 @@ def _endpoint(problem, which: str, n_steps: int | None = None):
     model = StaticsModel(problem.robot, problem.world, n_steps=n_steps or problem.n_steps)
     ep = getattr(problem, which)
     eq = model.solve(np.array(ep.tau), ep.lambda_guess)
-    assert eq.converged and eq.stable and eq.collision_free
+    assert eq.converged and eq.rank_stable and eq.collision_free
     return model, eq
 
 
