@@ -41,8 +41,9 @@ LENGTH_DEADBAND_M = 1e-8
 # Lambda(0) rather than lambda: it is identically zero in free space and
 # only contact moves it, while a snap-through moves it by newtons.
 JUMP_LAMBDA0 = 0.5
-# Where a rod can rest: converged, full rank, collision-free, index 0.
-RESTING = Check()
+# Where a rod can rest: converged, full rank, collision-free, index 0 (the
+# inner-loop form: a snap tries a dozen seeds).
+RESTING = Check(explain=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,11 +119,18 @@ class Plant:
         (6,) branch hint for the initial equilibrium; None starts from Lambda(0) = 0.
     n_steps
         RK4 steps of the model.
+    check
+        Where the rod can rest; an equilibrium it refuses that is a saddle
+        is left along its negative mode, and a snap lands only where it
+        accepts. None: ``RESTING``, a minimum of the energy (a rank check
+        gives the paper's rod, which stays on any full-rank branch).
     """
 
     def __init__(self, robot: RobotParameters, world: World, *, tensions_n: np.ndarray, length_m: float,
-                 lambda_guess: np.ndarray | None = None, n_steps: int = DEFAULT_STEPS) -> None:
+                 lambda_guess: np.ndarray | None = None, n_steps: int = DEFAULT_STEPS,
+                 check: Check | None = None) -> None:
         self.robot = robot
+        self.check = RESTING if check is None else check
         self.model = StaticsModel(robot, world, n_steps=n_steps)
         self.events: list[PlantEvent] = []
         tensions = np.asarray(tensions_n, dtype=float).copy()
@@ -175,8 +183,13 @@ class Plant:
 
     def _rest(self, eq: Equilibrium, lam_from: np.ndarray, tau_from: np.ndarray,
               tau_to: np.ndarray) -> Equilibrium:
-        """``eq`` if the rod can rest there; else the minimum it falls to (logged as a snap)."""
-        if not (eq.converged and eq.stable):
+        """``eq`` if ``check`` lets the rod rest there; else the minimum it falls to (logged as a snap).
+
+        Only a saddle has a way down: an equilibrium refused for another
+        reason (no convergence, rank deficient, collision) is returned as it
+        is, for the caller to handle as before.
+        """
+        if self.check(self.model, eq).ok or not (eq.converged and eq.rank_stable):
             return eq
         st = stability(self.model, eq)  # the mode is computed only when index > 0
         if st.morse_index == 0 or st.mode_shape is None:
@@ -233,7 +246,7 @@ class Plant:
             if not cand.converged:
                 continue
             fallback = fallback or cand
-            if RESTING(self.model, cand).ok:
+            if self.check(self.model, cand).ok:
                 moved = float(np.linalg.norm(cand.tip_position_m - tip))
                 if best is None or moved < best[0]:
                     best = (moved, cand)
