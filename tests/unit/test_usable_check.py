@@ -92,10 +92,10 @@ def test_chart_monitor_starts_a_local_plan_on_a_minimum_not_the_saddle(branches)
 
     model, saddle, minimum = branches
     monitor = ChartMonitor(_plan(model, [minimum.lam], minimum.tau), model)
-    assert monitor.check.mode is StabilityMode.ENERGY and monitor._config.stability == "energy"
     lam = monitor._valid_lambda(saddle.lam, saddle.tau)
     assert not _is_saddle(model, lam, saddle)
     assert Check()(model, model.solve(saddle.tau, lam)).ok
+    assert monitor.check.mode is StabilityMode.ENERGY and monitor._config.stability == "energy"
     # A rank-mode monitor plans in rank mode and may start on the saddle.
     rank = ChartMonitor(_plan(model, [minimum.lam], minimum.tau), model, check=Check(StabilityMode.RANK))
     assert rank._config.stability == "rank"
