@@ -34,7 +34,7 @@ from crhil.estimation import (
     simulate_motion,
     tension_model,
 )
-from crhil.model import StaticsModel
+from crhil.model import Check, StabilityMode, StaticsModel
 
 N_UPDATES = 120
 SETTLE = 5
@@ -157,7 +157,11 @@ def test_a_prior_on_the_wrong_branch_is_corrected_within_three_updates(scenario1
     steps = simulate_motion(s1_model, line_path(truth.tau, truth.tau + [0.5, 1.0, -0.002], 30),
                             truth.lam, np.random.default_rng(3))
     hints = [scenario1.start.lambda_guess, scenario1.goal.lambda_guess]
-    results, _ = run(s1_model, steps, wrong.lam, wrong.tau, branch_hints=hints)
+    # The start branch is a saddle of the energy, where the default (energy)
+    # check forbids relocalising (test_usable_check); the rank check tests
+    # the mechanics of finding it from the wrong branch.
+    check = Check(StabilityMode.RANK, explain=False) if truth_branch == "start" else None
+    results, _ = run(s1_model, steps, wrong.lam, wrong.tau, branch_hints=hints, check=check)
     relocalized_at = [r.cycle for r in results if r.relocalized]
     # relocalize_after = 3 rejections of the excursions: the third update moves it.
     assert relocalized_at == [EstimatorConfig().relocalize_after]
@@ -173,7 +177,8 @@ def test_the_free_space_seed_alone_finds_scenario1s_start_branch(s1_model, branc
     truth, wrong = branches  # Newton from Lambda(0) = 0 lands on the start branch
     steps = simulate_motion(s1_model, line_path(truth.tau, truth.tau + [0.5, 1.0, 0.0], 10),
                             truth.lam, np.random.default_rng(4))
-    results, _ = run(s1_model, steps, wrong.lam, wrong.tau)
+    # The start branch is a saddle: only a rank check lets the EKF move there.
+    results, _ = run(s1_model, steps, wrong.lam, wrong.tau, check=Check(StabilityMode.RANK, explain=False))
     assert any(r.relocalized for r in results)
     assert np.abs(results[-1].lam - steps[-1].lam).max() < FORCE_BOUND_N
 
