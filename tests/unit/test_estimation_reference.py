@@ -36,7 +36,7 @@ from crhil.estimation import (
     simulate_motion,
 )
 from crhil.estimation.reference import FilterpyManifoldEstimator
-from crhil.model import StaticsModel
+from crhil.model import Check, StabilityMode, StaticsModel
 
 X_TOL_SIGMAS = 1e-9
 P_TOL = 1e-12
@@ -115,8 +115,11 @@ def test_the_lean_path_matches_filterpy_when_it_relocalizes_from_the_wrong_branc
     steps = simulate_motion(model, line_path(truth.tau, truth.tau + [0.5, 1.0, -0.002], 12), truth.lam,
                             np.random.default_rng(3))
     hints = [scenario1.start.lambda_guess, scenario1.goal.lambda_guess]
-    lean = _run(ManifoldEstimator, model, steps, wrong.lam, wrong.tau, branch_hints=hints)
-    reference = _run(FilterpyManifoldEstimator, model, steps, wrong.lam, wrong.tau, branch_hints=hints)
+    # The truth's branch is a saddle of the energy: only the rank check lets the EKF move there.
+    rank = Check(StabilityMode.RANK, explain=False)
+    lean = _run(ManifoldEstimator, model, steps, wrong.lam, wrong.tau, branch_hints=hints, check=rank)
+    reference = _run(FilterpyManifoldEstimator, model, steps, wrong.lam, wrong.tau, branch_hints=hints,
+                     check=rank)
     _assert_same(lean, reference)
     assert [r.cycle for r in lean if r.relocalized] == [EstimatorConfig().relocalize_after]
 
