@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
 
 import casadi as ca
 
@@ -116,6 +117,7 @@ def _closest(p: ca.SX, obstacle: ca.SX) -> tuple[ca.SX, ca.SX]:
     return diff, ca.sqrt(ca.dot(diff, diff) + FIELD_ETA_M**2)
 
 
+@cache
 def _obstacle_force(with_jacobian: bool) -> ca.Function:
     """(p[3], obstacle[9], mode[2]) -> world-frame force per unit length f
     (3,) [N/m] and (with the Jacobian) df/dp (3, 3).
@@ -138,6 +140,7 @@ def _obstacle_force(with_jacobian: bool) -> ca.Function:
     return ca.Function(name, [p, obstacle, mode], outs)
 
 
+@cache
 def _obstacle_distances() -> ca.Function:
     """(p[3], obstacle[9]) -> clearance d - a [m], gap to the field boundary d - b [m]."""
     p = ca.SX.sym("p", 3)
@@ -151,6 +154,7 @@ def _obstacles(params: ca.MX, layout: Layout) -> ca.MX:
     return ca.reshape(params[ROBOT_WIDTH:], OBSTACLE_WIDTH, layout.n_obstacles)
 
 
+@cache
 def _field(layout: Layout, with_jacobian: bool) -> ca.Function:
     """(p[3], P, modes[2 n], active[n]) -> total world-frame field force (3,)
     [N/m] and (with the Jacobian) its df/dp (3, 3).
@@ -185,6 +189,7 @@ def _field(layout: Layout, with_jacobian: bool) -> ca.Function:
     return ca.Function("field_jac" if with_jacobian else "field", [p, params, modes, active], result)
 
 
+@cache
 def _clearance(layout: Layout) -> ca.Function:
     """(p[3], P) -> least clearance d - a over the obstacles [m] (at most 1)."""
     p = ca.MX.sym("p", 3)
@@ -353,12 +358,15 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
         dx, ds = rate(x, ca.reshape(y[n_state:], n_rows, n_dirs), tau, head, *ins)
         return ca.vertcat(dx, ds)
 
-    k1 = stage(aug)
-    k2 = stage(aug + 0.5 * h * k1)
-    k3 = stage(aug + 0.5 * h * k2)
-    k4 = stage(aug + h * k3)
-    nxt = aug + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
     name = ("var_rk4" if dtau is not None else "rk4") + ("" if fields else "_free")
+    if dtau is None and n_obs:
+        nxt = _state_stages(rate, aug, tau, head, h, field, params, modes, active, name)
+    else:
+        k1 = stage(aug)
+        k2 = stage(aug + 0.5 * h * k1)
+        k3 = stage(aug + 0.5 * h * k2)
+        k4 = stage(aug + h * k3)
+        nxt = aug + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
     if not fields:
         return ca.Function(name, [aug, tau, params, h, modes], [nxt])
     running = ca.fmin(aug[N_CORE], c0)
@@ -366,6 +374,36 @@ def _rk4(layout: Layout, dtau: ca.DM | None, with_tendons: bool, *, fields: bool
         running = ca.fmin(running, _clearance(layout)(nxt[0:3], params))
     nxt = ca.vertcat(nxt[0:N_CORE], running, nxt[N_CORE + 1 :])
     return ca.Function(name, [aug, tau, params, h, modes, active, c0], [nxt])
+
+
+def _state_stages(rate: ca.Function, aug: ca.MX, tau: ca.MX, head: ca.MX, h: ca.MX, field: ca.Function | None,
+                  params: ca.MX, modes: ca.MX, active: ca.MX, name: str) -> ca.MX:
+    """The four stages of a state-only RK4 step with obstacles, each one SX
+    kernel (the rate, its weight in the sum and the next stage's state) fed
+    the field at its own node; without ``field`` the whole step is one flat
+    SX kernel. The state is small, so these kernels cost little code, and
+    they spare the step's arithmetic the calls between them."""
+    n_state = N_CORE + 5
+    aug_s, y_s, acc_s = ca.SX.sym("aug", n_state), ca.SX.sym("y", n_state), ca.SX.sym("acc", n_state)
+    tau_s, head_s, h_s = ca.SX.sym("tau", 3), ca.SX.sym("robot", ROBOT_WIDTH), ca.SX.sym("h")
+    if field is None:
+        k1 = rate(aug_s, tau_s, head_s)
+        k2 = rate(aug_s + 0.5 * h_s * k1, tau_s, head_s)
+        k3 = rate(aug_s + 0.5 * h_s * k2, tau_s, head_s)
+        k4 = rate(aug_s + h_s * k3, tau_s, head_s)
+        core = ca.Function(f"{name}_core", [aug_s, tau_s, head_s, h_s],
+                           [aug_s + (h_s / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)])
+        return core(aug, tau, head, h)
+    f_s, w_s, c_s = ca.SX.sym("f", 3), ca.SX.sym("w"), ca.SX.sym("c")
+    k = rate(y_s, tau_s, head_s, f_s)
+    stage = ca.Function(f"{name}_stage", [aug_s, y_s, acc_s, f_s, tau_s, head_s, h_s, w_s, c_s],
+                        [acc_s + w_s * k, aug_s + c_s * h_s * k])
+    last = ca.Function(f"{name}_last", [aug_s, y_s, acc_s, f_s, tau_s, head_s, h_s],
+                       [aug_s + (h_s / 6.0) * (acc_s + k)])
+    acc, y = ca.MX.zeros(n_state), aug
+    for w, c in ((1.0, 0.5), (2.0, 0.5), (2.0, 1.0)):
+        acc, y = stage(aug, y, acc, field(y[0:3], params, modes, active), tau, head, h, w, c)
+    return last(aug, y, acc, field(y[0:3], params, modes, active), tau, head, h)
 
 
 # -- field boundaries: where a step crosses them, and the split step ----------
@@ -397,6 +435,7 @@ def _crossing_nodes(layout: Layout, dtau: ca.DM | None = None, with_tendons: boo
                        [q, ca.jacobian(q, ca.vertcat(x0, x1, tau)) @ seeds])
 
 
+@cache
 def _obstacle_crossing(with_gradient: bool) -> ca.Function:
     """(q[12], obstacle[9]) -> theta, inside0 (and with the gradient dtheta/dq (1, 12)).
 
@@ -450,9 +489,7 @@ def _crossings(layout: Layout, x0: ca.MX, x1: ca.MX, tau: ca.MX, params: ca.MX,
     none = ca.Function("obstacle_not_crossed", [q_s, ob_s], [2.0, 0.0])
     # conditional's index: 0 (out of reach) is not crossed
     maybe = ca.Function.conditional("obstacle_crossing_if_active", [none], kernel)
-    q_m, ob_m, on_m = ca.MX.sym("q", 12), ca.MX.sym("ob", OBSTACLE_WIDTH), ca.MX.sym("active")
-    body = ca.Function("obstacle_crossing_masked", [q_m, ob_m, on_m], maybe(on_m, q_m, ob_m))
-    theta, inside = body.map(layout.n_obstacles)(q, _obstacles(params, layout), active.T)
+    theta, inside = maybe.map(layout.n_obstacles)(active.T, q, _obstacles(params, layout))
     return theta.T, inside.T
 
 
