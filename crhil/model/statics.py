@@ -241,11 +241,16 @@ class StaticsModel:
         self.layout = Layout(n_steps, len(world.obstacles), tip_wrench=any(world.tip_wrench_world),
                              split_boundaries=split_boundaries)
         self._backend = backend_for(self.layout)
+        self.params = self.pack(robot, world)
+        self._t_max = robot.max_tension_n + 1e-12
+
+    @staticmethod
+    def pack(robot: RobotParameters, world: World) -> np.ndarray:
+        """The compiled functions' parameter vector P of ``robot`` in ``world``."""
         packed = [*robot.stiffness_diag, robot.tendon_offset_m, *world.tip_wrench_world]
         for obstacle in world.obstacles:
             packed.extend(obstacle.packed())
-        self.params = np.array(packed, dtype=float)
-        self._t_max = robot.max_tension_n + 1e-12
+        return np.array(packed, dtype=float)
 
     @property
     def compiled(self) -> bool:
@@ -333,6 +338,14 @@ class StaticsModel:
         """Predicted tendon excursions and residual with their Jacobians."""
         res, jac, exc, jac_exc, tip = self._backend.measure(
             np.asarray(lam, dtype=float), np.asarray(tau, dtype=float), self.params
+        )
+        return Measurement(res, jac, exc, jac_exc, tip[0:3])
+
+    def measure_with(self, params: np.ndarray, lam: np.ndarray, tau: np.ndarray) -> Measurement:
+        """``measure`` with another parameter vector of this layout (``pack`` of another world of
+        as many obstacles): derivatives in the world's parameters, without a model per world."""
+        res, jac, exc, jac_exc, tip = self._backend.measure(
+            np.asarray(lam, dtype=float), np.asarray(tau, dtype=float), np.asarray(params, dtype=float)
         )
         return Measurement(res, jac, exc, jac_exc, tip[0:3])
 

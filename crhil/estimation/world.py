@@ -1,0 +1,399 @@
+"""The world the robot is in, estimated: a filter on the model's uncertain parameters.
+
+A lab's world is never its problem file: a phantom sits a few millimetres
+from where the file says, its stiffness is a guess, and the backbone's
+modulus is known to about 10 %. The rod's statics F(lambda, tau; theta) = 0
+and its tendon excursions e(lambda, tau; theta) depend on those parameters
+theta, and the excursions (encoders, ~1 um) see them: a reading the model
+cannot explain is evidence about the world, not noise to drop.
+
+Parameters theta (:class:`WorldParameters`)
+    - per obstacle: the offset of its centre (a sphere) or axis (a capsule),
+      3 numbers [m], and the log of its stiffness scale;
+    - the log of the backbone's stiffness scale (E and G together: both
+      come from the same material, and EI, GJ, GA, EA all scale with it).
+
+    A field radius error is not a separate parameter: where the rod touches
+    an object at one place, b -> b + db moves the force k (b - d) exactly as
+    an offset of the object by db along the contact normal does, so the
+    offset absorbs it (and where it does not, the covariance says so by the
+    readings it cannot explain). Log scales keep stiffnesses positive and
+    make "a factor of two" a symmetric prior.
+
+The filter (:class:`WorldFilter`)
+    The equilibrium is eliminated: at the estimated tau, lambda*(tau, theta)
+    solves F = 0 on the branch the robot is on, and the measurement is
+    e*(tau, theta) = e(lambda*, tau, theta). Its Jacobian is the total one,
+    H = e_theta + e_lambda G with G = d lambda*/d theta = -F_lambda^-1 F_theta,
+    and the estimate's own tau uncertainty enters the noise through
+    e_tau + e_lambda (-F_lambda^-1 F_tau). theta is a slow random walk.
+
+    Derivatives in theta are forward differences of the compiled ``measure``
+    (one call per parameter, steps far below the parameters' sigmas and far
+    above rounding); the ones in lambda and tau are exact.
+
+Gating: only a single-frame outlier is dropped
+    A reading whose NIS exceeds the gate once is held back. When the next
+    one fails too, the disagreement is persistent: the world is further from
+    the file than its stated uncertainty says, so the covariance is inflated
+    (a scalar factor, the least that brings the innovation to the gate) and
+    the reading is used. A single spike costs one reading; a wrong world
+    moves the estimate.
+
+Observability
+    The motion excites some directions of theta and not others (an object
+    the rod never touches has no effect on any reading). The filter keeps
+    the information the readings gave (sum of H^T R^-1 H in the prior's
+    units) and reports which parameters it has excited (information well
+    above the prior's), with theta's posterior sigma.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import chi2
+
+from crhil.errors import ConfigError
+from crhil.model import StaticsModel
+from crhil.model.parameters import Obstacle, RobotParameters, World
+
+# Forward-difference steps: far below the parameters' sigmas, far above the
+# compiled model's rounding (excursions ~1e-6 m are resolved to ~1e-15 m).
+_POSITION_STEP_M = 1.0e-6
+_LOG_STEP = 1.0e-6
+# Gauss-Newton iterations of one correction (it stops earlier once theta moves by 1e-3 sigma).
+_ITERATIONS = 4
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldUncertainty:
+    """How well the problem file knows the world (one sigma), and how fast it drifts.
+
+    The defaults are physical: an object placed by hand and measured with
+    a ruler is known to about 2 mm; a soft phantom's stiffness to about a
+    factor of two (log sigma ln 2 / 2, a factor of 2 at two sigma); a
+    backbone's modulus to about 10 % at two sigma (nitinol and spring steel
+    vary by that from batch to batch). A problem file states its own in a
+    ``[world.uncertainty]`` table.
+
+    Attributes
+    ----------
+    obstacle_position_std_m
+        Offset of each object's centre or axis, per axis [m].
+    obstacle_stiffness_log_std
+        Log of each object's stiffness scale.
+    backbone_stiffness_log_std
+        Log of the backbone's stiffness scale (E and G).
+    position_walk_m_per_sqrt_s, log_walk_per_sqrt_s
+        Random-walk rates of the offsets and of the log scales: a phantom
+        pushed along, a temperature drift. Small against the priors: the
+        world is still, the estimate of it is what moves.
+    gate_probability
+        A reading whose excursions' NIS exceeds this chi-square quantile
+        once is held back (a single-frame outlier).
+    """
+
+    obstacle_position_std_m: float = 2.0e-3
+    obstacle_stiffness_log_std: float = math.log(2.0) / 2.0
+    backbone_stiffness_log_std: float = math.log(1.10) / 2.0
+    position_walk_m_per_sqrt_s: float = 1.0e-5
+    log_walk_per_sqrt_s: float = 1.0e-4
+    gate_probability: float = 0.9999
+
+    def __post_init__(self) -> None:
+        for name in ("obstacle_position_std_m", "obstacle_stiffness_log_std", "backbone_stiffness_log_std"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"world.uncertainty.{name} must be a positive number, got {value!r}")
+        for name in ("position_walk_m_per_sqrt_s", "log_walk_per_sqrt_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"world.uncertainty.{name} must be a non-negative number, got {value!r}")
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ConfigError(f"world.uncertainty.gate_probability must lie in (0, 1), got {self.gate_probability!r}")
+
+    def as_dict(self) -> dict[str, float]:
+        return {name: float(getattr(self, name)) for name in self.__dataclass_fields__}
+
+
+class WorldParameters:
+    """theta's layout for one robot and world: names, priors and the world they make.
+
+    theta = [dx_1, dy_1, dz_1, log k_1 scale, ..., log backbone stiffness scale].
+    """
+
+    def __init__(self, robot: RobotParameters, world: World, uncertainty: WorldUncertainty) -> None:
+        self.robot = robot
+        self.world = world
+        self.uncertainty = uncertainty
+        names: list[str] = []
+        std: list[float] = []
+        walk: list[float] = []
+        u = uncertainty
+        for i, _ in enumerate(world.obstacles):
+            names += [f"obstacle{i}.dx_m", f"obstacle{i}.dy_m", f"obstacle{i}.dz_m", f"obstacle{i}.log_stiffness"]
+            std += [u.obstacle_position_std_m] * 3 + [u.obstacle_stiffness_log_std]
+            walk += [u.position_walk_m_per_sqrt_s] * 3 + [u.log_walk_per_sqrt_s]
+        names.append("backbone.log_stiffness")
+        std.append(u.backbone_stiffness_log_std)
+        walk.append(u.log_walk_per_sqrt_s)
+        self.names = tuple(names)
+        self.prior_std = np.array(std)
+        self.walk = np.array(walk)
+        self.steps = np.array([_LOG_STEP if n.endswith("log_stiffness") else _POSITION_STEP_M for n in names])
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def world_at(self, theta: np.ndarray) -> tuple[RobotParameters, World]:
+        """The robot and world theta describes."""
+        theta = np.asarray(theta, dtype=float)
+        obstacles = []
+        for i, ob in enumerate(self.world.obstacles):
+            d = theta[4 * i : 4 * i + 3]
+            obstacles.append(replace(
+                ob, start_m=tuple(float(v) for v in np.add(ob.start_m, d)),  # type: ignore[arg-type]
+                end_m=tuple(float(v) for v in np.add(ob.end_m, d)),  # type: ignore[arg-type]
+                stiffness_n_per_m2=ob.stiffness_n_per_m2 * math.exp(float(theta[4 * i + 3]))))
+        scale = math.exp(float(theta[-1]))
+        robot = replace(self.robot, youngs_modulus_pa=self.robot.youngs_modulus_pa * scale,
+                        shear_modulus_pa=self.robot.shear_modulus_pa * scale)
+        return robot, replace(self.world, obstacles=tuple(obstacles))
+
+    def params_at(self, base: StaticsModel, theta: np.ndarray) -> np.ndarray:
+        """The compiled model's parameter vector for theta (``base.params`` layout)."""
+        robot, world = self.world_at(theta)
+        return StaticsModel.pack(robot, world)
+
+    def describe(self, theta: np.ndarray, std: np.ndarray) -> dict[str, list[float]]:
+        """theta and its sigma in readable units: offsets in mm, scales as factors."""
+        out: dict[str, list[float]] = {}
+        for name, value, sigma in zip(self.names, theta, std, strict=True):
+            if name.endswith("log_stiffness"):
+                out[name.replace("log_stiffness", "stiffness_scale")] = [math.exp(value), sigma]
+            else:
+                out[name.replace("_m", "_mm")] = [value * 1e3, sigma * 1e3]
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class WorldUpdate:
+    """One world update's outcome.
+
+    Attributes
+    ----------
+    status
+        ``accepted``, ``inflated`` (a persistent disagreement: the covariance
+        was widened to take it), ``held`` (a single failed reading, held
+        back), ``unsolved`` (no equilibrium at the estimate's tau in the
+        estimated world; nothing changed).
+    nis
+        The excursions' NIS at the prediction.
+    theta, std
+        The estimate and its one-sigma after the update.
+    excited
+        Per parameter: the readings so far told more about it than its prior did.
+    lam
+        (6,) lambda*(tau, theta) after the update (on the robot's branch).
+    """
+
+    status: str
+    nis: float
+    theta: np.ndarray
+    std: np.ndarray
+    excited: np.ndarray
+    lam: np.ndarray | None
+
+
+class WorldFilter:
+    """EKF of the world parameters theta, with the equilibrium eliminated.
+
+    Parameters
+    ----------
+    model
+        The model of the plan's world (the nominal theta = 0).
+    uncertainty
+        Priors and drift of theta.
+    excursion_std_m
+        One-sigma of an excursion reading [m] (the estimator's).
+    """
+
+    def __init__(self, model: StaticsModel, uncertainty: WorldUncertainty | None = None, *,
+                 excursion_std_m: float = 1.0e-6) -> None:
+        self.base = model
+        self.uncertainty = uncertainty or WorldUncertainty()
+        self.layout = WorldParameters(model.robot, model.world, self.uncertainty)
+        self.excursion_std_m = float(excursion_std_m)
+        m = self.layout.size
+        self.theta = np.zeros(m)
+        self.p = np.diag(self.layout.prior_std**2)
+        self._prior_info = 1.0 / self.layout.prior_std**2
+        self._info = np.zeros((m, m))
+        self._gate = float(chi2.ppf(self.uncertainty.gate_probability, 4))
+        self._held = False
+        self.model = model
+        self.inflations = 0
+        self.held = 0
+
+    # -- the estimated world -------------------------------------------------
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.p), 0.0, None))
+
+    def excited(self) -> np.ndarray:
+        """Parameters the readings told more about than the prior did (information >= prior's)."""
+        return np.diag(self._info) >= self._prior_info
+
+    def observability(self) -> tuple[np.ndarray, np.ndarray]:
+        """Singular values and right vectors of the readings' information, in prior-sigma units.
+
+        Directions with small singular values (against 1, the prior's) are
+        those the motion has not excited.
+        """
+        d = self.layout.prior_std
+        info = self._info * np.outer(d, d)
+        w, v = np.linalg.eigh(info)
+        order = np.argsort(w)[::-1]
+        return np.sqrt(np.clip(w[order], 0.0, None)), v[:, order]
+
+    def _model_at(self, theta: np.ndarray) -> StaticsModel:
+        robot, world = self.layout.world_at(theta)
+        return StaticsModel(robot, world, n_steps=self.base.layout.n_steps,
+                            split_boundaries=self.base.layout.split_boundaries)
+
+    # -- one update ------------------------------------------------------------
+    def sensitivities(self, model: StaticsModel, theta: np.ndarray, lam: np.ndarray, tau: np.ndarray):  # type: ignore[no-untyped-def]
+        """At an equilibrium (lam, tau) of ``model`` (the world of ``theta``): the excursions and
+        their Jacobians.
+
+        Returns (e (4,), H_theta (4, m), H_tau (4, 3), G (6, m)): the
+        excursions, their total derivatives along the manifold in theta and
+        in tau, and d lambda*/d theta.
+        """
+        meas = model.measure(lam, tau)
+        f_lam, f_tau = meas.jacobian[:, 0:6], meas.jacobian[:, 6:9]
+        e_lam, e_tau = meas.excursion_jacobian[:, 0:6], meas.excursion_jacobian[:, 6:9]
+        m = self.layout.size
+        f_theta = np.empty((6, m))
+        e_theta = np.empty((4, m))
+        for j in range(m):
+            step = np.zeros(m)
+            step[j] = self.layout.steps[j]
+            other = model.measure_with(self.layout.params_at(self.base, theta + step), lam, tau)
+            f_theta[:, j] = (other.residual - meas.residual) / step[j]
+            e_theta[:, j] = (other.tendon_excursions_m - meas.tendon_excursions_m) / step[j]
+        g = -np.linalg.solve(f_lam, f_theta)
+        phi_lam = -np.linalg.solve(f_lam, f_tau)
+        return meas.tendon_excursions_m, e_theta + e_lam @ g, e_tau + e_lam @ phi_lam, g
+
+    def update(self, lam_guess: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
+               excursion_m: np.ndarray, dt_s: float) -> WorldUpdate:
+        """Predict theta over ``dt_s``, then correct it with one reading of the excursions.
+
+        The correction is iterated (Gauss-Newton on this reading and the
+        prior, relinearised at each iterate): a contact makes the
+        excursions strongly nonlinear in an object's offset, and one linear
+        step from a wide prior overshoots and then claims a sigma it has
+        not earned.
+        """
+        self.p = self.p + np.diag((self.layout.walk**2) * dt_s)
+        z = np.asarray(excursion_m, dtype=float)
+        prior, theta_i = self.theta.copy(), self.theta.copy()
+        model, lam = self.model, np.asarray(lam_guess, dtype=float)
+        status, nis = "accepted", math.nan
+        k = h = r = None
+        for iteration in range(_ITERATIONS):
+            eq = model.solve(tau, lam)
+            if not eq.converged:
+                if iteration == 0:
+                    return WorldUpdate("unsolved", math.nan, self.theta.copy(), self.std, self.excited(), None)
+                break
+            lam = eq.lam
+            e, h_i, h_tau, _ = self.sensitivities(model, theta_i, lam, tau)
+            r_i = np.eye(4) * self.excursion_std_m**2 + h_tau @ tau_cov @ h_tau.T
+            y = z - e - h_i @ (prior - theta_i)
+            hph = h_i @ self.p @ h_i.T
+            if iteration == 0:
+                nis = float(y @ np.linalg.solve(hph + r_i, y))
+                if nis > self._gate:
+                    if not self._held:
+                        self._held = True
+                        self.held += 1
+                        return WorldUpdate("held", nis, self.theta.copy(), self.std, self.excited(), lam)
+                    # Persistent: the world is further off than the covariance says. Widen
+                    # it along what this reading sees only (P H^T (H P H^T)^-1 H P scaled):
+                    # the directions it does not see keep their sigma.
+                    a = _inflation(hph, r_i, y, self._gate)
+                    ph = self.p @ h_i.T
+                    self.p = self.p + (a - 1.0) * ph @ np.linalg.solve(hph, ph.T)
+                    self.p = 0.5 * (self.p + self.p.T)
+                    self.inflations += 1
+                    status = "inflated"
+                    hph = h_i @ self.p @ h_i.T
+            k = np.linalg.solve(hph + r_i, h_i @ self.p).T
+            h, r = h_i, r_i
+            new = prior + k @ y
+            done = np.all(np.abs(new - theta_i) <= 1e-3 * self.layout.prior_std)
+            theta_i = new
+            model = self._model_at(theta_i)
+            if done:
+                break
+        self._held = False
+        assert k is not None and h is not None and r is not None
+        self.theta = theta_i
+        ikh = np.eye(self.layout.size) - k @ h
+        self.p = ikh @ self.p @ ikh.T + k @ r @ k.T
+        self.p = 0.5 * (self.p + self.p.T)
+        self._info += h.T @ np.linalg.solve(r, h)
+        self.model = model
+        moved = model.solve(tau, lam)
+        return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
+                           moved.lam if moved.converged else None)
+
+    def tip(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The tip at the equilibrium near (lam, tau) in the estimated world, and its covariance (3, 3).
+
+        The covariance carries theta's and tau's: the tip moves with both
+        along the manifold (d tip = tip_lambda d lambda* + tip_theta d theta + ...).
+        """
+        model = self.model
+        eq = model.solve(tau, lam)
+        if not eq.converged:
+            return None
+        tip0 = eq.tip_position_m
+        m = self.layout.size
+        j_theta = np.empty((3, m))
+        for j in range(m):
+            step = np.zeros(m)
+            step[j] = self.layout.steps[j] * 10.0
+            other = self._model_at(self.theta + step).solve(tau, eq.lam, tolerance_n=1e-12)
+            j_theta[:, j] = (other.tip_position_m - tip0) / step[j]
+        j_tau = np.empty((3, 3))
+        for j, h in enumerate((1e-4, 1e-4, 1e-7)):
+            t = np.array(tau, dtype=float)
+            t[j] += h if t[j] + h <= model.robot.tau_upper[j] else -h
+            other = model.solve(t, eq.lam, tolerance_n=1e-12)
+            j_tau[:, j] = (other.tip_position_m - tip0) / (t[j] - tau[j])
+        cov = j_theta @ self.p @ j_theta.T + j_tau @ tau_cov @ j_tau.T
+        return tip0, cov
+
+
+def _inflation(hph: np.ndarray, r: np.ndarray, y: np.ndarray, gate: float) -> float:
+    """The least factor a >= 1 with y^T (a HPH^T + R)^-1 y <= gate (bisection on log a)."""
+    def nis(a: float) -> float:
+        return float(y @ np.linalg.solve(a * hph + r, y))
+
+    lo, hi = 1.0, 2.0
+    while nis(hi) > gate and hi < 1e12:
+        lo, hi = hi, hi * 4.0
+    for _ in range(40):
+        mid = math.sqrt(lo * hi)
+        if nis(mid) > gate:
+            lo = mid
+        else:
+            hi = mid
+    return hi
