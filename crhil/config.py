@@ -69,6 +69,7 @@ class Problem:
     n_steps: int | None = None
     planner: Mapping[str, Any] = field(default_factory=dict)
     source: str = "<memory>"
+    uncertainty: Any = None  # crhil.estimation.world.WorldUncertainty, when the file states one
 
     def as_dict(self) -> dict[str, Any]:
         """The resolved problem (written into plan and run files)."""
@@ -77,7 +78,8 @@ class Problem:
             "name": self.name,
             "robot": self.robot.fingerprint(),
             "obstacle": [o.as_dict() for o in self.world.obstacles],
-            "world": {"tip_wrench_world": list(self.world.tip_wrench_world)},
+            "world": {"tip_wrench_world": list(self.world.tip_wrench_world),
+                      **({} if self.uncertainty is None else {"uncertainty": self.uncertainty.as_dict()})},
             "model": {"n_steps": self.n_steps},
             "planner": dict(self.planner),
         }
@@ -259,10 +261,11 @@ def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Prob
     world_table = data.get("world", {})
     if not isinstance(world_table, Mapping):
         raise ConfigError(f"{_where(source, 'world')} must be a table")
-    _check_keys(world_table, {"tip_wrench_world"}, source, "world.")
+    _check_keys(world_table, {"tip_wrench_world", "uncertainty"}, source, "world.")
     wrench = (0.0,) * 6
     if "tip_wrench_world" in world_table:
         wrench = _vector(world_table["tip_wrench_world"], 6, source, "world.tip_wrench_world", TIP_WRENCH_MAX)
+    uncertainty = _uncertainty(world_table["uncertainty"], source) if "uncertainty" in world_table else None
     model_table = data.get("model", {})
     if not isinstance(model_table, Mapping):
         raise ConfigError(f"{_where(source, 'model')} must be a table")
@@ -286,7 +289,27 @@ def problem_from_dict(data: Mapping[str, Any], source: str = "<memory>") -> Prob
         n_steps=n_steps,
         planner=dict(planner),
         source=source,
+        uncertainty=uncertainty,
     )
+
+
+def _uncertainty(table: Any, source: str) -> Any:
+    """``[world.uncertainty]``: how well the file knows its world (the world filter's priors)."""
+    from crhil.estimation.world import WorldUncertainty
+
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{_where(source, 'world.uncertainty')} must be a table")
+    known = set(WorldUncertainty.__dataclass_fields__)
+    _check_keys(table, known, source, "world.uncertainty.")
+    values = {}
+    for key, value in table.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{_where(source, 'world.uncertainty.' + key)} must be a number, got {value!r}")
+        values[key] = float(value)
+    try:
+        return WorldUncertainty(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

@@ -368,6 +368,20 @@ class ManifoldEstimator:
         # The state arrays whose values the kernel's block holds (set when it wrote them).
         self._in_block: tuple[np.ndarray | None, ...] = (None,) * 4
 
+    def use_world(self, model: StaticsModel, *, lam: np.ndarray, tau: np.ndarray, covariance: np.ndarray) -> None:
+        """Estimate in another world of the same layout (the world filter's estimate), from
+        (lambda, tau) with ``covariance``: the kernel calls the new world's parameters."""
+        if model.layout != self.model.layout:
+            raise EstimationError("use_world needs a model of the same layout")
+        self.model = model
+        if self._kernel is not None and self._kernel.calls_model:
+            address = backend_for(model.layout).entry_address("measure")
+            if address is not None:
+                self._kernel.use_model(address, model.params)
+        cycle = self._cycle
+        self.reset(lam=lam, tau=tau, covariance=covariance)
+        self._cycle = cycle
+
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""
         self._flagged[:] = False

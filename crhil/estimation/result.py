@@ -98,6 +98,9 @@ class EstimatorUpdate:
     predicted_residual
         (6,) F(lambda, tau) at the predicted state [N m, N]: how far off the
         manifold the prediction landed.
+    world
+        The world's estimate beside it (``crhil.estimation.joint.WorldEstimate``),
+        or None when only the configuration is estimated.
     """
 
     cycle: int
@@ -109,6 +112,7 @@ class EstimatorUpdate:
     newly_flagged: tuple[str, ...]
     relocalized: bool
     predicted_residual: np.ndarray
+    world: Any = None
 
     @property
     def x(self) -> np.ndarray:
@@ -152,4 +156,5 @@ class EstimatorUpdate:
             "newly_flagged": list(self.newly_flagged),
             "relocalized": self.relocalized,
             "predicted_residual": _floats(self.predicted_residual),
+            **({} if self.world is None else {"world": self.world.as_dict()}),
         }

@@ -199,6 +199,9 @@ class WorldUpdate:
         Per parameter: the readings so far told more about it than its prior did.
     lam
         (6,) lambda*(tau, theta) after the update (on the robot's branch).
+    g, phi_lam
+        d lambda*/d theta (6, m) and d lambda*/d tau (6, 3) at the last
+        linearisation (None when nothing was corrected).
     """
 
     status: str
@@ -207,6 +210,8 @@ class WorldUpdate:
     std: np.ndarray
     excited: np.ndarray
     lam: np.ndarray | None
+    g: np.ndarray | None = None
+    phi_lam: np.ndarray | None = None
 
 
 class WorldFilter:
@@ -270,9 +275,9 @@ class WorldFilter:
         """At an equilibrium (lam, tau) of ``model`` (the world of ``theta``): the excursions and
         their Jacobians.
 
-        Returns (e (4,), H_theta (4, m), H_tau (4, 3), G (6, m)): the
-        excursions, their total derivatives along the manifold in theta and
-        in tau, and d lambda*/d theta.
+        Returns (e (4,), H_theta (4, m), H_tau (4, 3), G (6, m), Phi_lambda
+        (6, 3)): the excursions, their total derivatives along the manifold
+        in theta and in tau, d lambda*/d theta and d lambda*/d tau.
         """
         meas = model.measure(lam, tau)
         f_lam, f_tau = meas.jacobian[:, 0:6], meas.jacobian[:, 6:9]
@@ -288,7 +293,7 @@ class WorldFilter:
             e_theta[:, j] = (other.tendon_excursions_m - meas.tendon_excursions_m) / step[j]
         g = -np.linalg.solve(f_lam, f_theta)
         phi_lam = -np.linalg.solve(f_lam, f_tau)
-        return meas.tendon_excursions_m, e_theta + e_lam @ g, e_tau + e_lam @ phi_lam, g
+        return meas.tendon_excursions_m, e_theta + e_lam @ g, e_tau + e_lam @ phi_lam, g, phi_lam
 
     def update(self, lam_guess: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
                excursion_m: np.ndarray, dt_s: float) -> WorldUpdate:
@@ -313,7 +318,7 @@ class WorldFilter:
                     return WorldUpdate("unsolved", math.nan, self.theta.copy(), self.std, self.excited(), None)
                 break
             lam = eq.lam
-            e, h_i, h_tau, _ = self.sensitivities(model, theta_i, lam, tau)
+            e, h_i, h_tau, g, phi_lam = self.sensitivities(model, theta_i, lam, tau)
             r_i = np.eye(4) * self.excursion_std_m**2 + h_tau @ tau_cov @ h_tau.T
             y = z - e - h_i @ (prior - theta_i)
             hph = h_i @ self.p @ h_i.T
@@ -352,7 +357,7 @@ class WorldFilter:
         self.model = model
         moved = model.solve(tau, lam)
         return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
-                           moved.lam if moved.converged else None)
+                           moved.lam if moved.converged else None, g, phi_lam)
 
     def tip(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The tip at the equilibrium near (lam, tau) in the estimated world, and its covariance (3, 3).

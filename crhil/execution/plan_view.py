@@ -45,6 +45,7 @@ class ExecutionPlan:
     charts: dict[int, Any] = field(default_factory=dict)
     metric: Any = None
     config: dict[str, Any] = field(default_factory=dict)
+    uncertainty: Any = None  # the problem's [world.uncertainty] (None: the world filter's defaults)
 
 
 def continuation_plan(robot: RobotParameters, world: World, taus: np.ndarray, *, lambda_guess: np.ndarray | None = None,
@@ -111,4 +112,5 @@ def load_execution_plan(path: str | Path) -> ExecutionPlan:
         config={"robot": plan.robot, "problem": plan.problem, "planner": plan.planner,
                 "planner_name": plan.planner_name, "seed": plan.seed, "cost_mm": plan.cost_mm,
                 "crhil_version": plan.metadata.crhil_version},
+        uncertainty=problem.uncertainty,
     )

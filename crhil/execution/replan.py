@@ -73,6 +73,12 @@ class ReplanSettings:
         Replans per run; beyond it the monitor only logs departures.
     goals_ahead
         How many later path nodes (plus the goal) a local plan may rejoin.
+    aim_within_mm
+        At the path's end, the estimated world's predicted tip may miss the
+        goal by this much before the monitor aims again (a quarter of the
+        default goal tolerance: the estimate's own sigma needs the rest).
+    max_aims
+        Corrections toward the goal per run.
     """
 
     max_nodes: int = 60
@@ -83,6 +89,8 @@ class ReplanSettings:
     cooldown_s: float = 0.5
     max_replans: int = 5
     goals_ahead: int = 6
+    aim_within_mm: float = 0.25
+    max_aims: int = 4
 
 
 class _Target:
@@ -125,6 +133,10 @@ class ChartMonitor:
         self._set_path(plan.lams, plan.taus, [(0, int(c)) for c in plan.chart_ids],
                        {(0, int(cid)): replace(c, generation=0) for cid, c in plan.charts.items()})
         self.current: ChartKey | None = self.chart_ids[0] if self.chart_ids else None
+        self.goal_tip = np.asarray(plan.tips[-1], dtype=float)
+        # Corrections toward the goal in the estimated world; after the first, the path
+        # is a straight continuation there, checked as it is made, not a chart of the plan.
+        self.aims = 0
         self.replans = 0
         self.failures = 0
         # After a failed replan the robot holds; it resumes the path when the
@@ -149,6 +161,7 @@ class ChartMonitor:
         self.taus = np.asarray(taus, dtype=float)
         self.chart_ids = list(chart_ids)
         self.charts = dict(charts)
+        self._progress = 0
 
     def events_to(self, sink: Any) -> None:
         """Send the monitor's events to ``sink(kind, message, **extra)`` from now on."""
@@ -158,10 +171,21 @@ class ChartMonitor:
         if self._sink is not None:
             self._sink(kind, message, **extra)
 
-    def _progress_index(self, tau: np.ndarray) -> int:
-        """The path waypoint nearest the estimate in tau (normalised)."""
-        scale = np.array([1.0, 1.0, 1e3])
-        return int(np.argmin(np.linalg.norm((self.taus - tau) * scale, axis=1)))
+    def _progress_index(self, x: np.ndarray) -> int:
+        """How far along the path the estimate is: the waypoint nearest it in (lambda, tau),
+        among those not behind the progress already made.
+
+        Nearest in tau alone cannot tell two branches at one tau apart (a
+        path whose start and goal share tau), and the nearest of all
+        waypoints can jump back to the start; progress only moves forward.
+        """
+        if self.metric is not None:
+            d = np.linalg.norm((np.hstack([self.lams, self.taus]) - x)[self._progress:] * self.metric.sqrt, axis=1)
+        else:
+            scale = np.array([1.0, 1.0, 1e3])
+            d = np.linalg.norm((self.taus - x[6:])[self._progress:] * scale, axis=1)
+        self._progress += int(np.argmin(d))
+        return self._progress
 
     def locate(self, x: np.ndarray, progress: int) -> ChartKey | None:
         """The chart holding ``x``: the current one, else one ahead on the path (``path_charts.locate``)."""
@@ -172,7 +196,15 @@ class ChartMonitor:
 
     def on_estimate(self, t_s: float, update: Any, state: MotionState) -> Trajectory | None:
         x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
-        progress = self._progress_index(x[6:])
+        world = getattr(update, "world", None)
+        if (world is not None and self.aims < self.settings.max_aims and t_s >= self._quiet_until_s
+                and not self.holding and self._at_end(state)):
+            aimed = self._aim(t_s, update, world.model, state)
+            if aimed is not None:
+                return aimed
+        if self.aims:
+            return None
+        progress = self._progress_index(x)
         cid = self.locate(x, progress)
         if cid is not None:
             if cid != self.current:
@@ -244,6 +276,46 @@ class ChartMonitor:
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
 
+
+    def _at_end(self, state: MotionState) -> bool:
+        """The setpoints have reached the path's end and rest there."""
+        return bool(np.all(np.abs(state.position - self.taus[-1]) <= np.array([1e-3, 1e-3, 1e-6]))
+                    and np.all(np.abs(state.velocity) <= np.array([1e-3, 1e-3, 1e-6])))
+
+    def _aim(self, t_s: float, update: Any, model: StaticsModel, state: MotionState) -> Trajectory | None:
+        """At the path's end: when the estimated world puts the tip off the goal, move to the
+        actuation that puts it on the goal there (the goal is a configuration, not a tau)."""
+        from crhil.execution.goal import goal_actuation, straight_path_ok
+
+        s = self.settings
+        here = model.solve(np.clip(update.tau, self.robot.tau_lower, self.robot.tau_upper), update.lam)
+        if not here.converged:
+            return None
+        miss_mm = float(np.linalg.norm(here.tip_position_m - self.goal_tip) * 1e3)
+        if miss_mm <= s.aim_within_mm:
+            return None
+        self._quiet_until_s = t_s + s.cooldown_s
+        target = goal_actuation(model, self.goal_tip, here.lam, here.tau)
+        why = None
+        if target is None:
+            why = "no actuation on this branch puts the tip on the goal in the estimated world"
+        elif not self.check(model, target).ok:
+            why = f"the equilibrium that reaches the goal there is not usable ({self.check(model, target).reason})"
+        elif not straight_path_ok(model, here, target.tau, self.check):
+            why = "the straight way there leaves the usable equilibria"
+        if why is not None:
+            self.aims += 1
+            self._event("aim_failed", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal; {why}",
+                        predicted_miss_mm=miss_mm)
+            return None
+        assert target is not None
+        self.aims += 1
+        self._set_path(np.vstack([here.lam, target.lam]), np.vstack([state.position, target.tau]),
+                       [self.current or (0, -1)] * 2, self.charts)
+        self._event("aim", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal: moving to tau "
+                           f"({target.tau[0]:+.2f} N, {target.tau[1]:+.2f} N, {target.tau[2] * 1e3:.2f} mm), "
+                           "where it reaches the goal there", predicted_miss_mm=miss_mm, tau=target.tau.tolist())
+        return plan_trajectory(np.vstack([state.position, target.tau]), self.robot, start=state)
 
     def _valid_start(self, x: np.ndarray) -> _Target:
         """The local plan's start: the estimate with its tau clamped into the robot's limits.

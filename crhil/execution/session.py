@@ -203,13 +203,16 @@ def raise_on_signals() -> Iterator[None]:
 
 
 def _estimator_factory(plan: ExecutionPlan, dt_s: float):  # type: ignore[no-untyped-def]
-    """The run's EKF, told its update period ``dt_s`` [s] (its process noise scales with it)."""
+    """The run's estimator, told its update period ``dt_s`` [s] (its process noise scales with it):
+    the EKF of (lambda, tau) in the world the world filter estimates beside it."""
     from crhil.estimation import ManifoldEstimator
+    from crhil.estimation.joint import JointEstimator
 
     hints = tuple(np.asarray(plan.lams[i]) for i in sorted({0, len(plan.lams) // 2, len(plan.lams) - 1}))
 
     def make(model, lam, tau):  # type: ignore[no-untyped-def]
-        return ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints, dt_s=dt_s)
+        ekf = ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints, dt_s=dt_s)
+        return JointEstimator(model, ekf, uncertainty=plan.uncertainty)
 
     return make
 

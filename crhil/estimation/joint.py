@@ -1,0 +1,196 @@
+"""The configuration and the world, estimated together.
+
+:class:`JointEstimator` runs the manifold EKF of (lambda, tau)
+(:class:`crhil.estimation.ManifoldEstimator`) at the estimator's rate and
+the world filter (:class:`crhil.estimation.world.WorldFilter`) every
+``world_every``-th update, on the same readings:
+
+- the EKF tracks tau and the branch, flags stuck channels and relocalises
+  as before, in the estimated world;
+- the world filter takes the excursions the EKF's gate may have refused
+  (in a world off its file, they are the evidence) and moves theta;
+- after each world correction the EKF continues in the new world from the
+  equilibrium there, with the covariance the world and tau's sigma give
+  lambda: Cov(lambda) = G P_theta G^T + Phi P_tau Phi^T (G = d lambda*/d theta,
+  Phi = d lambda*/d tau), so lambda's sigma carries what is not known of
+  the world instead of the file's certainty.
+
+The world update costs (m + 1) compiled ``measure`` calls per Gauss-Newton
+iteration (m parameters, about 1-4 ms on this machine): at 10 Hz it is a
+few per cent of one core, off the control cycle in the supervisor. The
+EKF's update stays what it was.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from crhil.estimation.ekf import ManifoldEstimator
+from crhil.estimation.result import EstimatorUpdate
+from crhil.estimation.sensors import SensorReading
+from crhil.estimation.world import WorldFilter, WorldUncertainty, WorldUpdate
+from crhil.model import StaticsModel
+
+# World corrections per second: the world is still, its estimate needs motion
+# between readings more than it needs many readings at one place.
+WORLD_RATE_HZ = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class WorldEstimate:
+    """The world filter's state after an update, as the run log and the monitor see it.
+
+    Attributes
+    ----------
+    status, nis
+        The last correction's outcome (``WorldUpdate.status``) and its NIS.
+    theta, std
+        theta and its one-sigma (:class:`crhil.estimation.world.WorldParameters` order).
+    names
+        The parameters' names.
+    excited
+        The names of the parameters the readings told more about than the prior did.
+    readable
+        theta and sigma in mm and as stiffness factors.
+    inflations, held
+        Persistent disagreements taken (covariance widened), single-frame outliers dropped.
+    model
+        The statics model of the estimated world (not logged).
+    updates
+        World corrections so far.
+    """
+
+    status: str
+    nis: float
+    theta: np.ndarray
+    std: np.ndarray
+    names: tuple[str, ...]
+    excited: tuple[str, ...]
+    readable: dict[str, list[float]]
+    inflations: int
+    held: int
+    model: StaticsModel
+    updates: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "status": self.status,
+            "nis": None if not math.isfinite(self.nis) else float(self.nis),
+            "theta": [float(v) for v in self.theta],
+            "std": [float(v) for v in self.std],
+            "names": list(self.names),
+            "excited": list(self.excited),
+            "readable": self.readable,
+            "inflations": self.inflations,
+            "held": self.held,
+            "updates": self.updates,
+        }
+
+
+class JointEstimator:
+    """The EKF of (lambda, tau) in a world the world filter estimates beside it.
+
+    Parameters
+    ----------
+    model
+        The plan's model (the file's world: theta = 0).
+    ekf
+        The configuration's EKF on ``model``.
+    uncertainty
+        The world's priors (None: :class:`WorldUncertainty`'s physical defaults).
+    world_every
+        A world correction every this many EKF updates (None: ``WORLD_RATE_HZ``).
+    """
+
+    def __init__(self, model: StaticsModel, ekf: ManifoldEstimator, *,
+                 uncertainty: WorldUncertainty | None = None, world_every: int | None = None) -> None:
+        self.ekf = ekf
+        self.world = WorldFilter(model, uncertainty, excursion_std_m=1e-5)
+        self.world_every = (max(1, round(1.0 / (WORLD_RATE_HZ * ekf.dt_s))) if world_every is None
+                            else int(world_every))
+        cfg = ekf.config
+        # Two load cells per differential tension, one encoder for the length.
+        self._tau_cov = np.diag([2.0 * cfg.tension_std_n**2] * 2 + [cfg.length_std_m**2])
+        self._floor = np.diag([cfg.residual_moment_std_nm**2] * 3 + [cfg.residual_force_std_n**2] * 3)
+        self._count = 0
+        self._updates = 0
+        self._last: WorldEstimate | None = None
+
+    # The EKF's interface, for the executor and the benches.
+    @property
+    def model(self) -> StaticsModel:
+        return self.world.model
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.ekf.x
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.ekf.covariance
+
+    @property
+    def flagged(self) -> tuple[str, ...]:
+        return self.ekf.flagged
+
+    @property
+    def last(self) -> EstimatorUpdate | None:
+        return self.ekf.last
+
+    @property
+    def world_estimate(self) -> WorldEstimate | None:
+        return self._last
+
+    def update(self, reading: SensorReading, commanded_delta_tau: np.ndarray) -> EstimatorUpdate:
+        """The EKF's update; every ``world_every``-th, a world correction after it."""
+        update = self.ekf.update(reading, commanded_delta_tau)
+        self._count += 1
+        exc = np.asarray(reading.excursion_m, dtype=float)
+        usable = (np.all(np.isfinite(exc)) and not any(name.startswith("excursion") for name in update.flagged))
+        tensions = np.asarray(reading.tension_n, dtype=float)
+        usable = usable and np.all(np.isfinite(tensions)) and math.isfinite(reading.length_m)
+        if self._count % self.world_every == 0 and usable:
+            # tau as the load cells and the encoder read it, not the EKF's: the EKF
+            # fuses the excursions too, and in a world off its file they drag its
+            # tau (by ~1 N measured) to explain what only the world can.
+            tau = np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], reading.length_m])
+            tau = np.clip(tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
+            tau_cov = self._tau_cov
+            w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
+            self._updates += 1
+            if w.status in ("accepted", "inflated") and w.lam is not None and w.g is not None:
+                cov = self._covariance(w, tau_cov)
+                self.ekf.use_world(self.world.model, lam=w.lam, tau=tau, covariance=cov)
+                update = replace(update, lam=w.lam.copy(), tau=tau, covariance=cov)
+            self._last = self._estimate(w)
+        return update if self._last is None else replace(update, world=self._last)
+
+    def _covariance(self, w: WorldUpdate, tau_cov: np.ndarray) -> np.ndarray:
+        """Cov(lambda*, tau) of the equilibrium at tau in the world: from theta's and tau's."""
+        assert w.g is not None and w.phi_lam is not None
+        cov = np.zeros((9, 9))
+        cross = w.phi_lam @ tau_cov
+        cov[:6, :6] = w.g @ self.world.p @ w.g.T + cross @ w.phi_lam.T + self._floor
+        cov[:6, 6:] = cross
+        cov[6:, :6] = cross.T
+        cov[6:, 6:] = tau_cov
+        return 0.5 * (cov + cov.T)
+
+    def _estimate(self, w: WorldUpdate) -> WorldEstimate:
+        names = self.world.layout.names
+        return WorldEstimate(
+            status=w.status, nis=w.nis, theta=w.theta, std=w.std, names=names,
+            excited=tuple(n for n, e in zip(names, w.excited, strict=True) if e),
+            readable=self.world.layout.describe(w.theta, w.std),
+            inflations=self.world.inflations, held=self.world.held, model=self.world.model,
+            updates=self._updates,
+        )
+
+    def tip(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The estimated tip [m] and its covariance (3, 3), world and tau sigma included."""
+        x, cov = self.ekf.x, self.ekf.covariance
+        return self.world.tip(x[:6], x[6:], cov[6:, 6:])

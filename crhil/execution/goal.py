@@ -1,0 +1,73 @@
+"""The goal as a configuration: the actuation that puts the tip on the goal in a given world.
+
+A plan's goal is an equilibrium: a tip position on a branch. Its tau is
+only where that tip lies in the plan's world; in the estimated world the
+same tip lies at another tau. :func:`goal_actuation` finds it: a root-find
+of tip(lambda*(tau), tau) = goal on the manifold, by damped Newton in tau
+from the robot's current equilibrium (so it stays on the robot's branch),
+with the tip's derivative along the manifold taken by solving the statics
+at nearby tau from the same branch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crhil.model import Equilibrium, StaticsModel
+
+# Differences in tau for the tip's derivative: far above the solver's
+# tolerance, far below the distance a correction moves.
+_TAU_STEPS = np.array([0.02, 0.02, 2.0e-5])
+# Largest Newton step, per axis [N, N, m]: the linearisation holds about this far.
+_MAX_STEP = np.array([2.0, 2.0, 2.0e-3])
+
+
+def goal_actuation(model: StaticsModel, goal_tip_m: np.ndarray, lam: np.ndarray, tau: np.ndarray, *,
+                   tolerance_m: float = 1.0e-5, max_iterations: int = 20) -> Equilibrium | None:
+    """The equilibrium on the branch of (``lam``, ``tau``) whose tip is ``goal_tip_m`` (within
+    ``tolerance_m``), inside the robot's limits; None if Newton cannot reach it."""
+    robot = model.robot
+    lower, upper = robot.tau_lower, robot.tau_upper
+    goal = np.asarray(goal_tip_m, dtype=float)
+    tau = np.clip(np.asarray(tau, dtype=float), lower, upper)
+    eq = model.solve(tau, lam)
+    if not eq.converged:
+        return None
+    for _ in range(max_iterations):
+        miss = eq.tip_position_m - goal
+        if np.linalg.norm(miss) <= tolerance_m:
+            return eq
+        jac = np.empty((3, 3))
+        for j in range(3):
+            t = eq.tau.copy()
+            h = _TAU_STEPS[j] if t[j] + _TAU_STEPS[j] <= upper[j] else -_TAU_STEPS[j]
+            t[j] += h
+            near = model.solve(t, eq.lam)
+            if not near.converged:
+                return None
+            jac[:, j] = (near.tip_position_m - eq.tip_position_m) / h
+        step = -np.linalg.lstsq(jac, miss, rcond=None)[0]
+        step *= min(1.0, float(np.min(_MAX_STEP / np.maximum(np.abs(step), 1e-300))))
+        for _ in range(8):
+            candidate = model.solve(np.clip(eq.tau + step, lower, upper), eq.lam)
+            if candidate.converged and np.linalg.norm(candidate.tip_position_m - goal) < np.linalg.norm(miss):
+                eq = candidate
+                break
+            step *= 0.5
+        else:
+            return None
+    return eq if np.linalg.norm(eq.tip_position_m - goal) <= tolerance_m else None
+
+
+def straight_path_ok(model: StaticsModel, start: Equilibrium, tau_to: np.ndarray, check, *,  # type: ignore[no-untyped-def]
+                     max_step: np.ndarray = _MAX_STEP / 4.0) -> bool:
+    """Whether a straight line in tau from ``start`` to ``tau_to`` stays on ``check``'s
+    equilibria, followed by continuation from ``start``'s branch."""
+    tau_to = np.asarray(tau_to, dtype=float)
+    n = max(1, int(np.ceil(float(np.max(np.abs(tau_to - start.tau) / max_step)))))
+    eq = start
+    for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+        eq = model.solve(start.tau + s * (tau_to - start.tau), eq.lam)
+        if not eq.converged or not check(model, eq).ok:
+            return False
+    return True
