@@ -66,6 +66,10 @@ _POSITION_STEP_M = 1.0e-6
 _LOG_STEP = 1.0e-6
 # Gauss-Newton iterations of one correction (it stops earlier once theta moves by 1e-3 sigma).
 _ITERATIONS = 4
+# The widest a persistent disagreement may widen the covariance in one reading (variance
+# factor), and the widest any parameter's sigma may become, in prior sigmas.
+_MAX_INFLATION = 25.0
+_MAX_STD_FACTOR = 5.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -189,7 +193,9 @@ class WorldUpdate:
     status
         ``accepted``, ``inflated`` (a persistent disagreement: the covariance
         was widened to take it), ``held`` (a single failed reading, held
-        back), ``unsolved`` (no equilibrium at the estimate's tau in the
+        back), ``unexplained`` (a persistent disagreement no world within
+        five sigma of the estimate explains: a branch jump or a fault, left
+        to the configuration's estimator), ``unsolved`` (no equilibrium at the estimate's tau in the
         estimated world; nothing changed).
     nis
         The excursions' NIS at the prediction.
@@ -243,6 +249,7 @@ class WorldFilter:
         self.model = model
         self.inflations = 0
         self.held = 0
+        self.unexplained = 0
 
     # -- the estimated world -------------------------------------------------
     @property
@@ -333,15 +340,26 @@ class WorldFilter:
                     # it along what this reading sees only (P H^T (H P H^T)^-1 H P scaled):
                     # the directions it does not see keep their sigma.
                     a = _inflation(hph, r_i, y, self._gate)
+                    if a > _MAX_INFLATION:
+                        # Not a world a few sigma off its file: a branch jump or a fault,
+                        # which the configuration's estimator answers (relocalisation).
+                        self._held = False
+                        self.unexplained += 1
+                        return WorldUpdate("unexplained", nis, self.theta.copy(), self.std, self.excited(), lam)
                     ph = self.p @ h_i.T
-                    self.p = self.p + (a - 1.0) * ph @ np.linalg.solve(hph, ph.T)
+                    # (H P H^T has rank < 4: opposite tendons' excursions move together.)
+                    self.p = self.p + (a - 1.0) * ph @ np.linalg.pinv(hph, rcond=1e-12, hermitian=True) @ ph.T
                     self.p = 0.5 * (self.p + self.p.T)
                     self.inflations += 1
                     status = "inflated"
                     hph = h_i @ self.p @ h_i.T
             k = np.linalg.solve(hph + r_i, h_i @ self.p).T
             h, r = h_i, r_i
-            new = prior + k @ y
+            step = k @ y
+            # A trust region: one reading moves no parameter by more than its prior sigma
+            # (the linearisation of a contact holds about that far).
+            step *= min(1.0, float(np.min(self.layout.prior_std / np.maximum(np.abs(step), 1e-300))))
+            new = prior + step
             done = np.all(np.abs(new - theta_i) <= 1e-3 * self.layout.prior_std)
             theta_i = new
             model = self._model_at(theta_i)
@@ -353,6 +371,10 @@ class WorldFilter:
         ikh = np.eye(self.layout.size) - k @ h
         self.p = ikh @ self.p @ ikh.T + k @ r @ k.T
         self.p = 0.5 * (self.p + self.p.T)
+        # No parameter is less known than _MAX_STD_FACTOR prior sigmas (inflations add up).
+        cap = _MAX_STD_FACTOR * self.layout.prior_std
+        shrink = np.minimum(1.0, cap / np.maximum(self.std, 1e-300))
+        self.p = self.p * np.outer(shrink, shrink)
         self._info += h.T @ np.linalg.solve(r, h)
         self.model = model
         moved = model.solve(tau, lam)

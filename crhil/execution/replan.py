@@ -134,6 +134,7 @@ class ChartMonitor:
                        {(0, int(cid)): replace(c, generation=0) for cid, c in plan.charts.items()})
         self.current: ChartKey | None = self.chart_ids[0] if self.chart_ids else None
         self.goal_tip = np.asarray(plan.tips[-1], dtype=float)
+        self._goal = _Target(plan.lams[-1], plan.taus[-1])  # the goal's branch
         # Corrections toward the goal in the estimated world; after the first, the path
         # is a straight continuation there, checked as it is made, not a chart of the plan.
         self.aims = 0
@@ -305,9 +306,13 @@ class ChartMonitor:
             why = "the straight way there leaves the usable equilibria"
         if why is not None:
             self.aims += 1
-            self._event("aim_failed", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal; {why}",
-                        predicted_miss_mm=miss_mm)
-            return None
+            # Not from here: the goal on its own branch in the estimated world, planned to.
+            goal = goal_actuation(model, self.goal_tip, self._goal.lam, self._goal.tau)
+            if goal is None or not self.check(model, goal).ok:
+                self._event("aim_failed", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal; {why}, "
+                            "and none on the goal's branch does", predicted_miss_mm=miss_mm)
+                return None
+            return self._plan_to_goal(t_s, here, goal, miss_mm, why, model, state)
         assert target is not None
         self.aims += 1
         self._set_path(np.vstack([here.lam, target.lam]), np.vstack([state.position, target.tau]),
@@ -316,6 +321,30 @@ class ChartMonitor:
                            f"({target.tau[0]:+.2f} N, {target.tau[1]:+.2f} N, {target.tau[2] * 1e3:.2f} mm), "
                            "where it reaches the goal there", predicted_miss_mm=miss_mm, tau=target.tau.tolist())
         return plan_trajectory(np.vstack([state.position, target.tau]), self.robot, start=state)
+
+    def _plan_to_goal(self, t_s: float, here: Any, goal: Any, miss_mm: float, why: str, model: StaticsModel,
+                      state: MotionState) -> Trajectory | None:
+        """A local plan in the estimated world from the robot's equilibrium to the goal's."""
+        from crhil.planning import plan
+
+        t0 = time.perf_counter()
+        config = replace(self._config, max_nodes=4 * self.settings.max_nodes, max_samples=4 * self.settings.max_samples)
+        result = plan(model, _Target(here.lam, here.tau), [_Target(goal.lam, goal.tau)], config, rng=self._rng,
+                      clock=time.perf_counter if self.realtime else None)
+        elapsed_ms = (time.perf_counter() - t0) * 1e3
+        if not result.success:
+            self._event("aim_failed", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal; {why}, and a "
+                        f"local plan to the goal's branch there failed ({result.status.value} after "
+                        f"{len(result.tree)} nodes)", predicted_miss_mm=miss_mm)
+            return None
+        self.replans += 1
+        lams = np.array([w.lam for w in result.path])
+        taus = np.array([w.tau for w in result.path])
+        self._set_path(lams, taus, [self.current or (0, -1)] * len(taus), self.charts)
+        self._event("replan", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal and {why}: a local plan "
+                              f"in it ({elapsed_ms:.0f} ms, {len(taus)} waypoints) reaches the goal on its branch",
+                    elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=-1)
+        return plan_trajectory(np.vstack([state.position, taus]), self.robot, start=state)
 
     def _valid_start(self, x: np.ndarray) -> _Target:
         """The local plan's start: the estimate with its tau clamped into the robot's limits.
