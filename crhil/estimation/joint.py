@@ -109,7 +109,7 @@ class JointEstimator:
     def __init__(self, model: StaticsModel, ekf: ManifoldEstimator, *,
                  uncertainty: WorldUncertainty | None = None, world_every: int | None = None) -> None:
         self.ekf = ekf
-        self.world = WorldFilter(model, uncertainty, excursion_std_m=1e-5)
+        self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m)
         self.world_every = (max(1, round(1.0 / (WORLD_RATE_HZ * ekf.dt_s))) if world_every is None
                             else int(world_every))
         cfg = ekf.config

@@ -98,6 +98,14 @@ class WorldUncertainty:
     gate_probability
         A reading whose excursions' NIS exceeds this chi-square quantile
         once is held back (a single-frame outlier).
+    excursion_model_std_m
+        What the rod model gets wrong in an excursion, beside the encoder's
+        noise [m]: the parallel-routing simplification, friction, and the
+        linearisation of a contact across one correction. It does not
+        average out over readings, so without it the filter claims a sigma
+        it has not earned (measured: with the encoder's 1 um alone, the
+        parameters of the bundled bar, learnt from exact-model readings,
+        end 4-8 sigma off).
     """
 
     obstacle_position_std_m: float = 2.0e-3
@@ -106,9 +114,10 @@ class WorldUncertainty:
     position_walk_m_per_sqrt_s: float = 1.0e-5
     log_walk_per_sqrt_s: float = 1.0e-4
     gate_probability: float = 0.9999
+    excursion_model_std_m: float = 5.0e-6
 
     def __post_init__(self) -> None:
-        for name in ("obstacle_position_std_m", "obstacle_stiffness_log_std", "backbone_stiffness_log_std"):
+        for name in ("excursion_model_std_m", "obstacle_position_std_m", "obstacle_stiffness_log_std", "backbone_stiffness_log_std"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"world.uncertainty.{name} must be a positive number, got {value!r}")
@@ -238,7 +247,7 @@ class WorldFilter:
         self.base = model
         self.uncertainty = uncertainty or WorldUncertainty()
         self.layout = WorldParameters(model.robot, model.world, self.uncertainty)
-        self.excursion_std_m = float(excursion_std_m)
+        self.excursion_std_m = math.hypot(float(excursion_std_m), self.uncertainty.excursion_model_std_m)
         m = self.layout.size
         self.theta = np.zeros(m)
         self.p = np.diag(self.layout.prior_std**2)

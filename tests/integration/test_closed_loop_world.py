@@ -1,0 +1,64 @@
+"""The closed loop in a world off its file: the estimator learns the world, and the run aims at the goal's tip.
+
+The true world is scenario 2 with the first ball 3 mm further along +x
+(and 1 mm in y and z) at twice its stiffness, and the capsule 3 mm along +x
+at 1.5 times its stiffness. Open loop, the plan's goal tau puts the tip
+0.9 mm from the goal there; closed loop, the run corrects it.
+"""
+
+from __future__ import annotations
+
+import json
+
+from crhil.records.run_log import read_run_log
+
+WORLD = """
+name = "scenario2-as-placed"
+[[obstacle]]
+shape = "sphere"
+center_m = [-0.019, 0.001, 0.063]
+radius_m = 0.007
+field_radius_m = 0.020
+stiffness_n_per_m2 = 4.0e4
+[[obstacle]]
+shape = "sphere"
+center_m = [0.002, 0.0, 0.092]
+radius_m = 0.006
+field_radius_m = 0.016
+stiffness_n_per_m2 = 2.0e4
+[[obstacle]]
+shape = "capsule"
+start_m = [0.019, -0.030, 0.048]
+end_m = [0.019, 0.030, 0.048]
+radius_m = 0.004
+field_radius_m = 0.014
+stiffness_n_per_m2 = 3.0e4
+"""
+
+
+def test_the_closed_loop_learns_the_world_and_reaches_the_goal_the_open_loop_misses(run_crhil, tmp_path) -> None:
+    world = tmp_path / "world.toml"
+    world.write_text(WORLD)
+    runs = {}
+    for mode, extra in (("open", ["--no-estimator"]), ("closed", [])):
+        log = tmp_path / f"{mode}.mcap"
+        out = run_crhil("execute", "plans/scenario2.mcap", "--sim", "--fast", "--world", world, "--log", log,
+                        "--json", *extra)
+        runs[mode] = (out, json.loads(out.stdout), read_run_log(log))
+    open_out, open_s, _ = runs["open"]
+    closed_out, closed_s, log = runs["closed"]
+    # Open loop the goal tau is reached exactly, and in this world it is another tip.
+    assert open_s["final_tip_error_mm"] > 0.5
+    # Closed loop: the world was estimated, the monitor aimed, the tip is on the goal.
+    assert closed_out.returncode == 0, closed_out.stderr
+    assert closed_s["final_tip_error_mm"] < 0.25 * open_s["final_tip_error_mm"]
+    aims = [e for e in log.payloads("/events") if e["kind"] == "aim"]
+    assert aims and aims[0]["predicted_miss_mm"] > 0.25
+    worlds = [p["world"] for p in log.payloads("/estimate") if "world" in p]
+    assert worlds and worlds[-1]["updates"] >= 20
+    last = worlds[-1]
+    # The first ball's offset along x and its stiffness were learnt in the right direction.
+    names = last["names"]
+    theta = dict(zip(names, last["theta"], strict=True))
+    assert theta["obstacle0.dx_m"] > 1e-3 and theta["obstacle0.log_stiffness"] > 0.1
+    assert "obstacle0.dx_m" in last["excited"] and "obstacle2.dy_m" not in last["excited"]

@@ -1,0 +1,100 @@
+"""The world filter: it learns a world off its file from the excursions, and drops only single outliers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from crhil.estimation.world import WorldFilter, WorldParameters, WorldUncertainty
+from crhil.execution.plan_view import load_execution_plan
+from crhil.model import StaticsModel
+
+PLAN = "plans/bar.mcap"
+TAU_COV = np.diag([2 * 0.05**2, 2 * 0.05**2, 1e-12])
+
+
+@pytest.fixture(scope="module")
+def setting():  # type: ignore[no-untyped-def]
+    plan = load_execution_plan(PLAN)
+    nominal = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+    layout = WorldParameters(plan.robot, plan.world, WorldUncertainty())
+    # The bar 3 mm further along +x and 1 mm lower, 1.6 times as stiff; the backbone 5 % stiffer.
+    theta = np.array([3e-3, 0.0, -1e-3, np.log(1.6), np.log(1.05)])
+    robot, world = layout.world_at(theta)
+    truth = StaticsModel(robot, world, n_steps=plan.n_steps)
+    taus = np.vstack([a + s * (b - a) for a, b in zip(plan.taus[:-1], plan.taus[1:], strict=True)
+                      for s in np.linspace(0.0, 1.0, 4, endpoint=False)] + [plan.taus[-1]])
+    return plan, nominal, truth, theta, taus
+
+
+def _readings(truth: StaticsModel, lam0: np.ndarray, taus: np.ndarray, seed: int = 0):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(seed)
+    lam = lam0
+    out = []
+    for tau in taus:
+        eq = truth.solve(tau, lam)
+        assert eq.converged
+        lam = eq.lam
+        out.append((tau, eq, truth.measure(lam, tau).tendon_excursions_m + rng.normal(0.0, 1e-6, 4)))
+    return out
+
+
+def test_the_excursions_move_the_world_towards_the_truth_and_its_sigma_covers_the_error(setting) -> None:  # type: ignore[no-untyped-def]
+    plan, nominal, truth, theta, taus = setting
+    wf = WorldFilter(nominal)
+    lam = plan.lams[0]
+    for tau, _, exc in _readings(truth, plan.lams[0], taus):
+        u = wf.update(lam, tau, TAU_COV, exc, 0.1)
+        lam = u.lam if u.lam is not None else lam
+    excited = wf.excited()
+    # The bar's offset across the motion (y) is never seen; x, z, stiffness and the backbone are.
+    assert excited.tolist() == [True, False, True, True, True]
+    # Every excited parameter moved from the file's value towards the truth's.
+    assert np.all(np.sign(wf.theta[excited]) == np.sign(theta[excited])), wf.theta
+    assert wf.std[1] == pytest.approx(WorldUncertainty().obstacle_position_std_m, rel=1e-3)
+    # What matters: the goal's tip, predicted in the estimated world, against the truth.
+    goal = plan.taus[-1]
+    true_tip = truth.solve(goal, _readings(truth, plan.lams[0], taus)[-1][1].lam).tip_position_m
+    file_tip = nominal.solve(goal, plan.lams[-1]).tip_position_m
+    tip, cov = wf.tip(lam, goal, TAU_COV)
+    assert np.linalg.norm(file_tip - true_tip) > 0.5e-3
+    assert np.linalg.norm(tip - true_tip) < 0.1 * np.linalg.norm(file_tip - true_tip)
+    assert np.linalg.norm(tip - true_tip) < 3.0 * np.sqrt(np.trace(cov)) + 1e-5
+
+
+def test_a_single_outlier_is_dropped_but_a_persistent_disagreement_moves_the_world(setting) -> None:  # type: ignore[no-untyped-def]
+    plan, nominal, truth, _, taus = setting
+    # Settle on the file's world first: its own readings, many of them.
+    readings = _readings(nominal, plan.lams[0], taus[:12])
+    spiked = WorldFilter(nominal)
+    for tau, eq, exc in readings:
+        spiked.update(eq.lam, tau, TAU_COV, exc, 0.1)
+    tau, eq, exc = readings[-1]
+    before = spiked.theta.copy()
+    # One frame 60 um off (a slipped encoder count burst): held back, nothing moves.
+    out = spiked.update(eq.lam, tau, TAU_COV, exc + np.array([60e-6, 0, 0, 0]), 0.1)
+    assert out.status == "held"
+    assert np.array_equal(spiked.theta, before)
+    out = spiked.update(eq.lam, tau, TAU_COV, exc, 0.1)
+    assert out.status == "accepted"
+    # The truth's readings, every frame off the settled world: taken, and the world moves.
+    wrong = _readings(truth, plan.lams[0], taus[:12])[-1]
+    statuses = [spiked.update(eq.lam, wrong[0], TAU_COV, wrong[2], 0.1).status for _ in range(3)]
+    assert statuses[0] == "held" and statuses[1] in ("inflated", "accepted")
+    assert np.linalg.norm((spiked.theta - before) / spiked.layout.prior_std) > 0.5
+
+
+def test_the_uncertainty_table_is_read_from_a_problem_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from crhil.config import load_problem
+    from crhil.errors import ConfigError
+
+    text = (open("crhil/problems/bar.toml").read()
+            + "\n[world.uncertainty]\nobstacle_position_std_m = 0.001\n")
+    path = tmp_path / "bar.toml"
+    path.write_text(text.replace("[[obstacle]]", "[world]\n\n[[obstacle]]", 0))
+    problem = load_problem(path)
+    assert problem.uncertainty.obstacle_position_std_m == 0.001
+    assert problem.as_dict()["world"]["uncertainty"]["obstacle_position_std_m"] == 0.001
+    path.write_text(text.replace("0.001", "-1"))
+    with pytest.raises(ConfigError, match="obstacle_position_std_m must be a positive number"):
+        load_problem(path)
