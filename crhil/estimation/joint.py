@@ -119,6 +119,7 @@ class JointEstimator:
         self._count = 0
         self._updates = 0
         self._last: WorldEstimate | None = None
+        self._g: np.ndarray | None = None  # d lambda*/d theta at the last world correction
 
     # The EKF's interface, for the executor and the benches.
     @property
@@ -165,9 +166,18 @@ class JointEstimator:
             if w.status in ("accepted", "inflated") and w.lam is not None and w.g is not None:
                 cov = self._covariance(w, tau_cov)
                 self.ekf.use_world(self.world.model, lam=w.lam, tau=tau, covariance=cov)
-                update = replace(update, lam=w.lam.copy(), tau=tau, covariance=cov)
+                self._g = w.g
+                self._last = self._estimate(w)
+                return replace(update, lam=w.lam.copy(), tau=tau, covariance=cov, world=self._last)
             self._last = self._estimate(w)
-        return update if self._last is None else replace(update, world=self._last)
+        if self._last is None:
+            return update
+        # Between world corrections the EKF fuses the excursions as if its world were exact;
+        # what the world is not known to still moves lambda: G P_theta G^T beside its own.
+        cov = update.covariance.copy()
+        if self._g is not None:
+            cov[:6, :6] += self._g @ self.world.p @ self._g.T
+        return replace(update, covariance=cov, world=self._last)
 
     def _covariance(self, w: WorldUpdate, tau_cov: np.ndarray) -> np.ndarray:
         """Cov(lambda*, tau) of the equilibrium at tau in the world: from theta's and tau's."""

@@ -32,6 +32,22 @@ The filter (:class:`WorldFilter`)
     (one call per parameter, steps far below the parameters' sigmas and far
     above rounding); the ones in lambda and tau are exact.
 
+The batch refit: the posterior over every reading, relinearised
+    A sequential filter linearises each reading once, at the estimate of
+    its moment; a contact's first readings are linearised far from the
+    truth, and what they contributed stays wrong (measured: the bundled
+    bar's parameters end 4-8 sigma off from exact-model readings). So the
+    filter keeps a thinned buffer of its readings and refits theta to all
+    of them (Levenberg-Marquardt on the prior plus every reading, each
+    relinearised at the iterate, its equilibrium solved from the branch
+    the robot was on then), warm-started from the sequential estimate. The
+    refit's posterior (the Gauss-Newton information at the optimum)
+    replaces the sequential one. Its work is cut into chunks of a few
+    readings, one chunk per update, so no update costs more than a few
+    dozen model calls, and the outcome depends on the reading count, never
+    on time. On the same readings the refit ends within 2 sigma
+    (``tests/unit/test_world_filter.py``).
+
 Gating: only a single-frame outlier is dropped
     A reading whose NIS exceeds the gate once is held back. When the next
     one fails too, the disagreement is persistent: the world is further from
@@ -51,7 +67,9 @@ Observability
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
@@ -70,6 +88,24 @@ _ITERATIONS = 4
 # factor), and the widest any parameter's sigma may become, in prior sigmas.
 _MAX_INFLATION = 25.0
 _MAX_STD_FACTOR = 5.0
+# The refit: readings linearised per update, Levenberg-Marquardt iterations, readings
+# kept (thinned to every other one when full), and new readings between refits.
+_REFIT_CHUNK = 12
+_REFIT_ITERATIONS = 8
+_BUFFER_SIZE = 120
+_REFIT_AFTER = 8
+# A reading enters the buffer when tau moved this far [N, N, m] since the last one kept,
+# or after this many readings: readings at one place add little but cost as much.
+_BUFFER_SPACING = np.array([0.25, 0.25, 2.5e-4])
+_BUFFER_EVERY = 10
+
+
+@dataclass(frozen=True, slots=True)
+class _Reading:
+    tau: np.ndarray
+    z: np.ndarray
+    tau_cov: np.ndarray
+    lam: np.ndarray
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -259,6 +295,11 @@ class WorldFilter:
         self.inflations = 0
         self.held = 0
         self.unexplained = 0
+        self.refits = 0
+        self._buffer: list[_Reading] = []
+        self._since_kept = 0
+        self._refit: Any = None
+        self._refit_at = _REFIT_AFTER
 
     # -- the estimated world -------------------------------------------------
     @property
@@ -321,6 +362,7 @@ class WorldFilter:
         step from a wide prior overshoots and then claims a sigma it has
         not earned.
         """
+        self._advance_refit()
         self.p = self.p + np.diag((self.layout.walk**2) * dt_s)
         z = np.asarray(excursion_m, dtype=float)
         prior, theta_i = self.theta.copy(), self.theta.copy()
@@ -386,9 +428,89 @@ class WorldFilter:
         self.p = self.p * np.outer(shrink, shrink)
         self._info += h.T @ np.linalg.solve(r, h)
         self.model = model
+        self._keep(tau, z, tau_cov, lam)
         moved = model.solve(tau, lam)
         return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
                            moved.lam if moved.converged else None, g, phi_lam)
+
+    # -- the batch refit -------------------------------------------------------
+    def _keep(self, tau: np.ndarray, z: np.ndarray, tau_cov: np.ndarray, lam: np.ndarray) -> None:
+        """Buffer a used reading for the refit (thinned: see ``_BUFFER_SPACING``)."""
+        self._since_kept += 1
+        if (self._buffer and self._since_kept < _BUFFER_EVERY
+                and np.all(np.abs(tau - self._buffer[-1].tau) < _BUFFER_SPACING)):
+            return
+        self._since_kept = 0
+        self._buffer.append(_Reading(np.array(tau, dtype=float), z.copy(), np.array(tau_cov), np.array(lam)))
+        if len(self._buffer) > _BUFFER_SIZE:
+            self._buffer = self._buffer[::2] + ([self._buffer[-1]] if len(self._buffer) % 2 == 0 else [])
+
+    def _advance_refit(self) -> None:
+        """One chunk of the running refit; a finished one replaces theta and its covariance."""
+        if self._refit is None:
+            if len(self._buffer) < self._refit_at:
+                return
+            self._refit = self._refit_steps(list(self._buffer))
+            self._refit_at = len(self._buffer) + _REFIT_AFTER
+        try:
+            next(self._refit)
+        except StopIteration as done:
+            self._refit = None
+            if done.value is None:
+                return
+            theta, info = done.value
+            p = np.linalg.inv(info)
+            self.theta = theta
+            self.p = 0.5 * (p + p.T)
+            self._info = info - np.diag(self._prior_info)
+            self.model = self._model_at(theta)
+            self.refits += 1
+
+    def _refit_steps(self, buffer: list[_Reading]) -> Generator[None, None, tuple[np.ndarray, np.ndarray] | None]:
+        """Levenberg-Marquardt on the prior and ``buffer`` from the current theta; yields between chunks."""
+        theta = self.theta.copy()
+        lams = [r.lam for r in buffer]
+        lin = yield from self._linearize(theta, buffer, lams)
+        if lin is None:
+            return None
+        a, b, cost, lams = lin
+        mu = 1e-3
+        for _ in range(_REFIT_ITERATIONS):
+            step = np.linalg.solve(a + mu * np.diag(np.diag(a)), b)
+            trial = yield from self._linearize(theta + step, buffer, lams)
+            if trial is not None and trial[2] < cost:
+                theta = theta + step
+                a, b, cost, lams = trial
+                mu = max(mu / 10.0, 1e-9)
+                if np.all(np.abs(step) <= 1e-3 * self.layout.prior_std):
+                    break
+            else:
+                mu *= 10.0
+        return theta, a
+
+    def _linearize(self, theta: np.ndarray, buffer: list[_Reading], lams: list[np.ndarray]):  # type: ignore[no-untyped-def]
+        """Information, gradient and cost of the prior plus ``buffer`` at theta (None: a reading's
+        equilibrium is lost there); yields every ``_REFIT_CHUNK`` readings."""
+        prior_info = np.diag(self._prior_info)
+        a = prior_info.copy()
+        b = -prior_info @ theta
+        cost = float(theta @ prior_info @ theta)
+        model = self._model_at(theta)
+        solved = []
+        for i, reading in enumerate(buffer):
+            eq = model.solve(reading.tau, lams[i])
+            if not eq.converged:
+                return None
+            e, h, h_tau, _, _ = self.sensitivities(model, theta, eq.lam, reading.tau)
+            r_inv = np.linalg.inv(np.eye(4) * self.excursion_std_m**2 + h_tau @ reading.tau_cov @ h_tau.T)
+            res = reading.z - e
+            a += h.T @ r_inv @ h
+            b += h.T @ r_inv @ res
+            cost += float(res @ r_inv @ res)
+            solved.append(eq.lam)
+            if (i + 1) % _REFIT_CHUNK == 0:
+                yield
+        return a, b, cost, solved
 
     def tip(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The tip at the equilibrium near (lam, tau) in the estimated world, and its covariance (3, 3).

@@ -49,8 +49,10 @@ def test_the_excursions_move_the_world_towards_the_truth_and_its_sigma_covers_th
     excited = wf.excited()
     # The bar's offset across the motion (y) is never seen; x, z, stiffness and the backbone are.
     assert excited.tolist() == [True, False, True, True, True]
-    # Every excited parameter moved from the file's value towards the truth's.
-    assert np.all(np.sign(wf.theta[excited]) == np.sign(theta[excited])), wf.theta
+    # The refits relinearise every reading: the truth lies within 3 sigma of the estimate.
+    assert wf.refits >= 2
+    z = (wf.theta - theta) / wf.std
+    assert np.all(np.abs(z[excited]) < 3.0), z
     assert wf.std[1] == pytest.approx(WorldUncertainty().obstacle_position_std_m, rel=1e-3)
     # What matters: the goal's tip, predicted in the estimated world, against the truth.
     goal = plan.taus[-1]
