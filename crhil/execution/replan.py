@@ -289,7 +289,9 @@ class ChartMonitor:
         from crhil.execution.goal import goal_actuation, straight_path_ok
 
         s = self.settings
-        here = model.solve(np.clip(update.tau, self.robot.tau_lower, self.robot.tau_upper), update.lam)
+        # At the setpoint the drives hold (the estimate's tau carries its noise, and between world
+        # corrections the EKF's tau leans on the excursions).
+        here = model.solve(np.clip(state.position, self.robot.tau_lower, self.robot.tau_upper), update.lam)
         if not here.converged:
             return None
         miss_mm = float(np.linalg.norm(here.tip_position_m - self.goal_tip) * 1e3)
