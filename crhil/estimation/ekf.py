@@ -378,9 +378,10 @@ class ManifoldEstimator:
             address = backend_for(model.layout).entry_address("measure")
             if address is not None:
                 self._kernel.use_model(address, model.params)
-        cycle = self._cycle
+        cycle, rejections = self._cycle, self._excursion_rejections
         self.reset(lam=lam, tau=tau, covariance=covariance)
-        self._cycle = cycle
+        # The run goes on: a branch the excursions keep refusing is still refused.
+        self._cycle, self._excursion_rejections = cycle, rejections
 
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""

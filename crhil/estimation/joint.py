@@ -34,6 +34,7 @@ from crhil.estimation.result import EstimatorUpdate
 from crhil.estimation.sensors import SensorReading
 from crhil.estimation.world import WorldFilter, WorldUncertainty, WorldUpdate
 from crhil.model import StaticsModel
+from crhil.model.stability import Check
 
 # World corrections per second: the world is still, its estimate needs motion
 # between readings more than it needs many readings at one place.
@@ -104,11 +105,22 @@ class JointEstimator:
         The world's priors (None: :class:`WorldUncertainty`'s physical defaults).
     world_every
         A world correction every this many EKF updates (None: ``WORLD_RATE_HZ``).
+    seeds
+        lambdas on the branches the robot may be on (the plan's waypoints):
+        where the world filter finds readings no nearby world explains, the
+        robot is on another branch than the estimate, and these seed the
+        search for it at the measured tau, in the estimated world.
+    check
+        Which equilibria that search may move to (None: the energy check).
     """
 
     def __init__(self, model: StaticsModel, ekf: ManifoldEstimator, *,
-                 uncertainty: WorldUncertainty | None = None, world_every: int | None = None) -> None:
+                 uncertainty: WorldUncertainty | None = None, world_every: int | None = None,
+                 seeds: tuple[np.ndarray, ...] = (), check: Check | None = None) -> None:
         self.ekf = ekf
+        self.check = Check(explain=False) if check is None else check
+        self._seeds = tuple(np.asarray(s, dtype=float) for s in seeds)
+        self._unexplained = 0
         self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m)
         self.world_every = (max(1, round(1.0 / (WORLD_RATE_HZ * ekf.dt_s))) if world_every is None
                             else int(world_every))
@@ -163,6 +175,14 @@ class JointEstimator:
             tau_cov = self._tau_cov
             w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
             self._updates += 1
+            # Readings refused in a row, one of them beyond any world near the estimate.
+            self._unexplained = self._unexplained + 1 if w.status in ("held", "unexplained") else 0
+            if self._unexplained >= 2 and w.status == "unexplained":
+                moved = self._other_branch(update.lam, tau, tau_cov, exc)
+                if moved is not None:
+                    self._unexplained = 0
+                    self._last = self._estimate(w)
+                    return replace(moved, world=self._last)
             if w.status in ("accepted", "inflated") and w.lam is not None and w.g is not None:
                 cov = self._covariance(w, tau_cov)
                 self.ekf.use_world(self.world.model, lam=w.lam, tau=tau, covariance=cov)
@@ -178,6 +198,36 @@ class JointEstimator:
         if self._g is not None:
             cov[:6, :6] += self._g @ self.world.p @ self._g.T
         return replace(update, covariance=cov, world=self._last)
+
+    def _other_branch(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
+                      exc: np.ndarray) -> EstimatorUpdate | None:
+        """The usable equilibrium at the measured tau, in the estimated world, whose excursions fit
+        the reading best, if it is not the estimate's: the EKF restarts there (relocalised)."""
+        model = self.world.model
+        sigma = self.world.excursion_std_m
+        best: tuple[float, Any] | None = None
+        current = math.inf
+        for k, seed in enumerate([lam, None, *self._seeds]):
+            eq = model.solve(tau, seed)
+            if not eq.converged or not self.check(model, eq).ok:
+                continue
+            misfit = float(np.sum(((exc - model.measure(eq.lam, tau).tendon_excursions_m) / sigma) ** 2))
+            if k == 0:
+                current = misfit
+            if best is None or misfit < best[0]:
+                best = (misfit, eq)
+        if best is None or best[0] >= 0.25 * current:
+            return None
+        eq = best[1]
+        e, h, h_tau, g, phi_lam = self.world.sensitivities(model, self.world.theta, eq.lam, tau)
+        w = WorldUpdate("relocalized", math.nan, self.world.theta.copy(), self.world.std, self.world.excited(),
+                        eq.lam, g, phi_lam)
+        cov = self._covariance(w, tau_cov)
+        self.ekf.use_world(model, lam=eq.lam, tau=tau, covariance=cov)
+        self._g = g
+        last = self.ekf.last
+        assert last is not None
+        return replace(last, lam=eq.lam.copy(), tau=tau.copy(), covariance=cov, relocalized=True)
 
     def _covariance(self, w: WorldUpdate, tau_cov: np.ndarray) -> np.ndarray:
         """Cov(lambda*, tau) of the equilibrium at tau in the world: from theta's and tau's."""

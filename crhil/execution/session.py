@@ -212,7 +212,7 @@ def _estimator_factory(plan: ExecutionPlan, dt_s: float):  # type: ignore[no-unt
 
     def make(model, lam, tau):  # type: ignore[no-untyped-def]
         ekf = ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints, dt_s=dt_s)
-        return JointEstimator(model, ekf, uncertainty=plan.uncertainty)
+        return JointEstimator(model, ekf, uncertainty=plan.uncertainty, seeds=tuple(plan.lams))
 
     return make
 
