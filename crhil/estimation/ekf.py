@@ -378,10 +378,11 @@ class ManifoldEstimator:
             address = backend_for(model.layout).entry_address("measure")
             if address is not None:
                 self._kernel.use_model(address, model.params)
-        cycle, rejections = self._cycle, self._excursion_rejections
+        cycle, rejections, trace = self._cycle, self._excursion_rejections, self._trace
         self.reset(lam=lam, tau=tau, covariance=covariance)
-        # The run goes on: a branch the excursions keep refusing is still refused.
-        self._cycle, self._excursion_rejections = cycle, rejections
+        # The run goes on: a branch the excursions keep refusing is still refused, and a
+        # covariance of the same size as before keeps S as well conditioned (the kernel's case).
+        self._cycle, self._excursion_rejections, self._trace = cycle, rejections, trace
 
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""

@@ -28,9 +28,10 @@ The filter (:class:`WorldFilter`)
     and the estimate's own tau uncertainty enters the noise through
     e_tau + e_lambda (-F_lambda^-1 F_tau). theta is a slow random walk.
 
-    Derivatives in theta are forward differences of the compiled ``measure``
-    (one call per parameter, steps far below the parameters' sigmas and far
-    above rounding); the ones in lambda and tau are exact.
+    Derivatives in theta are forward differences of the compiled ``fx`` (the
+    residual and excursions without sensitivities: one cheap call per
+    parameter, steps far below the parameters' sigmas and far above
+    rounding); the ones in lambda and tau are exact.
 
 The batch refit: the posterior over every reading, relinearised
     A sequential filter linearises each reading once, at the estimate of
@@ -76,21 +77,22 @@ from scipy.stats import chi2
 
 from crhil.errors import ConfigError
 from crhil.model import StaticsModel
-from crhil.model.parameters import Obstacle, RobotParameters, World
+from crhil.model.parameters import OBSTACLE_WIDTH, RobotParameters, World
+from crhil.model.rod import ROBOT_WIDTH
 
 # Forward-difference steps: far below the parameters' sigmas, far above the
 # compiled model's rounding (excursions ~1e-6 m are resolved to ~1e-15 m).
 _POSITION_STEP_M = 1.0e-6
 _LOG_STEP = 1.0e-6
 # Gauss-Newton iterations of one correction (it stops earlier once theta moves by 1e-3 sigma).
-_ITERATIONS = 4
+_ITERATIONS = 3
 # The widest a persistent disagreement may widen the covariance in one reading (variance
 # factor), and the widest any parameter's sigma may become, in prior sigmas.
 _MAX_INFLATION = 25.0
 _MAX_STD_FACTOR = 5.0
 # The refit: readings linearised per update, Levenberg-Marquardt iterations, readings
 # kept (thinned to every other one when full), and new readings between refits.
-_REFIT_CHUNK = 12
+_REFIT_CHUNK = 6
 _REFIT_ITERATIONS = 8
 _BUFFER_SIZE = 120
 _REFIT_AFTER = 8
@@ -214,9 +216,18 @@ class WorldParameters:
         return robot, replace(self.world, obstacles=tuple(obstacles))
 
     def params_at(self, base: StaticsModel, theta: np.ndarray) -> np.ndarray:
-        """The compiled model's parameter vector for theta (``base.params`` layout)."""
-        robot, world = self.world_at(theta)
-        return StaticsModel.pack(robot, world)
+        """The compiled model's parameter vector for theta (``base.params`` layout): what
+        ``StaticsModel.pack`` of ``world_at(theta)`` gives, by index (it runs per derivative column)."""
+        theta = np.asarray(theta, dtype=float)
+        p = base.params.copy()
+        p[0:6] *= math.exp(float(theta[-1]))
+        for i in range(len(self.world.obstacles)):
+            at = ROBOT_WIDTH + OBSTACLE_WIDTH * i
+            d = theta[4 * i : 4 * i + 3]
+            p[at : at + 3] += d
+            p[at + 3 : at + 6] += d
+            p[at + 8] *= math.exp(float(theta[4 * i + 3]))
+        return p
 
     def describe(self, theta: np.ndarray, std: np.ndarray) -> dict[str, list[float]]:
         """theta and its sigma in readable units: offsets in mm, scales as factors."""
@@ -337,6 +348,7 @@ class WorldFilter:
         in theta and in tau, d lambda*/d theta and d lambda*/d tau.
         """
         meas = model.measure(lam, tau)
+        f0, e0 = model.excursions_with(model.params, lam, tau)  # the same integration's rounding
         f_lam, f_tau = meas.jacobian[:, 0:6], meas.jacobian[:, 6:9]
         e_lam, e_tau = meas.excursion_jacobian[:, 0:6], meas.excursion_jacobian[:, 6:9]
         m = self.layout.size
@@ -345,9 +357,9 @@ class WorldFilter:
         for j in range(m):
             step = np.zeros(m)
             step[j] = self.layout.steps[j]
-            other = model.measure_with(self.layout.params_at(self.base, theta + step), lam, tau)
-            f_theta[:, j] = (other.residual - meas.residual) / step[j]
-            e_theta[:, j] = (other.tendon_excursions_m - meas.tendon_excursions_m) / step[j]
+            f_j, e_j = model.excursions_with(self.layout.params_at(self.base, theta + step), lam, tau)
+            f_theta[:, j] = (f_j - f0) / step[j]
+            e_theta[:, j] = (e_j - e0) / step[j]
         g = -np.linalg.solve(f_lam, f_theta)
         phi_lam = -np.linalg.solve(f_lam, f_tau)
         return meas.tendon_excursions_m, e_theta + e_lam @ g, e_tau + e_lam @ phi_lam, g, phi_lam

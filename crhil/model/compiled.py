@@ -50,7 +50,7 @@ _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fno
            "-fPIC"]
 _LDFLAGS = ["-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
-_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure"),
+_LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure", "fx"),
               "stability": ("stability",)}
 
 STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finite")
@@ -363,6 +363,7 @@ class Backend:
             "fe": [(6,), (12,), (1,)],
             "fjt": [(6,), (6, 6), (6, 3), (12,), (1,)],
             "measure": [(6,), (6, 9), (4,), (4, 9), (12,)],
+            "fx": [(6,), (4,), (12,)],
             "shape": [(rod.N_CORE + 5, n + 1)],
             "lambda_ad": [(6,)],
             "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,), (6, n)],
@@ -438,6 +439,10 @@ class Backend:
         out = self._call("fjt", lam, tau, params)
         return [out[0].reshape(6), out[1].reshape(6, 6), out[2].reshape(6, 3),
                 out[3].reshape(12), out[4].reshape(1)]
+
+    def fx(self, lam: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """Residual, excursions and tip at (lambda, tau), without sensitivities."""
+        return self._call("fx", lam, tau, params)
 
     def measure(self, lam: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """F (6,), [F_lambda F_tau] (6,9), excursions (4,), their Jacobian (4,9), tip (12,)."""

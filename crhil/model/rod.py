@@ -809,6 +809,8 @@ def build_functions(layout: Layout) -> list[ca.Function]:
     - ``measure(lam[6], tau[3], P) -> F[6], J_F[6x9], e[4], J_e[4x9], tip[12]``:
       tendon excursions e_i = (tendon path length - l) [m] with their exact
       Jacobian in (lambda, tau), for the estimator and the emulator.
+    - ``fx(lam[6], tau[3], P) -> F[6], e[4], tip[12]``: the residual and the
+      excursions alone (differences in P, for the world filter).
     - ``shape(L0[6], tau[3], P) -> X[23 x (N+1)]``: the state at every node.
     """
     n_state = N_CORE + 5
@@ -902,6 +904,14 @@ def build_functions(layout: Layout) -> list[ca.Function]:
         ["F", "J_F", "e", "J_e", "tip"],
     )
 
+    # fx: the residual and the excursions at (lambda, tau) alone, for differences in P
+    # (the world filter's derivatives in the world's parameters: no sensitivities needed).
+    step = _rk4_step(layout)
+    x_end = _integrate(layout, step, x_lam0, tau, params)
+    res, _ = residual(x_end, params)
+    fx = ca.Function("fx", [lam, tau, params], [res, x_end[N_CORE + 1 : N_CORE + 5] - tau[2], x_end[0:12]],
+                     ["lam", "tau", "P"], ["F", "e", "tip"])
+
     # shape: every node along the backbone.
     step = _rk4_step(layout, end_clearance=True)
     loop = step.mapaccum("shape_steps", layout.n_steps)
@@ -911,7 +921,7 @@ def build_functions(layout: Layout) -> list[ca.Function]:
         "shape", [lam0, tau, params], [ca.horzcat(x0, traj)], ["L0", "tau", "P"], ["X"]
     )
     lam_ad = ca.Function("lambda_ad", [tau, params], [lambda_ad_mx(tau)], ["tau", "P"], ["L_ad"])
-    functions = [fj, fe, fjt, measure, shape, lam_ad]
+    functions = [fj, fe, fjt, measure, fx, shape, lam_ad]
     if not layout.pose_dependent:
         functions.append(_fj_at_rest(layout))
     return [_dense(f) for f in functions]

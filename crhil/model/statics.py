@@ -341,13 +341,14 @@ class StaticsModel:
         )
         return Measurement(res, jac, exc, jac_exc, tip[0:3])
 
-    def measure_with(self, params: np.ndarray, lam: np.ndarray, tau: np.ndarray) -> Measurement:
-        """``measure`` with another parameter vector of this layout (``pack`` of another world of
-        as many obstacles): derivatives in the world's parameters, without a model per world."""
-        res, jac, exc, jac_exc, tip = self._backend.measure(
+    def excursions_with(self, params: np.ndarray, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """F (6,) and the excursions (4,) at (lambda, tau) with another parameter vector of this
+        layout (``pack`` of another world of as many obstacles), without sensitivities: the
+        world filter's differences in the world's parameters, without a model per world."""
+        res, exc, _ = self._backend.fx(
             np.asarray(lam, dtype=float), np.asarray(tau, dtype=float), np.asarray(params, dtype=float)
         )
-        return Measurement(res, jac, exc, jac_exc, tip[0:3])
+        return res, exc
 
     def backbone_m(self, eq: Equilibrium) -> np.ndarray:
         """The backbone nodes (N+1, 3) [m] of a solved equilibrium: ``shape(eq.lam, eq.tau).positions_m``
