@@ -166,8 +166,38 @@ class MotionSolver:
         return Motion(calculate(self._otg, inp, what), self._scale)  # type: ignore[arg-type]
 
 
+# Ruckig 0.19 refuses ("error in step 1") some motions whose displacement
+# sits exactly on the boundary between two of its profile shapes: from rest,
+# a DoF moving 2 a_max^3 / j_max^2 (the paper's robot: exactly 2 N of tension,
+# so every ramp-down from tau1 = +-2 N). Shrinking the jerk limit by a hair
+# moves that boundary off the displacement; the motion stays within the
+# limits and is slower by the same hair. Each factor is tried in turn.
+JERK_RETRY_FACTORS = (1.0 - 1e-9, 1.0 - 1e-6, 1.0 - 1e-3)
+
+
 def calculate(otg: ruckig.Ruckig, inp: ruckig.InputParameter, what: str) -> ruckig.Trajectory:
-    """Run ruckig's offline calculation; any failure is a ``TrajectoryError`` naming ``what``."""
+    """Run ruckig's offline calculation; any failure is a ``TrajectoryError`` naming ``what``.
+
+    A refusal is retried with the jerk limit shrunk by each of
+    ``JERK_RETRY_FACTORS`` (ruckig's profile-boundary cases, above); only
+    when every one fails is the first refusal raised.
+    """
+    try:
+        return _calculate_once(otg, inp, what)
+    except TrajectoryError as first:
+        jerk = list(inp.max_jerk)
+        for factor in JERK_RETRY_FACTORS:
+            inp.max_jerk = [j * factor for j in jerk]
+            try:
+                return _calculate_once(otg, inp, what)
+            except TrajectoryError:
+                continue
+            finally:
+                inp.max_jerk = jerk
+        raise first from None
+
+
+def _calculate_once(otg: ruckig.Ruckig, inp: ruckig.InputParameter, what: str) -> ruckig.Trajectory:
     trajectory = ruckig.Trajectory(otg.degrees_of_freedom)
     try:
         result = otg.calculate(inp, trajectory)

@@ -296,10 +296,13 @@ MAX_CHECK_SAMPLES = 1000
 def check_positions(motion: Motion, check_dt_s: float) -> np.ndarray:
     """Positions at uniform times about ``check_dt_s`` apart and at every DoF's extrema, (N, 3).
 
-    At least 8 and at most ``MAX_CHECK_SAMPLES`` uniform samples.
+    At least 8 and at most ``MAX_CHECK_SAMPLES`` uniform samples. A motion
+    of zero duration (ruckig's answer to a displacement of ~1e-16, such as a
+    ramp-down from tau2 = -1e-16) asks for a zero spacing: it gets the 8.
     """
     duration = motion.duration
-    n = min(max(8, int(math.ceil(duration / check_dt_s))), MAX_CHECK_SAMPLES) + 1
+    steps = int(math.ceil(duration / check_dt_s)) if check_dt_s > 0.0 else 0
+    n = min(max(8, steps), MAX_CHECK_SAMPLES) + 1
     times = list(np.linspace(0.0, duration, n))
     for ext in motion.position_extrema:
         times.extend((ext.t_min, ext.t_max))

@@ -518,3 +518,24 @@ def test_tau_bounds_keep_pretension_plus_tension_within_the_maximum_in_floating_
             tensions = tendon_setpoints(np.array([upper[0], -upper[1], upper[2]]), pretension)
             assert np.all(tensions <= robot.max_tension_n)
     assert rounded_up > 0  # the grid holds cases the plain difference gets wrong
+
+
+@pytest.mark.parametrize("tau1_n", [2.0, -2.0, 2.0 + 1e-15])
+def test_ramp_down_from_the_displacement_ruckig_refuses_is_found_within_limits(tau1_n: float) -> None:
+    # From rest, 2 N is exactly 2 a^3 / j^2 of the paper's tension stage:
+    # ruckig 0.19 answers "error in step 1" at that profile boundary.
+    ramp = ramp_down(MotionState.at_rest(np.array([tau1_n, -1.47e-16, 0.085])), ROBOT)
+    arrays = ramp.sample(DT_S)
+    assert np.all(np.abs(arrays.tensions_n[-1]) <= 1e-9)
+    assert np.all(np.abs(arrays.velocity) <= ramp.limits.max_velocity * (1 + 1e-9))
+    assert np.all(np.abs(arrays.acceleration) <= ramp.limits.max_acceleration * (1 + 1e-9))
+    profile_jerks_hold(ramp)
+    fd_limits_hold(arrays.tau, DT_S, ramp.limits)
+    # The same displacement inside a path is timed too.
+    plan_trajectory(np.array([[0.0, 0.0, 0.085], [tau1_n, 0.0, 0.085]]), ROBOT)
+
+
+def test_ramp_down_from_a_hair_off_zero_tension_is_a_ramp() -> None:
+    # ruckig answers a displacement of 1e-16 N with a motion of zero duration.
+    ramp = ramp_down(MotionState.at_rest(np.array([0.0, 1e-16, 0.085])), ROBOT)
+    assert ramp.duration_s < 1e-6 and np.all(np.abs(ramp.at_time(ramp.duration_s).tensions_n) <= 1e-12)
