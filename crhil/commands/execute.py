@@ -173,7 +173,14 @@ def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
         tip = "unknown" if s.final_tip_error_mm is None else f"{s.final_tip_error_mm:.3f} mm ({s.final_tip_error_source})"
         verdict = "completed" if s.completed else "GOAL MISSED" if s.reason.value == "goal_missed" else "STOPPED"
         print(f"{verdict}: {s.message}")  # noqa: T201
-        print(f"  final tip error {tip}; {s.duration_s:.2f} s, {s.cycles} cycles, "  # noqa: T201
+        if s.final_tip_error_estimated_mm is None or s.final_tip_error_estimated_sigma_mm is None:
+            estimated = "none (no estimator)" if args.no_estimator else "none"
+        else:
+            verdict_e = "within" if s.completed_by_estimate else "NOT within"
+            estimated = (f"{s.final_tip_error_estimated_mm:.3f} mm +- {s.final_tip_error_estimated_sigma_mm:.3f} mm "
+                         f"(1 sigma; {verdict_e} the tolerance at 3 sigma)")
+        print(f"  final tip error {tip}; estimated {estimated}")  # noqa: T201
+        print(f"  {s.duration_s:.2f} s, {s.cycles} cycles, "  # noqa: T201
               f"{s.overruns} overruns, cycle p99 {s.loop.get('cycle_us_p99', 0):.0f} us")
         print(f"  max tension {s.max_tension_n:.2f} N, limit violations {s.limit_violations}, "  # noqa: T201
               f"replans {s.replans}")

@@ -18,8 +18,9 @@ Phases
               cycle in the supervisor (``crhil.execution.supervisor``),
               whose estimates and splices take effect a stated latency
               after the cycle sample they answer
-    settle    hold the goal, then measure the final tip: completed only
+    settle    hold the goal, then judge the final tip: completed only
               within ``goal_tip_tolerance_mm``, else the goal was missed
+              (the honest end, below)
     ramp      the safe end, below
 Every run ends the same way, whatever ended it (the goal reached or missed,
 a fault, a silent node, a limit breach, a non-finite reading, SIGINT,
@@ -30,6 +31,23 @@ STOPPING and feedback logged; then DISABLE, the log's ``end`` event with
 its reason, and its footer. A stop requested before the drives are enabled
 ends the run without enabling them.
 Feedback is trusted only once every node has reported since ENABLE.
+
+The honest end: what decides ``completed``
+    simulation   the emulator's ground truth (the tip error within the
+                 tolerance). What the estimate alone would have said is
+                 recorded beside it (``completed_by_estimate``), so that a
+                 benchmark can count the runs a rig would have called a
+                 success while the truth was out of tolerance.
+    rig          the estimate: its tip error plus 3 sigma (the tip's largest
+                 1-sigma semi-axis, ``crhil.execution.tip_estimate``) within
+                 the tolerance. An estimate that cannot be sure is a missed
+                 goal (exit 7), even if its mean is within.
+    rig, no estimator
+                 nothing observes the tip: the run is judged by the model at
+                 the measured tau, which assumes the plan's world, and the
+                 summary says so (``final_tip_error_source``,
+                 ``completed_by_estimate`` None). ``--no-estimator`` is how an
+                 operator asks for that; the message names it.
 """
 
 from __future__ import annotations
@@ -63,6 +81,7 @@ from crhil.execution.following import DEFAULT_FOLLOWING, FollowingErrorLimits
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.preflight import check_waypoints
+from crhil.execution.tip_estimate import TipEstimate, estimate_tip
 from crhil.execution.supervisor import (
     CycleSample,
     Supervision,
@@ -275,6 +294,9 @@ class ExecutionSummary:
     replans: int
     log_path: str
     extra: dict[str, Any] = field(default_factory=dict)
+    final_tip_error_estimated_mm: float | None = None
+    final_tip_error_estimated_sigma_mm: float | None = None
+    completed_by_estimate: bool | None = None
 
     @property
     def exit_code(self) -> int:
@@ -288,6 +310,12 @@ class ExecutionSummary:
             "exit_code": self.exit_code,
             "final_tip_error_mm": self.final_tip_error_mm,
             "final_tip_error_source": self.final_tip_error_source,
+            # What a rig can know (None without an estimator): the estimate's
+            # tip error, its 1-sigma, and its verdict (error + 3 sigma within
+            # the tolerance), beside the truth in simulation.
+            "final_tip_error_estimated_mm": self.final_tip_error_estimated_mm,
+            "final_tip_error_estimated_sigma_mm": self.final_tip_error_estimated_sigma_mm,
+            "completed_by_estimate": self.completed_by_estimate,
             "duration_s": self.duration_s,
             "cycles": self.cycles,
             "overruns": self.overruns,
@@ -401,6 +429,8 @@ class Executor:
         self._estimator: Any = None
         self._estimate_lam: np.ndarray | None = None
         self._estimate_tau: np.ndarray | None = None
+        self._estimate_covariance: np.ndarray | None = None
+        self._tip_estimate_cache: TipEstimate | None = None
         self._last_scene_ns = -(10**18)
         self._last_progress = -1e9
         self._finished_phase: str | None = None
@@ -552,6 +582,8 @@ class Executor:
         update = out.update
         if update is not None:
             self._estimate_lam, self._estimate_tau = np.asarray(update.lam), np.asarray(update.tau)
+            self._estimate_covariance = np.asarray(update.covariance)
+            self._tip_estimate_cache = None
             # Stamped with the sample's time: the estimate is of that moment.
             self.log.write("/estimate", out.sample_ns,
                            out.estimate_record if out.estimate_record is not None else update.as_dict())
@@ -800,20 +832,61 @@ class Executor:
         return refused[0] if refused else None
 
     def _final_tip_error_mm(self) -> tuple[float | None, str]:
+        """The tip error the run is judged by [mm], and where it comes from (the honest end)."""
         goal_tip = np.asarray(self.plan.tips[-1], dtype=float)
         if self.truth is not None:
             return float(np.linalg.norm(self.truth() - goal_tip) * 1e3), "emulator ground truth"
-        if self._estimate_lam is not None and self._estimate_tau is not None:
-            tip = self.model.measure(self._estimate_lam, self._estimate_tau).tip_position_m
-            return float(np.linalg.norm(tip - goal_tip) * 1e3), "estimate"
+        estimate = self._tip_estimate()
+        if estimate is not None:
+            return estimate.error_to_m(goal_tip) * 1e3, "estimate"
         tau = np.clip(self._measured_tau(), self.robot.tau_lower, self.robot.tau_upper)
         eq = self.model.solve(tau, self.plan.lams[-1])
+        what = ("model at the measured tau (no estimator: the tip is not observed, the plan's world is assumed)"
+                if self.estimator_factory is None else "model at the measured tau (the estimator gave no estimate)")
         if not eq.converged:
             return None, "model (did not converge)"
-        return float(np.linalg.norm(eq.tip_position_m - goal_tip) * 1e3), "model at the measured tau"
+        return float(np.linalg.norm(eq.tip_position_m - goal_tip) * 1e3), what
+
+    def _tip_estimate(self) -> TipEstimate | None:
+        """The estimator's final tip and its covariance, or None (no estimator, or no estimate yet)."""
+        if self._estimate_lam is None or self._estimate_tau is None or self._estimate_covariance is None:
+            return None
+        if self._tip_estimate_cache is None:
+            self._tip_estimate_cache = estimate_tip(self.model, self._estimate_lam, self._estimate_tau,
+                                                    self._estimate_covariance)
+        return self._tip_estimate_cache
+
+    def _estimated_end(self) -> tuple[float | None, float | None, bool | None]:
+        """(estimated tip error [mm], its 1-sigma [mm], the estimate's verdict), None without an estimate.
+
+        The verdict is the rig's rule: the error plus 3 sigma within the
+        goal tolerance.
+        """
+        estimate = self._tip_estimate()
+        if estimate is None:
+            return None, None, None
+        error_mm = estimate.error_to_m(self.plan.tips[-1]) * 1e3
+        sigma_mm = estimate.sigma_m * 1e3
+        if not (math.isfinite(error_mm) and math.isfinite(sigma_mm)):
+            return None, None, False
+        return error_mm, sigma_mm, error_mm + 3.0 * sigma_mm <= self.settings.goal_tip_tolerance_mm
 
     def _judge_goal(self, tip_error: float | None, source: str) -> tuple[StopReason, str]:
+        """Completed or missed (see "The honest end" in the module docstring)."""
         tolerance = self.settings.goal_tip_tolerance_mm
+        estimated, sigma, by_estimate = self._estimated_end()
+        if self.truth is None and by_estimate is not None:
+            # A rig: the estimate's 3-sigma bound decides, not its mean.
+            if estimated is None or sigma is None:
+                return StopReason.GOAL_MISSED, "plan executed but the estimate of the final tip is not finite"
+            bound = estimated + 3.0 * sigma
+            if not by_estimate:
+                return StopReason.GOAL_MISSED, (
+                    f"plan executed but the estimate cannot confirm the goal: tip {estimated:.2f} mm from it "
+                    f"+ 3 x {sigma:.2f} mm (1 sigma) = {bound:.2f} mm > the {tolerance:g} mm tolerance (estimate)")
+            return StopReason.COMPLETED, (
+                f"plan executed; the tip ended {estimated:.3f} mm from the goal, within {bound:.3f} mm at 3 sigma "
+                "(estimate)")
         if tip_error is None:
             return StopReason.GOAL_MISSED, f"plan executed but the final tip is unknown ({source})"
         if tip_error > tolerance:
@@ -921,6 +994,11 @@ class Executor:
             self._event("goal", f"final tip error {tip_error:.3f} mm ({source})" if tip_error is not None
                         else "final tip unknown")
             reason, message = self._judge_goal(tip_error, source)
+            estimated, sigma, by_estimate = self._estimated_end()
+            if estimated is not None and sigma is not None:
+                self._event("goal_estimate", f"estimated final tip error {estimated:.3f} mm, 1 sigma {sigma:.3f} mm: "
+                            + ("within" if by_estimate else "not within") + " the tolerance at 3 sigma",
+                            error_mm=estimated, sigma_mm=sigma, completed_by_estimate=by_estimate)
         except CycleStop as stop:
             reason, message = StopReason(stop.reason), stop.message
             self._event("stop", message, reason=reason.value)
@@ -932,6 +1010,10 @@ class Executor:
             reason, message = self._safe_end(reason, message)
         stats = self._loop.stats()
         counters = self.driver.counters
+        try:
+            end_estimate = self._estimated_end()
+        except Exception:  # noqa: BLE001 — the summary must still be written
+            end_estimate = (None, None, None)
         return ExecutionSummary(
             reason=reason,
             message=message,
@@ -950,4 +1032,7 @@ class Executor:
             replans=self._replans,
             log_path=str(self.log.path),
             extra=dict(self.end_failures),
+            final_tip_error_estimated_mm=end_estimate[0],
+            final_tip_error_estimated_sigma_mm=end_estimate[1],
+            completed_by_estimate=end_estimate[2],
         )
