@@ -422,5 +422,5 @@ def run_from_args(args) -> PlannerBenchReport:  # type: ignore[no-untyped-def]
                              progress=not args.json and sys.stderr.isatty(), problems=problems, planners=planners,
                              table_i=not getattr(args, "no_table_i", False), ompl_planners=ompl_planners,
                              first_path=getattr(args, "first_path", False), ompl_only=ompl_only,
-                             jobs=getattr(args, "jobs", 1), paper_settings=getattr(args, "paper_settings", False),
+                             jobs=getattr(args, "jobs", None) or 1, paper_settings=getattr(args, "paper_settings", False),
                              max_nodes=getattr(args, "max_nodes", 300))

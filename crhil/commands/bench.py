@@ -20,6 +20,9 @@ BENCHES: dict[str, tuple[str, str, str]] = {
                  "every planner and OMPL's best on the bundled problems; Table I, the paper's settings beside ours"),
     "compile": ("crhil.bench.compile", "run_from_args",
                 "cold-cache time to a first solve and the generated code's size, per obstacle count"),
+    "closed-loop": ("crhil.bench.closed_loop", "run_from_args",
+                    "open vs closed loop in seeded perturbed true worlds: within tolerance, replans, false "
+                    "successes, NEES consistency, failed ramps"),
 }
 
 
@@ -41,8 +44,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--fast-only", action="store_true",
                    help="loop: only the --sim --fast run's per-cycle compute (no wall-clock runs, estimator or replans)")
     p.add_argument("--problems", metavar="LIST",
-                   help="planners: comma-separated bundled problems and problem files (PATH.toml; "
-                        "default every bundled problem: scenario1,scenario2,bar,passage,branches,excursion,swing,wall,cluttered)")
+                   help="planners, closed-loop: comma-separated bundled problems and problem files (PATH.toml; "
+                        "planners' default every bundled problem: scenario1,scenario2,bar,passage,branches,excursion,"
+                        "swing,wall,cluttered; closed-loop's scenario2,bar,branches,excursion)")
+    p.add_argument("--worlds", type=int_in(1, 10_000), default=10,
+                   help="closed-loop: seeded perturbed true worlds per problem, in [1, 1e4] (default 10)")
     p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
     p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
     p.add_argument("--max-nodes", type=int_in(2, 100_000), default=300,
@@ -62,9 +68,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--ompl-time-limit", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=10.0,
                    metavar="S", help="planners: OMPL's CPU time limit per seed [s], in (0, 86400] (default 10); "
                                      "each run stops at its first path or this")
-    p.add_argument("--jobs", type=int_in(1, 64), default=1,
+    p.add_argument("--jobs", type=int_in(1, 64), default=None,
                    help="planners: OMPL runs at once, in [1, 64] (default 1); each reports its own CPU time, "
-                        "wall times grow when jobs exceed the free cores")
+                        "wall times grow when jobs exceed the free cores; closed-loop: crhil execute runs at once "
+                        "(default 2; outcomes do not depend on it)")
     p.add_argument("--obstacles", metavar="LIST",
                    help="compile: comma-separated obstacle counts in [0, 16] (default 0,1,3,8,16)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
