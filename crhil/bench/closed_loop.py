@@ -379,8 +379,8 @@ class ClosedLoopReport:
                      "by the estimate's 3-sigma verdict) with the truth out of tolerance; NEES 3sig: lambda samples "
                      "after the first second within 3 sigma of the truth (closed loop only); ramps: failed ramp-downs")
         for p in self.problems:
-            lines.append(f"{p['problem']}: plan {p['plan']}; {p['redrawn']} draws redrawn (true start in a "
-                         "collision or off the plan's branch)")
+            lines.append(f"{p['problem']}: plan {p['plan']}; {p['redrawn']} draws redrawn (no true start "
+                         "equilibrium from the plan's, or one in a collision)")
         return "\n".join(lines)
 
 
