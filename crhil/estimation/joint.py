@@ -250,6 +250,13 @@ class JointEstimator:
             updates=self._updates,
         )
 
+    def explains_readings(self) -> bool:
+        """The last readings fit the estimate: the world filter took its last reading and the
+        EKF fused the excursions in its last update."""
+        last = self.ekf.last
+        excursions_fused = last is None or any(g.name == "excursion" and g.fused for g in last.groups)
+        return self._unexplained == 0 and excursions_fused
+
     def tip(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The estimated tip [m] and its covariance (3, 3), world and tau sigma included."""
         x, cov = self.ekf.x, self.ekf.covariance

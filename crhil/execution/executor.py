@@ -39,9 +39,14 @@ The honest end: what decides ``completed``
                  benchmark can count the runs a rig would have called a
                  success while the truth was out of tolerance.
     rig          the estimate: its tip error plus 3 sigma (the tip's largest
-                 1-sigma semi-axis, ``crhil.execution.tip_estimate``) within
-                 the tolerance. An estimate that cannot be sure is a missed
-                 goal (exit 7), even if its mean is within.
+                 1-sigma semi-axis, in the estimated world with theta's
+                 covariance when the world is estimated) within the
+                 tolerance, and the last readings explained by it
+                 (``estimate_explains_readings``: an estimate the excursions
+                 refuse - another branch, a world beyond its covariance -
+                 backs nothing, however small its sigma). An estimate that
+                 cannot be sure is a missed goal (exit 7), even if its mean
+                 is within.
     rig, no estimator
                  nothing observes the tip: the run is judged by the model at
                  the measured tau, which assumes the plan's world, and the
@@ -297,6 +302,7 @@ class ExecutionSummary:
     final_tip_error_estimated_mm: float | None = None
     final_tip_error_estimated_sigma_mm: float | None = None
     completed_by_estimate: bool | None = None
+    estimate_explains_readings: bool | None = None
 
     @property
     def exit_code(self) -> int:
@@ -316,6 +322,7 @@ class ExecutionSummary:
             "final_tip_error_estimated_mm": self.final_tip_error_estimated_mm,
             "final_tip_error_estimated_sigma_mm": self.final_tip_error_estimated_sigma_mm,
             "completed_by_estimate": self.completed_by_estimate,
+            "estimate_explains_readings": self.estimate_explains_readings,
             "duration_s": self.duration_s,
             "cycles": self.cycles,
             "overruns": self.overruns,
@@ -430,6 +437,7 @@ class Executor:
         self._estimate_lam: np.ndarray | None = None
         self._estimate_tau: np.ndarray | None = None
         self._estimate_covariance: np.ndarray | None = None
+        self._estimate_world: Any = None  # the world the estimator estimated beside it, if it did
         self._tip_estimate_cache: TipEstimate | None = None
         self._last_scene_ns = -(10**18)
         self._last_progress = -1e9
@@ -583,6 +591,7 @@ class Executor:
         if update is not None:
             self._estimate_lam, self._estimate_tau = np.asarray(update.lam), np.asarray(update.tau)
             self._estimate_covariance = np.asarray(update.covariance)
+            self._estimate_world = getattr(update, "world", None)
             self._tip_estimate_cache = None
             # Stamped with the sample's time: the estimate is of that moment.
             self.log.write("/estimate", out.sample_ns,
@@ -852,9 +861,22 @@ class Executor:
         if self._estimate_lam is None or self._estimate_tau is None or self._estimate_covariance is None:
             return None
         if self._tip_estimate_cache is None:
-            self._tip_estimate_cache = estimate_tip(self.model, self._estimate_lam, self._estimate_tau,
-                                                    self._estimate_covariance)
+            joint = getattr(self._estimator, "tip", None)
+            world = self._estimate_world
+            found = joint() if joint is not None and world is not None else None
+            if found is not None:
+                # In the estimated world, with what is not known of it (theta's covariance) in the sigma.
+                self._tip_estimate_cache = TipEstimate(tip_m=found[0], covariance_m2=found[1])
+            else:
+                self._tip_estimate_cache = estimate_tip(self.model, self._estimate_lam, self._estimate_tau,
+                                                        self._estimate_covariance)
         return self._tip_estimate_cache
+
+    def _readings_explained(self) -> bool:
+        """Whether the estimate explains the last readings: a 3-sigma bound of an estimate the
+        readings refuse (a branch it is not on, a world beyond its covariance) backs nothing."""
+        explained = getattr(self._estimator, "explains_readings", None)
+        return True if explained is None else bool(explained())
 
     def _estimated_end(self) -> tuple[float | None, float | None, bool | None]:
         """(estimated tip error [mm], its 1-sigma [mm], the estimate's verdict), None without an estimate.
@@ -869,7 +891,8 @@ class Executor:
         sigma_mm = estimate.sigma_m * 1e3
         if not (math.isfinite(error_mm) and math.isfinite(sigma_mm)):
             return None, None, False
-        return error_mm, sigma_mm, error_mm + 3.0 * sigma_mm <= self.settings.goal_tip_tolerance_mm
+        return (error_mm, sigma_mm,
+                error_mm + 3.0 * sigma_mm <= self.settings.goal_tip_tolerance_mm and self._readings_explained())
 
     def _judge_goal(self, tip_error: float | None, source: str) -> tuple[StopReason, str]:
         """Completed or missed (see "The honest end" in the module docstring)."""
@@ -880,6 +903,11 @@ class Executor:
             if estimated is None or sigma is None:
                 return StopReason.GOAL_MISSED, "plan executed but the estimate of the final tip is not finite"
             bound = estimated + 3.0 * sigma
+            if not self._readings_explained():
+                return StopReason.GOAL_MISSED, (
+                    f"plan executed but the estimate cannot confirm the goal: it puts the tip {estimated:.2f} mm "
+                    "from it, but the last readings refuse the estimate (another branch, or a world beyond its "
+                    "covariance)")
             if not by_estimate:
                 return StopReason.GOAL_MISSED, (
                     f"plan executed but the estimate cannot confirm the goal: tip {estimated:.2f} mm from it "
@@ -1035,4 +1063,5 @@ class Executor:
             final_tip_error_estimated_mm=end_estimate[0],
             final_tip_error_estimated_sigma_mm=end_estimate[1],
             completed_by_estimate=end_estimate[2],
+            estimate_explains_readings=None if end_estimate[2] is None else self._readings_explained(),
         )

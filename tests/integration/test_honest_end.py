@@ -47,7 +47,9 @@ def test_a_true_tip_out_of_tolerance_is_not_complete_by_its_estimate(tmp_path, c
     code, s = _execute(tmp_path, capsys, "bar.mcap", "--world", str(world))
     assert code == 7 and not s["completed"] and s["final_tip_error_mm"] > 1.0
     assert s["completed_by_estimate"] is False
-    assert s["final_tip_error_estimated_mm"] + 3.0 * s["final_tip_error_estimated_sigma_mm"] > 1.0
+    # Either its bound is out of tolerance or the readings refuse the estimate (another branch).
+    assert (s["final_tip_error_estimated_mm"] + 3.0 * s["final_tip_error_estimated_sigma_mm"] > 1.0
+            or s["estimate_explains_readings"] is False)
 
 
 def test_without_an_estimator_there_is_no_estimate(tmp_path, capsys) -> None:
@@ -57,11 +59,14 @@ def test_without_an_estimator_there_is_no_estimate(tmp_path, capsys) -> None:
     assert s["completed_by_estimate"] is None
 
 
-def _rig(estimated_mm: float | None, sigma_mm: float | None) -> SimpleNamespace:
-    """An executor's end on a rig (no truth) whose estimate ended ``estimated_mm`` +- ``sigma_mm`` off."""
+def _rig(estimated_mm: float | None, sigma_mm: float | None, explained: bool = True) -> SimpleNamespace:
+    """An executor's end on a rig (no truth) whose estimate ended ``estimated_mm`` +- ``sigma_mm`` off
+    (``explained``: the last readings fit it)."""
     settings = ExecutionSettings()
-    verdict = None if estimated_mm is None else estimated_mm + 3 * sigma_mm <= settings.goal_tip_tolerance_mm
-    return SimpleNamespace(truth=None, settings=settings, _estimated_end=lambda: (estimated_mm, sigma_mm, verdict))
+    verdict = None if estimated_mm is None else (
+        estimated_mm + 3 * sigma_mm <= settings.goal_tip_tolerance_mm and explained)
+    return SimpleNamespace(truth=None, settings=settings, _estimated_end=lambda: (estimated_mm, sigma_mm, verdict),
+                           _readings_explained=lambda: explained)
 
 
 def test_on_a_rig_the_estimates_3_sigma_bound_decides() -> None:
@@ -71,6 +76,9 @@ def test_on_a_rig_the_estimates_3_sigma_bound_decides() -> None:
     # The mean within, but it cannot be sure: missed, and the message says why.
     reason, message = judge(_rig(0.5, 0.3), 0.5, "estimate")  # type: ignore[arg-type]
     assert reason is StopReason.GOAL_MISSED and "cannot confirm" in message
+    # A sure estimate that the last readings refuse (another branch): missed.
+    reason, message = judge(_rig(0.1, 0.01, explained=False), 0.1, "estimate")  # type: ignore[arg-type]
+    assert reason is StopReason.GOAL_MISSED and "refuse" in message
     # No estimator: the model at the measured tau, named as such.
     reason, message = judge(_rig(None, None), 0.3, "model at the measured tau (no estimator)")  # type: ignore[arg-type]
     assert reason is StopReason.COMPLETED and "no estimator" in message
