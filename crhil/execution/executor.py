@@ -437,7 +437,8 @@ class Executor:
         self._estimate_lam: np.ndarray | None = None
         self._estimate_tau: np.ndarray | None = None
         self._estimate_covariance: np.ndarray | None = None
-        self._estimate_world: Any = None  # the world the estimator estimated beside it, if it did
+        self._estimate_world: Any = None
+        self._start_estimate: tuple[np.ndarray, np.ndarray] | None = None  # where the robot is, if not at the start  # the world the estimator estimated beside it, if it did
         self._tip_estimate_cache: TipEstimate | None = None
         self._last_scene_ns = -(10**18)
         self._last_progress = -1e9
@@ -562,11 +563,12 @@ class Executor:
         """The estimator (started at the plan's start) and the monitor, beside the cycle."""
         if self.estimator_factory is None or self.settings.estimator_every <= 0:
             return None
-        start_tau = np.asarray(self.plan.taus[0], dtype=float)
-        self._estimator = self.estimator_factory(self.model, np.asarray(self.plan.lams[0]), start_tau)
+        start_lam, start_tau = ((np.asarray(self.plan.lams[0]), np.asarray(self.plan.taus[0], dtype=float))
+                                if self._start_estimate is None else self._start_estimate)
+        self._estimator = self.estimator_factory(self.model, start_lam, start_tau)
         work = Supervision(
             model=self.model, estimator=self._estimator, monitor=self.monitor, trajectory=active.trajectory,
-            trajectory_start_ns=active.start_ns, tau_cmd=start_tau, t0_ns=self._t0_ns,
+            trajectory_start_ns=active.start_ns, tau_cmd=np.asarray(self.plan.taus[0], dtype=float), t0_ns=self._t0_ns,
             latency_ns=self.settings.supervisor_latency_cycles * self._loop.period_ns,
             scene_period_ns=int(self.settings.scene_period_s * 1e9),
         )
@@ -732,7 +734,9 @@ class Executor:
         self._event("approach", f"moving to the plan's start, {traj.duration_s:.2f} s")
         self._follow(traj, "approach", hold_s=self.settings.settle_s)
 
-    def _verify_start(self) -> None:
+    def _verify_start(self) -> bool:
+        """Whether the robot is elsewhere than the plan's start and the monitor will plan from
+        where it is (True); a mismatch without a closed loop to plan it stops the run (exit 5)."""
         s = self.settings
         tensions, excursions, length = self._measured()
         start_tau = np.asarray(self.plan.taus[0], dtype=float)
@@ -754,10 +758,37 @@ class Executor:
                                 f"equilibrium at the start's tau (tip x {other * 1e3:+.1f} mm) better than the "
                                 "plan's: the robot is on another branch")
         if problems:
-            raise _Stop(StopReason.START_MISMATCH, "measured state does not match the plan's start: "
-                        + "; ".join(problems))
+            why = "; ".join(problems)
+            start_elsewhere = getattr(self.monitor, "start_elsewhere", None)
+            found = self._measured_start(excursions, length, tensions) if start_elsewhere is not None else None
+            if self.estimator_factory is None or found is None:
+                raise _Stop(StopReason.START_MISMATCH, "measured state does not match the plan's start: " + why)
+            # Start where the robot is: the estimator starts there, and the monitor plans from it.
+            self._start_estimate = found
+            start_elsewhere(why)
+            self._event("start_elsewhere", f"measured state does not match the plan's start ({why}): planning from "
+                        "where the robot is", lam=found[0].tolist(), tau=found[1].tolist())
+            return True
         self._event("start_verified", "measured state matches the plan's start",
                     excursion_error_um=float(np.max(de) * 1e6))
+        return False
+
+    def _measured_start(self, excursions: np.ndarray, length: float,
+                        tensions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The usable equilibrium at the measured tau whose excursions fit the readings best (the
+        plan's waypoints and free space as seeds), as (lambda, tau); None if there is none."""
+        tau = np.clip(np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length]),
+                      self.robot.tau_lower, self.robot.tau_upper)
+        usable = Check(self.check.mode, explain=False)
+        best: tuple[float, np.ndarray] | None = None
+        for guess in (None, *np.asarray(self.plan.lams, dtype=float)):
+            eq = self.model.solve(tau, guess)
+            if not usable(self.model, eq).ok:
+                continue
+            misfit = float(np.linalg.norm(excursions - self.model.measure(eq.lam, tau).tendon_excursions_m))
+            if best is None or misfit < best[0]:
+                best = (misfit, eq.lam)
+        return None if best is None else (best[1], tau)
 
     def _better_branch(self, tau: np.ndarray, excursions: np.ndarray, fit_m: float) -> float | None:
         """Tip x [m] of an equilibrium at ``tau`` other than the plan's start that
@@ -1015,7 +1046,10 @@ class Executor:
             self._enable()
             self._await_feedback()
             self._approach()
-            self._verify_start()
+            if self._verify_start():
+                # Held at the start until the monitor's plan from where the robot is splices in.
+                held = np.asarray(self.plan.taus[0], dtype=float)
+                traj = plan_trajectory(np.vstack([held, held]), self.robot)
             self._event("execute", f"plan: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
             self._follow(traj, "execute", hold_s=self.settings.settle_s, track=True)
             tip_error, source = self._final_tip_error_mm()

@@ -45,6 +45,14 @@ class ReplanFailed(CrhilError):
     """Local replanning failed ``max_attempts`` times in a row."""
 
     exit_code = 6
+    reason = "replan_failed"
+
+
+class NoPathFromStart(ReplanFailed):
+    """The robot is not at the plan's start, and no path from where it is reaches the goal."""
+
+    exit_code = 5
+    reason = "start_mismatch"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -138,6 +146,9 @@ class ChartMonitor:
         # Corrections toward the goal in the estimated world; after the first, the path
         # is a straight continuation there, checked as it is made, not a chart of the plan.
         self.aims = 0
+        # The robot is not at the plan's start (another branch, or excursions off): the
+        # first estimate plans from where it is to the goal (``start_elsewhere``).
+        self._from_start: str | None = None
         self.replans = 0
         self.failures = 0
         # After a failed replan the robot holds; it resumes the path when the
@@ -155,6 +166,9 @@ class ChartMonitor:
         )
         # The start search decides as the local planner will (in its inner-loop form).
         self.check = self._config.check
+        # A whole plan (from a start elsewhere) is planned as the plan itself was: its planner
+        # and settings, stopped at the first path, bounded by the same real-clock cap.
+        self._whole_config = _whole_plan_config(plan, self._config)
 
     def _set_path(self, lams: np.ndarray, taus: np.ndarray, chart_ids: list[ChartKey],
                   charts: dict[ChartKey, Chart]) -> None:
@@ -195,8 +209,17 @@ class ChartMonitor:
         order = ([] if self.current is None else [self.current]) + self.chart_ids[progress:]
         return path_charts.locate(self.charts, order, x, self.metric)
 
+    def start_elsewhere(self, why: str) -> None:
+        """The measured start disagrees with the plan's (``why``): hold, and plan from the first
+        estimate to the goal; refuse (``NoPathFromStart``) only when no such path is found."""
+        self._from_start = why
+        self.holding = True
+
     def on_estimate(self, t_s: float, update: Any, state: MotionState) -> Trajectory | None:
         x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
+        if self._from_start is not None:
+            world = getattr(update, "world", None)
+            return self._plan_from_start(t_s, x, world.model if world is not None else self.model, state)
         world = getattr(update, "world", None)
         if (world is not None and self.aims < self.settings.max_aims and t_s >= self._quiet_until_s
                 and not self.holding and self._at_end(state)):
@@ -277,6 +300,35 @@ class ChartMonitor:
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
 
+
+    def _plan_from_start(self, t_s: float, x: np.ndarray, model: StaticsModel, state: MotionState) -> Trajectory:
+        """A whole plan, from the estimated start to the plan's goal (on its branch)."""
+        from crhil.planning import plan
+
+        why, self._from_start = self._from_start, None
+        start = self._valid_start(x)
+        t0 = time.perf_counter()
+        result = plan(model, start, [self._goal], self._whole_config, rng=self._rng,
+                      clock=time.perf_counter if self.realtime else None)
+        elapsed_ms = (time.perf_counter() - t0) * 1e3
+        if not result.success:
+            raise NoPathFromStart(f"measured state does not match the plan's start ({why}), and no path from where "
+                                  f"the robot is to the goal was found ({result.status.value} after "
+                                  f"{len(result.tree)} nodes)")
+        self.replans += 1
+        generation = self.replans
+        charts = dict(self.charts)
+        for chart in result.charts:
+            charts[(generation, chart.chart_id)] = replace(chart, generation=generation)
+        self._set_path(np.array([w.lam for w in result.path]), np.array([w.tau for w in result.path]),
+                       [(generation, w.chart_id) for w in result.path], charts)
+        self.current = self.chart_ids[0]
+        self.holding = False
+        self._quiet_until_s = t_s + self.settings.cooldown_s
+        self._event("replan", f"the robot is not at the plan's start ({why}): a plan from where it is reaches the "
+                              f"goal ({elapsed_ms:.0f} ms, {len(result.path)} waypoints)",
+                    elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=-1)
+        return plan_trajectory(np.vstack([state.position, self.taus]), self.robot, start=state)
 
     def _at_end(self, state: MotionState) -> bool:
         """The setpoints have reached the path's end and rest there."""
@@ -387,6 +439,20 @@ class ChartMonitor:
                 if best is None or d < best[0]:
                     best = (d, eq.lam)
         return lam if best is None else best[1]
+
+
+def _whole_plan_config(plan: ExecutionPlan, local: Any) -> Any:
+    """The plan's own planner configuration (its file's record), stopped at the first path."""
+    from crhil.planning import config_from_mapping
+
+    name = plan.config.get("planner_name")
+    table = plan.config.get("planner") or {}
+    try:
+        config = config_from_mapping({k: v for k, v in table.items() if k != "planner" and v is not None}, plan.source,
+                                     planner=name if isinstance(name, str) else None)
+    except CrhilError:
+        return local
+    return replace(config, stop_at_first_path=True, time_limit_s=local.time_limit_s, stability=local.stability)
 
 
 def _named(key: ChartKey | None) -> str:

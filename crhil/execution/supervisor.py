@@ -205,7 +205,7 @@ class Supervision:
             return self._process(sample, effect_ns)
         except ReplanFailed as exc:
             return SupervisorOutput(sample_ns=sample.t_ns, effect_ns=effect_ns, events=tuple(self._events),
-                                    failure=Failure(reason="replan_failed", message=str(exc)))
+                                    failure=Failure(reason=exc.reason, message=str(exc)))
         except Exception as exc:  # noqa: BLE001 — any fault of the worker stops the run safe
             return SupervisorOutput(
                 sample_ns=sample.t_ns, effect_ns=effect_ns, events=tuple(self._events),
