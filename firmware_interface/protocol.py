@@ -285,6 +285,13 @@ class Codec:
     def message(self, name: str) -> Message:
         return self._by_name[name]
 
+    def signal_range(self, message: str, signal: str) -> tuple[float, float]:
+        """The DBC's ``[minimum, maximum]`` of ``signal`` in ``message``, in its physical unit."""
+        sig = self._by_name[message].get_signal_by_name(signal)
+        low = -math.inf if sig.minimum is None else float(sig.minimum)
+        high = math.inf if sig.maximum is None else float(sig.maximum)
+        return low, high
+
     def layout(self, name: str) -> FrameLayout:
         """The fast layout of message ``name`` (KeyError if it has none)."""
         return self._layouts[name]

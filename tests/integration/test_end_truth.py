@@ -60,13 +60,13 @@ def test_a_drive_that_never_reports_disabled_exits_3_and_is_named(tmp_path, monk
     from firmware_interface.emulator import Emulator
     from firmware_interface.protocol import Command
 
-    command = Emulator._command
+    command = Emulator.command
 
     def deaf_to_disable(self, i, code):  # type: ignore[no-untyped-def]
         if not (i == 2 and code == Command.DISABLE):
             command(self, i, code)
 
-    monkeypatch.setattr(Emulator, "_command", deaf_to_disable)
+    monkeypatch.setattr(Emulator, "command", deaf_to_disable)
     code, s, err, log = _execute(tmp_path, capsys)
     assert code == 3 and s["reason"] == "disable_failed", s["message"]
     assert s["drives_not_disabled"] == ["tendon2 is ENABLED"]
