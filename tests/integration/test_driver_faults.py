@@ -37,14 +37,14 @@ def _step_until(sim, predicate, limit_s, step_ns=100_000):
 def test_watchdog_trips_within_its_timeout_when_the_host_goes_quiet(sim):
     last_host_frame_ns = sim.clock.now_ns()  # run() sends its last frames right before its last sleep
     last_host_frame_ns -= 2_000_000
-    tripped = _step_until(sim, lambda: FaultCode.WATCHDOG in sim.emulator.truth().faults, 1.0)
+    tripped = _step_until(sim, lambda: FaultCode.WATCHDOG in sim.control.truth().faults, 1.0)
     assert tripped is not None
     timeout_ns = round(sim.rig.watchdog_timeout_s * 1e9)
     assert timeout_ns <= tripped - last_host_frame_ns <= timeout_ns + 2 * sim.rig.tick_ns
-    assert set(sim.emulator.truth().faults) == {FaultCode.WATCHDOG}
+    assert set(sim.control.truth().faults) == {FaultCode.WATCHDOG}
     # Safe state: tensions ramp to zero; the host hears the fault frame with node and code.
     sim.idle(0.2)
-    assert sim.emulator.truth().tensions_n.max() < 1e-6
+    assert sim.control.truth().tensions_n.max() < 1e-6
     with pytest.raises(DriverFaultError) as info:
         sim.driver.poll()
     assert info.value.code == FaultCode.WATCHDOG and info.value.node == "tendon0"
@@ -58,7 +58,7 @@ def test_watchdog_trips_within_its_timeout_when_the_host_goes_quiet(sim):
 def test_watchdog_tolerates_a_python_stall_of_tens_of_ms(sim):
     sim.idle(0.08)             # the host stalls 80 ms
     sim.run(0.2, hold)         # and catches up: no fault, no timeout
-    assert sim.emulator.truth().faults == (0,) * 5
+    assert sim.control.truth().faults == (0,) * 5
     assert all(n.state is DriveState.ENABLED for n in sim.driver.feedback().nodes)
 
 
@@ -71,11 +71,11 @@ def test_faulted_drive_needs_clear_before_enable(sim):
     sim.driver.clear_faults()
     sim.driver.enable()
     sim.run(0.1, hold)
-    assert all(s is DriveState.ENABLED for s in sim.emulator.truth().states)
+    assert all(s is DriveState.ENABLED for s in sim.control.truth().states)
 
 
 def test_host_detects_a_silent_node_within_its_timeout(sim):
-    sim.emulator.silence("tendon2")
+    sim.control.silence("tendon2")
     silenced_ns = sim.clock.now_ns()
     detected = None
     for _ in range(200):
@@ -90,14 +90,14 @@ def test_host_detects_a_silent_node_within_its_timeout(sim):
     assert timeout_ns < detected - silenced_ns <= timeout_ns + 4_000_000
     assert "tendon2" in message and "tendon1" not in message and "elongation" not in message
     # The node comes back: liveness recovers.
-    sim.emulator.silence("tendon2", False)
+    sim.control.silence("tendon2", False)
     sim.idle(0.003)
     sim.run(0.05, hold)
 
 
 def test_never_heard_nodes_time_out():
     with SimulatedRig() as sim:
-        sim.emulator.close()  # the rig never boots
+        sim.control.stop()  # the rig never boots
         sim.idle(0.2)
         with pytest.raises(DriverTimeoutError, match="never heard"):
             sim.driver.check_liveness()
@@ -122,7 +122,7 @@ def test_drive_limit_fault_reaches_the_host_with_node_and_code(sim):
         sim.driver.poll()
     assert (info.value.node, info.value.code) == ("tendon1", FaultCode.SETPOINT_LIMIT)
     assert "limit" in info.value.reason
-    assert sim.emulator.truth().tensions_n[1] < 1e-6
+    assert sim.control.truth().tensions_n[1] < 1e-6
     assert sim.driver.counters.foreign_frames == 1
 
 
@@ -132,43 +132,43 @@ def test_elongation_limit_fault(sim):
     with pytest.raises(DriverFaultError) as info:
         sim.driver.poll()
     assert (info.value.node, info.value.code) == ("elongation", FaultCode.SETPOINT_LIMIT)
-    assert sim.emulator.truth().length_m == pytest.approx(0.08, abs=1e-6)
+    assert sim.control.truth().length_m == pytest.approx(0.08, abs=1e-6)
 
 
 def test_driver_reset_is_reported_as_a_fault(sim):
-    sim.emulator.reset("tendon3")
+    sim.control.reset("tendon3")
     with pytest.raises(DriverFaultError) as info:
         sim.run(0.2, hold)
     assert (info.value.node, info.value.code) == ("tendon3", FaultCode.RESET)
     assert "boot count 0 -> 1" in str(info.value)
-    assert sim.emulator.truth().states[3] is DriveState.DISABLED
+    assert sim.control.truth().states[3] is DriveState.DISABLED
 
 
 def test_estop_is_immediate_and_not_reported_back_as_a_fault(sim):
     sim.driver.estop()
     sim.run(0.05)
-    assert all(s is DriveState.ESTOP for s in sim.emulator.truth().states)
-    assert sim.emulator.truth().tensions_n.max() < 0.05
+    assert all(s is DriveState.ESTOP for s in sim.control.truth().states)
+    assert sim.control.truth().tensions_n.max() < 0.05
     sim.driver.clear_faults()
     sim.driver.enable()
 
 
 def test_stuck_load_cell_freezes_the_reading_only(sim):
-    sim.emulator.stick_sensor(0)
+    sim.control.stick_sensor(0)
     sim.run(0.01, hold)
     before = sim.driver.feedback().tensions_n[0]
     assert before == pytest.approx(5.0, abs=0.03)
     sim.run(0.3, lambda t: (np.array([15.0, 0.0, 5.0, 0.0]), 0.08))
-    assert sim.emulator.truth().tensions_n[0] == pytest.approx(15.0, abs=0.01)
+    assert sim.control.truth().tensions_n[0] == pytest.approx(15.0, abs=0.01)
     assert sim.driver.feedback().tensions_n[0] == pytest.approx(before, abs=1e-9)
-    sim.emulator.stick_sensor(0, False)
+    sim.control.stick_sensor(0, False)
     sim.run(0.01, lambda t: (np.array([15.0, 0.0, 5.0, 0.0]), 0.08))
     assert sim.driver.feedback().tensions_n[0] == pytest.approx(15.0, abs=0.05)
 
 
 def test_transport_delay_delays_the_response(sim):
     def first_response(delay_s):
-        sim.emulator.set_delay(delay_s)
+        sim.control.set_delay(delay_s)
         sim.run(0.1, hold)
         start = sim.clock.now_ns()
         for _ in range(100):
@@ -194,7 +194,7 @@ def test_unknown_and_wrong_length_frames_are_counted_and_ignored(sim):
     finally:
         bus.shutdown()
     sim.run(0.1, hold)
-    host, emu = sim.driver.counters, sim.emulator.counters
+    host, emu = sim.driver.counters, sim.control.counters()
     assert host.unknown_frames == 2 and host.malformed_frames == 2
     assert emu.unknown_frames == 2 and emu.malformed_frames == 2
 
@@ -210,8 +210,8 @@ def test_a_frame_with_the_hosts_own_id_is_a_stranger_even_when_malformed(sim):
         sim.run(0.1, hold)
     assert sim.driver.counters.malformed_frames == 1
     # Nothing else changed: still enabled, still tracking, no fault.
-    assert sim.emulator.truth().faults == (0,) * 5
-    np.testing.assert_allclose(sim.emulator.truth().tensions_n, HOLD[0], atol=1e-3)
+    assert sim.control.truth().faults == (0,) * 5
+    np.testing.assert_allclose(sim.control.truth().tensions_n, HOLD[0], atol=1e-3)
 
 
 def test_five_percent_drops_never_command_out_of_limits_and_liveness_stays_right():
@@ -223,7 +223,7 @@ def test_five_percent_drops_never_command_out_of_limits_and_liveness_stays_right
             sent.append(frame)
 
     with SimulatedRig(rig, frame_hook=hook) as sim:
-        sim.emulator.set_drop_rate(0.05)
+        sim.control.set_drop_rate(0.05)
         sim.driver.enable()
         rng = np.random.default_rng(7)
         walk = np.array([10.0, 10.0, 10.0, 10.0, 0.08])
@@ -248,9 +248,9 @@ def test_five_percent_drops_never_command_out_of_limits_and_liveness_stays_right
                 assert all(0.0 <= d.signals[f"Tension{i}"] <= 70.0 for i in range(4))
             elif d.name == "ElongationSetpoint":
                 assert 0.025 <= d.signals["Length"] <= 0.1
-        truth = sim.emulator.truth()
+        truth = sim.control.truth()
         assert truth.faults == (0,) * 5 and truth.tensions_n.max() <= 70.0
-        emu = sim.emulator.counters
+        emu = sim.control.counters()
         assert emu.dropped_received > 0 and emu.dropped_sent > 0
         # The host's count of missing feedback frames matches what was really dropped.
         missed = sum(n.frames_missed for n in sim.driver.feedback().nodes)
@@ -258,7 +258,7 @@ def test_five_percent_drops_never_command_out_of_limits_and_liveness_stays_right
         assert 0.03 * feedback_sent < missed < 0.07 * feedback_sent
         assert missed <= emu.dropped_sent
         # A node that really dies is still found within the timeout under the same drops.
-        sim.emulator.silence("elongation")
+        sim.control.silence("elongation")
         with pytest.raises(DriverTimeoutError, match="elongation"):
             for _ in range(100):
                 sim.driver.heartbeat()
