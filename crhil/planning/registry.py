@@ -4,7 +4,9 @@ One table, read by the settings (valid names), ``crhil plan`` (its
 ``--planner`` choices, ``--paper-settings``), ``crhil bench planners`` (its
 rows, the ``default`` flag) and the plan file's reader. The runner is named
 by module and function and imported when used, as python-can names its
-backends.
+backends (``can/interfaces/__init__.py``'s ``BACKENDS``): this module
+imports no planner, so the planners may import the settings, which import
+this table, without a circle.
 
 The paper (Wang & Chen, section V) used R = 10, epsilon = 5, beta = 5 and
 solved psi straight at the random sample (delta beta R steps, here
@@ -38,7 +40,8 @@ class PlannerSpec:
     summary
         One line for help texts and the bench.
     runner
-        ``"module:function"`` taking ``(model, start, goals, config, *, rng, seed, clock, progress)``.
+        ``"module:function"`` taking ``(model, start, goals, config, *, rng, seed, clock, progress)``,
+        with the extender's factory after ``config`` when ``extender`` is set.
     defaults
         Our settings where this planner differs from ``PlannerConfig``'s.
     paper
@@ -54,12 +57,14 @@ class PlannerSpec:
     paper: Mapping[str, Any] = field(default_factory=dict)
     extender: str = ""
 
-    def run(self, *args: Any, **kwargs: Any) -> Any:
-        """Call the runner (imported on first use)."""
-        return _load(self.runner)(self, *args, **kwargs)
+    def run(self, model: Any, start: Any, goals: Any, config: Any, **kwargs: Any) -> Any:
+        """Call the runner, imported on first use; a one-tree runner is handed its extender's factory."""
+        extras = (resolve(self.extender),) if self.extender else ()
+        return resolve(self.runner)(model, start, goals, config, *extras, **kwargs)
 
 
-def _load(target: str) -> Callable[..., Any]:
+def resolve(target: str) -> Callable[..., Any]:
+    """The object a ``"module:function"`` string names, importing its module (python-can's ``_get_class_for_interface``)."""
     module, function = target.split(":")
     return getattr(importlib.import_module(module), function)  # type: ignore[no-any-return]
 
@@ -72,14 +77,14 @@ _SPECS = (
     # (plans/README.md, "The sampler's box and the charts").
     # Sweep halvings 3 (one-tree: 0): bar 14/20 -> 20/20 and passage 18/20 -> 20/20 on the split-step model.
     PlannerSpec("atlas-birrt-star", "bidirectional AtlasRRT*: start and goal trees on one atlas (the default)",
-                "crhil.planning.registry:_run_bidirectional",
+                "crhil.planning.bidirectional:run_bidirectional",
                 defaults={**_PAPER_ATLAS, "sweep_halvings": 3}, paper=_PAPER_ATLAS),
-    PlannerSpec("atlas-rrt-star", "the paper's AtlasRRT* (Table I)", "crhil.planning.registry:_run_one_tree",
+    PlannerSpec("atlas-rrt-star", "the paper's AtlasRRT* (Table I)", "crhil.planning.rrt_star:run_rrt_star",
                 paper=_PAPER_ATLAS, extender="crhil.planning.atlas_rrt_star:AtlasExtender"),
-    PlannerSpec("rrt-star-tau", "the paper's RRT*-tau baseline", "crhil.planning.registry:_run_one_tree",
+    PlannerSpec("rrt-star-tau", "the paper's RRT*-tau baseline", "crhil.planning.rrt_star:run_rrt_star",
                 defaults={"extension": 7.0}, paper={"extension": 7.0},
                 extender="crhil.planning.baselines:TauExtender"),
-    PlannerSpec("rrt-star-lambda-tau", "the paper's RRT*-(lambda,tau) baseline", "crhil.planning.registry:_run_one_tree",
+    PlannerSpec("rrt-star-lambda-tau", "the paper's RRT*-(lambda,tau) baseline", "crhil.planning.rrt_star:run_rrt_star",
                 defaults={"extension": 20.0}, paper={"extension": 20.0},
                 extender="crhil.planning.baselines:LambdaTauExtender"),
 )
@@ -96,16 +101,4 @@ def spec(name: str) -> PlannerSpec:
     return REGISTRY[name]
 
 
-def _run_one_tree(spec: PlannerSpec, model, start, goals, config, **kwargs):  # type: ignore[no-untyped-def]
-    from crhil.planning.rrt_star import run_rrt_star
-
-    return run_rrt_star(model, start, goals, config, _load(spec.extender), **kwargs)  # type: ignore[arg-type]
-
-
-def _run_bidirectional(spec: PlannerSpec, model, start, goals, config, **kwargs):  # type: ignore[no-untyped-def]
-    from crhil.planning.bidirectional import run_bidirectional
-
-    return run_bidirectional(model, start, goals, config, **kwargs)
-
-
-__all__ = ["DEFAULT_PLANNER", "PAPER_PLANNERS", "PLANNERS", "REGISTRY", "PlannerSpec", "spec"]
+__all__ = ["DEFAULT_PLANNER", "PAPER_PLANNERS", "PLANNERS", "REGISTRY", "PlannerSpec", "resolve", "spec"]
