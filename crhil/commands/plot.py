@@ -219,6 +219,8 @@ def run_series(log: Any, *, tip_model: Any = None, goal_tip_m: Any = None) -> di
     """
     import numpy as np
 
+    from crhil.records.topics import lambda_of
+
     first = [entries[0][0] for entries in log.messages.values() if entries]
     t0 = min(first) if first else 0
     out: dict[str, Any] = {"t0_ns": t0}
@@ -227,8 +229,9 @@ def run_series(log: Any, *, tip_model: Any = None, goal_tip_m: Any = None) -> di
     _, out["setpoint_length_m"] = _series(sp, "elongation_m", t0)
     out["measured_t_s"], out["measured_tensions_n"] = _series(fb, "tensions_n", t0)
     _, out["measured_length_m"] = _series(fb, "elongation_m", t0)
-    est = [(t, p) for t, p in log.messages.get("/estimate", []) if p.get("lam") is not None]
-    out["estimate_t_s"], lam = _series(est, "lam", t0)
+    # Older logs spelled lambda "lam" on /estimate: each record is read under either key.
+    est = [(t, {**p, "lambda": lambda_of(p)}) for t, p in log.messages.get("/estimate", []) if lambda_of(p) is not None]
+    out["estimate_t_s"], lam = _series(est, "lambda", t0)
     out["lambda"] = lam.reshape(-1, 6)
     _, std = _series(est, "std", t0)
     out["lambda_std"] = std.reshape(len(est), -1)[:, :6] if len(est) else np.zeros((0, 6))

@@ -73,6 +73,7 @@ from crhil.execution.supervisor import (
 from crhil.model import RobotParameters, StaticsModel
 from crhil.model.stability import Check, StabilityMode
 from crhil.records.run_log import RunLogWriter
+from crhil.records.topics import ESTIMATE
 from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
 
 DEFAULT_RATE_HZ = 500.0
@@ -554,7 +555,7 @@ class Executor:
             self._estimate_lam, self._estimate_tau = np.asarray(update.lam), np.asarray(update.tau)
             # Stamped with the sample's time: the estimate is of that moment.
             self.log.write("/estimate", out.sample_ns,
-                           out.estimate_record if out.estimate_record is not None else update.as_dict())
+                           out.estimate_record if out.estimate_record is not None else ESTIMATE.payload(update))
         for kind, message, extra in out.events:
             self._event(kind, message, **extra)
         if out.scene_entity is not None:

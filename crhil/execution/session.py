@@ -28,6 +28,7 @@ from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.realtime import emulator_priority, realtime, worker_thread
 from crhil.model import RobotParameters, World
 from crhil.records.run_log import RunLogWriter
+from crhil.records.topics import TRUTH
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -233,8 +234,7 @@ def _truth_recorder(control: Any, log: RunLogWriter) -> Callable[[int], bool]:
         if truth.time_ns == seen[1]:
             return True  # nothing new since the last sample
         seen[1] = truth.time_ns
-        log.write("/truth", t_ns, {"lambda": truth.lam.tolist(), "tau": truth.tau.tolist(),
-                                   "tip_position_m": truth.tip_position_m.tolist()})
+        log.write(TRUTH.name, t_ns, TRUTH.payload(truth))
         for e in events[seen[0]:]:
             log.event(t_ns, "snap" if e.kind == "snap" else "plant_lost",
                       f"plant {e.kind} ({e.cause}): tau {list(e.tau_from)} -> {list(e.tau_to)}",

@@ -54,6 +54,7 @@ from crhil.execution.realtime import worker_thread
 # work, which made 10 of a run's 11 overruns in its first 0.2 s).
 from crhil.execution.replan import ReplanFailed
 from crhil.records import foxglove
+from crhil.records.topics import ESTIMATE
 from crhil.trajectory import MotionState, Trajectory
 
 SWITCH_INTERVAL_S = 1e-4
@@ -249,7 +250,7 @@ class Supervision:
                 entity = foxglove.backbone_entity(backbone, t_ns=sample.t_ns, entity_id="estimate",
                                                   rgba=(0.1, 0.4, 1.0, 1.0))
         return self._status(sample, effect_ns, update=update, splice=splice, backbone_m=backbone,
-                            estimate_record=update.as_dict(), scene_entity=entity)
+                            estimate_record=ESTIMATE.payload(update), scene_entity=entity)
 
 
 class SynchronousSupervisor:

@@ -39,6 +39,7 @@ import numpy as np
 
 from crhil.errors import ConfigError
 from crhil.records import foxglove as fx
+from crhil.records.topics import lambda_of
 
 LAYOUT_PATH = Path(__file__).with_name("crhil-layout.json")
 DEFAULT_PORT = 8765
@@ -50,27 +51,6 @@ EVENT_BACKLOG = 1000  # events kept for the publisher; older ones are dropped on
 # Tendon tension [N] and length [m] on one scale when locating a setpoint on the plan.
 TAU_SCALE = np.array([1.0, 1.0, 1e3])
 
-_NUMBERS = {"type": "array", "items": {"type": "number"}}
-LIVE_SCHEMAS: dict[str, dict[str, Any]] = {
-    "/estimate/lambda": {
-        "title": "crhil.LiveLambda", "type": "object",
-        "description": "lambda = (m_x, m_y, m_z [N m], n_x, n_y, n_z [N]) and its uncertainty",
-        "properties": {"lambda": _NUMBERS, "std": _NUMBERS, "lower_2sigma": _NUMBERS, "upper_2sigma": _NUMBERS,
-                       "tau": _NUMBERS, "tau_std": _NUMBERS},
-    },
-    "/estimate/nis": {
-        "title": "crhil.LiveNis", "type": "object",
-        "description": "per sensor group: NIS, its degrees of freedom and the 95 % chi^2 bounds",
-        "additionalProperties": {"type": "object", "properties": {
-            "nis": {"type": "number"}, "dof": {"type": "integer"},
-            "lower": {"type": "number"}, "upper": {"type": "number"}}},
-    },
-    "/status": {
-        "title": "crhil.LiveStatus", "type": "object",
-        "properties": {"chart": {"type": "integer", "description": "current chart, -1 when in none"},
-                       "event": {"type": "string"}, "t_s": {"type": "number"}},
-    },
-}
 _COLORS = {"/scene/estimate": (0.1, 0.4, 1.0, 1.0), "/scene/plan": (0.9, 0.1, 0.1, 0.8),
            "/scene/truth": (0.1, 0.7, 0.2, 0.9)}
 
@@ -103,7 +83,7 @@ class LiveView:
         from foxglove.channels import LogChannel
 
         from crhil.model import StaticsModel
-        from crhil.records.run_log import TOPICS
+        from crhil.records.topics import FEEDBACK, LIVE, SETPOINTS
 
         if not 0 <= int(port) <= 65535:
             raise ConfigError(f"--live {port}: a port is an integer in [0, 65535]")
@@ -127,10 +107,10 @@ class LiveView:
                         for t in ("/scene/estimate", "/scene/plan", "/scene/truth", "/scene/world")}
         self._log_channel = LogChannel("/log", context=ctx)
         self._json: dict[str, Any] = {}
-        for topic, schema in {"/setpoints": TOPICS["/setpoints"], "/feedback": TOPICS["/feedback"],
-                              **LIVE_SCHEMAS}.items():
-            self._json[topic] = foxglove.Channel(
-                topic, message_encoding="json", context=ctx,
+        for t in (SETPOINTS, FEEDBACK, *LIVE):
+            schema = t.schema()
+            self._json[t.name] = foxglove.Channel(
+                t.name, message_encoding="json", context=ctx,
                 schema=foxglove.Schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()))
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[int, Any]] = {}
@@ -253,7 +233,7 @@ class LiveView:
         return (1.0 - s[k]) * shapes[k] + s[k] * shapes[k + 1]
 
     def _estimate(self, t_ns: int, p: dict[str, Any]) -> None:
-        lam, std = p.get("lam"), p.get("std")
+        lam, std = lambda_of(p), p.get("std")
         if lam is not None and std is not None:
             lam_a, std_a = np.asarray(lam, dtype=float), np.asarray(std, dtype=float)
             self._json["/estimate/lambda"].log({

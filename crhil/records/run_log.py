@@ -7,9 +7,9 @@ still queued; see ``RunLogWriter``); ``read_run_log`` reads such a file with
 the streaming reader (the indexed reader sees a file without footer as
 empty). ``close`` writes the MCAP summary section and footer.
 
-Topics: JSON messages, each with a JSON schema: ``/can/frames``,
-``/setpoints``, ``/feedback``, ``/estimate``, ``/events``, ``/loop/timing``,
-``/truth`` (simulated runs); and Foxglove's own messages, protobuf with the
+Topics: JSON messages, each with the JSON schema ``crhil.records.topics``
+gives it: ``/can/frames``, ``/setpoints``, ``/feedback``, ``/estimate``,
+``/events``, ``/loop/timing``, ``/truth`` (simulated runs); and Foxglove's own messages, protobuf with the
 SDK's schemas (``crhil.records.foxglove``): ``/backbone``
 (``foxglove.SceneUpdate``) and ``/log`` (``foxglove.Log``, one per event;
 ``read_run_log`` keeps these as bytes). Every run that started ends with an
@@ -38,90 +38,12 @@ from mcap.writer import CompressionType, Writer
 from crhil.errors import RecordFileError
 from crhil.io_paths import create_exclusive
 from crhil.records import foxglove
+from crhil.records.topics import RUN_LOG
 
-RUN_LOG_SCHEMA_VERSION = 1
+# 2: /estimate spells lambda "lambda" (1 wrote "lam"); every JSON topic forbids keys its schema lacks.
+RUN_LOG_SCHEMA_VERSION = 2
 PROFILE = "crhil-run"
 
-TOPICS: dict[str, dict[str, Any]] = {
-    "/can/frames": {
-        "title": "crhil.CanFrames",
-        "description": "the CAN frames of one control cycle, in bus order",
-        "type": "object",
-        "properties": {
-            "frames": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {
-                        "t_ns": {"type": "integer"},
-                        "direction": {"enum": ["tx", "rx"]},
-                        "arbitration_id": {"type": "integer"},
-                        "is_extended_id": {"type": "boolean"},
-                        "dlc": {"type": "integer"},
-                        "data": {"type": "string", "description": "payload, hex"},
-                    },
-                    "required": ["t_ns", "direction", "arbitration_id", "data"],
-                },
-            },
-        },
-        "required": ["frames"],
-    },
-    "/setpoints": {
-        "title": "crhil.Setpoint",
-        "type": "object",
-        "properties": {
-            "t_s": {"type": "number"},
-            "tau": {"type": "array", "items": {"type": "number"}},
-            "tensions_n": {"type": "array", "items": {"type": "number"}},
-            "elongation_m": {"type": "number"},
-        },
-    },
-    "/feedback": {
-        "title": "crhil.Feedback",
-        "type": "object",
-        "properties": {
-            "tensions_n": {"type": "array", "items": {"type": "number"}},
-            "excursions_m": {"type": "array", "items": {"type": "number"}},
-            "elongation_m": {"type": "number"},
-        },
-    },
-    "/estimate": {
-        "title": "crhil.Estimate",
-        "type": "object",
-        "properties": {
-            "lambda": {"type": "array", "items": {"type": "number"}},
-            "tau": {"type": "array", "items": {"type": "number"}},
-            "nis": {"type": "object"},
-            "chart": {"type": ["integer", "null"]},
-        },
-    },
-    "/truth": {
-        "title": "crhil.Truth",
-        "description": "the emulator's true state (simulated runs only)",
-        "type": "object",
-        "properties": {
-            "lambda": {"type": "array", "items": {"type": "number"}},
-            "tau": {"type": "array", "items": {"type": "number"}},
-            "tip_position_m": {"type": "array", "items": {"type": "number"}},
-        },
-    },
-    "/events": {
-        "title": "crhil.Event",
-        "type": "object",
-        "properties": {"kind": {"type": "string"}, "message": {"type": "string"}},
-        "required": ["kind", "message"],
-    },
-    "/loop/timing": {
-        "title": "crhil.LoopTiming",
-        "type": "object",
-        "properties": {
-            "cycle": {"type": "integer"},
-            "compute_us": {"type": "number"},
-            "lateness_us": {"type": "number"},
-            "overrun": {"type": "boolean"},
-        },
-    },
-}
 BACKBONE_TOPIC = "/backbone"
 LOG_TOPIC = "/log"
 
@@ -183,9 +105,10 @@ class RunLogWriter:
         self._channels: dict[str, int] = {}
         self._sinks: list[Any] = []
         self.counts: dict[str, int] = defaultdict(int)
-        for topic, schema in TOPICS.items():
+        for json_topic in RUN_LOG:
+            schema = json_topic.schema()
             sid = self._writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
-            self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+            self._channels[json_topic.name] = self._writer.register_channel(json_topic.name, "json", sid)
         for topic, name in ((BACKBONE_TOPIC, foxglove.SCENE_UPDATE_SCHEMA_NAME), (LOG_TOPIC, foxglove.LOG_SCHEMA_NAME)):
             _, encoding, data = foxglove.official_schema(name)
             sid = self._writer.register_schema(name, encoding, data)

@@ -41,7 +41,7 @@ def test_unperturbed_scenario2_estimate_tracks_the_true_lambda(scenario2, tmp_pa
     errors_m, errors_n = [], []
     for t_ns, est in log.messages["/estimate"]:
         i = int(np.argmin(np.abs(times - t_ns)))
-        err = np.asarray(est["lam"]) - lams[i]
+        err = np.asarray(est["lambda"]) - lams[i]
         errors_m.append(np.max(np.abs(err[:3])))
         errors_n.append(np.max(np.abs(err[3:])))
     # Stated bound (the truth is sampled every 4 ms while the rig moves, so
@@ -96,7 +96,7 @@ def test_a_prior_on_the_wrong_branch_is_corrected_from_tensions_and_excursions(b
     log = read_run_log(tmp_path / "run.mcap")
     estimates = log.messages["/estimate"]
     t0 = estimates[0][0]
-    on_start = [t for t, e in estimates if np.linalg.norm(np.asarray(e["lam"]) - start.lam) < 0.05 * np.linalg.norm(start.lam - goal.lam)]
+    on_start = [t for t, e in estimates if np.linalg.norm(np.asarray(e["lambda"]) - start.lam) < 0.05 * np.linalg.norm(start.lam - goal.lam)]
     assert on_start, "the estimator never found the true branch"
     # Stated: within 0.1 s (5 updates at 50 Hz) of the first update.
     assert (on_start[0] - t0) / 1e9 <= 0.1

@@ -87,7 +87,7 @@ def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_s
         assert np.array_equal(old.lam, new.lam) and np.array_equal(old.tau, new.tau)
         assert np.array_equal(old.covariance, new.covariance)
         # ... and what the run logged is that estimate (JSON floats round-trip exactly).
-        assert entry["lam"] == old.lam.tolist() and entry["tau"] == old.tau.tolist(), t_ns
+        assert entry["lambda"] == old.lam.tolist() and entry["tau"] == old.tau.tolist(), t_ns
     assert sum(o.backbone_m is not None for o in outputs) >= 5
 
     # The same log through the filterpy implementation the lean estimator replaced (the session's own
