@@ -57,24 +57,23 @@ def _execute_at_once(plan, tmp_path, rig_texts: dict[str, str]) -> dict[str, tup
 
 
 @pytest.mark.parametrize("loss", [0.05, 0.2])
-def test_frame_loss_completes_or_stops_safe(scenario2_plan, tmp_path, loss) -> None:
-    codes = []
+def test_frame_loss_up_to_a_fifth_of_the_frames_still_completes(scenario2_plan, tmp_path, loss) -> None:
+    # Each run is deterministic (simulated clock, seeded loss): on these four seeds every run
+    # completes, at 5 % and at 20 % loss, with the drives' safe end.
     runs = _execute_at_once(scenario2_plan, tmp_path, {
         f"seed{seed}": f"[rig]\nseed = {seed}\n\n[faults]\nframe_loss = {loss}\n" for seed in range(4)})
     for seed in range(4):
         out, log_path = runs[f"seed{seed}"]
-        assert out.returncode in SAFE_CODES, (seed, out.returncode, out.stderr)
+        assert out.returncode == 0, (seed, out.returncode, out.stderr)
         s = json.loads(out.stdout)
         assert s["limit_violations"] == 0, (seed, s["message"])
-        assert s["exit_code"] == out.returncode and s["completed"] == (out.returncode == 0)
+        assert s["exit_code"] == 0 and s["completed"]
         log = read_run_log(log_path)
-        assert_safe_end(log, out.returncode)
+        assert_safe_end(log, 0)
         # The loss really happened, at about the rate asked for.
         total = s["emulator_frames_received"] + s["emulator_frames_sent"] + s["emulator_frames_dropped"]
         assert 0.5 * loss < s["emulator_frames_dropped"] / total < 1.5 * loss
         assert log.config()["run"]["rig"]["faults"]["frame_loss"] == loss
-        codes.append(out.returncode)
-    print(f"frame loss {loss:.0%}: exit codes {codes}")  # noqa: T201
 
 
 @pytest.mark.parametrize("fault,node,code,word", [

@@ -131,8 +131,7 @@ def test_a_replan_starts_from_the_estimate_clamped_into_the_limits(plan_and_mode
     monitor.on_estimate(0.0, _Update(eq.lam + np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau),
                         MotionState.at_rest(start.tau))
     kind, message, extra = events[-1]
-    assert kind in ("replan", "replan_failed") and "outside" not in message
-    assert extra.get("status", "exact") != "invalid_start"
+    assert kind == "replan" and "outside" not in message, (message, extra)
 
 
 def test_a_replan_off_the_real_clock_is_the_same_beside_a_busy_loop(plan_and_model) -> None:

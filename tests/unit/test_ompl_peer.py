@@ -89,12 +89,15 @@ def test_ompl_peer_plans_on_branches_past_its_start():
     pytest.importorskip("ompl")
     from crhil.bench.planners import _ompl_run
 
-    result = _ompl_run("branches", 0, 1.0, "RRTConnect", "energy")
+    # With a fixed seed OMPL draws the same samples on any machine; only how far it gets in a
+    # given CPU time varies. Seed 0 reaches the goal after about 30 nodes (measured 0.6-1 s of CPU
+    # on a loaded 2-core machine; seeds 1 and 2 find no path in 20 s), so a 10 s limit leaves it
+    # a path with room to spare, and the bench's edge check runs on it.
+    result = _ompl_run("branches", 0, 10.0, "RRTConnect", "energy")
     assert "error" not in result, result
     assert result["validity_checks"] > 10 and result["nodes"] >= 2 and result["charts"] > 2
-    assert result["cpu_s"] >= 0.5 or result["success"]  # it ran until its CPU limit or a path
-    if result["success"]:
-        assert result["edges"] >= 1 and 0 <= result["edges_valid"] <= result["edges"]
+    assert result["success"] and result["cpu_s"] < 10.0
+    assert result["edges"] >= 1 and result["edges_valid"] == result["edges"]
 
 
 def test_parallel_ompl_runs_land_in_their_own_rows(monkeypatch):

@@ -157,15 +157,16 @@ def test_continuation_will_not_join_two_branches_at_one_tau(scenario1):
 
 @pytest.mark.parametrize("planner", ["rrt-star-tau", "rrt-star-lambda-tau"])
 def test_baselines_run_and_keep_the_edge_rule(scenario2, planner):
+    # Seed 0 reaches the goal within 40 nodes with either baseline (seed 1 does not with
+    # RRT*-(lambda,tau)): a fixed seed whose outcome is known keeps the test determined.
     result = _plan(scenario2, seed=0, planner=planner, max_nodes=40)
-    assert result.status in (PlanStatus.EXACT, PlanStatus.NO_PATH)
+    assert result.status is PlanStatus.EXACT
     assert result.planner == planner
     model = _model(scenario2)
     for node in result.tree:
         assert model.solve(node.tau, node.lam).rank_valid
-    if result.success:
-        assert result.charts, "baseline paths get charts built along them"
-        assert {w.chart_id for w in result.path} <= {c.chart_id for c in result.charts}
+    assert result.charts, "baseline paths get charts built along them"
+    assert {w.chart_id for w in result.path} <= {c.chart_id for c in result.charts}
 
 
 def test_a_step_cut_short_only_by_the_swept_test_gets_its_own_halvings():
