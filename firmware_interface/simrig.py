@@ -54,7 +54,7 @@ from firmware_interface.driver import DEFAULT_NODE_TIMEOUT_S, FrameHook, HostDri
 from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth
 from firmware_interface.plant import PlantEvent
 from firmware_interface.protocol import DEFAULT_CONTROL_RATE_HZ, DriveState, FaultCode
-from firmware_interface.rig import MAX_FAULT_DELAY_S, RigParameters
+from firmware_interface.rig import MAX_FAULT_DELAY_S, STANDARD_GRAVITY_M_PER_S2, RigParameters
 
 _channels = itertools.count()
 Setpoints = Callable[[int], tuple[np.ndarray, float]]
@@ -71,7 +71,6 @@ STOP_TIMEOUT_S = 5.0
 """Grace after SIGTERM before an emulator process is killed."""
 INJECTIONS = ("set_drop_rate", "set_delay", "stick_sensor", "silence", "reset", "hang_reference_mass", "place")
 """The emulator's injection (and placing) methods a ``SimControl`` forwards."""
-STANDARD_GRAVITY = 9.80665
 
 
 def new_control_token() -> str:
@@ -98,7 +97,7 @@ def check_injection(op: str, args: list[Any], rig: RigParameters) -> None:
         raise ConfigError(f"set_delay: delay_s must lie in [0, {MAX_FAULT_DELAY_S:g}] s (RIG.toml's "
                           f"faults.delay_s range), got {args[0]!r}")
     if op == "hang_reference_mass" and len(args) > 1 and args[1] is not None:
-        top = rig.overload_tension_n / STANDARD_GRAVITY
+        top = rig.overload_tension_n / STANDARD_GRAVITY_M_PER_S2
         if not 0.0 <= number(1, "mass_kg") <= top:
             raise ConfigError(f"hang_reference_mass: mass_kg must lie in [0, {top:.3g}] kg (its weight below the "
                               f"rig's {rig.overload_tension_n:g} N overload), got {args[1]!r}")
