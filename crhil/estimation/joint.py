@@ -77,20 +77,6 @@ class WorldEstimate:
     model: StaticsModel
     updates: int
 
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "status": self.status,
-            "nis": None if not math.isfinite(self.nis) else float(self.nis),
-            "theta": [float(v) for v in self.theta],
-            "std": [float(v) for v in self.std],
-            "names": list(self.names),
-            "excited": list(self.excited),
-            "readable": self.readable,
-            "inflations": self.inflations,
-            "held": self.held,
-            "updates": self.updates,
-        }
-
 
 class JointEstimator:
     """The EKF of (lambda, tau) in a world the world filter estimates beside it.

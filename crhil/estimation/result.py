@@ -156,5 +156,4 @@ class EstimatorUpdate:
             "newly_flagged": list(self.newly_flagged),
             "relocalized": self.relocalized,
             "predicted_residual": _floats(self.predicted_residual),
-            **({} if self.world is None else {"world": self.world.as_dict()}),
         }

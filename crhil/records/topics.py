@@ -143,6 +143,23 @@ GROUP = Topic("", "crhil.EstimateGroup", {
 })
 
 # From an ``EstimatorUpdate``.
+# The world the estimator estimated beside the configuration (``crhil.estimation.joint.WorldEstimate``).
+WORLD = Topic("/estimate.world", "crhil.WorldEstimate", {
+    "status": Field(STRING, lambda w: w.status, "the last world correction: accepted, inflated, held, "
+                    "unexplained, unsolved"),
+    "nis": Field(MEASURED, lambda w: _finite_or_none(w.nis), "its excursions' NIS"),
+    "theta": Field(NUMBERS, lambda w: floats(w.theta), "obstacle offsets [m] and log stiffness scales, "
+                   "then the backbone's log stiffness scale"),
+    "std": Field(NUMBERS, lambda w: floats(w.std), "theta's one-sigma"),
+    "names": Field(STRINGS, lambda w: list(w.names)),
+    "excited": Field(STRINGS, lambda w: list(w.excited), "the parameters the readings told more about than "
+                     "the prior did"),
+    "readable": Field({"type": "object"}, lambda w: w.readable, "theta and sigma in mm and stiffness factors"),
+    "inflations": Field(INTEGER, lambda w: w.inflations, "persistent disagreements taken"),
+    "held": Field(INTEGER, lambda w: w.held, "single-frame outliers dropped"),
+    "updates": Field(INTEGER, lambda w: w.updates, "world corrections so far"),
+})
+
 ESTIMATE = Topic("/estimate", "crhil.Estimate", {
     "cycle": Field(INTEGER, lambda u: u.cycle, "estimator update count"),
     "lambda": Field(NUMBERS, lambda u: floats(u.lam), "(6,) [N m, N]"),
@@ -153,6 +170,9 @@ ESTIMATE = Topic("/estimate", "crhil.Estimate", {
     "newly_flagged": Field(STRINGS, lambda u: list(u.newly_flagged)),
     "relocalized": Field(BOOLEAN, lambda u: u.relocalized),
     "predicted_residual": Field(NUMBERS, lambda u: floats(u.predicted_residual)),
+    "world": Field({**WORLD.schema(), "type": ["object", "null"]},
+                   lambda u: None if getattr(u, "world", None) is None else WORLD.payload(u.world),
+                   "the world estimated beside it (null: the configuration only)"),
 })
 
 # From the emulator's ``GroundTruth``.

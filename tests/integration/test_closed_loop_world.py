@@ -54,7 +54,7 @@ def test_the_closed_loop_learns_the_world_and_reaches_the_goal_the_open_loop_mis
     assert closed_s["final_tip_error_mm"] < 0.25 * open_s["final_tip_error_mm"]
     aims = [e for e in log.payloads("/events") if e["kind"] == "aim"]
     assert aims and aims[0]["predicted_miss_mm"] > 0.25
-    worlds = [p["world"] for p in log.payloads("/estimate") if "world" in p]
+    worlds = [p["world"] for p in log.payloads("/estimate") if p.get("world")]
     assert worlds and worlds[-1]["updates"] >= 20
     last = worlds[-1]
     # The first ball's offset along x and its stiffness were learnt in the right direction.
