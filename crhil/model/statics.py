@@ -325,9 +325,10 @@ class StaticsModel:
         return self.residual_jacobian(lam, tau)[0]
 
     def tangent_basis(self, lam: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """The paper's chart basis Phi = [-F_lambda^-1 F_tau; I], (9, 3)."""
-        _, f_lam, f_tau = self.residual_jacobian(lam, tau)
-        return np.vstack([-np.linalg.solve(f_lam, f_tau), np.eye(3)])
+        """The paper's chart basis Phi = [-F_lambda^-1 F_tau; I], (9, 3) (``crhil.model.branches.basis``)."""
+        from crhil.model import branches  # branches builds on this module
+
+        return branches.basis(branches.tangent_at(self, lam, tau))
 
     def measure(self, lam: np.ndarray, tau: np.ndarray) -> Measurement:
         """Predicted tendon excursions and residual with their Jacobians."""

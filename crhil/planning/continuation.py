@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
+from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome, follow
 from crhil.planning import sweep
 from crhil.planning.atlas import Metric
 
@@ -224,8 +225,15 @@ class Edge:
         return self.states[-1]
 
 
-def _lam_norm(metric: Metric, dlam: np.ndarray) -> float:
-    return math.sqrt(np.dot(dlam * metric.diagonal[:6], dlam))
+def _cost_mm(parent: State, states: tuple[State, ...]) -> float:
+    """Tip path length [mm] from ``parent`` through ``states``."""
+    cost_m = 0.0
+    prev = parent
+    for state in states:
+        tip_move = state.tip_position_m - prev.tip_position_m
+        cost_m += math.sqrt(tip_move.dot(tip_move))  # np.linalg.norm's own arithmetic
+        prev = state
+    return cost_m * 1e3
 
 
 def continue_edge(
@@ -241,7 +249,8 @@ def continue_edge(
     max_iterations: int | None = None,
     partial: bool = False,
 ) -> Edge:
-    """Follow the branch through ``parent`` to ``tau_target``.
+    """Follow the branch through ``parent`` to ``tau_target`` (``crhil.model.branches.follow``
+    with the swept-backbone test between consecutive states).
 
     Parameters
     ----------
@@ -263,101 +272,34 @@ def continue_edge(
         shorter edge (``truncated``) instead of nothing: RRT's extend, which
         keeps the progress the solves already paid for.
     """
-    tau_target = np.asarray(tau_target, dtype=float)
-    dtau = tau_target - parent.tau
-    dlam = np.asarray(slope, dtype=float)
-    total = math.sqrt(_lam_norm(metric, dlam) ** 2 + metric.tau_norm(dtau) ** 2)
-    n = max(1, math.ceil(total / settings.step))
-    base_h = 1.0 / n
-    states: list[State] = []
-    prev = parent
-    prev_s = 0.0
-    secant: np.ndarray | None = None  # d lambda / d s from the last two states
-    cost_m = 0.0
-    solves = 0
-    h = base_h
-    halvings = 0
-    # The swept test's own halvings never take a step below this: near a
-    # solid the allowed step shrinks with the clearance, and an edge that
-    # creeps towards contact must end, not halve for ever.
-    sweep_floor = 1.5 * base_h / 2.0 ** settings.sweep_halvings
-    swept = False  # a step since the last accepted one was halved for the sweep
-    halvings_allowed = settings.max_halvings if max_halvings is None else max_halvings
-    iterations = settings.max_iterations if max_iterations is None else max_iterations
-
-    def fail(reason: str) -> Edge:
-        if partial and states:
-            return Edge(True, tuple(states), cost_m * 1e3, solves, reason, truncated=True)
-        return Edge(False, (), 0.0, solves, reason)
-    while prev_s < 1.0 - 1e-12:
-        s = min(1.0, prev_s + h)
-        rate = dlam if secant is None else secant
-        guess = prev.lam + (s - prev_s) * rate
-        tau = parent.tau + s * dtau
+    follow_settings = FollowSettings(
+        step=settings.step,
+        max_halvings=settings.max_halvings if max_halvings is None else max_halvings,
+        between_halvings=settings.sweep_halvings,
+        max_correction=settings.max_correction,
+        keep_det_sign=settings.det_sign_fixed,
         # Plain Newton: the step budget (max_iterations) and the branch-jump
         # test are tuned for its quadratic convergence. Its first step may
         # take the previous point's exact F_lambda (``reuse_jacobian``).
-        eq = model.solve(tau, guess, max_iterations=iterations, quasi_newton=False,
-                         max_halvings=settings.newton_halvings,
-                         jacobian_guess=prev.jacobian_lambda if settings.reuse_jacobian else None)
-        solves += 1
-        reason = ""
-        if not eq.converged:
-            reason = f"no convergence ({eq.status})"
-        elif eq.clearance_m <= 0.0:
-            return fail("collision")
-        elif not eq.rank_stable:
-            return fail("rank-deficient F_lambda")
-        elif settings.det_sign_fixed and eq.det_sign != parent.det_sign:
-            return fail("det F_lambda changed sign")
-        else:
-            predicted = math.sqrt(_lam_norm(metric, guess - prev.lam) ** 2
-                                  + metric.tau_norm(tau - prev.tau) ** 2)
-            correction = _lam_norm(metric, eq.lam - guess)
-            if correction > settings.max_correction * max(predicted, 1e-9):
-                reason = "branch jump"
-            else:
-                # The shape only for a step that stayed on its branch.
-                state = State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign,
-                              model.backbone_m(eq), eq.jacobian_lambda)
-                if not swept_clear(model, prev, state):
-                    reason = _SWEPT
-                elif lam_target is not None and s == 1.0:
-                    # The last step of an edge onto a known node: off the
-                    # node the edge fails whatever the check would say; on
-                    # it, the point is that node (one converged solution at
-                    # its tau, F_lambda of full rank, within
-                    # ``match_tolerance``), whose check passed when it joined
-                    # the tree.
-                    if _lam_norm(metric, eq.lam - lam_target) > settings.match_tolerance:
-                        return Edge(False, (), 0.0, solves, "arrived on another branch")
-                else:
-                    # Last: the dearest test, run only on a point that passed the rest.
-                    verdict = settings.check(model, eq)
-                    if not verdict.ok:
-                        return fail(verdict.reason)
-        if reason:
-            # The sweep's own halvings, down to the floor; a step that passed
-            # only after them is followed by one twice its size (below).
-            if reason is _SWEPT and h > sweep_floor:
-                swept = True
-            elif halvings >= halvings_allowed:
-                return fail(reason)
-            else:
-                halvings += 1
-            h *= 0.5
-            continue
-        tip_move = eq.tip_position_m - prev.tip_position_m
-        cost_m += math.sqrt(tip_move.dot(tip_move))  # np.linalg.norm's own arithmetic
-        if s > prev_s:
-            secant = (eq.lam - prev.lam) / (s - prev_s)
-        states.append(state)
-        prev, prev_s = state, s
-        if swept:
-            # Near a solid the clearance sets the step: the next one starts
-            # at twice this one, not at the full step that just failed.
-            h = min(base_h, 2.0 * h)
-            swept = False
-        else:
-            h = base_h
-    return Edge(True, tuple(states), cost_m * 1e3, solves)
+        max_iterations=settings.max_iterations if max_iterations is None else max_iterations,
+        quasi_newton=False,
+        newton_halvings=settings.newton_halvings,
+        reuse_jacobian=settings.reuse_jacobian,
+        match_tolerance=settings.match_tolerance,
+        exact_end=False,
+    )
+
+    def state_of(eq: Equilibrium) -> State:
+        return State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq),
+                     eq.jacobian_lambda)
+
+    def swept(a: State, b: State) -> str:
+        return "" if sweep.swept_clear(model.world, a.backbone, b.backbone) else _SWEPT
+
+    done = follow(model, parent, tau_target, settings.check, settings=follow_settings, slope=slope,
+                  metric=metric.diagonal, lam_to=lam_target, point=state_of, between=swept)
+    if done.outcome is Outcome.REACHED:
+        return Edge(True, done.states, _cost_mm(parent, done.states), done.solves)
+    if partial and done.states and done.reason != ARRIVED_ELSEWHERE:
+        return Edge(True, done.states, _cost_mm(parent, done.states), done.solves, done.reason, truncated=True)
+    return Edge(False, (), 0.0, done.solves, done.reason)

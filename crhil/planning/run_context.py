@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from crhil.model import Check, StabilityMode, StaticsModel
+from crhil.model import Check, StabilityMode, StaticsModel, branches
 from crhil.planning.atlas import Metric
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
 from crhil.planning.endpoints import resolve_ends
@@ -96,8 +96,7 @@ class RunContext:
     def tangent_at(self, state: State) -> np.ndarray:
         """d lambda / d tau (6, 3) at ``state``: the top block of Phi = [-F_lambda^-1 F_tau; I]."""
         self.counters.tangents += 1
-        _, f_lam, f_tau = self.model.residual_jacobian(state.lam, state.tau)
-        return -np.linalg.solve(f_lam, f_tau)
+        return branches.tangent_at(self.model, state.lam, state.tau)
 
     def edge(self, a: State, tau: np.ndarray, slope: np.ndarray, lam_target: np.ndarray | None,
              optional: bool = False) -> Edge:
