@@ -137,7 +137,7 @@ from crhil.estimation.sensors import (
     EstimationError,
     SensorReading,
 )
-from crhil.model import Measurement, StaticsModel
+from crhil.model import Measurement, StaticsModel, branches
 from crhil.model.stability import Check
 from crhil.model.statics import backend_for
 
@@ -394,11 +394,17 @@ class ManifoldEstimator:
         return self._last
 
     def _scaled_tangent(self, f_jacobians: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """Phi = [-F_lambda^-1 F_tau; I] in scaled units (``branches.tangent``, scaled)."""
         f_lam, f_tau = f_jacobians
-        return self._tangent_from(np.linalg.solve(f_lam, f_tau))
+        phi = self._tangent_tail.copy()
+        # -a * d is a * -d, bit for bit: the same Phi as ``_tangent_from``'s.
+        np.multiply(branches.tangent(f_lam, f_tau), self._tangent_scale[:6], out=phi[:6])
+        return phi
 
     def _tangent_from(self, f_lam_inv_f_tau: np.ndarray) -> np.ndarray:
-        """Phi = [-F_lambda^-1 F_tau; I] in scaled units, from F_lambda^-1 F_tau (6, 3)."""
+        """Phi = [-F_lambda^-1 F_tau; I] in scaled units, from F_lambda^-1 F_tau (6, 3) that the
+        corrector's one factorisation of F_lambda already solved (``branches.tangent``'s sign is in
+        the scale)."""
         phi = self._tangent_tail.copy()
         # -a * d is a * -d, bit for bit.
         np.multiply(f_lam_inv_f_tau, self._neg_tangent_head, out=phi[:6])
@@ -866,14 +872,10 @@ class ManifoldEstimator:
         sigma = self.config.excursion_std_m
         best: tuple[float, np.ndarray, Measurement] | None = None
         current_misfit = np.inf
-        seen: list[np.ndarray] = []
-        for k, seed in enumerate([x[:6], None, *self._branch_hints]):
-            eq = model.solve(tau, seed)
-            # A shape through an obstacle's solid, or a saddle of the energy,
-            # is no place the rod can be.
-            if not self.check(model, eq).ok or any(np.allclose(eq.lam, other, rtol=0.0, atol=1e-6) for other in seen):
-                continue
-            seen.append(eq.lam)
+        # A shape through an obstacle's solid, or a saddle of the energy,
+        # is no place the rod can be: ``check`` decides which count.
+        found = branches.equilibria_at(model, tau, [x[:6], None, *self._branch_hints], self.check)
+        for k, eq in found.items():
             meas = model.measure(eq.lam, tau)
             misfit = float(np.sum(((excursion_m - meas.tendon_excursions_m)[usable] / sigma) ** 2))
             if k == 0:

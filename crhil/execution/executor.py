@@ -70,7 +70,7 @@ from crhil.execution.supervisor import (
     SupervisorRunner,
     make_supervisor,
 )
-from crhil.model import RobotParameters, StaticsModel
+from crhil.model import RobotParameters, StaticsModel, branches
 from crhil.model.stability import Check, StabilityMode
 from crhil.records.run_log import RunLogWriter
 from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
@@ -730,9 +730,8 @@ class Executor:
         lams = np.asarray(self.plan.lams, dtype=float)
         # A few seeds, not every waypoint: this runs while the drives hold.
         picks = sorted({len(lams) // 3, (2 * len(lams)) // 3, len(lams) - 1} - {0})
-        for guess in (None, *lams[picks]):
-            eq = self.model.solve(tau, guess)
-            if not usable(self.model, eq).ok or np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
+        for eq in branches.equilibria_at(self.model, tau, [None, *lams[picks]], usable).values():
+            if np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
                 continue
             e = self.model.measure(eq.lam, tau).tendon_excursions_m
             if np.linalg.norm(excursions - e) < fit_m:

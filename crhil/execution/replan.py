@@ -34,7 +34,7 @@ import numpy as np
 
 from crhil.errors import CrhilError
 from crhil.execution.plan_view import ExecutionPlan
-from crhil.model import StaticsModel
+from crhil.model import StaticsModel, branches
 from crhil.model.stability import Check
 from crhil.planning import path_charts
 from crhil.planning.atlas import Chart, ChartKey
@@ -267,23 +267,12 @@ class ChartMonitor:
         wins. Usable is ``check``'s verdict: a saddle is refused (the local
         planner would refuse to start there, and the robot is not on one).
         """
-        eq = self.model.solve(tau, lam)
-        if self.check(self.model, eq).ok:
-            return eq.lam
-        seeds = []
-        for angle in np.linspace(np.pi / 6.0, 2.0 * np.pi, 11, endpoint=False):
-            c, s = np.cos(angle), np.sin(angle)
-            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            seeds.append(np.concatenate([rot @ lam[:3], rot @ lam[3:]]))
-        seeds.extend(self.lams)  # the path's own shapes
-        best: tuple[float, np.ndarray] | None = None
-        for seed in seeds:
-            eq = self.model.solve(tau, seed)
-            if self.check(self.model, eq).ok:
-                d = float(np.linalg.norm(eq.lam - lam))
-                if best is None or d < best[0]:
-                    best = (d, eq.lam)
-        return lam if best is None else best[1]
+        here = branches.equilibria_at(self.model, tau, [lam], self.check)
+        if here:
+            return here[0].lam
+        found = branches.equilibria_at(self.model, tau, [*branches.turned_seeds(lam, 11), *self.lams], self.check)
+        best = branches.nearest(list(found.values()), lam)
+        return lam if best is None else best.lam
 
 
 def _named(key: ChartKey | None) -> str:
