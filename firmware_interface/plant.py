@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crhil.model import RobotParameters, StaticsModel, World
-from crhil.model.stability import Check, describe_instability, fall, stability
+from crhil.model import RobotParameters, StaticsModel, World, branches
+from crhil.model.stability import Check, Verdict, describe_instability, fall, stability
 from crhil.model.statics import DEFAULT_STEPS, Equilibrium
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,19 @@ JUMP_LAMBDA0 = 0.5
 # Where a rod can rest: converged, full rank, collision-free, index 0 (the
 # inner-loop form: a snap tries a dozen seeds).
 RESTING = Check(explain=False)
+# One warm-started solve at the new actuation, the first thing tried.
+_DIRECT = branches.FollowSettings(steps=1, secant=False, max_lambda0_jump=JUMP_LAMBDA0)
+
+
+def _subdivided(n: int) -> branches.FollowSettings:
+    """``n`` equal steps, each predicted by the start's tangent; Lambda(0) may move further per step
+    the fewer there are."""
+    return branches.FollowSettings(steps=n, secant=False, max_lambda0_jump=JUMP_LAMBDA0 * max(4.0 / n, 1.0),
+                                   exact_end=False)
+
+
+def _converged(model: StaticsModel, eq: Equilibrium) -> Verdict:
+    return Verdict(eq.converged, "" if eq.converged else "not converged")
 
 
 @dataclass(frozen=True, slots=True)
@@ -207,78 +220,54 @@ class Plant:
         if jac is None:
             return None
         try:
-            tangent = -np.linalg.solve(jac[:, :6], jac[:, 6:])
+            tangent = branches.tangent(jac[:, :6], jac[:, 6:])
         except np.linalg.LinAlgError:
             return None
         return tangent if np.all(np.isfinite(tangent)) else None
 
-    def _predict(self, lam: np.ndarray, tangent: np.ndarray | None, dtau: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _slope(tangent: np.ndarray | None, dtau: np.ndarray, n: int) -> np.ndarray | None:
         # Follow the branch's tangent: a shape that is not its neighbour's is
         # reached by Newton only if it is really the nearest; near a singular
-        # F_lambda the tangent is unreliable, so a long prediction is dropped.
-        if tangent is None:
-            return lam
-        step = tangent @ dtau
-        return lam + step if float(np.linalg.norm(step)) <= JUMP_LAMBDA0 else lam
+        # F_lambda the tangent is unreliable, so a long prediction (over one
+        # of the n steps) is dropped.
+        if tangent is None or float(np.linalg.norm(tangent @ (dtau / n))) > JUMP_LAMBDA0:
+            return None
+        return tangent @ dtau
 
     def _continue(self, lam: np.ndarray, tau_from: np.ndarray,
                   tau_to: np.ndarray) -> tuple[Equilibrium | None, str]:
         tangent = self._tangent()
-        eq = self.model.solve(tau_to, self._predict(lam, tangent, tau_to - tau_from))
-        if eq.converged and float(np.linalg.norm(eq.lambda0 - self._lambda0)) <= JUMP_LAMBDA0:
-            return eq, ""
+        dtau = tau_to - tau_from
+        start = branches.Point(lam, tau_from, self._lambda0)
+        direct = branches.follow(self.model, start, tau_to, settings=_DIRECT, slope=self._slope(tangent, dtau, 1))
+        if direct.outcome is branches.Outcome.REACHED:
+            return direct.states[-1], ""
         for n in SUBDIVISIONS:
-            sub = self._subdivided(lam, tau_from, tau_to, n, tangent)
-            if sub is not None:
+            sub = branches.follow(self.model, start, tau_to, settings=_subdivided(n),
+                                  slope=self._slope(tangent, dtau, n))
+            if sub.outcome is branches.Outcome.REACHED:
                 # Continuation in small steps defines the branch; a direct
                 # step that landed elsewhere had jumped branches numerically.
-                return sub, ""
+                return sub.states[-1], ""
         # The branch ended between tau_from and tau_to: the rod snaps. It
         # lands on a stable, collision-free equilibrium (a shape through a
         # solid is no place a rod can be), the one whose tip moved least;
         # seeds: the last shape, and that shape turned about the axis (near
         # zero tension an axisymmetric field leaves the azimuth free).
-        tip = self._state.tip_position_m
-        best: tuple[float, Equilibrium] | None = None
-        fallback = eq if eq.converged else None
-        for seed in self._snap_seeds(lam):
-            cand = self.model.solve(tau_to, seed, max_iterations=SNAP_ITERATIONS)
-            if not cand.converged:
-                continue
-            fallback = fallback or cand
-            if self.check(self.model, cand).ok:
-                moved = float(np.linalg.norm(cand.tip_position_m - tip))
-                if best is None or moved < best[0]:
-                    best = (moved, cand)
-        if best is not None:
-            return best[1], "snap"
-        if fallback is not None:
-            return fallback, "snap"
+        seeds = [lam, *branches.turned_seeds(lam, 12), None]
+        found = branches.equilibria_at(self.model, tau_to, seeds, self.check, max_iterations=SNAP_ITERATIONS)
+        if found:
+            tip = self._state.tip_position_m
+            return min(found.values(), key=lambda eq: float(np.linalg.norm(eq.tip_position_m - tip))), "snap"
+        # Nowhere to rest: any equilibrium, the direct step's first.
+        eq = direct.last
+        if eq is not None and eq.converged:
+            return eq, "snap"
+        anywhere = branches.equilibria_at(self.model, tau_to, seeds, _converged, max_iterations=SNAP_ITERATIONS)
+        if anywhere:
+            return next(iter(anywhere.values())), "snap"
         return None, "lost"
-
-    @staticmethod
-    def _snap_seeds(lam: np.ndarray) -> list[np.ndarray | None]:
-        seeds: list[np.ndarray | None] = [lam]
-        for angle in np.linspace(np.pi / 6.0, 2.0 * np.pi, 12, endpoint=False):
-            c, s = np.cos(angle), np.sin(angle)
-            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            seeds.append(np.concatenate([rot @ lam[:3], rot @ lam[3:]]))
-        seeds.append(None)
-        return seeds
-
-    def _subdivided(self, lam: np.ndarray, tau_from: np.ndarray, tau_to: np.ndarray,
-                    n: int, tangent: np.ndarray | None = None) -> Equilibrium | None:
-        eq = None
-        lambda0 = self._lambda0
-        limit = JUMP_LAMBDA0 * max(4.0 / n, 1.0)
-        step = (tau_to - tau_from) / n
-        for k in range(1, n + 1):
-            tau_k = tau_from + (tau_to - tau_from) * (k / n)
-            eq = self.model.solve(tau_k, self._predict(lam, tangent, step))
-            if not eq.converged or float(np.linalg.norm(eq.lambda0 - lambda0)) > limit:
-                return None
-            lam, lambda0 = eq.lam, eq.lambda0
-        return eq
 
     def _make_state(self, lam: np.ndarray, tau: np.ndarray, tensions: np.ndarray, converged: bool) -> PlantState:
         meas = self.model.measure(lam, tau)

@@ -2,7 +2,7 @@
 
 For tests and benchmarks of the estimator without a rig or an emulator: tau
 follows a commanded path plus the drives' tracking error, the true lambda is
-found by continuation (``StaticsModel.solve`` from the previous one), and the
+found by continuation (``crhil.model.branches.follow`` from the previous one), and the
 sensors see the true tensions, excursions and length plus Gaussian noise.
 The "true" model may have a different world from the estimator's, to
 emulate model mismatch.
@@ -17,7 +17,7 @@ import numpy as np
 from crhil.errors import CrhilError
 from crhil.estimation.config import EstimatorConfig
 from crhil.estimation.sensors import SensorReading
-from crhil.model import StaticsModel
+from crhil.model import StaticsModel, branches
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,15 +99,18 @@ def simulate_motion(
     drive_std = np.array([cfg.drive_tension_std_n, cfg.drive_tension_std_n, cfg.drive_length_std_m])
     for k in range(len(commanded)):
         delta = commanded[k] - commanded[k - 1] if k > 0 else np.zeros(3)
+        tau_from = tau
         if k > 0:
             tau = tau + delta
             if tracking_noise:
                 tau = tau + rng.normal(size=3) * (drive_std + cfg.drive_rate_fraction * np.abs(delta))
             tau = np.clip(tau, robot.tau_lower, robot.tau_upper)
-        eq = model.solve(tau, lam)
-        if not eq.converged:
-            raise CrhilError(f"continuation lost the equilibrium at step {k}, tau {tau.tolist()}: {eq.status}")
-        lam = eq.lam
+        # One warm-started solve from the last lambda per step (the first from the guess).
+        moved = branches.follow(model, branches.Point(lam, tau_from), tau)
+        if moved.outcome is not branches.Outcome.REACHED:
+            status = moved.last.status if moved.last is not None else moved.reason
+            raise CrhilError(f"continuation lost the equilibrium at step {k}, tau {tau.tolist()}: {status}")
+        lam = moved.states[-1].lam
         excursion = model.measure(lam, tau).tendon_excursions_m
         reading = SensorReading(
             robot.tendon_tensions(tau) + rng.normal(size=4) * cfg.tension_std_n,

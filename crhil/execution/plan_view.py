@@ -57,19 +57,22 @@ def continuation_plan(robot: RobotParameters, world: World, taus: np.ndarray, *,
     ``check`` defaults to the energy check: the path is one the executor's
     pre-flight accepts, with no saddle on it.
     """
-    from crhil.model import StaticsModel
+    from crhil.model import StaticsModel, branches
 
     check = Check(explain=False) if check is None else check
 
     model = StaticsModel(robot, world, n_steps=n_steps)
     lams, tips = [], []
     lam = lambda_guess
+    tau_from = np.asarray(taus, dtype=float)[0]
     for tau in np.asarray(taus, dtype=float):
-        eq = model.solve(tau, lam)
-        verdict = check(model, eq)
-        if not verdict.ok:
-            raise ValueError(f"configuration at tau {tau.tolist()} is not valid ({verdict.reason}; {eq.status})")
-        lam = eq.lam
+        # One warm-started solve per waypoint, which ``check`` must accept.
+        moved = branches.follow(model, branches.Point(lam, tau_from), tau, check)
+        if moved.outcome is not branches.Outcome.REACHED:
+            status = moved.last.status if moved.last is not None else ""
+            raise ValueError(f"configuration at tau {tau.tolist()} is not valid ({moved.reason}; {status})")
+        eq = moved.states[-1]
+        lam, tau_from = eq.lam, tau
         lams.append(eq.lam)
         tips.append(eq.tip_position_m)
     k = len(lams)
