@@ -20,7 +20,7 @@ import pytest
 
 from crhil.bench.statics import BUNDLED_PROBLEMS, bundled_problem
 from crhil.cli import main
-from crhil.model import StaticsModel
+from crhil.model import StaticsModel, branches
 from crhil.model.stability import Check, stability
 
 PLANS = Path(__file__).resolve().parents[2] / "plans"
@@ -105,26 +105,19 @@ def suite(request):  # type: ignore[no-untyped-def]
     return request.param, problem, StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
 
 
-def _legs(via: np.ndarray):  # type: ignore[no-untyped-def]
-    for a, b in zip(via[:-1], via[1:], strict=True):
-        d = np.abs(b - a)
-        n = max(1, int(np.ceil(max(d[0] / STEP_TENSION_N, d[1] / STEP_TENSION_N, d[2] / STEP_LENGTH_M))))
-        for t in np.linspace(0.0, 1.0, n + 1)[1:]:
-            yield a + t * (b - a)
-
-
 def _follow(model: StaticsModel, lam: np.ndarray, via) -> tuple[list, str]:  # type: ignore[no-untyped-def,type-arg]
     """Continue from ``lam`` at via[0] through ``via``; the states and "" or why it stopped."""
     via = np.asarray(via, dtype=float)
     states = [model.solve(via[0], lam)]
-    for tau in _legs(via):
-        eq = model.solve(tau, states[-1].lam)
-        verdict = CHECK(model, eq)
-        if not verdict.ok:
-            return states, f"{verdict.reason} at tau {np.round(tau, 5).tolist()}"
-        if np.linalg.norm(eq.lambda0 - states[-1].lambda0) >= JUMP_LAMBDA0:
-            return states, f"jump at tau {np.round(tau, 5).tolist()}"
-        states.append(eq)
+    for a, b in zip(via[:-1], via[1:], strict=True):
+        d = np.abs(b - a)
+        n = max(1, int(np.ceil(max(d[0] / STEP_TENSION_N, d[1] / STEP_TENSION_N, d[2] / STEP_LENGTH_M))))
+        leg = branches.follow(model, states[-1], b, CHECK, settings=branches.FollowSettings(
+            steps=n, secant=False, max_lambda0_jump=JUMP_LAMBDA0))
+        states.extend(leg.states)
+        if leg.outcome is not branches.Outcome.REACHED:
+            assert leg.last is not None
+            return states, f"{leg.outcome.value}: {leg.reason} at tau {np.round(leg.last.tau, 5).tolist()}"
     return states, ""
 
 
