@@ -186,11 +186,41 @@ class ContinuationSettings:
     match_tolerance: float = 1e-4
     keep_det_sign: bool = False
     check: Check = Check(StabilityMode.ENERGY, explain=False)
+    _follow: dict[tuple[int | None, int | None], FollowSettings] = field(
+        default_factory=dict, init=False, repr=False, compare=False, hash=False)
 
     @property
     def det_sign_fixed(self) -> bool:
         """Whether an edge must keep sign(det F_lambda)."""
         return self.keep_det_sign or self.check.mode is StabilityMode.ENERGY
+
+    def follow_settings(self, max_halvings: int | None = None, max_iterations: int | None = None) -> FollowSettings:
+        """These settings as ``crhil.model.branches.follow`` takes them, with the edge's overrides.
+
+        Made once per override pair and kept: an edge is often one step, and
+        building the settings would be a tenth of its Python overhead.
+        """
+        key = (max_halvings, max_iterations)
+        made = self._follow.get(key)
+        if made is None:
+            made = self._follow[key] = FollowSettings(
+                step=self.step,
+                max_halvings=self.max_halvings if max_halvings is None else max_halvings,
+                between_halvings=self.sweep_halvings,
+                max_correction=self.max_correction,
+                keep_det_sign=self.det_sign_fixed,
+                # Plain Newton: the step budget (max_iterations) and the
+                # branch-jump test are tuned for its quadratic convergence.
+                # Its first step may take the previous point's exact
+                # F_lambda (``reuse_jacobian``).
+                max_iterations=self.max_iterations if max_iterations is None else max_iterations,
+                quasi_newton=False,
+                newton_halvings=self.newton_halvings,
+                reuse_jacobian=self.reuse_jacobian,
+                match_tolerance=self.match_tolerance,
+                exact_end=False,
+            )
+        return made
 
 
 @dataclass(frozen=True, slots=True)
@@ -272,22 +302,7 @@ def continue_edge(
         shorter edge (``truncated``) instead of nothing: RRT's extend, which
         keeps the progress the solves already paid for.
     """
-    follow_settings = FollowSettings(
-        step=settings.step,
-        max_halvings=settings.max_halvings if max_halvings is None else max_halvings,
-        between_halvings=settings.sweep_halvings,
-        max_correction=settings.max_correction,
-        keep_det_sign=settings.det_sign_fixed,
-        # Plain Newton: the step budget (max_iterations) and the branch-jump
-        # test are tuned for its quadratic convergence. Its first step may
-        # take the previous point's exact F_lambda (``reuse_jacobian``).
-        max_iterations=settings.max_iterations if max_iterations is None else max_iterations,
-        quasi_newton=False,
-        newton_halvings=settings.newton_halvings,
-        reuse_jacobian=settings.reuse_jacobian,
-        match_tolerance=settings.match_tolerance,
-        exact_end=False,
-    )
+    follow_settings = settings.follow_settings(max_halvings, max_iterations)
 
     def state_of(eq: Equilibrium) -> State:
         return State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq),

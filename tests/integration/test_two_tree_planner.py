@@ -48,7 +48,7 @@ def test_goal_tree_edges_walked_backwards_are_valid_edges(planned):
     """Every goal-tree edge of the path, continued child to parent, is a valid edge arriving at the parent."""
     from crhil.config import load_problem
     from crhil.execution.preflight import check_waypoints
-    from crhil.model import StaticsModel
+    from crhil.model import StaticsModel, branches
     from crhil.planning import config_from_mapping
     from crhil.planning.atlas import Metric
     from crhil.planning.continuation import ContinuationSettings, State, continue_edge
@@ -79,8 +79,7 @@ def test_goal_tree_edges_walked_backwards_are_valid_edges(planned):
     for u, v in backwards:
         child, parent = plan.tree[u], plan.tree[v]
         start = State.of(model.solve(child.tau, child.lam), model)
-        _, f_lam, f_tau = model.residual_jacobian(start.lam, start.tau)
-        slope = -np.linalg.solve(f_lam, f_tau) @ (parent.tau - child.tau)
+        slope = branches.tangent_at(model, start.lam, start.tau) @ (parent.tau - child.tau)
         edge = continue_edge(model, start, parent.tau, slope, metric, settings, lam_target=parent.lam)
         assert edge.valid, (u, v, edge.reason)
         # One branch both ways: the same sign of det F_lambda at every point.
