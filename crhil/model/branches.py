@@ -195,8 +195,9 @@ class FollowSettings:
     exact_end: bool = True
 
 
-# One warm-started solve per call: a quasi-static rod moved by a small tau step.
-ONE_STEP = FollowSettings(steps=1)
+# One warm-started solve per call: a quasi-static rod moved by a small tau step
+# (no secant: a ``Point`` may start from lambda None).
+ONE_STEP = FollowSettings(steps=1, secant=False)
 
 ARRIVED_ELSEWHERE = "arrived on another branch"
 

@@ -305,11 +305,10 @@ def continue_edge(
     follow_settings = settings.follow_settings(max_halvings, max_iterations)
 
     def state_of(eq: Equilibrium) -> State:
-        return State(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq),
-                     eq.jacobian_lambda)
+        return State.of(eq, model)
 
     def swept(a: State, b: State) -> str:
-        return "" if sweep.swept_clear(model.world, a.backbone, b.backbone) else _SWEPT
+        return "" if swept_clear(model, a, b) else _SWEPT
 
     done = follow(model, parent, tau_target, settings.check, settings=follow_settings, slope=slope,
                   metric=metric.diagonal, lam_to=lam_target, point=state_of, between=swept)

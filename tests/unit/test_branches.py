@@ -160,3 +160,12 @@ def test_follow_without_a_check_is_one_warm_solve(flanks) -> None:  # type: igno
     direct = model.solve(tau, problem.start.lambda_guess)
     assert done.outcome is Outcome.REACHED and done.solves == 1
     np.testing.assert_array_equal(done.states[-1].lam, direct.lam)
+
+
+def test_follow_from_no_lambda_starts_at_the_free_space_solution(flanks) -> None:  # type: ignore[no-untyped-def]
+    _, problem = flanks
+    model = StaticsModel(problem.robot, World(), n_steps=problem.n_steps)
+    tau = np.array([20.0, 0.0, 0.085])
+    done = branches.follow(model, branches.Point(None, tau - np.array([1.0, 0.0, 0.0])), tau, Check(explain=False))
+    assert done.outcome is Outcome.REACHED and done.solves == 1
+    np.testing.assert_array_equal(done.states[-1].lam, model.solve(tau).lam)
