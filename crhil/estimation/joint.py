@@ -34,6 +34,7 @@ from crhil.estimation.result import EstimatorUpdate
 from crhil.estimation.sensors import SensorReading
 from crhil.estimation.world import WorldFilter, WorldUncertainty, WorldUpdate
 from crhil.model import StaticsModel
+from crhil.model.branches import equilibria_at
 from crhil.model.stability import Check
 
 # World corrections per second: the world is still, its estimate needs motion
@@ -191,19 +192,16 @@ class JointEstimator:
         the reading best, if it is not the estimate's: the EKF restarts there (relocalised)."""
         model = self.world.model
         sigma = self.world.excursion_std_m
-        best: tuple[float, Any] | None = None
-        current = math.inf
-        for k, seed in enumerate([lam, None, *self._seeds]):
-            eq = model.solve(tau, seed)
-            if not eq.converged or not self.check(model, eq).ok:
-                continue
-            misfit = float(np.sum(((exc - model.measure(eq.lam, tau).tendon_excursions_m) / sigma) ** 2))
-            if k == 0:
-                current = misfit
-            if best is None or misfit < best[0]:
-                best = (misfit, eq)
-        if best is None or best[0] >= 0.25 * current:
+        found = equilibria_at(model, tau, [lam, None, *self._seeds], self.check)
+        if not found:
             return None
+        misfit = {k: float(np.sum(((exc - model.measure(eq.lam, tau).tendon_excursions_m) / sigma) ** 2))
+                  for k, eq in found.items()}
+        best_k = min(misfit, key=misfit.__getitem__)
+        current = misfit.get(0, math.inf)
+        if misfit[best_k] >= 0.25 * current:
+            return None
+        best = (misfit[best_k], found[best_k])
         eq = best[1]
         e, h, h_tau, g, phi_lam = self.world.sensitivities(model, self.world.theta, eq.lam, tau)
         w = WorldUpdate("relocalized", math.nan, self.world.theta.copy(), self.world.std, self.world.excited(),

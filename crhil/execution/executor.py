@@ -780,12 +780,10 @@ class Executor:
         plan's waypoints and free space as seeds), as (lambda, tau); None if there is none."""
         tau = np.clip(np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length]),
                       self.robot.tau_lower, self.robot.tau_upper)
-        usable = Check(self.check.mode, explain=False)
+        found = branches.equilibria_at(self.model, tau, [None, *np.asarray(self.plan.lams, dtype=float)],
+                                       Check(self.check.mode, explain=False))
         best: tuple[float, np.ndarray] | None = None
-        for guess in (None, *np.asarray(self.plan.lams, dtype=float)):
-            eq = self.model.solve(tau, guess)
-            if not usable(self.model, eq).ok:
-                continue
+        for eq in found.values():
             misfit = float(np.linalg.norm(excursions - self.model.measure(eq.lam, tau).tendon_excursions_m))
             if best is None or misfit < best[0]:
                 best = (misfit, eq.lam)

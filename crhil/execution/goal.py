@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from crhil.model import Equilibrium, StaticsModel
+from crhil.model.branches import FollowSettings, Outcome, follow
 
 # Differences in tau for the tip's derivative: far above the solver's
 # tolerance, far below the distance a correction moves.
@@ -59,15 +60,10 @@ def goal_actuation(model: StaticsModel, goal_tip_m: np.ndarray, lam: np.ndarray,
     return eq if np.linalg.norm(eq.tip_position_m - goal) <= tolerance_m else None
 
 
-def straight_path_ok(model: StaticsModel, start: Equilibrium, tau_to: np.ndarray, check, *,  # type: ignore[no-untyped-def]
-                     max_step: np.ndarray = _MAX_STEP / 4.0) -> bool:
+def straight_path_ok(model: StaticsModel, start: Equilibrium, tau_to: np.ndarray, check) -> bool:  # type: ignore[no-untyped-def]
     """Whether a straight line in tau from ``start`` to ``tau_to`` stays on ``check``'s
-    equilibria, followed by continuation from ``start``'s branch."""
+    equilibria, followed by continuation from ``start``'s branch (steps of a quarter of the
+    largest Newton step, per axis)."""
     tau_to = np.asarray(tau_to, dtype=float)
-    n = max(1, int(np.ceil(float(np.max(np.abs(tau_to - start.tau) / max_step)))))
-    eq = start
-    for s in np.linspace(0.0, 1.0, n + 1)[1:]:
-        eq = model.solve(start.tau + s * (tau_to - start.tau), eq.lam)
-        if not eq.converged or not check(model, eq).ok:
-            return False
-    return True
+    steps = max(1, int(np.ceil(float(np.max(np.abs(tau_to - start.tau) / (_MAX_STEP / 4.0))))))
+    return follow(model, start, tau_to, check, settings=FollowSettings(steps=steps)).outcome is Outcome.REACHED
