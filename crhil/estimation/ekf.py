@@ -384,6 +384,15 @@ class ManifoldEstimator:
         # covariance of the same size as before keeps S as well conditioned (the kernel's case).
         self._cycle, self._excursion_rejections, self._trace = cycle, rejections, trace
 
+    def unflag(self, names: Sequence[str]) -> None:
+        """Trust the named channels again, their stuck tests restarted (a flag the model's error
+        raised, not the sensor's)."""
+        for name in names:
+            i = CHANNELS.index(name)
+            self._flagged[i] = False
+            self._ref_z[i] = np.nan
+            self._still_tests[i] = 0
+
     def clear_flags(self) -> None:
         """Trust every channel again (after the operator fixed a sensor)."""
         self._flagged[:] = False

@@ -40,6 +40,8 @@ from crhil.model.stability import Check
 # World corrections per second: the world is still, its estimate needs motion
 # between readings more than it needs many readings at one place.
 WORLD_RATE_HZ = 10.0
+# Encoders of opposite tendons (0 and 180 degrees, 90 and 270 degrees).
+_OPPOSITE_ENCODERS = (("encoder_0", "encoder_2"), ("encoder_1", "encoder_3"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,6 +110,7 @@ class JointEstimator:
         self.check = Check(explain=False) if check is None else check
         self._seeds = tuple(np.asarray(s, dtype=float) for s in seeds)
         self._unexplained = 0
+        self.withdrawn_flags = 0
         self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m)
         self.world_every = (max(1, round(1.0 / (WORLD_RATE_HZ * ekf.dt_s))) if world_every is None
                             else int(world_every))
@@ -148,6 +151,7 @@ class JointEstimator:
     def update(self, reading: SensorReading, commanded_delta_tau: np.ndarray) -> EstimatorUpdate:
         """The EKF's update; every ``world_every``-th, a world correction after it."""
         update = self.ekf.update(reading, commanded_delta_tau)
+        update = self._model_not_sensors(update)
         self._count += 1
         exc = np.asarray(reading.excursion_m, dtype=float)
         usable = (np.all(np.isfinite(exc)) and not any(name.startswith("excursion") for name in update.flagged))
@@ -185,6 +189,25 @@ class JointEstimator:
         if self._g is not None:
             cov[:6, :6] += self._g @ self.world.p @ self._g.T
         return replace(update, covariance=cov, world=self._last)
+
+    def _model_not_sensors(self, update: EstimatorUpdate) -> EstimatorUpdate:
+        """Opposite tendons' encoders found stuck in one update: the model's error, not two faults.
+
+        The stuck test flags a channel that stood still while the model
+        said it moved. Opposite tendons' excursions move together (one
+        bending sign each), so when the model's world is off, both of a pair
+        "stand still" at once against it; two independent encoders sticking
+        within one 20 ms update is no physical fault. Those flags are
+        withdrawn; the world filter takes the readings as evidence instead.
+        """
+        newly = set(update.newly_flagged)
+        withdrawn = [name for pair in _OPPOSITE_ENCODERS if newly.issuperset(pair) for name in pair]
+        if not withdrawn:
+            return update
+        self.ekf.unflag(withdrawn)
+        self.withdrawn_flags += len(withdrawn)
+        return replace(update, flagged=tuple(n for n in update.flagged if n not in withdrawn),
+                       newly_flagged=tuple(n for n in update.newly_flagged if n not in withdrawn))
 
     def _other_branch(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
                       exc: np.ndarray) -> EstimatorUpdate | None:

@@ -146,6 +146,8 @@ class ChartMonitor:
         # Corrections toward the goal in the estimated world; after the first, the path
         # is a straight continuation there, checked as it is made, not a chart of the plan.
         self.aims = 0
+        # The world the estimator estimated (the file's until it does): replans are made in it.
+        self.world_model = model
         # The robot is not at the plan's start (another branch, or excursions off): the
         # first estimate plans from where it is to the goal (``start_elsewhere``).
         self._from_start: str | None = None
@@ -221,6 +223,8 @@ class ChartMonitor:
             world = getattr(update, "world", None)
             return self._plan_from_start(t_s, x, world.model if world is not None else self.model, state)
         world = getattr(update, "world", None)
+        if world is not None:
+            self.world_model = world.model
         if (world is not None and self.aims < self.settings.max_aims and t_s >= self._quiet_until_s
                 and not self.holding and self._at_end(state)):
             aimed = self._aim(t_s, update, world.model, state)
@@ -261,7 +265,7 @@ class ChartMonitor:
         # The wall clock is read here only to report the cost (plan_ms, the
         # events); it reaches the planner only as the real-clock cap.
         t0 = time.perf_counter()
-        result = plan(self.model, start, goals, self._config, rng=self._rng,
+        result = plan(self.world_model, start, goals, self._config, rng=self._rng,
                       clock=time.perf_counter if self.realtime else None)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
         self.plan_ms.append(elapsed_ms)
@@ -383,7 +387,8 @@ class ChartMonitor:
 
         t0 = time.perf_counter()
         config = replace(self._config, max_nodes=4 * self.settings.max_nodes, max_samples=4 * self.settings.max_samples)
-        result = plan(model, _Target(here.lam, here.tau), [_Target(goal.lam, goal.tau)], config, rng=self._rng,
+        start = _Target(self._valid_lambda(here.lam, here.tau), here.tau)
+        result = plan(model, start, [_Target(goal.lam, goal.tau)], config, rng=self._rng,
                       clock=time.perf_counter if self.realtime else None)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
         if not result.success:
@@ -422,10 +427,11 @@ class ChartMonitor:
         wins. Usable is ``check``'s verdict: a saddle is refused (the local
         planner would refuse to start there, and the robot is not on one).
         """
-        here = branches.equilibria_at(self.model, tau, [lam], self.check)
+        model = self.world_model
+        here = branches.equilibria_at(model, tau, [lam], self.check)
         if here:
             return here[0].lam
-        found = branches.equilibria_at(self.model, tau, [*branches.turned_seeds(lam, 11), *self.lams], self.check)
+        found = branches.equilibria_at(model, tau, [*branches.turned_seeds(lam, 11), *self.lams], self.check)
         best = branches.nearest(list(found.values()), lam)
         return lam if best is None else best.lam
 
