@@ -210,6 +210,23 @@ def _start_is_free(problem: Any, world: Any, robot: Any, plan: Any) -> bool:
     return bool(eq.converged and eq.clearance_m > 0.0)
 
 
+def _goal_reachable(world: Any, robot: Any, plan: Any) -> bool:
+    """Whether the true world has a usable equilibrium, on the goal's branch, whose tip is the goal's.
+
+    A shifted object can put the goal's tip inside its solid, or leave no
+    minimum of the energy there: no controller reaches such a goal, and the
+    figures say how many of the misses are of that kind.
+    """
+    from crhil.execution.goal import goal_actuation
+    from crhil.model import StaticsModel
+    from crhil.model.stability import Check
+
+    model = StaticsModel(robot, world, n_steps=plan.n_steps)
+    eq = goal_actuation(model, plan.tips[-1], np.asarray(plan.lams[-1], dtype=float),
+                        np.asarray(plan.taus[-1], dtype=float), tolerance_m=1e-4)
+    return eq is not None and Check(explain=False)(model, eq).ok
+
+
 def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path) -> tuple[list[TrueWorld], int]:
     """``n`` true worlds and rigs for ``bench`` (files in ``tmp``), and how many draws were redrawn."""
     from crhil.execution.plan_view import load_execution_plan
@@ -236,6 +253,7 @@ def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path) -> tuple[list
             redrawn += 1
         else:
             raise ConfigError(f"{bench.path}: {MAX_REDRAWS} draws in a row put the true start in a collision")
+        drawn["goal_reachable"] = _goal_reachable(world, robot, plan)
         world_path = tmp / f"{bench.name}-world{index}.toml"
         rig_path = tmp / f"{bench.name}-rig{index}.toml"
         world_path.write_text(world_toml(world, f"{bench.name} true world {index}"))
@@ -291,7 +309,8 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
         summary = json.loads(out.stdout)
     except json.JSONDecodeError:
         why = (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1]
-        return {"world": world.index, "mode": mode, "exit_code": out.returncode, "reason": "no summary",
+        return {"world": world.index, "mode": mode, "goal_reachable": world.drawn["goal_reachable"],
+                "exit_code": out.returncode, "reason": "no summary",
                 "message": why, "within_tolerance": False, "false_success": False, "replans": 0,
                 "ramp_failed": False, "nees_samples": 0, "nees_within": [0] * 6}
     error = summary.get("final_tip_error_mm")
@@ -308,7 +327,8 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
             samples, nees = nees_within(log_path)
         log_path.unlink()  # a run log is tens of MB; the outcome is kept
     return {
-        "world": world.index, "mode": mode, "exit_code": summary.get("exit_code", out.returncode),
+        "world": world.index, "mode": mode, "goal_reachable": world.drawn["goal_reachable"],
+        "exit_code": summary.get("exit_code", out.returncode),
         "reason": summary.get("reason"), "completed": bool(summary.get("completed")),
         "completed_by_estimate": summary.get("completed_by_estimate"),
         "final_tip_error_mm": error,
@@ -328,9 +348,13 @@ def _mode_figures(runs: list[dict[str, Any]]) -> dict[str, Any]:
     exits: dict[str, int] = {}
     for r in runs:
         exits[str(r["exit_code"])] = exits.get(str(r["exit_code"]), 0) + 1
+    reachable = [r for r in runs if r["goal_reachable"]]
     return {
         "runs": n,
         "within_tolerance": sum(r["within_tolerance"] for r in runs) / n if n else None,
+        "goal_reachable": len(reachable),
+        "within_tolerance_reachable": (sum(r["within_tolerance"] for r in reachable) / len(reachable)
+                                       if reachable else None),
         "replans_median": float(np.median(replans)) if replans else None,
         "replans_total": int(sum(replans)),
         "false_successes": sum(r["false_success"] for r in runs),
@@ -364,7 +388,8 @@ class ClosedLoopReport:
                  f"shifts <= {SHIFT_M * 1e3:g} mm, stiffness x{1 / STIFFNESS_FACTOR:g}-{STIFFNESS_FACTOR:g}, "
                  f"field radius +-{FIELD_RADIUS_FRACTION:.0%}, E +-{MODULUS_FRACTION:.0%}; "
                  f"tolerance {self.tolerance_mm:g} mm (ground truth)",
-                 f"{'problem':<12} {'mode':<6} {'runs':>4} {'within':>7} {'replans':>11} {'false':>5} "
+                 f"{'problem':<12} {'mode':<6} {'runs':>4} {'within':>7} {'reach':>5} {'within/reach':>12} "
+                 f"{'replans':>11} {'false':>5} "
                  f"{'NEES 3sig':>9} {'ramps':>5}  exit codes"]
         for p in self.problems:
             for mode in MODES:
@@ -373,9 +398,13 @@ class ClosedLoopReport:
                 nees = "-" if f["nees_within_3sigma"] is None else f"{f['nees_within_3sigma']:.0%}"
                 replans = "-" if f["replans_median"] is None else f"{f['replans_median']:g}/{f['replans_total']}"
                 exits = " ".join(f"{k}:{v}" for k, v in f["exit_codes"].items())
-                lines.append(f"{p['problem']:<12} {mode:<6} {f['runs']:>4} {within:>7} {replans:>11} "
+                reach = ("-" if f["within_tolerance_reachable"] is None
+                         else f"{f['within_tolerance_reachable']:.0%}")
+                lines.append(f"{p['problem']:<12} {mode:<6} {f['runs']:>4} {within:>7} {f['goal_reachable']:>5} "
+                             f"{reach:>12} {replans:>11} "
                              f"{f['false_successes']:>5} {nees:>9} {f['failed_ramps']:>5}  {exits}")
-        lines.append("within: true tip within the tolerance; replans: median/total; false: completed (by exit or "
+        lines.append("within: true tip within the tolerance; reach: worlds whose goal tip a usable equilibrium "
+                     "on the goal's branch reaches (within/reach: the fraction within among them); replans: median/total; false: completed (by exit or "
                      "by the estimate's 3-sigma verdict) with the truth out of tolerance; NEES 3sig: lambda samples "
                      "after the first second within 3 sigma of the truth (closed loop only); ramps: failed ramp-downs")
         for p in self.problems:
