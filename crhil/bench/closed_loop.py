@@ -178,7 +178,8 @@ def _perturbed_obstacle(obstacle: Any, rng: np.random.Generator) -> tuple[Any, d
     moved = replace(obstacle, start_m=tuple(float(v) for v in np.add(obstacle.start_m, shift)),
                     end_m=tuple(float(v) for v in np.add(obstacle.end_m, shift)),
                     stiffness_n_per_m2=obstacle.stiffness_n_per_m2 * stiffness, field_radius_m=field_radius)
-    return moved, {"shift_mm": float(np.linalg.norm(shift) * 1e3), "stiffness_factor": stiffness,
+    return moved, {"shift_mm": float(np.linalg.norm(shift) * 1e3), "shift_m": [float(v) for v in shift],
+                   "stiffness_factor": stiffness,
                    "field_radius_factor": field_radius / obstacle.field_radius_m}
 
 
@@ -312,12 +313,14 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
         return {"world": world.index, "mode": mode, "goal_reachable": world.drawn["goal_reachable"],
                 "exit_code": out.returncode, "reason": "no summary",
                 "message": why, "within_tolerance": False, "false_success": False, "replans": 0,
-                "ramp_failed": False, "nees_samples": 0, "nees_within": [0] * 6}
+                "ramp_failed": False, "nees_samples": 0, "nees_within": [0] * 6,
+                "theta_excited": 0, "theta_within": 0}
     error = summary.get("final_tip_error_mm")
     within = error is not None and error <= tolerance_mm
     claimed = bool(summary.get("completed")) or bool(summary.get("completed_by_estimate"))
     ramp_failed = summary.get("ramp_failed") is not None
     samples, nees = (0, np.zeros(6, dtype=int))
+    theta_within = (0, 0)
     if log_path.is_file():
         from crhil.records.run_log import read_run_log
 
@@ -325,6 +328,7 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
         ramp_failed = ramp_failed or any(e.get("kind") == "ramp_failed" for e in log.payloads("/events"))
         if mode == "closed":
             samples, nees = nees_within(log_path)
+            theta_within = _world_within(log, world.drawn)
         log_path.unlink()  # a run log is tens of MB; the outcome is kept
     return {
         "world": world.index, "mode": mode, "goal_reachable": world.drawn["goal_reachable"],
@@ -337,7 +341,30 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
         "within_tolerance": within, "false_success": claimed and not within,
         "replans": int(summary.get("replans") or 0), "ramp_failed": ramp_failed,
         "nees_samples": samples, "nees_within": [int(v) for v in nees],
+        "theta_excited": theta_within[0], "theta_within": theta_within[1],
     }
+
+
+def _world_within(log: Any, drawn: dict[str, Any]) -> tuple[int, int]:
+    """(excited parameters, those within 3 sigma of the drawn truth) of the run's last world estimate.
+
+    The truth in the filter's parameters: each object's shift and log
+    stiffness factor, the log modulus factor. A field radius change is not
+    among them (the offsets absorb it along the contact normal), so an
+    offset may sit off its shift by up to the radius change; counted as is.
+    """
+    worlds = [p["world"] for p in log.payloads("/estimate") if p.get("world")]
+    if not worlds:
+        return 0, 0
+    last = worlds[-1]
+    truth = []
+    for ob in drawn["obstacles"]:
+        truth += [*ob["shift_m"], math.log(ob["stiffness_factor"])]
+    truth.append(math.log(drawn["youngs_modulus_factor"]))
+    excited = set(last["excited"])
+    pairs = [(t, v, sd) for name, t, v, sd in zip(last["names"], truth, last["theta"], last["std"], strict=True)
+             if name in excited and sd]
+    return len(pairs), sum(abs(v - t) <= 3.0 * sd for t, v, sd in pairs)
 
 
 def _mode_figures(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -362,6 +389,9 @@ def _mode_figures(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "nees_within_3sigma": float(np.sum(within) / (6 * samples)) if samples else None,
         "nees_within_3sigma_per_component": [float(w / samples) for w in within] if samples else None,
         "failed_ramps": sum(r["ramp_failed"] for r in runs),
+        "theta_within_3sigma": (sum(r["theta_excited"] and r["theta_within"] for r in runs)
+                                / max(1, sum(r["theta_excited"] for r in runs))) if any(
+                                    r["theta_excited"] for r in runs) else None,
         "exit_codes": dict(sorted(exits.items())),
     }
 
@@ -390,7 +420,7 @@ class ClosedLoopReport:
                  f"tolerance {self.tolerance_mm:g} mm (ground truth)",
                  f"{'problem':<12} {'mode':<6} {'runs':>4} {'within':>7} {'reach':>5} {'within/reach':>12} "
                  f"{'replans':>11} {'false':>5} "
-                 f"{'NEES 3sig':>9} {'ramps':>5}  exit codes"]
+                 f"{'NEES 3sig':>9} {'theta 3sig':>10} {'ramps':>5}  exit codes"]
         for p in self.problems:
             for mode in MODES:
                 f = p["modes"][mode]
@@ -400,13 +430,15 @@ class ClosedLoopReport:
                 exits = " ".join(f"{k}:{v}" for k, v in f["exit_codes"].items())
                 reach = ("-" if f["within_tolerance_reachable"] is None
                          else f"{f['within_tolerance_reachable']:.0%}")
+                theta = "-" if f["theta_within_3sigma"] is None else f"{f['theta_within_3sigma']:.0%}"
                 lines.append(f"{p['problem']:<12} {mode:<6} {f['runs']:>4} {within:>7} {f['goal_reachable']:>5} "
                              f"{reach:>12} {replans:>11} "
-                             f"{f['false_successes']:>5} {nees:>9} {f['failed_ramps']:>5}  {exits}")
+                             f"{f['false_successes']:>5} {nees:>9} {theta:>10} {f['failed_ramps']:>5}  {exits}")
         lines.append("within: true tip within the tolerance; reach: worlds whose goal tip a usable equilibrium "
                      "on the goal's branch reaches (within/reach: the fraction within among them); replans: median/total; false: completed (by exit or "
                      "by the estimate's 3-sigma verdict) with the truth out of tolerance; NEES 3sig: lambda samples "
-                     "after the first second within 3 sigma of the truth (closed loop only); ramps: failed ramp-downs")
+                     "after the first second within 3 sigma of the truth (closed loop only); theta 3sig: the last world "
+                     "estimate's excited parameters within 3 sigma of the drawn world; ramps: failed ramp-downs")
         for p in self.problems:
             lines.append(f"{p['problem']}: plan {p['plan']}; {p['redrawn']} draws redrawn (no true start "
                          "equilibrium from the plan's, or one in a collision)")
