@@ -1,4 +1,6 @@
-"""State estimation: an EKF of (lambda, tau) on the manifold F(lambda, tau) = 0.
+"""State estimation: an EKF of (lambda, tau) on the manifold F(lambda, tau) = 0,
+and the world it is in (``world``: obstacle offsets, stiffness scales and the
+backbone's stiffness; ``joint``: the two together, as a run uses them).
 
 Pure math: no CAN, files, clocks or threads. ``ManifoldEstimator``
 computes filterpy's EKF equations itself (cheaper than through filterpy);
