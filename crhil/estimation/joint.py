@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from crhil.errors import CrhilError
 from crhil.estimation.ekf import ManifoldEstimator
 from crhil.estimation.result import EstimatorUpdate
 from crhil.estimation.sensors import SensorReading
@@ -164,7 +165,12 @@ class JointEstimator:
             tau = np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], reading.length_m])
             tau = np.clip(tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
             tau_cov = self._tau_cov
-            w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
+            try:
+                w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
+            except (np.linalg.LinAlgError, CrhilError) as exc_:
+                # The world's estimate is an aid: a reading it cannot take leaves the EKF running.
+                w = WorldUpdate(f"failed ({type(exc_).__name__})", math.nan, self.world.theta.copy(),
+                                self.world.std, self.world.excited(), None)
             self._updates += 1
             # Readings refused in a row, one of them beyond any world near the estimate.
             self._unexplained = self._unexplained + 1 if w.status in ("held", "unexplained") else 0

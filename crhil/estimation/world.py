@@ -553,13 +553,14 @@ class WorldFilter:
 
 
 def _inflation(hph: np.ndarray, r: np.ndarray, y: np.ndarray, gate: float) -> float:
-    """The least factor a >= 1 with y^T (a HPH^T + R)^-1 y <= gate (bisection on log a)."""
+    """The least factor 1 <= a <= ``_MAX_INFLATION`` with y^T (a HPH^T + R)^-1 y <= gate (bisection
+    on log a); inf when even the largest does not bring the innovation to the gate."""
     def nis(a: float) -> float:
         return float(y @ np.linalg.solve(a * hph + r, y))
 
-    lo, hi = 1.0, 2.0
-    while nis(hi) > gate and hi < 1e12:
-        lo, hi = hi, hi * 4.0
+    if nis(_MAX_INFLATION) > gate:
+        return math.inf  # beyond what a world near the estimate explains: not searched further
+    lo, hi = 1.0, _MAX_INFLATION
     for _ in range(40):
         mid = math.sqrt(lo * hi)
         if nis(mid) > gate:

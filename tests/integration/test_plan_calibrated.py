@@ -39,8 +39,13 @@ def test_a_calibration_that_identified_another_stiffness_needs_a_new_plan(run_cr
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
     assert s["completed"] and s["final_tip_error_mm"] < 0.1 and s["limit_violations"] == 0
-    # Without the calibration the nominal plan runs on the soft rod and misses by millimetres.
-    out = run_crhil("execute", PLANS / "bar.mcap", "--sim", "--fast", "--rig", rig,
+    # Without the calibration, open loop, the nominal plan runs on the soft rod and misses by millimetres.
+    out = run_crhil("execute", PLANS / "bar.mcap", "--sim", "--fast", "--rig", rig, "--no-estimator",
                     "--log", tmp_path / "nominal.mcap", "--json")
     s = json.loads(out.stdout)
     assert out.returncode == 7 and s["reason"] == "goal_missed" and s["final_tip_error_mm"] > 1.0
+    # Closed loop the estimator learns the rod's stiffness on the way and aims at the goal there.
+    out = run_crhil("execute", PLANS / "bar.mcap", "--sim", "--fast", "--rig", rig,
+                    "--log", tmp_path / "closed.mcap", "--json")
+    s = json.loads(out.stdout)
+    assert out.returncode == 0 and s["completed"] and s["final_tip_error_mm"] < 1.0, s["message"]

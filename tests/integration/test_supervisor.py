@@ -98,7 +98,8 @@ def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_s
     monkeypatch.setattr(crhil.estimation, "ManifoldEstimator", FilterpyManifoldEstimator)
     reference = session._estimator_factory(line_plan, settings.estimator_dt_s)(model, start_lam, start_tau)
     monkeypatch.undo()
-    assert isinstance(reference, FilterpyManifoldEstimator)
+    # The run's estimator: the configuration's EKF (here filterpy's) with the world filter beside it.
+    assert isinstance(reference.ekf, FilterpyManifoldEstimator)
     previous = start_tau
     for s, old in zip(samples, inline_updates, strict=True):
         dtau = s.tau_cmd - previous
@@ -107,8 +108,15 @@ def test_estimates_replayed_through_the_inline_path_and_the_supervisor_are_the_s
                                              length_m=s.length_m), dtau)
         assert [g.status for g in ref.groups] == [g.status for g in old.groups]
         sigma = np.sqrt(np.diag(ref.covariance))
-        assert np.all(np.abs(old.x - ref.x) <= 1e-9 * sigma)
-        assert np.all(np.abs(old.covariance - ref.covariance) <= 1e-12 * np.outer(sigma, sigma))
+        # Once the world is corrected, the world filter's forward differences (steps of 1e-6
+        # of its parameters) and its Newton solves (to 1e-9 N) amplify the two EKFs' rounding
+        # (1e-11 sigma) by up to ~1e5 (measured 1.1e-6 sigma by the tenth update): the same
+        # decisions and the same estimate, not the same bits.
+        x_tol, p_tol = (1e-9, 1e-12) if old.world is None else (1e-4, 1e-4)
+        x_ratio = float(np.max(np.abs(old.x - ref.x) / sigma))
+        assert x_ratio <= x_tol, (old.cycle, x_ratio, ref.world is None)
+        ratio = float(np.max(np.abs(old.covariance - ref.covariance) / np.outer(sigma, sigma)))
+        assert ratio <= p_tol, (old.cycle, ratio)
 
 
 class _Raising:
