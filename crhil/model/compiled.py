@@ -51,7 +51,7 @@ _CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fno-finite-math-only", "-fno
 _LDFLAGS = ["-shared"]
 # The solve library is all `crhil statics` needs; the rest compiles meanwhile.
 _LIBRARIES = {"solve": ("fj", "fe", "lambda_ad", "shape"), "full": ("fjt", "measure", "fx"),
-              "stability": ("stability",)}
+              "stability": ("stability", "stability_at_nodes")}
 
 STATUS_NAMES = ("converged", "max_iterations", "singular", "stalled", "non_finite")
 
@@ -326,8 +326,11 @@ class Backend:
     def _function(self, name: str) -> ca.Function:
         """A model function by name; the energy Hessian is built on first use
         (it is not needed by most commands, and building it costs a second)."""
-        if name == "stability" and name not in self._by_name:
-            self._by_name[name] = energy.build_stability(self.layout)
+        if name not in self._by_name:
+            if name == "stability":
+                self._by_name[name] = energy.build_stability(self.layout)
+            elif name == "stability_at_nodes":
+                self._by_name[name] = energy.build_stability_at_nodes(self.layout)
         return self._by_name[name]
 
     def _stability(self) -> None:
@@ -367,6 +370,7 @@ class Backend:
             "shape": [(rod.N_CORE + 5, n + 1)],
             "lambda_ad": [(6,)],
             "stability": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,), (6, n)],
+            "stability_at_nodes": [(6, 6 * n), (6, 6 * n), (6, 6 * max(n - 1, 0)), (1,), (1,), (6, n)],
         }
         self._out_shapes = out_shapes
         self._calls: dict[str, _CallPlan] = {}
@@ -386,7 +390,7 @@ class Backend:
                 out = [out]
             return [np.array(o, dtype=float) for o in out]
         if name not in self._calls:
-            if name == "stability":
+            if name in _LIBRARIES["stability"]:
                 self._stability()
             else:
                 self._full()
@@ -458,8 +462,17 @@ class Backend:
         """Riccati pivots (6, 6N), Hessian diagonal (6, 6N) and off-diagonal
         (6, 6(N-1)) blocks (scaled), energy (1,) [J], least |d - b| (1,) [m],
         and the scalar LDL^T pivots of each Riccati pivot (6, N)."""
+        return self._stability_out(self._call("stability", lam0, tau, params))
+
+    def stability_at_nodes(self, poses: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
+        """``stability`` from the backbone's poses (12, N+1), rows 0:12 of ``shape``
+        (``energy.build_stability_at_nodes``), instead of integrating them again."""
+        # The compiled call takes its inputs flat, column-major as CasADi lays them out.
+        flat = poses.ravel(order="F") if self.compiled else poses
+        return self._stability_out(self._call("stability_at_nodes", flat, tau, params))
+
+    def _stability_out(self, out: list[np.ndarray]) -> list[np.ndarray]:
         n = self.layout.n_steps
-        out = self._call("stability", lam0, tau, params)
         return [out[0].reshape(6, 6 * n, order="F"), out[1].reshape(6, 6 * n, order="F"),
                 out[2].reshape(6, 6 * max(n - 1, 0), order="F"), out[3].reshape(1), out[4].reshape(1),
                 out[5].reshape(6, n, order="F")]
@@ -471,7 +484,7 @@ class Backend:
         if not self.compiled:
             return None
         if name not in self._calls:
-            self._stability() if name == "stability" else self._full()
+            self._stability() if name in _LIBRARIES["stability"] else self._full()
         return ctypes.cast(self._calls[name]._fn, ctypes.c_void_p).value
 
     def lambda_ad(self, tau: np.ndarray, params: np.ndarray) -> np.ndarray:

@@ -226,13 +226,40 @@ def build_stability(layout: Layout) -> ca.Function:
     lam0 = ca.MX.sym("L0", 6)
     tau = ca.MX.sym("tau", 3)
     params = ca.MX.sym("P", layout.n_params)
-    length = tau[2]
-    h = length / n
     x0 = ca.vertcat(ca.DM.zeros(3), ca.reshape(ca.DM.eye(3), 9, 1), lam0, 1.0, ca.DM.zeros(4))
     loop = _rk4_step(layout, with_tendons=False).mapaccum("energy_steps", n)
     traj = loop(x0, ca.repmat(tau, 1, n), ca.repmat(params, 1, n))
     xs = ca.horzcat(x0, traj)  # 23 x (N+1)
+    return ca.Function("stability", [lam0, tau, params], _stability_outputs(layout, xs, tau, params),
+                       ["L0", "tau", "P"], STABILITY_OUTPUTS)
 
+
+def build_stability_at_nodes(layout: Layout) -> ca.Function:
+    """``stability_at_nodes(G[12 x N+1], tau[3], P)``: ``build_stability``'s outputs from the
+    backbone's poses, rows 0:12 of ``shape`` (position, then the frame column-major), instead
+    of integrating them again from Lambda(0).
+
+    The planner has the shape of every continuation point already (its swept
+    test reads the nodes): integrating it again was a third of the Morse index.
+    The energy reads nothing of a node but its pose.
+    """
+    n = layout.n_steps
+    poses = ca.MX.sym("G", 12, n + 1)
+    tau = ca.MX.sym("tau", 3)
+    params = ca.MX.sym("P", layout.n_params)
+    xs = ca.vertcat(poses, ca.MX.zeros(N_CORE + 5 - 12, n + 1))
+    return ca.Function("stability_at_nodes", [poses, tau, params], _stability_outputs(layout, xs, tau, params),
+                       ["G", "tau", "P"], STABILITY_OUTPUTS)
+
+
+STABILITY_OUTPUTS = ["D", "Hd", "Ho", "E", "bd", "d"]
+
+
+def _stability_outputs(layout: Layout, xs: ca.MX, tau: ca.MX, params: ca.MX) -> list[ca.MX]:
+    """``build_stability``'s outputs from the nodes' states ``xs`` (23 x N+1; only the poses are read)."""
+    n = layout.n_steps
+    length = tau[2]
+    h = length / n
     lam_ad_sx = ca.SX.sym("t", 3)
     r_sx = ca.SX.sym("r")
     lam_ad = ca.Function("lam_ad", [lam_ad_sx, r_sx], [actuation_wrench(lam_ad_sx, r_sx)])(tau, params[6])
@@ -257,8 +284,4 @@ def build_stability(layout: Layout) -> ca.Function:
         pivots = first
     energy = ca.sum2(e_seg) + ca.sum2(e_node)
     scalar = _ldl_pivots().map(n)(pivots)
-    return ca.Function(
-        "stability", [lam0, tau, params],
-        [ca.densify(pivots), ca.densify(diag), ca.densify(off), energy, ca.mmin(bd), ca.densify(scalar)],
-        ["L0", "tau", "P"], ["D", "Hd", "Ho", "E", "bd", "d"],
-    )
+    return [ca.densify(pivots), ca.densify(diag), ca.densify(off), energy, ca.mmin(bd), ca.densify(scalar)]

@@ -151,8 +151,18 @@ def _inverse_iteration(band: np.ndarray, eigenvalue: float) -> np.ndarray:
 
 def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray, np.ndarray]:
     """Morse index, field-boundary flag, and the Hessian's diagonal and off-diagonal blocks."""
-    pivots, diag, off, _, boundary, scalar = model._backend.stability(eq.lambda0, eq.tau, model.params)
+    poses = model.poses_of(eq)
+    if poses is None:
+        pivots, diag, off, _, boundary, scalar = model._backend.stability(eq.lambda0, eq.tau, model.params)
+    else:  # the planner's continuation point, whose shape its swept test has just read
+        pivots, diag, off, _, boundary, scalar = model._backend.stability_at_nodes(poses, eq.tau, model.params)
     at_boundary = bool(model.world.obstacles) and float(boundary[0]) < FIELD_BOUNDARY_TOL_M
+    # The planner's usual case, a minimum far from any doubt: every scalar
+    # pivot exceeds the tolerance of the largest block, so of its own block
+    # too (the test below then finds nothing doubtful and nothing negative).
+    # NaN fails the comparison and takes the full test.
+    if scalar.min() > PIVOT_RTOL * max(pivots.max(), -pivots.min()):
+        return 0, at_boundary, diag, off
     # Scalar pivots give each D_k's inertia unless one is tiny against its
     # block (a near-vanishing leading minor): then that block's eigenvalues.
     scale = np.abs(pivots).reshape(6, -1, 6).max(axis=(0, 2))  # (N,)

@@ -243,6 +243,7 @@ class StaticsModel:
         self._backend = backend_for(self.layout)
         self.params = self.pack(robot, world)
         self._t_max = robot.max_tension_n + 1e-12
+        self._last_shape: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
 
     @staticmethod
     def pack(robot: RobotParameters, world: World) -> np.ndarray:
@@ -355,7 +356,17 @@ class StaticsModel:
         """The backbone nodes (N+1, 3) [m] of a solved equilibrium: ``shape(eq.lam, eq.tau).positions_m``
         from the solver's own Lambda(0), without the frames, the wrenches or Lambda_ad(tau) again
         (the planner's continuation reads it at every step)."""
-        return self._backend.shape(eq.lambda0, eq.tau, self.params)[0:3].T.copy()
+        states = self._backend.shape(eq.lambda0, eq.tau, self.params)
+        # Kept for ``poses_of``: the Morse index of the same point reads its poses
+        # (one tuple, so a thread never sees one equilibrium's block with another's shape).
+        self._last_shape = (eq.block, states)
+        return states[0:3].T.copy()
+
+    def poses_of(self, eq: Equilibrium) -> np.ndarray | None:
+        """The poses (12, N+1) of ``eq``'s nodes (rows 0:12 of the shape) when the last
+        ``backbone_m`` was of ``eq``, else None (nothing is integrated here)."""
+        block, states = self._last_shape
+        return states[0:12] if block is eq.block and states is not None else None
 
     def shape(self, lam: np.ndarray, tau: np.ndarray) -> Shape:
         """Backbone shape, internal wrench and tendon excursions of (lambda, tau)."""

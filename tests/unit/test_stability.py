@@ -18,6 +18,7 @@ from crhil.model import (
     energy_j,
     stability,
 )
+from crhil.model.stability import morse_index
 from tests.conftest import PLANS
 from tests.unit.test_stability_oracle import oracle_index
 
@@ -182,6 +183,24 @@ def test_scalar_pivots_count_what_the_block_eigenvalues_count(scenario1, scenari
         pivots = model._backend.stability(eq.lambda0, eq.tau, model.params)[0]
         blocks = pivots.reshape(6, -1, 6).transpose(1, 0, 2)
         assert int(np.count_nonzero(np.linalg.eigvalsh(blocks) < 0)) == expected == stability(model, eq).morse_index, name
+
+
+def test_the_index_from_the_swept_tests_shape_is_the_index(scenario1, scenario2) -> None:
+    # A continuation point's Morse index reads the poses its swept test has
+    # just integrated (``backbone_m``) instead of integrating them again: the
+    # same Hessian to rounding, the same index, also at saddles and buckled columns.
+    for name, (model, eq), expected in _cases(scenario1, scenario2):
+        assert model.poses_of(eq) is None, name
+        again = model._backend.stability(eq.lambda0, eq.tau, model.params)
+        model.backbone_m(eq)
+        poses = model.poses_of(eq)
+        assert poses is not None and poses.shape == (12, model.layout.n_steps + 1), name
+        kept = model._backend.stability_at_nodes(poses, eq.tau, model.params)
+        for a, b in zip(again, kept, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-8, atol=1e-12 * float(np.max(np.abs(a))), err_msg=name)
+        assert stability(model, eq).morse_index == expected == morse_index(model, eq), name
+        other = model.solve(eq.tau, eq.lam)  # another result: its own integration again
+        assert model.poses_of(other) is None, name
 
 
 def test_bench_statics_reports_the_stability_cost() -> None:
