@@ -67,7 +67,10 @@ class LoopReport:
             f"{v['wall_overruns_loaded']} ({v['overrun_rate_loaded'] * 100:.3f} %, target <= 1 %), "
             f"cycle p99 {v['wall_cycle_us_p99_loaded']:.0f} us, period jitter p99 "
             f"{v['period_jitter_us_p99_loaded']:.0f} us, worst period {v['worst_period_us_loaded']:.0f} us",
-            f"estimator update (scenario 2): median {v['estimator_update_us_median']:.0f} us (target <= 200 us)",
+            f"estimator update (scenario 2): median {v['estimator_update_us_median']:.0f} us (target <= 200 us); "
+            f"with the world filter beside it (the run's estimator) {v['joint_update_us_median']:.0f} us, of which "
+            f"EKF-only updates {v['joint_ekf_update_us_median']:.0f} us and world corrections "
+            f"{v['joint_world_update_us_median'] / 1e3:.1f} ms (p99 {v['joint_world_update_us_p99'] / 1e3:.1f} ms)",
         ]
         lines.append(f"trajectory: 30-waypoint plan {v['trajectory_plan_ms_median']:.1f} ms, re-time from a moving "
                      f"state {v['trajectory_replan_ms_median']:.1f} ms, ramp-down {v['ramp_down_us_median']:.0f} us, "
@@ -119,10 +122,15 @@ def run_loop_bench(*, duration_s: float = 60.0, replans: int = 10, seed: int = 0
                            f"period_jitter_us_p99{suffix}": jitter, f"worst_period_us{suffix}": worst,
                            f"wall_completed{suffix}": summary.completed, f"wall_message{suffix}": summary.message})
         values["wall_topology"] = "two processes: crhil sim over udp_multicast on loopback"
-    from crhil.bench.estimation import estimator_update_us_median
+    from crhil.bench.estimation import run_estimator_bench
     from crhil.bench.trajectory import run_trajectory_bench
 
-    values["estimator_update_us_median"] = estimator_update_us_median()
+    estimation = run_estimator_bench().values
+    values["estimator_update_us_median"] = estimation["estimator_update_us_median"]
+    # The run's estimator: the EKF with the world filter beside it (a world correction every fifth update).
+    for key in ("joint_update_us_median", "joint_ekf_update_us_median", "joint_world_update_us_median",
+                "joint_world_update_us_p99"):
+        values[key] = estimation[key]
     traj = run_trajectory_bench(repeats=10).as_json()
     for key in ("trajectory_plan_ms_median", "trajectory_replan_ms_median", "ramp_down_us_median",
                 "setpoint_us_median", "setpoint_us_p99"):

@@ -9,7 +9,8 @@ import pytest
 
 OLD_KEYS = ("control_rate_hz", "estimator_every", "fast_cycles", "cycle_us_p50", "cycle_us_p99", "fast_completed",
             "wall_duration_s", "wall_cycles", "wall_overruns", "overrun_rate", "wall_cycle_us_p99", "wall_completed",
-            "wall_message", "estimator_update_us_median", "trajectory_plan_ms_median", "replan_ms_median")
+            "wall_message", "estimator_update_us_median", "trajectory_plan_ms_median", "replan_ms_median",
+            "joint_update_us_median", "joint_world_update_us_median")
 TWO_PROCESS_KEYS = ("period_jitter_us_p99", "worst_period_us")
 
 
