@@ -461,7 +461,7 @@ def run_closed_loop_bench(problems: Sequence[str], *, worlds: int, seed: int, jo
             drawn, redrawn = draw_worlds(bench, worlds, seed, tmp)
             tasks = [(w, mode) for w in drawn for mode in MODES]
             with ThreadPoolExecutor(max_workers=jobs) as pool:
-                runs = list(pool.map(lambda task: run_one(bench, task[0], task[1], tmp, tolerance), tasks))
+                runs = list(pool.map(lambda task, b=bench: run_one(b, task[0], task[1], tmp, tolerance), tasks))
             if progress:
                 done = sum(r["within_tolerance"] for r in runs if r["mode"] == "closed")
                 sys.stderr.write(f"closed-loop bench: {bench.name}: {len(runs)} runs, closed loop within "

@@ -60,9 +60,9 @@ Gating: only a single-frame outlier is dropped
 Observability
     The motion excites some directions of theta and not others (an object
     the rod never touches has no effect on any reading). The filter keeps
-    the information the readings gave (sum of H^T R^-1 H in the prior's
-    units) and reports which parameters it has excited (information well
-    above the prior's), with theta's posterior sigma.
+    the information the readings gave (sum of H^T R^-1 H) and reports which
+    parameters it has excited (information at least the prior's), with
+    theta's posterior sigma; the others keep their prior.
 """
 
 from __future__ import annotations
@@ -320,18 +320,6 @@ class WorldFilter:
     def excited(self) -> np.ndarray:
         """Parameters the readings told more about than the prior did (information >= prior's)."""
         return np.diag(self._info) >= self._prior_info
-
-    def observability(self) -> tuple[np.ndarray, np.ndarray]:
-        """Singular values and right vectors of the readings' information, in prior-sigma units.
-
-        Directions with small singular values (against 1, the prior's) are
-        those the motion has not excited.
-        """
-        d = self.layout.prior_std
-        info = self._info * np.outer(d, d)
-        w, v = np.linalg.eigh(info)
-        order = np.argsort(w)[::-1]
-        return np.sqrt(np.clip(w[order], 0.0, None)), v[:, order]
 
     def _model_at(self, theta: np.ndarray) -> StaticsModel:
         robot, world = self.layout.world_at(theta)

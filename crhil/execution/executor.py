@@ -86,7 +86,6 @@ from crhil.execution.following import DEFAULT_FOLLOWING, FollowingErrorLimits
 from crhil.execution.loop import FixedRateLoop, Tick
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.preflight import check_waypoints
-from crhil.execution.tip_estimate import TipEstimate, estimate_tip
 from crhil.execution.supervisor import (
     CycleSample,
     Supervision,
@@ -94,6 +93,7 @@ from crhil.execution.supervisor import (
     SupervisorRunner,
     make_supervisor,
 )
+from crhil.execution.tip_estimate import TipEstimate, estimate_tip
 from crhil.model import RobotParameters, StaticsModel, branches
 from crhil.model.stability import Check, StabilityMode
 from crhil.records.run_log import RunLogWriter
