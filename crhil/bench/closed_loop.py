@@ -348,10 +348,8 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
 def _world_within(log: Any, drawn: dict[str, Any]) -> tuple[int, int]:
     """(excited parameters, those within 3 sigma of the drawn truth) of the run's last world estimate.
 
-    The truth in the filter's parameters: each object's shift and log
-    stiffness factor, the log modulus factor. A field radius change is not
-    among them (the offsets absorb it along the contact normal), so an
-    offset may sit off its shift by up to the radius change; counted as is.
+    The truth in the filter's parameters: each object's shift, log
+    stiffness factor and log field-radius factor, the log modulus factor.
     """
     worlds = [p["world"] for p in log.payloads("/estimate") if p.get("world")]
     if not worlds:
@@ -359,7 +357,7 @@ def _world_within(log: Any, drawn: dict[str, Any]) -> tuple[int, int]:
     last = worlds[-1]
     truth = []
     for ob in drawn["obstacles"]:
-        truth += [*ob["shift_m"], math.log(ob["stiffness_factor"])]
+        truth += [*ob["shift_m"], math.log(ob["stiffness_factor"]), math.log(ob["field_radius_factor"])]
     truth.append(math.log(drawn["youngs_modulus_factor"]))
     excited = set(last["excited"])
     pairs = [(t, v, sd) for name, t, v, sd in zip(last["names"], truth, last["theta"], last["std"], strict=True)

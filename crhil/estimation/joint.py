@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.stats import chi2
 
 from crhil.errors import CrhilError
 from crhil.estimation.ekf import ManifoldEstimator
@@ -118,6 +119,9 @@ class JointEstimator:
         # Two load cells per differential tension, one encoder for the length.
         self._tau_cov = np.diag([2.0 * cfg.tension_std_n**2] * 2 + [cfg.length_std_m**2])
         self._floor = np.diag([cfg.residual_moment_std_nm**2] * 3 + [cfg.residual_force_std_n**2] * 3)
+        self._tau: np.ndarray | None = None  # tau from the load cells and the length encoder alone
+        self._tau_p = self._tau_cov.copy()
+        self._tau_gate = float(chi2.ppf(cfg.gate_probability, 3))
         self._count = 0
         self._updates = 0
         self._last: WorldEstimate | None = None
@@ -156,14 +160,16 @@ class JointEstimator:
         exc = np.asarray(reading.excursion_m, dtype=float)
         usable = (np.all(np.isfinite(exc)) and not any(name.startswith("excursion") for name in update.flagged))
         tensions = np.asarray(reading.tension_n, dtype=float)
-        usable = usable and np.all(np.isfinite(tensions)) and math.isfinite(reading.length_m)
-        if self._count % self.world_every == 0 and usable:
-            # tau as the load cells and the encoder read it, not the EKF's: the EKF
-            # fuses the excursions too, and in a world off its file they drag its
+        measured = np.all(np.isfinite(tensions)) and math.isfinite(reading.length_m)
+        if measured:
+            self._filter_tau(tensions, reading.length_m, np.asarray(commanded_delta_tau, dtype=float))
+        usable = usable and measured
+        if self._count % self.world_every == 0 and usable and self._tau is not None:
+            # tau as the load cells and the encoder read it, filtered, not the EKF's: the
+            # EKF fuses the excursions too, and in a world off its file they drag its
             # tau (by ~1 N measured) to explain what only the world can.
-            tau = np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], reading.length_m])
-            tau = np.clip(tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
-            tau_cov = self._tau_cov
+            tau = np.clip(self._tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
+            tau_cov = self._tau_p.copy()
             try:
                 w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
             except (np.linalg.LinAlgError, CrhilError) as exc_:
@@ -194,6 +200,32 @@ class JointEstimator:
         if self._g is not None:
             cov[:6, :6] += self._g @ self.world.p @ self._g.T
         return replace(update, covariance=cov, world=self._last)
+
+    def _filter_tau(self, tensions: np.ndarray, length_m: float, dtau: np.ndarray) -> None:
+        """tau from the load cells and the length encoder alone: the EKF's drive model
+        (the commanded change, its tracking noise) and its readings, without the excursions.
+
+        A single reading's tau is 0.07 N off (two load cells); filtered over
+        the run it is known to the drives' tracking noise, and lambda*(tau)
+        in the estimated world is as precise as the EKF's.
+        """
+        z = np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length_m])
+        if self._tau is None:
+            self._tau, self._tau_p = z, self._tau_cov.copy()
+            return
+        ekf = self.ekf
+        q = (ekf._drive_std + ekf.config.drive_rate_fraction * np.abs(dtau)) ** 2
+        tau = self._tau + dtau
+        p = self._tau_p + np.diag(q)
+        s = p + self._tau_cov
+        y = z - tau
+        if float(y @ np.linalg.solve(s, y)) > self._tau_gate:  # a single-frame spike: predict only
+            self._tau, self._tau_p = tau, p
+            return
+        k = np.linalg.solve(s, p).T
+        self._tau = tau + k @ y
+        p = p - k @ p
+        self._tau_p = 0.5 * (p + p.T)
 
     def _model_not_sensors(self, update: EstimatorUpdate) -> EstimatorUpdate:
         """Opposite tendons' encoders found stuck in one update: the model's error, not two faults.

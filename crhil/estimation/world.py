@@ -102,6 +102,15 @@ _BUFFER_SPACING = np.array([0.25, 0.25, 2.5e-4])
 _BUFFER_EVERY = 10
 
 
+# A field may shrink to no less than this multiple of its solid core's radius.
+_MIN_FIELD_TO_CORE = 1.05
+
+
+def _field_radius(field_radius_m: float, radius_m: float, log_scale: float) -> float:
+    """The field radius ``log_scale`` describes, kept outside the solid core."""
+    return max(field_radius_m * math.exp(log_scale), _MIN_FIELD_TO_CORE * radius_m)
+
+
 @dataclass(frozen=True, slots=True)
 class _Reading:
     tau: np.ndarray
@@ -116,8 +125,9 @@ class WorldUncertainty:
 
     The defaults are physical: an object placed by hand and measured with
     a ruler is known to about 2 mm; a soft phantom's stiffness to about a
-    factor of two (log sigma ln 2 / 2, a factor of 2 at two sigma); a
-    backbone's modulus to about 10 % at two sigma (nitinol and spring steel
+    factor of two (log sigma ln 2 / 2, a factor of 2 at two sigma); the
+    reach of its field (the model's compliant layer, fitted rather than
+    measured) to about 10 %; a backbone's modulus to about 10 % at two sigma (nitinol and spring steel
     vary by that from batch to batch). A problem file states its own in a
     ``[world.uncertainty]`` table.
 
@@ -127,6 +137,11 @@ class WorldUncertainty:
         Offset of each object's centre or axis, per axis [m].
     obstacle_stiffness_log_std
         Log of each object's stiffness scale.
+    field_radius_log_std
+        Log of each object's field-radius scale. Near one contact, widening
+        the field and moving the object along the contact normal give the
+        same forces: the readings fix their sum, and the two sigmas say how
+        the prior splits it (the solid core moves with the offset only).
     backbone_stiffness_log_std
         Log of the backbone's stiffness scale (E and G).
     position_walk_m_per_sqrt_s, log_walk_per_sqrt_s
@@ -148,6 +163,7 @@ class WorldUncertainty:
 
     obstacle_position_std_m: float = 2.0e-3
     obstacle_stiffness_log_std: float = math.log(2.0) / 2.0
+    field_radius_log_std: float = 0.10
     backbone_stiffness_log_std: float = math.log(1.10) / 2.0
     position_walk_m_per_sqrt_s: float = 1.0e-5
     log_walk_per_sqrt_s: float = 1.0e-4
@@ -155,7 +171,8 @@ class WorldUncertainty:
     excursion_model_std_m: float = 5.0e-6
 
     def __post_init__(self) -> None:
-        for name in ("excursion_model_std_m", "obstacle_position_std_m", "obstacle_stiffness_log_std", "backbone_stiffness_log_std"):
+        for name in ("excursion_model_std_m", "obstacle_position_std_m", "obstacle_stiffness_log_std",
+                     "field_radius_log_std", "backbone_stiffness_log_std"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"world.uncertainty.{name} must be a positive number, got {value!r}")
@@ -173,8 +190,10 @@ class WorldUncertainty:
 class WorldParameters:
     """theta's layout for one robot and world: names, priors and the world they make.
 
-    theta = [dx_1, dy_1, dz_1, log k_1 scale, ..., log backbone stiffness scale].
+    theta = [dx_1, dy_1, dz_1, log k_1 scale, log b_1 scale, ..., log backbone stiffness scale].
     """
+
+    per_obstacle = 5
 
     def __init__(self, robot: RobotParameters, world: World, uncertainty: WorldUncertainty) -> None:
         self.robot = robot
@@ -185,16 +204,17 @@ class WorldParameters:
         walk: list[float] = []
         u = uncertainty
         for i, _ in enumerate(world.obstacles):
-            names += [f"obstacle{i}.dx_m", f"obstacle{i}.dy_m", f"obstacle{i}.dz_m", f"obstacle{i}.log_stiffness"]
-            std += [u.obstacle_position_std_m] * 3 + [u.obstacle_stiffness_log_std]
-            walk += [u.position_walk_m_per_sqrt_s] * 3 + [u.log_walk_per_sqrt_s]
+            names += [f"obstacle{i}.dx_m", f"obstacle{i}.dy_m", f"obstacle{i}.dz_m", f"obstacle{i}.log_stiffness",
+                      f"obstacle{i}.log_field_radius"]
+            std += [u.obstacle_position_std_m] * 3 + [u.obstacle_stiffness_log_std, u.field_radius_log_std]
+            walk += [u.position_walk_m_per_sqrt_s] * 3 + [u.log_walk_per_sqrt_s] * 2
         names.append("backbone.log_stiffness")
         std.append(u.backbone_stiffness_log_std)
         walk.append(u.log_walk_per_sqrt_s)
         self.names = tuple(names)
         self.prior_std = np.array(std)
         self.walk = np.array(walk)
-        self.steps = np.array([_LOG_STEP if n.endswith("log_stiffness") else _POSITION_STEP_M for n in names])
+        self.steps = np.array([_POSITION_STEP_M if n.endswith("_m") else _LOG_STEP for n in names])
 
     @property
     def size(self) -> int:
@@ -204,12 +224,14 @@ class WorldParameters:
         """The robot and world theta describes."""
         theta = np.asarray(theta, dtype=float)
         obstacles = []
+        k = self.per_obstacle
         for i, ob in enumerate(self.world.obstacles):
-            d = theta[4 * i : 4 * i + 3]
+            d = theta[k * i : k * i + 3]
             obstacles.append(replace(
                 ob, start_m=tuple(float(v) for v in np.add(ob.start_m, d)),  # type: ignore[arg-type]
                 end_m=tuple(float(v) for v in np.add(ob.end_m, d)),  # type: ignore[arg-type]
-                stiffness_n_per_m2=ob.stiffness_n_per_m2 * math.exp(float(theta[4 * i + 3]))))
+                stiffness_n_per_m2=ob.stiffness_n_per_m2 * math.exp(float(theta[k * i + 3])),
+                field_radius_m=_field_radius(ob.field_radius_m, ob.radius_m, float(theta[k * i + 4]))))
         scale = math.exp(float(theta[-1]))
         robot = replace(self.robot, youngs_modulus_pa=self.robot.youngs_modulus_pa * scale,
                         shear_modulus_pa=self.robot.shear_modulus_pa * scale)
@@ -221,12 +243,14 @@ class WorldParameters:
         theta = np.asarray(theta, dtype=float)
         p = base.params.copy()
         p[0:6] *= math.exp(float(theta[-1]))
-        for i in range(len(self.world.obstacles)):
+        k = self.per_obstacle
+        for i, ob in enumerate(self.world.obstacles):
             at = ROBOT_WIDTH + OBSTACLE_WIDTH * i
-            d = theta[4 * i : 4 * i + 3]
+            d = theta[k * i : k * i + 3]
             p[at : at + 3] += d
             p[at + 3 : at + 6] += d
-            p[at + 8] *= math.exp(float(theta[4 * i + 3]))
+            p[at + 7] = _field_radius(ob.field_radius_m, ob.radius_m, float(theta[k * i + 4]))
+            p[at + 8] *= math.exp(float(theta[k * i + 3]))
         return p
 
     def describe(self, theta: np.ndarray, std: np.ndarray) -> dict[str, list[float]]:
@@ -235,6 +259,8 @@ class WorldParameters:
         for name, value, sigma in zip(self.names, theta, std, strict=True):
             if name.endswith("log_stiffness"):
                 out[name.replace("log_stiffness", "stiffness_scale")] = [math.exp(value), sigma]
+            elif name.endswith("log_field_radius"):
+                out[name.replace("log_field_radius", "field_radius_scale")] = [math.exp(value), sigma]
             else:
                 out[name.replace("_m", "_mm")] = [value * 1e3, sigma * 1e3]
         return out
@@ -556,3 +582,49 @@ def _inflation(hph: np.ndarray, r: np.ndarray, y: np.ndarray, gate: float) -> fl
         else:
             hi = mid
     return hi
+
+
+# Passes of ``free_where_observed``: each shrinks the solids the robot's shape still touches.
+_FREE_PASSES = 3
+
+
+def free_where_observed(model: StaticsModel, eq: Any, margin_m: float) -> tuple[StaticsModel, float]:
+    """The estimated world with no solid where the robot is seen to be: (model, largest shrink [m]).
+
+    The readings fix an elastic field's force near a contact, not where its
+    solid core sits: moving the object along the contact normal and widening
+    its field by as much give the same forces (the field's force is linear
+    in the depth b - d), so the estimate places the core to within that
+    ambiguity, and it can put the robot's own measured shape a fraction of
+    a millimetre inside it. The robot cannot be inside a solid: each core
+    the shape ``eq`` comes within ``margin_m`` of is shrunk until the shape
+    clears it by ``margin_m``. The fields, and so the statics, are the
+    estimate's; only the collision test changes. ``model`` itself is
+    returned when the shape already clears every core.
+    """
+    world = model.world
+    shrink = [0.0] * len(world.obstacles)
+    current = model
+    for _ in range(_FREE_PASSES):
+        here = current.solve(np.asarray(eq.tau, dtype=float), np.asarray(eq.lam, dtype=float))
+        if not here.converged or here.clearance_m >= margin_m:
+            break
+        nodes = current.backbone_m(here)
+        moved = False
+        for i, ob in enumerate(current.world.obstacles):
+            a, b = np.asarray(ob.start_m, dtype=float), np.asarray(ob.end_m, dtype=float)
+            ab = b - a
+            t = np.clip((nodes - a) @ ab / max(float(ab @ ab), 1e-30), 0.0, 1.0)
+            gap = float(np.min(np.linalg.norm(nodes - (a + t[:, None] * ab), axis=1))) - ob.radius_m
+            # The nodes' gap, or the solver's (it also tests between nodes) where this core is the nearest.
+            gap = min(gap, here.clearance_m) if gap <= here.clearance_m + margin_m else gap
+            if gap < margin_m:
+                shrink[i] = min(world.obstacles[i].radius_m, shrink[i] + (margin_m - gap))
+                moved = True
+        if not moved:
+            break
+        obstacles = tuple(replace(ob, radius_m=max(0.0, ob.radius_m - s)) for ob, s in zip(world.obstacles, shrink,
+                                                                                       strict=True))
+        current = StaticsModel(model.robot, replace(world, obstacles=obstacles), n_steps=model.layout.n_steps,
+                               split_boundaries=model.layout.split_boundaries)
+    return current, max(shrink, default=0.0)

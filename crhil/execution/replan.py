@@ -87,6 +87,12 @@ class ReplanSettings:
         default goal tolerance: the estimate's own sigma needs the rest).
     max_aims
         Corrections toward the goal per run.
+    observed_clearance_m
+        Plans made in the estimated world give the robot's estimated shape
+        this clearance from every solid core (see
+        ``crhil.estimation.world.free_where_observed``): the robot is where
+        it is, so no core is larger than its shape allows. 0.1 mm is about
+        3 sigma of the estimated tip.
     """
 
     max_nodes: int = 60
@@ -99,6 +105,7 @@ class ReplanSettings:
     goals_ahead: int = 6
     aim_within_mm: float = 0.25
     max_aims: int = 4
+    observed_clearance_m: float = 1.0e-4
 
 
 class _Target:
@@ -261,11 +268,12 @@ class ChartMonitor:
         last = len(self.taus) - 1
         ahead = sorted({*range(min(progress + 1, last), last, max(1, (last - progress) // s.goals_ahead)), last})
         goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
-        start = self._valid_start(x)
+        model = self._observed_free(self.world_model, self._clamped(x))
+        start = self._valid_start(x, model)
         # The wall clock is read here only to report the cost (plan_ms, the
         # events); it reaches the planner only as the real-clock cap.
         t0 = time.perf_counter()
-        result = plan(self.world_model, start, goals, self._config, rng=self._rng,
+        result = plan(model, start, goals, self._config, rng=self._rng,
                       clock=time.perf_counter if self.realtime else None)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
         self.plan_ms.append(elapsed_ms)
@@ -310,7 +318,8 @@ class ChartMonitor:
         from crhil.planning import plan
 
         why, self._from_start = self._from_start, None
-        start = self._valid_start(x)
+        model = self._observed_free(model, self._clamped(x))
+        start = self._valid_start(x, model)
         t0 = time.perf_counter()
         result = plan(model, start, [self._goal], self._whole_config, rng=self._rng,
                       clock=time.perf_counter if self.realtime else None)
@@ -354,6 +363,7 @@ class ChartMonitor:
         if miss_mm <= s.aim_within_mm:
             return None
         self._quiet_until_s = t_s + s.cooldown_s
+        model = self._observed_free(model, here)
         target = goal_actuation(model, self.goal_tip, here.lam, here.tau)
         why = None
         if target is None:
@@ -387,7 +397,7 @@ class ChartMonitor:
 
         t0 = time.perf_counter()
         config = replace(self._config, max_nodes=4 * self.settings.max_nodes, max_samples=4 * self.settings.max_samples)
-        start = _Target(self._valid_lambda(here.lam, here.tau), here.tau)
+        start = _Target(self._valid_lambda(here.lam, here.tau, model), here.tau)
         result = plan(model, start, [_Target(goal.lam, goal.tau)], config, rng=self._rng,
                       clock=time.perf_counter if self.realtime else None)
         elapsed_ms = (time.perf_counter() - t0) * 1e3
@@ -405,7 +415,23 @@ class ChartMonitor:
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=-1)
         return plan_trajectory(np.vstack([state.position, taus]), self.robot, start=state)
 
-    def _valid_start(self, x: np.ndarray) -> _Target:
+    def _observed_free(self, model: StaticsModel, here: Any) -> StaticsModel:
+        """``model`` with no solid core where the robot's estimated shape ``here`` is (an event says
+        by how much a core was shrunk): plans start where the robot is."""
+        from crhil.estimation.world import free_where_observed
+
+        free, shrunk_m = free_where_observed(model, here, self.settings.observed_clearance_m)
+        if shrunk_m > 0.0:
+            self._event("observed_free", f"the estimated world puts a solid core {shrunk_m * 1e3:.2f} mm into the "
+                        "robot's measured shape: planning with that core shrunk so the shape clears it by "
+                        f"{self.settings.observed_clearance_m * 1e3:g} mm", shrunk_mm=shrunk_m * 1e3)
+        return free
+
+    def _clamped(self, x: np.ndarray) -> _Target:
+        """The estimate (lambda, tau) with tau clamped into the robot's limits."""
+        return _Target(x[:6], np.clip(x[6:], self.robot.tau_lower, self.robot.tau_upper))
+
+    def _valid_start(self, x: np.ndarray, model: StaticsModel | None = None) -> _Target:
         """The local plan's start: the estimate with its tau clamped into the robot's limits.
 
         The setpoints never leave the limits, so an estimate outside them
@@ -414,10 +440,10 @@ class ChartMonitor:
         is where the robot is. Planning from the raw estimate would refuse
         the start outright.
         """
-        tau = np.clip(x[6:], self.robot.tau_lower, self.robot.tau_upper)
-        return _Target(self._valid_lambda(x[:6], tau), tau)
+        clamped = self._clamped(x)
+        return _Target(self._valid_lambda(clamped.lam, clamped.tau, model), clamped.tau)
 
-    def _valid_lambda(self, lam: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    def _valid_lambda(self, lam: np.ndarray, tau: np.ndarray, model: StaticsModel | None = None) -> np.ndarray:
         """A lambda seed from which ``tau`` solves to a usable equilibrium.
 
         Newton from the estimate itself can fall onto a shape through an
@@ -427,7 +453,7 @@ class ChartMonitor:
         wins. Usable is ``check``'s verdict: a saddle is refused (the local
         planner would refuse to start there, and the robot is not on one).
         """
-        model = self.world_model
+        model = self.world_model if model is None else model
         here = branches.equilibria_at(model, tau, [lam], self.check)
         if here:
             return here[0].lam

@@ -18,8 +18,9 @@ def setting():  # type: ignore[no-untyped-def]
     plan = load_execution_plan(PLAN)
     nominal = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
     layout = WorldParameters(plan.robot, plan.world, WorldUncertainty())
-    # The bar 3 mm further along +x and 1 mm lower, 1.6 times as stiff; the backbone 5 % stiffer.
-    theta = np.array([3e-3, 0.0, -1e-3, np.log(1.6), np.log(1.05)])
+    # The bar 3 mm further along +x and 1 mm lower, 1.6 times as stiff, its field as the file's;
+    # the backbone 5 % stiffer.
+    theta = np.array([3e-3, 0.0, -1e-3, np.log(1.6), 0.0, np.log(1.05)])
     robot, world = layout.world_at(theta)
     truth = StaticsModel(robot, world, n_steps=plan.n_steps)
     taus = np.vstack([a + s * (b - a) for a, b in zip(plan.taus[:-1], plan.taus[1:], strict=True)
@@ -47,8 +48,9 @@ def test_the_excursions_move_the_world_towards_the_truth_and_its_sigma_covers_th
         u = wf.update(lam, tau, TAU_COV, exc, 0.1)
         lam = u.lam if u.lam is not None else lam
     excited = wf.excited()
-    # The bar's offset across the motion (y) is never seen; x, z, stiffness and the backbone are.
-    assert excited.tolist() == [True, False, True, True, True]
+    # The bar's offset across the motion (y) is never seen; x, z, stiffness, field radius and the
+    # backbone are (the field radius and the offset along the contact normal together).
+    assert excited.tolist() == [True, False, True, True, True, True]
     # The refits relinearise every reading: the truth lies within 3 sigma of the estimate.
     assert wf.refits >= 2
     z = (wf.theta - theta) / wf.std
@@ -100,3 +102,31 @@ def test_the_uncertainty_table_is_read_from_a_problem_file(tmp_path) -> None:  #
     path.write_text(text.replace("0.001", "-1"))
     with pytest.raises(ConfigError, match="obstacle_position_std_m must be a positive number"):
         load_problem(path)
+
+
+def test_no_solid_core_is_left_where_the_robot_is_seen_to_be() -> None:
+    from dataclasses import replace
+
+    from crhil.config import load_problem
+    from crhil.estimation.world import free_where_observed
+
+    problem = load_problem("crhil/problems/excursion.toml")
+    model = StaticsModel(problem.robot, problem.world)
+    goal = model.solve(np.array(problem.goal.tau), problem.goal.lambda_guess)
+    assert goal.converged and goal.clearance_m > 0.0
+    # An estimate of the ball 0.6 mm nearer the leaning robot than the shape allows: its core
+    # now takes in part of the measured shape, its field (the forces) the same as the estimate's.
+    ball = problem.world.obstacles[0]
+    grown = replace(ball, radius_m=ball.radius_m + goal.clearance_m + 6e-4)
+    estimated = StaticsModel(problem.robot, replace(problem.world, obstacles=(grown,)))
+    here = estimated.solve(goal.tau, goal.lam)
+    assert here.clearance_m < -5e-4 and not here.collision_free
+    free, shrunk_m = free_where_observed(estimated, here, 1e-4)
+    there = free.solve(goal.tau, goal.lam)
+    assert there.clearance_m == pytest.approx(1e-4, abs=2e-6)
+    assert shrunk_m == pytest.approx(grown.radius_m - free.world.obstacles[0].radius_m)
+    assert np.array_equal(there.lam, here.lam) and np.array_equal(there.tip_position_m, here.tip_position_m)
+    assert free.world.obstacles[0].field_radius_m == grown.field_radius_m
+    # A shape that clears every core by the margin changes nothing.
+    same, none = free_where_observed(model, goal, 1e-4)
+    assert same is model and none == 0.0
