@@ -208,7 +208,8 @@ def _truth_to_json(t: GroundTruth) -> dict[str, Any]:
             "tip_position_m": t.tip_position_m.tolist(), "tensions_n": t.tensions_n.tolist(),
             "tendon_excursions_m": t.tendon_excursions_m.tolist(), "length_m": t.length_m,
             "spool_payout_m": t.spool_payout_m.tolist(), "states": [int(s) for s in t.states],
-            "faults": [int(f) for f in t.faults], "plant_converged": bool(t.plant_converged)}
+            "faults": [int(f) for f in t.faults], "plant_converged": bool(t.plant_converged),
+            "plant_time_ns": t.plant_time_ns}
 
 
 def _truth_from_json(d: dict[str, Any]) -> GroundTruth:
@@ -217,7 +218,7 @@ def _truth_from_json(d: dict[str, Any]) -> GroundTruth:
     return GroundTruth(time_ns=int(d["time_ns"]), length_m=float(d["length_m"]),
                        states=tuple(DriveState(s) for s in d["states"]),
                        faults=tuple(FaultCode(f) for f in d["faults"]),
-                       plant_converged=bool(d["plant_converged"]), **arrays)
+                       plant_converged=bool(d["plant_converged"]), plant_time_ns=int(d["plant_time_ns"]), **arrays)
 
 
 def _event_to_json(e: PlantEvent) -> dict[str, Any]:

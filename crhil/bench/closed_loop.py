@@ -268,8 +268,9 @@ def nees_within(log_path: Path) -> tuple[int, np.ndarray]:
     """(samples, per-component count within 3 sigma) of the run's lambda estimate against its truth.
 
     Each ``/truth`` sample after the first ``NEES_SKIP_S`` of estimates is
-    compared with the estimate interpolated to its time between the two
-    estimates around it (at most ``NEES_BRACKET_S`` apart).
+    compared with the estimate interpolated to its time (the instant the
+    emulator's plant computed it) between the two estimates around it (at
+    most ``NEES_BRACKET_S`` apart).
     """
     from crhil.records.run_log import read_run_log
 
@@ -283,7 +284,8 @@ def nees_within(log_path: Path) -> tuple[int, np.ndarray]:
     std = np.array([[math.nan if s is None else s for s in p["std"][:6]] for _, p in estimates], dtype=float)
     samples = 0
     for t_ns, truth in log.messages.get("/truth", []):
-        t = t_ns / 1e9
+        # The truth of the instant the plant computed it (it runs below the drives' rate).
+        t = (t_ns - truth.get("plant_age_ns", 0)) / 1e9
         if t < times[0] + NEES_SKIP_S:
             continue
         k = int(np.searchsorted(times, t))

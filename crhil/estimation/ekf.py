@@ -384,6 +384,26 @@ class ManifoldEstimator:
         # covariance of the same size as before keeps S as well conditioned (the kernel's case).
         self._cycle, self._excursion_rejections, self._trace = cycle, rejections, trace
 
+    def set_excursion_std(self, std_m: np.ndarray) -> None:
+        """The excursions' noise (4,) [m] from the next update on (the encoders' own by default).
+
+        The world's estimator sets it to what the world's uncertainty leaves
+        of an excursion the model predicts, beside the encoder's noise: a
+        world known to millimetres predicts the excursions to tens of
+        micrometres, and fused at 1 um they would pull tau and lambda to
+        explain what only the world can. The stuck test keeps the encoders'
+        own sigma.
+        """
+        std = _vector(std_m, (4,), "excursion std")
+        if not np.all(std > 0.0):
+            raise EstimationError(f"excursion std must be positive, got {std.tolist()}")
+        self._sigma[4:8] = std
+        self._h_scale[4:8] = self._scale[None, :] / std[:, None]
+        if self._kernel is not None:
+            f = self._kernel.fields
+            f["sigma"][:] = self._sigma
+            f["h_scale"][:] = self._h_scale
+
     def unflag(self, names: Sequence[str]) -> None:
         """Trust the named channels again, their stuck tests restarted (a flag the model's error
         raised, not the sensor's)."""

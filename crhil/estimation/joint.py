@@ -126,6 +126,13 @@ class JointEstimator:
         self._updates = 0
         self._last: WorldEstimate | None = None
         self._g: np.ndarray | None = None  # d lambda*/d theta at the last world correction
+        # The EKF fuses the excursions as far as the world's uncertainty leaves them known.
+        x = ekf.x
+        try:
+            _, h, _, _, _ = self.world.sensitivities(model, self.world.theta, x[:6], x[6:])
+        except (np.linalg.LinAlgError, CrhilError):
+            h = None
+        self._weigh_excursions(h)
 
     # The EKF's interface, for the executor and the benches.
     @property
@@ -189,6 +196,7 @@ class JointEstimator:
                 cov = self._covariance(w, tau_cov)
                 self.ekf.use_world(self.world.model, lam=w.lam, tau=tau, covariance=cov)
                 self._g = w.g
+                self._weigh_excursions(w.h)
                 self._last = self._estimate(w)
                 return replace(update, lam=w.lam.copy(), tau=tau, covariance=cov, world=self._last)
             self._last = self._estimate(w)
@@ -269,9 +277,25 @@ class JointEstimator:
         cov = self._covariance(w, tau_cov)
         self.ekf.use_world(model, lam=eq.lam, tau=tau, covariance=cov)
         self._g = g
+        self._weigh_excursions(h)
         last = self.ekf.last
         assert last is not None
         return replace(last, lam=eq.lam.copy(), tau=tau.copy(), covariance=cov, relocalized=True)
+
+    def _weigh_excursions(self, h: np.ndarray | None) -> None:
+        """The EKF's excursion sigma: the encoder's, the model's own error, and what theta's
+        covariance leaves of the excursions the model predicts (h P_theta h^T, ``h`` = d e/d theta).
+
+        Between two world corrections the EKF fuses ``world_every`` readings
+        whose error from theta is one and the same: that part of the
+        variance is taken ``world_every`` times, so those readings together
+        tell no more of it than one does.
+        """
+        if h is None:
+            return
+        from_world = np.clip(np.einsum("ij,jk,ik->i", h, self.world.p, h), 0.0, None)
+        own = self.ekf.config.excursion_std_m**2 + self.world.uncertainty.excursion_model_std_m**2
+        self.ekf.set_excursion_std(np.sqrt(own + self.world_every * from_world))
 
     def _covariance(self, w: WorldUpdate, tau_cov: np.ndarray) -> np.ndarray:
         """Cov(lambda*, tau) of the equilibrium at tau in the world: from theta's and tau's."""

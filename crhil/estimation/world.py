@@ -290,6 +290,9 @@ class WorldUpdate:
     g, phi_lam
         d lambda*/d theta (6, m) and d lambda*/d tau (6, 3) at the last
         linearisation (None when nothing was corrected).
+    h
+        d e/d theta (4, m), the excursions' along the manifold at fixed tau,
+        at the last linearisation (None when nothing was corrected).
     """
 
     status: str
@@ -300,6 +303,7 @@ class WorldUpdate:
     lam: np.ndarray | None
     g: np.ndarray | None = None
     phi_lam: np.ndarray | None = None
+    h: np.ndarray | None = None
 
 
 class WorldFilter:
@@ -457,7 +461,7 @@ class WorldFilter:
         self._keep(tau, z, tau_cov, lam)
         moved = model.solve(tau, lam)
         return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
-                           moved.lam if moved.converged else None, g, phi_lam)
+                           moved.lam if moved.converged else None, g, phi_lam, h)
 
     # -- the batch refit -------------------------------------------------------
     def _keep(self, tau: np.ndarray, z: np.ndarray, tau_cov: np.ndarray, lam: np.ndarray) -> None:

@@ -180,6 +180,9 @@ TRUTH = Topic("/truth", "crhil.Truth", {
     "lambda": Field(NUMBERS, lambda t: t.lam.tolist(), "(6,) [N m, N]"),
     "tau": Field(NUMBERS, lambda t: t.tau.tolist(), "(3,) [N, N, m]"),
     "tip_position_m": Field(NUMBERS, lambda t: t.tip_position_m.tolist(), "(3,) [m]"),
+    "plant_age_ns": Field(INTEGER, lambda t: int(t.time_ns - t.plant_time_ns),
+                          "how long before the record's time lambda, tau and the tip were the plant's "
+                          "(its last update) [ns]"),
 }, description="the emulator's true state (simulated runs only)")
 
 EVENTS = Topic("/events", "crhil.Event", {

@@ -108,6 +108,10 @@ class GroundTruth:
         (5,) latched fault codes, node order.
     plant_converged
         False when the plant found no equilibrium at the last update.
+    plant_time_ns
+        Emulator time of the plant's last update: lam, tau, the tip and the
+        excursions are the equilibrium of that instant (the plant runs at
+        ``plant_rate_hz``, below the drives' tick), the rest is of ``time_ns``.
     """
 
     time_ns: int
@@ -121,6 +125,7 @@ class GroundTruth:
     states: tuple[DriveState, ...]
     faults: tuple[FaultCode, ...]
     plant_converged: bool
+    plant_time_ns: int
 
 
 class Emulator:
@@ -160,6 +165,7 @@ class Emulator:
         self._next_feedback_ns = now
         self._next_status_ns = now
         self._next_plant_ns = now
+        self._plant_time_ns = now
         self._nodes = [Node.powered_up(name, now) for name in NODE_NAMES]
         initial = np.asarray(rig.initial_tensions_n, dtype=float)
         self._tendons = [TensionLoop.holding_at(float(initial[i])) for i in range(TENDON_COUNT)]
@@ -324,6 +330,7 @@ class Emulator:
                 states=tuple(n.state for n in self._nodes),
                 faults=tuple(n.fault for n in self._nodes),
                 plant_converged=s.converged,
+                plant_time_ns=self._plant_time_ns,
             )
 
     def _tensions(self) -> np.ndarray:
@@ -357,6 +364,7 @@ class Emulator:
             if t_ns >= self._next_plant_ns:
                 self._next_plant_ns = max(self._next_plant_ns + self._plant_ns, t_ns + 1)
                 self.plant.update(self._tensions(), self._stage.position_m)
+                self._plant_time_ns = t_ns
             for i, cell in enumerate(self._cells):
                 cell.read(self._tendons[i].tension_n, self._rng)
             if t_ns >= self._next_feedback_ns:

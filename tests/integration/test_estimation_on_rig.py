@@ -17,7 +17,11 @@ def _run_with_truth(plan, tmp_path, **kwargs):
     truth: list[tuple[int, np.ndarray]] = []
 
     def record(emulator):
-        emulator.clock.every(4_000_000, lambda t: truth.append((t, np.asarray(emulator.truth().lam).copy())))
+        def sample(t):  # type: ignore[no-untyped-def]
+            now = emulator.truth()  # the plant's state, of the instant it computed it
+            truth.append((t - (now.time_ns - now.plant_time_ns), np.asarray(now.lam).copy()))
+
+        emulator.clock.every(4_000_000, sample)
 
     # The rig's load cells as noisy as the estimator assumes, so NIS can be judged.
     rig = RigParameters(robot=plan.robot, load_cell_noise_n=EstimatorConfig().tension_std_n, seed=3)
@@ -44,22 +48,22 @@ def test_unperturbed_scenario2_estimate_tracks_the_true_lambda(scenario2, tmp_pa
         if not times[0] <= t_ns <= times[-1]:
             continue
         settled = t_ns - first >= 1e9  # the sigma is judged once the filter has had a second
-        # The truth at the estimate's instant (sampled every 4 ms: linear between samples).
+        # The truth at the estimate's instant (the plant's, every 4 ms: linear between samples).
         true = np.array([np.interp(t_ns, times, lams[:, k]) for k in range(6)])
         err = np.asarray(est["lambda"]) - true
         errors_m.append(np.max(np.abs(err[:3])))
         errors_n.append(np.max(np.abs(err[3:])))
         if settled:
             normalised.append(np.abs(err) / np.asarray(est["std"][:6]))
-    # Stated bound: moments <= 1e-2 N m, forces <= 0.3 N (measured 6.3e-3 N m and 0.20 N;
-    # 5e-3 N m and 0.1 N while the world was taken as the file's: estimating it too,
-    # lambda carries what the readings have not yet told of it, within its sigma).
+    # Stated bound: moments <= 1e-2 N m, forces <= 0.3 N (measured 4.8e-3 N m and 0.093 N;
+    # the world is estimated too, and lambda carries what the readings have not yet told of it).
     assert np.percentile(errors_m, 95) < 1e-2 and np.percentile(errors_n, 95) < 0.3
-    # The sigma: measured 0.80, 0.88, 1, 1, 1 of the components m_x .. n_y within 3 sigma
-    # after the first second, but 0.37 of the axial force n_z (an open finding: its
-    # sigma is too small by about 2x); 0.84 in all.
+    # The sigma: measured every component within 3 sigma at every estimate after the first
+    # second (the excursions weighed by what the world's uncertainty leaves of them, the truth
+    # taken at the instant the plant computed it). A Gaussian error is within 3 sigma 99.7 %
+    # of the time; 0.95 leaves room for the rig's noise draw.
     within = np.mean(np.array(normalised) < 3.0, axis=0)
-    assert np.all(within[:5] >= 0.75) and float(np.mean(within)) >= 0.8, within
+    assert np.all(within >= 0.95), within
     nis = {g["name"]: [] for g in log.payloads("/estimate")[0]["groups"]}
     for est in log.payloads("/estimate"):
         for g in est["groups"]:
