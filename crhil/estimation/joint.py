@@ -286,16 +286,17 @@ class JointEstimator:
         """The EKF's excursion sigma: the encoder's, the model's own error, and what theta's
         covariance leaves of the excursions the model predicts (h P_theta h^T, ``h`` = d e/d theta).
 
-        Between two world corrections the EKF fuses ``world_every`` readings
-        whose error from theta is one and the same: that part of the
-        variance is taken ``world_every`` times, so those readings together
-        tell no more of it than one does.
+        It is one reading's: the EKF's gate decides with it whether a
+        reading fits this branch (a wrong branch is millimetres off, beyond
+        a few sigma of even the prior world), and the world correction every
+        ``world_every`` updates resets what the readings between told of
+        theta's part twice.
         """
         if h is None:
             return
         from_world = np.clip(np.einsum("ij,jk,ik->i", h, self.world.p, h), 0.0, None)
         own = self.ekf.config.excursion_std_m**2 + self.world.uncertainty.excursion_model_std_m**2
-        self.ekf.set_excursion_std(np.sqrt(own + self.world_every * from_world))
+        self.ekf.set_excursion_std(np.sqrt(own + from_world))
 
     def _covariance(self, w: WorldUpdate, tau_cov: np.ndarray) -> np.ndarray:
         """Cov(lambda*, tau) of the equilibrium at tau in the world: from theta's and tau's."""
