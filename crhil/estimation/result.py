@@ -15,10 +15,6 @@ UNAVAILABLE = "unavailable"  # no usable channel (all missing or flagged)
 STATUSES = (ACCEPTED, PARTIAL, REJECTED, UNAVAILABLE)
 
 
-def _floats(values: np.ndarray) -> list[float | None]:
-    return [float(v) if np.isfinite(v) else None for v in np.ravel(values)]
-
-
 @dataclass(frozen=True, slots=True)
 class GroupResult:
     """The innovation test of one measurement group in one update.
@@ -58,17 +54,6 @@ class GroupResult:
     def fused(self) -> bool:
         """Whether any of the group entered the state."""
         return self.status in (ACCEPTED, PARTIAL)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "status": self.status,
-            "nis": float(self.nis) if np.isfinite(self.nis) else None,
-            "dof": self.dof,
-            "gate": float(self.gate) if np.isfinite(self.gate) else None,
-            "innovation": _floats(self.innovation),
-            "excluded": list(self.excluded),
-        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,17 +128,3 @@ class EstimatorUpdate:
     @property
     def rejected(self) -> tuple[str, ...]:
         return tuple(g.name for g in self.groups if g.status == REJECTED)
-
-    def as_dict(self) -> dict[str, Any]:
-        """Plain JSON-able values, for the run log."""
-        return {
-            "cycle": self.cycle,
-            "lam": _floats(self.lam),
-            "tau": _floats(self.tau),
-            "std": _floats(self.std),
-            "groups": [g.as_dict() for g in self.groups],
-            "flagged": list(self.flagged),
-            "newly_flagged": list(self.newly_flagged),
-            "relocalized": self.relocalized,
-            "predicted_residual": _floats(self.predicted_residual),
-        }

@@ -35,6 +35,7 @@ from crhil.estimation import (
     tension_model,
 )
 from crhil.model import Check, StabilityMode, StaticsModel
+from crhil.records.topics import ESTIMATE
 
 N_UPDATES = 120
 SETTLE = 5
@@ -197,7 +198,7 @@ def test_update_result_is_a_frozen_loggable_value(scenario2, s2_model) -> None:
     assert set(r.nis) == set(GROUPS) and r.group("tension").innovation.shape == (4,)
     with pytest.raises(AttributeError):
         r.cycle = 7  # type: ignore[misc]
-    json.dumps(r.as_dict())
+    json.dumps(ESTIMATE.payload(r))  # what the run log records
 
 
 def test_mis_shaped_input_is_refused_not_broadcast(scenario2, s2_model) -> None:
