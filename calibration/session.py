@@ -304,7 +304,7 @@ class RigSession:
         worker thread while this thread keeps cycling; the compiled model
         and numpy release the GIL, so the cycles keep their rate.
         """
-        if getattr(self.clock, "every", None) is not None:
+        if self.clock.simulated:
             return fn(*args)
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="crhil-calibration-fit") as pool:
             future = pool.submit(fn, *args)

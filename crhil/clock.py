@@ -4,6 +4,8 @@ Everything that waits or timestamps takes a ``Clock``. On a
 ``SimulatedClock`` nothing sleeps: ``sleep_until`` runs, in time order, the
 periodic callbacks registered with ``every`` (an emulator's firmware tick,
 say) up to the target time, then sets the time. One thread, deterministic.
+Code that must act differently on simulated time (schedule its work with
+``every`` instead of a thread, say) asks ``Clock.simulated``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,11 @@ from typing import Protocol
 
 class Clock(Protocol):
     """Monotonic time in integer nanoseconds."""
+
+    @property
+    def simulated(self) -> bool:
+        """True when time moves only when told (a ``SimulatedClock``): no thread may wait on it."""
+        ...
 
     def now_ns(self) -> int: ...
 
@@ -32,6 +39,10 @@ class WallClock:
 
     def __init__(self, *, spin_ns: int = 200_000) -> None:
         self._spin_ns = spin_ns
+
+    @property
+    def simulated(self) -> bool:
+        return False
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
@@ -58,6 +69,10 @@ class SimulatedClock:
         self._queue: list[tuple[int, int, int, Callable[[int], None]]] = []
         self._ids = itertools.count()
         self._cancelled: set[int] = set()
+
+    @property
+    def simulated(self) -> bool:
+        return True
 
     def now_ns(self) -> int:
         return self._now_ns

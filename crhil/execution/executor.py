@@ -69,7 +69,7 @@ from typing import Any
 
 import numpy as np
 
-from crhil.clock import Clock, SimulatedClock
+from crhil.clock import Clock
 from crhil.errors import (
     ConfigError,
     CrhilError,
@@ -429,7 +429,7 @@ class Executor:
         # On a simulated clock (a shared machine, no real-time class) the wall figure counts other
         # processes' time slices: the cycle's CPU time is measured beside it.
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing,
-                                   cpu_time=isinstance(clock, SimulatedClock))
+                                   cpu_time=clock.simulated)
         self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
                                    start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)),
                                    following=self.settings.following)

@@ -264,7 +264,7 @@ def _final_sim_details(control: Any, driver: Any, clock: Any) -> dict[str, Any]:
         control.stop()
     except Exception as exc:  # noqa: BLE001 — the run's outcome stands; say why the counts are missing
         return {"emulator_error": str(exc)}
-    if not isinstance(clock, SimulatedClock):
+    if not clock.simulated:
         # Frames in flight between the processes when the drives stopped.
         clock.sleep_until(clock.now_ns() + round(FINAL_DRAIN_S * 1e9))
     for _ in range(10_000):  # each poll takes a bounded batch; drain what the drives sent to the last frame

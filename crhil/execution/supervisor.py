@@ -412,9 +412,7 @@ SupervisorRunner = SynchronousSupervisor | ThreadedSupervisor
 def make_supervisor(work: Supervision, *, clock: Any, period_ns: int, timeout_ns: int | None = None) -> SupervisorRunner:
     """The runner for ``clock``: on a ``SimulatedClock`` the work runs at fixed points of
     simulated time; on any other clock (the wall) in a worker thread."""
-    from crhil.clock import SimulatedClock
-
-    if isinstance(clock, SimulatedClock):
+    if clock.simulated:
         return SynchronousSupervisor(work, clock=clock, period_ns=period_ns)
     return ThreadedSupervisor(work, timeout_ns=timeout_ns)
 

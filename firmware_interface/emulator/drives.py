@@ -27,11 +27,12 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
+from typing import cast
 
 import can
 import numpy as np
 
-from crhil.clock import Clock
+from crhil.clock import Clock, SimulatedClock
 from firmware_interface.emulator.dispatch import Dispatch
 from firmware_interface.emulator.encoder import SpoolEncoder
 from firmware_interface.emulator.faults import (
@@ -193,9 +194,8 @@ class Emulator:
         """Start ticking: on the simulated clock's schedule, or in a real-time thread."""
         if self._handle is not None or self._thread is not None:
             return self
-        every = getattr(self.clock, "every", None)
-        if every is not None:
-            self._handle = every(self._tick_ns, self.tick)
+        if self.clock.simulated:
+            self._handle = cast(SimulatedClock, self.clock).every(self._tick_ns, self.tick)
         else:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="crhil-emulator", daemon=True)
@@ -205,7 +205,7 @@ class Emulator:
     def close(self) -> None:
         """Stop ticking (the bus stays open: the caller owns it)."""
         if self._handle is not None:
-            self.clock.cancel(self._handle)  # type: ignore[attr-defined]
+            cast(SimulatedClock, self.clock).cancel(self._handle)
             self._handle = None
         if self._thread is not None:
             self._stop.set()

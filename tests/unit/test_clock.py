@@ -20,3 +20,8 @@ def test_wall_clock_sleeps_until_the_deadline() -> None:
     t0 = clock.now_ns()
     clock.sleep_until(t0 + 2_000_000)
     assert clock.now_ns() >= t0 + 2_000_000
+
+
+def test_a_clock_says_whether_its_time_is_simulated() -> None:
+    assert SimulatedClock().simulated is True
+    assert WallClock().simulated is False
