@@ -1,27 +1,13 @@
 """Run a plan on the drives: go to the plan's start, verify it, execute, stop safely.
 
-Phases
-    prepare   load the model, and check that every waypoint is a minimum of
-              the energy in the configured world (a rod does not stay on a
-              saddle; a rank-mode plan can pass one): otherwise refuse, exit 5,
-              before anything is enabled
-    connect   every drive has sent feedback and a fault-free status (else one
-              line, nothing moves)
-    enable    drives enabled, holding what they measure; feedback is trusted
-              only once every drive has reported again since ENABLE
-    approach  a jerk-limited move from the measured state to the plan's start tau
-    verify    the measured tensions, length and encoder excursions match the
-              plan's start equilibrium (the excursions tell the bar
-              problem's two branches apart); otherwise ramp down and refuse
-    execute   the plan's tau path, timed by ruckig, at the control rate;
-              the estimator, chart monitor and replanner run beside the
-              cycle in the supervisor (``crhil.execution.supervisor``),
-              whose estimates and splices take effect a stated latency
-              after the cycle sample they answer
-    settle    hold the goal, then judge the final tip: completed only
-              within ``goal_tip_tolerance_mm``, else the goal was missed
-              (the honest end, below)
-    ramp      the safe end, below
+Phases (``crhil.execution.phases``): prepare, connect, enable, approach,
+verify, execute, then settle: hold the goal and judge the final tip,
+completed only within ``goal_tip_tolerance_mm``, else the goal was missed
+(the honest end, below). During execute the estimator, chart monitor and
+replanner run beside the cycle in the supervisor
+(``crhil.execution.supervisor``), whose estimates and splices take effect
+a stated latency after the cycle sample they answer.
+
 Every run ends the same way, whatever ended it (the goal reached or missed,
 a fault, a silent node, a limit breach, a non-finite reading, SIGINT,
 SIGTERM or SIGHUP, a failed or silent supervisor, any exception): once the
@@ -57,9 +43,7 @@ The honest end: what decides ``completed``
 
 from __future__ import annotations
 
-import enum
 import math
-import signal
 import threading
 import time
 import traceback
@@ -74,7 +58,6 @@ from crhil.errors import (
     ConfigError,
     CrhilError,
     DriverError,
-    DriverFaultError,
     DriverTimeoutError,
     ForeignFrameError,
     LimitError,
@@ -84,8 +67,9 @@ from crhil.errors import (
 from crhil.execution.control import ActiveTrajectory, ControlCycle, CycleStop
 from crhil.execution.following import DEFAULT_FOLLOWING, FollowingErrorLimits
 from crhil.execution.loop import FixedRateLoop, Tick
+from crhil.execution.phases import RunPhases
 from crhil.execution.plan_view import ExecutionPlan
-from crhil.execution.preflight import check_waypoints
+from crhil.execution.stops import EXIT_CODES, RunStop, StopReason, StopRequest, requested_stop
 from crhil.execution.supervisor import (
     CycleSample,
     Supervision,
@@ -94,100 +78,21 @@ from crhil.execution.supervisor import (
     make_supervisor,
 )
 from crhil.execution.tip_estimate import TipEstimate, estimate_tip
-from crhil.model import RobotParameters, StaticsModel, branches
-from crhil.model.stability import Check, StabilityMode
+from crhil.model import RobotParameters, StaticsModel
+from crhil.model.stability import Check
 from crhil.records.run_log import RunLogWriter
 from crhil.records.topics import ESTIMATE
-from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
+from crhil.trajectory import MotionState, Trajectory, plan_trajectory
+
+# How a run ends lives in ``crhil.execution.stops``; named here too, where callers have found it.
+__all__ = ["DEFAULT_RATE_HZ", "DISABLE_TIMEOUT_S", "EXIT_CODES", "ExecutionSettings", "ExecutionSummary", "Executor",
+           "StopReason", "StopRequest"]
 
 DEFAULT_RATE_HZ = 500.0
 # How long the safe end resends DISABLE until no drive reports ENABLED: a
 # drive answers within a cycle, and the emulator's transport delay (at most
 # 1 s each way, RIG.toml's cap) makes a round trip of up to 2 s.
 DISABLE_TIMEOUT_S = 2.5
-
-
-class StopReason(enum.Enum):
-    """How a run ended; the log's ``end`` event and the exit code say the same."""
-
-    COMPLETED = "completed"
-    GOAL_MISSED = "goal_missed"
-    INTERRUPTED = "interrupted"
-    TERMINATED = "terminated"
-    HANGUP = "hangup"
-    DRIVER_FAULT = "driver_fault"
-    NODE_SILENT = "node_silent"
-    BAD_FEEDBACK = "bad_feedback"
-    LIMIT = "limit_breach"
-    FOLLOWING_ERROR = "following_error"
-    FOREIGN_FRAME = "foreign_frame"
-    RAMP_FAILED = "ramp_failed"
-    DISABLE_FAILED = "disable_failed"
-    START_MISMATCH = "start_mismatch"
-    UNSTABLE_PLAN = "unstable_plan"
-    REPLAN_FAILED = "replan_failed"
-    SUPERVISOR_FAILED = "supervisor_failed"
-    BAD_INPUT = "bad_input"
-    ERROR = "error"
-
-
-EXIT_CODES = {
-    StopReason.COMPLETED: 0,
-    StopReason.ERROR: 1,
-    # The estimator or monitor failed, or fell behind: an internal fault.
-    StopReason.SUPERVISOR_FAILED: 1,
-    StopReason.BAD_INPUT: 2,
-    StopReason.DRIVER_FAULT: 3,
-    StopReason.NODE_SILENT: 3,
-    StopReason.BAD_FEEDBACK: 3,
-    # Measured tension or length left its window around the command.
-    StopReason.FOLLOWING_ERROR: 3,
-    # A frame with an id only the host sends, or from a node the DBC does not have.
-    StopReason.FOREIGN_FRAME: 3,
-    # The end itself went wrong: the ramp-down failed (a fallback ramp ran), or
-    # a drive never reported it was disabled.
-    StopReason.RAMP_FAILED: 3,
-    StopReason.DISABLE_FAILED: 3,
-    StopReason.LIMIT: 4,
-    StopReason.START_MISMATCH: 5,
-    StopReason.UNSTABLE_PLAN: 5,
-    StopReason.REPLAN_FAILED: 6,
-    StopReason.GOAL_MISSED: 7,
-    # The shell's 128 + signal number.
-    StopReason.HANGUP: 128 + int(signal.SIGHUP),
-    StopReason.INTERRUPTED: 128 + int(signal.SIGINT),
-    StopReason.TERMINATED: 128 + int(signal.SIGTERM),
-}
-
-_SIGNAL_STOPS = {
-    int(signal.SIGINT): (StopReason.INTERRUPTED, "interrupted (SIGINT)"),
-    int(signal.SIGTERM): (StopReason.TERMINATED, "terminated (SIGTERM)"),
-    int(signal.SIGHUP): (StopReason.HANGUP, "hung up (SIGHUP)"),
-}
-
-
-class StopRequest(threading.Event):
-    """A request to end the run safely, remembering the first signal that asked.
-
-    ``request(signum)`` is safe to call from a signal handler; a plain
-    ``set()`` (or a ``threading.Event`` given instead) counts as SIGINT.
-    """
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.signum: int | None = None
-
-    def request(self, signum: int | None = None) -> None:
-        if not self.is_set():
-            self.signum = signum
-        self.set()
-
-
-def _requested_stop(event: threading.Event) -> tuple[StopReason, str]:
-    signum = getattr(event, "signum", None)
-    if signum is None:
-        return StopReason.INTERRUPTED, "interrupted (stop requested)"
-    return _SIGNAL_STOPS.get(int(signum), (StopReason.INTERRUPTED, f"stopped by signal {signum}"))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -346,15 +251,8 @@ class ExecutionSummary:
         }
 
 
-class _Stop(CycleStop):
-    """Internal: leave the current phase for the ramp-down (the cycle's own stops are ``CycleStop``)."""
-
-    def __init__(self, reason: StopReason, message: str) -> None:
-        super().__init__(reason, message)
-
-
-class Executor:
-    """Wires a plan, the drives, the trajectory, the estimator and the run log.
+class Executor(RunPhases):
+    """Runs a plan's phases on the drives, with the estimator and the run log, and ends every run safely.
 
     Parameters
     ----------
@@ -383,6 +281,13 @@ class Executor:
     truth
         Optional ``() -> tip_position_m`` (the emulator's ground truth) for the
         final tip error in simulation.
+    record_truth
+        Optional ``(log_time_ns) -> bool | None``, called at the scene period
+        to record the emulator's truth; False: nothing to take, ask again
+        next cycle.
+    model
+        The plan's statics model (None: built here from the plan); the
+        estimator and the monitor are handed the same one.
     progress
         Optional ``(phase, fraction, text) -> None``.
     check
@@ -407,8 +312,10 @@ class Executor:
         estimator_factory: Callable[[StaticsModel, np.ndarray, np.ndarray], Any] | None = None,
         monitor: Any = None,
         truth: Callable[[], np.ndarray] | None = None,
+        record_truth: Callable[[int], bool | None] | None = None,
         progress: Callable[[str, float, str], None] | None = None,
         check: Check | None = None,
+        model: StaticsModel | None = None,
     ) -> None:
         self.plan = plan
         self.check = Check() if check is None else check
@@ -422,10 +329,9 @@ class Executor:
         self.estimator_factory = estimator_factory
         self.monitor = monitor
         self.truth = truth
+        self.record_truth = record_truth
         self.progress = progress
-        # Called at the scene period with the log time (the session records the emulator's truth).
-        self.record_truth: Callable[[int], bool | None] | None = None
-        self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+        self.model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps) if model is None else model
         # On a simulated clock (a shared machine, no real-time class) the wall figure counts other
         # processes' time slices: the cycle's CPU time is measured beside it.
         self._loop = FixedRateLoop(clock, self.settings.rate_hz, on_timing=self._on_timing,
@@ -435,11 +341,12 @@ class Executor:
                                    following=self.settings.following)
         self._replans = 0
         self._estimator: Any = None
+        self._prepared_estimator: Any = None  # built by prepare, at the plan's start
         self._estimate_lam: np.ndarray | None = None
         self._estimate_tau: np.ndarray | None = None
         self._estimate_covariance: np.ndarray | None = None
         self._estimate_world: Any = None
-        self._start_estimate: tuple[np.ndarray, np.ndarray] | None = None  # where the robot is, if not at the start  # the world the estimator estimated beside it, if it did
+        self._start_estimate: tuple[np.ndarray, np.ndarray] | None = None  # where the robot is, if not at the start
         self._tip_estimate_cache: TipEstimate | None = None
         self._last_scene_ns = -(10**18)
         self._last_progress = -1e9
@@ -447,7 +354,6 @@ class Executor:
         self._t0_ns = clock.now_ns()
         self._enabled = False
         self._enable_ns: int | None = None
-        self._trusted = False
         self._events_seen: set[str] = set()
         # What went wrong in the safe end (the summary's fields of the same names).
         self.end_failures: dict[str, Any] = {"ramp_failed": None, "drives_not_disabled": []}
@@ -564,9 +470,13 @@ class Executor:
         """The estimator (started at the plan's start) and the monitor, beside the cycle."""
         if self.estimator_factory is None or self.settings.estimator_every <= 0:
             return None
-        start_lam, start_tau = ((np.asarray(self.plan.lams[0]), np.asarray(self.plan.taus[0], dtype=float))
-                                if self._start_estimate is None else self._start_estimate)
-        self._estimator = self.estimator_factory(self.model, start_lam, start_tau)
+        if self._start_estimate is None and self._prepared_estimator is not None:
+            self._estimator = self._prepared_estimator
+        else:
+            # The robot is elsewhere than the plan's start: the estimator starts where it is.
+            start_lam, start_tau = ((np.asarray(self.plan.lams[0]), np.asarray(self.plan.taus[0], dtype=float))
+                                    if self._start_estimate is None else self._start_estimate)
+            self._estimator = self.estimator_factory(self.model, start_lam, start_tau)
         work = Supervision(
             model=self.model, estimator=self._estimator, monitor=self.monitor, trajectory=active.trajectory,
             trajectory_start_ns=active.start_ns, tau_cmd=np.asarray(self.plan.taus[0], dtype=float), t0_ns=self._t0_ns,
@@ -587,7 +497,7 @@ class Executor:
         if failure is not None:
             if failure.traceback:
                 self._event("supervisor_failed", failure.message, traceback=failure.traceback)
-            raise _Stop(StopReason(failure.reason), failure.message)
+            raise RunStop(StopReason(failure.reason), failure.message)
 
     def _take(self, out: SupervisorOutput, active: ActiveTrajectory, holding: list[bool]) -> None:
         update = out.update
@@ -622,252 +532,15 @@ class Executor:
             return
         self._last_scene_ns = t_ns
 
-    # -- phases -------------------------------------------------------------------
-    def _prepare(self) -> Trajectory:
-        """Load and compile what the run needs, and time the plan (from rest at its start)."""
-        start_tau = np.asarray(self.plan.taus[0], dtype=float)
-        self.model.measure(np.asarray(self.plan.lams[0]), start_tau)  # compiled library loaded
-        if self.estimator_factory is not None:
-            self.estimator_factory(self.model, np.asarray(self.plan.lams[0]), start_tau)  # imports, warm-up
-        # Every waypoint must pass the check in the configured world: by
-        # default a minimum of the energy, since a rod does not stay on a
-        # saddle (a rank-mode plan can pass one).
-        verdict = check_waypoints(self.model, self.plan.lams, self.plan.taus, self.check)
-        if not verdict.ok:
-            raise _Stop(StopReason.UNSTABLE_PLAN, f"plan refused before enabling: {verdict.describe()}")
-        traj = plan_trajectory(np.asarray(self.plan.taus), self.robot)
-        passed = ("a minimum of the energy" if self.check.mode is StabilityMode.ENERGY
-                  else "of full rank (rank mode)")
-        self._event("prepared", f"plan timed: {len(self.plan.taus)} waypoints, every one {passed}, "
-                                f"{traj.duration_s:.2f} s")
-        return traj
-
     def _check_stop(self) -> None:
         if self.stop_event.is_set():
-            raise _Stop(*_requested_stop(self.stop_event))
+            raise RunStop(*requested_stop(self.stop_event))
 
-    def _connect(self) -> None:
-        """Wait until every drive has sent feedback and its status (so its fault code is known)."""
-        deadline = self.clock.now_ns() + int(self.settings.connect_timeout_s * 1e9)
-        period = int(1e9 / self.settings.rate_hz)
-        while True:
-            self._check_stop()
-            try:
-                self.driver.poll()
-            except DriverFaultError as exc:
-                raise _Stop(StopReason.DRIVER_FAULT, f"before moving: {exc}") from None
-            fb = self.driver.feedback()
-            missing = [n.name for n in fb.nodes if n.last_feedback_ns is None
-                       or n.boot_count is None]
-            if not missing and self._finite_feedback():
-                break
-            if self.clock.now_ns() >= deadline:
-                raise _Stop(StopReason.NODE_SILENT,
-                            f"before moving: no feedback and status from {', '.join(missing) or 'every node'} "
-                            f"within {self.settings.connect_timeout_s:g} s")
-            self.clock.sleep_until(self.clock.now_ns() + period)
-        for node in self.driver.feedback().nodes:
-            if node.fault_code:
-                raise _Stop(StopReason.DRIVER_FAULT, f"before moving: {node.name} reports fault {node.fault_code}")
-        self._event("connected", "every drive answered, fault-free")
-
-    def _finite_feedback(self) -> bool:
-        tensions, excursions, length = self._measured()
-        return bool(np.all(np.isfinite(tensions)) and np.all(np.isfinite(excursions)) and math.isfinite(length))
-
-    def _hold_measured(self) -> None:
-        """Make the measured state (at rest) the setpoint state a ramp-down starts from."""
-        self._cycle.hold(MotionState.at_rest(np.clip(self._measured_tau(), self.robot.tau_lower,
-                                                      self.robot.tau_upper)))
-
-    def _enable(self) -> None:
-        # The drives hold what they measure once enabled: a stop from here on
-        # ramps down from that state (measured before ENABLE, all finite).
-        self._hold_measured()
-        self._enable_ns = self.clock.now_ns()
-        self._enabled = True
-        try:
-            self.driver.enable()
-        except DriverTimeoutError as exc:
-            raise _Stop(StopReason.NODE_SILENT, f"enabling the drives failed: {exc}") from None
-        except ForeignFrameError as exc:
-            raise _Stop(StopReason.FOREIGN_FRAME, f"enabling the drives failed: {exc}") from None
-        except DriverError as exc:
-            raise _Stop(StopReason.DRIVER_FAULT, f"enabling the drives failed: {exc}") from None
-        self._event("enabled", "drives enabled")
-
-    def _await_feedback(self) -> None:
-        """Hold (heartbeat only) until every node has sent feedback since ENABLE; only then trust it."""
-        from firmware_interface.protocol import DriveState
-
-        enable_ns = self._enable_ns if self._enable_ns is not None else self.clock.now_ns()
-        deadline = self.clock.now_ns() + int(self.settings.connect_timeout_s * 1e9)
-        period = int(1e9 / self.settings.rate_hz)
-        while True:
-            self._check_stop()
-            try:
-                self.driver.poll()
-            except DriverFaultError as exc:
-                raise _Stop(StopReason.DRIVER_FAULT, f"after enabling: {exc}") from None
-            self.driver.heartbeat()
-            stale = [n.name for n in self.driver.feedback().nodes
-                     if n.last_feedback_ns is None or n.last_feedback_ns <= enable_ns
-                     or n.state is not DriveState.ENABLED]
-            if not stale and self._finite_feedback():
-                break
-            if self.clock.now_ns() >= deadline:
-                raise _Stop(StopReason.NODE_SILENT, f"after enabling: no feedback from {', '.join(stale)} "
-                            f"within {self.settings.connect_timeout_s:g} s")
-            self.clock.sleep_until(self.clock.now_ns() + period)
-        self._trusted = True
-        self._log_feedback()
-        self._hold_measured()
-        self._event("feedback_trusted", "every node has reported since ENABLE")
 
     def _measured_tau(self) -> np.ndarray:
         tensions, _, length = self._measured()
         return np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length])
 
-    def _approach(self) -> None:
-        here = self._state.position
-        target = np.asarray(self.plan.taus[0], dtype=float)
-        traj = plan_trajectory(np.vstack([here, target]), self.robot)
-        self._event("approach", f"moving to the plan's start, {traj.duration_s:.2f} s")
-        self._follow(traj, "approach", hold_s=self.settings.settle_s)
-
-    def _verify_start(self) -> bool:
-        """Whether the robot is elsewhere than the plan's start and the monitor will plan from
-        where it is (True); a mismatch without a closed loop to plan it stops the run (exit 5)."""
-        s = self.settings
-        tensions, excursions, length = self._measured()
-        start_tau = np.asarray(self.plan.taus[0], dtype=float)
-        expected_t = self.robot.tendon_tensions(start_tau)
-        expected_e = self.model.measure(self.plan.lams[0], start_tau).tendon_excursions_m
-        problems = []
-        if np.max(np.abs(tensions - expected_t)) > s.start_tension_tolerance_n:
-            problems.append(f"tensions {np.round(tensions, 2).tolist()} N, plan {np.round(expected_t, 2).tolist()} N")
-        if abs(length - start_tau[2]) > s.start_length_tolerance_m:
-            problems.append(f"length {length * 1e3:.3f} mm, plan {start_tau[2] * 1e3:.3f} mm")
-        de = np.abs(excursions - expected_e)
-        if not np.all(np.isfinite(de)) or np.max(de) > s.start_excursion_tolerance_m:
-            problems.append(f"tendon excursions {np.round(excursions * 1e3, 3).tolist()} mm, plan "
-                            f"{np.round(expected_e * 1e3, 3).tolist()} mm (another branch?)")
-        else:
-            other = self._better_branch(start_tau, excursions, float(np.linalg.norm(excursions - expected_e)))
-            if other is not None:
-                problems.append(f"tendon excursions {np.round(excursions * 1e3, 3).tolist()} mm fit another "
-                                f"equilibrium at the start's tau (tip x {other * 1e3:+.1f} mm) better than the "
-                                "plan's: the robot is on another branch")
-        if problems:
-            why = "; ".join(problems)
-            start_elsewhere = getattr(self.monitor, "start_elsewhere", None)
-            found = self._measured_start(excursions, length, tensions) if start_elsewhere is not None else None
-            if self.estimator_factory is None or found is None:
-                raise _Stop(StopReason.START_MISMATCH, "measured state does not match the plan's start: " + why)
-            # Start where the robot is: the estimator starts there, and the monitor plans from it.
-            self._start_estimate = found
-            start_elsewhere(why)
-            self._event("start_elsewhere", f"measured state does not match the plan's start ({why}): planning from "
-                        "where the robot is", lam=found[0].tolist(), tau=found[1].tolist())
-            return True
-        self._event("start_verified", "measured state matches the plan's start",
-                    excursion_error_um=float(np.max(de) * 1e6))
-        return False
-
-    def _measured_start(self, excursions: np.ndarray, length: float,
-                        tensions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """The usable equilibrium at the measured tau whose excursions fit the readings best (the
-        plan's waypoints and free space as seeds), as (lambda, tau); None if there is none."""
-        tau = np.clip(np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length]),
-                      self.robot.tau_lower, self.robot.tau_upper)
-        found = branches.equilibria_at(self.model, tau, [None, *np.asarray(self.plan.lams, dtype=float)],
-                                       Check(self.check.mode, explain=False))
-        best: tuple[float, np.ndarray] | None = None
-        for eq in found.values():
-            misfit = float(np.linalg.norm(excursions - self.model.measure(eq.lam, tau).tendon_excursions_m))
-            if best is None or misfit < best[0]:
-                best = (misfit, eq.lam)
-        return None if best is None else (best[1], tau)
-
-    def _better_branch(self, tau: np.ndarray, excursions: np.ndarray, fit_m: float) -> float | None:
-        """Tip x [m] of an equilibrium at ``tau`` other than the plan's start that
-        explains the measured excursions better, or None.
-
-        Only an equilibrium ``check`` accepts counts: readings that happen
-        to fit a saddle do not put the robot on it.
-        """
-        usable = Check(self.check.mode, explain=False)
-        start_lam = np.asarray(self.plan.lams[0], dtype=float)
-        lams = np.asarray(self.plan.lams, dtype=float)
-        # A few seeds, not every waypoint: this runs while the drives hold.
-        picks = sorted({len(lams) // 3, (2 * len(lams)) // 3, len(lams) - 1} - {0})
-        for eq in branches.equilibria_at(self.model, tau, [None, *lams[picks]], usable).values():
-            if np.linalg.norm(eq.lam - start_lam) < 1e-3 * max(1.0, np.linalg.norm(start_lam)):
-                continue
-            e = self.model.measure(eq.lam, tau).tendon_excursions_m
-            if np.linalg.norm(excursions - e) < fit_m:
-                return float(eq.tip_position_m[0])
-        return None
-
-    def _ramp_down(self) -> str | None:
-        """Bring the robot to zero tension from the current setpoint state; never raises.
-
-        Heartbeat STOPPING on every cycle, feedback logged; faults and silent
-        nodes do not stop it (the drives that still listen are ramped). If
-        ruckig gives no ramp, or the ramp aborts, a straight ramp at the
-        robot's tension rate limit takes over from the last setpoint sent
-        (``linear_ramp``). Returns why the planned ramp failed and how the
-        straight one went, or None.
-        """
-        try:
-            traj: Any = ramp_down(self._state, self.robot)
-        except Exception as exc:  # noqa: BLE001 — the drives must still reach zero tension
-            failure = f"no ramp-down trajectory: {exc}"
-        else:
-            self._event("ramp_down", f"ramping to a safe state, {traj.duration_s:.2f} s")
-            aborted = self._run_ramp(traj)
-            if aborted is None:
-                return None
-            failure = f"ramp-down aborted: {aborted}"
-        fallback = linear_ramp(self._state, self.robot)
-        self._event("ramp_failed", f"{failure}; a straight ramp to zero tension at "
-                    f"{self.robot.max_tension_rate_n_per_s:g} N/s instead, {fallback.duration_s:.2f} s")
-        if "ramp_down" not in self._events_seen:
-            self._event("ramp_down", f"ramping to a safe state (straight ramp), {fallback.duration_s:.2f} s")
-        again = self._run_ramp(fallback)
-        if again is not None:
-            self._event("ramp_failed", f"the straight ramp aborted too: {again}; disabling the drives")
-            return f"{failure}; the straight ramp aborted too: {again}"
-        return f"{failure}; a straight ramp at {self.robot.max_tension_rate_n_per_s:g} N/s brought the tensions to zero"
-
-    def _run_ramp(self, traj: Any) -> str | None:
-        """Send ``traj`` with heartbeat STOPPING at the control rate; why it stopped early, or None."""
-        from firmware_interface.protocol import HostState
-
-        start_ns = self.clock.now_ns()
-        refused: list[str] = []
-
-        def step(tick: Tick) -> bool:
-            try:
-                self.driver.poll()
-            except DriverError:
-                pass  # keep ramping the drives that still listen
-            self._log_feedback()
-            t_s = (tick.now_ns - start_ns) / 1e9
-            setpoint = traj.at_time(min(t_s, traj.duration_s))
-            try:
-                self._send(setpoint, HostState.STOPPING)
-            except (CycleStop, DriverError, LimitError) as exc:
-                self._event("ramp_setpoint_refused", str(exc))
-                refused.append(f"setpoint refused: {exc}")
-                return False
-            return t_s < traj.duration_s + 0.05
-
-        try:
-            self._loop.run(step)
-        except Exception as exc:  # noqa: BLE001 — the drives must still be disabled
-            return f"{type(exc).__name__}: {exc}"
-        return refused[0] if refused else None
 
     def _final_tip_error_mm(self) -> tuple[float | None, str]:
         """The tip error the run is judged by [mm], and where it comes from (the honest end)."""
@@ -1006,7 +679,7 @@ class Executor:
         self.end_failures = {"ramp_failed": ramp_failure, "drives_not_disabled": not_disabled}
         if reason in (StopReason.COMPLETED, StopReason.GOAL_MISSED) and self.stop_event.is_set():
             # The run had reached its end: the stop request came while it was stopping.
-            reason, why = _requested_stop(self.stop_event)
+            reason, why = requested_stop(self.stop_event)
             message = f"{why} while ramping down after the goal (the ramp went on); {message}"
             self._event("stop", message, reason=reason.value)
         # A run already stopped by a drive-level fault (exit 3) keeps that reason, the
@@ -1048,8 +721,7 @@ class Executor:
                 # Held at the start until the monitor's plan from where the robot is splices in.
                 held = np.asarray(self.plan.taus[0], dtype=float)
                 traj = plan_trajectory(np.vstack([held, held]), self.robot)
-            self._event("execute", f"plan: {len(self.plan.taus)} waypoints, {traj.duration_s:.2f} s")
-            self._follow(traj, "execute", hold_s=self.settings.settle_s, track=True)
+            self._execute(traj)
             tip_error, source = self._final_tip_error_mm()
             self._event("goal", f"final tip error {tip_error:.3f} mm ({source})" if tip_error is not None
                         else "final tip unknown")
