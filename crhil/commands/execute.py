@@ -129,7 +129,8 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
         sys.stderr.flush()
     options = SessionOptions(
         sim=args.sim, fast=args.fast, world=world, rig=rig, **bus, log_path=Path(args.log) if args.log else None,
-        calibration=calibration, estimator=not args.no_estimator, settings=settings, cpu=args.cpu,
+        calibration=calibration, estimator=not args.no_estimator, chart_monitor=not args.no_estimator,
+        settings=settings, cpu=args.cpu,
     )
     return robot, options
 
@@ -148,7 +149,6 @@ def check_execute_paths(plan_path: Path, args: argparse.Namespace) -> None:
 
 def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
     from crhil.execution.plan_view import load_execution_plan
-    from crhil.execution.replan import monitor_factory
     from crhil.execution.session import run_session
 
     check_execute_paths(plan_path, args)
@@ -164,8 +164,7 @@ def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
             sys.stderr.flush()
             sinks = (live,)
         summary, _ = run_session(plan, robot, options, plan_path=plan_path,
-                                 progress=None if args.json else _progress,
-                                 monitor_factory=monitor_factory if options.estimator else None, sinks=sinks)
+                                 progress=None if args.json else _progress, sinks=sinks)
     if args.json:
         print_json(summary.as_json())
     else:

@@ -458,16 +458,18 @@ def _named(key: ChartKey | None) -> str:
     return str(cid) if generation == 0 else f"{cid} of replan {generation}"
 
 
-def monitor_factory(plan: ExecutionPlan, event: Any, *, clock: Any = None) -> ChartMonitor | None:
+def monitor_factory(plan: ExecutionPlan, event: Any, *, clock: Any = None,
+                    model: StaticsModel | None = None) -> ChartMonitor | None:
     """The executor's monitor for ``plan`` (None when the plan carries no charts).
 
     ``event(kind, message, **extra)`` records the monitor's events. ``clock``
     is the loop's: only a ``WallClock`` (the rig, or a real-time sim) puts
-    the wall-time cap on local replans.
+    the wall-time cap on local replans. ``model``: the run's statics model
+    (None: one built from the plan).
     """
     from crhil.clock import WallClock
 
     if not plan.charts or plan.metric is None:
         return None
-    return ChartMonitor(plan, StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps), event,
-                        realtime=isinstance(clock, WallClock))
+    model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps) if model is None else model
+    return ChartMonitor(plan, model, event, realtime=isinstance(clock, WallClock))

@@ -23,10 +23,11 @@ import numpy as np
 from crhil import __version__
 from crhil.clock import SimulatedClock, WallClock
 from crhil.errors import ConfigError, RecordFileError
-from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor, StopRequest
+from crhil.execution.executor import ExecutionSettings, ExecutionSummary, Executor
 from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.realtime import emulator_priority, realtime, worker_thread
-from crhil.model import RobotParameters, World
+from crhil.execution.stops import StopRequest
+from crhil.model import RobotParameters, StaticsModel, World
 from crhil.records.run_log import RunLogWriter
 from crhil.records.topics import TRUTH
 
@@ -57,7 +58,11 @@ class SessionOptions:
     calibration
         A loaded calibration (``calibration.Calibration``) or None.
     estimator
-        Run the EKF (and, with a monitor factory, the chart monitor).
+        Run the EKF (with the world filter beside it).
+    chart_monitor
+        With ``estimator``: run the chart monitor, which replans when the
+        estimate leaves the plan's charts (``crhil execute`` does, unless
+        ``--no-estimator``).
     settings
         Executor tuning.
     cpu
@@ -75,6 +80,7 @@ class SessionOptions:
     log_path: Path | None = None
     calibration: Any = None
     estimator: bool = True
+    chart_monitor: bool = False
     settings: ExecutionSettings = ExecutionSettings()
     cpu: int | None = None
 
@@ -296,7 +302,9 @@ def run_session(
 
     ``on_emulator`` (tests) receives, before the run starts, the emulator
     (``--fast``: in this process) or the ``SimControl`` of the emulator
-    process, to inject faults; ``stop_event`` lets a caller request the safe end. From
+    process, to inject faults; ``monitor_factory`` (tests) replaces the
+    chart monitor (``options.chart_monitor``) with its
+    ``(plan, event, clock=, model=)``; ``stop_event`` lets a caller request the safe end. From
     the main thread, SIGINT, SIGTERM and SIGHUP request it too, for the
     whole session (see ``stop_on_signals``). ``sinks`` (``LiveView``)
     receive the run log's records as they are written.
@@ -385,18 +393,27 @@ def _run_session(
         if control is not None:
             truth = lambda: np.asarray(control.truth().tip_position_m)  # noqa: E731
         driver = HostDriver(host_bus, robot, clock, frame_hook=log.frame, anomaly_hook=log.event)
+        # One statics model for the run: the executor's phases, the estimator and the monitor share it.
+        model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+        if monitor_factory is None and options.estimator and options.chart_monitor:
+            from crhil.execution.replan import monitor_factory as chart_monitor_factory
+
+            monitor_factory = chart_monitor_factory
+        monitor = None
+        if monitor_factory is not None:
+            # Its events go to the run log at the loop's time (in the supervisor, into its outputs).
+            def event(kind: str, message: str, **extra: Any) -> None:
+                log.event(clock.now_ns(), kind, message, **extra)
+
+            monitor = monitor_factory(plan, event, clock=clock, model=model)
         executor = Executor(
             plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
             stop_event=stop, calibration=options.calibration,
             estimator_factory=(_estimator_factory(plan, options.settings.estimator_dt_s)
                                if options.estimator else None),
-            monitor=None,
-            truth=truth, progress=progress,
+            monitor=monitor, truth=truth, record_truth=None if control is None else _truth_recorder(control, log),
+            progress=progress, model=model,
         )
-        if monitor_factory is not None:
-            executor.monitor = monitor_factory(plan, executor.event, clock=clock)
-        if control is not None:
-            executor.record_truth = _truth_recorder(control, log)
         try:
             summary = executor.run()
         finally:

@@ -87,13 +87,13 @@ def test_a_transport_delay_inside_the_rig_range_still_confirms_disable(tmp_path,
 
 
 def test_a_refused_ramp_down_exits_3_and_a_straight_ramp_reaches_zero(tmp_path, monkeypatch, capsys) -> None:
-    import crhil.execution.executor as executor
+    import crhil.execution.phases as phases
     from crhil.errors import TrajectoryError
 
     def refused(state, robot):  # type: ignore[no-untyped-def]
         raise TrajectoryError("ruckig rejected the ramp-down: error in step 1, dof: 0")
 
-    monkeypatch.setattr(executor, "ramp_down", refused)
+    monkeypatch.setattr(phases, "ramp_down", refused)
     code, s, err, log = _execute(tmp_path, capsys)
     assert code == 3 and s["reason"] == "ramp_failed", s["message"]
     assert "ruckig rejected the ramp-down" in s["ramp_failed"]

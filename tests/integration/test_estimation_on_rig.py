@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from crhil.execution.plan_view import ExecutionPlan, load_execution_plan
-from crhil.execution.replan import monitor_factory
 from crhil.execution.session import SessionOptions, run_session
 from crhil.records.run_log import read_run_log
 
@@ -21,9 +20,9 @@ def _run_with_truth(plan, tmp_path, **kwargs):
 
     # The rig's load cells as noisy as the estimator assumes, so NIS can be judged.
     rig = RigParameters(robot=plan.robot, load_cell_noise_n=EstimatorConfig().tension_std_n, seed=3)
-    options = SessionOptions(sim=True, fast=True, rig=rig, log_path=tmp_path / "run.mcap")
+    options = SessionOptions(sim=True, fast=True, rig=rig, log_path=tmp_path / "run.mcap", chart_monitor=True)
     summary, _ = run_session(plan, plan.robot, options, plan_path=tmp_path / "plan.mcap", on_emulator=record,
-                             monitor_factory=monitor_factory, **kwargs)
+                             **kwargs)
     return summary, read_run_log(tmp_path / "run.mcap"), truth
 
 
