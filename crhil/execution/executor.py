@@ -359,13 +359,6 @@ class Executor(RunPhases):
         self.end_failures: dict[str, Any] = {"ramp_failed": None, "drives_not_disabled": []}
 
     # -- helpers ---------------------------------------------------------------
-    def event(self, kind: str, message: str, **extra: Any) -> None:
-        """Record an event in the run log at the loop clock's time."""
-        self._events_seen.add(kind)
-        self.log.event(self.clock.now_ns(), kind, message, **extra)
-
-    _event = event
-
     def _on_timing(self, tick: Tick, compute_us: float, overrun: bool) -> None:
         self.log.write("/loop/timing", tick.now_ns, {
             "cycle": tick.cycle, "compute_us": compute_us,
@@ -395,20 +388,6 @@ class Executor(RunPhases):
                 return
         self._last_progress = now
         self.progress(phase, fraction, text if isinstance(text, str) else text())
-
-    def _measured(self) -> tuple[np.ndarray, np.ndarray, float]:
-        return self._cycle.measured()
-
-    @property
-    def _state(self) -> MotionState:
-        """The setpoint state a ramp-down or an approach starts from."""
-        return self._cycle.state()
-
-    def _send(self, setpoint: Any, host_state: Any = None) -> None:
-        self._cycle.send(setpoint, host_state)
-
-    def _log_feedback(self) -> tuple[np.ndarray, np.ndarray, float]:
-        return self._cycle.log_feedback()
 
     def _follow(self, trajectory: Trajectory, phase: str, *, hold_s: float = 0.0,
                 track: bool = False) -> None:
@@ -531,16 +510,6 @@ class Executor(RunPhases):
         if self.record_truth is not None and self.record_truth(t_ns) is False:
             return
         self._last_scene_ns = t_ns
-
-    def _check_stop(self) -> None:
-        if self.stop_event.is_set():
-            raise RunStop(*requested_stop(self.stop_event))
-
-
-    def _measured_tau(self) -> np.ndarray:
-        tensions, _, length = self._measured()
-        return np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length])
-
 
     def _final_tip_error_mm(self) -> tuple[float | None, str]:
         """The tip error the run is judged by [mm], and where it comes from (the honest end)."""

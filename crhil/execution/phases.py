@@ -26,6 +26,7 @@ runs the phases and ends every run the same way.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -35,7 +36,7 @@ from crhil.errors import DriverError, DriverFaultError, DriverTimeoutError, Fore
 from crhil.execution.control import CycleStop
 from crhil.execution.loop import Tick
 from crhil.execution.preflight import check_waypoints
-from crhil.execution.stops import RunStop, StopReason
+from crhil.execution.stops import RunStop, StopReason, requested_stop
 from crhil.model import branches
 from crhil.model.stability import Check, StabilityMode
 from crhil.trajectory import MotionState, Trajectory, linear_ramp, plan_trajectory, ramp_down
@@ -47,15 +48,18 @@ if TYPE_CHECKING:
     from crhil.execution.loop import FixedRateLoop
     from crhil.execution.plan_view import ExecutionPlan
     from crhil.model import RobotParameters, StaticsModel
+    from crhil.records.run_log import RunLogWriter
 
 
 class RunPhases:
-    """The phases, run by ``Executor`` (which holds the state they share)."""
+    """The phases of a run and the helpers they share; ``Executor`` holds the state and runs them."""
 
     plan: ExecutionPlan
     robot: RobotParameters
     driver: Any
     clock: Clock
+    log: RunLogWriter
+    stop_event: threading.Event
     settings: ExecutionSettings
     model: StaticsModel
     check: Check
@@ -69,32 +73,41 @@ class RunPhases:
     _prepared_estimator: Any
     _start_estimate: tuple[np.ndarray, np.ndarray] | None
 
-    # What the executor provides.
-    def _event(self, kind: str, message: str, **extra: Any) -> None:
+    def _follow(self, trajectory: Trajectory, phase: str, *, hold_s: float = 0.0, track: bool = False) -> None:
+        """Send ``trajectory`` at the control rate, then hold its end (the executor's cycle)."""
         raise NotImplementedError
+
+    # -- what the phases and the executor share ------------------------------------
+    def event(self, kind: str, message: str, **extra: Any) -> None:
+        """Record an event in the run log at the loop clock's time."""
+        self._events_seen.add(kind)
+        self.log.event(self.clock.now_ns(), kind, message, **extra)
+
+    _event = event
 
     def _check_stop(self) -> None:
-        raise NotImplementedError
-
-    def _follow(self, trajectory: Trajectory, phase: str, *, hold_s: float = 0.0, track: bool = False) -> None:
-        raise NotImplementedError
+        if self.stop_event.is_set():
+            raise RunStop(*requested_stop(self.stop_event))
 
     def _measured(self) -> tuple[np.ndarray, np.ndarray, float]:
-        raise NotImplementedError
+        return self._cycle.measured()
 
     def _measured_tau(self) -> np.ndarray:
-        raise NotImplementedError
+        tensions, _, length = self._measured()
+        return np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length])
 
     @property
     def _state(self) -> MotionState:
-        raise NotImplementedError
+        """The setpoint state a ramp-down or an approach starts from."""
+        return self._cycle.state()
 
     def _send(self, setpoint: Any, host_state: Any = None) -> None:
-        raise NotImplementedError
+        self._cycle.send(setpoint, host_state)
 
     def _log_feedback(self) -> tuple[np.ndarray, np.ndarray, float]:
-        raise NotImplementedError
+        return self._cycle.log_feedback()
 
+    # -- the phases ------------------------------------------------------------------
     def _prepare(self) -> Trajectory:
         """Load and compile what the run needs, and time the plan (from rest at its start)."""
         start_tau = np.asarray(self.plan.taus[0], dtype=float)
