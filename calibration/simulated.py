@@ -18,7 +18,7 @@ from crhil.model import RobotParameters
 from firmware_interface.driver import HostDriver
 from firmware_interface.operator import SimulatedOperator
 from firmware_interface.rig import RigParameters
-from firmware_interface.simrig import InProcessRig, SimulatedRig
+from firmware_interface.simrig import InProcessRig, SimControl, SimulatedRig
 
 
 class SimulatedCalibrationRig:
@@ -26,10 +26,12 @@ class SimulatedCalibrationRig:
 
     Attributes
     ----------
-    driver, clock, emulator
-        The host driver, the shared clock and the emulator.
+    driver, clock
+        The host driver and the shared clock.
+    control
+        The rig's ``SimControl`` (ground truth, injection).
     operator
-        ``SimulatedOperator`` hanging the emulator's reference masses.
+        ``SimulatedOperator`` hanging the reference masses through ``control``.
     """
 
     def __init__(self, rig: RigParameters, robot: RobotParameters, *, fast: bool = True) -> None:
@@ -39,14 +41,14 @@ class SimulatedCalibrationRig:
         if fast:
             self._sim = SimulatedRig(rig, robot=robot)
             self.clock: Clock = self._sim.clock
-            self.emulator = self._sim.emulator
+            self.control: SimControl = self._sim.control
             self.driver = self._sim.driver
         else:
             self.clock = WallClock()
             self._inproc = InProcessRig(rig, self.clock, prefix="crhil-calibrate").start()
-            self.emulator = self._inproc.emulator
+            self.control = self._inproc.control
             self.driver = HostDriver(self._inproc.host_bus, robot, self.clock)
-        self.operator = SimulatedOperator(self.emulator)
+        self.operator = SimulatedOperator(self.control)
 
     def close(self) -> None:
         if self._sim is not None:

@@ -3,8 +3,8 @@
 Calibration needs physical actions no frame can perform, such as hanging a
 known mass on a load cell. The host code states the action as a request
 value and hands it to an ``Operator``: on the rig a person reads the prompt
-and confirms; in simulation ``SimulatedOperator`` performs it on the
-emulator. The calibration code cannot tell which answered.
+and confirms; in simulation ``SimulatedOperator`` performs it through the
+simulated rig's ``SimControl``. The calibration code cannot tell which answered.
 """
 
 from __future__ import annotations
@@ -56,13 +56,17 @@ class PromptOperator:
         self._ask(request.prompt())
 
 
-class SimulatedOperator:
-    """Answers requests by acting on an ``Emulator`` (a simulated rig)."""
+class _HangsMasses(Protocol):
+    def hang_reference_mass(self, tendon: int, mass_kg: float | None) -> None: ...
 
-    def __init__(self, emulator: object) -> None:
-        self._emulator = emulator
+
+class SimulatedOperator:
+    """Answers requests by acting on a simulated rig through its ``SimControl``."""
+
+    def __init__(self, control: _HangsMasses) -> None:
+        self._control = control
         self.requests: list[ReferenceLoad] = []
 
     def reference_load(self, request: ReferenceLoad) -> None:
         self.requests.append(request)
-        self._emulator.hang_reference_mass(request.tendon, request.mass_kg)  # type: ignore[attr-defined]
+        self._control.hang_reference_mass(request.tendon, request.mass_kg)

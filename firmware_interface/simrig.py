@@ -51,7 +51,7 @@ from crhil.model import RobotParameters, World
 from crhil.model.statics import StaticsModel, backend_for
 from firmware_interface.bus import open_bus
 from firmware_interface.driver import DEFAULT_NODE_TIMEOUT_S, FrameHook, HostDriver
-from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth
+from firmware_interface.emulator import Emulator, EmulatorCounters, GroundTruth, Injections
 from firmware_interface.plant import PlantEvent
 from firmware_interface.protocol import DEFAULT_CONTROL_RATE_HZ, DriveState, FaultCode
 from firmware_interface.rig import MAX_FAULT_DELAY_S, STANDARD_GRAVITY_M_PER_S2, RigParameters
@@ -157,6 +157,10 @@ class SimControl(Protocol):
         """A recent truth and the plant's events, or None; never waits (safe in the control cycle)."""
         ...
 
+    def injections(self) -> Injections:
+        """What is injected now: the link's loss and delay, silent nodes, stuck sensors, reference masses."""
+        ...
+
     def counters(self) -> EmulatorCounters: ...
     def plant_events(self) -> tuple[PlantEvent, ...]: ...
     def injected(self) -> list[tuple[int, str, str]]: ...
@@ -189,6 +193,9 @@ class LocalSimControl:
             return self.emulator.truth(), self.emulator.plant_events
         finally:
             lock.release()
+
+    def injections(self) -> Injections:
+        return self.emulator.injections()
 
     def counters(self) -> EmulatorCounters:
         return self.emulator.counters
@@ -235,10 +242,11 @@ class ControlServer:
     A request is ``{"op": NAME, "args": [...], "token": TOKEN}``; the answer
     ``{"ok": true, "value": ...}`` or ``{"ok": false, "error": "one line"}``.
     Operations: the ``INJECTIONS``, ``truth``, ``snapshot`` (truth and plant
-    events), ``counters``, ``injected``, ``stop`` and ``ping``. A request
-    without the right ``token`` is answered ``unauthorized`` and its
-    connection closed; an injection outside RIG.toml's ranges is refused
-    (``check_injection``). ``refused`` counts both.
+    events), ``injections``, ``counters``, ``injected``, ``stop`` and
+    ``ping``. A request without the right ``token`` is answered
+    ``unauthorized`` and its connection closed; an injection outside
+    RIG.toml's ranges is refused (``check_injection``). ``refused`` counts
+    both.
     """
 
     def __init__(self, emulator: Emulator, port: int = 0, *, token: str) -> None:
@@ -304,6 +312,8 @@ class ControlServer:
             if snap is None:
                 return None
             return {"truth": _truth_to_json(snap[0]), "events": [_event_to_json(e) for e in snap[1]]}
+        if op == "injections":
+            return asdict(local.injections())
         if op == "counters":
             return asdict(local.counters())
         if op == "plant_events":
@@ -385,6 +395,12 @@ class RemoteSimControl:
                 return
             if snap is not None:
                 self._latest = (_truth_from_json(snap["truth"]), tuple(_event_from_json(e) for e in snap["events"]))
+
+    def injections(self) -> Injections:
+        d = self._call("injections")
+        return Injections(drop_rate=float(d["drop_rate"]), delay_s=float(d["delay_s"]),
+                          silent_nodes=tuple(d["silent_nodes"]), stuck_sensors=tuple(d["stuck_sensors"]),
+                          reference_masses_kg=tuple(d["reference_masses_kg"]))
 
     def counters(self) -> EmulatorCounters:
         return EmulatorCounters(**self._call("counters"))

@@ -10,6 +10,7 @@
 """
 
 from firmware_interface.emulator.drives import Emulator, EmulatorCounters, GroundTruth
+from firmware_interface.emulator.faults import Injections
 from firmware_interface.emulator.node import BOOT_TIME_S
 
-__all__ = ["BOOT_TIME_S", "Emulator", "EmulatorCounters", "GroundTruth"]
+__all__ = ["BOOT_TIME_S", "Emulator", "EmulatorCounters", "GroundTruth", "Injections"]

@@ -36,6 +36,7 @@ from crhil.clock import Clock, SimulatedClock
 from firmware_interface.emulator.dispatch import Dispatch
 from firmware_interface.emulator.encoder import SpoolEncoder
 from firmware_interface.emulator.faults import (
+    Injections,
     TimedFaults,
     check_lambda_guess,
     check_reference_mass,
@@ -291,6 +292,14 @@ class Emulator:
             self.plant = Plant(self.rig.robot, self.rig.world, tensions_n=self._tensions(),
                                length_m=self._stage.position_m, lambda_guess=guess, n_steps=self.rig.n_steps)
             self.plant.events = events
+
+    def injections(self) -> Injections:
+        """What is injected now (set by the methods above or by the rig's timed faults)."""
+        with self._lock:
+            return Injections(drop_rate=self._link.drop_rate, delay_s=self._link.delay_ns / 1e9,
+                              silent_nodes=tuple(NODE_NAMES[i] for i, n in enumerate(self._nodes) if n.silent),
+                              stuck_sensors=tuple(i for i, c in enumerate(self._cells) if c.stuck),
+                              reference_masses_kg=tuple(c.reference_mass_kg for c in self._cells))
 
     @property
     def counters(self) -> EmulatorCounters:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -18,6 +19,31 @@ from firmware_interface.protocol import NODE_NAMES, TENDON_COUNT
 from firmware_interface.rig import FaultSchedule
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Injections:
+    """What is injected into the drives now (``SimControl.injections``).
+
+    Attributes
+    ----------
+    drop_rate
+        Probability that the link loses a frame, either direction.
+    delay_s
+        The link's transport delay, each direction [s].
+    silent_nodes
+        Names of the nodes that have stopped transmitting.
+    stuck_sensors
+        Tendons whose load-cell reading is frozen.
+    reference_masses_kg
+        (4,) the mass hanging on each tendon's load cell [kg], None where none hangs.
+    """
+
+    drop_rate: float
+    delay_s: float
+    silent_nodes: tuple[str, ...]
+    stuck_sensors: tuple[int, ...]
+    reference_masses_kg: tuple[float | None, ...]
 
 
 class Injectable(Protocol):

@@ -28,16 +28,16 @@ def _at(sim, t_s, action):
 
 def _assert_at_rest(sim):
     sim.idle(0.5)  # the drives' own ramps and watchdogs finish
-    truth = sim.emulator.truth()
+    truth = sim.control.truth()
     assert DriveState.ENABLED not in truth.states
     assert truth.tensions_n.max() < 0.05
 
 
 def test_a_silent_drive_stops_the_routine_and_the_rig(tmp_path):
     with SimulatedRig(RigParameters(load_cell_noise_n=0.02), robot=NOMINAL) as sim:
-        _at(sim, 3.0, lambda: sim.emulator.silence("tendon2"))
+        _at(sim, 3.0, lambda: sim.control.silence("tendon2"))
         with pytest.raises(CalibrationError) as err:
-            run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.emulator),
+            run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.control),
                             base=Calibration.nominal(NOMINAL))
         assert sim.clock.now_ns() < 4.0e9  # stopped within a few control cycles of the silence
         _assert_at_rest(sim)
@@ -50,18 +50,18 @@ def test_a_silent_drive_stops_the_routine_and_the_rig(tmp_path):
 
 def test_a_rebooting_drive_stops_the_routine():
     with SimulatedRig(RigParameters(load_cell_noise_n=0.02), robot=NOMINAL) as sim:
-        _at(sim, 1.5, lambda: sim.emulator.reset("elongation"))
+        _at(sim, 1.5, lambda: sim.control.reset("elongation"))
         with pytest.raises(CalibrationError, match=r"routine spool: .*elongation.*RESET|routine spool: .*elongation"
                            ) as err:
-            run_calibration(sim.driver, sim.clock, ["spool"], operator=SimulatedOperator(sim.emulator),
+            run_calibration(sim.driver, sim.clock, ["spool"], operator=SimulatedOperator(sim.control),
                             base=Calibration.nominal(NOMINAL))
         _assert_at_rest(sim)
     assert err.value.exit_code == 3 and "\n" not in str(err.value)
 
 
 class _OperatorWhoGivesUp:
-    def __init__(self, emulator):
-        self.inner = SimulatedOperator(emulator)
+    def __init__(self, control):
+        self.inner = SimulatedOperator(control)
 
     def reference_load(self, request):
         if request.tendon == 1 and request.mass_kg is not None:
@@ -72,7 +72,7 @@ class _OperatorWhoGivesUp:
 def test_an_operator_failure_during_the_gain_stops_safely():
     with SimulatedRig(RigParameters(load_cell_noise_n=0.02), robot=NOMINAL) as sim:
         with pytest.raises(CalibrationError, match="routine gain: operator: the reference mass is not at hand"):
-            run_calibration(sim.driver, sim.clock, ["tare", "gain"], operator=_OperatorWhoGivesUp(sim.emulator),
+            run_calibration(sim.driver, sim.clock, ["tare", "gain"], operator=_OperatorWhoGivesUp(sim.control),
                             base=Calibration.nominal(NOMINAL))
         _assert_at_rest(sim)
 
@@ -82,11 +82,11 @@ def test_a_sweep_beyond_the_limits_is_refused_before_anything_moves():
     with SimulatedRig(RigParameters(load_cell_noise_n=0.02), robot=NOMINAL) as sim:
         with pytest.raises(CalibrationError, match=r"before anything moved: calibration pose: tendon \d tension 75 N is "
                                                    r"outside \[0, 70\] N") as err:
-            run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.emulator),
+            run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.control),
                             base=Calibration.nominal(NOMINAL), settings=CalibrationSettings(
                                 pretension_n=50.0, stiffness_tau_n=((25.0, 0.0), (0.0, 25.0))))
         assert err.value.exit_code == 2
-        truth = sim.emulator.truth()
+        truth = sim.control.truth()
         assert truth.tensions_n.max() == 0.0 and DriveState.ENABLED not in truth.states
 
 

@@ -114,7 +114,7 @@ def test_exact_calibration_gives_the_true_tensions_excursions_and_length_on_the_
         ramp = lambda t_ns: cal.setpoints_to_drive(wanted * min(1.0, (t_ns - start) * 1e-9 / 0.5), 0.07)  # noqa: E731
         start = sim.clock.now_ns()
         sim.run(1.2, ramp)
-        fb, truth = sim.driver.feedback(), sim.emulator.truth()
+        fb, truth = sim.driver.feedback(), sim.control.truth()
     tensions, excursions, length = cal.correct_feedback(fb.tensions_n, fb.tendon_excursions_m, fb.elongation_m,
                                                         payouts_m=fb.tendon_payouts_m)
     # Tendon 1 cannot hold less than its floor (offset -0.25 N): the pair 1/3 is lifted by it, tau2 kept.

@@ -24,6 +24,7 @@ from firmware_interface import (
     Codec,
     Emulator,
     HostDriver,
+    LocalSimControl,
     RigParameters,
     SimulatedOperator,
     SimulatedRig,
@@ -139,7 +140,7 @@ def test_calibration_brings_open_loop_motion_to_the_model(calibrated):
             start = sim.clock.now_ns()
             sim.run(1.5, lambda t: calibration.setpoints_to_drive(
                 wanted * min(1.0, (t - start) * 1e-9 / 0.8), tau[2]))
-            tip = sim.emulator.truth().tip_position_m
+            tip = sim.control.truth().tip_position_m
         return float(np.linalg.norm(tip - eq.tip_position_m))
 
     without, with_cal = tip_error(Calibration.nominal(NOMINAL)), tip_error(cal)
@@ -152,7 +153,7 @@ def test_stiffness_recovers_ei_twenty_percent_high():
     true = replace(NOMINAL, youngs_modulus_pa=60e9)
     rig = RigParameters(robot=true, load_cell_noise_n=0.02, seed=11)
     with SimulatedRig(rig, robot=NOMINAL) as sim:
-        run = run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.emulator),
+        run = run_calibration(sim.driver, sim.clock, ["stiffness"], operator=SimulatedOperator(sim.control),
                               base=Calibration.nominal(NOMINAL))
     assert run.calibration.bending_stiffness_n_m2 == pytest.approx(true.stiffness_diag[0], rel=0.02)
     assert run.calibration.bending_stiffness_n_m2 == pytest.approx(true.stiffness_diag[0], rel=0.002)
@@ -197,7 +198,7 @@ def test_homing_recovers_a_stage_home_offset(offset_m):
     emulator = Emulator(StageOffsetBus(rig_bus, offset_m), clock, rig).start()
     try:
         with HostDriver(host_bus, NOMINAL, clock) as driver:
-            run = run_calibration(driver, clock, ["homing"], operator=SimulatedOperator(emulator),
+            run = run_calibration(driver, clock, ["homing"], operator=SimulatedOperator(LocalSimControl(emulator)),
                                   base=Calibration.nominal(NOMINAL), settings=CalibrationSettings())
     finally:
         emulator.close()

@@ -26,7 +26,7 @@ def test_a_request_without_the_token_is_refused_and_changes_nothing(served) -> N
     sim, server, _, token = served
     assert ask(server.port, {"op": "silence", "args": ["tendon0"]}) == {"ok": False, "error": "unauthorized"}
     assert ask(server.port, {"op": "truth", "args": [], "token": token[:-1] + "x"})["error"] == "unauthorized"
-    assert not sim.emulator._nodes[0].silent
+    assert sim.control.injections().silent_nodes == ()
     assert server.refused == 2
     assert ask(server.port, {"op": "ping", "args": [], "token": token}) == {"ok": True, "value": "pong"}
 
@@ -42,6 +42,6 @@ def test_an_injection_outside_the_rig_ranges_is_refused(served, op, args, words)
     with pytest.raises(ConfigError) as info:
         getattr(control, op)(*args)
     assert words in str(info.value)
-    assert sim.emulator._link.delay_ns == 0
+    assert sim.control.injections().delay_s == 0.0
     control.set_delay(0.5)  # inside the range: accepted
-    assert sim.emulator._link.delay_ns == 500_000_000
+    assert sim.control.injections().delay_s == 0.5 and control.injections() == sim.control.injections()

@@ -299,7 +299,7 @@ seen = {}
 close = simulated.SimulatedCalibrationRig.close
 
 def close_and_look(self):
-    truth = self.emulator.truth()
+    truth = self.control.truth()
     seen["states"] = [s.name for s in truth.states]
     seen["tensions_n"] = truth.tensions_n.tolist()
     close(self)
