@@ -45,3 +45,15 @@ def test_an_injection_outside_the_rig_ranges_is_refused(served, op, args, words)
     assert sim.control.injections().delay_s == 0.0
     control.set_delay(0.5)  # inside the range: accepted
     assert sim.control.injections().delay_s == 0.5 and control.injections() == sim.control.injections()
+
+
+def test_what_is_injected_reads_the_same_over_the_channel(served) -> None:
+    sim, _, control, _ = served
+    control.set_drop_rate(0.25)
+    control.silence("elongation")
+    control.stick_sensor(2)
+    control.hang_reference_mass(1, 0.5)
+    now = sim.control.injections()
+    assert (now.drop_rate, now.silent_nodes, now.stuck_sensors) == (0.25, ("elongation",), (2,))
+    assert now.reference_masses_kg == (None, 0.5, None, None)
+    assert control.injections() == now
