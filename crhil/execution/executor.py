@@ -446,7 +446,7 @@ class Executor(RunPhases):
 
     # -- the supervisor -----------------------------------------------------------
     def _start_supervisor(self, active: ActiveTrajectory) -> SupervisorRunner | None:
-        """The estimator (started at the plan's start) and the monitor, beside the cycle."""
+        """The estimator (the one prepare built at the plan's start) and the monitor, beside the cycle."""
         if self.estimator_factory is None or self.settings.estimator_every <= 0:
             return None
         if self._start_estimate is None and self._prepared_estimator is not None:
@@ -684,7 +684,6 @@ class Executor(RunPhases):
             self._connect()
             self._check_stop()
             self._enable()
-            self._await_feedback()
             self._approach()
             if self._verify_start():
                 # Held at the start until the monitor's plan from where the robot is splices in.

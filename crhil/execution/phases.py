@@ -49,6 +49,7 @@ if TYPE_CHECKING:
     from crhil.execution.plan_view import ExecutionPlan
     from crhil.model import RobotParameters, StaticsModel
     from crhil.records.run_log import RunLogWriter
+    from firmware_interface.driver import NodeStatus
 
 
 class RunPhases:
@@ -140,11 +141,11 @@ class RunPhases:
                 raise RunStop(StopReason.DRIVER_FAULT, f"before moving: {node.name} reports fault {node.fault_code}")
         self._event("connected", "every drive answered, fault-free")
 
-    def wait_for_nodes(self, ready: Callable[[Any], bool], *, stage: str, silent: Callable[[list[str]], str],
-                       heartbeat: bool = False) -> None:
+    def wait_for_nodes(self, ready: Callable[[NodeStatus], bool], *, stage: str,
+                       silent: Callable[[list[str]], str], heartbeat: bool = False) -> None:
         """Poll at the control rate until every node is ``ready`` and the feedback is finite.
 
-        ``ready(node)`` is asked of each of the driver's ``NodeFeedback``; a
+        ``ready(node)`` is asked of each node's ``NodeStatus``; a
         heartbeat is sent after each poll with ``heartbeat``. A drive fault
         stops the run (``driver_fault``, its message after ``stage``), and so
         does a node not ready within ``connect_timeout_s`` (``node_silent``,
@@ -177,6 +178,7 @@ class RunPhases:
                                                       self.robot.tau_upper)))
 
     def _enable(self) -> None:
+        """ENABLE the drives, then trust their feedback once every node has reported since."""
         # The drives hold what they measure once enabled: a stop from here on
         # ramps down from that state (measured before ENABLE, all finite).
         self._hold_measured()
@@ -191,6 +193,7 @@ class RunPhases:
         except DriverError as exc:
             raise RunStop(StopReason.DRIVER_FAULT, f"enabling the drives failed: {exc}") from None
         self._event("enabled", "drives enabled")
+        self._await_feedback()
 
     def _await_feedback(self) -> None:
         """Hold (heartbeat only) until every node has sent feedback since ENABLE; only then trust it."""
