@@ -27,14 +27,16 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
+from typing import cast
 
 import can
 import numpy as np
 
-from crhil.clock import Clock
+from crhil.clock import Clock, SimulatedClock
 from firmware_interface.emulator.dispatch import Dispatch
 from firmware_interface.emulator.encoder import SpoolEncoder
 from firmware_interface.emulator.faults import (
+    Injections,
     TimedFaults,
     check_lambda_guess,
     check_reference_mass,
@@ -199,9 +201,8 @@ class Emulator:
         """Start ticking: on the simulated clock's schedule, or in a real-time thread."""
         if self._handle is not None or self._thread is not None:
             return self
-        every = getattr(self.clock, "every", None)
-        if every is not None:
-            self._handle = every(self._tick_ns, self.tick)
+        if self.clock.simulated:
+            self._handle = cast(SimulatedClock, self.clock).every(self._tick_ns, self.tick)
         else:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="crhil-emulator", daemon=True)
@@ -211,7 +212,7 @@ class Emulator:
     def close(self) -> None:
         """Stop ticking (the bus stays open: the caller owns it)."""
         if self._handle is not None:
-            self.clock.cancel(self._handle)  # type: ignore[attr-defined]
+            cast(SimulatedClock, self.clock).cancel(self._handle)
             self._handle = None
         if self._thread is not None:
             self._stop.set()
@@ -297,6 +298,14 @@ class Emulator:
             self.plant = Plant(self.rig.robot, self.rig.world, tensions_n=self._tensions(),
                                length_m=self._stage.position_m, lambda_guess=guess, n_steps=self.rig.n_steps)
             self.plant.events = events
+
+    def injections(self) -> Injections:
+        """What is injected now (set by the methods above or by the rig's timed faults)."""
+        with self._lock:
+            return Injections(drop_rate=self._link.drop_rate, delay_s=self._link.delay_ns / 1e9,
+                              silent_nodes=tuple(NODE_NAMES[i] for i, n in enumerate(self._nodes) if n.silent),
+                              stuck_sensors=tuple(i for i, c in enumerate(self._cells) if c.stuck),
+                              reference_masses_kg=tuple(c.reference_mass_kg for c in self._cells))
 
     @property
     def counters(self) -> EmulatorCounters:
