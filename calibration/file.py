@@ -382,7 +382,7 @@ class Calibration:
         for. Identified parameters (Young's modulus from EI, the tendon
         offset) must lie within ``PLAN_MATCH_SIGMAS`` of their fit's standard
         deviation or ``PLAN_MATCH_RELATIVE`` of the identified value; every
-        other parameter must equal the configured robot's.
+        other parameter must match the calibrated robot's (``RobotParameters.differing``).
         """
         identified = self.corrected_robot(robot)
         stds: dict[str, float] = {}
@@ -392,6 +392,7 @@ class Calibration:
             if "tendon_offset_m" in rec.values:
                 stds["tendon_offset_m"] = float(rec.values.get("tendon_offset_std_m", 0.0))
         ours, theirs = identified.fingerprint(), plan_robot.fingerprint()
+        differing = identified.differing(plan_robot)
         for key, value in ours.items():
             planned = theirs.get(key, float("nan"))
             if key in stds:
@@ -399,13 +400,13 @@ class Calibration:
                 if not abs(planned - value) <= allowed:
                     return (f"the plan was made for {key} = {planned:.6g}, the calibration identified "
                             f"{value:.6g} (+-{allowed:.3g})")
-            elif not abs(planned - value) <= 1e-12 * max(1.0, abs(value)):
+            elif key in differing:
                 return f"the plan was made for {key} = {planned!r}, the calibrated robot has {value!r}"
         return None
 
     def check_robot(self, robot: RobotParameters) -> None:
         """ConfigError (one line, naming the file and key) unless ``robot`` is the calibrated one."""
-        mismatch = _fingerprint_mismatch(self.robot, robot.fingerprint())
+        mismatch = _fingerprint_mismatch(self.robot, robot)
         if mismatch is not None:
             raise ConfigError(f"{self.source}: {mismatch}: the calibration was made for another robot configuration")
 
@@ -431,18 +432,17 @@ class Calibration:
         return dumps(self.as_dict(), header=header)
 
 
-def _fingerprint_mismatch(stored: Mapping[str, Any], actual: Mapping[str, float]) -> str | None:
-    for key, value in actual.items():
-        if key not in stored:
-            return f"robot.{key} is missing"
-        s = stored[key]
-        if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isclose(
-                float(s), value, rel_tol=1e-12, abs_tol=0.0):
-            return f"robot.{key} = {s!r} does not match the robot's {value!r}"
-    for key in stored:
-        if key not in actual:
-            return f"robot.{key} is not a robot parameter"
-    return None
+def _fingerprint_mismatch(stored: Mapping[str, Any], robot: RobotParameters) -> str | None:
+    """One line on the first key where the file's robot table is not ``robot``, or None."""
+    differing = robot.differing(stored)
+    if not differing:
+        return None
+    key, actual = differing[0], robot.fingerprint()
+    if key not in actual:
+        return f"robot.{key} is not a robot parameter"
+    if key not in stored:
+        return f"robot.{key} is missing"
+    return f"robot.{key} = {stored[key]!r} does not match the robot's {actual[key]!r}"
 
 
 def write_calibration(calibration: Calibration, path: str | Path, *, flag: str = "") -> Path:
@@ -486,7 +486,7 @@ def calibration_from_dict(data: Mapping[str, Any], source: str, robot: RobotPara
     stored_robot = data.get("robot")
     if not isinstance(stored_robot, Mapping):
         raise ConfigError(f"{source}: robot table is missing (the nominal robot fingerprint)")
-    mismatch = _fingerprint_mismatch(stored_robot, robot.fingerprint())
+    mismatch = _fingerprint_mismatch(stored_robot, robot)
     if mismatch is not None:
         raise ConfigError(f"{source}: {mismatch}: the calibration was made for another robot configuration")
     rig = data.get("rig", {})

@@ -293,7 +293,7 @@ def spool(session: RigSession, operator: Operator, settings: CalibrationSettings
         for s in samples:
             true_t = cal.true_tensions(s.readings_n)
             true_length = s.elongation_m - cal.elongation_offset_m
-            tau = np.array([true_t[0] - true_t[2], true_t[1] - true_t[3], true_length])
+            tau = session.robot.net_actuation(true_t, true_length)
             eq = model.solve(tau)
             path.append(true_length + model.measure(eq.lam, tau).tendon_excursions_m)
         path_arr, pay = np.array(path), np.array([s.payouts_m for s in samples])
@@ -393,8 +393,9 @@ def stiffness(session: RigSession, operator: Operator, settings: CalibrationSett
     taus, lengths, excursions = [], [], []
     for s in samples:
         true_t = cal.true_tensions(s.readings_n)
-        taus.append([true_t[0] - true_t[2], true_t[1] - true_t[3]])
-        lengths.append(s.elongation_m - cal.elongation_offset_m)
+        length = s.elongation_m - cal.elongation_offset_m
+        taus.append(robot.net_actuation(true_t, length)[:2])
+        lengths.append(length)
         excursions.append((s.payouts_m - base) / cal.encoder_scale - (s.elongation_m - base_l))
     fit = session.compute(lambda: fit_stiffness(robot, np.array(taus), np.array(lengths), np.array(excursions),
                                                 fit_tendon_offset=settings.fit_tendon_offset))

@@ -105,18 +105,6 @@ class PlantEvent:
     cause: str = "fold"
 
 
-def net_actuation(tensions_n: np.ndarray, length_m: float, robot: RobotParameters) -> np.ndarray:
-    """tau (3,) [N, N, m] from four tendon tensions (4,) [N], clipped to the robot's limits.
-
-    The model's parallel routing takes antagonistic pairs as one signed
-    tension, so co-contraction's extra axial load (sum T / EA, micrometres)
-    is not represented.
-    """
-    t = np.asarray(tensions_n, dtype=float)
-    tau = np.array([t[0] - t[2], t[1] - t[3], length_m])
-    return np.clip(tau, robot.tau_lower, robot.tau_upper)
-
-
 class Plant:
     """The true robot in the true world, moved quasi-statically.
 
@@ -147,7 +135,7 @@ class Plant:
         self.model = StaticsModel(robot, world, n_steps=n_steps)
         self.events: list[PlantEvent] = []
         tensions = np.asarray(tensions_n, dtype=float).copy()
-        tau = net_actuation(tensions, length_m, robot)
+        tau = robot.net_actuation(tensions, length_m, within_limits=True)
         eq = self.model.solve(tau, lambda_guess)
         if not eq.converged:
             eq = self.model.solve(tau, None)
@@ -165,7 +153,7 @@ class Plant:
     def update(self, tensions_n: np.ndarray, length_m: float) -> PlantState:
         """Move to the equilibrium reached from the present one at the new actuation."""
         tensions = np.asarray(tensions_n, dtype=float).copy()
-        tau = net_actuation(tensions, length_m, self.robot)
+        tau = self.robot.net_actuation(tensions, length_m, within_limits=True)
         d = np.abs(tau - self._tau)
         if d[0] < TENSION_DEADBAND_N and d[1] < TENSION_DEADBAND_N and d[2] < LENGTH_DEADBAND_M:
             if not np.array_equal(tensions, self._state.tendon_tensions_n):

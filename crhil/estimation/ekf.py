@@ -138,6 +138,7 @@ from crhil.estimation.sensors import (
     SensorReading,
 )
 from crhil.model import Measurement, StaticsModel, branches
+from crhil.model.parameters import tendon_tensions
 from crhil.model.stability import Check
 from crhil.model.statics import backend_for
 
@@ -533,7 +534,7 @@ class ManifoldEstimator:
         big_h = self._big_h
         # The load cells, T(tau) (``sensors.tension_model``), written in place; their
         # Jacobian's slopes change only where a tension changes sign.
-        h[0:4] = (max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0))
+        h[0:4] = tendon_tensions(tau)
         slopes = (1.0 if t1 > 0.0 else 0.5 if t1 == 0.0 else 0.0, 1.0 if t2 > 0.0 else 0.5 if t2 == 0.0 else 0.0)
         if slopes != self._tension_slopes:
             for axis, pos in enumerate(slopes):

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crhil.errors import CrhilError
+from crhil.model.parameters import tendon_tensions
 
 GROUPS = ("tension", "excursion", "length", "constraint")
 SENSOR_GROUPS = GROUPS[:3]
@@ -108,7 +109,7 @@ def tension_model(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pair is blind to the sign.
     """
     t1, t2 = float(tau[0]), float(tau[1])
-    tensions = np.array([max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0)])
+    tensions = tendon_tensions(tau)
     jac = np.zeros((4, 2))
     for axis, t in ((0, t1), (1, t2)):
         pos = 1.0 if t > 0.0 else 0.5 if t == 0.0 else 0.0

@@ -726,7 +726,7 @@ class Executor:
 
     def _measured_tau(self) -> np.ndarray:
         tensions, _, length = self._measured()
-        return np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length])
+        return self.robot.net_actuation(tensions, length)
 
     def _approach(self) -> None:
         here = self._state.position
@@ -778,8 +778,7 @@ class Executor:
                         tensions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The usable equilibrium at the measured tau whose excursions fit the readings best (the
         plan's waypoints and free space as seeds), as (lambda, tau); None if there is none."""
-        tau = np.clip(np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length]),
-                      self.robot.tau_lower, self.robot.tau_upper)
+        tau = self.robot.net_actuation(tensions, length, within_limits=True)
         found = branches.equilibria_at(self.model, tau, [None, *np.asarray(self.plan.lams, dtype=float)],
                                        Check(self.check.mode, explain=False))
         best: tuple[float, np.ndarray] | None = None

@@ -118,8 +118,7 @@ def check_robot(plan: ExecutionPlan, robot: RobotParameters, calibration: Any = 
                               f"`crhil plan PROBLEM.toml --calibration {calibration.source} -o PLAN.mcap`")
         return
     ours, theirs = robot.fingerprint(), plan.robot.fingerprint()
-    differing = [k for k in ours if abs(ours[k] - theirs.get(k, float("nan"))) > 1e-12 * max(1.0, abs(ours[k]))
-                 or k not in theirs]
+    differing = robot.differing(plan.robot)
     if differing:
         detail = ", ".join(f"{k} {theirs.get(k)!r} (plan) vs {ours[k]!r} (configured)" for k in differing[:3])
         raise ConfigError(f"{plan.source}: plan was made for a different robot configuration: {detail}")

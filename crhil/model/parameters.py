@@ -8,13 +8,71 @@ against values no robot can have.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from crhil.errors import ConfigError
 
 TENDON_ANGLES_RAD = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
+
+ROBOT_MATCH_REL_TOL = 1e-12
+"""Two robots are the same when every parameter agrees to this relative tolerance.
+
+Relative, because the parameters span fourteen orders of magnitude (a 1 mm
+radius, a 50 GPa modulus); 1e-12 accepts a value that went through a decimal
+text round trip and nothing a person would set on purpose.
+"""
+
+
+def tendon_tensions(tau: np.ndarray) -> np.ndarray:
+    """The tendon tensions that realise the net actuation ``tau``.
+
+    tau1 and tau2 are the net tensions of the opposing pairs (0/180 and 90/270
+    degrees): T = (max(tau1, 0), max(tau2, 0), max(-tau1, 0), max(-tau2, 0)).
+
+    Parameters
+    ----------
+    tau : (..., 3) [N, N, m]
+        Actuation; only tau1 and tau2 are read.
+
+    Returns
+    -------
+    (..., 4) [N]
+        Tensions of the tendons at 0, 90, 180 and 270 degrees.
+    """
+    pair = np.asarray(tau, dtype=float)[..., :2]
+    # np.where rather than np.maximum: a zero keeps the sign max(x, 0.0) gives it.
+    return np.concatenate([np.where(pair < 0.0, 0.0, pair), np.where(pair > 0.0, 0.0, -pair)], axis=-1)
+
+
+def net_actuation(tensions_n: np.ndarray, length_m: float) -> np.ndarray:
+    """The net actuation of four tendon tensions: tau = (T0 - T180, T90 - T270, l).
+
+    The model takes each antagonistic pair as one signed tension, so
+    co-contraction's extra axial load (sum T / EA, micrometres) is not
+    represented.
+
+    Parameters
+    ----------
+    tensions_n : (4,) [N]
+        Tensions of the tendons at 0, 90, 180 and 270 degrees.
+    length_m
+        Backbone length l [m].
+
+    Returns
+    -------
+    (3,) [N, N, m]
+    """
+    t = np.asarray(tensions_n, dtype=float)
+    return np.array([t[0] - t[2], t[1] - t[3], length_m])
+
+
+def _same_parameter(stored: object, value: float) -> bool:
+    return (isinstance(stored, (int, float)) and not isinstance(stored, bool)
+            and math.isclose(float(stored), value, rel_tol=ROBOT_MATCH_REL_TOL, abs_tol=0.0))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -108,9 +166,35 @@ class RobotParameters:
         return None
 
     def tendon_tensions(self, tau: np.ndarray) -> np.ndarray:
-        """Tensions of tendons at 0, 90, 180, 270 degrees, shape (4,) [N]."""
-        t1, t2 = float(tau[0]), float(tau[1])
-        return np.array([max(t1, 0.0), max(t2, 0.0), max(-t1, 0.0), max(-t2, 0.0)])
+        """Tensions of the tendons at 0, 90, 180, 270 degrees for ``tau``; see ``tendon_tensions``."""
+        return tendon_tensions(tau)
+
+    def net_actuation(self, tensions_n: np.ndarray, length_m: float, *, within_limits: bool = False) -> np.ndarray:
+        """tau (3,) [N, N, m] from four tendon tensions (4,) [N]; see ``net_actuation``.
+
+        ``within_limits`` clips it into [``tau_lower``, ``tau_upper``]:
+        measured tensions carry noise past a limit the plan respects.
+        """
+        tau = net_actuation(tensions_n, length_m)
+        return np.clip(tau, self.tau_lower, self.tau_upper) if within_limits else tau
+
+    def differing(self, other: RobotParameters | Mapping[str, Any]) -> tuple[str, ...]:
+        """The parameters on which ``other`` is not this robot, in field order, then the names it has
+        that are no parameter.
+
+        ``other`` is a robot or a fingerprint as stored in a file (``fingerprint()``).
+        A parameter differs when it is missing, not a number, or not within a relative
+        ``ROBOT_MATCH_REL_TOL`` of this robot's.
+        """
+        theirs = other.fingerprint() if isinstance(other, RobotParameters) else other
+        out = [name for name, value in self.fingerprint().items()
+               if not _same_parameter(theirs.get(name), value)]
+        out.extend(name for name in theirs if name not in self.__dataclass_fields__)
+        return tuple(out)
+
+    def matches(self, other: RobotParameters | Mapping[str, Any]) -> bool:
+        """Whether ``other`` (a robot or a stored fingerprint) is this robot (see ``differing``)."""
+        return not self.differing(other)
 
     def fingerprint(self) -> dict[str, float]:
         """The parameters as a plain dict (written into plan and run files)."""

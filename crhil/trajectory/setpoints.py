@@ -1,7 +1,8 @@
 """What the control loop sends: four tendon tensions and the elongation.
 
 τ1 and τ2 are net tensions of opposing tendon pairs (0°/180° and 90°/270°):
-tendon tensions T = (max(τ1,0), max(τ2,0), max(-τ1,0), max(-τ2,0)) [N].
+tendon tensions T = (max(τ1,0), max(τ2,0), max(-τ1,0), max(-τ2,0)) [N]
+(``crhil.model.parameters.tendon_tensions``).
 A pretension p > 0 keeps slack tendons taut; it is added to *both* tendons of
 a pair so that the net τ1 = T0 - T180 and τ2 = T90 - T270, which set the
 bending, stay exactly those of the plan. (It adds 4p of axial compression the
@@ -13,6 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from crhil.model.parameters import tendon_tensions
 
 
 def tendon_setpoints(tau: np.ndarray, pretension_n: float = 0.0) -> np.ndarray:
@@ -30,9 +33,7 @@ def tendon_setpoints(tau: np.ndarray, pretension_n: float = 0.0) -> np.ndarray:
     (..., 4) [N]
         Tensions of the tendons at 0°, 90°, 180°, 270°.
     """
-    tau = np.asarray(tau, dtype=float)
-    pair = tau[..., :2]
-    return np.concatenate([np.maximum(pair, 0.0), np.maximum(-pair, 0.0)], axis=-1) + pretension_n
+    return tendon_tensions(tau) + pretension_n
 
 
 @dataclass(frozen=True, slots=True)

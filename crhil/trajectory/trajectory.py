@@ -172,12 +172,8 @@ class Trajectory:
     def at_time(self, t_s: float) -> Setpoint:
         """The setpoint at ``t_s`` [s] since the trajectory's start (held outside [0, duration])."""
         p, v, a = self._evaluate(t_s)
-        t1, t2 = p[0], p[1]
-        pre = self.pretension_n
         # One read-only buffer with views into it: a quarter of the cost of four arrays.
-        buf = np.array(
-            [*p, *v, *a, max(t1, 0.0) + pre, max(t2, 0.0) + pre, max(-t1, 0.0) + pre, max(-t2, 0.0) + pre]
-        )
+        buf = np.concatenate([p, v, a, tendon_setpoints(p, self.pretension_n)])
         buf.flags.writeable = False
         return Setpoint(t_s, buf[0:3], buf[3:6], buf[6:9], buf[9:13], p[2])
 
