@@ -28,33 +28,11 @@ from crhil.input_limits import (
     ROBOT_RANGES,
     TIP_WRENCH_MAX,
 )
+from crhil.model.configuration import Endpoint
 from crhil.model.parameters import Obstacle, RobotParameters, World
 
 PROBLEM_SCHEMA_VERSION = 1
 """The problem-file schema this version reads and writes (``schema_version``; optional)."""
-
-
-
-@dataclass(frozen=True, slots=True)
-class Endpoint:
-    """A start or goal: actuation and an optional branch hint.
-
-    Attributes
-    ----------
-    tau
-        (3,) [N, N, m].
-    lambda_guess
-        (6,) [N m, N] initial guess selecting the branch, or None for Lambda(0) = 0.
-    """
-
-    tau: tuple[float, float, float]
-    lambda_guess: tuple[float, ...] | None = None
-
-    def as_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"tau": list(self.tau)}
-        if self.lambda_guess is not None:
-            d["lambda_guess"] = list(self.lambda_guess)
-        return d
 
 
 @dataclass(frozen=True, slots=True)

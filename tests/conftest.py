@@ -111,16 +111,13 @@ def straight_line_plan(problem, count):  # type: ignore[no-untyped-def]
     from crhil.model import StaticsModel
 
     model = StaticsModel(problem.robot, problem.world)
-    taus = np.linspace(problem.start.tau, problem.goal.tau, count)
-    lams, tips, lam = [], [], None
-    for tau in taus:
+    states, lam = [], None
+    for tau in np.linspace(problem.start.tau, problem.goal.tau, count):
         eq = model.solve(tau, lam)
         assert eq.rank_valid
         lam = eq.lam
-        lams.append(eq.lam)
-        tips.append(eq.tip_position_m)
-    return ExecutionPlan(source="line", robot=problem.robot, world=problem.world, n_steps=None,
-                         lams=np.array(lams), taus=taus, tips=np.array(tips), chart_ids=-np.ones(count, int))
+        states.append(eq)
+    return ExecutionPlan.through(states, robot=problem.robot, world=problem.world, source="line")
 
 
 def write_plan_file(problem, path, seed=0, planner=None):

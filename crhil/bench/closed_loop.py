@@ -135,10 +135,10 @@ def _load(path: Path):  # type: ignore[no-untyped-def]
 
 def _shipped_plan_matches(plan_path: Path, problem: Any) -> bool:
     """Whether a shipped plan was made for this problem: its robot, world and ends."""
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
 
     try:
-        plan = load_execution_plan(plan_path)
+        plan = ExecutionPlan.from_plan_file(plan_path)
     except Exception:  # noqa: BLE001 — an unreadable shipped plan is planned afresh
         return False
     return bool(plan.world == problem.world and plan.robot.fingerprint() == problem.robot.fingerprint()
@@ -230,10 +230,10 @@ def _goal_reachable(world: Any, robot: Any, plan: Any) -> bool:
 
 def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path) -> tuple[list[TrueWorld], int]:
     """``n`` true worlds and rigs for ``bench`` (files in ``tmp``), and how many draws were redrawn."""
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
 
     problem = _load(bench.path)
-    plan = load_execution_plan(bench.plan_path)
+    plan = ExecutionPlan.from_plan_file(bench.plan_path)
     rng = np.random.default_rng([seed, zlib.crc32(bench.name.encode())])
     worlds: list[TrueWorld] = []
     redrawn = 0

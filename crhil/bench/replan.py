@@ -23,13 +23,7 @@ def _scenario_plan(name: str, seed: int):  # type: ignore[no-untyped-def]
                   clock=time.perf_counter)
     if not result.success:
         return None, model
-    w = result.path
-    return ExecutionPlan(
-        source=name, robot=problem.robot, world=problem.world, n_steps=problem.n_steps,
-        lams=np.array([x.lam for x in w]), taus=np.array([x.tau for x in w]),
-        tips=np.array([x.tip_position_m for x in w]), chart_ids=np.array([x.chart_id for x in w]),
-        charts={c.chart_id: c for c in result.charts}, metric=Metric.of(config.metric),
-    ), model
+    return ExecutionPlan.from_result(result, problem, Metric.of(config.metric), source=name), model
 
 
 def replan_times_ms(count: int = 10, seed: int = 0) -> tuple[list[float], int]:

@@ -147,12 +147,12 @@ def check_execute_paths(plan_path: Path, args: argparse.Namespace) -> None:
 
 
 def execute_plan_file(plan_path: Path, args: argparse.Namespace) -> int:
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
     from crhil.execution.replan import monitor_factory
     from crhil.execution.session import run_session
 
     check_execute_paths(plan_path, args)
-    plan = load_execution_plan(plan_path)
+    plan = ExecutionPlan.from_plan_file(plan_path)
     robot, options = options_from_args(args, plan)
     with ExitStack() as stack:
         sinks: tuple[Any, ...] = ()

@@ -277,9 +277,9 @@ def _run_model(log: Any) -> tuple[Any, Any]:
     model = StaticsModel(robot, problem.world, n_steps=problem.n_steps)
     goal_tip = None
     try:
-        from crhil.execution.plan_view import load_execution_plan
+        from crhil.execution.plan_view import ExecutionPlan
 
-        goal_tip = np.asarray(load_execution_plan(plan["source"]).tips[-1])
+        goal_tip = np.asarray(ExecutionPlan.from_plan_file(plan["source"]).tips[-1])
     except (KeyError, TypeError, CrhilError):
         if problem.goal is not None:
             guess = None if problem.goal.lambda_guess is None else np.array(problem.goal.lambda_guess)

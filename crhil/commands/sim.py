@@ -76,9 +76,9 @@ def _resolve_rig(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     problem = load_problem(args.world) if args.world else None
     if args.plan:
         from crhil.execution.executor import ExecutionSettings
-        from crhil.execution.plan_view import load_execution_plan
+        from crhil.execution.plan_view import ExecutionPlan
 
-        plan = load_execution_plan(args.plan)
+        plan = ExecutionPlan.from_plan_file(args.plan)
         world = problem.world if problem is not None else plan.world
         rig = load_rig(args.rig, robot=plan.robot, world=world) if args.rig else None
         rate = args.rate if args.rate is not None else ExecutionSettings().rate_hz

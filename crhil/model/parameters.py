@@ -169,7 +169,8 @@ class RobotParameters:
         """Tensions of the tendons at 0, 90, 180, 270 degrees for ``tau``; see ``tendon_tensions``."""
         return tendon_tensions(tau)
 
-    def net_actuation(self, tensions_n: np.ndarray, length_m: float, *, within_limits: bool = False) -> np.ndarray:
+    def net_actuation(self, tensions_n: np.ndarray, length_m: float, *,
+                      within_limits: bool = False) -> np.ndarray:
         """tau (3,) [N, N, m] from four tendon tensions (4,) [N]; see ``net_actuation``.
 
         ``within_limits`` clips it into [``tau_lower``, ``tau_upper``]:

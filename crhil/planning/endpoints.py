@@ -9,34 +9,8 @@ import numpy as np
 
 from crhil.errors import LimitError
 from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, stability
+from crhil.model.configuration import Endpoint
 from crhil.model.stability import energy_j, fall
-
-
-@dataclass(frozen=True, slots=True)
-class Endpoint:
-    """An actuation and an optional branch hint.
-
-    Attributes
-    ----------
-    tau
-        (3,) [N, N, m].
-    lambda_guess
-        (6,) [N m, N] Newton start that picks the branch, or None for Lambda(0) = 0.
-    """
-
-    tau: np.ndarray
-    lambda_guess: np.ndarray | None = None
-
-
-def as_endpoint(obj: object) -> Endpoint:
-    """An Endpoint from anything with ``tau`` and ``lambda_guess`` (or ``lam``) attributes."""
-    if isinstance(obj, Endpoint):
-        return obj
-    tau = np.asarray(obj.tau, dtype=float)  # type: ignore[attr-defined,type-var]
-    guess = getattr(obj, "lambda_guess", None)
-    if guess is None:
-        guess = getattr(obj, "lam", None)
-    return Endpoint(tau, None if guess is None else np.asarray(guess, dtype=float))
 
 
 def resolve(model: StaticsModel, endpoint: Endpoint, role: str,
@@ -105,8 +79,11 @@ class ResolvedEnds:
 
 
 def resolve_ends(model: StaticsModel, start: object, goals: Sequence[object], check: Check) -> ResolvedEnds:
-    """Solve and check a problem's start and every goal (see ``resolve``), as every planner does first."""
-    start_eq, why = resolve(model, as_endpoint(start), "start", check)
+    """Solve and check a problem's start and every goal (see ``resolve``), as every planner does first.
+
+    ``start`` and each goal are anything ``Endpoint.of`` reads.
+    """
+    start_eq, why = resolve(model, Endpoint.of(start), "start", check)
     if start_eq is None:
         return ResolvedEnds(None, (), (), "start", why, 1)
     if not goals:
@@ -115,7 +92,7 @@ def resolve_ends(model: StaticsModel, start: object, goals: Sequence[object], ch
     ids: list[int] = []
     why = ""
     for k, g in enumerate(goals):
-        eq, why_k = resolve(model, as_endpoint(g), "goal" if len(goals) == 1 else f"goal {k}", check)
+        eq, why_k = resolve(model, Endpoint.of(g), "goal" if len(goals) == 1 else f"goal {k}", check)
         if eq is None:
             why = why or why_k
             continue

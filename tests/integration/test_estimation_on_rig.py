@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from crhil.execution.plan_view import ExecutionPlan, load_execution_plan
+from crhil.execution.plan_view import ExecutionPlan
 from crhil.execution.replan import monitor_factory
 from crhil.execution.session import SessionOptions, run_session
 from crhil.records.run_log import read_run_log
@@ -33,7 +33,7 @@ def test_unperturbed_scenario2_estimate_tracks_the_true_lambda(scenario2, tmp_pa
     # estimator's consistency on that path is an open finding, not hidden here.
     from tests.conftest import write_plan_file
 
-    plan = load_execution_plan(write_plan_file(scenario2, tmp_path / "s2.mcap", planner="atlas-rrt-star"))
+    plan = ExecutionPlan.from_plan_file(write_plan_file(scenario2, tmp_path / "s2.mcap", planner="atlas-rrt-star"))
     summary, log, truth = _run_with_truth(plan, tmp_path)
     assert summary.completed and summary.replans == 0
     times = np.array([t for t, _ in truth])
@@ -82,10 +82,7 @@ def test_a_prior_on_the_wrong_branch_is_corrected_from_tensions_and_excursions(b
     start = model.solve(np.array(bar.start.tau), bar.start.lambda_guess)
     goal = model.solve(np.array(bar.goal.tau), bar.goal.lambda_guess)
     # Hold the bar problem's start for a second; the estimator's prior is the other branch.
-    taus = np.array([start.tau, start.tau])
-    plan = ExecutionPlan(source="hold", robot=bar.robot, world=bar.world, n_steps=None,
-                         lams=np.array([start.lam, start.lam]), taus=taus,
-                         tips=np.array([start.tip_position_m] * 2), chart_ids=-np.ones(2, int))
+    plan = ExecutionPlan.through([start, start], robot=bar.robot, world=bar.world, source="hold")
     import crhil.execution.session as session
 
     original = session._estimator_factory

@@ -12,7 +12,7 @@ from crhil.records.run_log import read_run_log
 def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) -> None:
     import numpy as np
 
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
 
     log_path = tmp_path / "run.mcap"
     out = run_crhil("execute", scenario2_plan, "--sim", "--fast", "--log", log_path, "--json")
@@ -51,7 +51,7 @@ def test_scenario2_plan_reaches_the_goal(run_crhil, scenario2_plan, tmp_path) ->
     assert s["duration_s"] == pytest.approx(s["cycles"] / DEFAULT_RATE_HZ, rel=0.2)
     measured = max(max(p["tensions_n"]) for p in log.payloads("/feedback"))
     assert s["max_tension_n"] == pytest.approx(measured)
-    plan = load_execution_plan(scenario2_plan)
+    plan = ExecutionPlan.from_plan_file(scenario2_plan)
     planned = max(float(np.max(plan.robot.tendon_tensions(t))) for t in plan.taus)
     assert 0.9 * planned <= s["max_tension_n"] <= plan.robot.max_tension_n
     ends = [e for e in log.payloads("/events") if e["kind"] == "end"]

@@ -89,9 +89,7 @@ def test_the_wrong_branch_is_refused_before_moving(bar, tmp_path) -> None:
     model = StaticsModel(bar.robot, bar.world)
     start = model.solve(np.array(bar.start.tau), bar.start.lambda_guess)
     goal = model.solve(np.array(bar.goal.tau), bar.goal.lambda_guess)
-    plan = ExecutionPlan(source="wrong-branch", robot=bar.robot, world=bar.world, n_steps=None,
-                         lams=np.array([goal.lam, goal.lam]), taus=np.array([goal.tau, goal.tau]),
-                         tips=np.array([goal.tip_position_m] * 2), chart_ids=-np.ones(2, int))
+    plan = ExecutionPlan.through([goal, goal], robot=bar.robot, world=bar.world, source="wrong-branch")
     options = SessionOptions(sim=True, fast=True, log_path=tmp_path / "run.mcap", estimator=False)
 
     def start_on_the_other_branch(emulator):

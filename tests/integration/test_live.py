@@ -22,7 +22,7 @@ import pytest
 import websockets
 from foxglove import messages as fm
 
-from crhil.execution.plan_view import load_execution_plan
+from crhil.execution.plan_view import ExecutionPlan
 from crhil.records import foxglove as fx
 from crhil.records.live import LAYOUT_PATH, LiveView, build_layout
 from tests.conftest import PLANS, _crhil_command
@@ -80,7 +80,7 @@ async def _watch(port: int, wanted: set[str]) -> tuple[dict[str, dict], dict[str
 
 
 def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
-    plan = load_execution_plan(PLANS / "bar.mcap")
+    plan = ExecutionPlan.from_plan_file(PLANS / "bar.mcap")
     proc = subprocess.Popen([*_crhil_command(), "execute", str(PLANS / "bar.mcap"), "--sim", "--fast",
                              "--json", "--live", "0", "--log", str(tmp_path / "run.mcap")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -138,7 +138,7 @@ def test_a_websocket_client_watches_a_fast_run(tmp_path) -> None:
 
 
 def test_the_older_websocket_subprotocol_is_refused() -> None:
-    plan = load_execution_plan(PLANS / "bar.mcap")
+    plan = ExecutionPlan.from_plan_file(PLANS / "bar.mcap")
 
     async def connect(port: int) -> None:
         async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"]):
@@ -149,7 +149,7 @@ def test_the_older_websocket_subprotocol_is_refused() -> None:
 
 
 def test_the_sink_keeps_the_latest_value_and_every_event() -> None:
-    plan = load_execution_plan(PLANS / "bar.mcap")
+    plan = ExecutionPlan.from_plan_file(PLANS / "bar.mcap")
     # A publisher period longer than the test: everything goes out once, at close.
     live = LiveView(plan, port=0, rate_hz=1e-3)
     for k in range(1000):

@@ -181,9 +181,9 @@ def test_a_stop_while_enabling_ramps_down_from_the_measured_state(tmp_path, monk
 
 def test_a_run_that_misses_the_goal_says_by_how_much(run_crhil, scenario2_plan, tmp_path) -> None:
     # The true robot is 20 % stiffer than the plan's: the same tensions bend it less.
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
 
-    e = load_execution_plan(scenario2_plan).robot.youngs_modulus_pa
+    e = ExecutionPlan.from_plan_file(scenario2_plan).robot.youngs_modulus_pa
     rig = tmp_path / "rig.toml"
     rig.write_text(f"[rig.robot]\nyoungs_modulus_pa = {1.2 * e!r}\n")
     log_path = tmp_path / "run.mcap"

@@ -177,10 +177,10 @@ def test_a_killed_execute_leaves_no_emulator_process_behind(tmp_path) -> None:
 
 def test_the_control_channel_injects_a_fault_in_the_other_process(tmp_path) -> None:
     from crhil.execution.executor import StopReason
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
     from crhil.execution.session import SessionOptions, run_session
 
-    plan = load_execution_plan(SCENARIO2)
+    plan = ExecutionPlan.from_plan_file(SCENARIO2)
     injected = []
 
     def silence_the_stage(control):  # type: ignore[no-untyped-def]
@@ -218,9 +218,7 @@ def test_placing_the_robot_on_another_branch_through_the_control_channel(bar, tm
     model = StaticsModel(bar.robot, bar.world)
     start = model.solve(np.array(bar.start.tau), bar.start.lambda_guess)
     goal = model.solve(np.array(bar.goal.tau), bar.goal.lambda_guess)
-    plan = ExecutionPlan(source="wrong-branch", robot=bar.robot, world=bar.world, n_steps=None,
-                         lams=np.array([goal.lam, goal.lam]), taus=np.array([goal.tau, goal.tau]),
-                         tips=np.array([goal.tip_position_m] * 2), chart_ids=-np.ones(2, int))
+    plan = ExecutionPlan.through([goal, goal], robot=bar.robot, world=bar.world, source="wrong-branch")
     truths = []
 
     def push_onto_the_start_branch(control):  # type: ignore[no-untyped-def]

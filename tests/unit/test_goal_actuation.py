@@ -6,13 +6,13 @@ import numpy as np
 
 from crhil.estimation.world import WorldParameters, WorldUncertainty
 from crhil.execution.goal import goal_actuation, straight_path_ok
-from crhil.execution.plan_view import load_execution_plan
+from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
 from crhil.model.stability import Check
 
 
 def test_the_goal_tip_is_reached_in_a_shifted_world_on_the_goal_branch() -> None:
-    plan = load_execution_plan("plans/bar.mcap")
+    plan = ExecutionPlan.from_plan_file("plans/bar.mcap")
     layout = WorldParameters(plan.robot, plan.world, WorldUncertainty())
     robot, world = layout.world_at(np.array([2e-3, 0.0, 1e-3, np.log(0.7), np.log(1.05)]))
     model = StaticsModel(robot, world, n_steps=plan.n_steps)
@@ -27,7 +27,7 @@ def test_the_goal_tip_is_reached_in_a_shifted_world_on_the_goal_branch() -> None
 
 
 def test_an_unreachable_goal_is_none() -> None:
-    plan = load_execution_plan("plans/bar.mcap")
+    plan = ExecutionPlan.from_plan_file("plans/bar.mcap")
     model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
     start = model.solve(plan.taus[-1], plan.lams[-1])
     # 30 mm above the longest backbone: no tau reaches it.

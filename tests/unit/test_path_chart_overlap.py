@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from crhil.execution.plan_view import load_execution_plan
+from crhil.execution.plan_view import ExecutionPlan
 from crhil.planning.atlas import membership
 from tests.conftest import PLANS, write_plan_file
 
@@ -31,7 +31,7 @@ def _unshared_pairs(plan) -> list[int]:  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize("name", ["bar", "scenario1", "scenario2"])
 def test_the_charts_of_each_consecutive_pair_of_a_shipped_plan_cover_its_step(name) -> None:
-    assert _unshared_pairs(load_execution_plan(PLANS / f"{name}.mcap")) == []
+    assert _unshared_pairs(ExecutionPlan.from_plan_file(PLANS / f"{name}.mcap")) == []
 
 
 # The one-tree AtlasRRT* over the robot's whole tension range plans bar in none of seeds 0-4 at 300
@@ -41,4 +41,4 @@ def test_the_charts_of_each_consecutive_pair_of_a_shipped_plan_cover_its_step(na
 def test_every_planner_writes_paths_whose_charts_cover_every_step(request, tmp_path, problem,
                                                                            planner) -> None:
     path = write_plan_file(request.getfixturevalue(problem), tmp_path / "plan.mcap", planner=planner)
-    assert _unshared_pairs(load_execution_plan(path)) == []
+    assert _unshared_pairs(ExecutionPlan.from_plan_file(path)) == []

@@ -158,7 +158,7 @@ def test_execute_refuses_a_bad_cpu_in_one_line(capsys, tmp_path, args, message) 
 
 def test_a_session_on_the_real_clock_applies_the_settings_and_undoes_them(system, capsys, tmp_path) -> None:
     from crhil.execution.executor import StopRequest
-    from crhil.execution.plan_view import load_execution_plan
+    from crhil.execution.plan_view import ExecutionPlan
     from crhil.execution.session import SessionOptions, run_session
     from crhil.model import RobotParameters
 
@@ -166,7 +166,7 @@ def test_a_session_on_the_real_clock_applies_the_settings_and_undoes_them(system
     stop = StopRequest()
     stop.request()  # before anything is enabled: the run ends at once, nothing moves
     plan_path = PLANS / "scenario2.mcap"
-    summary, _ = run_session(load_execution_plan(plan_path), RobotParameters(),
+    summary, _ = run_session(ExecutionPlan.from_plan_file(plan_path), RobotParameters(),
                              SessionOptions(sim=True, cpu=1, log_path=tmp_path / "run.mcap", estimator=False),
                              plan_path=plan_path, stop_event=stop)
     assert summary.reason.value == "interrupted"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from crhil.bench.statics import BUNDLED_PROBLEMS, bundled_problem
-from crhil.execution.plan_view import load_execution_plan
+from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
 from crhil.model import reference as ref
 from tests.conftest import PLANS
@@ -31,7 +31,7 @@ def test_the_suite_has_shipped_plans() -> None:
 
 @pytest.mark.parametrize("path", SHIPPED_PLANS, ids=lambda p: p.stem)
 def test_every_waypoint_of_a_shipped_plan_is_within_a_micron(path) -> None:
-    plan = load_execution_plan(path)
+    plan = ExecutionPlan.from_plan_file(path)
     # The model exactly as the executor builds it (and the planner: both
     # take the problem's n_steps, default_steps when it names none).
     model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)

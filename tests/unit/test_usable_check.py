@@ -32,12 +32,9 @@ def branches(scenario1):  # type: ignore[no-untyped-def]
     return model, saddle, minimum
 
 
-def _plan(model: StaticsModel, lams: list[np.ndarray], tau: np.ndarray) -> ExecutionPlan:
-    k = len(lams)
-    return ExecutionPlan(source="test", robot=model.robot, world=model.world, n_steps=model.layout.n_steps,
-                         lams=np.array(lams), taus=np.tile(tau, (k, 1)),
-                         tips=np.array([model.solve(tau, lam).tip_position_m for lam in lams]),
-                         chart_ids=-np.ones(k, int))
+def _plan(model: StaticsModel, states: list[Equilibrium]) -> ExecutionPlan:
+    return ExecutionPlan.through(states, robot=model.robot, world=model.world, n_steps=model.layout.n_steps,
+                                 source="test")
 
 
 def _is_saddle(model: StaticsModel, lam: np.ndarray, saddle: Equilibrium) -> bool:
@@ -78,7 +75,7 @@ def test_executor_does_not_take_a_saddle_for_the_branch_the_robot_is_on(branches
 
     model, saddle, minimum = branches
     # The plan starts on the minimum; a later waypoint seeds Newton onto the saddle.
-    plan = _plan(model, [minimum.lam, saddle.lam], minimum.tau)
+    plan = _plan(model, [minimum, saddle])
     excursions = model.measure(saddle.lam, saddle.tau).tendon_excursions_m
     fit_m = float(np.linalg.norm(excursions - model.measure(minimum.lam, minimum.tau).tendon_excursions_m))
     assert fit_m > 1e-6
@@ -91,13 +88,13 @@ def test_chart_monitor_starts_a_local_plan_on_a_minimum_not_the_saddle(branches)
     from crhil.execution.replan import ChartMonitor
 
     model, saddle, minimum = branches
-    monitor = ChartMonitor(_plan(model, [minimum.lam], minimum.tau), model)
+    monitor = ChartMonitor(_plan(model, [minimum]), model)
     lam = monitor._valid_lambda(saddle.lam, saddle.tau)
     assert not _is_saddle(model, lam, saddle)
     assert Check()(model, model.solve(saddle.tau, lam)).ok
     assert monitor.check.mode is StabilityMode.ENERGY and monitor._config.stability == "energy"
     # A rank-mode monitor plans in rank mode and may start on the saddle.
-    rank = ChartMonitor(_plan(model, [minimum.lam], minimum.tau), model, check=Check(StabilityMode.RANK))
+    rank = ChartMonitor(_plan(model, [minimum]), model, check=Check(StabilityMode.RANK))
     assert rank._config.stability == "rank"
     assert _is_saddle(model, rank._valid_lambda(saddle.lam, saddle.tau), saddle)
 
@@ -117,7 +114,7 @@ def test_replan_bench_never_starts_a_replan_on_a_saddle(branches, monkeypatch) -
 
     model, saddle, _ = branches
     # Every perturbed estimate of a one-waypoint plan at the saddle is solved from the saddle's lambda.
-    monkeypatch.setattr(bench, "_scenario_plan", lambda name, seed: (_plan(model, [saddle.lam], saddle.tau), model))
+    monkeypatch.setattr(bench, "_scenario_plan", lambda name, seed: (_plan(model, [saddle]), model))
     starts: list[np.ndarray] = []
 
     class Recorder:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from crhil.estimation.world import WorldFilter, WorldParameters, WorldUncertainty
-from crhil.execution.plan_view import load_execution_plan
+from crhil.execution.plan_view import ExecutionPlan
 from crhil.model import StaticsModel
 
 PLAN = "plans/bar.mcap"
@@ -15,7 +15,7 @@ TAU_COV = np.diag([2 * 0.05**2, 2 * 0.05**2, 1e-12])
 
 @pytest.fixture(scope="module")
 def setting():  # type: ignore[no-untyped-def]
-    plan = load_execution_plan(PLAN)
+    plan = ExecutionPlan.from_plan_file(PLAN)
     nominal = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
     layout = WorldParameters(plan.robot, plan.world, WorldUncertainty())
     # The bar 3 mm further along +x and 1 mm lower, 1.6 times as stiff; the backbone 5 % stiffer.
