@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from crhil.model.configuration import Configuration
+
 # Group statuses, in the order a reader of a run log meets them.
 ACCEPTED = "accepted"  # every usable channel passed the gate and was fused
 PARTIAL = "partial"  # the group failed the gate; fused without the one channel that explains it
@@ -116,8 +118,8 @@ class EstimatorUpdate:
 
     @property
     def x(self) -> np.ndarray:
-        """The estimate as a manifold point (lambda, tau), (9,)."""
-        return np.concatenate([self.lam, self.tau])
+        """The estimate as a manifold point (lambda, tau), (9,) (``Configuration.x``)."""
+        return Configuration(self.lam, self.tau).x
 
     @property
     def std(self) -> np.ndarray:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crhil.model import StaticsModel
+from crhil.model.configuration import Configuration
 
 # Principal variances below this fraction of the largest are numerically zero.
 _RELATIVE_EIGEN_FLOOR = 1e-12
@@ -66,12 +67,13 @@ def estimate_tip(model: StaticsModel, lam: np.ndarray, tau: np.ndarray, covarian
         A filter that also carries world parameters keeps them after those
         9; their share of the tip's uncertainty is not counted here.
     """
-    x = np.concatenate([np.asarray(lam, dtype=float).reshape(6), np.asarray(tau, dtype=float).reshape(3)])
+    x = Configuration(lam, tau).x
     p = np.asarray(covariance, dtype=float)[:9, :9]
     p = 0.5 * (p + p.T)
 
     def tip(point: np.ndarray) -> np.ndarray:
-        return np.asarray(model.measure(point[:6], point[6:]).tip_position_m, dtype=float)
+        at = Configuration.from_x(point)
+        return np.asarray(model.measure(at.lam, at.tau).tip_position_m, dtype=float)
 
     centre = tip(x)
     values, vectors = np.linalg.eigh(p)

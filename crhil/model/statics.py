@@ -13,6 +13,7 @@ import numpy as np
 
 from crhil.errors import LimitError
 from crhil.model.compiled import STATUS_NAMES, Backend
+from crhil.model.configuration import Configuration
 from crhil.model.parameters import RobotParameters, World
 from crhil.model.rod import N_CORE, Layout
 
@@ -174,8 +175,8 @@ class Equilibrium:
 
     @property
     def x(self) -> np.ndarray:
-        """The manifold point (lambda, tau), (9,)."""
-        return np.concatenate([self.lam, self.tau])
+        """The manifold point (lambda, tau), (9,) (``Configuration.x``)."""
+        return Configuration(self.lam, self.tau).x
 
 
 @dataclass(frozen=True, slots=True)

@@ -48,6 +48,7 @@ import numpy as np
 
 from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
 from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome, follow
+from crhil.model.configuration import Configuration
 from crhil.planning import sweep
 from crhil.planning.atlas import Metric
 
@@ -91,7 +92,7 @@ class State:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "backbone", sweep.Backbone(self.positions_m, float(self.tau[2]), self.clearance_m))
-        x = np.concatenate([self.lam, self.tau])
+        x = Configuration(self.lam, self.tau).x
         x.flags.writeable = False  # one array for every reader (the planner reads it dozens of times)
         object.__setattr__(self, "_x", x)
 

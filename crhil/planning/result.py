@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from crhil.model.configuration import Configuration
 from crhil.planning.atlas import Chart
 
 
@@ -47,7 +48,8 @@ class Waypoint:
 
     @property
     def x(self) -> np.ndarray:
-        return np.concatenate([self.lam, self.tau])
+        """(9,) (lambda, tau) stacked (``Configuration.x``)."""
+        return Configuration(self.lam, self.tau).x
 
 
 @dataclass(frozen=True, slots=True)
