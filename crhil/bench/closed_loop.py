@@ -141,7 +141,7 @@ def _shipped_plan_matches(plan_path: Path, problem: Any) -> bool:
         plan = ExecutionPlan.from_plan_file(plan_path)
     except Exception:  # noqa: BLE001 — an unreadable shipped plan is planned afresh
         return False
-    return bool(plan.world == problem.world and plan.robot.fingerprint() == problem.robot.fingerprint()
+    return bool(plan.world == problem.world and problem.robot.matches(plan.robot)
                 and np.allclose(plan.taus[0], problem.start.tau, atol=1e-12)
                 and np.allclose(plan.taus[-1], problem.goal.tau, atol=1e-12))
 
