@@ -22,8 +22,10 @@ ROBOT_MATCH_REL_TOL = 1e-12
 """Two robots are the same when every parameter agrees to this relative tolerance.
 
 Relative, because the parameters span fourteen orders of magnitude (a 1 mm
-radius, a 50 GPa modulus); 1e-12 accepts a value that went through a decimal
-text round trip and nothing a person would set on purpose.
+radius, a 50 GPa modulus), so no absolute tolerance fits them all; 1e-12 lets
+through a value printed to 13 significant digits and read back, and no
+difference a person would set on purpose. Plan, run and calibration files
+store the fingerprint exactly, so a match is in practice an equality.
 """
 
 
