@@ -46,8 +46,10 @@ def tendon_tensions(tau: np.ndarray) -> np.ndarray:
         Tensions of the tendons at 0, 90, 180 and 270 degrees.
     """
     pair = np.asarray(tau, dtype=float)[..., :2]
-    # np.where rather than np.maximum: a zero keeps the sign max(x, 0.0) gives it.
-    return np.concatenate([np.where(pair < 0.0, 0.0, pair), np.where(pair > 0.0, 0.0, -pair)], axis=-1)
+    tensions = np.concatenate([pair, -pair], axis=-1)
+    # Zeroing only what is negative is max(x, 0.0) exactly, the sign of a zero included.
+    tensions[tensions < 0.0] = 0.0
+    return tensions
 
 
 def net_actuation(tensions_n: np.ndarray, length_m: float) -> np.ndarray:
