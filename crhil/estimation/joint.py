@@ -217,7 +217,7 @@ class JointEstimator:
         the run it is known to the drives' tracking noise, and lambda*(tau)
         in the estimated world is as precise as the EKF's.
         """
-        z = np.array([tensions[0] - tensions[2], tensions[1] - tensions[3], length_m])
+        z = self.ekf.model.robot.net_actuation(tensions, length_m)
         if self._tau is None:
             self._tau, self._tau_p = z, self._tau_cov.copy()
             return
