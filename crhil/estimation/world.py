@@ -593,18 +593,22 @@ _FREE_PASSES = 3
 
 
 def free_where_observed(model: StaticsModel, eq: Any, margin_m: float) -> tuple[StaticsModel, float]:
-    """The estimated world with no solid where the robot is seen to be: (model, largest shrink [m]).
+    """The estimated world with no solid core where the robot is seen to be: (model, largest shrink [m]).
 
-    The readings fix an elastic field's force near a contact, not where its
-    solid core sits: moving the object along the contact normal and widening
-    its field by as much give the same forces (the field's force is linear
-    in the depth b - d), so the estimate places the core to within that
-    ambiguity, and it can put the robot's own measured shape a fraction of
-    a millimetre inside it. The robot cannot be inside a solid: each core
-    the shape ``eq`` comes within ``margin_m`` of is shrunk until the shape
-    clears it by ``margin_m``. The fields, and so the statics, are the
-    estimate's; only the collision test changes. ``model`` itself is
-    returned when the shape already clears every core.
+    The estimated world can put the robot's own measured shape inside a
+    core, for two reasons. The object is softer or nearer than its file
+    says, and the robot following the plan has already pressed into it
+    (the real object's field yields; the core is the planner's keep-out, no
+    force of its own). Or the core's place is off: the readings fix a
+    field's force near a contact, and an object moved along the contact
+    normal with its field narrowed by as much gives the same forces. Either
+    way the robot is where it is, and a planner refusing every start inside
+    a core would leave it there. Each core the shape ``eq`` comes within
+    ``margin_m`` of is shrunk until the shape clears it by ``margin_m``: a
+    plan from here may not go deeper into any core than the robot already
+    is. The fields, and so the statics, are the estimate's; only the
+    collision test changes. ``model`` itself is returned when the shape
+    already clears every core by the margin.
     """
     world = model.world
     shrink = [0.0] * len(world.obstacles)

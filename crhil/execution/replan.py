@@ -423,8 +423,9 @@ class ChartMonitor:
         free, shrunk_m = free_where_observed(model, here, self.settings.observed_clearance_m)
         if shrunk_m > 0.0:
             self._event("observed_free", f"the estimated world puts a solid core {shrunk_m * 1e3:.2f} mm into the "
-                        "robot's measured shape: planning with that core shrunk so the shape clears it by "
-                        f"{self.settings.observed_clearance_m * 1e3:g} mm", shrunk_mm=shrunk_m * 1e3)
+                        "robot's measured shape (the object softer or nearer than its file): planning with that core "
+                        f"shrunk so the shape clears it by {self.settings.observed_clearance_m * 1e3:g} mm, no deeper "
+                        "into it than the robot is", shrunk_mm=shrunk_m * 1e3)
         return free
 
     def _clamped(self, x: np.ndarray) -> _Target:
