@@ -9,6 +9,7 @@ at 1.5 times its stiffness. Open loop, the plan's goal tau puts the tip
 from __future__ import annotations
 
 import json
+import math
 
 from crhil.records.run_log import read_run_log
 
@@ -62,3 +63,46 @@ def test_the_closed_loop_learns_the_world_and_reaches_the_goal_the_open_loop_mis
     theta = dict(zip(names, last["theta"], strict=True))
     assert theta["obstacle0.dx_m"] > 1e-3 and theta["obstacle0.log_stiffness"] > 0.1
     assert "obstacle0.dx_m" in last["excited"] and "obstacle2.dy_m" not in last["excited"]
+
+
+SOFT_BALL = """
+name = "excursion-soft-ball"
+[[obstacle]]
+shape = "sphere"
+center_m = [0.0007, -0.0027, 0.0531]
+radius_m = 0.012
+field_radius_m = 0.0306
+stiffness_n_per_m2 = 1.19e4
+"""
+
+
+def test_a_softer_nearer_ball_with_a_wider_field_is_learnt_and_the_goal_reached_from_inside_its_core(
+        run_crhil, tmp_path) -> None:
+    # The excursion problem's ball 0.7, -2.7 and 3.1 mm off, 0.6 times as stiff, its field 2 %
+    # wider. Following the plan, the robot presses 0.4 mm past the ball's core (the real object
+    # yields) and ends 10 mm from the goal. The estimated world puts the core into the robot's
+    # measured shape: the aim plans with the core no larger than the shape allows.
+    plan = tmp_path / "excursion.mcap"
+    out = run_crhil("plan", "crhil/problems/excursion.toml", "-o", plan, "--seed", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    world = tmp_path / "world.toml"
+    world.write_text(SOFT_BALL)
+    runs = {}
+    for mode, extra in (("open", ["--no-estimator"]), ("closed", [])):
+        log = tmp_path / f"{mode}.mcap"
+        out = run_crhil("execute", plan, "--sim", "--fast", "--world", world, "--log", log, "--json", *extra)
+        runs[mode] = (out, json.loads(out.stdout), read_run_log(log))
+    open_out, open_s, _ = runs["open"]
+    closed_out, closed_s, log = runs["closed"]
+    assert open_out.returncode == 7 and open_s["final_tip_error_mm"] > 5.0
+    assert closed_out.returncode == 0, closed_out.stderr
+    assert closed_s["final_tip_error_mm"] < 1.0 and closed_s["completed_by_estimate"]
+    kinds = [e["kind"] for e in log.payloads("/events")]
+    assert "observed_free" in kinds and kinds.index("observed_free") < kinds.index("aim")
+    last = [p["world"] for p in log.payloads("/estimate") if p.get("world")][-1]
+    theta = dict(zip(last["names"], last["theta"], strict=True))
+    std = dict(zip(last["names"], last["std"], strict=True))
+    # The field radius is among what is estimated, and the truth lies within 3 sigma.
+    assert "obstacle0.log_field_radius" in last["excited"]
+    assert abs(theta["obstacle0.log_field_radius"] - math.log(0.0306 / 0.030)) < 3.0 * std["obstacle0.log_field_radius"]
+    assert abs(theta["obstacle0.log_stiffness"] - math.log(1.19e4 / 2.0e4)) < 3.0 * std["obstacle0.log_stiffness"]
