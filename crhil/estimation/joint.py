@@ -120,7 +120,8 @@ class JointEstimator:
         self._tau_cov = np.diag([2.0 * cfg.tension_std_n**2] * 2 + [cfg.length_std_m**2])
         self._floor = np.diag([cfg.residual_moment_std_nm**2] * 3 + [cfg.residual_force_std_n**2] * 3)
         self._tau: np.ndarray | None = None  # tau from the load cells and the length encoder alone
-        self._tau_p = self._tau_cov.copy()
+        self._tau_r = np.diag(self._tau_cov).copy()
+        self._tau_var = self._tau_r.copy()
         self._tau_gate = float(chi2.ppf(cfg.gate_probability, 3))
         self._count = 0
         self._updates = 0
@@ -176,7 +177,7 @@ class JointEstimator:
             # EKF fuses the excursions too, and in a world off its file they drag its
             # tau (by ~1 N measured) to explain what only the world can.
             tau = np.clip(self._tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
-            tau_cov = self._tau_p.copy()
+            tau_cov = np.diag(self._tau_var)
             try:
                 w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
             except (np.linalg.LinAlgError, CrhilError) as exc_:
@@ -218,22 +219,23 @@ class JointEstimator:
         in the estimated world is as precise as the EKF's.
         """
         z = self.ekf.model.robot.net_actuation(tensions, length_m)
+        r = self._tau_r
         if self._tau is None:
-            self._tau, self._tau_p = z, self._tau_cov.copy()
+            self._tau, self._tau_var = z, r.copy()
             return
+        # The three are independent (their readings, drives and prior are), so the
+        # Kalman filter is three scalar ones.
         ekf = self.ekf
-        q = (ekf._drive_std + ekf.config.drive_rate_fraction * np.abs(dtau)) ** 2
         tau = self._tau + dtau
-        p = self._tau_p + np.diag(q)
-        s = p + self._tau_cov
+        var = self._tau_var + (ekf._drive_std + ekf.config.drive_rate_fraction * np.abs(dtau)) ** 2
+        s = var + r
         y = z - tau
-        if float(y @ np.linalg.solve(s, y)) > self._tau_gate:  # a single-frame spike: predict only
-            self._tau, self._tau_p = tau, p
+        if float(np.sum(y * y / s)) > self._tau_gate:  # a single-frame spike: predict only
+            self._tau, self._tau_var = tau, var
             return
-        k = np.linalg.solve(s, p).T
-        self._tau = tau + k @ y
-        p = p - k @ p
-        self._tau_p = 0.5 * (p + p.T)
+        k = var / s
+        self._tau = tau + k * y
+        self._tau_var = (1.0 - k) * var
 
     def _model_not_sensors(self, update: EstimatorUpdate) -> EstimatorUpdate:
         """Opposite tendons' encoders found stuck in one update: the model's error, not two faults.
