@@ -164,6 +164,8 @@ class JointEstimator:
         """The EKF's update; every ``world_every``-th, a world correction after it."""
         update = self.ekf.update(reading, commanded_delta_tau)
         update = self._model_not_sensors(update)
+        if update.relocalized:
+            self._restart_world(update.lam, update.tau)
         self._count += 1
         exc = np.asarray(reading.excursion_m, dtype=float)
         usable = (np.all(np.isfinite(exc)) and not any(name.startswith("excursion") for name in update.flagged))
@@ -191,6 +193,7 @@ class JointEstimator:
                 moved = self._other_branch(update.lam, tau, tau_cov, exc)
                 if moved is not None:
                     self._unexplained = 0
+                    self._restart_world(moved.lam, moved.tau)
                     self._last = self._estimate(w)
                     return replace(moved, world=self._last)
             if w.status in ("accepted", "inflated") and w.lam is not None and w.g is not None:
@@ -283,6 +286,21 @@ class JointEstimator:
         last = self.ekf.last
         assert last is not None
         return replace(last, lam=eq.lam.copy(), tau=tau.copy(), covariance=cov, relocalized=True)
+
+    def _restart_world(self, lam: np.ndarray, tau: np.ndarray) -> None:
+        """The estimate moved to another branch: the world's readings so far were read on the
+        wrong one, so the world filter starts again from its prior, and the EKF in the file's world."""
+        self.world.restart()
+        self._g = None
+        self._unexplained = 0
+        ekf = self.ekf
+        if ekf.model is not self.world.model:
+            ekf.use_world(self.world.model, lam=lam, tau=tau, covariance=ekf.covariance)
+        try:
+            _, h, _, _, _ = self.world.sensitivities(self.world.model, self.world.theta, lam, tau)
+        except (np.linalg.LinAlgError, CrhilError):
+            h = None
+        self._weigh_excursions(h)
 
     def _weigh_excursions(self, h: np.ndarray | None) -> None:
         """The EKF's excursion sigma: the encoder's, the model's own error, and what theta's

@@ -342,6 +342,20 @@ class WorldFilter:
         self._refit: Any = None
         self._refit_at = _REFIT_AFTER
 
+    def restart(self) -> None:
+        """Back to the prior, every kept reading dropped (the counters stay): the readings so far
+        were read on another branch than the robot's, so what they told of the world is void."""
+        m = self.layout.size
+        self.theta = np.zeros(m)
+        self.p = np.diag(self.layout.prior_std**2)
+        self._info = np.zeros((m, m))
+        self._held = False
+        self.model = self.base
+        self._buffer = []
+        self._since_kept = 0
+        self._refit = None
+        self._refit_at = _REFIT_AFTER
+
     # -- the estimated world -------------------------------------------------
     @property
     def std(self) -> np.ndarray:

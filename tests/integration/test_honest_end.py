@@ -45,7 +45,12 @@ def test_a_true_tip_out_of_tolerance_is_not_complete_by_its_estimate(tmp_path, c
     assert moved != text
     world.write_text(moved)
     code, s = _execute(tmp_path, capsys, "bar.mcap", "--world", str(world))
-    assert code == 7 and not s["completed"] and s["final_tip_error_mm"] > 1.0
+    # The bar 7 mm along +x puts the robot on the other branch: the estimate moves there, and
+    # the run either ends off the goal (exit 7) or stops when the local replans from that branch
+    # find no way (exit 6, measured: the estimate 21.5 mm from the goal). Neither is complete.
+    assert code in (6, 7) and not s["completed"], s
+    if code == 7:
+        assert s["final_tip_error_mm"] > 1.0
     assert s["completed_by_estimate"] is False
     # Either its bound is out of tolerance or the readings refuse the estimate (another branch).
     assert (s["final_tip_error_estimated_mm"] + 3.0 * s["final_tip_error_estimated_sigma_mm"] > 1.0
