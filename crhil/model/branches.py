@@ -229,7 +229,7 @@ class Followed:
 
 
 def _norm(weights: np.ndarray, v: np.ndarray) -> float:
-    return math.sqrt(np.dot(v * weights, v))
+    return math.sqrt((v * weights).dot(v))  # ndarray.dot: np.dot's arithmetic without its dispatch
 
 
 def follow(
@@ -302,32 +302,41 @@ def follow(
     between_floor = 1.5 * base_h / 2.0 ** settings.between_halvings
     halved_between = False  # a step since the last accepted one was halved for ``between``
     eq: Equilibrium | None = None
+    # The settings read at every step, once.
+    max_iterations, quasi_newton = settings.max_iterations, settings.quasi_newton
+    newton_halvings, reuse_jacobian = settings.newton_halvings, settings.reuse_jacobian
+    max_correction, keep_det_sign = settings.max_correction, settings.keep_det_sign
+    exact_end, start_tau = settings.exact_end, start.tau
+    start_det_sign = start.det_sign if keep_det_sign else None
 
     def ended(reason: str, outcome: Outcome) -> Followed:
         return Followed(tuple(states), outcome, reason, solves, eq)
     while prev_s < 1.0 - 1e-12:
         s = min(1.0, prev_s + h)
         rate = slope if secant is None else secant
-        guess = prev.lam if rate is None else prev.lam + (s - prev_s) * rate
-        tau = tau_to if s == 1.0 and settings.exact_end else start.tau + s * dtau
-        eq = model.solve(tau, guess, max_iterations=settings.max_iterations,
-                         quasi_newton=settings.quasi_newton, max_halvings=settings.newton_halvings,
-                         jacobian_guess=prev.jacobian_lambda if settings.reuse_jacobian else None)
+        prev_lam = prev.lam
+        guess = prev_lam if rate is None else prev_lam + (s - prev_s) * rate
+        tau = tau_to if s == 1.0 and exact_end else start_tau + s * dtau
+        eq = model.solve(tau, guess, max_iterations=max_iterations,
+                         quasi_newton=quasi_newton, max_halvings=newton_halvings,
+                         jacobian_guess=prev.jacobian_lambda if reuse_jacobian else None)
         solves += 1
         reason = ""
         retry_between = False
-        if not eq.converged:
+        block = eq.block  # ``Equilibrium``'s fields, read here without its properties (statics.NEWTON_OUT)
+        if block[73] != 0.0:  # not eq.converged
             reason, outcome = f"no convergence ({eq.status})", Outcome.LOST
-        elif check is not None and eq.clearance_m <= 0.0:
+        elif check is not None and block[66] <= 0.0:  # eq.clearance_m
             return ended("collision", Outcome.COLLISION)
         elif check is not None and not eq.rank_stable:
             return ended("rank-deficient F_lambda", Outcome.FOLD)
-        elif settings.keep_det_sign and eq.det_sign != start.det_sign:
+        elif keep_det_sign and float(block[70]) != start_det_sign:  # eq.det_sign
             return ended("det F_lambda changed sign", Outcome.FOLD)
         else:
-            if settings.max_correction is not None:
-                predicted = math.sqrt(_norm(w_lam, guess - prev.lam) ** 2 + _norm(w_tau, tau - prev.tau) ** 2)
-                jumped = _norm(w_lam, eq.lam - guess) > settings.max_correction * max(predicted, 1e-9)
+            lam = eq.lam
+            if max_correction is not None:
+                predicted = math.sqrt(_norm(w_lam, guess - prev_lam) ** 2 + _norm(w_tau, tau - prev.tau) ** 2)
+                jumped = _norm(w_lam, lam - guess) > max_correction * max(predicted, 1e-9)
             else:
                 jumped = (settings.max_lambda0_jump is not None
                           and float(np.linalg.norm(eq.lambda0 - prev.lambda0)) > settings.max_lambda0_jump)
@@ -343,7 +352,7 @@ def follow(
                     # The last step onto a known node: off the node it fails
                     # whatever the check would say; on it, the point is that
                     # node, whose check passed when it was accepted.
-                    if _norm(w_lam, eq.lam - lam_to) > settings.match_tolerance:
+                    if _norm(w_lam, lam - lam_to) > settings.match_tolerance:
                         return ended(ARRIVED_ELSEWHERE, Outcome.LOST)
                 elif check is not None:
                     # Last: the dearest test, run only on a point that passed the rest.
@@ -362,7 +371,7 @@ def follow(
             h *= 0.5
             continue
         if settings.secant and s > prev_s:
-            secant = (eq.lam - prev.lam) / (s - prev_s)
+            secant = (lam - prev_lam) / (s - prev_s)
         states.append(state)
         prev, prev_s = state, s
         if halved_between:

@@ -145,6 +145,22 @@ def solids(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     return starts, segs, safe, radii, packed, packed.ctypes.data
 
 
+# The last world ``swept_clear`` packed, by identity: ``solids``' cache hashes
+# the whole world (every obstacle's fields) on each of a plan's ~800 calls.
+_last_solids: tuple[World | None, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int] | None] = \
+    (None, None)
+
+
+def _solids_of(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """``solids(world)``, from the last call's when ``world`` is the same object (one tuple: threads swap it whole)."""
+    global _last_solids
+    known_world, packed = _last_solids
+    if known_world is not world or packed is None:
+        packed = solids(world)
+        _last_solids = (world, packed)
+    return packed
+
+
 def point_clearances(world: World, positions_m: np.ndarray) -> np.ndarray:
     """Distance of each point (n, 3) [m] to the nearest solid core, (n,) [m] (+inf: no obstacles)."""
     if not world.obstacles:
@@ -199,7 +215,7 @@ def swept_clear(world: World, a: Backbone, b: Backbone) -> bool:
     if a._address and b._address:
         lib = _library()
         assert lib is not None
-        packed = solids(world)
+        packed = _solids_of(world)
         verdict = lib.crhil_swept_clear(a._address, b._address, a.positions_m.shape[0] - 1,
                                         a.length_m, b.length_m, quick, packed[4].shape[0], packed[5])
         return verdict == 1
