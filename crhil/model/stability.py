@@ -22,6 +22,8 @@ from scipy.linalg import eig_banded, solve_banded
 
 from crhil.model.statics import Equilibrium, StaticsModel
 
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+
 # A node closer than this to a field boundary d = b is reported as on it [m].
 FIELD_BOUNDARY_TOL_M = 1e-9
 
@@ -161,7 +163,8 @@ def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray,
     # pivot exceeds the tolerance of the largest block, so of its own block
     # too (the test below then finds nothing doubtful and nothing negative).
     # NaN fails the comparison and takes the full test.
-    if scalar.min() > PIVOT_RTOL * max(pivots.max(), -pivots.min()):
+    # (The ufuncs' own reductions: ``ndarray.min`` and ``max`` without their Python wrappers.)
+    if _MIN(scalar, axis=None) > PIVOT_RTOL * max(_MAX(pivots, axis=None), -_MIN(pivots, axis=None)):
         return 0, at_boundary, diag, off
     # Scalar pivots give each D_k's inertia unless one is tiny against its
     # block (a near-vanishing leading minor): then that block's eigenvalues.

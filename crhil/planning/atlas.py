@@ -453,8 +453,12 @@ class Atlas:
         """
         ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=np.intp)
         counts = self._counts[ids]
-        weights = (counts.max() - counts) ** 2
-        total = weights.sum()
+        # ``(counts.max() - counts) ** 2`` and ``weights.sum()``: the same ufuncs
+        # (power 2 is a square, the sum the same pairwise add), without the
+        # methods' Python wrappers (this runs a few times per sample).
+        weights = np.maximum.reduce(counts) - counts
+        weights *= weights
+        total = np.add.reduce(weights)
         # All counts equal gives all-zero weights: the paper's rule is then
         # undefined, and uniform is its limit.
         if total <= 0.0:

@@ -87,13 +87,25 @@ class AtlasExtender:
 
         A caller that may refuse the chart draws the same stream without the point.
         """
-        c = self.atlas.choose(rng, among)
+        c, z = self.draw_direction(rng, among)
+        return c, self.scale_direction(z, delta)
+
+    def draw_direction(self, rng: np.random.Generator,
+                       among: Sequence[int] | np.ndarray | None = None) -> tuple[int, np.ndarray]:
+        """``sample_direction``'s draws without its scaling: (chart id, z (3,) standard normal).
+
+        A caller that may refuse the chart scales only the one it keeps
+        (``scale_direction``): the same stream, the same z.
+        """
         # Uniform direction in the metric: y = L^-T z with G = L L^T, so
         # ||Phi y||_M = |z|. A plain normal y would point almost only
         # along the length, which M weighs 100 per metre-unit.
-        z = rng.normal(size=3)
+        return self.atlas.choose(rng, among), rng.normal(size=3)
+
+    def scale_direction(self, z: np.ndarray, delta: float) -> np.ndarray:
+        """``z`` (3,) of ``draw_direction`` scaled in place to |z| = delta beta R."""
         z *= delta * self.config.exploration * self.config.chart_radius / math.sqrt(z.dot(z))  # np.linalg.norm(z)
-        return c, z
+        return z
 
     def sample_point(self, c: int, z: np.ndarray) -> np.ndarray:
         """x (9,): the point of chart ``c`` in direction ``z`` (``sample_direction``'s), y = L^-T z."""

@@ -374,14 +374,14 @@ def _informed_propose(extender: AtlasExtender, tree: Tree, rng: np.random.Genera
     if target is not None:
         return extender.propose(tree, rng, target)
     delta = rng.uniform(0.5, 1.0)
-    cid, z = extender.sample_direction(rng, delta, among)
+    cid, z = extender.draw_direction(rng, among)  # ``sample_direction``, scaled below once kept
     if math.isfinite(best_mm):
         for _ in range(INFORMED_DRAWS - 1):
             if chart_ok(cid, best_mm):
                 break
             # A refused chart keeps its count, so the paper's rule draws it less.
-            cid, z = extender.sample_direction(rng, delta, among)
-    return extender.steer(tree, extender.sample_point(cid, z), cid, delta)
+            cid, z = extender.draw_direction(rng, among)
+    return extender.steer(tree, extender.sample_point(cid, extender.scale_direction(z, delta)), cid, delta)
 
 
 __all__ = ["run_bidirectional"]
