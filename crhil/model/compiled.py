@@ -207,41 +207,39 @@ def _locked_build_command(target: Path, compile_command: list[str]) -> list[str]
 class _CallPlan:
     """One CasADi function's ctypes call through a single fresh block per call.
 
-    The block holds the argument and result pointer tables, then the inputs
-    and the outputs, dense and column-major as CasADi lays them out. It is a
-    ctypes array seen through numpy: its address costs 0.1 us, where each
-    ``ndarray.ctypes`` pointer costs about 2 us, and the pointer tables are
-    one vector add instead of a ctypes array built from a pointer per
-    argument (that per-call plumbing was 45 us of a 150 us ``measure``).
-    The outputs are views of the block, which nothing else sees: fresh arrays
-    the caller may keep.
+    The block holds the inputs and then the outputs, dense and column-major
+    as CasADi lays them out, back to back; the library's
+    ``crhil_block_<name>`` (calls.h) finds each in it, so the call passes
+    one address. It is a ctypes array seen through numpy: its address costs
+    0.1 us, where each ``ndarray.ctypes`` pointer costs about 2 us (that
+    per-call plumbing was 45 us of a 150 us ``measure``), and pointer tables
+    written from Python cost 2-5 us more per call than the C routine does
+    (a scenario 2 plan makes about 1,650 such calls). The outputs are views
+    of the block, which nothing else sees: fresh arrays the caller may keep.
+    ``entry`` is the function's ``crhil_call_<name>`` (``Backend.entry_address``).
     """
 
-    def __init__(self, fn: ctypes._CFuncPtr, function: ca.Function, out_shapes: list[tuple[int, ...]]) -> None:
+    def __init__(self, fn: ctypes._CFuncPtr, entry: ctypes._CFuncPtr, function: ca.Function,
+                 out_shapes: list[tuple[int, ...]]) -> None:
         self._fn = fn
+        self.entry = entry
         in_sizes = [int(function.numel_in(i)) for i in range(function.n_in())]
         out_sizes = [int(np.prod(shape)) for shape in out_shapes]
-        n_ptr = len(in_sizes) + len(out_sizes)
-        starts = np.cumsum([n_ptr, *in_sizes, *out_sizes])
-        self._n_in = len(in_sizes)
-        # Byte offsets of each input and output from the block's start.
-        self._offsets = (8 * starts[:-1]).astype(np.uint64)
-        self._inputs = [slice(int(a), int(b)) for a, b in zip(starts[: self._n_in], starts[1 : self._n_in + 1])]
+        starts = np.cumsum([0, *in_sizes, *out_sizes])
+        n_in = len(in_sizes)
+        self._inputs = [slice(int(a), int(b)) for a, b in zip(starts[:n_in], starts[1 : n_in + 1])]
         self._outputs = [
             (slice(int(a), int(b)), shape)
-            for a, b, shape in zip(starts[self._n_in : -1], starts[self._n_in + 1 :], out_shapes)
+            for a, b, shape in zip(starts[n_in:-1], starts[n_in + 1 :], out_shapes)
         ]
-        self._n_ptr = n_ptr
-        self._buffer = ctypes.c_double * int(starts[-1])
+        self._buffer = ctypes.c_double * max(int(starts[-1]), 1)
 
     def __call__(self, inputs: tuple[np.ndarray, ...]) -> list[np.ndarray]:
         buf = self._buffer()
-        address = ctypes.addressof(buf)
         block = np.frombuffer(buf)
-        block[: self._n_ptr].view(np.uint64)[:] = self._offsets + np.uint64(address)
         for sl, value in zip(self._inputs, inputs, strict=True):
             block[sl] = value
-        self._fn(address, address + 8 * self._n_in)
+        self._fn(ctypes.addressof(buf))
         return [block[sl].reshape(shape, order="F") for sl, shape in self._outputs]
 
 
@@ -262,6 +260,7 @@ class Backend:
         self._full_build: subprocess.Popen[bytes] | None = None  # its failure shows when the first use builds again
         self._stability_lib: ctypes.CDLL | None = None
         self._params_address: tuple[np.ndarray | None, int] = (None, 0)
+        self._newton_options: dict[tuple[bool, int, float, int, bool], np.ndarray] = {}
         self._compiler = _compiler()
         if self._compiler is None:
             self._fallback("no C compiler found (or CRHIL_NO_COMPILE set)")
@@ -378,10 +377,13 @@ class Backend:
 
     def _setup_calls(self, lib: ctypes.CDLL, names: tuple[str, ...]) -> None:
         for name in names:
-            fn = getattr(lib, f"crhil_call_{name}")
+            entry = getattr(lib, f"crhil_call_{name}")
+            entry.restype = ctypes.c_int
+            entry.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+            fn = getattr(lib, f"crhil_block_{name}")
             fn.restype = ctypes.c_int
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-            self._calls[name] = _CallPlan(fn, self._function(name), self._out_shapes[name])
+            fn.argtypes = [ctypes.c_void_p]
+            self._calls[name] = _CallPlan(fn, entry, self._function(name), self._out_shapes[name])
 
     def _call(self, name: str, *inputs: np.ndarray) -> list[np.ndarray]:
         if not self.compiled:
@@ -441,6 +443,8 @@ class Backend:
     def fjt(self, lam: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """F (6,), F_lambda (6,6), F_tau (6,3), tip (12,), clearance (1,)."""
         out = self._call("fjt", lam, tau, params)
+        if self.compiled:  # _CallPlan's outputs have these shapes already
+            return out
         return [out[0].reshape(6), out[1].reshape(6, 6), out[2].reshape(6, 3),
                 out[3].reshape(12), out[4].reshape(1)]
 
@@ -456,7 +460,8 @@ class Backend:
 
     def shape(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
         """State at every node, (23, N+1)."""
-        return self._call("shape", lam0, tau, params)[0].reshape(rod.N_CORE + 5, -1)
+        states = self._call("shape", lam0, tau, params)[0]
+        return states if self.compiled else states.reshape(rod.N_CORE + 5, -1)
 
     def stability(self, lam0: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """Riccati pivots (6, 6N), Hessian diagonal (6, 6N) and off-diagonal
@@ -472,6 +477,8 @@ class Backend:
         return self._stability_out(self._call("stability_at_nodes", flat, tau, params))
 
     def _stability_out(self, out: list[np.ndarray]) -> list[np.ndarray]:
+        if self.compiled:  # _CallPlan's outputs have these shapes already
+            return out
         n = self.layout.n_steps
         return [out[0].reshape(6, 6 * n, order="F"), out[1].reshape(6, 6 * n, order="F"),
                 out[2].reshape(6, 6 * max(n - 1, 0), order="F"), out[3].reshape(1), out[4].reshape(1),
@@ -485,7 +492,7 @@ class Backend:
             return None
         if name not in self._calls:
             self._stability() if name in _LIBRARIES["stability"] else self._full()
-        return ctypes.cast(self._calls[name]._fn, ctypes.c_void_p).value
+        return ctypes.cast(self._calls[name].entry, ctypes.c_void_p).value
 
     def lambda_ad(self, tau: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Actuation wrench, (6,) [N m, N]."""
@@ -527,7 +534,13 @@ class Backend:
         n = NEWTON_OUT_SIZE
         block[n : n + 6] = guess
         block[n + 6 : n + 9] = tau
-        block[n + 9 : n + 14] = (guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
+        # The options as the block holds them, made once per combination (a
+        # tuple's conversion costs a microsecond or two on every solve).
+        key = (guess_is_lambda0, max_iterations, tolerance_n, max_halvings, quasi)
+        options = self._newton_options.get(key)
+        if options is None:
+            options = self._newton_options[key] = np.array(key, dtype=float)
+        block[n + 9 : n + 14] = options
         j_ptr = None
         if jacobian_guess is not None:
             block[n + 14 : n + 50] = np.asarray(jacobian_guess, dtype=float).T.reshape(36)
