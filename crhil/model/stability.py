@@ -163,8 +163,10 @@ def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray,
     # pivot exceeds the tolerance of the largest block, so of its own block
     # too (the test below then finds nothing doubtful and nothing negative).
     # NaN fails the comparison and takes the full test.
-    # (The ufuncs' own reductions: ``ndarray.min`` and ``max`` without their Python wrappers.)
-    if _MIN(scalar, axis=None) > PIVOT_RTOL * max(_MAX(pivots, axis=None), -_MIN(pivots, axis=None)):
+    # The largest |pivot| is max(pivots.max(), -pivots.min()) in one pass (negation and
+    # abs are exact; a NaN gives NaN either way), and the ufuncs' own reductions are
+    # ``ndarray.min`` and ``max`` without their Python wrappers.
+    if _MIN(scalar, axis=None) > PIVOT_RTOL * _MAX(np.abs(pivots), axis=None):
         return 0, at_boundary, diag, off
     # Scalar pivots give each D_k's inertia unless one is tiny against its
     # block (a near-vanishing leading minor): then that block's eigenvalues.
