@@ -41,6 +41,8 @@ from crhil.model.stability import Check
 # World corrections per second: the world is still, its estimate needs motion
 # between readings more than it needs many readings at one place.
 WORLD_RATE_HZ = 10.0
+# tau1, tau2 and the length, each read (no flagged channel among its sensors).
+_ALL_READ = np.ones(3, dtype=bool)
 # Encoders of opposite tendons (0 and 180 degrees, 90 and 270 degrees).
 _OPPOSITE_ENCODERS = (("encoder_0", "encoder_2"), ("encoder_1", "encoder_3"))
 
@@ -172,7 +174,8 @@ class JointEstimator:
         tensions = np.asarray(reading.tension_n, dtype=float)
         measured = np.all(np.isfinite(tensions)) and math.isfinite(reading.length_m)
         if measured:
-            self._filter_tau(tensions, reading.length_m, np.asarray(commanded_delta_tau, dtype=float))
+            self._filter_tau(tensions, reading.length_m, np.asarray(commanded_delta_tau, dtype=float),
+                             update.flagged)
         usable = usable and measured
         if self._count % self.world_every == 0 and usable and self._tau is not None:
             # tau as the load cells and the encoder read it, filtered, not the EKF's: the
@@ -213,7 +216,8 @@ class JointEstimator:
             cov[:6, :6] += self._g @ self.world.p @ self._g.T
         return replace(update, covariance=cov, world=self._last)
 
-    def _filter_tau(self, tensions: np.ndarray, length_m: float, dtau: np.ndarray) -> None:
+    def _filter_tau(self, tensions: np.ndarray, length_m: float, dtau: np.ndarray,
+                    flagged: tuple[str, ...] = ()) -> None:
         """tau from the load cells and the length encoder alone: the EKF's drive model
         (the commanded change, its tracking noise) and its readings, without the excursions.
 
@@ -223,6 +227,10 @@ class JointEstimator:
         """
         z = self.ekf.model.robot.net_actuation(tensions, length_m)
         r = self._tau_r
+        # A channel the EKF flagged (stuck) reads nothing: its pair's tau is predicted only.
+        read = _ALL_READ if not flagged else np.array(
+            [not any(f"load_cell_{i}" in flagged for i in pair) for pair in ((0, 2), (1, 3))]
+            + ["length" not in flagged])
         if self._tau is None:
             self._tau, self._tau_var = z, r.copy()
             return
@@ -232,11 +240,11 @@ class JointEstimator:
         tau = self._tau + dtau
         var = self._tau_var + (ekf._drive_std + ekf.config.drive_rate_fraction * np.abs(dtau)) ** 2
         s = var + r
-        y = z - tau
+        y = np.where(read, z - tau, 0.0)
         if float(np.sum(y * y / s)) > self._tau_gate:  # a single-frame spike: predict only
             self._tau, self._tau_var = tau, var
             return
-        k = var / s
+        k = np.where(read, var / s, 0.0)
         self._tau = tau + k * y
         self._tau_var = (1.0 - k) * var
 
