@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
+
 from crhil.records.run_log import read_run_log
 
 WORLD = """
@@ -37,6 +39,7 @@ stiffness_n_per_m2 = 3.0e4
 """
 
 
+@pytest.mark.slow
 def test_the_closed_loop_learns_the_world_and_reaches_the_goal_the_open_loop_misses(run_crhil, tmp_path) -> None:
     world = tmp_path / "world.toml"
     world.write_text(WORLD)
@@ -76,6 +79,7 @@ stiffness_n_per_m2 = 1.19e4
 """
 
 
+@pytest.mark.slow
 def test_a_softer_nearer_ball_with_a_wider_field_is_learnt_and_the_goal_reached_from_inside_its_core(
         run_crhil, tmp_path) -> None:
     # The excursion problem's ball 0.7, -2.7 and 3.1 mm off, 0.6 times as stiff, its field 2 %

@@ -48,6 +48,7 @@ def _demo(run_crhil, out) -> tuple[dict, object]:  # type: ignore[no-untyped-def
     return summary, read_run_log(out / "bar-run.mcap")
 
 
+@pytest.mark.slow
 def test_demo_fast_is_the_same_run_beside_a_busy_loop(run_crhil, tmp_path) -> None:
     quiet, quiet_log = _demo(run_crhil, tmp_path / "quiet")
     with _busy_loop():

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 RIG_TOML = """\
 [rig]
 load_cell_offset_n = [0.3, -0.25, 0.12, -0.4]
@@ -17,6 +19,7 @@ seed = 7
 """
 
 
+@pytest.mark.slow
 def test_calibration_brings_the_tip_closer_to_the_goal(run_crhil, tmp_path) -> None:
     import subprocess
 

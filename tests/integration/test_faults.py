@@ -56,6 +56,7 @@ def _execute_at_once(plan, tmp_path, rig_texts: dict[str, str]) -> dict[str, tup
     return results
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loss", [0.05, 0.2])
 def test_frame_loss_up_to_a_fifth_of_the_frames_still_completes(scenario2_plan, tmp_path, loss) -> None:
     # Each run is deterministic (simulated clock, seeded loss): on these four seeds every run

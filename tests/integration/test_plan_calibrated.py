@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 RIG_TOML = """\
 [rig]
 load_cell_noise_n = 0.02
@@ -14,6 +16,7 @@ youngs_modulus_pa = 40e9   # the nominal robot's is 50e9
 """
 
 
+@pytest.mark.slow
 def test_a_calibration_that_identified_another_stiffness_needs_a_new_plan(run_crhil, tmp_path) -> None:
     from tests.conftest import PLANS
 

@@ -82,6 +82,7 @@ def _two_process_run(tmp_path: Path, interface: str, channel: str) -> None:
     assert config["settings"]["rate_hz"] == 500.0
 
 
+@pytest.mark.slow
 def test_sim_and_execute_in_two_processes_at_500_hz_on_udp_multicast(tmp_path) -> None:
     _two_process_run(tmp_path, "udp_multicast", private_multicast_channel())
 
@@ -91,6 +92,7 @@ def test_sim_and_execute_in_two_processes_at_500_hz_on_vcan0(tmp_path) -> None:
     _two_process_run(tmp_path, "socketcan", "vcan0")
 
 
+@pytest.mark.slow
 def test_execute_sim_runs_the_emulator_in_its_own_process_and_counts_agree(tmp_path) -> None:
     log_path = tmp_path / "run.mcap"
     out = subprocess.run([*_crhil_command(), "execute", str(SCENARIO2), "--sim", "--json", "--log", str(log_path)],

@@ -119,6 +119,7 @@ def _cases(scenario1, scenario2):
     yield "column 2 F_cr", _column(2.0), 2
 
 
+@pytest.mark.slow
 def test_independent_discretisation_agrees(scenario1, scenario2) -> None:
     """Strain coordinates, exact SE(3) exponentials, dense eigvalsh, own critical point."""
     for name, (model, eq), expected in _cases(scenario1, scenario2):
@@ -127,6 +128,7 @@ def test_independent_discretisation_agrees(scenario1, scenario2) -> None:
         assert energy_j(model, eq) == pytest.approx(energy, rel=2e-3, abs=1e-5), name
 
 
+@pytest.mark.slow
 def test_index_unchanged_when_the_steps_double(scenario1, scenario2) -> None:
     for name, (model, eq), expected in _cases(scenario1, scenario2):
         fine = StaticsModel(model.robot, model.world, n_steps=2 * model.layout.n_steps)
