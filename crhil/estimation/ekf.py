@@ -385,6 +385,11 @@ class ManifoldEstimator:
         # covariance of the same size as before keeps S as well conditioned (the kernel's case).
         self._cycle, self._excursion_rejections, self._trace = cycle, rejections, trace
 
+    def drive_std(self, dtau: np.ndarray) -> np.ndarray:
+        """One update's drive tracking sigma (3,) [N, N, m] for a commanded change ``dtau``:
+        the part that does not scale with the motion plus ``drive_rate_fraction`` of it."""
+        return self._drive_std + self.config.drive_rate_fraction * np.abs(dtau)
+
     def set_excursion_std(self, std_m: np.ndarray) -> None:
         """The excursions' noise (4,) [m] from the next update on (the encoders' own by default).
 
@@ -737,7 +742,7 @@ class ManifoldEstimator:
     def _predict(self, dtau: np.ndarray) -> tuple[float, float]:
         """Predict along the tangent (filterpy's predict with F = I); returns the prior tau1, tau2 [N]."""
         scale_tau = self._scale_tau
-        tau_var_s = ((self._drive_std + self.config.drive_rate_fraction * np.abs(dtau)) / scale_tau) ** 2
+        tau_var_s = (self.drive_std(dtau) / scale_tau) ** 2
         phi_s = self._tangent
         q = (phi_s * tau_var_s) @ phi_s.T + self._model_q_s
         x = self._x

@@ -131,11 +131,7 @@ class JointEstimator:
         self._g: np.ndarray | None = None  # d lambda*/d theta at the last world correction
         # The EKF fuses the excursions as far as the world's uncertainty leaves them known.
         x = ekf.x
-        try:
-            _, h, _, _, _ = self.world.sensitivities(model, self.world.theta, x[:6], x[6:])
-        except (np.linalg.LinAlgError, CrhilError):
-            h = None
-        self._weigh_excursions(h)
+        self._weigh_excursions_at(x[:6], x[6:])
 
     # The EKF's interface, for the executor and the benches.
     @property
@@ -238,7 +234,7 @@ class JointEstimator:
         # Kalman filter is three scalar ones.
         ekf = self.ekf
         tau = self._tau + dtau
-        var = self._tau_var + (ekf._drive_std + ekf.config.drive_rate_fraction * np.abs(dtau)) ** 2
+        var = self._tau_var + ekf.drive_std(dtau) ** 2
         s = var + r
         y = np.where(read, z - tau, 0.0)
         if float(np.sum(y * y / s)) > self._tau_gate:  # a single-frame spike: predict only
@@ -304,6 +300,10 @@ class JointEstimator:
         ekf = self.ekf
         if ekf.model is not self.world.model:
             ekf.use_world(self.world.model, lam=lam, tau=tau, covariance=ekf.covariance)
+        self._weigh_excursions_at(lam, tau)
+
+    def _weigh_excursions_at(self, lam: np.ndarray, tau: np.ndarray) -> None:
+        """``_weigh_excursions`` with the excursions' d e/d theta at (lam, tau) in the estimated world."""
         try:
             _, h, _, _, _ = self.world.sensitivities(self.world.model, self.world.theta, lam, tau)
         except (np.linalg.LinAlgError, CrhilError):
