@@ -17,6 +17,12 @@ a lab would ask of the loop:
   sigma, per component (on a consistent filter, 99.7 %);
 - failed ramp-downs (the summary's ``ramp_failed``, or the event).
 
+With ``--tip-tracker NOISE_MM`` a third mode, ``tracked``, runs the closed
+loop with an emulated tip tracker (``TRACKER_RATE_HZ``, white noise of
+that sigma, a registration offset drawn per world from
+``--registration-mm``, which the host's robot file states as its sigma):
+the same worlds, the same rigs otherwise.
+
 The perturbations, per world (each drawn independently):
 
 - every obstacle shifted by a vector of uniform direction and a length
@@ -73,6 +79,9 @@ NEES_BRACKET_S = 0.025
 NEES_BOUND_SIGMA = 3.0
 JOBS = 2
 MODES = ("open", "closed")
+TRACKED = "tracked"
+# An EM tracker's rate (NDI Aurora: 40 Hz).
+TRACKER_RATE_HZ = 40.0
 _REPO_PLANS = Path(__file__).resolve().parent.parent.parent / "plans"
 
 
@@ -88,12 +97,23 @@ class BenchProblem:
 
 @dataclass(frozen=True, slots=True)
 class TrueWorld:
-    """One drawn world: the problem file and rig file it was written to, and what was drawn."""
+    """One drawn world: the problem file and rig file it was written to, and what was drawn
+    (with a tracker: the rig with the tracker and the host's robot file that states it)."""
 
     index: int
     world_path: Path
     rig_path: Path
     drawn: dict[str, Any]
+    tracked_rig_path: Path | None = None
+    tracked_robot_path: Path | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Tracker:
+    """The bench's tip tracker: its noise and its registration's sigma, per axis [m]."""
+
+    noise_std_m: float
+    registration_std_m: float
 
 
 def parse_problems(text: str | None) -> list[str]:
@@ -228,13 +248,18 @@ def _goal_reachable(world: Any, robot: Any, plan: Any) -> bool:
     return eq is not None and Check(explain=False)(model, eq).ok
 
 
-def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path) -> tuple[list[TrueWorld], int]:
-    """``n`` true worlds and rigs for ``bench`` (files in ``tmp``), and how many draws were redrawn."""
+def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path,
+                tracker: Tracker | None = None) -> tuple[list[TrueWorld], int]:
+    """``n`` true worlds and rigs for ``bench`` (files in ``tmp``), and how many draws were redrawn.
+
+    The tracker's offsets come from a generator of their own: the worlds are
+    the same with and without one."""
     from crhil.execution.plan_view import ExecutionPlan
 
     problem = _load(bench.path)
     plan = ExecutionPlan.from_plan_file(bench.plan_path)
     rng = np.random.default_rng([seed, zlib.crc32(bench.name.encode())])
+    offsets = np.random.default_rng([seed, zlib.crc32(bench.name.encode()), 1])
     worlds: list[TrueWorld] = []
     redrawn = 0
     for index in range(n):
@@ -258,10 +283,33 @@ def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path) -> tuple[list
         world_path = tmp / f"{bench.name}-world{index}.toml"
         rig_path = tmp / f"{bench.name}-rig{index}.toml"
         world_path.write_text(world_toml(world, f"{bench.name} true world {index}"))
-        rig_path.write_text(f"[rig]\nseed = {index}\n\n[rig.robot]\n"
-                            f"youngs_modulus_pa = {robot.youngs_modulus_pa!r}\n")
-        worlds.append(TrueWorld(index, world_path, rig_path, drawn))
+        rig = f"[rig]\nseed = {index}\n\n[rig.robot]\nyoungs_modulus_pa = {robot.youngs_modulus_pa!r}\n"
+        rig_path.write_text(rig)
+        tracked_rig = tracked_robot = None
+        if tracker is not None:
+            offset = offsets.normal(0.0, tracker.registration_std_m, 3)
+            drawn["tracker_offset_m"] = [float(v) for v in offset]
+            tracked_rig = tmp / f"{bench.name}-rig{index}-tracked.toml"
+            tracked_rig.write_text(rig + tracker_rig_toml(tracker, offset))
+            tracked_robot = tmp / f"{bench.name}-robot-tracked.toml"
+            if not tracked_robot.is_file():
+                tracked_robot.write_text(tracker_robot_toml(plan.robot, tracker))
+        worlds.append(TrueWorld(index, world_path, rig_path, drawn, tracked_rig, tracked_robot))
     return worlds, redrawn
+
+
+def tracker_rig_toml(tracker: Tracker, offset: np.ndarray) -> str:
+    """The emulated tracker's table of a rig file: its rate, noise and registration error."""
+    return (f"\n[rig.tip_tracker]\nrate_hz = {TRACKER_RATE_HZ!r}\nnoise_std_m = {tracker.noise_std_m!r}\n"
+            f"registration_offset_m = {_toml_value([float(v) for v in offset])}\n")
+
+
+def tracker_robot_toml(robot: Any, tracker: Tracker) -> str:
+    """The host's robot file: the plan's robot and what the host knows of the tracker."""
+    lines = ["[robot]"] + [f"{k} = {v!r}" for k, v in robot.fingerprint().items()]
+    lines += ["", "[tip_tracker]", f"noise_std_m = {tracker.noise_std_m!r}",
+              f"registration_std_m = {tracker.registration_std_m!r}", f"rate_hz = {TRACKER_RATE_HZ!r}", ""]
+    return "\n".join(lines)
 
 
 def nees_within(log_path: Path) -> tuple[int, np.ndarray]:
@@ -303,10 +351,13 @@ def nees_within(log_path: Path) -> tuple[int, np.ndarray]:
 def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, tolerance_mm: float) -> dict[str, Any]:
     """One ``crhil execute`` run; its outcome (no wall-clock figure among them)."""
     log_path = tmp / f"{bench.name}-world{world.index}-{mode}.mcap"
+    rig = world.tracked_rig_path if mode == TRACKED else world.rig_path
     args = ["execute", str(bench.plan_path), "--sim", "--fast", "--world", str(world.world_path),
-            "--rig", str(world.rig_path), "--log", str(log_path), "--json"]
+            "--rig", str(rig), "--log", str(log_path), "--json"]
     if mode == "open":
         args.append("--no-estimator")
+    if mode == TRACKED:
+        args += ["--robot", str(world.tracked_robot_path)]
     out = _crhil(*args)
     try:
         summary = json.loads(out.stdout)
@@ -328,7 +379,7 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
 
         log = read_run_log(log_path)
         ramp_failed = ramp_failed or any(e.get("kind") == "ramp_failed" for e in log.payloads("/events"))
-        if mode == "closed":
+        if mode != "open":
             samples, nees = nees_within(log_path)
             theta_within = _world_within(log, world.drawn)
         log_path.unlink()  # a run log is tens of MB; the outcome is kept
@@ -361,6 +412,8 @@ def _world_within(log: Any, drawn: dict[str, Any]) -> tuple[int, int]:
     for ob in drawn["obstacles"]:
         truth += [*ob["shift_m"], math.log(ob["stiffness_factor"]), math.log(ob["field_radius_factor"])]
     truth.append(math.log(drawn["youngs_modulus_factor"]))
+    if any(name.startswith("tracker.") for name in last["names"]):
+        truth += drawn["tracker_offset_m"]
     excited = set(last["excited"])
     pairs = [(t, v, sd) for name, t, v, sd in zip(last["names"], truth, last["theta"], last["std"], strict=True)
              if name in excited and sd]
@@ -404,10 +457,18 @@ class ClosedLoopReport:
     worlds: int
     tolerance_mm: float
     problems: list[dict[str, Any]]
+    tracker: Tracker | None = None
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        return MODES + ((TRACKED,) if self.tracker is not None else ())
 
     def as_json(self) -> dict[str, Any]:
         return {"bench": "closed-loop", "seed": self.seed, "worlds": self.worlds,
                 "goal_tip_tolerance_mm": self.tolerance_mm,
+                "tip_tracker": None if self.tracker is None else {
+                    "rate_hz": TRACKER_RATE_HZ, "noise_std_m": self.tracker.noise_std_m,
+                    "registration_std_m": self.tracker.registration_std_m},
                 "perturbation": {"shift_max_mm": SHIFT_M * 1e3, "stiffness_factor": [1 / STIFFNESS_FACTOR,
                                  STIFFNESS_FACTOR], "field_radius_fraction": FIELD_RADIUS_FRACTION,
                                  "youngs_modulus_fraction": MODULUS_FRACTION},
@@ -417,12 +478,15 @@ class ClosedLoopReport:
         lines = [f"closed loop under model error: {self.worlds} true worlds per problem, seed {self.seed}; "
                  f"shifts <= {SHIFT_M * 1e3:g} mm, stiffness x{1 / STIFFNESS_FACTOR:g}-{STIFFNESS_FACTOR:g}, "
                  f"field radius +-{FIELD_RADIUS_FRACTION:.0%}, E +-{MODULUS_FRACTION:.0%}; "
-                 f"tolerance {self.tolerance_mm:g} mm (ground truth)",
-                 f"{'problem':<12} {'mode':<6} {'runs':>4} {'within':>7} {'reach':>5} {'within/reach':>12} "
+                 f"tolerance {self.tolerance_mm:g} mm (ground truth)"
+                 + ("" if self.tracker is None else
+                    f"; tracked: the closed loop with a tip tracker, {self.tracker.noise_std_m * 1e3:g} mm noise, "
+                    f"registration sigma {self.tracker.registration_std_m * 1e3:g} mm, {TRACKER_RATE_HZ:g} Hz"),
+                 f"{'problem':<12} {'mode':<7} {'runs':>4} {'within':>7} {'reach':>5} {'within/reach':>12} "
                  f"{'replans':>11} {'false':>5} "
                  f"{'NEES 3sig':>9} {'theta 3sig':>10} {'ramps':>5}  exit codes"]
         for p in self.problems:
-            for mode in MODES:
+            for mode in self.modes:
                 f = p["modes"][mode]
                 within = "-" if f["within_tolerance"] is None else f"{f['within_tolerance']:.0%}"
                 nees = "-" if f["nees_within_3sigma"] is None else f"{f['nees_within_3sigma']:.0%}"
@@ -431,7 +495,7 @@ class ClosedLoopReport:
                 reach = ("-" if f["within_tolerance_reachable"] is None
                          else f"{f['within_tolerance_reachable']:.0%}")
                 theta = "-" if f["theta_within_3sigma"] is None else f"{f['theta_within_3sigma']:.0%}"
-                lines.append(f"{p['problem']:<12} {mode:<6} {f['runs']:>4} {within:>7} {f['goal_reachable']:>5} "
+                lines.append(f"{p['problem']:<12} {mode:<7} {f['runs']:>4} {within:>7} {f['goal_reachable']:>5} "
                              f"{reach:>12} {replans:>11} "
                              f"{f['false_successes']:>5} {nees:>9} {theta:>10} {f['failed_ramps']:>5}  {exits}")
         lines.append("within: true tip within the tolerance; reach: worlds whose goal tip a usable equilibrium "
@@ -446,7 +510,7 @@ class ClosedLoopReport:
 
 
 def run_closed_loop_bench(problems: Sequence[str], *, worlds: int, seed: int, jobs: int = JOBS,
-                          progress: bool = True) -> ClosedLoopReport:
+                          progress: bool = True, tracker: Tracker | None = None) -> ClosedLoopReport:
     """Draw, run and tally (see the module docstring)."""
     from crhil.execution.executor import ExecutionSettings
 
@@ -458,8 +522,9 @@ def run_closed_loop_bench(problems: Sequence[str], *, worlds: int, seed: int, jo
         tmp = Path(tmp_name)
         for item in problems:
             bench = prepare_problem(item, tmp)
-            drawn, redrawn = draw_worlds(bench, worlds, seed, tmp)
-            tasks = [(w, mode) for w in drawn for mode in MODES]
+            drawn, redrawn = draw_worlds(bench, worlds, seed, tmp, tracker)
+            modes = MODES + ((TRACKED,) if tracker is not None else ())
+            tasks = [(w, mode) for w in drawn for mode in modes]
             with ThreadPoolExecutor(max_workers=jobs) as pool:
                 runs = list(pool.map(lambda task, b=bench: run_one(b, task[0], task[1], tmp, tolerance), tasks))
             if progress:
@@ -469,13 +534,16 @@ def run_closed_loop_bench(problems: Sequence[str], *, worlds: int, seed: int, jo
                 sys.stderr.flush()
             results.append({
                 "problem": bench.name, "plan": bench.plan_source, "redrawn": redrawn,
-                "modes": {mode: _mode_figures([r for r in runs if r["mode"] == mode]) for mode in MODES},
+                "modes": {mode: _mode_figures([r for r in runs if r["mode"] == mode]) for mode in modes},
                 "worlds": [w.drawn for w in drawn],
                 "runs": runs,
             })
-    return ClosedLoopReport(seed=seed, worlds=worlds, tolerance_mm=tolerance, problems=results)
+    return ClosedLoopReport(seed=seed, worlds=worlds, tolerance_mm=tolerance, problems=results, tracker=tracker)
 
 
 def run_from_args(args: argparse.Namespace) -> ClosedLoopReport:
+    tracker = (None if getattr(args, "tip_tracker", None) is None
+               else Tracker(args.tip_tracker * 1e-3, args.registration_mm * 1e-3))
     return run_closed_loop_bench(parse_problems(args.problems), worlds=args.worlds, seed=args.seed,
-                                 jobs=args.jobs if args.jobs is not None else JOBS, progress=not args.json)
+                                 jobs=args.jobs if args.jobs is not None else JOBS, progress=not args.json,
+                                 tracker=tracker)

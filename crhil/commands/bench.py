@@ -49,6 +49,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                         "swing,wall,cluttered; closed-loop's scenario2,bar,branches,excursion)")
     p.add_argument("--worlds", type=int_in(1, 10_000), default=10,
                    help="closed-loop: seeded perturbed true worlds per problem, in [1, 1e4] (default 10)")
+    p.add_argument("--tip-tracker", type=float_in(0.001, 5.0, unit="mm"), default=None, metavar="NOISE_MM",
+                   help="closed-loop: a third mode, the closed loop with an emulated tip tracker of this noise "
+                        "[mm, 1 sigma per axis] at 40 Hz, its registration off by a drawn offset "
+                        "(see --registration-mm)")
+    p.add_argument("--registration-mm", type=float_in(0.0, 10.0, unit="mm"), default=0.5, metavar="MM",
+                   help="closed-loop with --tip-tracker: the registration's sigma per axis [mm] (default 0.5, a "
+                        "paired-point registration's typical target error); each world draws its offset from it")
     p.add_argument("--planners", metavar="LIST", help="planners: comma-separated planner names (default all)")
     p.add_argument("--no-table-i", action="store_true", help="planners: skip Table I (the paper's settings)")
     p.add_argument("--max-nodes", type=int_in(2, 100_000), default=300,

@@ -81,18 +81,22 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
         if args.fast:
             raise ConfigError("--cpu needs the real clock: not with --fast")
         check_cpu(args.cpu)
-    following = None
+    following = tip_tracker = None
     if args.robot:
         from crhil.execution.following import following_from_table
 
         data = read_toml(args.robot)
-        unknown = [k for k in data if k not in ("robot", "following_error")]
+        unknown = [k for k in data if k not in ("robot", "following_error", "tip_tracker")]
         if unknown:
             raise ConfigError(f"{args.robot}: {unknown[0]} is not a known key (a robot file has a [robot] table "
-                              "and an optional [following_error] table)")
+                              "and optional [following_error] and [tip_tracker] tables)")
         robot = robot_from_table(data.get("robot", {}), args.robot)
         if "following_error" in data:
             following = following_from_table(data["following_error"], args.robot)
+        if "tip_tracker" in data:
+            from crhil.estimation.sensors import tip_tracker_from_table
+
+            tip_tracker = tip_tracker_from_table(data["tip_tracker"], args.robot)
     else:
         from crhil.model import RobotParameters
 
@@ -130,7 +134,7 @@ def options_from_args(args: argparse.Namespace, plan: Any) -> tuple[Any, Any]:
     options = SessionOptions(
         sim=args.sim, fast=args.fast, world=world, rig=rig, **bus, log_path=Path(args.log) if args.log else None,
         calibration=calibration, estimator=not args.no_estimator, chart_monitor=not args.no_estimator,
-        settings=settings, cpu=args.cpu,
+        settings=settings, cpu=args.cpu, tip_tracker=tip_tracker,
     )
     return robot, options
 

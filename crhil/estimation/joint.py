@@ -15,6 +15,11 @@ the world filter (:class:`crhil.estimation.world.WorldFilter`) every
   Phi = d lambda*/d tau), so lambda's sigma carries what is not known of
   the world instead of the file's certainty.
 
+With a tip tracker, a world correction waits (at most one more world
+period) for the update that brings a tracker reading, so the tip and the
+tau it is paired with are of one instant, and the reading is stacked
+under the excursions.
+
 The world update costs (m + 1) compiled ``measure`` calls per Gauss-Newton
 iteration (m parameters, about 1-4 ms on this machine): at 10 Hz it is a
 few per cent of one core, off the control cycle in the supervisor. The
@@ -32,7 +37,7 @@ from scipy.stats import chi2
 from crhil.errors import CrhilError
 from crhil.estimation.ekf import ManifoldEstimator
 from crhil.estimation.result import EstimatorUpdate
-from crhil.estimation.sensors import SensorReading
+from crhil.estimation.sensors import SensorReading, TipTracker
 from crhil.estimation.world import WorldFilter, WorldUncertainty, WorldUpdate
 from crhil.model import StaticsModel
 from crhil.model.branches import equilibria_at
@@ -104,17 +109,24 @@ class JointEstimator:
         search for it at the measured tau, in the estimated world.
     check
         Which equilibria that search may move to (None: the energy check).
+    tracker
+        The rig's tip tracker, if it has one (its readings come in
+        ``SensorReading.tip_position_m``).
     """
 
     def __init__(self, model: StaticsModel, ekf: ManifoldEstimator, *,
                  uncertainty: WorldUncertainty | None = None, world_every: int | None = None,
-                 seeds: tuple[np.ndarray, ...] = (), check: Check | None = None) -> None:
+                 seeds: tuple[np.ndarray, ...] = (), check: Check | None = None,
+                 tracker: TipTracker | None = None) -> None:
         self.ekf = ekf
         self.check = Check(explain=False) if check is None else check
         self._seeds = tuple(np.asarray(s, dtype=float) for s in seeds)
         self._unexplained = 0
         self.withdrawn_flags = 0
-        self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m)
+        self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m, tracker=tracker)
+        self.tracker = tracker
+        self._last_world = 0  # the update of the last world correction (with a tracker)
+        self.tip_readings = 0  # tracker readings stacked into world corrections
         self.world_every = (max(1, round(1.0 / (WORLD_RATE_HZ * ekf.dt_s))) if world_every is None
                             else int(world_every))
         cfg = ekf.config
@@ -173,14 +185,24 @@ class JointEstimator:
             self._filter_tau(tensions, reading.length_m, np.asarray(commanded_delta_tau, dtype=float),
                              update.flagged)
         usable = usable and measured
-        if self._count % self.world_every == 0 and usable and self._tau is not None:
+        tip = reading.tip_position_m if self.tracker is not None else None
+        if self.tracker is None:
+            due = self._count % self.world_every == 0
+        else:
+            # Wait for a tracker reading, so that the tip and tau are of one instant; a tracker
+            # gone silent delays the world by one period, then it goes on without the tip.
+            since = self._count - self._last_world
+            due = since >= self.world_every and (tip is not None or since >= 2 * self.world_every)
+        if due and usable and self._tau is not None:
+            self._last_world = self._count
             # tau as the load cells and the encoder read it, filtered, not the EKF's: the
             # EKF fuses the excursions too, and in a world off its file they drag its
             # tau (by ~1 N measured) to explain what only the world can.
             tau = np.clip(self._tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
             tau_cov = np.diag(self._tau_var)
             try:
-                w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s)
+                w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s, tip_m=tip)
+                self.tip_readings += tip is not None
             except (np.linalg.LinAlgError, CrhilError) as exc_:
                 # The world's estimate is an aid: a reading it cannot take leaves the EKF running.
                 w = WorldUpdate(f"failed ({type(exc_).__name__})", math.nan, self.world.theta.copy(),
@@ -189,7 +211,7 @@ class JointEstimator:
             # Readings refused in a row, one of them beyond any world near the estimate.
             self._unexplained = self._unexplained + 1 if w.status in ("held", "unexplained") else 0
             if self._unexplained >= 2 and w.status == "unexplained":
-                moved = self._other_branch(update.lam, tau, tau_cov, exc)
+                moved = self._other_branch(update.lam, tau, tau_cov, exc, tip)
                 if moved is not None:
                     self._unexplained = 0
                     self._restart_world(moved.lam, moved.tau)
@@ -264,16 +286,29 @@ class JointEstimator:
                        newly_flagged=tuple(n for n in update.newly_flagged if n not in withdrawn))
 
     def _other_branch(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
-                      exc: np.ndarray) -> EstimatorUpdate | None:
-        """The usable equilibrium at the measured tau, in the estimated world, whose excursions fit
-        the reading best, if it is not the estimate's: the EKF restarts there (relocalised)."""
+                      exc: np.ndarray, tip: np.ndarray | None = None) -> EstimatorUpdate | None:
+        """The usable equilibrium at the measured tau, in the estimated world, whose excursions (and
+        tip, with a tracker reading) fit the reading best, if it is not the estimate's: the EKF
+        restarts there (relocalised)."""
         model = self.world.model
         sigma = self.world.excursion_std_m
         found = equilibria_at(model, tau, [lam, None, *self._seeds], self.check)
         if not found:
             return None
-        misfit = {k: float(np.sum(((exc - model.measure(eq.lam, tau).tendon_excursions_m) / sigma) ** 2))
-                  for k, eq in found.items()}
+        tip_sigma = offset = None
+        if tip is not None and self.tracker is not None:
+            tip_sigma = math.hypot(self.world.tip_std_m, self.tracker.registration_std_m)
+            offsets = self.world.layout.tracker
+            offset = self.world.theta[offsets] if offsets is not None else np.zeros(3)
+
+        def misfit_of(eq: object) -> float:
+            meas = model.measure(eq.lam, tau)  # type: ignore[attr-defined]
+            value = float(np.sum(((exc - meas.tendon_excursions_m) / sigma) ** 2))
+            if tip_sigma is not None:
+                value += float(np.sum(((tip - meas.tip_position_m - offset) / tip_sigma) ** 2))
+            return value
+
+        misfit = {k: misfit_of(eq) for k, eq in found.items()}
         best_k = min(misfit, key=misfit.__getitem__)
         current = misfit.get(0, math.inf)
         if misfit[best_k] >= 0.25 * current:

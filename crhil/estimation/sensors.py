@@ -12,11 +12,20 @@ length     ``length``              l = tau[2]
 
 plus the pseudo-measurement group ``constraint`` (F(lambda, tau) = 0, six
 rows). Channel i of a group is the tendon at 90 i degrees.
+
+An optional tip tracker (an EM tracker or a camera, registered to the
+robot's base; :class:`TipTracker`) adds the tip's position when a reading
+arrived since the last cycle. It enters the world's estimate
+(:mod:`crhil.estimation.world`), where the tip is a function of tau and
+the world's parameters.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -56,11 +65,15 @@ class SensorReading:
         negative = shortened), same order.
     length_m
         Backbone length l from the elongation encoder [m].
+    tip_position_m
+        (3,) [m] the tip tracker's reading in the base frame, when one
+        arrived since the last cycle (None: no tracker, or no new reading).
     """
 
     tension_n: np.ndarray
     excursion_m: np.ndarray
     length_m: float
+    tip_position_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         tension = np.asarray(self.tension_n, dtype=float)
@@ -77,6 +90,11 @@ class SensorReading:
         object.__setattr__(self, "tension_n", tension)
         object.__setattr__(self, "excursion_m", excursion)
         object.__setattr__(self, "length_m", length)
+        if self.tip_position_m is not None:
+            tip = np.asarray(self.tip_position_m, dtype=float)
+            if tip.shape != (3,) or not np.all(np.isfinite(tip)):
+                raise EstimationError(f"tip_position_m must be 3 finite numbers, got {tip.tolist()}")
+            object.__setattr__(self, "tip_position_m", tip)
 
     def stacked(self) -> np.ndarray:
         """The nine channels in ``CHANNELS`` order, (9,) [N, m]."""
@@ -116,3 +134,72 @@ def tension_model(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         jac[axis, axis] = pos
         jac[axis + 2, axis] = -(1.0 - pos)
     return tensions, jac
+
+
+# What a robot file's ``[tip_tracker]`` may state, and the range of each.
+TIP_TRACKER_RANGES = {
+    "noise_std_m": (1.0e-6, 5.0e-3),
+    "registration_std_m": (0.0, 1.0e-2),
+    "rate_hz": (1.0, 1000.0),
+}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TipTracker:
+    """The host's knowledge of a tip tracker on the rig (a robot file's ``[tip_tracker]`` table).
+
+    Every value is the device's and its registration's, from its datasheet
+    and the registration's residual: there are no defaults.
+
+    Attributes
+    ----------
+    noise_std_m
+        One sigma of a reading's white noise, per axis [m] (an NDI Aurora's
+        5-DOF sensor: about 0.1-0.5 mm in its volume; a calibrated stereo
+        camera: 0.05-0.2 mm).
+    registration_std_m
+        One sigma of the constant error of the tracker's registration to the
+        robot's base, per axis [m]. The world filter estimates this offset
+        with the world (three more parameters) when it is above zero.
+    rate_hz
+        The tracker's reading rate: a tracker that sent nothing for ten of
+        its periods is reported silent (the run goes on without it).
+    """
+
+    noise_std_m: float
+    registration_std_m: float
+    rate_hz: float
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in TIP_TRACKER_RANGES.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
+                    or not lo <= value <= hi:
+                raise EstimationError(f"tip_tracker.{name} must be a number in [{lo:g}, {hi:g}], got {value!r}")
+
+    @property
+    def silent_after_s(self) -> float:
+        return 10.0 / self.rate_hz
+
+    def as_dict(self) -> dict[str, float]:
+        return {"noise_std_m": self.noise_std_m, "registration_std_m": self.registration_std_m,
+                "rate_hz": self.rate_hz}
+
+
+def tip_tracker_from_table(table: Any, source: str) -> TipTracker:
+    """``TipTracker`` from a robot file's ``[tip_tracker]`` table; one line naming file and key."""
+    from crhil.errors import ConfigError
+
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{source}: tip_tracker must be a table")
+    for key in table:
+        if key not in TIP_TRACKER_RANGES:
+            raise ConfigError(f"{source}: tip_tracker.{key} is not a known key "
+                              f"(known: {', '.join(TIP_TRACKER_RANGES)})")
+    missing = [key for key in TIP_TRACKER_RANGES if key not in table]
+    if missing:
+        raise ConfigError(f"{source}: tip_tracker.{missing[0]} is missing (the tracker's own figure; no default)")
+    try:
+        return TipTracker(**{key: table[key] for key in TIP_TRACKER_RANGES})
+    except EstimationError as exc:
+        raise ConfigError(f"{source}: {exc}") from None

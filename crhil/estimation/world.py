@@ -13,12 +13,24 @@ Parameters theta (:class:`WorldParameters`)
     - the log of the backbone's stiffness scale (E and G together: both
       come from the same material, and EI, GJ, GA, EA all scale with it).
 
-    A field radius error is not a separate parameter: where the rod touches
-    an object at one place, b -> b + db moves the force k (b - d) exactly as
-    an offset of the object by db along the contact normal does, so the
-    offset absorbs it (and where it does not, the covariance says so by the
-    readings it cannot explain). Log scales keep stiffnesses positive and
-    make "a factor of two" a symmetric prior.
+    - per obstacle, the log of its field radius' scale (near one contact a
+      wider field and an offset along the contact normal give the same
+      forces; the priors split their sum, and the motion separates them
+      where it moves the contact);
+    - with a tip tracker whose registration is uncertain, the constant
+      offset of its readings [m], 3 numbers.
+
+    Log scales keep stiffnesses positive and make "a factor of two" a
+    symmetric prior.
+
+The tip tracker (optional, :class:`crhil.estimation.sensors.TipTracker`)
+    Its reading is the tip tip(lambda*, tau; theta) plus the registration's
+    offset, stacked under the excursions in the same correction. The
+    excursions see the world through the bending along the rod; the tip
+    sees where the rod ends, which is what the goal is judged by. Where
+    the excursions leave a direction of theta unobservable (a contact line
+    along which an object's offset, its field and the modulus trade off),
+    the tip separates them.
 
 The filter (:class:`WorldFilter`)
     The equilibrium is eliminated: at the estimated tau, lambda*(tau, theta)
@@ -76,6 +88,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from crhil.errors import ConfigError
+from crhil.estimation.sensors import TipTracker
 from crhil.model import StaticsModel
 from crhil.model.parameters import OBSTACLE_WIDTH, RobotParameters, World
 from crhil.model.rod import ROBOT_WIDTH
@@ -84,6 +97,10 @@ from crhil.model.rod import ROBOT_WIDTH
 # compiled model's rounding (excursions ~1e-6 m are resolved to ~1e-15 m).
 _POSITION_STEP_M = 1.0e-6
 _LOG_STEP = 1.0e-6
+# ... and the tip's in lambda [N m, N] and tau [N, N, m] (a moment of 1e-7 N m moves the
+# tip of the paper's rod by ~0.1 um).
+_TIP_LAMBDA_STEPS = (1.0e-7, 1.0e-7, 1.0e-7, 1.0e-6, 1.0e-6, 1.0e-6)
+_TIP_TAU_STEPS = (1.0e-6, 1.0e-6, 1.0e-8)
 # Gauss-Newton iterations of one correction (it stops earlier once theta moves by 1e-3 sigma).
 _ITERATIONS = 3
 # The widest a persistent disagreement may widen the covariance in one reading (variance
@@ -114,7 +131,7 @@ def _field_radius(field_radius_m: float, radius_m: float, log_scale: float) -> f
 @dataclass(frozen=True, slots=True)
 class _Reading:
     tau: np.ndarray
-    z: np.ndarray
+    z: np.ndarray  # the excursions (4,), and the tracker's tip (3,) when the reading has one
     tau_cov: np.ndarray
     lam: np.ndarray
 
@@ -159,6 +176,12 @@ class WorldUncertainty:
         it has not earned (measured: with the encoder's 1 um alone, the
         parameters of the bundled bar, learnt from exact-model readings,
         end 4-8 sigma off).
+    tip_model_std_m
+        The same model error seen at the tip, beside the tracker's noise
+        [m]. An excursion is the tendon's offset r times the bending
+        integrated along the rod, so 5 um of it at r = 8 mm is a bend of
+        6e-4 rad, which moves the tip of a 100 mm rod by about half of
+        L times that: 30 um.
     """
 
     obstacle_position_std_m: float = 2.0e-3
@@ -169,9 +192,10 @@ class WorldUncertainty:
     log_walk_per_sqrt_s: float = 1.0e-4
     gate_probability: float = 0.9999
     excursion_model_std_m: float = 5.0e-6
+    tip_model_std_m: float = 3.0e-5
 
     def __post_init__(self) -> None:
-        for name in ("excursion_model_std_m", "obstacle_position_std_m", "obstacle_stiffness_log_std",
+        for name in ("excursion_model_std_m", "tip_model_std_m", "obstacle_position_std_m", "obstacle_stiffness_log_std",
                      "field_radius_log_std", "backbone_stiffness_log_std"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -190,12 +214,15 @@ class WorldUncertainty:
 class WorldParameters:
     """theta's layout for one robot and world: names, priors and the world they make.
 
-    theta = [dx_1, dy_1, dz_1, log k_1 scale, log b_1 scale, ..., log backbone stiffness scale].
+    theta = [dx_1, dy_1, dz_1, log k_1 scale, log b_1 scale, ..., log backbone stiffness scale,
+    (the tracker's offset x, y, z)]; the tracker's three only with a tracker whose registration
+    is uncertain.
     """
 
     per_obstacle = 5
 
-    def __init__(self, robot: RobotParameters, world: World, uncertainty: WorldUncertainty) -> None:
+    def __init__(self, robot: RobotParameters, world: World, uncertainty: WorldUncertainty,
+                 tracker: TipTracker | None = None) -> None:
         self.robot = robot
         self.world = world
         self.uncertainty = uncertainty
@@ -208,9 +235,18 @@ class WorldParameters:
                       f"obstacle{i}.log_field_radius"]
             std += [u.obstacle_position_std_m] * 3 + [u.obstacle_stiffness_log_std, u.field_radius_log_std]
             walk += [u.position_walk_m_per_sqrt_s] * 3 + [u.log_walk_per_sqrt_s] * 2
+        self.backbone = len(names)
         names.append("backbone.log_stiffness")
         std.append(u.backbone_stiffness_log_std)
         walk.append(u.log_walk_per_sqrt_s)
+        # The registration's offset: constant (re-registering is a new run), in theta only when
+        # the tracker's file says it is not known exactly.
+        self.tracker: slice | None = None
+        if tracker is not None and tracker.registration_std_m > 0.0:
+            self.tracker = slice(len(names), len(names) + 3)
+            names += ["tracker.dx_m", "tracker.dy_m", "tracker.dz_m"]
+            std += [tracker.registration_std_m] * 3
+            walk += [0.0] * 3
         self.names = tuple(names)
         self.prior_std = np.array(std)
         self.walk = np.array(walk)
@@ -232,7 +268,7 @@ class WorldParameters:
                 end_m=tuple(float(v) for v in np.add(ob.end_m, d)),  # type: ignore[arg-type]
                 stiffness_n_per_m2=ob.stiffness_n_per_m2 * math.exp(float(theta[k * i + 3])),
                 field_radius_m=_field_radius(ob.field_radius_m, ob.radius_m, float(theta[k * i + 4]))))
-        scale = math.exp(float(theta[-1]))
+        scale = math.exp(float(theta[self.backbone]))
         robot = replace(self.robot, youngs_modulus_pa=self.robot.youngs_modulus_pa * scale,
                         shear_modulus_pa=self.robot.shear_modulus_pa * scale)
         return robot, replace(self.world, obstacles=tuple(obstacles))
@@ -242,7 +278,7 @@ class WorldParameters:
         ``StaticsModel.pack`` of ``world_at(theta)`` gives, by index (it runs per derivative column)."""
         theta = np.asarray(theta, dtype=float)
         p = base.params.copy()
-        p[0:6] *= math.exp(float(theta[-1]))
+        p[0:6] *= math.exp(float(theta[self.backbone]))
         k = self.per_obstacle
         for i, ob in enumerate(self.world.obstacles):
             at = ROBOT_WIDTH + OBSTACLE_WIDTH * i
@@ -280,7 +316,7 @@ class WorldUpdate:
         to the configuration's estimator), ``unsolved`` (no equilibrium at the estimate's tau in the
         estimated world; nothing changed).
     nis
-        The excursions' NIS at the prediction.
+        The reading's NIS at the prediction (the excursions', and the tip's with a tracker reading).
     theta, std
         The estimate and its one-sigma after the update.
     excited
@@ -317,20 +353,27 @@ class WorldFilter:
         Priors and drift of theta.
     excursion_std_m
         One-sigma of an excursion reading [m] (the estimator's).
+    tracker
+        The rig's tip tracker, if it has one: its readings are stacked under
+        the excursions (``update``'s ``tip_m``).
     """
 
     def __init__(self, model: StaticsModel, uncertainty: WorldUncertainty | None = None, *,
-                 excursion_std_m: float = 1.0e-6) -> None:
+                 excursion_std_m: float = 1.0e-6, tracker: TipTracker | None = None) -> None:
         self.base = model
         self.uncertainty = uncertainty or WorldUncertainty()
-        self.layout = WorldParameters(model.robot, model.world, self.uncertainty)
+        self.tracker = tracker
+        self.layout = WorldParameters(model.robot, model.world, self.uncertainty, tracker)
         self.excursion_std_m = math.hypot(float(excursion_std_m), self.uncertainty.excursion_model_std_m)
+        self.tip_std_m = (math.hypot(tracker.noise_std_m, self.uncertainty.tip_model_std_m)
+                          if tracker is not None else math.nan)
         m = self.layout.size
         self.theta = np.zeros(m)
         self.p = np.diag(self.layout.prior_std**2)
         self._prior_info = 1.0 / self.layout.prior_std**2
         self._info = np.zeros((m, m))
-        self._gate = float(chi2.ppf(self.uncertainty.gate_probability, 4))
+        # The gate of a reading of the excursions (4), and of the excursions and the tip (7).
+        self._gates = {n: float(chi2.ppf(self.uncertainty.gate_probability, n)) for n in (4, 7)}
         self._held = False
         self.model = model
         self.inflations = 0
@@ -379,26 +422,76 @@ class WorldFilter:
         (6, 3)): the excursions, their total derivatives along the manifold
         in theta and in tau, d lambda*/d theta and d lambda*/d tau.
         """
+        e, h, h_tau, g, phi_lam, _ = self._jacobians(model, theta, lam, tau, with_tip=False)
+        return e, h, h_tau, g, phi_lam
+
+    def _jacobians(self, model: StaticsModel, theta: np.ndarray, lam: np.ndarray, tau: np.ndarray, *,
+                   with_tip: bool):  # type: ignore[no-untyped-def]
+        """``sensitivities``, and with ``with_tip`` the tip's (tip (3,), T_theta (3, m), T_tau (3, 3)),
+        the tracker's offset included in T_theta (its reading is the tip plus the offset)."""
         meas = model.measure(lam, tau)
-        f0, e0 = model.excursions_with(model.params, lam, tau)  # the same integration's rounding
+        f0, e0, t0 = model.fx_with(model.params, lam, tau)  # the same integration's rounding
         f_lam, f_tau = meas.jacobian[:, 0:6], meas.jacobian[:, 6:9]
         e_lam, e_tau = meas.excursion_jacobian[:, 0:6], meas.excursion_jacobian[:, 6:9]
         m = self.layout.size
-        f_theta = np.empty((6, m))
-        e_theta = np.empty((4, m))
+        f_theta = np.zeros((6, m))
+        e_theta = np.zeros((4, m))
+        t_theta = np.zeros((3, m))
+        offsets = self.layout.tracker
         for j in range(m):
+            if offsets is not None and offsets.start <= j < offsets.stop:
+                continue  # the registration's offset moves no part of the rod
             step = np.zeros(m)
             step[j] = self.layout.steps[j]
-            f_j, e_j = model.excursions_with(self.layout.params_at(self.base, theta + step), lam, tau)
+            f_j, e_j, t_j = model.fx_with(self.layout.params_at(self.base, theta + step), lam, tau)
             f_theta[:, j] = (f_j - f0) / step[j]
             e_theta[:, j] = (e_j - e0) / step[j]
+            t_theta[:, j] = (t_j - t0) / step[j]
         g = -np.linalg.solve(f_lam, f_theta)
         phi_lam = -np.linalg.solve(f_lam, f_tau)
-        return meas.tendon_excursions_m, e_theta + e_lam @ g, e_tau + e_lam @ phi_lam, g, phi_lam
+        h, h_tau = e_theta + e_lam @ g, e_tau + e_lam @ phi_lam
+        if not with_tip:
+            return meas.tendon_excursions_m, h, h_tau, g, phi_lam, None
+        # The tip's partial derivatives in lambda and tau: forward differences of the same
+        # integration (steps far below a contact's scale, far above its rounding).
+        t_lam = np.empty((3, 6))
+        t_tau = np.empty((3, 3))
+        for j, step_j in enumerate(_TIP_LAMBDA_STEPS):
+            at = np.array(lam, dtype=float)
+            at[j] += step_j
+            t_lam[:, j] = (model.fx_with(model.params, at, tau)[2] - t0) / step_j
+        for j, step_j in enumerate(_TIP_TAU_STEPS):
+            at = np.array(tau, dtype=float)
+            at[j] += step_j
+            t_tau[:, j] = (model.fx_with(model.params, lam, at)[2] - t0) / step_j
+        t_total = t_theta + t_lam @ g
+        if offsets is not None:
+            t_total[:, offsets] += np.eye(3)
+        tip = (meas.tip_position_m, t_total, t_tau + t_lam @ phi_lam)
+        return meas.tendon_excursions_m, h, h_tau, g, phi_lam, tip
+
+    def _predicted(self, model: StaticsModel, theta: np.ndarray, lam: np.ndarray, tau: np.ndarray,
+                   tau_cov: np.ndarray, with_tip: bool):  # type: ignore[no-untyped-def]
+        """The reading's prediction, its Jacobian in theta and its noise (the sensors' and tau's):
+        (prediction, H, R, g, phi_lam, H of the excursions alone)."""
+        e, h_e, h_tau, g, phi_lam, tip = self._jacobians(model, theta, lam, tau, with_tip=with_tip)
+        if tip is None:
+            r = np.eye(4) * self.excursion_std_m**2 + h_tau @ tau_cov @ h_tau.T
+            return e, h_e, r, g, phi_lam, h_e
+        t, t_theta, t_tau = tip
+        offsets = self.layout.tracker
+        offset = theta[offsets] if offsets is not None else np.zeros(3)
+        pred = np.concatenate([e, t + offset])
+        h = np.vstack([h_e, t_theta])
+        h_tau_all = np.vstack([h_tau, t_tau])
+        noise = np.concatenate([np.full(4, self.excursion_std_m**2), np.full(3, self.tip_std_m**2)])
+        r = np.diag(noise) + h_tau_all @ tau_cov @ h_tau_all.T
+        return pred, h, r, g, phi_lam, h_e
 
     def update(self, lam_guess: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
-               excursion_m: np.ndarray, dt_s: float) -> WorldUpdate:
-        """Predict theta over ``dt_s``, then correct it with one reading of the excursions.
+               excursion_m: np.ndarray, dt_s: float, tip_m: np.ndarray | None = None) -> WorldUpdate:
+        """Predict theta over ``dt_s``, then correct it with one reading of the excursions (and of
+        the tracker's tip, ``tip_m`` [m], taken at the same tau, when the rig has a tracker).
 
         The correction is iterated (Gauss-Newton on this reading and the
         prior, relinearised at each iterate): a contact makes the
@@ -408,11 +501,15 @@ class WorldFilter:
         """
         self._advance_refit()
         self.p = self.p + np.diag((self.layout.walk**2) * dt_s)
+        with_tip = tip_m is not None and self.tracker is not None
         z = np.asarray(excursion_m, dtype=float)
+        if with_tip:
+            z = np.concatenate([z, np.asarray(tip_m, dtype=float)])
+        gate = self._gates[len(z)]
         prior, theta_i = self.theta.copy(), self.theta.copy()
         model, lam = self.model, np.asarray(lam_guess, dtype=float)
         status, nis = "accepted", math.nan
-        k = h = r = None
+        k = h = r = h_e = None
         for iteration in range(_ITERATIONS):
             eq = model.solve(tau, lam)
             if not eq.converged:
@@ -420,13 +517,12 @@ class WorldFilter:
                     return WorldUpdate("unsolved", math.nan, self.theta.copy(), self.std, self.excited(), None)
                 break
             lam = eq.lam
-            e, h_i, h_tau, g, phi_lam = self.sensitivities(model, theta_i, lam, tau)
-            r_i = np.eye(4) * self.excursion_std_m**2 + h_tau @ tau_cov @ h_tau.T
+            e, h_i, r_i, g, phi_lam, h_e_i = self._predicted(model, theta_i, lam, tau, tau_cov, with_tip)
             y = z - e - h_i @ (prior - theta_i)
             hph = h_i @ self.p @ h_i.T
             if iteration == 0:
                 nis = float(y @ np.linalg.solve(hph + r_i, y))
-                if nis > self._gate:
+                if nis > gate:
                     if not self._held:
                         self._held = True
                         self.held += 1
@@ -434,7 +530,7 @@ class WorldFilter:
                     # Persistent: the world is further off than the covariance says. Widen
                     # it along what this reading sees only (P H^T (H P H^T)^-1 H P scaled):
                     # the directions it does not see keep their sigma.
-                    a = _inflation(hph, r_i, y, self._gate)
+                    a = _inflation(hph, r_i, y, gate)
                     if a > _MAX_INFLATION:
                         # Not a world a few sigma off its file: a branch jump or a fault,
                         # which the configuration's estimator answers (relocalisation).
@@ -449,7 +545,7 @@ class WorldFilter:
                     status = "inflated"
                     hph = h_i @ self.p @ h_i.T
             k = np.linalg.solve(hph + r_i, h_i @ self.p).T
-            h, r = h_i, r_i
+            h, r, h_e = h_i, r_i, h_e_i
             step = k @ y
             # A trust region: one reading moves no parameter by more than its prior sigma
             # (the linearisation of a contact holds about that far).
@@ -475,7 +571,7 @@ class WorldFilter:
         self._keep(tau, z, tau_cov, lam)
         moved = model.solve(tau, lam)
         return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
-                           moved.lam if moved.converged else None, g, phi_lam, h)
+                           moved.lam if moved.converged else None, g, phi_lam, h_e)
 
     # -- the batch refit -------------------------------------------------------
     def _keep(self, tau: np.ndarray, z: np.ndarray, tau_cov: np.ndarray, lam: np.ndarray) -> None:
@@ -545,8 +641,9 @@ class WorldFilter:
             eq = model.solve(reading.tau, lams[i])
             if not eq.converged:
                 return None
-            e, h, h_tau, _, _ = self.sensitivities(model, theta, eq.lam, reading.tau)
-            r_inv = np.linalg.inv(np.eye(4) * self.excursion_std_m**2 + h_tau @ reading.tau_cov @ h_tau.T)
+            e, h, r, _, _, _ = self._predicted(model, theta, eq.lam, reading.tau, reading.tau_cov,
+                                               len(reading.z) > 4)
+            r_inv = np.linalg.inv(r)
             res = reading.z - e
             a += h.T @ r_inv @ h
             b += h.T @ r_inv @ res
@@ -568,8 +665,11 @@ class WorldFilter:
             return None
         tip0 = eq.tip_position_m
         m = self.layout.size
-        j_theta = np.empty((3, m))
+        j_theta = np.zeros((3, m))
+        offsets = self.layout.tracker
         for j in range(m):
+            if offsets is not None and offsets.start <= j < offsets.stop:
+                continue  # the tracker's registration moves the readings, not the robot's tip
             step = np.zeros(m)
             step[j] = self.layout.steps[j] * 10.0
             other = self._model_at(self.theta + step).solve(tau, eq.lam, tolerance_n=1e-12)

@@ -110,8 +110,13 @@ class ControlCycle:
 
     def __init__(self, *, driver: Any, robot: RobotParameters, clock: Clock, log: Any,
                  calibration: Any = None, start: MotionState,
-                 following: FollowingErrorLimits | None = None) -> None:
+                 following: FollowingErrorLimits | None = None, tip_tracker: Any = None) -> None:
         self.driver = driver
+        self.tip_tracker = tip_tracker
+        self._tip_frames = 0
+        self._tip_silent_ns = round(tip_tracker.silent_after_s * 1e9) if tip_tracker is not None else 0
+        self._tip_since_ns = clock.now_ns()  # the newest tracker reading, or the start
+        self.tip_silent = False
         self.robot = robot
         self.clock = clock
         self.log = log
@@ -162,6 +167,37 @@ class ControlCycle:
             "elongation_m": length if math.isfinite(length) else None,
         })
         return tensions, excursions, length
+
+    def fresh_tip(self) -> tuple[np.ndarray | None, tuple[str, str] | None]:
+        """The tip tracker's reading when one arrived since the last call (None: none, or the
+        tracker does not see the sensor), and an event when the tracker fell silent or came back.
+
+        A silent tracker stops nothing: the estimate goes on with the tendons alone.
+        """
+        if self.tip_tracker is None:
+            return None, None
+        fb = self.driver.feedback()
+        now = self.clock.now_ns()
+        tip: np.ndarray | None = None
+        if fb.tip_frames != self._tip_frames:
+            self._tip_frames = fb.tip_frames
+            position = np.array(fb.tip_position_m, dtype=float)
+            visible = bool(np.all(np.isfinite(position)))
+            self.log.write("/tip_tracker", now, {
+                "position_m": _json_list(position.tolist()), "received_ns": int(fb.tip_time_ns),
+                "visible": visible})
+            if visible:
+                tip = position
+                self._tip_since_ns = now
+        event = None
+        if tip is not None and self.tip_silent:
+            self.tip_silent = False
+            event = ("tip_tracker_back", "the tip tracker reads the tip again")
+        elif tip is None and not self.tip_silent and now - self._tip_since_ns > self._tip_silent_ns:
+            self.tip_silent = True
+            event = ("tip_tracker_silent", f"no tip tracker reading for {(now - self._tip_since_ns) / 1e6:.0f} ms "
+                     f"(ten of its periods): the estimate goes on with the tendons alone")
+        return tip, event
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Drain the bus and check the reading; faults, silence, non-finite readings and overloads stop.

@@ -316,6 +316,7 @@ class Executor(RunPhases):
         progress: Callable[[str, float, str], None] | None = None,
         check: Check | None = None,
         model: StaticsModel | None = None,
+        tip_tracker: Any = None,
     ) -> None:
         self.plan = plan
         self.check = Check() if check is None else check
@@ -338,7 +339,7 @@ class Executor(RunPhases):
                                    cpu_time=clock.simulated)
         self._cycle = ControlCycle(driver=driver, robot=robot, clock=clock, log=log, calibration=calibration,
                                    start=MotionState.at_rest(np.asarray(plan.taus[0], dtype=float)),
-                                   following=self.settings.following)
+                                   following=self.settings.following, tip_tracker=tip_tracker)
         self._replans = 0
         self._estimator: Any = None
         self._prepared_estimator: Any = None  # built by prepare, at the plan's start
@@ -418,8 +419,12 @@ class Executor(RunPhases):
             setpoint = cycle.follow(active, tick.now_ns)
             t_s = active.elapsed_s(tick.now_ns)
             if supervisor is not None and every > 0 and tick.cycle % every == 0 and finished_ns[0] is None:
+                tip, tip_event = cycle.fresh_tip()
+                if tip_event is not None:
+                    self._event(*tip_event)
                 supervisor.submit(CycleSample(t_ns=tick.now_ns, tensions_n=tensions, excursions_m=excursions,
-                                              length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float)))
+                                              length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float),
+                                              tip_m=tip))
             done = t_s >= active.trajectory.duration_s + hold_s and not holding[0]
             if supervisor is not None:
                 if not done:

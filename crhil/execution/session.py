@@ -67,6 +67,10 @@ class SessionOptions:
         Executor tuning.
     cpu
         Pin the control cycle to this CPU (real clock only; see ``crhil.execution.realtime``).
+    tip_tracker
+        The rig's tip tracker (``crhil.estimation.sensors.TipTracker``, a
+        robot file's ``[tip_tracker]``), or None: its readings join the
+        world's estimate.
     """
 
     sim: bool = False
@@ -83,6 +87,7 @@ class SessionOptions:
     chart_monitor: bool = False
     settings: ExecutionSettings = ExecutionSettings()
     cpu: int | None = None
+    tip_tracker: Any = None
 
 
 def default_log_path(plan_path: Path) -> Path:
@@ -208,7 +213,7 @@ def raise_on_signals() -> Iterator[None]:
         yield
 
 
-def _estimator_factory(plan: ExecutionPlan, dt_s: float):  # type: ignore[no-untyped-def]
+def _estimator_factory(plan: ExecutionPlan, dt_s: float, tip_tracker: Any = None):  # type: ignore[no-untyped-def]
     """The run's estimator, told its update period ``dt_s`` [s] (its process noise scales with it):
     the EKF of (lambda, tau) in the world the world filter estimates beside it."""
     from crhil.estimation import ManifoldEstimator
@@ -218,7 +223,7 @@ def _estimator_factory(plan: ExecutionPlan, dt_s: float):  # type: ignore[no-unt
 
     def make(model, lam, tau):  # type: ignore[no-untyped-def]
         ekf = ManifoldEstimator(model, lam=lam, tau=tau, branch_hints=hints, dt_s=dt_s)
-        return JointEstimator(model, ekf, uncertainty=plan.uncertainty, seeds=tuple(plan.lams))
+        return JointEstimator(model, ekf, uncertainty=plan.uncertainty, seeds=tuple(plan.lams), tracker=tip_tracker)
 
     return make
 
@@ -347,6 +352,7 @@ def _run_session(
                 "channel": None if options.sim else options.channel, "bitrate": options.bitrate,
                 "bus_source": "private (--sim)" if options.sim else options.bus_source,
                 "calibration": getattr(options.calibration, "source", None),
+                "tip_tracker": options.tip_tracker.as_dict() if options.tip_tracker is not None else None,
                 "rig": rig.as_dict() if rig is not None else None},
     }
     details: dict[str, Any] = {}
@@ -408,10 +414,10 @@ def _run_session(
         executor = Executor(
             plan, robot=robot, driver=driver, clock=clock, log=log, settings=options.settings,
             stop_event=stop, calibration=options.calibration,
-            estimator_factory=(_estimator_factory(plan, options.settings.estimator_dt_s)
+            estimator_factory=(_estimator_factory(plan, options.settings.estimator_dt_s, options.tip_tracker)
                                if options.estimator else None),
             monitor=monitor, truth=truth, record_truth=None if control is None else _truth_recorder(control, log),
-            progress=progress, model=model,
+            progress=progress, model=model, tip_tracker=options.tip_tracker,
         )
         try:
             summary = executor.run()

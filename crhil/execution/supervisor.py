@@ -82,6 +82,8 @@ class CycleSample:
         Corrected elongation [m].
     tau_cmd
         (3,) [N, N, m] the tau commanded in this cycle.
+    tip_m
+        (3,) [m] the tip tracker's reading, when one arrived since the last sample.
     """
 
     t_ns: int
@@ -89,6 +91,7 @@ class CycleSample:
     excursions_m: np.ndarray
     length_m: float
     tau_cmd: np.ndarray
+    tip_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -228,7 +231,7 @@ class Supervision:
         dtau = tau_cmd - self._tau_cmd
         self._tau_cmd = tau_cmd
         update = self.estimator.update(SensorReading(tension_n=sample.tensions_n, excursion_m=sample.excursions_m,
-                                                     length_m=sample.length_m), dtau)
+                                                     length_m=sample.length_m, tip_position_m=sample.tip_m), dtau)
         if getattr(update, "relocalized", False):
             self._collect("relocalized", "estimator moved to another branch", lam=np.asarray(update.lam).tolist())
         for name in getattr(update, "newly_flagged", ()):

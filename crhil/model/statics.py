@@ -344,14 +344,15 @@ class StaticsModel:
         )
         return Measurement(res, jac, exc, jac_exc, tip[0:3])
 
-    def excursions_with(self, params: np.ndarray, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """F (6,) and the excursions (4,) at (lambda, tau) with another parameter vector of this
-        layout (``pack`` of another world of as many obstacles), without sensitivities: the
-        world filter's differences in the world's parameters, without a model per world."""
-        res, exc, _ = self._backend.fx(
+    def fx_with(self, params: np.ndarray, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F (6,), the excursions (4,) and the tip's position (3,) [m] at (lambda, tau) with another
+        parameter vector of this layout (``pack`` of another world of as many obstacles), without
+        sensitivities: the world filter's differences in the world's parameters, without a model
+        per world."""
+        res, exc, tip = self._backend.fx(
             np.asarray(lam, dtype=float), np.asarray(tau, dtype=float), np.asarray(params, dtype=float)
         )
-        return res, exc
+        return res, exc, tip[0:3]
 
     def backbone_m(self, eq: Equilibrium) -> np.ndarray:
         """The backbone nodes (N+1, 3) [m] of a solved equilibrium: ``shape(eq.lam, eq.tau).positions_m``

@@ -132,6 +132,12 @@ FEEDBACK = Topic("/feedback", "crhil.Feedback", {
     "elongation_m": Field(MEASURED, description="backbone length [m]"),
 })
 
+TIP_TRACKER = Topic("/tip_tracker", "crhil.TipReading", {
+    "position_m": Field(NUMBERS, description="(3,) [m] the tracker's reading in the base frame (null: not visible)"),
+    "received_ns": Field(INTEGER, description="host time the reading's frame arrived [ns]"),
+    "visible": Field(BOOLEAN, description="the tracker saw the sensor"),
+})
+
 GROUP = Topic("", "crhil.EstimateGroup", {
     "name": Field(STRING, lambda g: g.name),
     "status": Field(STRING, lambda g: g.status),
@@ -197,7 +203,7 @@ LOOP_TIMING = Topic("/loop/timing", "crhil.LoopTiming", {
     "overrun": Field(BOOLEAN),
 })
 
-RUN_LOG = (CAN_FRAMES, SETPOINTS, FEEDBACK, ESTIMATE, TRUTH, EVENTS, LOOP_TIMING)
+RUN_LOG = (CAN_FRAMES, SETPOINTS, FEEDBACK, TIP_TRACKER, ESTIMATE, TRUTH, EVENTS, LOOP_TIMING)
 
 # -- the live view's own topics (``crhil execute --live``) -----------------------------------------------
 

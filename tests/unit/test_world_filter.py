@@ -130,3 +130,36 @@ def test_no_solid_core_is_left_where_the_robot_is_seen_to_be() -> None:
     # A shape that clears every core by the margin changes nothing.
     same, none = free_where_observed(model, goal, 1e-4)
     assert same is model and none == 0.0
+
+
+def test_a_tip_tracker_sharpens_the_world_and_learns_its_own_registration(setting) -> None:  # type: ignore[no-untyped-def]
+    from crhil.estimation.sensors import TipTracker
+
+    plan, nominal, truth, theta, taus = setting
+    tracker = TipTracker(noise_std_m=2e-4, registration_std_m=5e-4, rate_hz=40.0)
+    offset = np.array([4e-4, -3e-4, 2e-4])  # the registration's true error
+    rng = np.random.default_rng(7)
+    alone, tracked = WorldFilter(nominal), WorldFilter(nominal, tracker=tracker)
+    lam_a = lam_t = plan.lams[0]
+    readings = _readings(truth, plan.lams[0], taus)
+    for tau, eq, exc in readings:
+        u = alone.update(lam_a, tau, TAU_COV, exc, 0.1)
+        lam_a = u.lam if u.lam is not None else lam_a
+        tip = eq.tip_position_m + offset + rng.normal(0.0, tracker.noise_std_m, 3)
+        u = tracked.update(lam_t, tau, TAU_COV, exc, 0.1, tip_m=tip)
+        lam_t = u.lam if u.lam is not None else lam_t
+    assert tracked.layout.names[-3:] == ("tracker.dx_m", "tracker.dy_m", "tracker.dz_m")
+    # The registration is learnt (the excursions fix the rod, the tip the offset): all three excited.
+    assert tracked.excited()[-3:].all()
+    truth_theta = np.concatenate([theta, offset])
+    z = (tracked.theta - truth_theta) / tracked.std
+    assert np.all(np.abs(z[tracked.excited()]) < 3.0), z
+    # The goal's tip, predicted in each estimated world: the tracker's is as right and surer.
+    goal = plan.taus[-1]
+    true_tip = truth.solve(goal, readings[-1][1].lam).tip_position_m
+    tip_a, cov_a = alone.tip(lam_a, goal, TAU_COV)
+    tip_t, cov_t = tracked.tip(lam_t, goal, TAU_COV)
+    assert np.linalg.norm(tip_t - true_tip) < 3.0 * np.sqrt(np.trace(cov_t)) + 1e-5
+    assert np.trace(cov_t) < np.trace(cov_a)
+    # Without a tracker reading the update is the excursions' alone.
+    assert tracked.update(lam_t, goal, TAU_COV, readings[-1][2], 0.1).status in ("accepted", "inflated")
