@@ -49,6 +49,9 @@ DRIVE_CYCLE_MESSAGES = (
     "ElongationFeedback",
 )
 STATUS_MESSAGES = tuple(f"DriverStatus{i}" for i in range(len(NODE_NAMES)))
+# The optional tip tracker's bridge: not a drive (no node id, no commands,
+# no watchdog), one frame per tracker reading.
+TIP_POSITION_MESSAGE = "TipPosition"
 
 
 class Command(enum.IntEnum):
@@ -92,6 +95,13 @@ class HostState(enum.IntEnum):
     IDLE = 0
     RUNNING = 1
     STOPPING = 2
+
+
+class TrackerStatus(enum.IntEnum):
+    """TipPosition.Status."""
+
+    OK = 0
+    NOT_VISIBLE = 1  # the sensor is outside the tracker's volume or view: the position is meaningless
 
 
 FAULT_REASONS = {
