@@ -93,6 +93,51 @@ class FaultSchedule:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class TipTrackerRig:
+    """An optional tip tracker on the rig's bus (a RIG.toml's ``[tip_tracker]`` table).
+
+    It reports the true tip position, in the robot's base frame, plus the
+    registration's error and white noise, as ``TipPosition`` frames.
+
+    Attributes
+    ----------
+    rate_hz
+        Readings per second (an NDI Aurora: about 40); at most the firmware tick rate.
+    noise_std_m
+        Standard deviation of the white Gaussian noise on each axis [m].
+    registration_offset_m
+        (3,) [m] the constant error of the tracker's registration to the
+        robot's base, added to every reading.
+    visible_radius_m
+        Readings whose true tip lies farther than this from the base origin
+        report ``NOT_VISIBLE`` [m]; None: always visible.
+    """
+
+    rate_hz: float
+    noise_std_m: float
+    registration_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    visible_radius_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (_is_number(self.rate_hz) and 0.0 < self.rate_hz <= RIG_RATE_MAX_HZ):
+            raise ConfigError(f"tip_tracker.rate_hz must be a positive number of Hz, at most {RIG_RATE_MAX_HZ:g}, "
+                              f"got {self.rate_hz!r}")
+        if not (_is_number(self.noise_std_m) and self.noise_std_m >= 0.0):
+            raise ConfigError(f"tip_tracker.noise_std_m must be a non-negative number of metres, "
+                              f"got {self.noise_std_m!r}")
+        offset = self.registration_offset_m
+        if not (isinstance(offset, tuple) and len(offset) == 3 and all(_is_number(v) for v in offset)):
+            raise ConfigError(f"tip_tracker.registration_offset_m must be 3 finite numbers [m], got {offset!r}")
+        radius = self.visible_radius_m
+        if radius is not None and not (_is_number(radius) and radius > 0.0):
+            raise ConfigError(f"tip_tracker.visible_radius_m must be a positive number of metres, got {radius!r}")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"rate_hz": self.rate_hz, "noise_std_m": self.noise_std_m,
+                "registration_offset_m": list(self.registration_offset_m), "visible_radius_m": self.visible_radius_m}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class RigParameters:
     """True properties of the (simulated) rig; defaults are a nominal, error-free rig.
 
@@ -143,6 +188,8 @@ class RigParameters:
         Seed of the noise and fault-injection random streams.
     faults
         Injected faults (frame loss, delay, timed resets, silences, stuck load cells).
+    tip_tracker
+        The optional tip tracker on the bus (None: the rig has none).
     """
 
     robot: RobotParameters = field(default_factory=RobotParameters)
@@ -170,6 +217,7 @@ class RigParameters:
     feedback_rate_hz: float = 500.0
     seed: int = 0
     faults: FaultSchedule = field(default_factory=FaultSchedule)
+    tip_tracker: TipTrackerRig | None = None
 
     def __post_init__(self) -> None:
         if not all(0.0 <= t <= self.robot.max_tension_n for t in self.initial_tensions_n) or len(
@@ -213,6 +261,10 @@ class RigParameters:
         for name in ("feedback_rate_hz", "plant_rate_hz"):
             if getattr(self, name) > self.tick_rate_hz:
                 raise ConfigError(f"rig.{name} must not exceed rig.tick_rate_hz")
+        if self.tip_tracker is not None and self.tip_tracker.rate_hz > self.tick_rate_hz:
+            # The emulator sends a reading from its firmware tick.
+            raise ConfigError(f"tip_tracker.rate_hz ({self.tip_tracker.rate_hz:g}) must not exceed "
+                              f"rig.tick_rate_hz ({self.tick_rate_hz:g})")
 
     @property
     def tick_ns(self) -> int:
@@ -225,8 +277,8 @@ class RigParameters:
             value = getattr(self, f.name)
             if f.name == "robot":
                 d["robot"] = value.fingerprint()
-            elif f.name == "faults":
-                d["faults"] = value.as_dict()
+            elif f.name in ("faults", "tip_tracker"):
+                d[f.name] = None if value is None else value.as_dict()
             elif f.name == "world":
                 d["obstacle"] = [o.as_dict() for o in value.obstacles]
                 d["world"] = {"tip_wrench_world": list(value.tip_wrench_world)}
@@ -242,21 +294,22 @@ _NESTED = {"robot", "obstacle", "world"}
 
 def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
                   robot: RobotParameters | None = None, world: World | None = None) -> RigParameters:
-    """Validate a parsed RIG document (its ``[rig]`` and ``[faults]`` tables).
+    """Validate a parsed RIG document (its ``[rig]``, ``[faults]`` and ``[tip_tracker]`` tables).
 
     ``robot`` and ``world`` are the base (usually the problem's nominal
     values); ``[rig.robot]`` keys override single robot fields and
     ``[[rig.obstacle]]`` / ``[rig.world]`` replace the world.
     """
-    unknown = [k for k in data if k not in ("rig", "faults")]
+    unknown = [k for k in data if k not in ("rig", "faults", "tip_tracker")]
     if unknown:
         raise ConfigError(f"{source}: {unknown[0]} is not a known top-level key "
-                          "(a rig file has a [rig] and a [faults] table)")
+                          "(a rig file has a [rig], a [faults] and a [tip_tracker] table)")
     table = data.get("rig", {})
     if not isinstance(table, Mapping):
         raise ConfigError(f"{source}: rig must be a table")
     faults = faults_from_table(data.get("faults", {}), source)
-    allowed = {f.name for f in fields(RigParameters)} - {"robot", "world", "faults"} | _NESTED
+    tracker = tip_tracker_from_table(data["tip_tracker"], source) if "tip_tracker" in data else None
+    allowed = {f.name for f in fields(RigParameters)} - {"robot", "world", "faults", "tip_tracker"} | _NESTED
     for key in table:
         if key not in allowed:
             raise ConfigError(f"{source}: rig.{key} is not a known key (known: {', '.join(sorted(allowed))})")
@@ -300,7 +353,7 @@ def rig_from_dict(data: Mapping[str, Any], source: str = "<memory>", *,
                 raise ConfigError(f"{where} must be at most {RIG_RATE_MAX_HZ:g} Hz, got {value!r}")
             values[key] = float(value)
     try:
-        return RigParameters(robot=true_robot, world=true_world, faults=faults, **values)
+        return RigParameters(robot=true_robot, world=true_world, faults=faults, tip_tracker=tracker, **values)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
 
@@ -342,6 +395,36 @@ def faults_from_table(table: Any, source: str = "<memory>") -> FaultSchedule:
         values[key] = tuple(scheduled)
     try:
         return FaultSchedule(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+_TRACKER_KEYS = ("rate_hz", "noise_std_m", "registration_offset_m", "visible_radius_m")
+
+
+def tip_tracker_from_table(table: Any, source: str = "<memory>") -> TipTrackerRig:
+    """Validate a ``[tip_tracker]`` table; every message names the file and the key."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{source}: tip_tracker must be a table")
+    for key in table:
+        if key not in _TRACKER_KEYS:
+            raise ConfigError(f"{source}: tip_tracker.{key} is not a known key (known: {', '.join(_TRACKER_KEYS)})")
+    for key in ("rate_hz", "noise_std_m"):
+        if key not in table:
+            raise ConfigError(f"{source}: tip_tracker.{key} is missing")
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        where = f"{source}: tip_tracker.{key}"
+        if key == "registration_offset_m":
+            if not isinstance(value, list) or len(value) != 3 or not all(_is_number(v) for v in value):
+                raise ConfigError(f"{where} must be a list of 3 numbers [m], got {value!r}")
+            values[key] = tuple(float(v) for v in value)
+        else:
+            if not _is_number(value):
+                raise ConfigError(f"{where} must be a finite number, got {value!r}")
+            values[key] = float(value)
+    try:
+        return TipTrackerRig(**values)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
 
