@@ -9,7 +9,9 @@ checks; and the true robot's physics (``Plant``). Faults can be injected for
 tests: frame drops, transport delay, a stuck load cell, a silent node, a
 driver reset, and a hanging reference mass for load-cell calibration. The
 rig's ``FaultSchedule`` (a RIG.toml's ``[faults]`` table) sets the loss and
-delay from power-up and fires the timed faults on the emulator's clock.
+delay from power-up and fires the timed faults on the emulator's clock. A
+rig with a ``tip_tracker`` also sends its readings (``tracker``), through
+the same link.
 
 Time comes from the injected clock. On a ``SimulatedClock`` ``start()``
 registers the firmware tick with ``clock.every`` and nothing runs between
@@ -47,6 +49,7 @@ from firmware_interface.emulator.link import Link
 from firmware_interface.emulator.load_cell import LoadCell
 from firmware_interface.emulator.loops import StageLoop, TensionLoop
 from firmware_interface.emulator.node import Node
+from firmware_interface.emulator.tracker import TipTracker
 from firmware_interface.plant import Plant, PlantEvent
 from firmware_interface.protocol import (
     ELONGATION_NODE,
@@ -186,6 +189,7 @@ class Emulator:
             # even when the rod starts bent; incremental ones zero at boot.
             encoder.home(self._stage.position_m)
         self._timed = TimedFaults(rig.faults, now)
+        self._tracker = None if rig.tip_tracker is None else TipTracker(rig.tip_tracker, self.codec, rig.seed, now)
         self._handle: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -387,6 +391,10 @@ class Emulator:
                     if not node.silent:
                         self._link.send(self._dispatch.status(i, node, self._now_ns), self._now_ns)
                     node.status_due = False
+            tracker = self._tracker
+            if tracker is not None and tracker.due(t_ns):
+                # The plant's equilibrium of this tick, as ``truth().tip_position_m``.
+                self._link.send(tracker.reading(self.plant.state.tip_position_m), t_ns, rng=tracker.loss_rng)
             self._link.flush(t_ns)
 
     def _supervise(self, i: int, t_ns: int) -> None:

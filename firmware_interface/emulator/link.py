@@ -27,6 +27,7 @@ class Link:
     ----------
     rng
         The emulator's generator (shared with the load cells, so a seed fixes the run).
+        A frame sent with an ``rng`` of its own (the tip tracker's) draws its loss from that one.
     """
 
     def __init__(self, bus: can.BusABC, rng: np.random.Generator, *, drop_rate: float = 0.0,
@@ -53,8 +54,8 @@ class Link:
             raise ConfigError(f"delay must be a non-negative number of seconds, got {delay_s}")
         self.delay_ns = round(delay_s * 1e9)
 
-    def _lost(self) -> bool:
-        return bool(self.drop_rate) and self._rng.random() < self.drop_rate
+    def _lost(self, rng: np.random.Generator | None = None) -> bool:
+        return bool(self.drop_rate) and (rng or self._rng).random() < self.drop_rate
 
     def receive(self, t_ns: int) -> list[can.Message]:
         """Read everything waiting on the bus; the frames that are due at ``t_ns``, in order."""
@@ -76,9 +77,9 @@ class Link:
             due.append(heapq.heappop(self._rx_queue)[2])
         return due
 
-    def send(self, frame: can.Message, now_ns: int) -> None:
-        """Queue a frame to go on the bus after the delay (unless it is lost)."""
-        if self._lost():
+    def send(self, frame: can.Message, now_ns: int, *, rng: np.random.Generator | None = None) -> None:
+        """Queue a frame to go on the bus after the delay (unless it is lost; ``rng`` draws that, if given)."""
+        if self._lost(rng):
             self.dropped_sent += 1
             return
         heapq.heappush(self._tx_queue, (now_ns + self.delay_ns, next(self._seq), frame))
