@@ -58,10 +58,11 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         DriveState,
         FaultCode,
         HostState,
+        TrackerStatus,
         dbc_path,
         load_database,
     )
-    from firmware_interface.rig import RigParameters, load_rig, rig_from_dict  # noqa: F401
+    from firmware_interface.rig import RigParameters, TipTrackerRig, load_rig, rig_from_dict  # noqa: F401
     from firmware_interface.simrig import (  # noqa: F401
         EmulatorProcess,
         InProcessRig,
@@ -80,8 +81,8 @@ _EXPORTS = {
     "operator": ("Operator", "PromptOperator", "ReferenceLoad", "SimulatedOperator"),
     "plant": ("Plant", "PlantEvent", "PlantState"),
     "protocol": ("DEFAULT_CONTROL_RATE_HZ", "NODE_NAMES", "TENDON_COUNT", "Codec", "Command", "DriveState",
-                 "FaultCode", "HostState", "dbc_path", "load_database"),
-    "rig": ("RigParameters", "load_rig", "rig_from_dict"),
+                 "FaultCode", "HostState", "TrackerStatus", "dbc_path", "load_database"),
+    "rig": ("RigParameters", "TipTrackerRig", "load_rig", "rig_from_dict"),
     "simrig": ("EmulatorProcess", "InProcessRig", "LocalSimControl", "RemoteSimControl", "SimControl",
                "SimulatedRig"),
 }

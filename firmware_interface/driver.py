@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 import numpy as np
@@ -33,12 +33,14 @@ from firmware_interface.protocol import (
     ELONGATION_NODE,
     NODE_NAMES,
     TENDON_COUNT,
+    TIP_POSITION_MESSAGE,
     Codec,
     Command,
     DriveState,
     FaultCode,
     FrameLayout,
     HostState,
+    TrackerStatus,
     fault_reason,
 )
 
@@ -66,8 +68,11 @@ _HOST_MESSAGES = {"HostCommand", "TensionSetpoint", "ElongationSetpoint", "HostH
 # The id blocks the drives' messages live in (feedback 0x180 + node, status
 # 0x700 + node): an id there that the DBC lacks comes from a node it does not have.
 _NODE_ID_BLOCKS = ((0x180, 0x200), (0x700, 0x780))
-# Counter gaps logged as events per node, and foreign frames, at most (every one is counted).
+# Counter gaps logged as events per node (and for the tip tracker), and foreign frames, at most
+# (every one is counted).
 MAX_ANOMALY_EVENTS = 20
+TRACKER_NAME = "tracker"
+"""The tip tracker's name in anomaly events (it is not a drive: not in ``NODE_NAMES``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,6 +130,16 @@ class Feedback:
         Stage position = backbone length [m].
     nodes
         (5,) per-node status, order of ``NODE_NAMES``.
+    tip_position_m
+        (3,) [m] the tip tracker's newest reading, in the robot's base frame
+        (registration error included); NaN until a ``TipPosition`` frame is
+        heard and while the newest one says ``NOT_VISIBLE``.
+    tip_time_ns
+        Host clock time at which the newest ``TipPosition`` frame was received
+        (-1: none yet), whatever its status.
+    tip_frames
+        ``TipPosition`` frames received so far (0 on a rig without a
+        tracker); a change means a fresh reading.
     """
 
     time_ns: int
@@ -133,6 +148,9 @@ class Feedback:
     tendon_excursions_m: np.ndarray
     elongation_m: float
     nodes: tuple[NodeStatus, ...]
+    tip_position_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    tip_time_ns: int = -1
+    tip_frames: int = 0
 
     def node(self, name: str) -> NodeStatus:
         return self.nodes[NODE_NAMES.index(name)]
@@ -194,7 +212,11 @@ class HostDriver:
         Called with ``(time_ns, "tx" | "rx", frame)`` for every frame sent and received.
     anomaly_hook
         Called with ``(time_ns, kind, message, **extra)`` for each foreign
-        frame (``foreign_frame``) and feedback counter gap (``counter_gap``).
+        frame (``foreign_frame``) and feedback counter gap (``counter_gap``,
+        the tip tracker's too, as node ``tracker``).
+
+    A tip tracker (``TipPosition`` frames) is optional: its readings go to
+    ``Feedback.tip_*`` when heard, and ``check_liveness`` never asks for it.
 
     A received frame with an id only the host sends (``HostCommand``, the
     setpoints, the heartbeat), or with an id in the drives' blocks that the
@@ -229,6 +251,12 @@ class HostDriver:
         self._payouts = np.full(TENDON_COUNT, np.nan)
         self._elongation = math.nan
         self._zero_length_m: float | None = None
+        self._tip = np.full(3, np.nan)
+        self._tip_time_ns = -1
+        self._tip_frames = 0
+        self._tip_counter: int | None = None
+        self._tip_missed = 0
+        self._tip_gap_events = 0
         self._started_ns = clock.now_ns()
         self._setpoint_counter = 0
         self._heartbeat_counter = 0
@@ -441,7 +469,8 @@ class HostDriver:
         # The order ``FrameLayout.unpack`` returns (the DBC's); ``_handle`` unpacks in it.
         expected = {"tendon": ("Tension", "Payout", "State", "Counter"),
                     "elongation": ("Position", "State", "Counter"),
-                    "status": ("State", "FaultCode", "BootCount", "UptimeMs")}
+                    "status": ("State", "FaultCode", "BootCount", "UptimeMs"),
+                    "tracker": ("X", "Y", "Z", "Status", "Counter")}
         table: dict[int, tuple[str, int, FrameLayout]] = {}
         for message in self.codec.database.messages:
             name = message.name
@@ -454,6 +483,8 @@ class HostDriver:
                 table[layout.frame_id] = ("elongation", ELONGATION_NODE, layout)
             elif name.startswith("DriverStatus"):
                 table[layout.frame_id] = ("status", int(name[-1]), layout)
+            elif name == TIP_POSITION_MESSAGE:
+                table[layout.frame_id] = ("tracker", -1, layout)
             else:
                 table[layout.frame_id] = ("other", -1, layout)
             kind = table[layout.frame_id][0]
@@ -497,6 +528,15 @@ class HostDriver:
                 # Power-up convention: drives zero their encoders at boot, with the stage where it is now.
                 self._zero_length_m = self._elongation
             self._seen(ELONGATION_NODE, now, int(state), int(counter))
+        elif kind == "tracker":
+            x, y, z, status, counter = values
+            self._tip_frames += 1
+            self._tip_time_ns = now
+            if int(status) == TrackerStatus.OK:
+                self._tip[:] = (x, y, z)
+            else:  # NOT_VISIBLE (or a status this host does not know): no position
+                self._tip[:] = math.nan
+            self._tracker_counter(now, int(counter))
         elif kind == "status":
             state, fault, boot, _uptime_ms = values
             node = self._nodes[i]
@@ -556,8 +596,28 @@ class HostDriver:
                                           f"{node.counter}: {gap} frame(s) missing", node=NODE_NAMES[i], gap=gap)
             node.counter = counter
 
+    def _tracker_counter(self, now: int, counter: int) -> None:
+        if self._tip_counter is not None:
+            gap = (counter - self._tip_counter - 1) % 16
+            if gap:
+                self._tip_missed += gap
+                if self.anomaly_hook is not None and self._tip_gap_events < MAX_ANOMALY_EVENTS:
+                    self._tip_gap_events += 1
+                    self.anomaly_hook(now, "counter_gap", f"{TRACKER_NAME} TipPosition counter {counter} after "
+                                      f"{self._tip_counter}: {gap} frame(s) missing", node=TRACKER_NAME, gap=gap)
+        self._tip_counter = counter
+
+    @property
+    def tip_frames_missed(self) -> int:
+        """``TipPosition`` frames missing from the tracker's rolling counter so far."""
+        return self._tip_missed
+
     def check_liveness(self, nodes: Iterable[str] | None = None) -> None:
-        """Raise ``DriverTimeoutError`` naming every node silent for longer than the timeout."""
+        """Raise ``DriverTimeoutError`` naming every drive silent for longer than the timeout.
+
+        The tip tracker is optional and never checked here: a consumer of its
+        readings judges their age by ``Feedback.tip_time_ns``.
+        """
         now = self.clock.now_ns()
         silent = []
         for i in self._indices(self._mask(nodes)):
@@ -592,7 +652,8 @@ class HostDriver:
     def feedback(self) -> Feedback:
         """The latest feedback of every node, as a frozen snapshot."""
         tensions, payouts, excursions, _ = self.readings()
-        for a in (tensions, payouts, excursions):
+        tip = self._tip.copy()
+        for a in (tensions, payouts, excursions, tip):
             a.flags.writeable = False
         return Feedback(
             time_ns=self.clock.now_ns(),
@@ -605,6 +666,9 @@ class HostDriver:
                            n.last_feedback_ns)
                 for i, n in enumerate(self._nodes)
             ),
+            tip_position_m=tip,
+            tip_time_ns=self._tip_time_ns,
+            tip_frames=self._tip_frames,
         )
 
     @property

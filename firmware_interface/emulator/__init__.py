@@ -6,7 +6,8 @@
 - ``load_cell`` and ``encoder``: a tendon drive's sensors;
 - ``link``: the bus side, with injected frame loss and delay;
 - ``dispatch``: host frames routed to the drives, drive frames built (saturated to the DBC's ranges);
-- ``faults``: what may be injected, and the timed faults of a RIG.toml.
+- ``faults``: what may be injected, and the timed faults of a RIG.toml;
+- ``tracker``: the optional tip tracker's bridge (``TipPosition`` readings).
 """
 
 from firmware_interface.emulator.drives import Emulator, EmulatorCounters, GroundTruth
