@@ -2,7 +2,8 @@
 
 Pure arithmetic on the DBC's frame lengths (no bus is opened): the frames
 the host and the drives send every control cycle at ``--rate``, plus the
-drives' status heartbeats, with worst-case bit stuffing, at ``--bitrate``.
+drives' status heartbeats, with worst-case bit stuffing, at ``--bitrate``;
+``--tracker-rate`` adds an optional tip tracker's ``TipPosition`` frames.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ class BusReport:
             "bus_load_nominal": b.bus_load_nominal,
             "max_control_rate_hz_at_half_load": b.max_control_rate_hz_at_half_load,
             "frames": [{"name": n, "data_bytes": d, "bits_worst_case": w} for n, d, w in b.frames],
+            "tracker_rate_hz": b.tracker_rate_hz,
+            "tracker_bits_per_s_worst_case": b.tracker_bits_per_s_worst_case,
         }
 
     def as_text(self) -> str:
@@ -39,7 +42,9 @@ class BusReport:
         lines += [f"  {name:<20} {data} bytes  {bits:3d} bits worst case" for name, data, bits in b.frames]
         lines += [
             f"  {b.frames_per_cycle} frames, {b.bits_per_cycle_worst_case} bits per cycle; "
-            f"status heartbeats {b.status_bits_per_s_worst_case / 1e3:.2f} kbit/s",
+            f"status heartbeats {b.status_bits_per_s_worst_case / 1e3:.2f} kbit/s"
+            + (f"; tip tracker (TipPosition at {b.tracker_rate_hz:g} Hz) "
+               f"{b.tracker_bits_per_s_worst_case / 1e3:.2f} kbit/s" if b.tracker_rate_hz else ""),
             f"worst-case bus load {100 * b.bus_load_worst_case:.1f} % "
             f"(no stuffing {100 * b.bus_load_nominal:.1f} %); "
             f"50 % would be reached at {b.max_control_rate_hz_at_half_load:.0f} Hz",
@@ -52,8 +57,11 @@ def run_from_args(args: argparse.Namespace) -> BusReport:
 
     rate = getattr(args, "rate", None) or DEFAULT_CONTROL_RATE_HZ
     bitrate = getattr(args, "bitrate", None) or 1_000_000
+    tracker_rate = getattr(args, "tracker_rate", None) or 0.0
     if not rate > 0:
         raise ConfigError(f"--rate must be positive, got {rate}")
     if not bitrate > 0:
         raise ConfigError(f"--bitrate must be positive, got {bitrate}")
-    return BusReport(bus_budget(rate, bitrate))
+    if not tracker_rate >= 0:
+        raise ConfigError(f"--tracker-rate must not be negative, got {tracker_rate}")
+    return BusReport(bus_budget(rate, bitrate, tracker_rate_hz=tracker_rate))
