@@ -649,10 +649,24 @@ class HostDriver:
             excursions = payouts - (self._elongation - self._zero_length_m)
         return tensions, payouts, excursions, self._elongation
 
+    def tip_reading(self) -> tuple[np.ndarray, int, int]:
+        """The tip tracker's newest reading alone, for the control cycle (``feedback`` has the same).
+
+        Returns
+        -------
+        tip_position_m : (3,) [m]
+            NaN until heard and while the newest frame says NOT_VISIBLE; a fresh array.
+        tip_time_ns : int
+            Host clock time that frame was received (-1: none yet).
+        tip_frames : int
+            ``TipPosition`` frames received so far.
+        """
+        return self._tip.copy(), self._tip_time_ns, self._tip_frames
+
     def feedback(self) -> Feedback:
         """The latest feedback of every node, as a frozen snapshot."""
         tensions, payouts, excursions, _ = self.readings()
-        tip = self._tip.copy()
+        tip, tip_time_ns, tip_frames = self.tip_reading()
         for a in (tensions, payouts, excursions, tip):
             a.flags.writeable = False
         return Feedback(
@@ -667,8 +681,8 @@ class HostDriver:
                 for i, n in enumerate(self._nodes)
             ),
             tip_position_m=tip,
-            tip_time_ns=self._tip_time_ns,
-            tip_frames=self._tip_frames,
+            tip_time_ns=tip_time_ns,
+            tip_frames=tip_frames,
         )
 
     @property

@@ -158,6 +158,9 @@ def test_the_host_decodes_a_bridges_frames_and_counts_its_gaps(bridge):
     fb = driver.feedback()
     np.testing.assert_allclose(fb.tip_position_m, [0.01, -0.02, 0.09], atol=1e-12)
     assert fb.tip_frames == 1 and fb.tip_time_ns == 0 and not fb.tip_position_m.flags.writeable
+    position, time_ns, frames = driver.tip_reading()
+    np.testing.assert_array_equal(position, fb.tip_position_m)
+    assert (time_ns, frames) == (0, 1) and position.flags.writeable   # the caller's own copy
     send((0.0, 0.0, 0.0), status=TrackerStatus.NOT_VISIBLE, counter=1)
     driver.poll()
     fb = driver.feedback()
