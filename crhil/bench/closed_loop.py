@@ -300,7 +300,7 @@ def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path,
 
 def tracker_rig_toml(tracker: Tracker, offset: np.ndarray) -> str:
     """The emulated tracker's table of a rig file: its rate, noise and registration error."""
-    return (f"\n[rig.tip_tracker]\nrate_hz = {TRACKER_RATE_HZ!r}\nnoise_std_m = {tracker.noise_std_m!r}\n"
+    return (f"\n[tip_tracker]\nrate_hz = {TRACKER_RATE_HZ!r}\nnoise_std_m = {tracker.noise_std_m!r}\n"
             f"registration_offset_m = {_toml_value([float(v) for v in offset])}\n")
 
 

@@ -37,6 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--no-oracle", action="store_true", help="statics: skip the slow adaptive reference")
     p.add_argument("--rate", type=float_in(1.0, 100_000.0, unit="Hz"), default=None,
                    help="bus: control rate [Hz], in [1, 1e5] (default 500)")
+    p.add_argument("--tracker-rate", type=float_in(0.0, 100_000.0, unit="Hz"), default=None,
+                   help="bus: a tip tracker's TipPosition rate [Hz] (default none)")
     p.add_argument("--bitrate", type=int_in(10_000, 8_000_000), default=None,
                    help="bus: bit rate [bit/s], in [1e4, 8e6] (default 1000000)")
     p.add_argument("--duration", type=float_in(0.0, 86_400.0, low_open=True, unit="s"), default=60.0,

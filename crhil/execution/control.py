@@ -176,15 +176,14 @@ class ControlCycle:
         """
         if self.tip_tracker is None:
             return None, None
-        fb = self.driver.feedback()
+        position, received_ns, frames = self.driver.tip_reading()
         now = self.clock.now_ns()
         tip: np.ndarray | None = None
-        if fb.tip_frames != self._tip_frames:
-            self._tip_frames = fb.tip_frames
-            position = np.array(fb.tip_position_m, dtype=float)
+        if frames != self._tip_frames:
+            self._tip_frames = frames
             visible = bool(np.all(np.isfinite(position)))
             self.log.write("/tip_tracker", now, {
-                "position_m": _json_list(position.tolist()), "received_ns": int(fb.tip_time_ns),
+                "position_m": _json_list(position.tolist()), "received_ns": int(received_ns),
                 "visible": visible})
             if visible:
                 tip = position
