@@ -48,6 +48,10 @@ from crhil.model.stability import Check
 WORLD_RATE_HZ = 10.0
 # tau1, tau2 and the length, each read (no flagged channel among its sensors).
 _ALL_READ = np.ones(3, dtype=bool)
+# World readings refused in a row (held or beyond any nearby world) after which, with no other
+# branch fitting them better, the world's covariance is reopened (``WorldFilter.reopen``): two
+# refusals of each kind, 0.4 s at the world's rate.
+_REOPEN_AFTER = 4
 # Encoders of opposite tendons (0 and 180 degrees, 90 and 270 degrees).
 _OPPOSITE_ENCODERS = (("encoder_0", "encoder_2"), ("encoder_1", "encoder_3"))
 
@@ -68,8 +72,10 @@ class WorldEstimate:
         The names of the parameters the readings told more about than the prior did.
     readable
         theta and sigma in mm and as stiffness factors.
-    inflations, held
-        Persistent disagreements taken (covariance widened), single-frame outliers dropped.
+    inflations, held, reopened
+        Persistent disagreements taken (covariance widened), single-frame outliers dropped, and
+        the times the covariance was reopened to its prior (readings beyond any world the
+        estimate allowed, on the robot's branch).
     model
         The statics model of the estimated world (not logged).
     updates
@@ -87,6 +93,7 @@ class WorldEstimate:
     held: int
     model: StaticsModel
     updates: int
+    reopened: int = 0
 
 
 class JointEstimator:
@@ -211,12 +218,17 @@ class JointEstimator:
             # Readings refused in a row, one of them beyond any world near the estimate.
             self._unexplained = self._unexplained + 1 if w.status in ("held", "unexplained") else 0
             if self._unexplained >= 2 and w.status == "unexplained":
-                moved = self._other_branch(update.lam, tau, tau_cov, exc, tip)
+                moved = self._other_branch(update, tau, tau_cov, exc, tip)
                 if moved is not None:
                     self._unexplained = 0
                     self._restart_world(moved.lam, moved.tau)
                     self._last = self._estimate(w)
                     return replace(moved, world=self._last)
+                if self._unexplained >= _REOPEN_AFTER:
+                    # The robot is on the estimate's branch and the world is not what the
+                    # estimate says, more surely than its covariance allows: reopen it.
+                    self.world.reopen()
+                    self._unexplained = 0
             if w.status in ("accepted", "inflated") and w.lam is not None and w.g is not None:
                 cov = self._covariance(w, tau_cov)
                 self.ekf.use_world(self.world.model, lam=w.lam, tau=tau, covariance=cov)
@@ -285,14 +297,14 @@ class JointEstimator:
         return replace(update, flagged=tuple(n for n in update.flagged if n not in withdrawn),
                        newly_flagged=tuple(n for n in update.newly_flagged if n not in withdrawn))
 
-    def _other_branch(self, lam: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
+    def _other_branch(self, update: EstimatorUpdate, tau: np.ndarray, tau_cov: np.ndarray,
                       exc: np.ndarray, tip: np.ndarray | None = None) -> EstimatorUpdate | None:
         """The usable equilibrium at the measured tau, in the estimated world, whose excursions (and
         tip, with a tracker reading) fit the reading best, if it is not the estimate's: the EKF
         restarts there (relocalised)."""
         model = self.world.model
         sigma = self.world.excursion_std_m
-        found = equilibria_at(model, tau, [lam, None, *self._seeds], self.check)
+        found = equilibria_at(model, tau, [update.lam, None, *self._seeds], self.check)
         if not found:
             return None
         tip_sigma = offset = None
@@ -322,9 +334,8 @@ class JointEstimator:
         self.ekf.use_world(model, lam=eq.lam, tau=tau, covariance=cov)
         self._g = g
         self._weigh_excursions(h)
-        last = self.ekf.last
-        assert last is not None
-        return replace(last, lam=eq.lam.copy(), tau=tau.copy(), covariance=cov, relocalized=True)
+        # The EKF restarted there (its last update is gone with its state): this update, moved.
+        return replace(update, lam=eq.lam.copy(), tau=tau.copy(), covariance=cov, relocalized=True)
 
     def _restart_world(self, lam: np.ndarray, tau: np.ndarray) -> None:
         """The estimate moved to another branch: the world's readings so far were read on the
@@ -379,7 +390,7 @@ class JointEstimator:
             excited=tuple(n for n, e in zip(names, w.excited, strict=True) if e),
             readable=self.world.layout.describe(w.theta, w.std),
             inflations=self.world.inflations, held=self.world.held, model=self.world.model,
-            updates=self._updates,
+            updates=self._updates, reopened=self.world.reopened,
         )
 
     def explains_readings(self) -> bool:

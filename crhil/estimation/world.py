@@ -379,6 +379,7 @@ class WorldFilter:
         self.inflations = 0
         self.held = 0
         self.unexplained = 0
+        self.reopened = 0
         self.refits = 0
         self._buffer: list[_Reading] = []
         self._since_kept = 0
@@ -398,6 +399,26 @@ class WorldFilter:
         self._since_kept = 0
         self._refit = None
         self._refit_at = _REFIT_AFTER
+
+    def reopen(self) -> None:
+        """theta's covariance back to its prior, around the present estimate (a running refit is
+        dropped; the kept readings stay for the next one).
+
+        For readings persistently beyond what the estimate allows, on the
+        robot's own branch: the estimate was surer than the readings had
+        earned. That happens where the motion so far left a direction
+        unexcited and the model's error is not white (the excursions of a
+        contact along one line fix a combination of an offset, a field and
+        the modulus, and 5 um per reading, taken as independent, fixes it
+        to a sigma no model that simple earns). Refused, the readings that
+        would separate them never enter; reopened, they do, and the next
+        refit fits them with the rest.
+        """
+        self.p = np.diag(self.layout.prior_std**2)
+        self._held = False
+        self._refit = None
+        self._refit_at = len(self._buffer) + _REFIT_AFTER
+        self.reopened += 1
 
     # -- the estimated world -------------------------------------------------
     @property

@@ -270,6 +270,17 @@ class ChartMonitor:
         goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
         model = self._observed_free(self.world_model, self._clamped(x))
         start = self._valid_start(x, model)
+        joins = list(ahead)
+        if ahead[-1] == last:
+            # The goal is a configuration: in the estimated world the path's last tau may put the
+            # tip elsewhere, or not be usable there at all (an object nearer than its file). The
+            # equilibrium on the goal's branch whose tip is the goal's, there, is a goal too.
+            from crhil.execution.goal import goal_actuation
+
+            aimed = goal_actuation(model, self.goal_tip, self.lams[last], self.taus[last])
+            if aimed is not None:
+                goals.append(_Target(aimed.lam, aimed.tau))
+                joins.append(last)
         # The wall clock is read here only to report the cost (plan_ms, the
         # events); it reaches the planner only as the real-clock cap.
         t0 = time.perf_counter()
@@ -297,7 +308,7 @@ class ChartMonitor:
         self.failures = 0
         self.holding = False
         self.replans += 1
-        joined = ahead[result.goal_index]
+        joined = joins[result.goal_index]
         new_lams = np.vstack([[w.lam for w in result.path], self.lams[joined + 1:]])
         new_taus = np.vstack([[w.tau for w in result.path], self.taus[joined + 1:]])
         generation = self.replans

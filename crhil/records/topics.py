@@ -154,8 +154,9 @@ WORLD = Topic("/estimate.world", "crhil.WorldEstimate", {
     "status": Field(STRING, lambda w: w.status, "the last world correction: accepted, inflated, held, "
                     "unexplained, unsolved"),
     "nis": Field(MEASURED, lambda w: _finite_or_none(w.nis), "its excursions' NIS"),
-    "theta": Field(NUMBERS, lambda w: floats(w.theta), "obstacle offsets [m] and log stiffness scales, "
-                   "then the backbone's log stiffness scale"),
+    "theta": Field(NUMBERS, lambda w: floats(w.theta), "per obstacle its offset [m], log stiffness "
+                   "and log field-radius scales; the backbone's log stiffness scale; with a tip tracker whose "
+                   "registration is uncertain, its offset [m] (order and names in names)"),
     "std": Field(NUMBERS, lambda w: floats(w.std), "theta's one-sigma"),
     "names": Field(STRINGS, lambda w: list(w.names)),
     "excited": Field(STRINGS, lambda w: list(w.excited), "the parameters the readings told more about than "
@@ -163,6 +164,8 @@ WORLD = Topic("/estimate.world", "crhil.WorldEstimate", {
     "readable": Field({"type": "object"}, lambda w: w.readable, "theta and sigma in mm and stiffness factors"),
     "inflations": Field(INTEGER, lambda w: w.inflations, "persistent disagreements taken"),
     "held": Field(INTEGER, lambda w: w.held, "single-frame outliers dropped"),
+    "reopened": Field(INTEGER, lambda w: w.reopened, "covariance reopened to its prior: readings beyond any "
+                      "world the estimate allowed, on the robot's branch"),
     "updates": Field(INTEGER, lambda w: w.updates, "world corrections so far"),
 })
 
