@@ -52,6 +52,9 @@ _ALL_READ = np.ones(3, dtype=bool)
 # branch fitting them better, the world's covariance is reopened (``WorldFilter.reopen``): two
 # refusals of each kind, 0.4 s at the world's rate.
 _REOPEN_AFTER = 4
+# Opposite encoders flagged within this many EKF updates of each other are the model's error
+# (0.5 s at the estimator's 50 Hz): the stuck test of the second runs a few updates after the first's.
+_PAIR_WINDOW = 25
 # Encoders of opposite tendons (0 and 180 degrees, 90 and 270 degrees).
 _OPPOSITE_ENCODERS = (("encoder_0", "encoder_2"), ("encoder_1", "encoder_3"))
 
@@ -130,6 +133,7 @@ class JointEstimator:
         self._seeds = tuple(np.asarray(s, dtype=float) for s in seeds)
         self._unexplained = 0
         self.withdrawn_flags = 0
+        self._flagged_at: dict[str, int] = {}  # encoder -> the EKF update that flagged it
         self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m, tracker=tracker)
         self.tracker = tracker
         self._last_world = 0  # the update of the last world correction (with a tracker)
@@ -279,19 +283,29 @@ class JointEstimator:
         self._tau_var = (1.0 - k) * var
 
     def _model_not_sensors(self, update: EstimatorUpdate) -> EstimatorUpdate:
-        """Opposite tendons' encoders found stuck in one update: the model's error, not two faults.
+        """Opposite tendons' encoders found stuck together: the model's error, not two faults.
 
         The stuck test flags a channel that stood still while the model
         said it moved. Opposite tendons' excursions move together (one
         bending sign each), so when the model's world is off, both of a pair
-        "stand still" at once against it; two independent encoders sticking
-        within one 20 ms update is no physical fault. Those flags are
-        withdrawn; the world filter takes the readings as evidence instead.
+        "stand still" at once against it (their stuck tests may end a few
+        updates apart); two independent encoders sticking within half a
+        second of each other is no physical fault. Those flags are withdrawn
+        (the first when the second comes); the world filter takes the
+        readings as evidence instead.
         """
+        now = self._count
+        for name in update.newly_flagged:
+            self._flagged_at[name] = now
+        # Both of a pair flagged within _PAIR_WINDOW updates, the second just now.
         newly = set(update.newly_flagged)
-        withdrawn = [name for pair in _OPPOSITE_ENCODERS if newly.issuperset(pair) for name in pair]
+        withdrawn = [name for pair in _OPPOSITE_ENCODERS
+                     if newly & set(pair) and all(now - self._flagged_at.get(n, -10**9) <= _PAIR_WINDOW for n in pair)
+                     for name in pair]
         if not withdrawn:
             return update
+        for name in withdrawn:
+            self._flagged_at.pop(name, None)
         self.ekf.unflag(withdrawn)
         self.withdrawn_flags += len(withdrawn)
         return replace(update, flagged=tuple(n for n in update.flagged if n not in withdrawn),

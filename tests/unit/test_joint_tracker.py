@@ -49,3 +49,27 @@ def test_world_corrections_wait_for_a_tracker_reading_and_go_on_without_a_silent
     assert late and np.max(np.diff([max(corrected_with), *late])) <= 2 * joint.world_every
     assert joint.world_estimate is not None and joint.world_estimate.names[-3:] == (
         "tracker.dx_m", "tracker.dy_m", "tracker.dz_m")
+
+
+def test_opposite_encoders_flagged_within_half_a_second_are_the_models_error() -> None:
+    from dataclasses import replace
+
+    plan = ExecutionPlan.from_plan_file("plans/bar.mcap")
+    nominal = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+    ekf = ManifoldEstimator(nominal, lam=plan.lams[0], tau=plan.taus[0], dt_s=0.02)
+    joint = JointEstimator(nominal, ekf)
+    base = ekf.update(SensorReading(nominal.robot.tendon_tensions(plan.taus[0]),
+                                    nominal.measure(plan.lams[0], plan.taus[0]).tendon_excursions_m,
+                                    float(plan.taus[0][2])), np.zeros(3))
+    first = joint._model_not_sensors(replace(base, flagged=("encoder_0",), newly_flagged=("encoder_0",)))
+    assert first.flagged == ("encoder_0",)  # one encoder: it may be stuck
+    joint._count += 3
+    second = joint._model_not_sensors(replace(base, flagged=("encoder_0", "encoder_2"),
+                                              newly_flagged=("encoder_2",)))
+    assert second.flagged == () and second.newly_flagged == ()
+    assert joint.withdrawn_flags == 2
+    # Far apart, they are two sensors' faults.
+    joint._model_not_sensors(replace(base, flagged=("encoder_1",), newly_flagged=("encoder_1",)))
+    joint._count += 100
+    late = joint._model_not_sensors(replace(base, flagged=("encoder_1", "encoder_3"), newly_flagged=("encoder_3",)))
+    assert late.flagged == ("encoder_1", "encoder_3")

@@ -163,3 +163,26 @@ def test_a_tip_tracker_sharpens_the_world_and_learns_its_own_registration(settin
     assert np.trace(cov_t) < np.trace(cov_a)
     # Without a tracker reading the update is the excursions' alone.
     assert tracked.update(lam_t, goal, TAU_COV, readings[-1][2], 0.1).status in ("accepted", "inflated")
+
+
+def test_a_filter_surer_than_its_readings_refuses_them_until_reopened(setting) -> None:  # type: ignore[no-untyped-def]
+    plan, nominal, truth, theta, taus = setting
+    readings = _readings(truth, plan.lams[0], taus)
+    wf = WorldFilter(nominal)
+    # Sure of the file's world (as a filter is after a motion that left a direction unexcited).
+    wf.p = np.diag((1e-3 * wf.layout.prior_std) ** 2)
+    lam = plan.lams[0]
+    statuses = []
+    for tau, eq, exc in readings[8:12]:
+        statuses.append(wf.update(eq.lam, tau, TAU_COV, exc, 0.1).status)
+    assert statuses.count("unexplained") >= 1 and "accepted" not in statuses
+    before = wf.theta.copy()
+    wf.reopen()
+    assert wf.reopened == 1
+    np.testing.assert_allclose(wf.std, wf.layout.prior_std)
+    np.testing.assert_array_equal(wf.theta, before)
+    tau, eq, exc = readings[12]
+    out = wf.update(eq.lam, tau, TAU_COV, exc, 0.1)
+    assert out.status in ("accepted", "inflated")
+    assert np.linalg.norm(wf.theta - theta) < np.linalg.norm(before - theta)
+    del lam
