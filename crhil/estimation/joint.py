@@ -79,6 +79,8 @@ class WorldEstimate:
         Persistent disagreements taken (covariance widened), single-frame outliers dropped, and
         the times the covariance was reopened to its prior (readings beyond any world the
         estimate allowed, on the robot's branch).
+    rejected_refits
+        Batch refits dropped because no world near the estimate explained their readings.
     model
         The statics model of the estimated world (not logged).
     updates
@@ -97,6 +99,7 @@ class WorldEstimate:
     model: StaticsModel
     updates: int
     reopened: int = 0
+    rejected_refits: int = 0
 
 
 class JointEstimator:
@@ -404,7 +407,7 @@ class JointEstimator:
             excited=tuple(n for n, e in zip(names, w.excited, strict=True) if e),
             readable=self.world.layout.describe(w.theta, w.std),
             inflations=self.world.inflations, held=self.world.held, model=self.world.model,
-            updates=self._updates, reopened=self.world.reopened,
+            updates=self._updates, reopened=self.world.reopened, rejected_refits=self.world.rejected_refits,
         )
 
     def explains_readings(self) -> bool:

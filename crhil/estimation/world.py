@@ -59,7 +59,11 @@ The batch refit: the posterior over every reading, relinearised
     readings, one chunk per update, so no update costs more than a few
     dozen model calls, and the outcome depends on the reading count, never
     on time. On the same readings the refit ends within 2 sigma
-    (``tests/unit/test_world_filter.py``).
+    (``tests/unit/test_world_filter.py``). A refit whose cost at its optimum
+    is beyond the chi-square gate of its readings' dimensions explains them
+    with no world near the estimate (readings across a fold, or a branch
+    the estimate missed): it is dropped, with the kept readings, rather than
+    giving its information as a sigma.
 
 Gating: only a single-frame outlier is dropped
     A reading whose NIS exceeds the gate once is held back. When the next
@@ -380,6 +384,7 @@ class WorldFilter:
         self.held = 0
         self.unexplained = 0
         self.reopened = 0
+        self.rejected_refits = 0
         self.refits = 0
         self._buffer: list[_Reading] = []
         self._since_kept = 0
@@ -619,7 +624,16 @@ class WorldFilter:
             self._refit = None
             if done.value is None:
                 return
-            theta, info = done.value
+            theta, info, cost, dof = done.value
+            if cost > float(chi2.ppf(self.uncertainty.gate_probability, dof)):
+                # No world near the estimate explains the kept readings together (they span a
+                # branch change the estimate missed, or a fold): the fit's information would be
+                # a sigma it has not earned. The sequential estimate goes on; the buffer starts
+                # again from the newest reading.
+                self.rejected_refits += 1
+                self._buffer = self._buffer[-1:]
+                self._refit_at = len(self._buffer) + _REFIT_AFTER
+                return
             p = np.linalg.inv(info)
             self.theta = theta
             self.p = 0.5 * (p + p.T)
@@ -627,7 +641,7 @@ class WorldFilter:
             self.model = self._model_at(theta)
             self.refits += 1
 
-    def _refit_steps(self, buffer: list[_Reading]) -> Generator[None, None, tuple[np.ndarray, np.ndarray] | None]:
+    def _refit_steps(self, buffer: list[_Reading]) -> Generator[None, None, tuple[np.ndarray, np.ndarray, float, int] | None]:
         """Levenberg-Marquardt on the prior and ``buffer`` from the current theta; yields between chunks."""
         theta = self.theta.copy()
         lams = [r.lam for r in buffer]
@@ -647,7 +661,8 @@ class WorldFilter:
                     break
             else:
                 mu *= 10.0
-        return theta, a
+        # The prior counts as the parameters' own pseudo-readings.
+        return theta, a, cost, sum(len(r.z) for r in buffer) + self.layout.size
 
     def _linearize(self, theta: np.ndarray, buffer: list[_Reading], lams: list[np.ndarray]):  # type: ignore[no-untyped-def]
         """Information, gradient and cost of the prior plus ``buffer`` at theta (None: a reading's

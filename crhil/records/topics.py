@@ -166,6 +166,8 @@ WORLD = Topic("/estimate.world", "crhil.WorldEstimate", {
     "held": Field(INTEGER, lambda w: w.held, "single-frame outliers dropped"),
     "reopened": Field(INTEGER, lambda w: w.reopened, "covariance reopened to its prior: readings beyond any "
                       "world the estimate allowed, on the robot's branch"),
+    "rejected_refits": Field(INTEGER, lambda w: w.rejected_refits, "batch refits dropped: no world near the "
+                             "estimate explained their readings together"),
     "updates": Field(INTEGER, lambda w: w.updates, "world corrections so far"),
 })
 

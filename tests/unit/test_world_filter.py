@@ -186,3 +186,25 @@ def test_a_filter_surer_than_its_readings_refuses_them_until_reopened(setting) -
     assert out.status in ("accepted", "inflated")
     assert np.linalg.norm(wf.theta - theta) < np.linalg.norm(before - theta)
     del lam
+
+
+def test_a_refit_no_world_explains_is_dropped_not_taken_as_a_sigma(setting) -> None:  # type: ignore[no-untyped-def]
+    from crhil.estimation.world import _Reading
+
+    plan, nominal, truth, theta, taus = setting
+    wf = WorldFilter(nominal)
+    # Kept readings of two worlds at once (as across a fold the estimate missed): the file's and
+    # one 3 mm off; each reading's equilibrium on the branch it was read on.
+    mixed = _readings(nominal, plan.lams[0], taus[:10]) + _readings(truth, plan.lams[0], taus)[10:20]
+    mixed += [(tau, eq, exc + np.array([0.0, 80e-6, 0.0, -80e-6])) for tau, eq, exc in
+              _readings(nominal, plan.lams[0], taus)[20:30]]
+    wf._buffer = [_Reading(np.array(tau), exc, TAU_COV, eq.lam) for tau, eq, exc in mixed]
+    before_theta, before_std = wf.theta.copy(), wf.std.copy()
+    for _ in range(500):
+        wf._advance_refit()
+        if wf._refit is None and (wf.refits or wf.rejected_refits):
+            break
+    assert wf.rejected_refits == 1 and wf.refits == 0
+    np.testing.assert_array_equal(wf.theta, before_theta)
+    np.testing.assert_array_equal(wf.std, before_std)
+    assert len(wf._buffer) == 1
