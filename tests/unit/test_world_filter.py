@@ -171,7 +171,6 @@ def test_a_filter_surer_than_its_readings_refuses_them_until_reopened(setting) -
     wf = WorldFilter(nominal)
     # Sure of the file's world (as a filter is after a motion that left a direction unexcited).
     wf.p = np.diag((1e-3 * wf.layout.prior_std) ** 2)
-    lam = plan.lams[0]
     statuses = []
     for tau, eq, exc in readings[8:12]:
         statuses.append(wf.update(eq.lam, tau, TAU_COV, exc, 0.1).status)
@@ -185,7 +184,6 @@ def test_a_filter_surer_than_its_readings_refuses_them_until_reopened(setting) -
     out = wf.update(eq.lam, tau, TAU_COV, exc, 0.1)
     assert out.status in ("accepted", "inflated")
     assert np.linalg.norm(wf.theta - theta) < np.linalg.norm(before - theta)
-    del lam
 
 
 def test_a_refit_no_world_explains_is_dropped_not_taken_as_a_sigma(setting) -> None:  # type: ignore[no-untyped-def]

@@ -1,0 +1,100 @@
+"""A tip tracker in the closed loop: where the tendons leave the world's estimate unsure, the tip decides.
+
+The two-branch problem in a world whose rail contact fixes only a
+combination of the rail's height, its field and the modulus (the rail 0.7 mm
+along its axis, 0.1 mm lower, 0.86 times as stiff, its field 10 % wider; the
+rod 9 % softer). With the tendons alone the run reaches the goal, but its
+estimate cannot say so at 3 sigma: on a rig that is a missed goal. With an
+emulated EM tracker (0.2 mm noise, 40 Hz, its registration 0.9 mm off), the
+estimate learns the registration and is sure of the tip.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from crhil.records.run_log import read_run_log
+
+WORLD = """
+name = "branches, the rail as placed"
+[[obstacle]]
+shape = "capsule"
+start_m = [0.010742183040654121, 2.5226373318704277e-05, 0.06491874386674948]
+end_m = [0.04574218304065412, 2.5226373318704277e-05, 0.06491874386674948]
+radius_m = 0.003
+field_radius_m = 0.013184218944751356
+stiffness_n_per_m2 = 17223.73868824318
+"""
+RIG = """
+[rig]
+seed = 19
+[rig.robot]
+youngs_modulus_pa = 45455351981.12893
+"""
+OFFSET_M = (0.000301388416766724, -0.0008838592885714874, 0.00017351505102718986)
+TRACKER_RIG = f"""
+[tip_tracker]
+rate_hz = 40.0
+noise_std_m = 0.0002
+registration_offset_m = {list(OFFSET_M)}
+"""
+ROBOT = """
+[tip_tracker]
+noise_std_m = 0.0002
+registration_std_m = 0.0005
+rate_hz = 40.0
+"""
+
+
+@pytest.mark.slow
+def test_a_tip_tracker_lets_the_estimate_certify_the_goal_the_tendons_alone_cannot(run_crhil, tmp_path) -> None:
+    plan = tmp_path / "branches.mcap"
+    out = run_crhil("plan", "crhil/problems/branches.toml", "-o", plan, "--seed", "0")
+    assert out.returncode == 0, out.stderr
+    world, rig, tracked_rig, robot = (tmp_path / n for n in ("world.toml", "rig.toml", "rig-tracked.toml",
+                                                              "robot.toml"))
+    world.write_text(WORLD)
+    rig.write_text(RIG)
+    tracked_rig.write_text(RIG + TRACKER_RIG)
+    robot.write_text(ROBOT)
+    runs = {}
+    for mode, extra in (("tendons", ["--rig", rig]), ("tracked", ["--rig", tracked_rig, "--robot", robot])):
+        log = tmp_path / f"{mode}.mcap"
+        out = run_crhil("execute", plan, "--sim", "--fast", "--world", world, "--log", log, "--json", *extra)
+        runs[mode] = (out, json.loads(out.stdout), read_run_log(log))
+    _, alone, _ = runs["tendons"]
+    out, tracked, log = runs["tracked"]
+    # The tendons alone: on the goal by the truth, but the estimate cannot back it.
+    assert alone["final_tip_error_mm"] < 1.0
+    assert not alone["completed_by_estimate"]
+    # With the tracker: complete by the estimate too, and the estimate sure and right.
+    assert out.returncode == 0, out.stderr
+    assert tracked["completed_by_estimate"] and tracked["final_tip_error_mm"] < 1.0
+    assert tracked["final_tip_error_estimated_sigma_mm"] < 0.5 * alone["final_tip_error_estimated_sigma_mm"]
+    assert abs(tracked["final_tip_error_estimated_mm"] - tracked["final_tip_error_mm"]) < (
+        3.0 * tracked["final_tip_error_estimated_sigma_mm"])
+    # The readings are in the log, and the registration is learnt within 3 sigma.
+    readings = log.payloads("/tip_tracker")
+    assert len(readings) > 100 and all(r["visible"] for r in readings)
+    last = [p["world"] for p in log.payloads("/estimate") if p.get("world")][-1]
+    names = last["names"]
+    for axis, truth in zip("xyz", OFFSET_M, strict=True):
+        i = names.index(f"tracker.d{axis}_m")
+        assert f"tracker.d{axis}_m" in last["excited"]
+        assert abs(last["theta"][i] - truth) <= 3.0 * last["std"][i]
+
+
+def test_a_robot_files_tip_tracker_table_is_checked(run_crhil, tmp_path) -> None:
+    robot = tmp_path / "robot.toml"
+    for table, needle in (("[tip_tracker]\nnoise_std_m = 0.0002\nrate_hz = 40.0\n", "registration_std_m is missing"),
+                          ("[tip_tracker]\nnoise_std_m = -1\nregistration_std_m = 0.0\nrate_hz = 40.0\n",
+                           "tip_tracker.noise_std_m must be a number in"),
+                          ("[tip_tracker]\nnoise = 0.1\n", "tip_tracker.noise is not a known key")):
+        robot.write_text(table)
+        out = run_crhil("execute", "plans/bar.mcap", "--sim", "--fast", "--robot", robot,
+                        "--log", tmp_path / "never.mcap")
+        assert out.returncode == 2, out.stderr
+        assert needle in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert not (tmp_path / "never.mcap").exists()
