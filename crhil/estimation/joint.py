@@ -362,7 +362,13 @@ class JointEstimator:
         self._unexplained = 0
         ekf = self.ekf
         if ekf.model is not self.world.model:
-            ekf.use_world(self.world.model, lam=lam, tau=tau, covariance=ekf.covariance)
+            # lam is the equilibrium of the world the estimate leaves: on the same branch in the
+            # file's world it is another lambda, and the EKF's constraint would otherwise drag
+            # tau (by newtons, measured) to make the old one fit.
+            eq = self.world.model.solve(np.clip(tau, self.world.model.robot.tau_lower,
+                                                self.world.model.robot.tau_upper), lam)
+            ekf.use_world(self.world.model, lam=eq.lam if eq.converged else lam, tau=tau,
+                          covariance=ekf.covariance)
         self._weigh_excursions_at(lam, tau)
 
     def _weigh_excursions_at(self, lam: np.ndarray, tau: np.ndarray) -> None:
