@@ -90,8 +90,8 @@ def test_a_prior_on_the_wrong_branch_is_corrected_from_tensions_and_excursions(b
 
     original = session._estimator_factory
 
-    def wrong_prior(plan_, dt_s):
-        make = original(plan_, dt_s)
+    def wrong_prior(plan_, dt_s, tip_tracker=None):
+        make = original(plan_, dt_s, tip_tracker)
         return lambda m, lam, tau: make(m, goal.lam, tau)
 
     session._estimator_factory = wrong_prior
