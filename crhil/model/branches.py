@@ -177,6 +177,10 @@ class FollowSettings:
         tau_from + 1 (tau_to - tau_from) like every other point, which can
         differ in the last bit (the planner's edges and the plant's
         subdivisions are written that way, and the shipped plans with them).
+    with_shape
+        Each solve also integrates its converged backbone in the same
+        compiled call (``StaticsModel.solve``'s ``with_shape``): for a
+        ``point`` that reads every accepted point's backbone and poses.
     """
 
     step: float = 4.0
@@ -193,6 +197,7 @@ class FollowSettings:
     reuse_jacobian: bool = False
     match_tolerance: float = 1e-4
     exact_end: bool = True
+    with_shape: bool = False
 
 
 # One warm-started solve per call: a quasi-static rod moved by a small tau step
@@ -306,7 +311,7 @@ def follow(
     max_iterations, quasi_newton = settings.max_iterations, settings.quasi_newton
     newton_halvings, reuse_jacobian = settings.newton_halvings, settings.reuse_jacobian
     max_correction, keep_det_sign = settings.max_correction, settings.keep_det_sign
-    exact_end, start_tau = settings.exact_end, start.tau
+    exact_end, start_tau, with_shape = settings.exact_end, start.tau, settings.with_shape
     start_det_sign = start.det_sign if keep_det_sign else None
 
     def ended(reason: str, outcome: Outcome) -> Followed:
@@ -319,7 +324,7 @@ def follow(
         tau = tau_to if s == 1.0 and exact_end else start_tau + s * dtau
         eq = model.solve(tau, guess, max_iterations=max_iterations,
                          quasi_newton=quasi_newton, max_halvings=newton_halvings,
-                         jacobian_guess=prev.jacobian_lambda if reuse_jacobian else None)
+                         jacobian_guess=prev.jacobian_lambda if reuse_jacobian else None, with_shape=with_shape)
         solves += 1
         reason = ""
         retry_between = False

@@ -358,7 +358,9 @@ class Backend:
         n = self.layout.n_steps
         self._newton = self._lib.crhil_newton
         self._newton.restype = ctypes.c_int
-        self._newton.argtypes = [ctypes.c_void_p] * 4
+        self._newton.argtypes = [ctypes.c_void_p] * 5
+        self._shape_dims = (rod.N_CORE + 5, n + 1)
+        self._shape_buffer = ctypes.c_double * (NEWTON_OUT_SIZE + 50 + (rod.N_CORE + 5) * (n + 1))
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
             "fj_rest": [(6,), (6, 6), (12,), (1,)],
@@ -517,18 +519,44 @@ class Backend:
         Jacobian evaluation. ``params`` must be a contiguous float64 array.
         Returns one fresh block laid out as ``NEWTON_OUT`` describes.
         """
+        return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
+                           jacobian_guess, quasi, False)[0]
+
+    def newton_with_shape(
+        self,
+        guess: np.ndarray,
+        guess_is_lambda0: bool,
+        tau: np.ndarray,
+        params: np.ndarray,
+        *,
+        max_iterations: int,
+        tolerance_n: float,
+        max_halvings: int,
+        jacobian_guess: np.ndarray | None = None,
+        quasi: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``newton``'s block and, when it converged, ``shape`` (23, N+1) at its Lambda(0) and tau, in
+        the same call (None otherwise): the same numbers as ``shape(block[0:6], tau, params)``."""
+        return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
+                           jacobian_guess, quasi, True)
+
+    def _solve(self, guess: np.ndarray, guess_is_lambda0: bool, tau: np.ndarray, params: np.ndarray,
+               max_iterations: int, tolerance_n: float, max_halvings: int, jacobian_guess: np.ndarray | None,
+               quasi: bool, with_shape: bool) -> tuple[np.ndarray, np.ndarray | None]:
         if not self.compiled:
-            return _newton_python(
+            out = _newton_python(
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
+            converged = with_shape and out[NEWTON_OUT["status"]] == 0
+            return out, self.shape(out[NEWTON_OUT["L0"]], tau, params) if converged else None
         # One fresh buffer per call, inputs (and the Jacobian guess) after
         # the output block (thread safety: see ``_call``). It is a ctypes
         # array seen through numpy: its address costs 0.1 us, where every
         # ``ndarray.ctypes`` access costs about 2 us (that was a third of a
         # free solve's Python time). The parameters' address is kept while
         # the same array comes back (one tuple: threads swap it atomically).
-        buf = _NEWTON_BUFFER()
+        buf = self._shape_buffer() if with_shape else _NEWTON_BUFFER()
         block = np.frombuffer(buf)
         address = ctypes.addressof(buf)
         n = NEWTON_OUT_SIZE
@@ -549,8 +577,14 @@ class Backend:
         if known[0] is not params:
             known = (params, params.ctypes.data)
             self._params_address = known
-        self._newton(address + 8 * n, known[1], j_ptr, address)
-        return block[:n]
+        if not with_shape:
+            self._newton(address + 8 * n, known[1], j_ptr, address, None)
+            return block[:n], None
+        # The shape after the inputs and the Jacobian guess, as ``shape`` lays it out.
+        self._newton(address + 8 * n, known[1], j_ptr, address, address + 8 * (n + 50))
+        if block[73] != 0.0:
+            return block[:n], None
+        return block[:n], block[n + 50 :].reshape(self._shape_dims, order="F")
 
 
 # Layout of the block crhil_newton writes (newton.c).

@@ -6,7 +6,7 @@ packs the frozen parameters once and turns raw arrays into result values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 
 import numpy as np
@@ -87,6 +87,10 @@ class Equilibrium:
         Sign of det F_lambda (informative: it flips where a branch folds).
     jacobian_lambda
         (6, 6) F_lambda at the solution.
+    node_states
+        (23, N+1) the shape's state at every node (``Backend.shape``), made by
+        the same call as the solve when it was asked for (``solve(...,
+        with_shape=True)``) and it converged; else None.
     """
 
     # The solver's output block (see compiled.NEWTON_OUT) and the actuation;
@@ -94,6 +98,7 @@ class Equilibrium:
     # solve's Python overhead to a few microseconds.
     block: np.ndarray
     tau: np.ndarray
+    node_states: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def converged(self) -> bool:
@@ -284,6 +289,7 @@ class StaticsModel:
         jacobian_guess: np.ndarray | None = None,
         quasi_newton: bool = True,
         max_halvings: int = DEFAULT_MAX_HALVINGS,
+        with_shape: bool = False,
     ) -> Equilibrium:
         """Solve F(lambda, tau) = 0 for lambda by damped Newton (the paper's psi).
 
@@ -306,12 +312,25 @@ class StaticsModel:
         max_halvings
             Times a Newton step that does not reduce the residual is halved
             before the solve stops as ``stalled`` (0: undamped Newton).
+        with_shape
+            Also integrate the backbone of a converged result in the same
+            compiled call (``Equilibrium.node_states``): for a caller that
+            reads every solution's backbone (``backbone_m``), one call a point
+            instead of two.
         """
         tau = self.check_tau(tau)
         if guess is None:
             start, guess_is_lambda0 = _ZERO6, True
         else:
             start = np.asarray(guess, dtype=float).reshape(6)
+        if with_shape:
+            out, states = self._backend.newton_with_shape(
+                start, guess_is_lambda0, tau, self.params,
+                max_iterations=max_iterations, tolerance_n=tolerance_n,
+                max_halvings=max_halvings, jacobian_guess=jacobian_guess,
+                quasi=quasi_newton,
+            )
+            return Equilibrium(out, tau, states)
         out = self._backend.newton(
             start, guess_is_lambda0, tau, self.params,
             max_iterations=max_iterations, tolerance_n=tolerance_n,
@@ -356,16 +375,20 @@ class StaticsModel:
     def backbone_m(self, eq: Equilibrium) -> np.ndarray:
         """The backbone nodes (N+1, 3) [m] of a solved equilibrium: ``shape(eq.lam, eq.tau).positions_m``
         from the solver's own Lambda(0), without the frames, the wrenches or Lambda_ad(tau) again
-        (the planner's continuation reads it at every step)."""
-        states = self._backend.shape(eq.lambda0, eq.tau, self.params)
-        # Kept for ``poses_of``: the Morse index of the same point reads its poses
-        # (one tuple, so a thread never sees one equilibrium's block with another's shape).
-        self._last_shape = (eq.block, states)
+        (the planner's continuation reads it at every step); ``eq.node_states`` when the solve made them."""
+        states = eq.node_states
+        if states is None:
+            states = self._backend.shape(eq.lambda0, eq.tau, self.params)
+            # Kept for ``poses_of``: the Morse index of the same point reads its poses
+            # (one tuple, so a thread never sees one equilibrium's block with another's shape).
+            self._last_shape = (eq.block, states)
         return states[0:3].T.copy()
 
     def poses_of(self, eq: Equilibrium) -> np.ndarray | None:
-        """The poses (12, N+1) of ``eq``'s nodes (rows 0:12 of the shape) when the last
-        ``backbone_m`` was of ``eq``, else None (nothing is integrated here)."""
+        """The poses (12, N+1) of ``eq``'s nodes (rows 0:12 of the shape) when the solve made them
+        (``node_states``) or the last ``backbone_m`` was of ``eq``, else None (nothing is integrated here)."""
+        if eq.node_states is not None:
+            return eq.node_states[0:12]
         block, states = self._last_shape
         return states[0:12] if block is eq.block and states is not None else None
 

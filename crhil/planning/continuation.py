@@ -220,6 +220,9 @@ class ContinuationSettings:
                 reuse_jacobian=self.reuse_jacobian,
                 match_tolerance=self.match_tolerance,
                 exact_end=False,
+                # Every kept point's backbone is read (``State.of``) and its
+                # poses by the Morse index: integrated in the solve's own call.
+                with_shape=True,
             )
         return made
 
