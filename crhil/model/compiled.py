@@ -228,8 +228,10 @@ class _CallPlan:
         starts = np.cumsum([0, *in_sizes, *out_sizes])
         n_in = len(in_sizes)
         self._inputs = [slice(int(a), int(b)) for a, b in zip(starts[:n_in], starts[1 : n_in + 1])]
+        # Each output as a C-order reshape to the reversed shape, transposed: the
+        # same column-major view as ``reshape(shape, order="F")``, a little cheaper.
         self._outputs = [
-            (slice(int(a), int(b)), shape)
+            (slice(int(a), int(b)), shape[::-1])
             for a, b, shape in zip(starts[n_in:-1], starts[n_in + 1 :], out_shapes)
         ]
         self._buffer = ctypes.c_double * max(int(starts[-1]), 1)
@@ -240,7 +242,19 @@ class _CallPlan:
         for sl, value in zip(self._inputs, inputs, strict=True):
             block[sl] = value
         self._fn(ctypes.addressof(buf))
-        return [block[sl].reshape(shape, order="F") for sl, shape in self._outputs]
+        return [block[sl].reshape(reversed_shape).T for sl, reversed_shape in self._outputs]
+
+    def call_with_matrix(self, first: np.ndarray, rest: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        """``self((first.ravel(order="F"), *rest))`` with the (r, c) ``first`` written in place,
+        column-major, without the flat copy."""
+        buf = self._buffer()
+        block = np.frombuffer(buf)
+        rows, cols = first.shape
+        block[: rows * cols].reshape(cols, rows).T[...] = first
+        for sl, value in zip(self._inputs[1:], rest, strict=True):
+            block[sl] = value
+        self._fn(ctypes.addressof(buf))
+        return [block[sl].reshape(reversed_shape).T for sl, reversed_shape in self._outputs]
 
 
 class Backend:
@@ -474,9 +488,12 @@ class Backend:
     def stability_at_nodes(self, poses: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """``stability`` from the backbone's poses (12, N+1), rows 0:12 of ``shape``
         (``energy.build_stability_at_nodes``), instead of integrating them again."""
-        # The compiled call takes its inputs flat, column-major as CasADi lays them out.
-        flat = poses.ravel(order="F") if self.compiled else poses
-        return self._stability_out(self._call("stability_at_nodes", flat, tau, params))
+        if not self.compiled:
+            return self._stability_out(self._call("stability_at_nodes", poses, tau, params))
+        if "stability_at_nodes" not in self._calls:
+            self._stability()
+        # The compiled call takes its inputs column-major as CasADi lays them out.
+        return self._calls["stability_at_nodes"].call_with_matrix(poses, (tau, params))
 
     def _stability_out(self, out: list[np.ndarray]) -> list[np.ndarray]:
         if self.compiled:  # _CallPlan's outputs have these shapes already

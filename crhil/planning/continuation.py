@@ -92,7 +92,12 @@ class State:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "backbone", sweep.Backbone(self.positions_m, float(self.tau[2]), self.clearance_m))
-        x = Configuration(self.lam, self.tau).x
+        lam, tau = self.lam, self.tau
+        if type(lam) is np.ndarray and type(tau) is np.ndarray and lam.shape == (6,) and tau.shape == (3,) \
+                and lam.dtype == tau.dtype == np.float64:
+            x = np.concatenate((lam, tau))  # ``Configuration.x`` without its conversions
+        else:
+            x = Configuration(lam, tau).x
         x.flags.writeable = False  # one array for every reader (the planner reads it dozens of times)
         object.__setattr__(self, "_x", x)
 
