@@ -374,7 +374,7 @@ class Backend:
         self._newton.restype = ctypes.c_int
         self._newton.argtypes = [ctypes.c_void_p] * 5
         self._shape_dims = (rod.N_CORE + 5, n + 1)
-        self._shape_buffer = ctypes.c_double * (NEWTON_OUT_SIZE + 50 + (rod.N_CORE + 5) * (n + 1))
+        self._shape_buffer = ctypes.c_double * ((rod.N_CORE + 5) * (n + 1))
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
             "fj_rest": [(6,), (6, 6), (12,), (1,)],
@@ -552,8 +552,8 @@ class Backend:
         jacobian_guess: np.ndarray | None = None,
         quasi: bool = True,
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """``newton``'s block and, when it converged, ``shape`` (23, N+1) at its Lambda(0) and tau, in
-        the same call (None otherwise): the same numbers as ``shape(block[0:6], tau, params)``."""
+        """``newton``'s block and, when it converged collision-free, ``shape`` (23, N+1) at its Lambda(0)
+        and tau, in the same call (None otherwise): the same numbers as ``shape(block[0:6], tau, params)``."""
         return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
                            jacobian_guess, quasi, True)
 
@@ -565,7 +565,7 @@ class Backend:
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
-            converged = with_shape and out[NEWTON_OUT["status"]] == 0
+            converged = with_shape and out[NEWTON_OUT["status"]] == 0 and out[NEWTON_OUT["clear"]][0] > 0.0
             return out, self.shape(out[NEWTON_OUT["L0"]], tau, params) if converged else None
         # One fresh buffer per call, inputs (and the Jacobian guess) after
         # the output block (thread safety: see ``_call``). It is a ctypes
@@ -573,7 +573,7 @@ class Backend:
         # ``ndarray.ctypes`` access costs about 2 us (that was a third of a
         # free solve's Python time). The parameters' address is kept while
         # the same array comes back (one tuple: threads swap it atomically).
-        buf = self._shape_buffer() if with_shape else _NEWTON_BUFFER()
+        buf = _NEWTON_BUFFER()
         block = np.frombuffer(buf)
         address = ctypes.addressof(buf)
         n = NEWTON_OUT_SIZE
@@ -597,11 +597,13 @@ class Backend:
         if not with_shape:
             self._newton(address + 8 * n, known[1], j_ptr, address, None)
             return block[:n], None
-        # The shape after the inputs and the Jacobian guess, as ``shape`` lays it out.
-        self._newton(address + 8 * n, known[1], j_ptr, address, address + 8 * (n + 50))
-        if block[73] != 0.0:
+        # The shape in a buffer of its own, as ``shape`` lays it out: a kept point holds
+        # views of the block (its tip, its F_lambda), not of the nodes it copied.
+        shape_buf = self._shape_buffer()
+        self._newton(address + 8 * n, known[1], j_ptr, address, ctypes.addressof(shape_buf))
+        if block[73] != 0.0 or block[66] <= 0.0:
             return block[:n], None
-        return block[:n], block[n + 50 :].reshape(self._shape_dims, order="F")
+        return block[:n], np.frombuffer(shape_buf).reshape(self._shape_dims[::-1]).T
 
 
 # Layout of the block crhil_newton writes (newton.c).

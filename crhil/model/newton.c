@@ -289,7 +289,7 @@ static int newton(const double *guess, int guess_is_L0, const double *tau, const
  * argument ctypes converts costs about a microsecond.
  * in  = [guess (6), tau (3), guess_is_L0, max_iter, tol, max_halvings, quasi]
  * out = [L0 (6), lam_ad (6), F (6), J (36, column-major), tip (12), clear, info (6), status]
- * shape_out, when not NULL: shape's output at a converged solution (the same
+ * shape_out, when not NULL: shape's output at a converged, collision-free solution (the same
  * call on the same L0, tau and P as a separate shape call would make), so a
  * caller that reads every solution's backbone (the planner's continuation)
  * makes one call per point instead of two. */
@@ -297,7 +297,7 @@ int crhil_newton(const double *in, const double *P, const double *J_guess, doubl
   int status = newton(in, (int)in[9], in + 6, P, (int)in[10], in[11], (int)in[12], (int)in[13],
                       J_guess, out, out + 6, out + 12, out + 18, out + 54, out + 66, out + 67);
   out[73] = status;
-  if (shape_out && status == CONVERGED) {
+  if (shape_out && status == CONVERGED && out[66] > 0.0) { /* a rod through a solid is refused unread */
     const double *arg[3] = {out, in + 6, P};
     double *res[1] = {shape_out};
     crhil_call_shape(arg, res);

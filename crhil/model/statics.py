@@ -90,7 +90,7 @@ class Equilibrium:
     node_states
         (23, N+1) the shape's state at every node (``Backend.shape``), made by
         the same call as the solve when it was asked for (``solve(...,
-        with_shape=True)``) and it converged; else None.
+        with_shape=True)``) and it converged collision-free; else None.
     """
 
     # The solver's output block (see compiled.NEWTON_OUT) and the actuation;
