@@ -565,8 +565,8 @@ class Backend:
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
-            converged = with_shape and out[NEWTON_OUT["status"]] == 0 and out[NEWTON_OUT["clear"]][0] > 0.0
-            return out, self.shape(out[NEWTON_OUT["L0"]], tau, params) if converged else None
+            converged = with_shape and out[73] == 0.0 and out[66] > 0.0  # status, clearance (NEWTON_OUT)
+            return out, self.shape(out[0:6], tau, params) if converged else None
         # One fresh buffer per call, inputs (and the Jacobian guess) after
         # the output block (thread safety: see ``_call``). It is a ctypes
         # array seen through numpy: its address costs 0.1 us, where every
