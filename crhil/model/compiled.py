@@ -228,8 +228,10 @@ class _CallPlan:
         starts = np.cumsum([0, *in_sizes, *out_sizes])
         n_in = len(in_sizes)
         self._inputs = [slice(int(a), int(b)) for a, b in zip(starts[:n_in], starts[1 : n_in + 1])]
+        # Each output as a C-order reshape to the reversed shape, transposed: the
+        # same column-major view as ``reshape(shape, order="F")``, a little cheaper.
         self._outputs = [
-            (slice(int(a), int(b)), shape)
+            (slice(int(a), int(b)), shape[::-1])
             for a, b, shape in zip(starts[n_in:-1], starts[n_in + 1 :], out_shapes)
         ]
         self._buffer = ctypes.c_double * max(int(starts[-1]), 1)
@@ -240,7 +242,19 @@ class _CallPlan:
         for sl, value in zip(self._inputs, inputs, strict=True):
             block[sl] = value
         self._fn(ctypes.addressof(buf))
-        return [block[sl].reshape(shape, order="F") for sl, shape in self._outputs]
+        return [block[sl].reshape(reversed_shape).T for sl, reversed_shape in self._outputs]
+
+    def call_with_matrix(self, first: np.ndarray, rest: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        """``self((first.ravel(order="F"), *rest))`` with the (r, c) ``first`` written in place,
+        column-major, without the flat copy."""
+        buf = self._buffer()
+        block = np.frombuffer(buf)
+        rows, cols = first.shape
+        block[: rows * cols].reshape(cols, rows).T[...] = first
+        for sl, value in zip(self._inputs[1:], rest, strict=True):
+            block[sl] = value
+        self._fn(ctypes.addressof(buf))
+        return [block[sl].reshape(reversed_shape).T for sl, reversed_shape in self._outputs]
 
 
 class Backend:
@@ -358,7 +372,9 @@ class Backend:
         n = self.layout.n_steps
         self._newton = self._lib.crhil_newton
         self._newton.restype = ctypes.c_int
-        self._newton.argtypes = [ctypes.c_void_p] * 4
+        self._newton.argtypes = [ctypes.c_void_p] * 5
+        self._shape_dims = (rod.N_CORE + 5, n + 1)
+        self._shape_buffer = ctypes.c_double * ((rod.N_CORE + 5) * (n + 1))
         out_shapes = {
             "fj": [(6,), (6, 6), (12,), (1,)],
             "fj_rest": [(6,), (6, 6), (12,), (1,)],
@@ -472,9 +488,12 @@ class Backend:
     def stability_at_nodes(self, poses: np.ndarray, tau: np.ndarray, params: np.ndarray) -> list[np.ndarray]:
         """``stability`` from the backbone's poses (12, N+1), rows 0:12 of ``shape``
         (``energy.build_stability_at_nodes``), instead of integrating them again."""
-        # The compiled call takes its inputs flat, column-major as CasADi lays them out.
-        flat = poses.ravel(order="F") if self.compiled else poses
-        return self._stability_out(self._call("stability_at_nodes", flat, tau, params))
+        if not self.compiled:
+            return self._stability_out(self._call("stability_at_nodes", poses, tau, params))
+        if "stability_at_nodes" not in self._calls:
+            self._stability()
+        # The compiled call takes its inputs column-major as CasADi lays them out.
+        return self._calls["stability_at_nodes"].call_with_matrix(poses, (tau, params))
 
     def _stability_out(self, out: list[np.ndarray]) -> list[np.ndarray]:
         if self.compiled:  # _CallPlan's outputs have these shapes already
@@ -517,11 +536,37 @@ class Backend:
         Jacobian evaluation. ``params`` must be a contiguous float64 array.
         Returns one fresh block laid out as ``NEWTON_OUT`` describes.
         """
+        return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
+                           jacobian_guess, quasi, False)[0]
+
+    def newton_with_shape(
+        self,
+        guess: np.ndarray,
+        guess_is_lambda0: bool,
+        tau: np.ndarray,
+        params: np.ndarray,
+        *,
+        max_iterations: int,
+        tolerance_n: float,
+        max_halvings: int,
+        jacobian_guess: np.ndarray | None = None,
+        quasi: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``newton``'s block and, when it converged collision-free, ``shape`` (23, N+1) at its Lambda(0)
+        and tau, in the same call (None otherwise): the same numbers as ``shape(block[0:6], tau, params)``."""
+        return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
+                           jacobian_guess, quasi, True)
+
+    def _solve(self, guess: np.ndarray, guess_is_lambda0: bool, tau: np.ndarray, params: np.ndarray,
+               max_iterations: int, tolerance_n: float, max_halvings: int, jacobian_guess: np.ndarray | None,
+               quasi: bool, with_shape: bool) -> tuple[np.ndarray, np.ndarray | None]:
         if not self.compiled:
-            return _newton_python(
+            out = _newton_python(
                 self, guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n,
                 max_halvings, jacobian_guess, quasi,
             )
+            converged = with_shape and out[73] == 0.0 and out[66] > 0.0  # status, clearance (NEWTON_OUT)
+            return out, self.shape(out[0:6], tau, params) if converged else None
         # One fresh buffer per call, inputs (and the Jacobian guess) after
         # the output block (thread safety: see ``_call``). It is a ctypes
         # array seen through numpy: its address costs 0.1 us, where every
@@ -549,8 +594,16 @@ class Backend:
         if known[0] is not params:
             known = (params, params.ctypes.data)
             self._params_address = known
-        self._newton(address + 8 * n, known[1], j_ptr, address)
-        return block[:n]
+        if not with_shape:
+            self._newton(address + 8 * n, known[1], j_ptr, address, None)
+            return block[:n], None
+        # The shape in a buffer of its own, as ``shape`` lays it out: a kept point holds
+        # views of the block (its tip, its F_lambda), not of the nodes it copied.
+        shape_buf = self._shape_buffer()
+        self._newton(address + 8 * n, known[1], j_ptr, address, ctypes.addressof(shape_buf))
+        if block[73] != 0.0 or block[66] <= 0.0:
+            return block[:n], None
+        return block[:n], np.frombuffer(shape_buf).reshape(self._shape_dims[::-1]).T
 
 
 # Layout of the block crhil_newton writes (newton.c).
