@@ -98,3 +98,18 @@ def test_a_robot_files_tip_tracker_table_is_checked(run_crhil, tmp_path) -> None
         assert out.returncode == 2, out.stderr
         assert needle in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
         assert not (tmp_path / "never.mcap").exists()
+
+
+@pytest.mark.slow
+def test_a_silent_tip_tracker_is_an_event_and_the_run_goes_on_with_the_tendons(run_crhil, tmp_path) -> None:
+    robot = tmp_path / "robot.toml"
+    robot.write_text(ROBOT)  # the host expects a tracker the emulated rig does not have
+    log = tmp_path / "run.mcap"
+    out = run_crhil("execute", "plans/bar.mcap", "--sim", "--fast", "--robot", robot, "--log", log, "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["completed_by_estimate"] and summary["final_tip_error_mm"] < 0.1
+    run_log = read_run_log(log)
+    events = [e for e in run_log.payloads("/events") if e["kind"].startswith("tip_tracker")]
+    assert [e["kind"] for e in events] == ["tip_tracker_silent"]
+    assert run_log.config()["run"]["tip_tracker"]["rate_hz"] == 40.0
