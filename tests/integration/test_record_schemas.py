@@ -73,7 +73,12 @@ def test_every_payload_of_a_simulated_run_matches_its_topic_schema(tmp_path, cap
     from crhil.cli import main
 
     log_path = tmp_path / "run.mcap"
-    code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--log", str(log_path), "--json"])
+    # With a tip tracker on the rig and in the robot file, so that its topic has payloads too.
+    rig, robot = tmp_path / "rig.toml", tmp_path / "robot.toml"
+    rig.write_text("[tip_tracker]\nrate_hz = 40.0\nnoise_std_m = 0.0002\n")
+    robot.write_text("[tip_tracker]\nnoise_std_m = 0.0002\nregistration_std_m = 0.0005\nrate_hz = 40.0\n")
+    code = main(["execute", str(PLANS / "scenario2.mcap"), "--sim", "--fast", "--rig", str(rig), "--robot", str(robot),
+                 "--log", str(log_path), "--json"])
     capsys.readouterr()
     assert code == 0
     log = read_run_log(log_path)

@@ -14,7 +14,7 @@ from crhil.model.stability import Check
 def test_the_goal_tip_is_reached_in_a_shifted_world_on_the_goal_branch() -> None:
     plan = ExecutionPlan.from_plan_file("plans/bar.mcap")
     layout = WorldParameters(plan.robot, plan.world, WorldUncertainty())
-    robot, world = layout.world_at(np.array([2e-3, 0.0, 1e-3, np.log(0.7), np.log(1.05)]))
+    robot, world = layout.world_at(np.array([2e-3, 0.0, 1e-3, np.log(0.7), np.log(1.05), np.log(1.05)]))
     model = StaticsModel(robot, world, n_steps=plan.n_steps)
     at_plan_tau = model.solve(plan.taus[-1], plan.lams[-1])
     assert np.linalg.norm(at_plan_tau.tip_position_m - plan.tips[-1]) > 0.5e-3  # the plan's tau misses there
