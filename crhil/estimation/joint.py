@@ -215,7 +215,12 @@ class JointEstimator:
             tau = np.clip(self._tau, self.ekf.model.robot.tau_lower, self.ekf.model.robot.tau_upper)
             tau_cov = np.diag(self._tau_var)
             try:
-                w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s, tip_m=tip)
+                # tau when the tip was read: the drives follow the commanded change (its rate
+                # over this update) the reading's age back.
+                lag = (-np.asarray(commanded_delta_tau, dtype=float) * (reading.tip_age_s / self.ekf.dt_s)
+                       if tip is not None else None)
+                w = self.world.update(update.lam, tau, tau_cov, exc, self.world_every * self.ekf.dt_s, tip_m=tip,
+                                      tip_lag=lag)
                 self.tip_readings += tip is not None
             except (np.linalg.LinAlgError, CrhilError) as exc_:
                 # The world's estimate is an aid: a reading it cannot take leaves the EKF running.

@@ -68,12 +68,15 @@ class SensorReading:
     tip_position_m
         (3,) [m] the tip tracker's reading in the base frame, when one
         arrived since the last cycle (None: no tracker, or no new reading).
+    tip_age_s
+        How long before this reading the tracker's arrived [s].
     """
 
     tension_n: np.ndarray
     excursion_m: np.ndarray
     length_m: float
     tip_position_m: np.ndarray | None = None
+    tip_age_s: float = 0.0
 
     def __post_init__(self) -> None:
         tension = np.asarray(self.tension_n, dtype=float)

@@ -105,6 +105,10 @@ _LOG_STEP = 1.0e-6
 # tip of the paper's rod by ~0.1 um).
 _TIP_LAMBDA_STEPS = (1.0e-7, 1.0e-7, 1.0e-7, 1.0e-6, 1.0e-6, 1.0e-6)
 _TIP_TAU_STEPS = (1.0e-6, 1.0e-6, 1.0e-8)
+# The fraction of a tracker reading's lag (tau then minus tau now) left unknown: its age is known
+# from its frame's arrival, not the tracker's own latency before it (the emulated one samples a
+# plant that runs at 250 Hz; an EM tracker's frame is a few ms old when sent).
+_TIP_AGE_UNCERTAINTY = 0.5
 # Gauss-Newton iterations of one correction (it stops earlier once theta moves by 1e-3 sigma).
 _ITERATIONS = 3
 # The widest a persistent disagreement may widen the covariance in one reading (variance
@@ -138,6 +142,7 @@ class _Reading:
     z: np.ndarray  # the excursions (4,), and the tracker's tip (3,) when the reading has one
     tau_cov: np.ndarray
     lam: np.ndarray
+    tip_lag: np.ndarray | None = None  # tau at the tip's reading minus tau [N, N, m]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -497,9 +502,16 @@ class WorldFilter:
         return meas.tendon_excursions_m, h, h_tau, g, phi_lam, tip
 
     def _predicted(self, model: StaticsModel, theta: np.ndarray, lam: np.ndarray, tau: np.ndarray,
-                   tau_cov: np.ndarray, with_tip: bool):  # type: ignore[no-untyped-def]
+                   tau_cov: np.ndarray, with_tip: bool,
+                   tip_lag: np.ndarray | None = None):  # type: ignore[no-untyped-def]
         """The reading's prediction, its Jacobian in theta and its noise (the sensors' and tau's):
-        (prediction, H, R, g, phi_lam, H of the excursions alone)."""
+        (prediction, H, R, g, phi_lam, H of the excursions alone).
+
+        ``tip_lag`` is tau at the tip's reading minus ``tau``: the tip moved on
+        since (a moving rod's tip at 40 Hz is millimetres in a frame), so the
+        prediction is taken back along d tip*/d tau, and what the reading's
+        age leaves unknown (``_TIP_AGE_UNCERTAINTY``) is noise.
+        """
         e, h_e, h_tau, g, phi_lam, tip = self._jacobians(model, theta, lam, tau, with_tip=with_tip)
         if tip is None:
             r = np.eye(4) * self.excursion_std_m**2 + h_tau @ tau_cov @ h_tau.T
@@ -507,17 +519,22 @@ class WorldFilter:
         t, t_theta, t_tau = tip
         offsets = self.layout.tracker
         offset = theta[offsets] if offsets is not None else np.zeros(3)
-        pred = np.concatenate([e, t + offset])
+        lag = np.zeros(3) if tip_lag is None else np.asarray(tip_lag, dtype=float)
+        pred = np.concatenate([e, t + offset + t_tau @ lag])
         h = np.vstack([h_e, t_theta])
         h_tau_all = np.vstack([h_tau, t_tau])
         noise = np.concatenate([np.full(4, self.excursion_std_m**2), np.full(3, self.tip_std_m**2)])
         r = np.diag(noise) + h_tau_all @ tau_cov @ h_tau_all.T
+        moved = t_tau @ (lag * _TIP_AGE_UNCERTAINTY)
+        r[4:, 4:] += np.outer(moved, moved)
         return pred, h, r, g, phi_lam, h_e
 
     def update(self, lam_guess: np.ndarray, tau: np.ndarray, tau_cov: np.ndarray,
-               excursion_m: np.ndarray, dt_s: float, tip_m: np.ndarray | None = None) -> WorldUpdate:
+               excursion_m: np.ndarray, dt_s: float, tip_m: np.ndarray | None = None,
+               tip_lag: np.ndarray | None = None) -> WorldUpdate:
         """Predict theta over ``dt_s``, then correct it with one reading of the excursions (and of
-        the tracker's tip, ``tip_m`` [m], taken at the same tau, when the rig has a tracker).
+        the tracker's tip, ``tip_m`` [m], read when tau was ``tau + tip_lag``, when the rig has a
+        tracker).
 
         The correction is iterated (Gauss-Newton on this reading and the
         prior, relinearised at each iterate): a contact makes the
@@ -543,7 +560,7 @@ class WorldFilter:
                     return WorldUpdate("unsolved", math.nan, self.theta.copy(), self.std, self.excited(), None)
                 break
             lam = eq.lam
-            e, h_i, r_i, g, phi_lam, h_e_i = self._predicted(model, theta_i, lam, tau, tau_cov, with_tip)
+            e, h_i, r_i, g, phi_lam, h_e_i = self._predicted(model, theta_i, lam, tau, tau_cov, with_tip, tip_lag)
             y = z - e - h_i @ (prior - theta_i)
             hph = h_i @ self.p @ h_i.T
             if iteration == 0:
@@ -594,20 +611,22 @@ class WorldFilter:
         self.p = self.p * np.outer(shrink, shrink)
         self._info += h.T @ np.linalg.solve(r, h)
         self.model = model
-        self._keep(tau, z, tau_cov, lam)
+        self._keep(tau, z, tau_cov, lam, tip_lag if with_tip else None)
         moved = model.solve(tau, lam)
         return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
                            moved.lam if moved.converged else None, g, phi_lam, h_e)
 
     # -- the batch refit -------------------------------------------------------
-    def _keep(self, tau: np.ndarray, z: np.ndarray, tau_cov: np.ndarray, lam: np.ndarray) -> None:
+    def _keep(self, tau: np.ndarray, z: np.ndarray, tau_cov: np.ndarray, lam: np.ndarray,
+              tip_lag: np.ndarray | None = None) -> None:
         """Buffer a used reading for the refit (thinned: see ``_BUFFER_SPACING``)."""
         self._since_kept += 1
         if (self._buffer and self._since_kept < _BUFFER_EVERY
                 and np.all(np.abs(tau - self._buffer[-1].tau) < _BUFFER_SPACING)):
             return
         self._since_kept = 0
-        self._buffer.append(_Reading(np.array(tau, dtype=float), z.copy(), np.array(tau_cov), np.array(lam)))
+        self._buffer.append(_Reading(np.array(tau, dtype=float), z.copy(), np.array(tau_cov), np.array(lam),
+                                     None if tip_lag is None else np.array(tip_lag, dtype=float)))
         if len(self._buffer) > _BUFFER_SIZE:
             self._buffer = self._buffer[::2] + ([self._buffer[-1]] if len(self._buffer) % 2 == 0 else [])
 
@@ -678,7 +697,7 @@ class WorldFilter:
             if not eq.converged:
                 return None
             e, h, r, _, _, _ = self._predicted(model, theta, eq.lam, reading.tau, reading.tau_cov,
-                                               len(reading.z) > 4)
+                                               len(reading.z) > 4, reading.tip_lag)
             r_inv = np.linalg.inv(r)
             res = reading.z - e
             a += h.T @ r_inv @ h

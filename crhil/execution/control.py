@@ -168,14 +168,15 @@ class ControlCycle:
         })
         return tensions, excursions, length
 
-    def fresh_tip(self) -> tuple[np.ndarray | None, tuple[str, str] | None]:
+    def fresh_tip(self) -> tuple[np.ndarray | None, float, tuple[str, str] | None]:
         """The tip tracker's reading when one arrived since the last call (None: none, or the
-        tracker does not see the sensor), and an event when the tracker fell silent or came back.
+        tracker does not see the sensor), its age [s] (now minus its frame's arrival), and an
+        event when the tracker fell silent or came back.
 
         A silent tracker stops nothing: the estimate goes on with the tendons alone.
         """
         if self.tip_tracker is None:
-            return None, None
+            return None, 0.0, None
         position, received_ns, frames = self.driver.tip_reading()
         now = self.clock.now_ns()
         tip: np.ndarray | None = None
@@ -196,7 +197,8 @@ class ControlCycle:
             self.tip_silent = True
             event = ("tip_tracker_silent", f"no tip tracker reading for {(now - self._tip_since_ns) / 1e6:.0f} ms "
                      f"(ten of its periods): the estimate goes on with the tendons alone")
-        return tip, event
+        age_s = max(0.0, (now - received_ns) / 1e9) if tip is not None else 0.0
+        return tip, age_s, event
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Drain the bus and check the reading; faults, silence, non-finite readings and overloads stop.

@@ -419,12 +419,12 @@ class Executor(RunPhases):
             setpoint = cycle.follow(active, tick.now_ns)
             t_s = active.elapsed_s(tick.now_ns)
             if supervisor is not None and every > 0 and tick.cycle % every == 0 and finished_ns[0] is None:
-                tip, tip_event = cycle.fresh_tip()
+                tip, tip_age_s, tip_event = cycle.fresh_tip()
                 if tip_event is not None:
                     self._event(*tip_event)
                 supervisor.submit(CycleSample(t_ns=tick.now_ns, tensions_n=tensions, excursions_m=excursions,
                                               length_m=length, tau_cmd=np.asarray(setpoint.tau, dtype=float),
-                                              tip_m=tip))
+                                              tip_m=tip, tip_age_s=tip_age_s))
             done = t_s >= active.trajectory.duration_s + hold_s and not holding[0]
             if supervisor is not None:
                 if not done:

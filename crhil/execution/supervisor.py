@@ -84,6 +84,8 @@ class CycleSample:
         (3,) [N, N, m] the tau commanded in this cycle.
     tip_m
         (3,) [m] the tip tracker's reading, when one arrived since the last sample.
+    tip_age_s
+        How long before ``t_ns`` it arrived [s].
     """
 
     t_ns: int
@@ -92,6 +94,7 @@ class CycleSample:
     length_m: float
     tau_cmd: np.ndarray
     tip_m: np.ndarray | None = None
+    tip_age_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -231,7 +234,8 @@ class Supervision:
         dtau = tau_cmd - self._tau_cmd
         self._tau_cmd = tau_cmd
         update = self.estimator.update(SensorReading(tension_n=sample.tensions_n, excursion_m=sample.excursions_m,
-                                                     length_m=sample.length_m, tip_position_m=sample.tip_m), dtau)
+                                                     length_m=sample.length_m, tip_position_m=sample.tip_m,
+                                                     tip_age_s=sample.tip_age_s), dtau)
         if getattr(update, "relocalized", False):
             self._collect("relocalized", "estimator moved to another branch", lam=np.asarray(update.lam).tolist())
         for name in getattr(update, "newly_flagged", ()):
