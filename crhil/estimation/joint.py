@@ -52,9 +52,9 @@ _ALL_READ = np.ones(3, dtype=bool)
 # branch fitting them better, the world's covariance is reopened (``WorldFilter.reopen``): two
 # refusals of each kind, 0.4 s at the world's rate.
 _REOPEN_AFTER = 4
-# Opposite encoders flagged within this many EKF updates of each other are the model's error
-# (0.5 s at the estimator's 50 Hz): the stuck test of the second runs a few updates after the first's.
-_PAIR_WINDOW = 25
+# Opposite encoders flagged within this long of each other are the model's error [s]: the stuck
+# test of the second may end a few updates after the first's.
+_PAIR_WINDOW_S = 0.5
 # Encoders of opposite tendons (0 and 180 degrees, 90 and 270 degrees).
 _OPPOSITE_ENCODERS = (("encoder_0", "encoder_2"), ("encoder_1", "encoder_3"))
 
@@ -137,6 +137,7 @@ class JointEstimator:
         self._unexplained = 0
         self.withdrawn_flags = 0
         self._flagged_at: dict[str, int] = {}  # encoder -> the EKF update that flagged it
+        self._pair_window = max(1, round(_PAIR_WINDOW_S / ekf.dt_s))
         self.world = WorldFilter(model, uncertainty, excursion_std_m=ekf.config.excursion_std_m, tracker=tracker)
         self.tracker = tracker
         self._last_world = 0  # the update of the last world correction (with a tracker)
@@ -305,10 +306,10 @@ class JointEstimator:
         now = self._count
         for name in update.newly_flagged:
             self._flagged_at[name] = now
-        # Both of a pair flagged within _PAIR_WINDOW updates, the second just now.
+        # Both of a pair flagged within _PAIR_WINDOW_S, the second just now.
         newly = set(update.newly_flagged)
         withdrawn = [name for pair in _OPPOSITE_ENCODERS
-                     if newly & set(pair) and all(now - self._flagged_at.get(n, -10**9) <= _PAIR_WINDOW for n in pair)
+                     if newly & set(pair) and all(now - self._flagged_at.get(n, -10**9) <= self._pair_window for n in pair)
                      for name in pair]
         if not withdrawn:
             return update

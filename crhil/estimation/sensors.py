@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from crhil.errors import CrhilError
+from crhil.errors import ConfigError, CrhilError
 from crhil.model.parameters import tendon_tensions
 
 GROUPS = ("tension", "excursion", "length", "constraint")
@@ -191,8 +191,6 @@ class TipTracker:
 
 def tip_tracker_from_table(table: Any, source: str) -> TipTracker:
     """``TipTracker`` from a robot file's ``[tip_tracker]`` table; one line naming file and key."""
-    from crhil.errors import ConfigError
-
     if not isinstance(table, Mapping):
         raise ConfigError(f"{source}: tip_tracker must be a table")
     for key in table:

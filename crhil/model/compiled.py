@@ -529,33 +529,19 @@ class Backend:
         max_halvings: int,
         jacobian_guess: np.ndarray | None = None,
         quasi: bool = True,
-    ) -> np.ndarray:
+        with_shape: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Quasi-Newton for Lambda(0) from a guess of lambda (or of Lambda(0)).
 
         ``jacobian_guess`` (6, 6), e.g. a neighbour's F_lambda, saves the first
         Jacobian evaluation. ``params`` must be a contiguous float64 array.
-        Returns one fresh block laid out as ``NEWTON_OUT`` describes.
+        Returns one fresh block laid out as ``NEWTON_OUT`` describes and, with
+        ``with_shape`` when it converged collision-free, ``shape`` (23, N+1) at
+        its Lambda(0) and tau from the same call (else None): the same numbers
+        as ``shape(block[0:6], tau, params)``.
         """
         return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
-                           jacobian_guess, quasi, False)[0]
-
-    def newton_with_shape(
-        self,
-        guess: np.ndarray,
-        guess_is_lambda0: bool,
-        tau: np.ndarray,
-        params: np.ndarray,
-        *,
-        max_iterations: int,
-        tolerance_n: float,
-        max_halvings: int,
-        jacobian_guess: np.ndarray | None = None,
-        quasi: bool = True,
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        """``newton``'s block and, when it converged collision-free, ``shape`` (23, N+1) at its Lambda(0)
-        and tau, in the same call (None otherwise): the same numbers as ``shape(block[0:6], tau, params)``."""
-        return self._solve(guess, guess_is_lambda0, tau, params, max_iterations, tolerance_n, max_halvings,
-                           jacobian_guess, quasi, True)
+                           jacobian_guess, quasi, with_shape)
 
     def _solve(self, guess: np.ndarray, guess_is_lambda0: bool, tau: np.ndarray, params: np.ndarray,
                max_iterations: int, tolerance_n: float, max_halvings: int, jacobian_guess: np.ndarray | None,

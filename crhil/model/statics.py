@@ -323,21 +323,13 @@ class StaticsModel:
             start, guess_is_lambda0 = _ZERO6, True
         else:
             start = np.asarray(guess, dtype=float).reshape(6)
-        if with_shape:
-            out, states = self._backend.newton_with_shape(
-                start, guess_is_lambda0, tau, self.params,
-                max_iterations=max_iterations, tolerance_n=tolerance_n,
-                max_halvings=max_halvings, jacobian_guess=jacobian_guess,
-                quasi=quasi_newton,
-            )
-            return Equilibrium(out, tau, states)
-        out = self._backend.newton(
+        out, states = self._backend.newton(
             start, guess_is_lambda0, tau, self.params,
             max_iterations=max_iterations, tolerance_n=tolerance_n,
             max_halvings=max_halvings, jacobian_guess=jacobian_guess,
-            quasi=quasi_newton,
+            quasi=quasi_newton, with_shape=with_shape,
         )
-        return Equilibrium(out, tau)
+        return Equilibrium(out, tau, states)
 
     def residual_jacobian(self, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """F (6,), F_lambda (6, 6) and F_tau (6, 3) at (lambda, tau), exact (AD)."""
