@@ -57,7 +57,7 @@ class EstimatorBenchReport:
             f"max |lambda error|: moments {v['max_moment_error_nm']:.2e} N m, forces {v['max_force_error_n']:.2e} N;"
             f" max |tau1,2 error| {v['max_tension_error_n']:.2e} N",
             f"updates with every sensor group accepted: {v['accepted_fraction']:.3f}",
-            f"the run's estimator (EKF + world filter, {v['joint_world_corrections']} world corrections): median "
+            f"the run's estimator (EKF + world filter, {v['joint_world_corrections']} world corrections a round): median "
             f"{v['joint_update_us_median']:.1f} us per update; EKF-only updates {v['joint_ekf_update_us_median']:.1f} us,"
             f" world corrections {v['joint_world_update_us_median']:.0f} us (p99 {v['joint_world_update_us_p99']:.0f} us)",
         ])
@@ -167,18 +167,20 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0, rounds: int = 5) -
                 times["lean"]["measure"][r, k] = time.perf_counter_ns() - t0
 
     # The run's estimator: the same EKF with the world filter beside it (a world correction
-    # every fifth update at 50 Hz, as in the supervisor), on the same samples.
+    # every fifth update at 50 Hz, as in the supervisor), on the same samples, ``rounds`` times.
     from crhil.estimation.joint import JointEstimator
 
-    joint_wall = np.empty(updates)
-    corrected = np.zeros(updates, dtype=bool)
-    joint = JointEstimator(model, ManifoldEstimator(model, lam=start.lam, tau=start.tau, config=config, dt_s=0.02))
-    for k, step in enumerate(steps[1:]):
-        before = joint.world_estimate.updates if joint.world_estimate is not None else 0
-        t0 = time.perf_counter_ns()
-        joint.update(step.reading, step.commanded_delta_tau)
-        joint_wall[k] = time.perf_counter_ns() - t0
-        corrected[k] = (joint.world_estimate.updates if joint.world_estimate is not None else 0) > before
+    joint_wall = np.empty((rounds, updates))
+    corrected = np.zeros((rounds, updates), dtype=bool)
+    for r in range(rounds):
+        joint = JointEstimator(model, ManifoldEstimator(model, lam=start.lam, tau=start.tau, config=config,
+                                                        dt_s=0.02))
+        for k, step in enumerate(steps[1:]):
+            before = joint.world_estimate.updates if joint.world_estimate is not None else 0
+            t0 = time.perf_counter_ns()
+            joint.update(step.reading, step.commanded_delta_tau)
+            joint_wall[r, k] = time.perf_counter_ns() - t0
+            corrected[r, k] = (joint.world_estimate.updates if joint.world_estimate is not None else 0) > before
 
     errors = np.array([r.x - np.concatenate([s.lam, s.tau]) for r, s in zip(results, steps[1:], strict=True)])
     sigma = [np.sqrt(np.diag(b.covariance)) for b in reference]
@@ -225,7 +227,7 @@ def run_estimator_bench(*, updates: int = 300, seed: int = 0, rounds: int = 5) -
         "joint_ekf_update_us_median": median_us(joint_wall[~corrected]),
         "joint_world_update_us_median": median_us(joint_wall[corrected]),
         "joint_world_update_us_p99": float(np.percentile(joint_wall[corrected], 99) / 1e3),
-        "joint_world_corrections": int(corrected.sum()),
+        "joint_world_corrections": int(corrected[0].sum()),
     }
     return EstimatorBenchReport(values)
 

@@ -46,8 +46,6 @@ from crhil.model.stability import Check
 # World corrections per second: the world is still, its estimate needs motion
 # between readings more than it needs many readings at one place.
 WORLD_RATE_HZ = 10.0
-# tau1, tau2 and the length, each read (no flagged channel among its sensors).
-_ALL_READ = np.ones(3, dtype=bool)
 # World readings refused in a row (held or beyond any nearby world) after which, with no other
 # branch fitting them better, the world's covariance is reopened (``WorldFilter.reopen``): two
 # refusals of each kind, 0.4 s at the world's rate.
@@ -151,11 +149,15 @@ class JointEstimator:
         self._tau: np.ndarray | None = None  # tau from the load cells and the length encoder alone
         self._tau_r = np.diag(self._tau_cov).copy()
         self._tau_var = self._tau_r.copy()
+        self._tau_r_list = self._tau_r.tolist()
+        self._drive_floor = ekf.drive_std(np.zeros(3)).tolist()  # the drives' sigma at rest
+        self._drive_fraction = float(cfg.drive_rate_fraction)
         self._tau_gate = float(chi2.ppf(cfg.gate_probability, 3))
         self._count = 0
         self._updates = 0
         self._last: WorldEstimate | None = None
         self._g: np.ndarray | None = None  # d lambda*/d theta at the last world correction
+        self._share: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (G, P_theta, G P_theta G^T)
         # The EKF fuses the excursions as far as the world's uncertainty leaves them known.
         x = ekf.x
         self._weigh_excursions_at(x[:6], x[6:])
@@ -256,8 +258,19 @@ class JointEstimator:
         # what the world is not known to still moves lambda: G P_theta G^T beside its own.
         cov = update.covariance.copy()
         if self._g is not None:
-            cov[:6, :6] += self._g @ self.world.p @ self._g.T
+            cov[:6, :6] += self._world_share()
         return replace(update, covariance=cov, world=self._last)
+
+    def _world_share(self) -> np.ndarray:
+        """G P_theta G^T: what the world's uncertainty adds to lambda's covariance. theta's
+        covariance and G change only at a world correction (both are replaced, never written in
+        place), so it is computed once per correction, not on every EKF update."""
+        g, p = self._g, self.world.p
+        cached = self._share
+        if cached is None or cached[0] is not g or cached[1] is not p:
+            assert g is not None
+            cached = self._share = (g, p, g @ p @ g.T)
+        return cached[2]
 
     def _filter_tau(self, tensions: np.ndarray, length_m: float, dtau: np.ndarray,
                     flagged: tuple[str, ...] = ()) -> None:
@@ -268,28 +281,36 @@ class JointEstimator:
         the run it is known to the drives' tracking noise, and lambda*(tau)
         in the estimated world is as precise as the EKF's.
         """
-        z = self.ekf.model.robot.net_actuation(tensions, length_m)
-        r = self._tau_r
+        t = tensions
+        z = (float(t[0]) - float(t[2]), float(t[1]) - float(t[3]), float(length_m))  # net_actuation
         # A channel the EKF flagged (stuck) reads nothing: its pair's tau is predicted only.
-        read = _ALL_READ if not flagged else np.array(
-            [not any(f"load_cell_{i}" in flagged for i in pair) for pair in ((0, 2), (1, 3))]
-            + ["length" not in flagged])
+        read = (True, True, True) if not flagged else (
+            *(not any(f"load_cell_{i}" in flagged for i in pair) for pair in ((0, 2), (1, 3))),
+            "length" not in flagged)
         if self._tau is None:
-            self._tau, self._tau_var = z, r.copy()
+            self._tau, self._tau_var = np.array(z), self._tau_r.copy()
             return
         # The three are independent (their readings, drives and prior are), so the
-        # Kalman filter is three scalar ones.
-        ekf = self.ekf
-        tau = self._tau + dtau
-        var = self._tau_var + ekf.drive_std(dtau) ** 2
-        s = var + r
-        y = np.where(read, z - tau, 0.0)
-        if float(np.sum(y * y / s)) > self._tau_gate:  # a single-frame spike: predict only
-            self._tau, self._tau_var = tau, var
+        # Kalman filter is three scalar ones (on floats: 3-vectors cost numpy more than the sums).
+        tau, var, y, s = [], [], [], []
+        spike = 0.0
+        for i, (t_i, v_i, r_i, d_i, f_i) in enumerate(zip(self._tau.tolist(), self._tau_var.tolist(),
+                                                           self._tau_r_list, dtau.tolist(), self._drive_floor)):
+            t_i += d_i
+            v_i += (f_i + self._drive_fraction * abs(d_i)) ** 2  # ManifoldEstimator.drive_std
+            y_i = z[i] - t_i if read[i] else 0.0
+            s_i = v_i + r_i
+            spike += y_i * y_i / s_i
+            tau.append(t_i)
+            var.append(v_i)
+            y.append(y_i)
+            s.append(s_i)
+        if spike > self._tau_gate:  # a single-frame spike: predict only
+            self._tau, self._tau_var = np.array(tau), np.array(var)
             return
-        k = np.where(read, var / s, 0.0)
-        self._tau = tau + k * y
-        self._tau_var = (1.0 - k) * var
+        k = [v_i / s_i for v_i, s_i in zip(var, s, strict=True)]
+        self._tau = np.array([t_i + k_i * y_i for t_i, k_i, y_i in zip(tau, k, y, strict=True)])
+        self._tau_var = np.array([(1.0 - k_i) * v_i for k_i, v_i in zip(k, var, strict=True)])
 
     def _model_not_sensors(self, update: EstimatorUpdate) -> EstimatorUpdate:
         """Opposite tendons' encoders found stuck together: the model's error, not two faults.
