@@ -236,16 +236,16 @@ def _goal_reachable(world: Any, robot: Any, plan: Any) -> bool:
 
     A shifted object can put the goal's tip inside its solid, or leave no
     minimum of the energy there: no controller reaches such a goal, and the
-    figures say how many of the misses are of that kind.
+    figures say how many of the misses are of that kind. The search is the
+    closed loop's own (``goal_search``), in the true world.
     """
-    from crhil.execution.goal import goal_actuation
+    from crhil.execution.goal import goal_search
     from crhil.model import StaticsModel
     from crhil.model.stability import Check
 
     model = StaticsModel(robot, world, n_steps=plan.n_steps)
-    eq = goal_actuation(model, plan.tips[-1], np.asarray(plan.lams[-1], dtype=float),
-                        np.asarray(plan.taus[-1], dtype=float), tolerance_m=1e-4)
-    return eq is not None and Check(explain=False)(model, eq).ok
+    return goal_search(model, plan.tips[-1], np.asarray(plan.lams[-1], dtype=float),
+                       np.asarray(plan.taus[-1], dtype=float), Check(explain=False), tolerance_m=1e-4) is not None
 
 
 def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path,

@@ -87,6 +87,12 @@ class ReplanSettings:
         default goal tolerance: the estimate's own sigma needs the rest).
     max_aims
         Corrections toward the goal per run.
+    look_ahead
+        Path nodes ahead of the estimate that each new world estimate follows
+        in the estimated world (``ChartMonitor`` replans before the robot
+        reaches a segment that ends there: a fold the robot would snap
+        across, or a collision). About 3 s of a plan's motion, at ~25 ms of
+        continuation.
     observed_clearance_m
         Plans made in the estimated world give the robot's estimated shape
         this clearance from every solid core (see
@@ -105,7 +111,14 @@ class ReplanSettings:
     goals_ahead: int = 6
     aim_within_mm: float = 0.25
     max_aims: int = 4
+    look_ahead: int = 6
     observed_clearance_m: float = 1.0e-4
+
+
+# The path ahead is followed in this many equal steps per segment (halved where one fails).
+_LOOK_SETTINGS = branches.FollowSettings(steps=4)
+# On one path node, the path ahead is followed again after this many world estimates (1 s at 10 Hz).
+_LOOK_EVERY = 10
 
 
 class _Target:
@@ -167,6 +180,8 @@ class ChartMonitor:
         self.realtime = realtime
         self.deadline_hits = 0
         self._quiet_until_s = -1.0
+        # The world estimate (its update count) and path node the path ahead was last followed from.
+        self._looked: tuple[int, int] | None = None
         self._rng = np.random.default_rng(0)
         self._config = default_config(
             "atlas-rrt-star", max_nodes=self.settings.max_nodes, max_samples=self.settings.max_samples,
@@ -250,6 +265,8 @@ class ChartMonitor:
                 self.holding = False
                 self._event("resume", f"estimate back in chart {cid}: resuming the path at node {progress}")
                 return plan_trajectory(np.vstack([state.position, self.taus[progress:]]), self.robot, start=state)
+            if world is not None and t_s >= self._quiet_until_s and self.replans < self.settings.max_replans:
+                return self._look_ahead(t_s, x, progress, world, state)
             return None
         if t_s < self._quiet_until_s or not self.charts:
             return None
@@ -261,12 +278,58 @@ class ChartMonitor:
                     lam=x[:6].tolist(), tau=x[6:].tolist())
         return self._replan(t_s, x, progress, state)
 
-    def _replan(self, t_s: float, x: np.ndarray, progress: int, state: MotionState) -> Trajectory:
+    def _look_ahead(self, t_s: float, x: np.ndarray, progress: int, world: Any,
+                    state: MotionState) -> Trajectory | None:
+        """Follow the next ``look_ahead`` path nodes in the estimated world from the estimate; where a
+        segment ends there (a fold, a collision), replan from here to the path beyond it.
+
+        The chart monitor sees a departure only once the robot has made it:
+        a fold the world moved onto the path is crossed by a snap to
+        another branch, which no replan may undo. Done once per new world
+        estimate and path node, with no event while the path holds, and
+        only from a world estimate that explains its readings (``accepted``)
+        and an equilibrium there in the estimate's chart: a world that does
+        not have the robot's branch would start the plan on another one.
+        """
+        if world.status != "accepted":
+            return None
+        key = (int(world.updates), progress)
+        if self._looked is not None and key[0] == self._looked[0]:
+            return None
+        if self._looked is not None and key[1] == self._looked[1] and key[0] < self._looked[0] + _LOOK_EVERY:
+            return None
+        self._looked = key
+        last = len(self.taus) - 1
+        if progress >= last:
+            return None  # at the end: the aim's work
+        from crhil.estimation.world import free_where_observed
+
+        here = self._clamped(x)
+        model, _ = free_where_observed(world.model, here, self.settings.observed_clearance_m)
+        eq = model.solve(here.tau, here.lam)
+        if (not eq.converged or not self.check(model, eq).ok
+                or self.locate(np.concatenate([eq.lam, eq.tau]), progress) is None):
+            return None  # not on a usable equilibrium of the estimate's chart: the charts decide
+        for k in range(progress + 1, min(last, progress + self.settings.look_ahead) + 1):
+            followed = branches.follow(model, eq, self.taus[k], self.check, settings=_LOOK_SETTINGS)
+            if followed.outcome is not branches.Outcome.REACHED:
+                self._event("look_ahead", f"in the estimated world the path ends on its way to node {k} "
+                            f"({followed.outcome.value}{': ' + followed.reason if followed.reason else ''}): "
+                            "replanning from here past it", node=k, outcome=followed.outcome.value)
+                return self._replan(t_s, x, progress, state, first_join=k)
+            eq = followed.states[-1]
+        return None
+
+    def _replan(self, t_s: float, x: np.ndarray, progress: int, state: MotionState,
+                first_join: int | None = None) -> Trajectory:
+        """A local plan from the estimate to a path node ahead (from ``first_join`` on, if given)
+        or the goal."""
         from crhil.planning import plan
 
         s = self.settings
         last = len(self.taus) - 1
-        ahead = sorted({*range(min(progress + 1, last), last, max(1, (last - progress) // s.goals_ahead)), last})
+        first = min(max(progress + 1, first_join or 0), last)
+        ahead = sorted({*range(first, last, max(1, (last - first) // s.goals_ahead)), last})
         goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
         model = self._observed_free(self.world_model, self._clamped(x))
         start = self._valid_start(x, model)
@@ -275,9 +338,9 @@ class ChartMonitor:
             # The goal is a configuration: in the estimated world the path's last tau may put the
             # tip elsewhere, or not be usable there at all (an object nearer than its file). The
             # equilibrium on the goal's branch whose tip is the goal's, there, is a goal too.
-            from crhil.execution.goal import goal_actuation
+            from crhil.execution.goal import goal_search
 
-            aimed = goal_actuation(model, self.goal_tip, self.lams[last], self.taus[last])
+            aimed = goal_search(model, self.goal_tip, self.lams[last], self.taus[last], self.check)
             if aimed is not None:
                 goals.append(_Target(aimed.lam, aimed.tau))
                 joins.append(last)
@@ -362,7 +425,7 @@ class ChartMonitor:
     def _aim(self, t_s: float, update: Any, model: StaticsModel, state: MotionState) -> Trajectory | None:
         """At the path's end: when the estimated world puts the tip off the goal, move to the
         actuation that puts it on the goal there (the goal is a configuration, not a tau)."""
-        from crhil.execution.goal import goal_actuation, straight_path_ok
+        from crhil.execution.goal import goal_actuation, goal_search, straight_path_ok
 
         s = self.settings
         # At the setpoint the drives hold (the estimate's tau carries its noise, and between world
@@ -386,8 +449,8 @@ class ChartMonitor:
         if why is not None:
             self.aims += 1
             # Not from here: the goal on its own branch in the estimated world, planned to.
-            goal = goal_actuation(model, self.goal_tip, self._goal.lam, self._goal.tau)
-            if goal is None or not self.check(model, goal).ok:
+            goal = goal_search(model, self.goal_tip, self._goal.lam, self._goal.tau, self.check)
+            if goal is None:
                 self._event("aim_failed", f"the estimated world puts the tip {miss_mm:.2f} mm from the goal; {why}, "
                             "and none on the goal's branch does", predicted_miss_mm=miss_mm)
                 return None
