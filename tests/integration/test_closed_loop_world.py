@@ -110,3 +110,53 @@ def test_a_softer_nearer_ball_with_a_wider_field_is_learnt_and_the_goal_reached_
     assert "obstacle0.log_field_radius" in last["excited"]
     assert abs(theta["obstacle0.log_field_radius"] - math.log(0.0306 / 0.030)) < 3.0 * std["obstacle0.log_field_radius"]
     assert abs(theta["obstacle0.log_stiffness"] - math.log(1.19e4 / 2.0e4)) < 3.0 * std["obstacle0.log_stiffness"]
+
+
+# The two-branch problem's rail 2.4 mm shorter at its free end, 1 mm towards the goal's flank (-y),
+# 2.1 mm lower, 0.73 times as stiff, its field 2.5 % narrower; the rod 6 % stiffer.
+RAIL_MOVED = """
+name = "branches, the rail as placed"
+[[obstacle]]
+shape = "capsule"
+start_m = [0.00761250875565889, -0.000957821580303162, 0.06292824330404867]
+end_m = [0.04261250875565889, -0.000957821580303162, 0.06292824330404867]
+radius_m = 0.003
+field_radius_m = 0.011699496929138724
+stiffness_n_per_m2 = 14624.467211672805
+"""
+STIFFER_ROD = """
+[rig]
+seed = 18
+[rig.robot]
+youngs_modulus_pa = 53165578258.91153
+"""
+
+
+@pytest.mark.slow
+def test_a_fold_the_world_moved_onto_the_paths_end_is_seen_ahead_and_the_goal_reached_on_its_flank(
+        run_crhil, tmp_path) -> None:
+    # In this world the goal's flank ends before the goal's tau: following the plan, the robot
+    # snaps back across the rail on the last segment and ends 10 mm off, where no aim can
+    # bring it back. The path ahead, followed in the estimated world, ends there first: the
+    # monitor replans to where the goal's flank puts the tip on the goal.
+    plan = tmp_path / "branches.mcap"
+    out = run_crhil("plan", "crhil/problems/branches.toml", "-o", plan, "--seed", "0")
+    assert out.returncode == 0, out.stderr
+    world, rig = tmp_path / "world.toml", tmp_path / "rig.toml"
+    world.write_text(RAIL_MOVED)
+    rig.write_text(STIFFER_ROD)
+    runs = {}
+    for mode, extra in (("open", ["--no-estimator"]), ("closed", [])):
+        log = tmp_path / f"{mode}.mcap"
+        out = run_crhil("execute", plan, "--sim", "--fast", "--world", world, "--rig", rig, "--log", log,
+                        "--json", *extra)
+        runs[mode] = (out, json.loads(out.stdout), read_run_log(log))
+    open_out, open_s, open_log = runs["open"]
+    closed_out, closed_s, log = runs["closed"]
+    assert open_out.returncode == 7 and open_s["final_tip_error_mm"] > 5.0
+    assert any(e["kind"] == "snap" for e in open_log.payloads("/events"))
+    assert closed_out.returncode == 0, closed_out.stderr
+    assert closed_s["final_tip_error_mm"] < 1.0 and closed_s["completed_by_estimate"]
+    kinds = [e["kind"] for e in log.payloads("/events")]
+    assert "look_ahead" in kinds and kinds.index("look_ahead") < kinds.index("replan")
+    assert "snap" not in kinds

@@ -32,3 +32,42 @@ def test_an_unreachable_goal_is_none() -> None:
     start = model.solve(plan.taus[-1], plan.lams[-1])
     # 30 mm above the longest backbone: no tau reaches it.
     assert goal_actuation(model, plan.tips[-1] + np.array([0.0, 0.0, 0.03]), start.lam, start.tau) is None
+
+
+def test_the_goal_is_found_where_the_world_has_moved_its_branch_off_the_goal_tau() -> None:
+    from dataclasses import replace
+
+    from crhil.execution.goal import goal_search
+    from crhil.bench.statics import bundled_problem
+
+    problem = bundled_problem("branches")
+    assert problem.goal is not None
+    plan_model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    goal = plan_model.solve(np.array(problem.goal.tau), problem.goal.lambda_guess)
+    assert goal.converged and goal.lam[0] > 0.0  # the rail's -y flank
+    # The rail 2.4 mm shorter at its free end, 1 mm towards -y and 2 mm lower, softer; the rod 6 % stiffer.
+    rail = problem.world.obstacles[0]
+    shift = np.array([-2.39e-3, -0.96e-3, -2.07e-3])
+    moved = replace(rail, start_m=tuple(np.add(rail.start_m, shift)), end_m=tuple(np.add(rail.end_m, shift)),
+                    stiffness_n_per_m2=0.73 * rail.stiffness_n_per_m2, field_radius_m=0.975 * rail.field_radius_m)
+    robot = replace(problem.robot, youngs_modulus_pa=1.063 * problem.robot.youngs_modulus_pa)
+    model = StaticsModel(robot, replace(problem.world, obstacles=(moved,)), n_steps=problem.n_steps)
+    check = Check(explain=False)
+    # There the goal's flank no longer reaches the goal's tau: Newton from the goal lands elsewhere.
+    direct = goal_actuation(model, goal.tip_position_m, goal.lam, goal.tau)
+    assert direct is None or not check(model, direct).ok
+    found = goal_search(model, goal.tip_position_m, goal.lam, goal.tau, check)
+    assert found is not None and check(model, found).ok
+    assert np.linalg.norm(found.tip_position_m - goal.tip_position_m) <= 1e-5
+    assert found.lam[0] > 0.0  # on the goal's flank
+    assert np.linalg.norm(found.tau[:2] - goal.tau[:2]) > 0.5  # at another tau
+
+
+def test_a_goal_inside_an_objects_core_is_not_found() -> None:
+    from crhil.execution.goal import goal_search
+
+    plan = ExecutionPlan.from_plan_file("plans/bar.mcap")
+    model = StaticsModel(plan.robot, plan.world, n_steps=plan.n_steps)
+    bar = plan.world.obstacles[0]
+    inside = 0.5 * (np.asarray(bar.start_m) + np.asarray(bar.end_m))  # on the bar's axis
+    assert goal_search(model, inside, plan.lams[-1], plan.taus[-1], Check(explain=False)) is None
