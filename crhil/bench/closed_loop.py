@@ -231,8 +231,10 @@ def _start_is_free(problem: Any, world: Any, robot: Any, plan: Any) -> bool:
     return bool(eq.converged and eq.clearance_m > 0.0)
 
 
-def _goal_reachable(world: Any, robot: Any, plan: Any) -> bool:
-    """Whether the true world has a usable equilibrium, on the goal's branch, whose tip is the goal's.
+def _goal_reachable(world: Any, robot: Any, plan: Any) -> tuple[bool, str]:
+    """Whether the true world has a usable equilibrium, on the goal's branch, whose tip is the goal's,
+    and if not, why: ``"inside a core"`` (a minimum reaches the tip only with the backbone in an
+    object's solid core, the planner's keep-out) or ``"no minimum found"`` (the search finds none).
 
     A shifted object can put the goal's tip inside its solid, or leave no
     minimum of the energy there: no controller reaches such a goal, and the
@@ -241,11 +243,18 @@ def _goal_reachable(world: Any, robot: Any, plan: Any) -> bool:
     """
     from crhil.execution.goal import goal_search
     from crhil.model import StaticsModel
-    from crhil.model.stability import Check
+    from crhil.model.stability import Check, Verdict, morse_index
 
     model = StaticsModel(robot, world, n_steps=plan.n_steps)
-    return goal_search(model, plan.tips[-1], np.asarray(plan.lams[-1], dtype=float),
-                       np.asarray(plan.taus[-1], dtype=float), Check(explain=False), tolerance_m=1e-4) is not None
+    tip, lam, tau = plan.tips[-1], np.asarray(plan.lams[-1], dtype=float), np.asarray(plan.taus[-1], dtype=float)
+    if goal_search(model, tip, lam, tau, Check(explain=False), tolerance_m=1e-4) is not None:
+        return True, ""
+    # The same search among minima whatever their clearance.
+    def minimum_anywhere(m: Any, eq: Any) -> Verdict:
+        return Verdict(bool(eq.converged and eq.rank_stable and morse_index(m, eq) == 0), "")
+
+    inside = goal_search(model, tip, lam, tau, minimum_anywhere, tolerance_m=1e-4)
+    return False, ("inside a core" if inside is not None and not inside.collision_free else "no minimum found")
 
 
 def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path,
@@ -279,7 +288,7 @@ def draw_worlds(bench: BenchProblem, n: int, seed: int, tmp: Path,
             redrawn += 1
         else:
             raise ConfigError(f"{bench.path}: {MAX_REDRAWS} draws in a row put the true start in a collision")
-        drawn["goal_reachable"] = _goal_reachable(world, robot, plan)
+        drawn["goal_reachable"], drawn["goal_unreachable_why"] = _goal_reachable(world, robot, plan)
         world_path = tmp / f"{bench.name}-world{index}.toml"
         rig_path = tmp / f"{bench.name}-rig{index}.toml"
         world_path.write_text(world_toml(world, f"{bench.name} true world {index}"))
@@ -364,6 +373,7 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
     except json.JSONDecodeError:
         why = (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1]
         return {"world": world.index, "mode": mode, "goal_reachable": world.drawn["goal_reachable"],
+                "goal_unreachable_why": world.drawn.get("goal_unreachable_why", ""),
                 "exit_code": out.returncode, "reason": "no summary",
                 "message": why, "within_tolerance": False, "false_success": False, "replans": 0,
                 "ramp_failed": False, "nees_samples": 0, "nees_within": [0] * 6,
@@ -385,6 +395,7 @@ def run_one(bench: BenchProblem, world: TrueWorld, mode: str, tmp: Path, toleran
         log_path.unlink()  # a run log is tens of MB; the outcome is kept
     return {
         "world": world.index, "mode": mode, "goal_reachable": world.drawn["goal_reachable"],
+                "goal_unreachable_why": world.drawn.get("goal_unreachable_why", ""),
         "exit_code": summary.get("exit_code", out.returncode),
         "reason": summary.get("reason"), "completed": bool(summary.get("completed")),
         "completed_by_estimate": summary.get("completed_by_estimate"),
@@ -433,6 +444,8 @@ def _mode_figures(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "runs": n,
         "within_tolerance": sum(r["within_tolerance"] for r in runs) / n if n else None,
         "goal_reachable": len(reachable),
+        "goal_unreachable_why": {why: sum(r.get("goal_unreachable_why") == why for r in runs)
+                                 for why in sorted({r.get("goal_unreachable_why") or "" for r in runs} - {""})},
         "within_tolerance_reachable": (sum(r["within_tolerance"] for r in reachable) / len(reachable)
                                        if reachable else None),
         "replans_median": float(np.median(replans)) if replans else None,
@@ -504,8 +517,12 @@ class ClosedLoopReport:
                      "after the first second within 3 sigma of the truth (closed loop only); theta 3sig: the last world "
                      "estimate's excited parameters within 3 sigma of the drawn world; ramps: failed ramp-downs")
         for p in self.problems:
+            why = p["modes"][MODES[0]]["goal_unreachable_why"]
+            unreachable = sum(why.values())
             lines.append(f"{p['problem']}: plan {p['plan']}; {p['redrawn']} draws redrawn (no true start "
-                         "equilibrium from the plan's, or one in a collision)")
+                         "equilibrium from the plan's, or one in a collision); "
+                         + (f"{unreachable} goals out of reach (" + ", ".join(f"{k}: {v}" for k, v in why.items())
+                            + ")" if unreachable else "every goal reachable"))
         return "\n".join(lines)
 
 

@@ -26,6 +26,11 @@ def test_a_users_problem_file_is_planned_and_benchmarked_as_json(capsys) -> None
         assert figures["runs"] == 1 and 0.0 <= figures["within_tolerance"] <= 1.0
         assert figures["failed_ramps"] == 0
     runs = {r["mode"]: r for r in problem["runs"]}
+    # A goal out of reach says why; one in reach says nothing.
+    for run in runs.values():
+        assert (run["goal_unreachable_why"] == "") == run["goal_reachable"]
+        assert run["goal_unreachable_why"] in ("", "inside a core", "no minimum found")
+    assert sum(problem["modes"]["closed"]["goal_unreachable_why"].values()) == 1 - runs["closed"]["goal_reachable"]
     assert runs["open"]["completed_by_estimate"] is None
     assert runs["open"]["final_tip_error_estimated_mm"] is None
     assert runs["closed"]["final_tip_error_estimated_sigma_mm"] > 0.0
