@@ -201,6 +201,7 @@ class ChartMonitor:
         self.chart_ids = list(chart_ids)
         self.charts = dict(charts)
         self._progress = 0
+        self._ahead_fails_at: int | None = None  # the path node the look ahead found unreachable
 
     def events_to(self, sink: Any) -> None:
         """Send the monitor's events to ``sink(kind, message, **extra)`` from now on."""
@@ -265,8 +266,13 @@ class ChartMonitor:
                 self.holding = False
                 self._event("resume", f"estimate back in chart {cid}: resuming the path at node {progress}")
                 return plan_trajectory(np.vstack([state.position, self.taus[progress:]]), self.robot, start=state)
+            if self._ahead_fails_at is not None:
+                # The look ahead's replan, one estimate after it (the two would not fit in one
+                # supervisor latency on a real clock).
+                first_join, self._ahead_fails_at = self._ahead_fails_at, None
+                return self._replan(t_s, x, progress, state, first_join=max(first_join, progress + 1))
             if world is not None and t_s >= self._quiet_until_s and self.replans < self.settings.max_replans:
-                return self._look_ahead(t_s, x, progress, world, state)
+                self._look_ahead(x, progress, world)
             return None
         if t_s < self._quiet_until_s or not self.charts:
             return None
@@ -278,10 +284,10 @@ class ChartMonitor:
                     lam=x[:6].tolist(), tau=x[6:].tolist())
         return self._replan(t_s, x, progress, state)
 
-    def _look_ahead(self, t_s: float, x: np.ndarray, progress: int, world: Any,
-                    state: MotionState) -> Trajectory | None:
+    def _look_ahead(self, x: np.ndarray, progress: int, world: Any) -> None:
         """Follow the next ``look_ahead`` path nodes in the estimated world from the estimate; where a
-        segment ends there (a fold, a collision), replan from here to the path beyond it.
+        segment ends there (a fold, a collision), the next estimate replans from where the robot is
+        to the path beyond it.
 
         The chart monitor sees a departure only once the robot has made it:
         a fold the world moved onto the path is crossed by a snap to
@@ -292,16 +298,16 @@ class ChartMonitor:
         not have the robot's branch would start the plan on another one.
         """
         if world.status != "accepted":
-            return None
+            return
         key = (int(world.updates), progress)
         if self._looked is not None and key[0] == self._looked[0]:
-            return None
+            return
         if self._looked is not None and key[1] == self._looked[1] and key[0] < self._looked[0] + _LOOK_EVERY:
-            return None
+            return
         self._looked = key
         last = len(self.taus) - 1
         if progress >= last:
-            return None  # at the end: the aim's work
+            return  # at the end: the aim's work
         from crhil.estimation.world import free_where_observed
 
         here = self._clamped(x)
@@ -309,16 +315,16 @@ class ChartMonitor:
         eq = model.solve(here.tau, here.lam)
         if (not eq.converged or not self.check(model, eq).ok
                 or self.locate(np.concatenate([eq.lam, eq.tau]), progress) is None):
-            return None  # not on a usable equilibrium of the estimate's chart: the charts decide
+            return  # not on a usable equilibrium of the estimate's chart: the charts decide
         for k in range(progress + 1, min(last, progress + self.settings.look_ahead) + 1):
             followed = branches.follow(model, eq, self.taus[k], self.check, settings=_LOOK_SETTINGS)
             if followed.outcome is not branches.Outcome.REACHED:
                 self._event("look_ahead", f"in the estimated world the path ends on its way to node {k} "
                             f"({followed.outcome.value}{': ' + followed.reason if followed.reason else ''}): "
                             "replanning from here past it", node=k, outcome=followed.outcome.value)
-                return self._replan(t_s, x, progress, state, first_join=k)
+                self._ahead_fails_at = k
+                return
             eq = followed.states[-1]
-        return None
 
     def _replan(self, t_s: float, x: np.ndarray, progress: int, state: MotionState,
                 first_join: int | None = None) -> Trajectory:
@@ -326,6 +332,7 @@ class ChartMonitor:
         or the goal."""
         from crhil.planning import plan
 
+        self._ahead_fails_at = None
         s = self.settings
         last = len(self.taus) - 1
         first = min(max(progress + 1, first_join or 0), last)
