@@ -87,6 +87,13 @@ class ReplanSettings:
         default goal tolerance: the estimate's own sigma needs the rest).
     max_aims
         Corrections toward the goal per run.
+    identify_fraction
+        At a start elsewhere than the plan's, in contact: the identification
+        motion's amplitude, as a fraction of the tension limit (1.1 N at 70
+        N), on each differential tension in turn, both ways. It moves the
+        excursions by tens of micrometres there, far above the encoders'
+        noise, so the world is estimated from readings at several actuations
+        before a plan is made in it; 0 plans from the first estimate.
     look_ahead
         Path nodes ahead of the estimate that each new world estimate follows
         in the estimated world (``ChartMonitor`` replans before the robot
@@ -112,6 +119,7 @@ class ReplanSettings:
     aim_within_mm: float = 0.25
     max_aims: int = 4
     look_ahead: int = 6
+    identify_fraction: float = 1.0 / 64.0
     observed_clearance_m: float = 1.0e-4
 
 
@@ -171,6 +179,9 @@ class ChartMonitor:
         # The robot is not at the plan's start (another branch, or excursions off): the
         # first estimate plans from where it is to the goal (``start_elsewhere``).
         self._from_start: str | None = None
+        # The identification motion at a start elsewhere: the tau it returns to, once begun.
+        self._identify_at: np.ndarray | None = None
+        self._identified = False
         self.replans = 0
         self.failures = 0
         # After a failed replan the robot holds; it resumes the path when the
@@ -244,7 +255,12 @@ class ChartMonitor:
         x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
         if self._from_start is not None:
             world = getattr(update, "world", None)
-            return self._plan_from_start(t_s, x, world.model if world is not None else self.model, state)
+            model = world.model if world is not None else self.world_model
+            if not self._identified:
+                identifying = self._identify(x, model, state)
+                if identifying is not None or not self._identified:
+                    return identifying
+            return self._plan_from_start(t_s, x, model, state)
         world = getattr(update, "world", None)
         if world is not None:
             self.world_model = world.model
@@ -393,6 +409,48 @@ class ChartMonitor:
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
 
+
+    def _identify(self, x: np.ndarray, model: StaticsModel, state: MotionState) -> Trajectory | None:
+        """The identification motion at a start elsewhere: each differential tension in turn by
+        +-``identify_fraction`` of the limit and back, along usable equilibria of the estimated
+        world, so the world is read at several actuations before a plan is made in it.
+
+        Returns the motion's trajectory when it begins, then None while it runs; it is done
+        (``_identified``) once the setpoints rest again where it began. Skipped in free space,
+        where no object's parameter moves the readings, and where no such move stays usable.
+        """
+        from crhil.execution.goal import straight_path_ok
+
+        robot = self.robot
+        if self._identify_at is not None:
+            rest = (np.all(np.abs(state.position - self._identify_at) <= np.array([1e-3, 1e-3, 1e-6]))
+                    and np.all(np.abs(state.velocity) <= np.array([1e-3, 1e-3, 1e-6])))
+            self._identified = bool(rest)
+            return None
+        self._identified = True
+        here_t = self._clamped(x)
+        here = model.solve(here_t.tau, here_t.lam)
+        amplitude = self.settings.identify_fraction * robot.max_tension_n
+        if amplitude <= 0.0 or not here.converged or not self.check(model, here).ok:
+            return None
+        if not any(here.clearance_m < ob.field_radius_m - ob.radius_m for ob in model.world.obstacles):
+            return None  # in free space: the readings say nothing of the world here
+        waypoints = [here.tau]
+        for axis in (0, 1):
+            for sign in (1.0, -1.0):
+                to = here.tau.copy()
+                to[axis] += sign * amplitude
+                to = np.clip(to, robot.tau_lower, robot.tau_upper)
+                if straight_path_ok(model, here, to, self.check):
+                    waypoints += [to, here.tau]
+        if len(waypoints) == 1:
+            return None
+        self._identified = False
+        self._identify_at = here.tau.copy()
+        self._event("identify", f"the robot is not at the plan's start: moving each differential tension by "
+                    f"+-{amplitude:.2f} N about where it is, to estimate the world before planning from there "
+                    f"({(len(waypoints) - 1) // 2} moves)", amplitude_n=amplitude, moves=(len(waypoints) - 1) // 2)
+        return plan_trajectory(np.vstack([state.position, *waypoints]), robot, start=state)
 
     def _plan_from_start(self, t_s: float, x: np.ndarray, model: StaticsModel, state: MotionState) -> Trajectory:
         """A whole plan, from the estimated start to the plan's goal (on its branch)."""

@@ -3,8 +3,9 @@
 The true world is the bar problem's with a field 8 % narrower and 20 % softer
 (and the bar 0.7 mm off along y): the plan's start equilibrium does not
 exist there, and the rod rests on the other side of the bar at the start's
-tau. Open loop the run must refuse (exit 5); closed loop it plans from
-where the robot is to the goal.
+tau. Open loop the run must refuse (exit 5); closed loop it moves a little
+there to read the world (the identification motion), then plans from where
+the robot is to the goal.
 """
 
 from __future__ import annotations
@@ -43,3 +44,11 @@ def test_a_start_on_another_branch_is_planned_from_closed_loop_and_refused_open_
     assert "start_elsewhere" in kinds
     replans = [e for e in events if e["kind"] == "replan"]
     assert replans and "not at the plan's start" in replans[0]["message"]
+    # In contact there, the world was read at several actuations before the plan was made in it:
+    # the identification motion, and the rod's stiffness known to under half its prior sigma.
+    assert "identify" in kinds and kinds.index("identify") < kinds.index("replan")
+    log = read_run_log(tmp_path / "closed.mcap")
+    planned_at = next(t for t, e in log.messages["/events"] if e["kind"] == "replan")
+    world = [p["world"] for t, p in log.messages["/estimate"] if p.get("world") and t <= planned_at][-1]
+    assert world["updates"] >= 10
+    assert world["std"][world["names"].index("backbone.log_stiffness")] < 0.5 * 0.05
