@@ -339,7 +339,8 @@ class JointEstimator:
         self.ekf.unflag(withdrawn)
         self.withdrawn_flags += len(withdrawn)
         return replace(update, flagged=tuple(n for n in update.flagged if n not in withdrawn),
-                       newly_flagged=tuple(n for n in update.newly_flagged if n not in withdrawn))
+                       newly_flagged=tuple(n for n in update.newly_flagged if n not in withdrawn),
+                       withdrawn=tuple(n for n in withdrawn if n not in update.newly_flagged))
 
     def _other_branch(self, update: EstimatorUpdate, tau: np.ndarray, tau_cov: np.ndarray,
                       exc: np.ndarray, tip: np.ndarray | None = None) -> EstimatorUpdate | None:

@@ -78,6 +78,9 @@ class EstimatorUpdate:
         Every channel flagged stuck so far (never trusted again).
     newly_flagged
         The channels flagged in this update.
+    withdrawn
+        Flags withdrawn in this update: opposite encoders flagged together, the model's error
+        (``crhil.estimation.joint``), trusted again.
     relocalized
         True when, after the excursions kept failing their gate, this update
         moved the estimate to another equilibrium branch (``lam`` is then the
@@ -100,6 +103,7 @@ class EstimatorUpdate:
     relocalized: bool
     predicted_residual: np.ndarray
     world: Any = None
+    withdrawn: tuple[str, ...] = ()
 
     @property
     def x(self) -> np.ndarray:

@@ -240,6 +240,9 @@ class Supervision:
             self._collect("relocalized", "estimator moved to another branch", lam=np.asarray(update.lam).tolist())
         for name in getattr(update, "newly_flagged", ()):
             self._collect("sensor_flagged", f"sensor {name} flagged and no longer trusted")
+        for name in getattr(update, "withdrawn", ()):
+            self._collect("sensor_unflagged", f"sensor {name} trusted again: its opposite tendon's encoder was "
+                          "flagged with it, which is the model's error, not two faults")
         splice: Trajectory | None = None
         if self.monitor is not None:
             t_s = (sample.t_ns - self._t0_ns) / 1e9

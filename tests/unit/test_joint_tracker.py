@@ -68,6 +68,8 @@ def test_opposite_encoders_flagged_within_half_a_second_are_the_models_error() -
                                               newly_flagged=("encoder_2",)))
     assert second.flagged == () and second.newly_flagged == ()
     assert joint.withdrawn_flags == 2
+    # The first flag was logged when it came: its withdrawal is (the second was never flagged).
+    assert second.withdrawn == ("encoder_0",)
     # Far apart, they are two sensors' faults.
     joint._model_not_sensors(replace(base, flagged=("encoder_1",), newly_flagged=("encoder_1",)))
     joint._count += 100
