@@ -15,6 +15,14 @@ state so the motion stays smooth. A replan that fails holds the robot
 (a trajectory to rest at the current setpoint), waits, and retries; after
 ``max_attempts`` failures in a row execution stops with a clear reason.
 
+The monitor also looks ahead: each new world estimate that explains its
+readings follows the next ``look_ahead`` path nodes from the estimate in
+the estimated world, and where a segment ends there (a fold, a collision)
+the next estimate replans to the path beyond it, before the robot snaps
+across. At the path's end it aims at the goal's tip in the estimated world
+(``crhil.execution.goal``). A start elsewhere than the plan's is read
+first (the identification motion) and planned from.
+
 The budget that decides a replan's outcome is work, never wall time, so a
 run on the simulated clock does the same thing on any machine, however
 busy. The monitor runs in the supervisor (``crhil.execution.supervisor``),
