@@ -431,9 +431,7 @@ class ChartMonitor:
 
         robot = self.robot
         if self._identify_at is not None:
-            rest = (np.all(np.abs(state.position - self._identify_at) <= np.array([1e-3, 1e-3, 1e-6]))
-                    and np.all(np.abs(state.velocity) <= np.array([1e-3, 1e-3, 1e-6])))
-            self._identified = bool(rest)
+            self._identified = _rests_at(state, self._identify_at)
             return None
         self._identified = True
         here_t = self._clamped(x)
@@ -492,8 +490,7 @@ class ChartMonitor:
 
     def _at_end(self, state: MotionState) -> bool:
         """The setpoints have reached the path's end and rest there."""
-        return bool(np.all(np.abs(state.position - self.taus[-1]) <= np.array([1e-3, 1e-3, 1e-6]))
-                    and np.all(np.abs(state.velocity) <= np.array([1e-3, 1e-3, 1e-6])))
+        return _rests_at(state, self.taus[-1])
 
     def _aim(self, t_s: float, update: Any, model: StaticsModel, state: MotionState) -> Trajectory | None:
         """At the path's end: when the estimated world puts the tip off the goal, move to the
@@ -608,6 +605,15 @@ class ChartMonitor:
         found = branches.equilibria_at(model, tau, [*branches.turned_seeds(lam, 11), *self.lams], self.check)
         best = branches.nearest(list(found.values()), lam)
         return lam if best is None else best.lam
+
+
+# Setpoints within this of a tau [N, N, m], and moving slower than it per second, rest there.
+_AT_REST = np.array([1e-3, 1e-3, 1e-6])
+
+
+def _rests_at(state: MotionState, tau: np.ndarray) -> bool:
+    """The setpoints have reached ``tau`` and rest there."""
+    return bool(np.all(np.abs(state.position - tau) <= _AT_REST) and np.all(np.abs(state.velocity) <= _AT_REST))
 
 
 def _whole_plan_config(plan: ExecutionPlan, local: Any) -> Any:
