@@ -221,6 +221,7 @@ class ChartMonitor:
         self.charts = dict(charts)
         self._progress = 0
         self._ahead_fails_at: int | None = None  # the path node the look ahead found unreachable
+        self._ahead_quiet_before = 0  # no look ahead before the estimate reaches this node
 
     def events_to(self, sink: Any) -> None:
         """Send the monitor's events to ``sink(kind, message, **extra)`` from now on."""
@@ -321,7 +322,7 @@ class ChartMonitor:
         and an equilibrium there in the estimate's chart: a world that does
         not have the robot's branch would start the plan on another one.
         """
-        if world.status != "accepted":
+        if world.status != "accepted" or progress < self._ahead_quiet_before:
             return
         key = (int(world.updates), progress)
         if self._looked is not None and key[0] == self._looked[0]:
@@ -351,12 +352,19 @@ class ChartMonitor:
             eq = followed.states[-1]
 
     def _replan(self, t_s: float, x: np.ndarray, progress: int, state: MotionState,
-                first_join: int | None = None) -> Trajectory:
+                first_join: int | None = None) -> Trajectory | None:
         """A local plan from the estimate to a path node ahead (from ``first_join`` on, if given)
-        or the goal."""
+        or the goal.
+
+        With ``first_join`` it is the look ahead's: advice, not a departure. Only the nodes
+        usable in the estimated world are its goals, and when none is, or no plan is found, the
+        path is kept (an event says so; the robot does not hold, and nothing counts as a failed
+        replan): the estimate is still on it, and the charts and the aim answer what follows.
+        """
         from crhil.planning import plan
 
         self._ahead_fails_at = None
+        advisory = first_join is not None
         s = self.settings
         last = len(self.taus) - 1
         first = min(max(progress + 1, first_join or 0), last)
@@ -375,6 +383,12 @@ class ChartMonitor:
             if aimed is not None:
                 goals.append(_Target(aimed.lam, aimed.tau))
                 joins.append(last)
+        if advisory:
+            usable = [k for k, g in enumerate(goals) if self.check(model, model.solve(g.tau, g.lam)).ok]
+            goals, joins = [goals[k] for k in usable], [joins[k] for k in usable]
+            if not goals:
+                self._keep_path(first, "no node beyond it is usable in the estimated world")
+                return None
         # The wall clock is read here only to report the cost (plan_ms, the
         # events); it reaches the planner only as the real-clock cap.
         t0 = time.perf_counter()
@@ -386,9 +400,12 @@ class ChartMonitor:
         if deadline_hit:
             self.deadline_hits += 1
         if not result.success:
-            self.failures += 1
             why = (f"hit the real-clock cap of {(self._config.time_limit_s or 0.0) * 1e3:g} ms" if deadline_hit
                    else f"{result.status.value} after {len(result.tree)} nodes, {result.stats.samples} samples")
+            if advisory:
+                self._keep_path(first, f"no local plan past it ({why}, {elapsed_ms:.0f} ms)")
+                return None
+            self.failures += 1
             self._event("replan_failed", f"local replan {why} ({elapsed_ms:.0f} ms)"
                         + (f": {result.message}" if result.message else ""), attempt=self.failures,
                         status=result.status.value, deadline_hit=deadline_hit,
@@ -417,6 +434,12 @@ class ChartMonitor:
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
 
+
+    def _keep_path(self, node: int, why: str) -> None:
+        """The look ahead's replan found nothing better: follow the path, and look ahead again once
+        the estimate has passed ``node``."""
+        self._ahead_quiet_before = node
+        self._event("look_ahead_kept", f"{why}: following the path", node=node)
 
     def _identify(self, x: np.ndarray, model: StaticsModel, state: MotionState) -> Trajectory | None:
         """The identification motion at a start elsewhere: each differential tension in turn by

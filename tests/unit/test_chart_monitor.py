@@ -158,3 +158,53 @@ def test_a_replan_off_the_real_clock_is_the_same_beside_a_busy_loop(plan_and_mod
         busy.kill()
         busy.wait()
     assert quiet == loaded
+
+
+class _World:
+    """A world estimate as the monitor sees it (``crhil.estimation.joint.WorldEstimate``'s fields)."""
+
+    def __init__(self, model, updates: int, status: str = "accepted") -> None:
+        self.model, self.updates, self.status = model, updates, status
+
+
+class _WorldUpdate(_Update):
+    def __init__(self, lam, tau, world):
+        super().__init__(lam, tau)
+        self.world = world
+
+
+def test_a_collision_the_world_puts_ahead_is_seen_before_the_robot_gets_there(plan_and_model) -> None:
+    from dataclasses import replace
+
+    from crhil.model import StaticsModel
+
+    plan, model = plan_and_model
+    k = 2
+    # A small ball at the tip of a node ahead that the robot's shape at node k clears by a millimetre.
+    for j in range(k + 2, len(plan.taus)):
+        at = tuple(float(v) for v in model.solve(plan.taus[j], plan.lams[j]).tip_position_m)
+        ball = replace(plan.world.obstacles[0], shape="sphere", start_m=at, end_m=at, radius_m=0.002,
+                       field_radius_m=0.0021)
+        moved = StaticsModel(plan.robot, replace(plan.world, obstacles=(*plan.world.obstacles, ball)),
+                             n_steps=plan.n_steps)
+        here = moved.solve(plan.taus[k], plan.lams[k])
+        if here.converged and here.clearance_m > 1e-3:
+            break
+    assert j <= k + ReplanSettings().look_ahead
+    events = []
+    monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append(kind))
+    for i in range(k + 1):  # along the path to node k, in the file's world
+        monitor.on_estimate(0.1 * i, _Update(plan.lams[i], plan.taus[i]), MotionState.at_rest(plan.taus[i]))
+    # A world estimate that does not explain its readings is no ground to look ahead from.
+    update = _WorldUpdate(here.lam, here.tau, _World(moved, 1, "held"))
+    assert monitor.on_estimate(1.0, update, MotionState.at_rest(here.tau)) is None and events.count("look_ahead") == 0
+    assert monitor.on_estimate(1.1, _WorldUpdate(here.lam, here.tau, _World(moved, 2)),
+                               MotionState.at_rest(here.tau)) is None
+    assert "look_ahead" in events and monitor.replans == 0
+    # The next estimate replans past the collision, or keeps the path when nothing better is found:
+    # advice, never a hold or a failed replan.
+    after = monitor.on_estimate(1.12, _WorldUpdate(here.lam, here.tau, _World(moved, 2)),
+                                MotionState.at_rest(here.tau))
+    assert events[-1] in ("replan", "look_ahead_kept")
+    assert (after is not None) == (events[-1] == "replan")
+    assert not monitor.holding and monitor.failures == 0
