@@ -609,8 +609,16 @@ class WorldFilter:
                     self.unexplained += 1
                     return WorldUpdate("unexplained", nis, self.theta.copy(), self.std, self.excited(), lam)
                 break  # the iterate so far
-            theta_i, model, lam = moved_to
-            if done or not np.array_equal(theta_i, new):
+            fraction = moved_to[3]
+            if fraction < 1.0:
+                if iteration == 0:
+                    # A part of the first step: the gain that makes it (the Joseph form below
+                    # gives its covariance, consistent for any gain).
+                    k = fraction * k
+                    theta_i, model, lam = moved_to[:3]
+                break  # later, the last full iterate
+            theta_i, model, lam = moved_to[:3]
+            if done:
                 break
         self._held = False
         assert k is not None and h is not None and r is not None
@@ -628,17 +636,19 @@ class WorldFilter:
         return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(), lam, g, phi_lam, h_e)
 
     def _on_branch(self, theta: np.ndarray, new: np.ndarray, lam: np.ndarray, g: np.ndarray,
-                   tau: np.ndarray) -> tuple[np.ndarray, StaticsModel, np.ndarray] | None:
+                   tau: np.ndarray) -> tuple[np.ndarray, StaticsModel, np.ndarray, float] | None:
         """The world at ``new`` and the robot's equilibrium there, continued from ``lam`` (at
         ``theta``) along d lambda*/d theta = ``g``; the step halved while the solve lands off the
         prediction (another branch: a step of millimetres can carry an object past the fold that
-        ends the robot's branch, and Newton then finds the other flank). None: no step holds.
+        ends the robot's branch, and Newton then finds the other flank). Returns (theta, model,
+        lambda, the fraction of the step taken); None: no step holds.
 
         A step on one branch misses its linear prediction by second-order terms; across branches
         by the branches' distance (newtons of contact force). The test is ``follow``'s.
         """
         step = new - theta
         weights = np.array([1.0 / float(tau[2])] * 3 + [1.0] * 3)  # moments as forces at the tip
+        fraction = 1.0
         for _ in range(_BRANCH_HALVINGS + 1):
             predicted = lam + g @ step
             model = self._model_at(theta + step)
@@ -646,8 +656,9 @@ class WorldFilter:
             if eq.converged:
                 miss = float(np.linalg.norm(weights * (eq.lam - predicted)))
                 if miss <= _BRANCH_MAX_CORRECTION * float(np.linalg.norm(weights * (g @ step))) + _BRANCH_FLOOR_N:
-                    return theta + step, model, eq.lam
+                    return theta + step, model, eq.lam, fraction
             step = 0.5 * step
+            fraction *= 0.5
         return None
 
     # -- the batch refit -------------------------------------------------------

@@ -39,6 +39,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from scipy.stats import chi2
 
 from crhil.errors import CrhilError
 from crhil.execution.plan_view import ExecutionPlan
@@ -131,6 +132,9 @@ class ReplanSettings:
     observed_clearance_m: float = 1.0e-4
 
 
+# A replan's start may sit this far (squared Mahalanobis, lambda's 6 dof) from the estimate: the
+# chi-square's 1e-4 tail.
+_START_GATE = float(chi2.ppf(1.0 - 1e-4, 6))
 # The path ahead is followed in this many equal steps per segment (halved where one fails).
 _LOOK_SETTINGS = branches.FollowSettings(steps=4)
 # On one path node, the path ahead is followed again after this many world estimates (1 s at 10 Hz).
@@ -222,6 +226,7 @@ class ChartMonitor:
         self._progress = 0
         self._ahead_fails_at: int | None = None  # the path node the look ahead found unreachable
         self._ahead_quiet_before = 0  # no look ahead before the estimate reaches this node
+        self._lam_cov: np.ndarray | None = None  # the last estimate's Cov(lambda)
 
     def events_to(self, sink: Any) -> None:
         """Send the monitor's events to ``sink(kind, message, **extra)`` from now on."""
@@ -262,6 +267,8 @@ class ChartMonitor:
 
     def on_estimate(self, t_s: float, update: Any, state: MotionState) -> Trajectory | None:
         x = np.concatenate([np.asarray(update.lam, dtype=float), np.asarray(update.tau, dtype=float)])
+        covariance = getattr(update, "covariance", None)
+        self._lam_cov = None if covariance is None else np.asarray(covariance, dtype=float)[:6, :6]
         if self._from_start is not None:
             world = getattr(update, "world", None)
             model = world.model if world is not None else self.world_model
@@ -338,8 +345,9 @@ class ChartMonitor:
         here = self._clamped(x)
         model, _ = free_where_observed(world.model, here, self.settings.observed_clearance_m)
         eq = model.solve(here.tau, here.lam)
-        if (not eq.converged or not self.check(model, eq).ok
-                or self.locate(np.concatenate([eq.lam, eq.tau]), progress) is None):
+        if (not eq.converged or not self.check(model, eq).ok or self.current is None or self.metric is None
+                or path_charts.locate(self.charts, [self.current], np.concatenate([eq.lam, eq.tau]),
+                                      self.metric) is None):
             return  # not on a usable equilibrium of the estimate's chart: the charts decide
         for k in range(progress + 1, min(last, progress + self.settings.look_ahead) + 1):
             followed = branches.follow(model, eq, self.taus[k], self.check, settings=_LOOK_SETTINGS)
@@ -372,7 +380,17 @@ class ChartMonitor:
         goals = [_Target(self.lams[i], self.taus[i]) for i in ahead]
         model = self._observed_free(self.world_model, self._clamped(x))
         start = self._valid_start(x, model)
+        if not self._near_estimate(start.lam, x[:6]):
+            # The estimated world has no usable equilibrium near the estimate at its tau (that
+            # world lacks the robot's branch there): a plan from what it has would start where
+            # the robot is not. The path goes on; the charts and the next world estimates decide.
+            self._ahead_fails_at = None
+            self._quiet_until_s = t_s + s.cooldown_s
+            self._event("replan_deferred", "the estimated world has no usable equilibrium near the estimate: "
+                        "not planning from there; following the path")
+            return None
         joins = list(ahead)
+        aimed_goal: _Target | None = None
         if ahead[-1] == last:
             # The goal is a configuration: in the estimated world the path's last tau may put the
             # tip elsewhere, or not be usable there at all (an object nearer than its file). The
@@ -381,7 +399,8 @@ class ChartMonitor:
 
             aimed = goal_search(model, self.goal_tip, self.lams[last], self.taus[last], self.check)
             if aimed is not None:
-                goals.append(_Target(aimed.lam, aimed.tau))
+                aimed_goal = _Target(aimed.lam, aimed.tau)
+                goals.append(aimed_goal)
                 joins.append(last)
         if advisory:
             usable = [k for k, g in enumerate(goals) if self.check(model, model.solve(g.tau, g.lam)).ok]
@@ -389,6 +408,10 @@ class ChartMonitor:
             if not goals:
                 self._keep_path(first, "no node beyond it is usable in the estimated world")
                 return None
+            if first == last and aimed_goal is not None and aimed_goal in goals:
+                hop = self._straight_to_goal(t_s, start, aimed_goal, model, state)
+                if hop is not None:
+                    return hop
         # The wall clock is read here only to report the cost (plan_ms, the
         # events); it reaches the planner only as the real-clock cap.
         t0 = time.perf_counter()
@@ -434,6 +457,38 @@ class ChartMonitor:
                     elapsed_ms=elapsed_ms, nodes=len(result.tree), samples=result.stats.samples, rejoin=joined)
         return plan_trajectory(np.vstack([state.position, new_taus]), self.robot, start=state)
 
+
+    def _straight_to_goal(self, t_s: float, start: _Target, goal: _Target, model: StaticsModel,
+                          state: MotionState) -> Trajectory | None:
+        """The goal's equilibrium in the estimated world straight from the start, if the straight
+        way there stays on usable equilibria: an aim made on the path's last segment, before its
+        end (the charts of the path no longer hold; the aims that follow at its end judge the
+        rest)."""
+        from crhil.execution.goal import straight_path_ok
+
+        here = model.solve(start.tau, start.lam)
+        if not here.converged or not straight_path_ok(model, here, goal.tau, self.check):
+            return None
+        self.aims += 1
+        self.replans += 1
+        self._set_path(np.vstack([here.lam, goal.lam]), np.vstack([state.position, goal.tau]),
+                       [self.current or (0, -1)] * 2, self.charts)
+        self._quiet_until_s = t_s + self.settings.cooldown_s
+        self._event("aim", "ahead of the path's end, the goal's equilibrium in the estimated world is a straight, "
+                    f"usable way from here: moving to tau ({goal.tau[0]:+.2f} N, {goal.tau[1]:+.2f} N, "
+                    f"{goal.tau[2] * 1e3:.2f} mm)", tau=goal.tau.tolist())
+        return plan_trajectory(np.vstack([state.position, goal.tau]), self.robot, start=state)
+
+    def _near_estimate(self, lam: np.ndarray, estimate: np.ndarray) -> bool:
+        """Whether a plan's start ``lam`` is within the estimate's own uncertainty of it (chi-square,
+        6 dof, 1e-4 tail): Newton in a wrong world can land on the other branch."""
+        if self._lam_cov is None:
+            return True
+        d = np.asarray(lam, dtype=float) - estimate
+        try:
+            return float(d @ np.linalg.solve(self._lam_cov, d)) <= _START_GATE
+        except np.linalg.LinAlgError:
+            return True
 
     def _keep_path(self, node: int, why: str) -> None:
         """The look ahead's replan found nothing better: follow the path, and look ahead again once

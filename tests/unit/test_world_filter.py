@@ -227,5 +227,5 @@ def test_a_world_step_that_would_carry_the_robot_onto_the_other_flank_stays_on_i
     assert moved is None or moved[2][0] < 0.0  # a shorter step on the robot's flank, or none
     # A step within the branch is taken whole.
     near = 0.05 * far
-    theta, _, lam = world._on_branch(world.theta, near, here.lam, g, tau)
-    assert np.array_equal(theta, near) and lam[0] < 0.0
+    theta, _, lam, fraction = world._on_branch(world.theta, near, here.lam, g, tau)
+    assert np.array_equal(theta, near) and lam[0] < 0.0 and fraction == 1.0
