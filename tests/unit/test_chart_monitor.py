@@ -208,3 +208,20 @@ def test_a_collision_the_world_puts_ahead_is_seen_before_the_robot_gets_there(pl
     assert events[-1] in ("replan", "look_ahead_kept")
     assert (after is not None) == (events[-1] == "replan")
     assert not monitor.holding and monitor.failures == 0
+
+
+def test_a_replan_is_deferred_when_the_world_puts_its_start_off_the_estimate(plan_and_model) -> None:
+    plan, model = plan_and_model
+    events = []
+    monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append(kind))
+    k = 2
+    tau = plan.taus[k] + np.array([3.0, -3.0, 0.0])
+    eq = model.solve(tau, plan.lams[k])
+    far = _Update(eq.lam + 1.5 * np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
+    # An estimate sure of its lambda to 1 mN: the equilibrium Newton finds from it there is far
+    # beyond its sigma (the estimated world has none near it), so no plan starts from that one.
+    far.covariance = np.eye(9) * 1e-6
+    state = MotionState(position=tau, velocity=np.array([1.0, 0.5, 0.0]), acceleration=np.zeros(3))
+    assert monitor.on_estimate(2.0, far, state) is None
+    assert events == ["left_chart", "replan_deferred"]
+    assert monitor.replans == 0 and monitor.failures == 0 and not monitor.holding
