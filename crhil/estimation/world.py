@@ -114,13 +114,6 @@ _ITERATIONS = 3
 # The widest a persistent disagreement may widen the covariance in one reading (variance
 # factor), and the widest any parameter's sigma may become, in prior sigmas.
 _MAX_INFLATION = 25.0
-# A world step's equilibrium may miss its linear prediction by this fraction of the predicted
-# change in lambda, plus _BRANCH_FLOOR_N [N] (far above the solver's tolerance, far below the
-# newtons between two branches' contact forces), before the step is taken for a branch jump
-# and halved (at most _BRANCH_HALVINGS times).
-_BRANCH_MAX_CORRECTION = 0.5
-_BRANCH_FLOOR_N = 1.0e-3
-_BRANCH_HALVINGS = 4
 _MAX_STD_FACTOR = 5.0
 # The refit: readings linearised per update, Levenberg-Marquardt iterations, readings
 # kept (thinned to every other one when full), and new readings between refits.
@@ -560,11 +553,13 @@ class WorldFilter:
         model, lam = self.model, np.asarray(lam_guess, dtype=float)
         status, nis = "accepted", math.nan
         k = h = r = h_e = None
-        eq = model.solve(tau, lam)
-        if not eq.converged:
-            return WorldUpdate("unsolved", math.nan, self.theta.copy(), self.std, self.excited(), None)
-        lam = eq.lam
         for iteration in range(_ITERATIONS):
+            eq = model.solve(tau, lam)
+            if not eq.converged:
+                if iteration == 0:
+                    return WorldUpdate("unsolved", math.nan, self.theta.copy(), self.std, self.excited(), None)
+                break
+            lam = eq.lam
             e, h_i, r_i, g, phi_lam, h_e_i = self._predicted(model, theta_i, lam, tau, tau_cov, with_tip, tip_lag)
             y = z - e - h_i @ (prior - theta_i)
             hph = h_i @ self.p @ h_i.T
@@ -600,24 +595,8 @@ class WorldFilter:
             step *= min(1.0, float(np.min(self.layout.prior_std / np.maximum(np.abs(step), 1e-300))))
             new = prior + step
             done = np.all(np.abs(new - theta_i) <= 1e-3 * self.layout.prior_std)
-            moved_to = self._on_branch(theta_i, new, lam, g, tau)
-            if moved_to is None:
-                if iteration == 0:
-                    # Every world towards the reading's takes the robot off its branch: none near
-                    # the estimate explains it there.
-                    self._held = False
-                    self.unexplained += 1
-                    return WorldUpdate("unexplained", nis, self.theta.copy(), self.std, self.excited(), lam)
-                break  # the iterate so far
-            fraction = moved_to[3]
-            if fraction < 1.0:
-                if iteration == 0:
-                    # A part of the first step: the gain that makes it (the Joseph form below
-                    # gives its covariance, consistent for any gain).
-                    k = fraction * k
-                    theta_i, model, lam = moved_to[:3]
-                break  # later, the last full iterate
-            theta_i, model, lam = moved_to[:3]
+            theta_i = new
+            model = self._model_at(theta_i)
             if done:
                 break
         self._held = False
@@ -633,33 +612,9 @@ class WorldFilter:
         self._info += h.T @ np.linalg.solve(r, h)
         self.model = model
         self._keep(tau, z, tau_cov, lam, tip_lag if with_tip else None)
-        return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(), lam, g, phi_lam, h_e)
-
-    def _on_branch(self, theta: np.ndarray, new: np.ndarray, lam: np.ndarray, g: np.ndarray,
-                   tau: np.ndarray) -> tuple[np.ndarray, StaticsModel, np.ndarray, float] | None:
-        """The world at ``new`` and the robot's equilibrium there, continued from ``lam`` (at
-        ``theta``) along d lambda*/d theta = ``g``; the step halved while the solve lands off the
-        prediction (another branch: a step of millimetres can carry an object past the fold that
-        ends the robot's branch, and Newton then finds the other flank). Returns (theta, model,
-        lambda, the fraction of the step taken); None: no step holds.
-
-        A step on one branch misses its linear prediction by second-order terms; across branches
-        by the branches' distance (newtons of contact force). The test is ``follow``'s.
-        """
-        step = new - theta
-        weights = np.array([1.0 / float(tau[2])] * 3 + [1.0] * 3)  # moments as forces at the tip
-        fraction = 1.0
-        for _ in range(_BRANCH_HALVINGS + 1):
-            predicted = lam + g @ step
-            model = self._model_at(theta + step)
-            eq = model.solve(tau, predicted)
-            if eq.converged:
-                miss = float(np.linalg.norm(weights * (eq.lam - predicted)))
-                if miss <= _BRANCH_MAX_CORRECTION * float(np.linalg.norm(weights * (g @ step))) + _BRANCH_FLOOR_N:
-                    return theta + step, model, eq.lam, fraction
-            step = 0.5 * step
-            fraction *= 0.5
-        return None
+        moved = model.solve(tau, lam)
+        return WorldUpdate(status, nis, self.theta.copy(), self.std, self.excited(),
+                           moved.lam if moved.converged else None, g, phi_lam, h_e)
 
     # -- the batch refit -------------------------------------------------------
     def _keep(self, tau: np.ndarray, z: np.ndarray, tau_cov: np.ndarray, lam: np.ndarray,

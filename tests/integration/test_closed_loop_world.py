@@ -158,5 +158,7 @@ def test_a_fold_the_world_moved_onto_the_paths_end_is_seen_ahead_and_the_goal_re
     assert closed_out.returncode == 0, closed_out.stderr
     assert closed_s["final_tip_error_mm"] < 1.0 and closed_s["completed_by_estimate"]
     kinds = [e["kind"] for e in log.payloads("/events")]
-    assert "look_ahead" in kinds and kinds.index("look_ahead") < kinds.index("replan")
+    # Seen ahead, then answered before the end: a local plan, or an aim straight at the goal's flank.
+    assert "look_ahead" in kinds
+    assert {"replan", "aim"} & set(kinds[kinds.index("look_ahead") + 1:])
     assert "snap" not in kinds

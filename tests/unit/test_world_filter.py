@@ -207,25 +207,3 @@ def test_a_refit_no_world_explains_is_dropped_not_taken_as_a_sigma(setting) -> N
     np.testing.assert_array_equal(wf.std, before_std)
     assert len(wf._buffer) == 1
 
-
-def test_a_world_step_that_would_carry_the_robot_onto_the_other_flank_stays_on_its_own() -> None:
-    from crhil.bench.statics import bundled_problem
-
-    problem = bundled_problem("branches")
-    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
-    world = WorldFilter(model)
-    tau = np.array([21.49, 0.34, 0.085])
-    here = model.solve(tau, problem.start.lambda_guess)
-    assert here.converged and here.lam[0] < 0.0  # the rail's +y flank
-    _, _, _, g, _ = world.sensitivities(model, world.theta, here.lam, tau)
-    # The rail 2.1 mm towards +y, 1.2 mm lower, softer: there the +y flank no longer reaches this
-    # tau, and Newton from the robot's lambda finds the -y flank.
-    far = np.array([0.0, 2.11e-3, -1.2e-3, np.log(0.72), np.log(0.98), np.log(1.05)])
-    jumped = world._model_at(far).solve(tau, here.lam)
-    assert jumped.converged and jumped.lam[0] > 0.0
-    moved = world._on_branch(world.theta, far, here.lam, g, tau)
-    assert moved is None or moved[2][0] < 0.0  # a shorter step on the robot's flank, or none
-    # A step within the branch is taken whole.
-    near = 0.05 * far
-    theta, _, lam, fraction = world._on_branch(world.theta, near, here.lam, g, tau)
-    assert np.array_equal(theta, near) and lam[0] < 0.0 and fraction == 1.0
