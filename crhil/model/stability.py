@@ -14,12 +14,18 @@ field-boundary rule and the dead tip moment); here they are read out.
 
 from __future__ import annotations
 
+import ctypes
 import enum
+import warnings
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.linalg import eig_banded, solve_banded
 
+from crhil.model import native
+from crhil.model.compiled import Backend
+from crhil.model.compiled import _compiler as find_compiler
 from crhil.model.statics import Equilibrium, StaticsModel
 
 _MIN, _MAX = np.minimum.reduce, np.maximum.reduce
@@ -151,6 +157,104 @@ def _inverse_iteration(band: np.ndarray, eigenvalue: float) -> np.ndarray:
     return vec
 
 
+# The planner's usual Morse index in one call: the poses copied out of the solve's
+# shape, the compiled ``stability_at_nodes`` called through its ``crhil_call``
+# entry (``Backend.entry_address``), and ``_index``'s first test on its outputs.
+# Python's share of that index was about 15 us a point (a block, six output views,
+# two reductions over the pivots), three times its C's; here it is one call.
+_QUICK_SOURCE = r"""
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef int (*call_fn)(const double **arg, double **res);
+
+/* 0: every scalar LDL^T pivot exceeds rtol times the largest |Riccati pivot|,
+   a minimum (``_index``'s first test); 1: the full test must decide (a NaN
+   anywhere included); -1: the call failed. ``states`` holds nodes columns of
+   ``stride`` doubles, the poses in each column's first 12 (``Backend.shape``). */
+int crhil_morse_quick(void *fn, const double *states, int stride, int nodes, double t1, double t2,
+                      double length, const double *params, double rtol)
+{
+    int n = nodes - 1;
+    if (n < 1) return -1;
+    size_t sizes[6] = {36 * (size_t)n, 36 * (size_t)n, 36 * (size_t)(n - 1), 1, 1, 6 * (size_t)n};
+    size_t total = 12 * (size_t)nodes + 3;
+    for (int i = 0; i < 6; ++i) total += sizes[i];
+    double *w = malloc(total * sizeof(double));
+    if (!w) return -1;
+    double *poses = w, *tau = w + 12 * (size_t)nodes, *out = tau + 3;
+    for (int c = 0; c < nodes; ++c) memcpy(poses + 12 * (size_t)c, states + (size_t)stride * c, 12 * sizeof(double));
+    tau[0] = t1; tau[1] = t2; tau[2] = length;
+    const double *arg[3] = {poses, tau, params};
+    double *res[6];
+    for (int i = 0; i < 6; ++i) { res[i] = out; out += sizes[i]; }
+    if (((call_fn)fn)(arg, res)) { free(w); return -1; }
+    double largest = 0.0, least = INFINITY;
+    int nan = 0;
+    for (size_t k = 0; k < sizes[0]; ++k) {
+        double a = fabs(res[0][k]);
+        if (a != a) nan = 1;
+        else if (a > largest) largest = a;
+    }
+    for (size_t k = 0; k < sizes[5]; ++k) {
+        double p = res[5][k];
+        if (p != p) nan = 1;
+        else if (p < least) least = p;
+    }
+    free(w);
+    return (!nan && least > rtol * largest) ? 0 : 1;
+}
+"""
+
+
+@lru_cache(maxsize=1)
+def _quick_library() -> ctypes.CDLL | None:
+    if find_compiler() is None:
+        return None
+    try:
+        lib = native.build("crhil_morse", _QUICK_SOURCE)
+    except (OSError, RuntimeError) as exc:
+        warnings.warn(f"building the Morse index's quick test failed ({exc}): it runs on numpy",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    lib.crhil_morse_quick.restype = ctypes.c_int
+    lib.crhil_morse_quick.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double,
+                                      ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_double]
+    return lib
+
+
+# The quick test's entry and the last parameter vector's address, by backend (one tuple
+# each: threads swap it whole); the planner's points share one model, so both stay put.
+_quick_entries: dict[int, tuple[Backend, int | None]] = {}
+_quick_params: tuple[np.ndarray | None, int] = (None, 0)
+
+
+def _surely_minimum(model: StaticsModel, poses: np.ndarray, tau: np.ndarray) -> bool:
+    """True when ``_index`` would find a minimum by its first test (every scalar pivot
+    clears the largest block's tolerance), from one compiled call on ``poses`` (12, N+1),
+    rows 0:12 of a solve's shape; False when the full test must decide."""
+    global _quick_params
+    backend = model._backend
+    known = _quick_entries.get(id(backend))
+    if known is None or known[0] is not backend:
+        lib = _quick_library()
+        known = (backend, backend.entry_address("stability_at_nodes") if lib is not None else None)
+        _quick_entries[id(backend)] = known
+    entry = known[1]
+    # The shape is column-major (``Backend.shape``): each node's column holds its pose first.
+    if entry is None or poses.strides[0] != 8 or poses.shape[0] != 12:
+        return False
+    params = model.params
+    address = _quick_params
+    if address[0] is not params:
+        address = _quick_params = (params, params.ctypes.data)
+    t1, t2, length = tau.tolist()
+    verdict = _quick_library().crhil_morse_quick(  # type: ignore[union-attr]
+        entry, poses.ctypes.data, poses.strides[1] // 8, poses.shape[1], t1, t2, length, address[1], PIVOT_RTOL)
+    return verdict == 0
+
+
 def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray, np.ndarray]:
     """Morse index, field-boundary flag, and the Hessian's diagonal and off-diagonal blocks."""
     poses = model.poses_of(eq)
@@ -181,6 +285,9 @@ def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray,
 
 def morse_index(model: StaticsModel, eq: Equilibrium) -> int:
     """The Morse index of ``eq`` alone (no mode): the cheap test a planner runs per point."""
+    poses = model.poses_of(eq)
+    if poses is not None and model._backend.compiled and _surely_minimum(model, poses, eq.tau):
+        return 0
     return _index(model, eq)[0]
 
 
