@@ -22,14 +22,20 @@ two origins as seen in the chart's own tangent plane.
 ``membership`` is the one implementation of those tests: the ``Atlas``
 the planner grows calls it with its cached projectors, and the executor's
 chart monitor (through ``crhil.planning.path_charts``) with a plan's
-frozen charts. Everything here is plain numpy on single points.
+frozen charts. Everything here is plain numpy on single points, but for
+the chart choice's weights, which a two-tree plan draws about 900 times over
+up to a few hundred charts: a small C routine makes them (its numpy twin,
+the same arithmetic, runs without a compiler).
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -42,6 +48,64 @@ except ImportError:  # pragma: no cover - a numpy that moved it
 
 DIMENSION = 9
 CHART_DIMENSION = 3
+
+# ``Atlas.choose``'s numpy, in C: about a dozen ufunc calls on a few hundred
+# doubles, where the dispatch costs more than the arithmetic. The weights
+# (max N - N_i)^2 are whole numbers, so their sum is exact in any order (the
+# counts stay far below 2^26); the cumulative sum runs in numpy's order, one
+# add after another, and every operation is one IEEE rounding (strict flags:
+# no contraction), so the cdf, and the chart drawn from it, are numpy's.
+_CHOOSE_SOURCE = r"""
+#include <stdint.h>
+
+/* cdf[0..n) of the charts ids[0..n): the weights (max - counts)^2 normalised,
+   summed cumulatively, divided by the last; 0 when every weight is zero. */
+int crhil_chart_cdf(const double *counts, const int64_t *ids, int n, double *cdf)
+{
+    double top = counts[ids[0]], total = 0.0, acc = 0.0;
+    for (int i = 1; i < n; ++i)
+        if (counts[ids[i]] > top) top = counts[ids[i]];
+    for (int i = 0; i < n; ++i) {
+        double w = top - counts[ids[i]];
+        cdf[i] = w * w;
+        total += cdf[i];
+    }
+    if (!(total > 0.0)) return 0;
+    for (int i = 0; i < n; ++i) {
+        acc = i == 0 ? cdf[0] / total : acc + cdf[i] / total;
+        cdf[i] = acc;
+    }
+    for (int i = 0; i < n; ++i) cdf[i] /= acc;
+    return 1;
+}
+
+/* numpy's searchsorted(cdf, u, side="right") on the non-decreasing cdf. */
+int crhil_chart_pick(const double *cdf, int n, double u)
+{
+    int k = 0;
+    while (k < n && cdf[k] <= u) ++k;
+    return k;
+}
+"""
+
+
+@lru_cache(maxsize=1)
+def _choose_library() -> ctypes.CDLL | None:
+    from crhil.model import native
+    from crhil.model.compiled import _compiler as find_compiler
+
+    if find_compiler() is None:
+        return None
+    try:
+        lib = native.build("crhil_chart_choice", _CHOOSE_SOURCE)
+    except (OSError, RuntimeError) as exc:
+        warnings.warn(f"building the chart choice failed ({exc}): it runs on numpy", RuntimeWarning, stacklevel=3)
+        return None
+    lib.crhil_chart_cdf.restype = ctypes.c_int
+    lib.crhil_chart_cdf.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+    lib.crhil_chart_pick.restype = ctypes.c_int
+    lib.crhil_chart_pick.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double]
+    return lib
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,6 +370,12 @@ class Atlas:
         # chart -> its neighbour ids, y_j and half-spaces (``_half_spaces``), until a neighbour is added
         self._neighbour_cache: dict[int, tuple[tuple[int, ...], np.ndarray, np.ndarray, np.ndarray]] = {}
         self._counts = np.zeros(64)  # N_i: times chart i was chosen for sampling (floats, for ``choose``)
+        self._choice = _choose_library()
+        # ``choose``'s buffers: the counts' address, every chart's id, the cdf (each grows with the atlas)
+        self._counts_address = self._counts.ctypes.data
+        self._all_ids = np.arange(64, dtype=np.intp)
+        self._cdf = np.empty(64)
+        self._cdf_address = self._cdf.ctypes.data
 
     def __len__(self) -> int:
         return len(self._origins)
@@ -353,6 +423,10 @@ class Atlas:
         self._neighbour_rows.append(rows)
         if cid == len(self._counts):
             self._counts = np.concatenate([self._counts, np.zeros(len(self._counts))])
+            self._counts_address = self._counts.ctypes.data
+            self._all_ids = np.arange(len(self._counts), dtype=np.intp)
+            self._cdf = np.empty(len(self._counts))
+            self._cdf_address = self._cdf.ctypes.data
         return cid
 
     def origin(self, cid: int) -> np.ndarray:
@@ -451,7 +525,17 @@ class Atlas:
         ``among``: only these chart ids compete (a two-tree planner samples
         each tree's own charts); None: all of them.
         """
-        ids = np.arange(len(self)) if among is None else np.asarray(among, dtype=np.intp)
+        ids = self._all_ids[: len(self)] if among is None else np.asarray(among, dtype=np.intp)
+        lib, n = self._choice, len(ids)
+        if lib is not None and n and ids.flags.c_contiguous and ids.itemsize == 8:
+            # The same cdf as below (see ``_CHOOSE_SOURCE``), the same draw on it.
+            if lib.crhil_chart_cdf(self._counts_address, ids.ctypes.data, n, self._cdf_address):
+                k = lib.crhil_chart_pick(self._cdf_address, n, rng.random())
+            else:
+                k = int(rng.integers(n))
+            cid = int(ids[k])
+            self._counts[cid] += 1.0
+            return cid
         counts = self._counts[ids]
         # ``(counts.max() - counts) ** 2`` and ``weights.sum()``: the same ufuncs
         # (power 2 is a square, the sum the same pairwise add), without the

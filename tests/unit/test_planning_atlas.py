@@ -261,3 +261,22 @@ def test_a_sample_is_its_direction_then_its_point_on_one_stream(model1, scenario
         assert reach == pytest.approx(0.75 * config.exploration * config.chart_radius, rel=1e-9)
     assert mine.atlas.samples == theirs.atlas.samples
     assert a.random() == b.random()
+
+
+def test_chart_choice_in_c_is_its_numpy_twin():
+    """The compiled weights and draw (``_CHOOSE_SOURCE``) pick the numpy twin's charts, stream and counts."""
+    rng = np.random.default_rng(5)
+    atlases = [Atlas(METRIC, radius=6.0, epsilon=5.0) for _ in range(2)]
+    for _ in range(70):  # past the buffers' first size
+        origin = np.concatenate([0.2 * rng.normal(size=6), rng.uniform(-8.0, 8.0, size=2), [0.06]])
+        basis = np.vstack([0.3 * rng.normal(size=(6, 3)), np.eye(3)])
+        for atlas in atlases:
+            atlas.add(origin, basis)
+    atlases[1]._choice = None  # the numpy twin
+    streams = [np.random.default_rng(2), np.random.default_rng(2)]
+    among = np.arange(0, 70, 3, dtype=np.intp)
+    for k in range(300):
+        ids = None if k % 3 == 0 else among[: 1 + k % len(among)]
+        assert atlases[0].choose(streams[0], ids) == atlases[1].choose(streams[1], ids)
+    assert atlases[0].samples == atlases[1].samples
+    assert streams[0].random() == streams[1].random()
