@@ -21,10 +21,25 @@ import os
 import subprocess
 from collections.abc import Sequence
 
+import numpy as np
+
 from crhil.model.compiled import _compiler as find_compiler  # the model's lookup: CC, cc, gcc, clang
 from crhil.model.compiled import cache_dir
 
 STRICT_CFLAGS = ("-O2", "-fPIC", "-ffp-contract=off", "-shared")
+
+
+def address(array: np.ndarray) -> int:
+    """The address of a C-contiguous, writable ``array``'s data, for a C routine to read.
+
+    Through the buffer protocol (about 0.3 us), where ``ndarray.ctypes.data``
+    builds a helper object first (1.2-1.6 us): the planner passes a few
+    thousand arrays a plan. Any other array takes ``ctypes.data``.
+    """
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(array))
+    except (TypeError, ValueError, BufferError):
+        return int(array.ctypes.data)
 
 
 def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ctypes.CDLL:
@@ -60,4 +75,4 @@ def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ct
     return ctypes.CDLL(str(target))
 
 
-__all__ = ["STRICT_CFLAGS", "build"]
+__all__ = ["STRICT_CFLAGS", "address", "build"]

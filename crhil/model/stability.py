@@ -230,28 +230,37 @@ _quick_entries: dict[int, tuple[Backend, int | None]] = {}
 _quick_params: tuple[np.ndarray | None, int] = (None, 0)
 
 
-def _surely_minimum(model: StaticsModel, poses: np.ndarray, tau: np.ndarray) -> bool:
-    """True when ``_index`` would find a minimum by its first test (every scalar pivot
-    clears the largest block's tolerance), from one compiled call on ``poses`` (12, N+1),
-    rows 0:12 of a solve's shape; False when the full test must decide."""
+def _surely_minimum(model: StaticsModel, eq: Equilibrium) -> bool:
+    """True when ``_index`` would find ``eq`` a minimum by its first test (every scalar pivot
+    clears the largest block's tolerance), from one compiled call on the poses of its solve's
+    shape; False when the full test must decide (or no shape was made)."""
     global _quick_params
     backend = model._backend
     known = _quick_entries.get(id(backend))
     if known is None or known[0] is not backend:
         lib = _quick_library()
-        known = (backend, backend.entry_address("stability_at_nodes") if lib is not None else None)
+        known = (backend, backend.entry_address("stability_at_nodes") if lib is not None and backend.compiled
+                 else None)
         _quick_entries[id(backend)] = known
     entry = known[1]
-    # The shape is column-major (``Backend.shape``): each node's column holds its pose first.
-    if entry is None or poses.strides[0] != 8 or poses.shape[0] != 12:
+    if entry is None:
         return False
+    # The shape (23, N+1) is column-major (``Backend.shape``): each node's column holds its pose first.
+    states = eq.node_states
+    if states is not None and states.strides[0] == 8:
+        columns, stride, nodes = native.address(states.T), states.shape[0], states.shape[1]
+    else:
+        poses = model.poses_of(eq)
+        if poses is None or poses.strides[0] != 8:
+            return False
+        columns, stride, nodes = int(poses.ctypes.data), poses.strides[1] // 8, poses.shape[1]
     params = model.params
     address = _quick_params
     if address[0] is not params:
-        address = _quick_params = (params, params.ctypes.data)
-    t1, t2, length = tau.tolist()
+        address = _quick_params = (params, int(params.ctypes.data))
+    t1, t2, length = eq.tau.tolist()
     verdict = _quick_library().crhil_morse_quick(  # type: ignore[union-attr]
-        entry, poses.ctypes.data, poses.strides[1] // 8, poses.shape[1], t1, t2, length, address[1], PIVOT_RTOL)
+        entry, columns, stride, nodes, t1, t2, length, address[1], PIVOT_RTOL)
     return verdict == 0
 
 
@@ -285,8 +294,7 @@ def _index(model: StaticsModel, eq: Equilibrium) -> tuple[int, bool, np.ndarray,
 
 def morse_index(model: StaticsModel, eq: Equilibrium) -> int:
     """The Morse index of ``eq`` alone (no mode): the cheap test a planner runs per point."""
-    poses = model.poses_of(eq)
-    if poses is not None and model._backend.compiled and _surely_minimum(model, poses, eq.tau):
+    if _surely_minimum(model, eq):
         return 0
     return _index(model, eq)[0]
 

@@ -39,6 +39,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from crhil.model import native
+from crhil.model.compiled import _compiler as find_compiler
+
 # np.einsum with optimize=False is this call behind a Python wrapper that
 # costs a third of it on the planner's (n, 9) searches, thousands per plan.
 try:
@@ -91,9 +94,6 @@ int crhil_chart_pick(const double *cdf, int n, double u)
 
 @lru_cache(maxsize=1)
 def _choose_library() -> ctypes.CDLL | None:
-    from crhil.model import native
-    from crhil.model.compiled import _compiler as find_compiler
-
     if find_compiler() is None:
         return None
     try:
@@ -529,7 +529,7 @@ class Atlas:
         lib, n = self._choice, len(ids)
         if lib is not None and n and ids.flags.c_contiguous and ids.itemsize == 8:
             # The same cdf as below (see ``_CHOOSE_SOURCE``), the same draw on it.
-            if lib.crhil_chart_cdf(self._counts_address, ids.ctypes.data, n, self._cdf_address):
+            if lib.crhil_chart_cdf(self._counts_address, native.address(ids), n, self._cdf_address):
                 k = lib.crhil_chart_pick(self._cdf_address, n, rng.random())
             else:
                 k = int(rng.integers(n))

@@ -80,13 +80,15 @@ double crhil_longest_chord(const double *pos, int n)
     return sqrt(best);
 }
 
-/* 1 when the sweep from rod a (length la) to rod b (lb) provably misses every solid. */
-int crhil_swept_clear(const double *a, const double *b, int n, double la, double lb, double quick,
+/* 1 when the sweep from rod a (length la, clearance ca) to rod b (lb, cb) provably misses every
+   solid; the quick bound from both rods' longest chords (``Backbone.chord_m``), in Python's order. */
+int crhil_swept_clear(const double *a, const double *b, int n, double la, double lb, double ca, double cb,
                       int k, const double *solids)
 {
     double step = 1.0 / n, pa[3 * 1024], pb[3 * 1024], moved[1024];
     int m = 2 * (n + 1), quick_ok = 1;
     if (n < 1 || n > 511) return -1;
+    double quick = ca - 0.5 * crhil_longest_chord(a, n) + cb - 0.5 * crhil_longest_chord(b, n);
     for (int q = 0; q < m; ++q) {
         int g = q % (n + 1);
         double grid = g == n ? 1.0 : g * step;
@@ -121,7 +123,8 @@ def _library() -> ctypes.CDLL | None:
     lib.crhil_longest_chord.argtypes = [ctypes.c_void_p, ctypes.c_int]
     lib.crhil_swept_clear.restype = ctypes.c_int
     lib.crhil_swept_clear.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_double,
-                                      ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_void_p]
+                                      ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_int,
+                                      ctypes.c_void_p]
     return lib
 
 
@@ -183,43 +186,54 @@ def resample(positions_m: np.ndarray, length_m: float, s_m: np.ndarray) -> np.nd
 
 
 class Backbone:
-    """One configuration's backbone as the swept test reads it: nodes, length, longest chord, clearance.
+    """One configuration's backbone as the swept test reads it: nodes, length, clearance, longest chord.
 
     ``positions_m`` (N+1, 3) must stay alive and unchanged while this object
-    does (the C routine reads it by address).
+    does (the C routine reads it by address). The C routine measures both
+    rods' chords itself: a backbone is made at every continuation point and
+    tested once or twice, so ``chord_m`` is computed only when read.
     """
 
-    __slots__ = ("positions_m", "length_m", "clearance_m", "chord_m", "_address")
+    __slots__ = ("positions_m", "length_m", "clearance_m", "_chord_m", "_address")
 
     def __init__(self, positions_m: np.ndarray, length_m: float, clearance_m: float) -> None:
-        positions_m = np.ascontiguousarray(positions_m, dtype=float)
+        if not (type(positions_m) is np.ndarray and positions_m.dtype == np.float64
+                and positions_m.flags.c_contiguous):
+            positions_m = np.ascontiguousarray(positions_m, dtype=float)
         self.positions_m = positions_m
         self.length_m = length_m
         self.clearance_m = clearance_m
-        lib = _library()
+        self._chord_m: float | None = None
         n = positions_m.shape[0] - 1
-        if lib is not None and 1 <= n <= MAX_STEPS:
-            self._address = positions_m.ctypes.data
-            self.chord_m = float(lib.crhil_longest_chord(self._address, n))
-        else:
-            self._address = 0
-            d = positions_m[1:] - positions_m[:-1]
-            self.chord_m = math.sqrt(np.max(np.einsum("ij,ij->i", d, d)))
+        self._address = native.address(positions_m) if 1 <= n <= MAX_STEPS and _library() is not None else 0
+
+    @property
+    def chord_m(self) -> float:
+        """The longest distance between consecutive nodes [m]."""
+        chord = self._chord_m
+        if chord is None:
+            lib, n = _library(), self.positions_m.shape[0] - 1
+            if self._address and lib is not None:
+                chord = float(lib.crhil_longest_chord(self._address, n))
+            else:
+                d = self.positions_m[1:] - self.positions_m[:-1]
+                chord = math.sqrt(np.max(np.einsum("ij,ij->i", d, d)))
+            self._chord_m = chord
+        return chord
 
 
 def swept_clear(world: World, a: Backbone, b: Backbone) -> bool:
     """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid."""
     if not world.obstacles:
         return True
-    quick = a.clearance_m - 0.5 * a.chord_m + b.clearance_m - 0.5 * b.chord_m
     if a._address and b._address:
         lib = _library()
         assert lib is not None
         packed = _solids_of(world)
-        verdict = lib.crhil_swept_clear(a._address, b._address, a.positions_m.shape[0] - 1,
-                                        a.length_m, b.length_m, quick, packed[4].shape[0], packed[5])
+        verdict = lib.crhil_swept_clear(a._address, b._address, a.positions_m.shape[0] - 1, a.length_m,
+                                        b.length_m, a.clearance_m, b.clearance_m, packed[4].shape[0], packed[5])
         return verdict == 1
-    return swept_clear_numpy(world, a, b, quick)
+    return swept_clear_numpy(world, a, b)
 
 
 def swept_clear_numpy(world: World, a: Backbone, b: Backbone, quick: float | None = None) -> bool:

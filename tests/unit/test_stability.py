@@ -205,6 +205,25 @@ def test_the_index_from_the_swept_tests_shape_is_the_index(scenario1, scenario2)
         assert model.poses_of(other) is None, name
 
 
+def test_the_quick_minimum_test_in_c_is_the_first_test_of_the_index(scenario1, scenario2) -> None:
+    # ``morse_index``'s one compiled call (``_QUICK_SOURCE``) says "surely a
+    # minimum" exactly where ``_index``'s first test does, from the solve's
+    # own shape; a saddle or a buckled column goes to the full test.
+    from crhil.model.stability import PIVOT_RTOL, _surely_minimum
+
+    for name, (model, eq), expected in _cases(scenario1, scenario2):
+        shaped = model.solve(eq.tau, eq.lam, with_shape=True)
+        assert shaped.node_states is not None, name
+        poses = model.poses_of(shaped)
+        pivots, _, _, _, _, scalar = model._backend.stability_at_nodes(poses, shaped.tau, model.params)
+        first = bool(np.min(scalar) > PIVOT_RTOL * np.max(np.abs(pivots)))
+        assert _surely_minimum(model, shaped) == first, name
+        assert morse_index(model, shaped) == expected, name
+        assert not (first and expected), name
+        model.backbone_m(eq)  # no shape of its own: the poses ``backbone_m`` kept
+        assert _surely_minimum(model, eq) == first, name
+
+
 def test_bench_statics_reports_the_stability_cost() -> None:
     from crhil.bench.statics import run_statics_bench
 
