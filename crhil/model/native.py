@@ -37,9 +37,12 @@ def address(array: np.ndarray) -> int:
     thousand arrays a plan. Any other array takes ``ctypes.data``.
     """
     try:
-        return ctypes.addressof(ctypes.c_char.from_buffer(array))
+        return _addressof(_char_from_buffer(array))
     except (TypeError, ValueError, BufferError):
         return int(array.ctypes.data)
+
+
+_addressof, _char_from_buffer = ctypes.addressof, ctypes.c_char.from_buffer  # looked up once
 
 
 def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ctypes.CDLL:

@@ -527,7 +527,7 @@ class Atlas:
         """
         ids = self._all_ids[: len(self)] if among is None else np.asarray(among, dtype=np.intp)
         lib, n = self._choice, len(ids)
-        if lib is not None and n and ids.flags.c_contiguous and ids.itemsize == 8:
+        if lib is not None and n and ids.strides == (8,):  # contiguous 64-bit ids
             # The same cdf as below (see ``_CHOOSE_SOURCE``), the same draw on it.
             if lib.crhil_chart_cdf(self._counts_address, native.address(ids), n, self._cdf_address):
                 k = lib.crhil_chart_pick(self._cdf_address, n, rng.random())

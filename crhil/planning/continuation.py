@@ -98,7 +98,7 @@ class State:
             x = np.concatenate((lam, tau))  # ``Configuration.x`` without its conversions
         else:
             x = Configuration(lam, tau).x
-        x.flags.writeable = False  # one array for every reader (the planner reads it dozens of times)
+        x.setflags(write=False)  # one array for every reader (the planner reads it dozens of times)
         object.__setattr__(self, "_x", x)
 
     @property

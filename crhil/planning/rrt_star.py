@@ -131,7 +131,7 @@ class Tree:
             phi = np.empty((9, 3))
             phi[:6] = self.tangent(i)
             phi[6:] = _EYE3
-            phi.flags.writeable = False
+            phi.setflags(write=False)
             self._bases[i] = phi
         return phi
 

@@ -197,8 +197,9 @@ class Backbone:
     __slots__ = ("positions_m", "length_m", "clearance_m", "_chord_m", "_address")
 
     def __init__(self, positions_m: np.ndarray, length_m: float, clearance_m: float) -> None:
+        # (the nodes ``backbone_m`` copies are C-ordered float64 already; strides, not flags: cheaper)
         if not (type(positions_m) is np.ndarray and positions_m.dtype == np.float64
-                and positions_m.flags.c_contiguous):
+                and positions_m.strides == (24, 8)):
             positions_m = np.ascontiguousarray(positions_m, dtype=float)
         self.positions_m = positions_m
         self.length_m = length_m
