@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from crhil.model.stability import Verdict
-from crhil.model.statics import DEFAULT_MAX_HALVINGS, DEFAULT_MAX_ITERATIONS, Equilibrium, StaticsModel
+from crhil.model.statics import DEFAULT_MAX_HALVINGS, DEFAULT_MAX_ITERATIONS, RCOND_MIN, Equilibrium, StaticsModel
 
 _EYE3 = np.eye(3)
 _UNIT_METRIC = np.ones(9)
@@ -333,7 +333,7 @@ def follow(
             reason, outcome = f"no convergence ({eq.status})", Outcome.LOST
         elif check is not None and block[66] <= 0.0:  # eq.clearance_m
             return ended("collision", Outcome.COLLISION)
-        elif check is not None and not eq.rank_stable:
+        elif check is not None and not block[69] > RCOND_MIN:  # converged, so: not eq.rank_stable
             return ended("rank-deficient F_lambda", Outcome.FOLD)
         elif keep_det_sign and float(block[70]) != start_det_sign:  # eq.det_sign
             return ended("det F_lambda changed sign", Outcome.FOLD)

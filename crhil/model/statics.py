@@ -265,7 +265,10 @@ class StaticsModel:
 
     def check_tau(self, tau: np.ndarray) -> np.ndarray:
         """tau as a (3,) array, or LimitError if outside the robot's limits."""
-        tau = np.array(tau, dtype=float).reshape(-1)  # a copy: results keep it
+        if type(tau) is np.ndarray and tau.dtype == np.float64 and tau.shape == (3,):
+            tau = tau.copy()  # a copy: results keep it (``np.array``'s, without its conversions)
+        else:
+            tau = np.array(tau, dtype=float).reshape(-1)
         t1, t2, length = tau.tolist() if tau.shape == (3,) else (np.nan,) * 3
         t_max, robot = self._t_max, self.robot
         # Plain float comparisons: this sits on every solve's hot path.
@@ -323,12 +326,9 @@ class StaticsModel:
             start, guess_is_lambda0 = _ZERO6, True
         else:
             start = np.asarray(guess, dtype=float).reshape(6)
-        out, states = self._backend.newton(
-            start, guess_is_lambda0, tau, self.params,
-            max_iterations=max_iterations, tolerance_n=tolerance_n,
-            max_halvings=max_halvings, jacobian_guess=jacobian_guess,
-            quasi=quasi_newton, with_shape=with_shape,
-        )
+        # ``Backend.newton`` without its keywords (every solve passes here)
+        out, states = self._backend._solve(start, guess_is_lambda0, tau, self.params, max_iterations, tolerance_n,
+                                           max_halvings, jacobian_guess, quasi_newton, with_shape)
         return Equilibrium(out, tau, states)
 
     def residual_jacobian(self, lam: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

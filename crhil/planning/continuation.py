@@ -113,8 +113,11 @@ class State:
 
     @classmethod
     def of(cls, eq: Equilibrium, model: StaticsModel) -> State:
-        return cls(eq.lam, eq.tau, eq.tip_position_m, eq.clearance_m, eq.det_sign, model.backbone_m(eq),
-                   eq.jacobian_lambda)
+        # ``Equilibrium``'s lam, tip_position_m, clearance_m, det_sign and jacobian_lambda, read from
+        # its block (statics.NEWTON_OUT) without the properties: this runs at every continuation point.
+        block = eq.block
+        return cls(block[0:6] - block[6:12], eq.tau, block[54:57], float(block[66]), float(block[70]),
+                   model.backbone_m(eq), block[18:54].reshape(6, 6, order="F"))
 
 
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:

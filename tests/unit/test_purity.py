@@ -64,11 +64,14 @@ def test_the_check_sees_a_forbidden_import() -> None:
 
 
 # The small hand-written C libraries (the estimator's kernel, the planner's
-# swept test) are built and cached the same way, by one module
-# (documented in crhil/model/native.py); their users only load them.
+# swept test, the Morse index's quick test, the chart choice) are built and
+# cached the same way, by one module (documented in crhil/model/native.py);
+# their users only load them.
 BUILD_ONLY["crhil/model/native.py"] = {"subprocess", "ctypes", "hashlib"}
 BUILD_ONLY["crhil/estimation/kernel.py"] = {"ctypes"}
 BUILD_ONLY["crhil/planning/sweep.py"] = {"ctypes"}
+BUILD_ONLY["crhil/model/stability.py"] = {"ctypes"}
+BUILD_ONLY["crhil/planning/atlas.py"] = {"ctypes"}
 
 
 def _imported_names(path: Path) -> set[str]:
