@@ -115,8 +115,9 @@ def run_bidirectional(
         cid = trees[side].charts[node]
         if cid not in chart_bounds_mm:
             tip = trees[side].states[node].tip_position_m
-            chart_bounds_mm[cid] = float(
-                (np.linalg.norm(tip - start_tip) + np.min(np.linalg.norm(goal_tips - tip, axis=1))) * 1e3)
+            d, g = tip - start_tip, goal_tips - tip
+            # np.linalg.norm's own arithmetic (sqrt of the dot; of the row sums of squares) without its wrapper
+            chart_bounds_mm[cid] = (math.sqrt(d.dot(d)) + float(np.sqrt(np.add.reduce(g * g, axis=1)).min())) * 1e3
         if cid not in side_chart_set[side]:
             side_chart_set[side].add(cid)
             if side_count[side] == len(side_charts[side]):
