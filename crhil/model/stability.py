@@ -160,8 +160,8 @@ def _inverse_iteration(band: np.ndarray, eigenvalue: float) -> np.ndarray:
 # The planner's usual Morse index in one call: the poses copied out of the solve's
 # shape, the compiled ``stability_at_nodes`` called through its ``crhil_call``
 # entry (``Backend.entry_address``), and ``_index``'s first test on its outputs.
-# Python's share of that index was about 15 us a point (a block, six output views,
-# two reductions over the pivots), three times its C's; here it is one call.
+# Around its 28 us of C, Python spent about 7 us a point (a block, six output views,
+# two reductions over the pivots); here it is one call.
 _QUICK_SOURCE = r"""
 #include <math.h>
 #include <stdlib.h>
@@ -248,7 +248,7 @@ def _surely_minimum(model: StaticsModel, eq: Equilibrium) -> bool:
     # The shape (23, N+1) is column-major (``Backend.shape``): each node's column holds its pose first.
     states = eq.node_states
     if states is not None and states.strides[0] == 8:
-        columns, stride, nodes = native.address(states.T), states.shape[0], states.shape[1]
+        columns, stride, nodes = native.address(states.T), states.strides[1] // 8, states.shape[1]
     else:
         poses = model.poses_of(eq)
         if poses is None or poses.strides[0] != 8:
