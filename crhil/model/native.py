@@ -1,11 +1,12 @@
 """Small hand-written C libraries, built once per machine into the compiled-model cache.
 
-The estimator's update kernel (:mod:`crhil.estimation.kernel`) and the
-planner's swept-backbone test (:mod:`crhil.planning.sweep`) each do a few
-hundred flops on arrays of a few dozen doubles, where numpy's per-call
-dispatch costs more than the arithmetic. Each keeps its numpy twin for a
-machine without a C compiler (or with ``CRHIL_NO_COMPILE``), and a test that
-the two agree.
+The estimator's update kernel (:mod:`crhil.estimation.kernel`), the
+planner's swept-backbone test (:mod:`crhil.planning.sweep`), the Morse
+index's quick test (:mod:`crhil.model.stability`) and the chart choice
+(:mod:`crhil.planning.atlas`) each do a few hundred flops on arrays of a few
+dozen doubles, where numpy's per-call dispatch costs more than the
+arithmetic. Each keeps its numpy twin for a machine without a C compiler (or
+with ``CRHIL_NO_COMPILE``), and a test that the two agree.
 
 A library is keyed by a hash of its source, the compiler and the flags, so a
 changed source builds afresh and never loads a stale one. The flags are
@@ -21,10 +22,28 @@ import os
 import subprocess
 from collections.abc import Sequence
 
+import numpy as np
+
 from crhil.model.compiled import _compiler as find_compiler  # the model's lookup: CC, cc, gcc, clang
 from crhil.model.compiled import cache_dir
 
 STRICT_CFLAGS = ("-O2", "-fPIC", "-ffp-contract=off", "-shared")
+
+
+def address(array: np.ndarray) -> int:
+    """The address of a C-contiguous, writable ``array``'s data, for a C routine to read.
+
+    Through the buffer protocol (about 0.3 us), where ``ndarray.ctypes.data``
+    builds a helper object first (1.2-1.6 us): the planner passes a few
+    thousand arrays a plan. Any other array takes ``ctypes.data``.
+    """
+    try:
+        return _addressof(_char_from_buffer(array))
+    except (TypeError, ValueError, BufferError):
+        return int(array.ctypes.data)
+
+
+_addressof, _char_from_buffer = ctypes.addressof, ctypes.c_char.from_buffer  # looked up once
 
 
 def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ctypes.CDLL:
@@ -60,4 +79,4 @@ def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ct
     return ctypes.CDLL(str(target))
 
 
-__all__ = ["STRICT_CFLAGS", "build"]
+__all__ = ["STRICT_CFLAGS", "address", "build"]
