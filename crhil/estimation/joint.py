@@ -295,7 +295,7 @@ class JointEstimator:
         tau, var, y, s = [], [], [], []
         spike = 0.0
         for i, (t_i, v_i, r_i, d_i, f_i) in enumerate(zip(self._tau.tolist(), self._tau_var.tolist(),
-                                                           self._tau_r_list, dtau.tolist(), self._drive_floor)):
+                                                           self._tau_r_list, dtau.tolist(), self._drive_floor, strict=True)):
             t_i += d_i
             v_i += (f_i + self._drive_fraction * abs(d_i)) ** 2  # ManifoldEstimator.drive_std
             y_i = z[i] - t_i if read[i] else 0.0

@@ -22,7 +22,13 @@ from typing import Any
 import numpy as np
 
 from crhil.model.stability import Verdict
-from crhil.model.statics import DEFAULT_MAX_HALVINGS, DEFAULT_MAX_ITERATIONS, RCOND_MIN, Equilibrium, StaticsModel
+from crhil.model.statics import (
+    DEFAULT_MAX_HALVINGS,
+    DEFAULT_MAX_ITERATIONS,
+    RCOND_MIN,
+    Equilibrium,
+    StaticsModel,
+)
 
 _EYE3 = np.eye(3)
 _UNIT_METRIC = np.ones(9)

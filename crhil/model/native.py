@@ -20,6 +20,7 @@ import ctypes
 import hashlib
 import os
 import subprocess
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -44,6 +45,18 @@ def address(array: np.ndarray) -> int:
 
 
 _addressof, _char_from_buffer = ctypes.addressof, ctypes.c_char.from_buffer  # looked up once
+
+
+def optional_build(prefix: str, source: str, what: str) -> ctypes.CDLL | None:
+    """``build``'s library, or None where there is no compiler (or ``CRHIL_NO_COMPILE``) and, with a
+    warning naming ``what``, where the build fails: ``what`` then runs on its numpy twin."""
+    if find_compiler() is None:
+        return None
+    try:
+        return build(prefix, source)
+    except (OSError, RuntimeError) as exc:
+        warnings.warn(f"building {what} failed ({exc}): it runs on numpy", RuntimeWarning, stacklevel=3)
+        return None
 
 
 def build(prefix: str, source: str, cflags: Sequence[str] = STRICT_CFLAGS) -> ctypes.CDLL:

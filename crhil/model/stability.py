@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import ctypes
 import enum
-import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -25,7 +24,6 @@ from scipy.linalg import eig_banded, solve_banded
 
 from crhil.model import native
 from crhil.model.compiled import Backend
-from crhil.model.compiled import _compiler as find_compiler
 from crhil.model.statics import Equilibrium, StaticsModel
 
 _MIN, _MAX = np.minimum.reduce, np.maximum.reduce
@@ -210,13 +208,8 @@ int crhil_morse_quick(void *fn, const double *states, int stride, int nodes, dou
 
 @lru_cache(maxsize=1)
 def _quick_library() -> ctypes.CDLL | None:
-    if find_compiler() is None:
-        return None
-    try:
-        lib = native.build("crhil_morse", _QUICK_SOURCE)
-    except (OSError, RuntimeError) as exc:
-        warnings.warn(f"building the Morse index's quick test failed ({exc}): it runs on numpy",
-                      RuntimeWarning, stacklevel=3)
+    lib = native.optional_build("crhil_morse", _QUICK_SOURCE, "the Morse index's quick test")
+    if lib is None:
         return None
     lib.crhil_morse_quick.restype = ctypes.c_int
     lib.crhil_morse_quick.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double,

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import ctypes
 import math
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -40,7 +39,6 @@ from functools import lru_cache
 import numpy as np
 
 from crhil.model import native
-from crhil.model.compiled import _compiler as find_compiler
 
 # np.einsum with optimize=False is this call behind a Python wrapper that
 # costs a third of it on the planner's (n, 9) searches, thousands per plan.
@@ -94,12 +92,8 @@ int crhil_chart_pick(const double *cdf, int n, double u)
 
 @lru_cache(maxsize=1)
 def _choose_library() -> ctypes.CDLL | None:
-    if find_compiler() is None:
-        return None
-    try:
-        lib = native.build("crhil_chart_choice", _CHOOSE_SOURCE)
-    except (OSError, RuntimeError) as exc:
-        warnings.warn(f"building the chart choice failed ({exc}): it runs on numpy", RuntimeWarning, stacklevel=3)
+    lib = native.optional_build("crhil_chart_choice", _CHOOSE_SOURCE, "the chart choice")
+    if lib is None:
         return None
     lib.crhil_chart_cdf.restype = ctypes.c_int
     lib.crhil_chart_cdf.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]

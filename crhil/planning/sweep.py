@@ -29,13 +29,11 @@ from __future__ import annotations
 
 import ctypes
 import math
-import warnings
 from functools import lru_cache
 
 import numpy as np
 
 from crhil.model import World, native
-from crhil.model.compiled import _compiler as find_compiler
 
 _C_SOURCE = r"""
 #include <math.h>
@@ -111,13 +109,8 @@ MAX_STEPS = 511  # the C routine's stack arrays hold 2 (n + 1) <= 1024 pairs
 
 @lru_cache(maxsize=1)
 def _library() -> ctypes.CDLL | None:
-    if find_compiler() is None:
-        return None
-    try:
-        lib = native.build("crhil_sweep", _C_SOURCE)
-    except (OSError, RuntimeError) as exc:
-        warnings.warn(f"building the swept-backbone test failed ({exc}): it runs on numpy",
-                      RuntimeWarning, stacklevel=3)
+    lib = native.optional_build("crhil_sweep", _C_SOURCE, "the swept-backbone test")
+    if lib is None:
         return None
     lib.crhil_longest_chord.restype = ctypes.c_double
     lib.crhil_longest_chord.argtypes = [ctypes.c_void_p, ctypes.c_int]

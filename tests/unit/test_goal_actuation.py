@@ -37,8 +37,8 @@ def test_an_unreachable_goal_is_none() -> None:
 def test_the_goal_is_found_where_the_world_has_moved_its_branch_off_the_goal_tau() -> None:
     from dataclasses import replace
 
-    from crhil.execution.goal import goal_search
     from crhil.bench.statics import bundled_problem
+    from crhil.execution.goal import goal_search
 
     problem = bundled_problem("branches")
     assert problem.goal is not None
