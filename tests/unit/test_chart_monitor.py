@@ -23,6 +23,15 @@ def plan_and_model():
     return plan, model
 
 
+def _far_estimate(plan, model, k: int):
+    """An estimate at the path's node ``k`` moved in tau, its lambda far off: no chart of the path
+    holds it. (The two-tree planner's atlas reaches 1x this offset; 1.5x is off it.)"""
+    tau = plan.taus[k] + np.array([3.0, -3.0, 0.0])
+    eq = model.solve(tau, plan.lams[k])
+    assert eq.rank_valid
+    return _Update(eq.lam + 1.5 * np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau), tau
+
+
 def test_estimates_on_the_path_stay_in_its_charts(plan_and_model) -> None:
     plan, model = plan_and_model
     monitor = ChartMonitor(plan, model)
@@ -38,12 +47,7 @@ def test_an_estimate_off_the_charts_triggers_a_smooth_replan(plan_and_model) -> 
     events = []
     monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append(kind))
     k = 2
-    # Same tau, lambda far off: no chart of the path is valid there. (The
-    # two-tree planner's atlas reaches 1x this offset; 1.5x is off it.)
-    tau = plan.taus[k] + np.array([3.0, -3.0, 0.0])
-    eq = model.solve(tau, plan.lams[k])
-    assert eq.rank_valid
-    far = _Update(eq.lam + 1.5 * np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
+    far, tau = _far_estimate(plan, model, k)
     assert monitor.locate(np.concatenate([far.lam, far.tau]), k) is None
     state = MotionState(position=tau, velocity=np.array([1.0, 0.5, 0.0]), acceleration=np.zeros(3))
     traj = monitor.on_estimate(2.0, far, state)
@@ -214,10 +218,7 @@ def test_a_replan_is_deferred_when_the_world_puts_its_start_off_the_estimate(pla
     plan, model = plan_and_model
     events = []
     monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append(kind))
-    k = 2
-    tau = plan.taus[k] + np.array([3.0, -3.0, 0.0])
-    eq = model.solve(tau, plan.lams[k])
-    far = _Update(eq.lam + 1.5 * np.array([0.0, 0.3, 0.0, 5.0, 0.0, 0.0]), tau)
+    far, tau = _far_estimate(plan, model, 2)
     # An estimate sure of its lambda to 1 mN: the equilibrium Newton finds from it there is far
     # beyond its sigma (the estimated world has none near it), so no plan starts from that one.
     far.covariance = np.eye(9) * 1e-6
