@@ -384,7 +384,6 @@ class ChartMonitor:
             # The estimated world has no usable equilibrium near the estimate at its tau (that
             # world lacks the robot's branch there): a plan from what it has would start where
             # the robot is not. The path goes on; the charts and the next world estimates decide.
-            self._ahead_fails_at = None
             self._quiet_until_s = t_s + s.cooldown_s
             self._event("replan_deferred", "the estimated world has no usable equilibrium near the estimate: "
                         "not planning from there; following the path")
