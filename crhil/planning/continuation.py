@@ -49,7 +49,7 @@ import numpy as np
 from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
 from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome, follow
 from crhil.model.configuration import Configuration
-from crhil.planning import sweep
+from crhil.planning import edge_loop, sweep
 from crhil.planning.atlas import Metric
 
 
@@ -315,6 +315,16 @@ def continue_edge(
         keeps the progress the solves already paid for.
     """
     follow_settings = settings.follow_settings(max_halvings, max_iterations)
+    compiled = edge_loop.follow_edge(model, parent, tau_target, settings.check, follow_settings, slope,
+                                     metric.diagonal, lam_target)
+    if compiled is not None:
+        rows, _, outcome, reason, solves = compiled
+        states = tuple(State(*fields) for fields in edge_loop.state_rows(rows, model.layout.n_steps + 1))
+        if outcome is Outcome.REACHED:
+            return Edge(True, states, _cost_mm(parent, states), solves)
+        if partial and states and reason != ARRIVED_ELSEWHERE:
+            return Edge(True, states, _cost_mm(parent, states), solves, reason, truncated=True)
+        return Edge(False, (), 0.0, solves, reason)
 
     def state_of(eq: Equilibrium) -> State:
         return State.of(eq, model)

@@ -227,9 +227,14 @@ def test_the_corrector_is_undamped_and_a_step_it_cannot_descend_is_halved(scenar
     np.testing.assert_allclose(edge.end.lam, edge_damped.end.lam, atol=1e-8)
 
 
-def test_the_corrector_first_steps_on_the_previous_points_jacobian(scenario2):
+def test_the_corrector_first_steps_on_the_previous_points_jacobian(scenario2, monkeypatch):
     """``reuse_jacobian``: each solve's first Newton step takes the previous point's exact F_lambda (one
-    residual evaluation, no Jacobian, at the predictor), and the edge reaches the same branch."""
+    residual evaluation, no Jacobian, at the predictor), and the edge reaches the same branch.
+    The solves are counted on the Python continuation (the compiled one, which gives the same edges,
+    ``test_edge_loop.py``, calls the solver from C)."""
+    from crhil.planning import edge_loop
+
+    monkeypatch.setattr(edge_loop, "follow_edge", lambda *a, **k: None)
     model = _model(scenario2)
     a = State.of(model.solve(np.array(scenario2.start.tau), scenario2.start.lambda_guess), model)
     assert a.jacobian_lambda is not None

@@ -8,7 +8,7 @@ import pytest
 
 from crhil.model import StaticsModel
 from crhil.planning import continuation as cont
-from crhil.planning import sweep
+from crhil.planning import edge_loop, sweep
 
 
 def _pointwise(model, a, b) -> bool:  # type: ignore[no-untyped-def]
@@ -105,7 +105,7 @@ def test_the_backbone_is_the_shapes_nodes(states):
 
 def test_without_a_compiler_the_planners_edges_are_the_same(monkeypatch):
     """A machine without a C compiler checks every step with the numpy twin, and gets the same edges:
-    near the bar, where the swept test cuts steps short."""
+    near the bar, where the swept test cuts steps short (the compiled continuation too)."""
     from crhil.bench.statics import bundled_problem
     from crhil.planning.atlas import Metric
     from crhil.planning.settings import default_config
@@ -137,7 +137,11 @@ def test_without_a_compiler_the_planners_edges_are_the_same(monkeypatch):
             out.append((e.valid, e.reason, e.truncated, [float(x.tau[2]) for x in e.states]))
         return out
 
+    looped = edges()  # the compiled continuation calls the C routine itself
+    assert not verdicts
+    monkeypatch.setattr(edge_loop, "follow_edge", lambda *a, **k: None)  # the Python continuation
     compiled, compiled_verdicts = edges(), list(verdicts)
+    assert compiled == looped
     verdicts.clear()
     monkeypatch.setattr(sweep, "_library", lambda: None)
     assert not cont.State.of(eq, model).backbone._address
