@@ -120,6 +120,31 @@ class State:
                    model.backbone_m(eq), block[18:54].reshape(6, 6, order="F"))
 
 
+_set = object.__setattr__
+
+
+def _states_at(rows: list[tuple[object, ...]]) -> tuple[State, ...]:
+    """The compiled continuation's points as ``State``\\ s (``edge_loop.state_rows``): its x, tip, clearance,
+    det sign, nodes and their address, and F_lambda, views of its block, set without ``__post_init__``'s
+    copies and checks (the same values: x is (lambda, tau) already, the nodes C-ordered float64)."""
+    made = []
+    new = State.__new__
+    for x, tip, clearance, det_sign, nodes, address, jacobian in rows:
+        state = new(State)
+        x.setflags(write=False)  # type: ignore[attr-defined]
+        _set(state, "lam", x[:6])  # type: ignore[index]
+        _set(state, "tau", x[6:])  # type: ignore[index]
+        _set(state, "tip_position_m", tip)
+        _set(state, "clearance_m", clearance)
+        _set(state, "det_sign", det_sign)
+        _set(state, "positions_m", nodes)
+        _set(state, "jacobian_lambda", jacobian)
+        _set(state, "backbone", sweep.Backbone.at(nodes, float(x[8]), clearance, address))  # type: ignore[index,arg-type]
+        _set(state, "_x", x)
+        made.append(state)
+    return tuple(made)
+
+
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
     """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid
     (:mod:`crhil.planning.sweep`)."""
@@ -319,7 +344,7 @@ def continue_edge(
                                      metric.diagonal, lam_target)
     if compiled is not None:
         rows, _, outcome, reason, solves = compiled
-        states = tuple(State(*fields) for fields in edge_loop.state_rows(rows, model.layout.n_steps + 1))
+        states = _states_at(edge_loop.state_rows(rows, model.layout.n_steps + 1))
         if outcome is Outcome.REACHED:
             return Edge(True, states, _cost_mm(parent, states), solves)
         if partial and states and reason != ARRIVED_ELSEWHERE:

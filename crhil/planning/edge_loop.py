@@ -29,14 +29,13 @@ that happens in none of a plan's edges.
 from __future__ import annotations
 
 import ctypes
-import math
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from crhil.model import Check, StabilityMode, StaticsModel, native
-from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome, _norm
+from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome
 from crhil.model.compiled import NEWTON_OUT_SIZE, STATUS_NAMES
 from crhil.model.stability import PIVOT_RTOL, _quick_library
 from crhil.model.statics import DEFAULT_TOLERANCE_N, RCOND_MIN
@@ -66,12 +65,12 @@ struct context {
 
 /* io: the edge's inputs, then its outputs (edge_loop.py names the offsets). */
 enum { LAM = 0, TAU = 6, TAU_TO = 9, SLOPE = 12, LAM_TO = 18, HAS_LAM_TO = 24, DET = 25, CLEAR = 26, LENGTH = 27,
-       BASE_H = 28, FLOOR = 29, MAX_HALVINGS = 30, MAX_ITERATIONS = 31, MAX_CORRECTION = 32, MATCH = 33,
-       KEEP_DET = 34, REUSE_J = 35, NEWTON_HALVINGS = 36, QUASI = 37, TOL = 38,
-       OUTCOME = 40, REASON = 41, SOLVES = 42, COUNT = 43, LAST_STATUS = 44 };
-/* A slot of the block: the solve's output (74), its input (14: guess, tau, options), lambda (6), the
-   backbone's nodes (nodes x 3, row-major). */
-enum { S_OUT = 0, S_IN = 74, S_LAM = 88, S_NODES = 94 };
+       STEP = 30, BETWEEN_HALVINGS = 31, MAX_HALVINGS = 32, MAX_ITERATIONS = 33, MAX_CORRECTION = 34, MATCH = 35,
+       KEEP_DET = 36, REUSE_J = 37, NEWTON_HALVINGS = 38, QUASI = 39, TOL = 40,
+       OUTCOME = 42, REASON = 43, SOLVES = 44, COUNT = 45, LAST_STATUS = 46 };
+/* A slot of the block: the solve's output (74), its input (14: guess, tau, options), lambda and tau
+   (9, the point's x), the backbone's nodes (nodes x 3, row-major). */
+enum { S_OUT = 0, S_IN = 74, S_X = 88, S_NODES = 97 };
 enum { REACHED = 0, FOLD = 1, COLLISION = 3, LOST = 4 };
 enum { R_NONE = 0, R_NO_CONVERGENCE, R_COLLISION, R_RANK, R_DET, R_JUMP, R_SWEPT, R_ELSEWHERE };
 
@@ -105,16 +104,29 @@ int crhil_follow_edge(const struct context *c, double *io, const double *parent_
     const double *slope = io + SLOPE, *tau_from = io + TAU, *lam_to = io + LAM_TO;
     const double *prev_lam = io + LAM, *prev_tau = io + TAU, *prev_jac = parent_jacobian, *prev_nodes = parent_nodes;
     double prev_clear = io[CLEAR], prev_length = io[LENGTH], start_det = io[DET];
-    const double base_h = io[BASE_H], floor_h = io[FLOOR], max_correction = io[MAX_CORRECTION];
+    const double max_correction = io[MAX_CORRECTION];
     const int max_halvings = (int)io[MAX_HALVINGS], keep_det = io[KEEP_DET] != 0.0, reuse = io[REUSE_J] != 0.0;
     const int has_lam_to = io[HAS_LAM_TO] != 0.0;
-    double dtau[3], secant[6], prev_s = 0.0, h = base_h;
+    double dtau[3], secant[6], prev_s = 0.0;
     int has_secant = 0, halvings = 0, halved_between = 0, solves = 0, count = 0, status = 0;
     int outcome = REACHED, reason = R_NONE, verdict = 0;
     for (int i = 0; i < 3; ++i) dtau[i] = io[TAU_TO + i] - tau_from[i];
+    /* follow's step count: max(1, ceil(||(slope, dtau)||_M / step)), unless the quotient is too
+       close to a whole number to tell */
+    double slope_m = norm_m(w_lam, slope, 6), dtau_m = norm_m(w_tau, dtau, 3);
+    double steps = sqrt(slope_m * slope_m + dtau_m * dtau_m) / io[STEP];
+    if (!isfinite(steps)) { free(shape); return -1; }
+    double n = 1.0;
+    if (steps > 1.0 - MARGIN) {
+        double whole = floor(steps), frac = steps - whole;
+        if (frac < MARGIN * steps || 1.0 - frac < MARGIN * steps) { free(shape); return -1; }
+        n = whole + 1.0;
+    }
+    const double base_h = 1.0 / n, floor_h = 1.5 * base_h / pow(2.0, io[BETWEEN_HALVINGS]);
+    double h = base_h;
     while (prev_s < 1.0 - 1e-12) {
         if (count >= capacity) { verdict = -1; break; }
-        double *out = block + (size_t)slot * count, *in = out + S_IN, *lam = out + S_LAM, *pos = out + S_NODES;
+        double *out = block + (size_t)slot * count, *in = out + S_IN, *lam = out + S_X, *pos = out + S_NODES;
         double s = prev_s + h;
         if (!(s < 1.0)) s = 1.0;  /* min(1.0, prev_s + h) */
         const double *rate = has_secant ? secant : slope;
@@ -183,6 +195,7 @@ int crhil_follow_edge(const struct context *c, double *io, const double *parent_
             for (int i = 0; i < 6; ++i) secant[i] = (lam[i] - prev_lam[i]) / step;
             has_secant = 1;
         }
+        for (int i = 0; i < 3; ++i) lam[6 + i] = in[6 + i];
         ++count;
         prev_lam = lam, prev_tau = in + 6, prev_jac = out + 18, prev_nodes = pos;
         prev_clear = out[66], prev_length = in[8], prev_s = s;
@@ -204,11 +217,13 @@ int crhil_follow_edge(const struct context *c, double *io, const double *parent_
 """
 
 # io's offsets (the C enum)
-_IO_SIZE = 45
-_SETTINGS = slice(30, 39)
-_OUT = slice(40, 45)
-# A slot: the solve's output block, its input, lambda, the nodes.
-_S_IN, _S_LAM, _S_NODES = NEWTON_OUT_SIZE, NEWTON_OUT_SIZE + 14, NEWTON_OUT_SIZE + 20
+_IO_SIZE = 47
+_SETTINGS = slice(30, 41)
+_OUT = slice(42, 47)
+# A slot: the solve's output block, its input, (lambda, tau), the nodes.
+_S_IN, _S_X, _S_NODES = NEWTON_OUT_SIZE, NEWTON_OUT_SIZE + 14, NEWTON_OUT_SIZE + 23
+# Points a block holds; an edge that keeps more is followed in Python (none of a plan's do).
+CAPACITY = 64
 
 _OUTCOMES = {0: Outcome.REACHED, 1: Outcome.FOLD, 3: Outcome.COLLISION, 4: Outcome.LOST}
 SWEPT_REASON = "backbone moved farther than its clearance allows"
@@ -292,7 +307,7 @@ def _settings_row(settings: FollowSettings) -> np.ndarray:
     row = _settings_rows.get(settings)
     if row is None:
         row = _settings_rows[settings] = np.array(
-            [settings.max_halvings, settings.max_iterations, settings.max_correction, settings.match_tolerance,
+            [settings.step, settings.between_halvings, settings.max_halvings, settings.max_iterations, settings.max_correction, settings.match_tolerance,
              settings.keep_det_sign, settings.reuse_jacobian, settings.newton_halvings, settings.quasi_newton,
              DEFAULT_TOLERANCE_N], dtype=float)
     return row
@@ -319,12 +334,6 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
     loop = _loop_for(model, weights, check.mode is StabilityMode.ENERGY)
     if loop is None:
         return None
-    tau_to, slope = np.asarray(tau_to, dtype=float), np.asarray(slope, dtype=float)
-    # ``follow``'s step count, in its own arithmetic.
-    dtau = tau_to - start.tau
-    lam_part = _norm(weights[:6], slope) ** 2
-    n = max(1, math.ceil(math.sqrt(lam_part + _norm(weights[6:], dtau) ** 2) / settings.step))
-    base_h = 1.0 / n
     io = np.empty(_IO_SIZE)
     io[0:6] = start.lam
     io[6:9] = start.tau
@@ -333,14 +342,12 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
     if lam_to is not None:
         io[18:24] = lam_to
     io[24] = lam_to is not None
-    io[25:30] = (start.det_sign, backbone.clearance_m, backbone.length_m, base_h,
-                 1.5 * base_h / 2.0 ** settings.between_halvings)
+    io[25:28] = (start.det_sign, backbone.clearance_m, backbone.length_m)
     io[_SETTINGS] = _settings_row(settings)
-    capacity = 2 * n + 8
-    block = np.empty((capacity, loop.slot))
+    block = np.empty((CAPACITY, loop.slot))
     jacobian = start.jacobian_lambda
     if loop.follow(loop.address, native.address(io), 0 if jacobian is None else native.address(jacobian.T),
-                   backbone._address, native.address(block), capacity) != 0:
+                   backbone._address, native.address(block), CAPACITY) != 0:
         return None
     outcome, reason, solves, count, status = (int(v) for v in io[_OUT].tolist())
     why = _REASONS[reason]
@@ -349,12 +356,14 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
     return block[:count].copy() if count else block[:0], count, _OUTCOMES[outcome], why, solves
 
 
-def state_rows(rows: np.ndarray, nodes: int) -> list[tuple[np.ndarray, ...]]:
-    """Each accepted point's (lambda, tau, tip, clearance, det sign, nodes (N+1, 3), F_lambda (6, 6)) views."""
+def state_rows(rows: np.ndarray, nodes: int) -> list[tuple[Any, ...]]:
+    """Each accepted point's x = (lambda, tau) (9,), tip (3,) [m], clearance [m], det sign, nodes (N+1, 3) [m]
+    with their address, and F_lambda (6, 6): views of ``rows``."""
     made = []
-    for row in rows:
-        made.append((row[_S_LAM:_S_NODES], row[_S_IN + 6:_S_IN + 9], row[54:57], float(row[66]), float(row[70]),
-                     row[_S_NODES:].reshape(nodes, 3), row[18:54].reshape(6, 6, order="F")))
+    base, size = native.address(rows), 8 * rows.shape[1] if rows.ndim == 2 else 0
+    for k, row in enumerate(rows):
+        made.append((row[_S_X:_S_NODES], row[54:57], float(row[66]), float(row[70]), row[_S_NODES:].reshape(nodes, 3),
+                     base + k * size + 8 * _S_NODES, row[18:54].reshape(6, 6, order="F")))
     return made
 
 

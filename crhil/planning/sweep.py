@@ -201,6 +201,15 @@ class Backbone:
         n = positions_m.shape[0] - 1
         self._address = native.address(positions_m) if 1 <= n <= MAX_STEPS and _library() is not None else 0
 
+    @classmethod
+    def at(cls, positions_m: np.ndarray, length_m: float, clearance_m: float, address: int) -> Backbone:
+        """A backbone of C-ordered float64 nodes whose address the caller knows (the compiled
+        continuation's points), without ``__init__``'s checks."""
+        made = cls.__new__(cls)
+        made.positions_m, made.length_m, made.clearance_m, made._chord_m = positions_m, length_m, clearance_m, None
+        made._address = address
+        return made
+
     @property
     def chord_m(self) -> float:
         """The longest distance between consecutive nodes [m]."""
