@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
+from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, native
 from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome, follow
 from crhil.model.configuration import Configuration
 from crhil.planning import edge_loop, sweep
@@ -123,25 +123,30 @@ class State:
 _set = object.__setattr__
 
 
-def _states_at(rows: list[tuple[object, ...]]) -> tuple[State, ...]:
-    """The compiled continuation's points as ``State``\\ s (``edge_loop.state_rows``): its x, tip, clearance,
-    det sign, nodes and their address, and F_lambda, views of its block, set without ``__post_init__``'s
-    copies and checks (the same values: x is (lambda, tau) already, the nodes C-ordered float64)."""
+def _states_at(rows: np.ndarray, nodes: int) -> tuple[State, ...]:
+    """The compiled continuation's points (rows of its block, ``edge_loop.follow_edge``) as ``State``\\ s:
+    x, tip, F_lambda and the nodes are views of the block, set without ``__post_init__``'s copies and
+    checks (the same values: x is (lambda, tau) already, the nodes C-ordered float64 at a known address)."""
     made = []
-    new = State.__new__
-    for x, tip, clearance, det_sign, nodes, address, jacobian in rows:
+    new, backbone = State.__new__, sweep.Backbone.at
+    address, size = native.address(rows) + 8 * edge_loop.ROW_NODES, 8 * rows.shape[1]
+    x_at, nodes_at = edge_loop.ROW_X, edge_loop.ROW_NODES
+    for row in rows:
         state = new(State)
-        x.setflags(write=False)  # type: ignore[attr-defined]
-        _set(state, "lam", x[:6])  # type: ignore[index]
-        _set(state, "tau", x[6:])  # type: ignore[index]
-        _set(state, "tip_position_m", tip)
+        x = row[x_at:nodes_at]
+        x.setflags(write=False)
+        positions, clearance = row[nodes_at:].reshape(nodes, 3), float(row[66])
+        _set(state, "lam", x[:6])
+        _set(state, "tau", x[6:])
+        _set(state, "tip_position_m", row[54:57])
         _set(state, "clearance_m", clearance)
-        _set(state, "det_sign", det_sign)
-        _set(state, "positions_m", nodes)
-        _set(state, "jacobian_lambda", jacobian)
-        _set(state, "backbone", sweep.Backbone.at(nodes, float(x[8]), clearance, address))  # type: ignore[index,arg-type]
+        _set(state, "det_sign", float(row[70]))
+        _set(state, "positions_m", positions)
+        _set(state, "jacobian_lambda", row[18:54].reshape(6, 6, order="F"))
+        _set(state, "backbone", backbone(positions, float(x[8]), clearance, address))
         _set(state, "_x", x)
         made.append(state)
+        address += size
     return tuple(made)
 
 
@@ -343,11 +348,12 @@ def continue_edge(
     compiled = edge_loop.follow_edge(model, parent, tau_target, settings.check, follow_settings, slope,
                                      metric.diagonal, lam_target)
     if compiled is not None:
-        rows, _, outcome, reason, solves = compiled
-        states = _states_at(edge_loop.state_rows(rows, model.layout.n_steps + 1))
+        rows, count, outcome, reason, solves = compiled
         if outcome is Outcome.REACHED:
+            states = _states_at(rows, model.layout.n_steps + 1)
             return Edge(True, states, _cost_mm(parent, states), solves)
-        if partial and states and reason != ARRIVED_ELSEWHERE:
+        if partial and count and reason != ARRIVED_ELSEWHERE:
+            states = _states_at(rows, model.layout.n_steps + 1)
             return Edge(True, states, _cost_mm(parent, states), solves, reason, truncated=True)
         return Edge(False, (), 0.0, solves, reason)
 

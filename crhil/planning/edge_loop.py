@@ -220,8 +220,11 @@ int crhil_follow_edge(const struct context *c, double *io, const double *parent_
 _IO_SIZE = 47
 _SETTINGS = slice(30, 41)
 _OUT = slice(42, 47)
-# A slot: the solve's output block, its input, (lambda, tau), the nodes.
-_S_IN, _S_X, _S_NODES = NEWTON_OUT_SIZE, NEWTON_OUT_SIZE + 14, NEWTON_OUT_SIZE + 23
+# A row of the block (a slot): the solve's output block (``NEWTON_OUT``: the tip at 54:57, the
+# clearance at 66, the det sign at 70, F_lambda at 18:54), its input, x = (lambda, tau), the nodes.
+_S_IN = NEWTON_OUT_SIZE
+ROW_X = NEWTON_OUT_SIZE + 14
+ROW_NODES = ROW_X + 9
 # Points a block holds; an edge that keeps more is followed in Python (none of a plan's do).
 CAPACITY = 64
 
@@ -279,7 +282,7 @@ class _Loop:
         c.rcond_min, c.pivot_rtol = RCOND_MIN, PIVOT_RTOL
         self.address = ctypes.addressof(c)
         self.follow = lib.crhil_follow_edge
-        self.slot = _S_NODES + 3 * c.nodes
+        self.slot = ROW_NODES + 3 * c.nodes
         self.nodes = c.nodes
         self.usable = bool(c.newton and c.swept and (c.quick and c.stability_entry or not energy))
 
@@ -318,8 +321,7 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
                 lam_to: np.ndarray | None) -> tuple[np.ndarray, int, Outcome, str, int] | None:
     """``follow`` of a planner's edge from the ``State`` ``start`` (``continue_edge``'s call), compiled.
 
-    Returns the accepted points as rows of one block (``state_rows`` reads
-    them), how many, the outcome, the reason and the solves spent; None
+    Returns the accepted points as rows of one block (``ROW_X``, ``ROW_NODES``), how many, the outcome, the reason and the solves spent; None
     where this loop does not serve (no compiler, settings it does not
     implement) or is not sure (the module's docstring): then ``follow``
     decides.
@@ -335,8 +337,7 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
     if loop is None:
         return None
     io = np.empty(_IO_SIZE)
-    io[0:6] = start.lam
-    io[6:9] = start.tau
+    io[0:9] = start.x  # (lambda, tau)
     io[9:12] = tau_to
     io[12:18] = slope
     if lam_to is not None:
@@ -349,22 +350,12 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
     if loop.follow(loop.address, native.address(io), 0 if jacobian is None else native.address(jacobian.T),
                    backbone._address, native.address(block), CAPACITY) != 0:
         return None
-    outcome, reason, solves, count, status = (int(v) for v in io[_OUT].tolist())
+    outcome, reason, solves, count, status = map(int, io[_OUT].tolist())
     why = _REASONS[reason]
     if reason == 1:
         why = f"no convergence ({STATUS_NAMES[status]})"
-    return block[:count].copy() if count else block[:0], count, _OUTCOMES[outcome], why, solves
+    # The kept points in a block of their own: the States of a long-lived tree hold views of it.
+    return block[:count].copy(), count, _OUTCOMES[outcome], why, solves
 
 
-def state_rows(rows: np.ndarray, nodes: int) -> list[tuple[Any, ...]]:
-    """Each accepted point's x = (lambda, tau) (9,), tip (3,) [m], clearance [m], det sign, nodes (N+1, 3) [m]
-    with their address, and F_lambda (6, 6): views of ``rows``."""
-    made = []
-    base, size = native.address(rows), 8 * rows.shape[1] if rows.ndim == 2 else 0
-    for k, row in enumerate(rows):
-        made.append((row[_S_X:_S_NODES], row[54:57], float(row[66]), float(row[70]), row[_S_NODES:].reshape(nodes, 3),
-                     base + k * size + 8 * _S_NODES, row[18:54].reshape(6, 6, order="F")))
-    return made
-
-
-__all__ = ["SWEPT_REASON", "follow_edge", "state_rows"]
+__all__ = ["CAPACITY", "ROW_NODES", "ROW_X", "SWEPT_REASON", "follow_edge"]
