@@ -5,8 +5,11 @@ planner's swept-backbone test (:mod:`crhil.planning.sweep`), the Morse
 index's quick test (:mod:`crhil.model.stability`) and the chart choice
 (:mod:`crhil.planning.atlas`) each do a few hundred flops on arrays of a few
 dozen doubles, where numpy's per-call dispatch costs more than the
-arithmetic. Each keeps its numpy twin for a machine without a C compiler (or
-with ``CRHIL_NO_COMPILE``), and a test that the two agree.
+arithmetic; the planner's continuation of an edge
+(:mod:`crhil.planning.edge_loop`) runs the loop around the model's Newton
+solves and those tests, calling them by address. Each keeps its numpy (or
+Python) twin for a machine without a C compiler (or with
+``CRHIL_NO_COMPILE``), and a test that the two agree.
 
 A library is keyed by a hash of its source, the compiler and the flags, so a
 changed source builds afresh and never loads a stale one. The flags are

@@ -324,6 +324,10 @@ def continue_edge(
     """Follow the branch through ``parent`` to ``tau_target`` (``crhil.model.branches.follow``
     with the swept-backbone test between consecutive states).
 
+    Where a C compiler is, the whole continuation is one compiled call
+    (:mod:`crhil.planning.edge_loop`, the same edges to the bit); ``follow``
+    is its twin, and decides wherever that loop is not sure.
+
     Parameters
     ----------
     parent

@@ -287,22 +287,23 @@ class _Loop:
         self.usable = bool(c.newton and c.swept and (c.quick and c.stability_entry or not energy))
 
 
-# The last loop made, by the identity of its model, metric and mode (one tuple: threads swap it whole).
-_last: tuple[Any, ...] = (None, None, None, None)
+# The last loop made, by the identity of its model, parameters, metric and mode (one tuple: threads
+# swap it whole); a plan's edges share all four.
+_last: tuple[Any, ...] = (None, None, None, None, None)
 _settings_rows: dict[FollowSettings, np.ndarray] = {}
 
 
 def _loop_for(model: StaticsModel, weights: np.ndarray, energy: bool) -> _Loop | None:
     global _last
     known = _last
-    if known[0] is model and known[1] is weights and known[2] is energy:
-        return known[3]  # type: ignore[no-any-return]
+    if known[0] is model and known[1] is model.params and known[2] is weights and known[3] is energy:
+        return known[4]  # type: ignore[no-any-return]
     lib = _library()
     loop = None
     if lib is not None and model.compiled and 1 <= model.layout.n_steps <= sweep.MAX_STEPS and sweep.compiled():
         made = _Loop(lib, model, weights, energy)
         loop = made if made.usable else None
-    _last = (model, weights, energy, loop)
+    _last = (model, model.params, weights, energy, loop)
     return loop
 
 

@@ -64,7 +64,8 @@ def test_the_check_sees_a_forbidden_import() -> None:
 
 
 # The small hand-written C libraries (the estimator's kernel, the planner's
-# swept test, the Morse index's quick test, the chart choice) are built and
+# swept test, the Morse index's quick test, the chart choice, the planner's
+# continuation of an edge) are built and
 # cached the same way, by one module (documented in crhil/model/native.py);
 # their users only load them.
 BUILD_ONLY["crhil/model/native.py"] = {"subprocess", "ctypes", "hashlib"}
@@ -72,6 +73,7 @@ BUILD_ONLY["crhil/estimation/kernel.py"] = {"ctypes"}
 BUILD_ONLY["crhil/planning/sweep.py"] = {"ctypes"}
 BUILD_ONLY["crhil/model/stability.py"] = {"ctypes"}
 BUILD_ONLY["crhil/planning/atlas.py"] = {"ctypes"}
+BUILD_ONLY["crhil/planning/edge_loop.py"] = {"ctypes"}
 
 
 def _imported_names(path: Path) -> set[str]:
