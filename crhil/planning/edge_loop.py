@@ -290,7 +290,7 @@ class _Loop:
 # The last loop made, by the identity of its model, parameters, metric and mode (one tuple: threads
 # swap it whole); a plan's edges share all four.
 _last: tuple[Any, ...] = (None, None, None, None, None)
-_settings_rows: dict[FollowSettings, np.ndarray] = {}
+_settings_rows: dict[int, tuple[FollowSettings, np.ndarray]] = {}
 
 
 def _loop_for(model: StaticsModel, weights: np.ndarray, energy: bool) -> _Loop | None:
@@ -308,12 +308,18 @@ def _loop_for(model: StaticsModel, weights: np.ndarray, energy: bool) -> _Loop |
 
 
 def _settings_row(settings: FollowSettings) -> np.ndarray:
-    row = _settings_rows.get(settings)
-    if row is None:
-        row = _settings_rows[settings] = np.array(
-            [settings.step, settings.between_halvings, settings.max_halvings, settings.max_iterations, settings.max_correction, settings.match_tolerance,
-             settings.keep_det_sign, settings.reuse_jacobian, settings.newton_halvings, settings.quasi_newton,
-             DEFAULT_TOLERANCE_N], dtype=float)
+    """io's settings part, made once per settings object (by identity: hashing the frozen settings
+    costs more than the lookup saves; ``ContinuationSettings.follow_settings`` keeps them)."""
+    known = _settings_rows.get(id(settings))
+    if known is not None and known[0] is settings:
+        return known[1]
+    if len(_settings_rows) > 64:  # settings of runs gone
+        _settings_rows.clear()
+    row = np.array([settings.step, settings.between_halvings, settings.max_halvings, settings.max_iterations,
+                    settings.max_correction, settings.match_tolerance, settings.keep_det_sign,
+                    settings.reuse_jacobian, settings.newton_halvings, settings.quasi_newton, DEFAULT_TOLERANCE_N],
+                   dtype=float)
+    _settings_rows[id(settings)] = (settings, row)
     return row
 
 
