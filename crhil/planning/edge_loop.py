@@ -338,7 +338,7 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
             or type(check) is not Check):
         return None
     backbone = start.backbone
-    if not backbone._address or start.jacobian_lambda is None and settings.reuse_jacobian:
+    if not backbone._address:
         return None
     loop = _loop_for(model, weights, check.mode is StabilityMode.ENERGY)
     if loop is None:
@@ -354,6 +354,9 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
     io[_SETTINGS] = _settings_row(settings)
     block = np.empty((CAPACITY, loop.slot))
     jacobian = start.jacobian_lambda
+    if jacobian is not None and not (type(jacobian) is np.ndarray and jacobian.dtype == np.float64
+                                     and jacobian.strides == (8, 48)):
+        jacobian = np.asfortranarray(jacobian, dtype=float)  # the loop reads it column-major, as crhil_newton does
     if loop.follow(loop.address, native.address(io), 0 if jacobian is None else native.address(jacobian.T),
                    backbone._address, native.address(block), CAPACITY) != 0:
         return None

@@ -82,3 +82,24 @@ def test_the_compiled_continuation_gives_the_python_edges(request, monkeypatch, 
     else:
         assert served < 160  # some handed back
     assert reasons["reached"] > 20 and len(reasons) >= 3, reasons  # successes and several kinds of failure
+
+
+def test_a_state_made_by_hand_gives_the_same_edges(scenario2, monkeypatch) -> None:
+    """A ``State`` built from its fields (a row-major F_lambda, no F_lambda at all) starts the same
+    compiled edges as the Python loop's."""
+    model = StaticsModel(scenario2.robot, scenario2.world, n_steps=scenario2.n_steps)
+    config = config_from_mapping(scenario2.planner, "scenario2", max_nodes=300)
+    run = open_run(model, scenario2.start, [scenario2.goal], config, None, 0)
+    root = run.root
+    fields = (root.lam.copy(), root.tau.copy(), root.tip_position_m.copy(), root.clearance_m, root.det_sign,
+              root.positions_m.copy())
+    tangent = run.tangent_at(root)
+    tau = root.tau + np.array([6.0, -4.0, 0.003])
+    for jacobian in (np.ascontiguousarray(root.jacobian_lambda), None):
+        start = continuation.State(*fields, jacobian)
+        args = (model, start, tau, tangent @ (tau - root.tau), run.metric, run.settings)
+        assert edge_loop.follow_edge(model, start, tau, run.settings.check, run.settings.follow_settings(),
+                                     args[3], run.metric.diagonal, None) is not None
+        edge = continuation.continue_edge(*args, partial=True)
+        assert edge.valid and len(edge.states) >= 2
+        _same_edges(edge, _python_edge(monkeypatch, *args, partial=True))
