@@ -156,7 +156,7 @@ def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
     return sweep.swept_clear(model.world, a.backbone, b.backbone)
 
 
-_SWEPT = "backbone moved farther than its clearance allows"
+_SWEPT = edge_loop.SWEPT_REASON
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -229,7 +229,7 @@ ROW_NODES = ROW_X + 9
 CAPACITY = 64
 
 _OUTCOMES = {0: Outcome.REACHED, 1: Outcome.FOLD, 3: Outcome.COLLISION, 4: Outcome.LOST}
-SWEPT_REASON = "backbone moved farther than its clearance allows"
+SWEPT_REASON = "backbone moved farther than its clearance allows"  # the swept test's refusal, both loops
 _REASONS = ("", "no convergence", "collision", "rank-deficient F_lambda", "det F_lambda changed sign", "branch jump",
             SWEPT_REASON, ARRIVED_ELSEWHERE)
 
@@ -283,7 +283,6 @@ class _Loop:
         self.address = ctypes.addressof(c)
         self.follow = lib.crhil_follow_edge
         self.slot = ROW_NODES + 3 * c.nodes
-        self.nodes = c.nodes
         self.usable = bool(c.newton and c.swept and (c.quick and c.stability_entry or not energy))
 
 
@@ -328,8 +327,9 @@ def follow_edge(model: StaticsModel, start: Any, tau_to: np.ndarray, check: Chec
                 lam_to: np.ndarray | None) -> tuple[np.ndarray, int, Outcome, str, int] | None:
     """``follow`` of a planner's edge from the ``State`` ``start`` (``continue_edge``'s call), compiled.
 
-    Returns the accepted points as rows of one block (``ROW_X``, ``ROW_NODES``), how many, the outcome, the reason and the solves spent; None
-    where this loop does not serve (no compiler, settings it does not
+    Returns the accepted points as rows of one block (``ROW_X``,
+    ``ROW_NODES``), how many, the outcome, the reason and the solves spent;
+    None where this loop does not serve (no compiler, settings it does not
     implement) or is not sure (the module's docstring): then ``follow``
     decides.
     """
