@@ -46,10 +46,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel
+from crhil.model import Check, Equilibrium, StabilityMode, StaticsModel, native
 from crhil.model.branches import ARRIVED_ELSEWHERE, FollowSettings, Outcome, follow
 from crhil.model.configuration import Configuration
-from crhil.planning import sweep
+from crhil.planning import edge_loop, sweep
 from crhil.planning.atlas import Metric
 
 
@@ -120,13 +120,43 @@ class State:
                    model.backbone_m(eq), block[18:54].reshape(6, 6, order="F"))
 
 
+_set = object.__setattr__
+
+
+def _states_at(rows: np.ndarray, nodes: int) -> tuple[State, ...]:
+    """The compiled continuation's points (rows of its block, ``edge_loop.follow_edge``) as ``State``\\ s:
+    x, tip, F_lambda and the nodes are views of the block, set without ``__post_init__``'s copies and
+    checks (the same values: x is (lambda, tau) already, the nodes C-ordered float64 at a known address)."""
+    made = []
+    new, backbone = State.__new__, sweep.Backbone.at
+    address, size = native.address(rows) + 8 * edge_loop.ROW_NODES, 8 * rows.shape[1]
+    x_at, nodes_at = edge_loop.ROW_X, edge_loop.ROW_NODES
+    for row in rows:
+        state = new(State)
+        x = row[x_at:nodes_at]
+        x.setflags(write=False)
+        positions, clearance = row[nodes_at:].reshape(nodes, 3), float(row[66])
+        _set(state, "lam", x[:6])
+        _set(state, "tau", x[6:])
+        _set(state, "tip_position_m", row[54:57])
+        _set(state, "clearance_m", clearance)
+        _set(state, "det_sign", float(row[70]))
+        _set(state, "positions_m", positions)
+        _set(state, "jacobian_lambda", row[18:54].reshape(6, 6, order="F"))
+        _set(state, "backbone", backbone(positions, float(x[8]), clearance, address))
+        _set(state, "_x", x)
+        made.append(state)
+        address += size
+    return tuple(made)
+
+
 def swept_clear(model: StaticsModel, a: State, b: State) -> bool:
     """True when the straight-line sweep from backbone ``a`` to ``b`` provably misses every solid
     (:mod:`crhil.planning.sweep`)."""
     return sweep.swept_clear(model.world, a.backbone, b.backbone)
 
 
-_SWEPT = "backbone moved farther than its clearance allows"
+_SWEPT = edge_loop.SWEPT_REASON
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -294,6 +324,10 @@ def continue_edge(
     """Follow the branch through ``parent`` to ``tau_target`` (``crhil.model.branches.follow``
     with the swept-backbone test between consecutive states).
 
+    Where a C compiler is, the whole continuation is one compiled call
+    (:mod:`crhil.planning.edge_loop`, the same edges to the bit); ``follow``
+    is its twin, and decides wherever that loop is not sure.
+
     Parameters
     ----------
     parent
@@ -315,6 +349,17 @@ def continue_edge(
         keeps the progress the solves already paid for.
     """
     follow_settings = settings.follow_settings(max_halvings, max_iterations)
+    compiled = edge_loop.follow_edge(model, parent, tau_target, settings.check, follow_settings, slope,
+                                     metric.diagonal, lam_target)
+    if compiled is not None:
+        rows, count, outcome, reason, solves = compiled
+        if outcome is Outcome.REACHED:
+            states = _states_at(rows, model.layout.n_steps + 1)
+            return Edge(True, states, _cost_mm(parent, states), solves)
+        if partial and count and reason != ARRIVED_ELSEWHERE:
+            states = _states_at(rows, model.layout.n_steps + 1)
+            return Edge(True, states, _cost_mm(parent, states), solves, reason, truncated=True)
+        return Edge(False, (), 0.0, solves, reason)
 
     def state_of(eq: Equilibrium) -> State:
         return State.of(eq, model)
