@@ -19,9 +19,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from crhil.model import StaticsModel
+from crhil.model.configuration import Endpoint
 from crhil.planning.atlas import Atlas, Chart, Metric
 from crhil.planning.continuation import ContinuationSettings, Edge, State, continue_edge
-from crhil.model.configuration import Endpoint
 from crhil.planning.registry import DEFAULT_PLANNER, REGISTRY
 from crhil.planning.result import PlanResult, PlanStats, PlanStatus, TreeNode, Waypoint
 from crhil.planning.rrt_star import PlanProgress
