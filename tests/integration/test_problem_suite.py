@@ -253,3 +253,26 @@ def test_crhil_plan_solves_the_excursion_problems_with_its_defaults(name, tmp_pa
     assert main(["plan", str(boxed), "-o", str(tmp_path / "boxed.mcap"), "--seed", "0", "--max-nodes", "150",
                  "--json"]) == 1
     assert json.loads(capsys.readouterr().out)["status"] == "no_path"
+
+
+TRIALS = PLANS / "trials"
+
+
+@pytest.mark.parametrize("name", ["diagonal", "nook", "post"])
+def test_crhil_plan_solves_the_problems_written_after_the_default_was_chosen(name, tmp_path, capsys) -> None:
+    """Problems nobody tuned the planner for (``plans/trials``, no [planner] table): ``crhil plan`` with its
+    defaults finds a path at seed 0, and it ends on the goal's branch."""
+    from crhil.config import load_problem
+    from crhil.records.plan_file import read_plan
+
+    problem_file = TRIALS / f"{name}.toml"
+    assert "[planner]" not in problem_file.read_text()
+    out = tmp_path / f"{name}.mcap"
+    assert main(["plan", str(problem_file), "-o", str(out), "--seed", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["status"] == "exact"
+    problem = load_problem(problem_file)
+    model = StaticsModel(problem.robot, problem.world, n_steps=problem.n_steps)
+    _, goal = _ends(problem, model)
+    last = read_plan(out).waypoints[-1]
+    np.testing.assert_allclose(last.tau, goal.tau, atol=1e-9)
+    np.testing.assert_allclose(last.lam, goal.lam, atol=1e-6)
