@@ -13,7 +13,12 @@ locally with AtlasRRT* from the estimated equilibrium to the remaining path
 samples), and hands the executor a new trajectory, re-timed by ruckig from the current setpoint
 state so the motion stays smooth. A replan that fails holds the robot
 (a trajectory to rest at the current setpoint), waits, and retries; after
-``max_attempts`` failures in a row execution stops with a clear reason.
+``max_attempts`` failures in a row execution stops with a clear reason. A
+streak of failures ends only with a replan that lands or with progress past
+the path node where it began: an estimate that drifts back into a chart
+while the robot is held resumes the path, but a robot that leaves the
+charts again before it gets further is the same failure, not a new one
+(else hold and resume could take turns without end).
 
 The monitor also looks ahead: each new world estimate that explains its
 readings follows the next ``look_ahead`` path nodes from the estimate in
@@ -81,7 +86,8 @@ class ReplanSettings:
         due within its latency (``ExecutionSettings.supervisor_latency_s``),
         so the cap stays below that. Never applied on a simulated clock.
     max_attempts
-        Failed replans in a row before execution stops.
+        Failed replans in a row before execution stops: with no replan landing
+        between them and no progress past the path node where the first failed.
     retry_after_s
         Hold time between failed attempts.
     cooldown_s
@@ -224,6 +230,9 @@ class ChartMonitor:
         self.chart_ids = list(chart_ids)
         self.charts = dict(charts)
         self._progress = 0
+        # The path node where the streak of failed replans began: only progress past it, a
+        # replan that lands or a new path ends the streak.
+        self._failed_at = -1
         self._ahead_fails_at: int | None = None  # the path node the look ahead found unreachable
         self._ahead_quiet_before = 0  # no look ahead before the estimate reaches this node
         self._lam_cov: np.ndarray | None = None  # the last estimate's Cov(lambda)
@@ -293,7 +302,8 @@ class ChartMonitor:
             if cid != self.current:
                 self._event("chart", f"estimate entered chart {_named(cid)}", chart=cid[1], generation=cid[0])
             self.current = cid
-            self.failures = 0
+            if progress > self._failed_at:
+                self.failures = 0
             if self.holding:
                 self.holding = False
                 self._event("resume", f"estimate back in chart {cid}: resuming the path at node {progress}")
@@ -427,14 +437,16 @@ class ChartMonitor:
             if advisory:
                 self._keep_path(first, f"no local plan past it ({why}, {elapsed_ms:.0f} ms)")
                 return None
+            if self.failures == 0:
+                self._failed_at = progress
             self.failures += 1
             self._event("replan_failed", f"local replan {why} ({elapsed_ms:.0f} ms)"
                         + (f": {result.message}" if result.message else ""), attempt=self.failures,
                         status=result.status.value, deadline_hit=deadline_hit,
                         nodes=len(result.tree), samples=result.stats.samples)
             if self.failures >= s.max_attempts:
-                raise ReplanFailed(f"local replanning failed {self.failures} times in a row "
-                                   f"(last: {result.status.value})")
+                raise ReplanFailed(f"local replanning failed {self.failures} times in a row, the robot not past "
+                                   f"path node {self._failed_at} between them (last: {result.status.value})")
             self._quiet_until_s = t_s + s.retry_after_s
             self.holding = True
             return plan_trajectory(np.vstack([state.position, state.position]), self.robot, start=state)

@@ -82,6 +82,41 @@ def test_replanning_gives_up_after_bounded_failures(plan_and_model) -> None:
         monitor.on_estimate(1.0, bad, state)
 
 
+# A local planner given one sample: every replan from off the path fails.
+NO_LOCAL_PLAN = ReplanSettings(max_attempts=2, max_nodes=2, max_samples=1, retry_after_s=0.0)
+
+
+def test_hold_and_resume_cannot_take_turns_without_end(plan_and_model) -> None:
+    """A held robot whose estimate drifts back into a chart resumes the path; if it leaves the charts
+    again before it gets past the node where the failures began, the failures go on counting, and the
+    run stops after ``max_attempts``. Progress past that node ends the streak."""
+    plan, model = plan_and_model
+    events = []
+    monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: events.append(kind),
+                           settings=NO_LOCAL_PLAN)
+    k = 2
+    far, tau = _far_estimate(plan, model, k)
+    on_path = _Update(plan.lams[k], plan.taus[k])
+    state = MotionState.at_rest(tau)
+    monitor.on_estimate(0.0, _Update(plan.lams[k], plan.taus[k]), MotionState.at_rest(plan.taus[k]))
+    assert monitor.on_estimate(1.0, far, state) is not None and monitor.holding and monitor.failures == 1
+    resumed = monitor.on_estimate(2.0, on_path, MotionState.at_rest(plan.taus[k]))
+    assert resumed is not None and not monitor.holding and events[-1] == "resume"
+    assert monitor.failures == 1  # back in a chart, but no further along the path
+    with pytest.raises(ReplanFailed, match=r"failed 2 times in a row, the robot not past path node \d+ between"):
+        monitor.on_estimate(3.0, far, state)
+    # Progress past the node ends the streak: a departure after it is a first failure again.
+    ev2 = []
+    monitor = ChartMonitor(plan, model, lambda kind, msg, **kw: ev2.append((kind, msg)), settings=NO_LOCAL_PLAN)
+    monitor.on_estimate(0.0, on_path, MotionState.at_rest(plan.taus[k]))
+    monitor.on_estimate(1.0, far, state)
+    j = monitor._failed_at + 1  # the first node past where the streak began
+    assert monitor.failures == 1 and j < len(plan.taus) - 1
+    monitor.on_estimate(2.0, _Update(plan.lams[j], plan.taus[j]), MotionState.at_rest(plan.taus[j]))
+    assert monitor.failures == 0
+    assert ev2[-1][0] == "resume" and not monitor.holding
+
+
 def test_the_wall_time_cap_applies_on_a_real_clock_only(plan_and_model) -> None:
     plan, _ = plan_and_model
     sim = monitor_factory(plan, lambda *a, **k: None, clock=SimulatedClock())
